@@ -1,0 +1,90 @@
+"""The one place that checks and converts arrays at the public boundary.
+
+Conventions (libigl's, fixed once here so nothing copies silently further in):
+``frames (T, n, 3) float64`` C-contiguous, ``faces (m, 3) int64``, ``labels (m,) int64``.
+Every check raises :class:`InputError` (a ``ValueError``) saying what was expected and what came.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class InputError(ValueError):
+    """Bad input: wrong shape, type or values. The message says what was expected and what came."""
+
+
+def as_frames(frames, name: str = "frames", min_frames: int = 2) -> np.ndarray:
+    """Return ``frames`` as a ``(T, n, 3)`` float64 C-contiguous array (a copy only if needed)."""
+    try:
+        arr = np.asarray(frames)
+    except (TypeError, ValueError) as exc:  # ragged lists
+        raise InputError(f"{name}: expected a (T, n, 3) array of floats, got {type(frames).__name__} ({exc})") from None
+    if arr.ndim != 3 or arr.shape[2] != 3:
+        raise InputError(f"{name}: expected shape (T, n, 3), got {arr.shape}")
+    if arr.shape[0] < min_frames:
+        raise InputError(f"{name}: expected at least {min_frames} frames (the reference pose and a deformed one), got {arr.shape[0]}")
+    if arr.shape[1] < 3:
+        raise InputError(f"{name}: expected at least 3 vertices, got {arr.shape[1]}")
+    if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
+        raise InputError(f"{name}: expected real numbers, got dtype {arr.dtype}")
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        t, v, _ = np.argwhere(bad)[0]
+        raise InputError(f"{name}: expected finite coordinates, got NaN/inf ({int(bad.any(axis=2).sum())} vertices; first at frame {t}, vertex {v})")
+    return arr
+
+
+def as_vertices(V, name: str = "V") -> np.ndarray:
+    """Return ``V`` as an ``(n, 3)`` float64 C-contiguous array of finite values."""
+    arr = np.asarray(V)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"{name}: expected shape (n, 3), got {arr.shape}")
+    return as_frames(arr[None], name=name, min_frames=1)[0]
+
+
+def as_faces(faces, n_vertices: int, name: str = "faces") -> np.ndarray:
+    """Return ``faces`` as an ``(m, 3)`` int64 C-contiguous array indexing ``0..n_vertices-1``."""
+    arr = np.asarray(faces)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"{name}: expected triangles of shape (m, 3), got {arr.shape}")
+    if arr.shape[0] == 0:
+        raise InputError(f"{name}: expected at least one triangle, got 0")
+    if np.issubdtype(arr.dtype, np.floating):
+        if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
+            raise InputError(f"{name}: expected integer vertex indices, got non-integer floats")
+    elif not np.issubdtype(arr.dtype, np.integer):
+        raise InputError(f"{name}: expected integer vertex indices, got dtype {arr.dtype}")
+    arr = np.ascontiguousarray(arr, dtype=np.int64)
+    lo, hi = int(arr.min()), int(arr.max())
+    if lo < 0 or hi >= n_vertices:
+        raise InputError(f"{name}: expected vertex indices in [0, {n_vertices - 1}], got range [{lo}, {hi}]")
+    return arr
+
+
+def as_labels(labels, n_faces: int, name: str = "labels") -> np.ndarray:
+    """Return ``labels`` as ``(m,)`` int64, renumbered to ``0..K-1`` in order of first appearance."""
+    arr = np.asarray(labels)
+    if arr.shape != (n_faces,):
+        raise InputError(f"{name}: expected shape ({n_faces},), got {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.integer):
+        if np.issubdtype(arr.dtype, np.floating) and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
+            arr = arr.astype(np.int64)
+        else:
+            raise InputError(f"{name}: expected integer part labels, got dtype {arr.dtype}")
+    return compact_labels(arr)
+
+
+def compact_labels(labels: np.ndarray) -> np.ndarray:
+    """Renumber labels to ``0..K-1`` in order of first appearance (a new array)."""
+    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+    order = np.argsort(np.argsort(first))
+    return order[inverse.reshape(-1)].astype(np.int64)
+
+
+def as_mesh_animation(frames, faces):
+    """Validate an animation: ``(T, n, 3)`` frames and ``(m, 3)`` faces indexing them."""
+    X = as_frames(frames)
+    F = as_faces(faces, X.shape[1])
+    return X, F

@@ -1,0 +1,25 @@
+"""Tolerances and defaults shared by every module, in one place.
+
+All tolerances are relative (to a mesh's mean edge length or mean face area) so that they mean the
+same thing at any scale.
+"""
+
+#: A face whose area is below this fraction of the mesh's mean face area is degenerate: its
+#: Sumner frame (Eq. 1-3) is near-singular and its deformation gradient is not trusted.
+DEGENERATE_AREA_RTOL = 1e-8
+
+#: Centroid distances (Geod) are clamped below at this fraction of their mean so that coincident
+#: centroids never divide by zero in Eq. 4.
+GEOD_FLOOR_RTOL = 1e-3
+
+#: Harmonic-field threshold of Sec. 3.2: faces with value above it join the influence region.
+HARMONIC_KEEP = 0.01
+
+#: Safety cap on the Eq. 7 clustering iterations (the paper reports fewer than 10).
+MAX_CLUSTER_ITERATIONS = 50
+
+#: Safety cap on clustering / connectivity-split rounds (Sec. 3.3).
+MAX_SPLIT_ROUNDS = 20
+
+#: Integer scale for capacities handed to scipy's maximum_flow (it needs int32).
+MAXFLOW_CAPACITY_SCALE = 100_000

@@ -1,0 +1,125 @@
+"""Per-face deformation gradients with Sumner's fourth vertex (Lee et al. 2006, Eq. 1-3).
+
+Streaming-friendly: :func:`reference_frames_inverse` is computed once on the reference pose and
+:func:`frame_gradients` turns one deformed frame into ``(m, 3, 3)`` gradients, so callers that only
+need a per-frame reduction never hold ``(T, m, 3, 3)`` in memory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _validate
+from .constants import DEGENERATE_AREA_RTOL
+
+
+def _sumner_frames(V: np.ndarray, F: np.ndarray):
+    """Edge matrices ``[v2-v1, v3-v1, v4-v1]`` as columns, ``(m, 3, 3)``, and the doubled areas."""
+    v1 = V[F[:, 0]]
+    e1 = V[F[:, 1]] - v1
+    e2 = V[F[:, 2]] - v1
+    n = np.cross(e1, e2)
+    n_len = np.linalg.norm(n, axis=1)
+    # Eq. 1 divides the normal by the square root of its length, so |v4 - v1| = sqrt(2 area) has
+    # the units of an edge length and the frame scales uniformly with the mesh.
+    scale = 1.0 / np.sqrt(np.maximum(n_len, np.finfo(np.float64).tiny))
+    e3 = n * scale[:, None]
+    return np.stack([e1, e2, e3], axis=2), n_len
+
+
+def degenerate_faces(V, F) -> np.ndarray:
+    """Faces whose area is below ``DEGENERATE_AREA_RTOL`` times the mean face area.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+
+    Returns
+    -------
+    (m,) bool
+    """
+    _, double_area = _sumner_frames(np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64))
+    mean = double_area.mean()
+    if mean <= 0:
+        return np.ones(len(F), dtype=bool)
+    return double_area <= DEGENERATE_AREA_RTOL * mean
+
+
+def reference_frames_inverse(V, F) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse Sumner frames of the reference pose, ``V^{-1}`` of Eq. 2.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Reference-pose vertex positions.
+    F : (m, 3) int64
+
+    Returns
+    -------
+    Vinv : (m, 3, 3) float64
+        ``inv([v2-v1, v3-v1, v4-v1])`` per face; for degenerate faces the pseudo-inverse, so
+        every entry is finite.
+    degenerate : (m,) bool
+        Faces whose frame was near-singular (see :func:`degenerate_faces`); their gradients are
+        not meaningful and callers should replace them (``segment`` takes neighbours' values).
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    E, double_area = _sumner_frames(V, F)
+    mean = double_area.mean()
+    degenerate = double_area <= DEGENERATE_AREA_RTOL * max(mean, np.finfo(np.float64).tiny)
+    Vinv = np.empty_like(E)
+    good = ~degenerate
+    if good.any():
+        Vinv[good] = np.linalg.inv(E[good])
+    if degenerate.any():
+        Vinv[degenerate] = np.linalg.pinv(E[degenerate])
+    return Vinv, degenerate
+
+
+def frame_gradients(Vinv: np.ndarray, X, F) -> np.ndarray:
+    """Deformation gradients ``M = Ṽ V^{-1}`` (Eq. 3) of one deformed frame.
+
+    Parameters
+    ----------
+    Vinv : (m, 3, 3) float64
+        From :func:`reference_frames_inverse`.
+    X : (n, 3) float64
+        Deformed vertex positions of one frame.
+    F : (m, 3) int64
+
+    Returns
+    -------
+    M : (m, 3, 3) float64
+    """
+    E, _ = _sumner_frames(np.asarray(X, dtype=np.float64), F)
+    return np.matmul(E, Vinv)
+
+
+def deformation_gradients(frames, faces) -> np.ndarray:
+    """Deformation gradient of every face in every frame relative to ``frames[0]``.
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+        ``frames[0]`` is the reference pose.
+    faces : (m, 3) int64
+
+    Returns
+    -------
+    M : (T, m, 3, 3) float64
+        ``M[t, i]`` maps the reference Sumner frame of face ``i`` onto its frame at time ``t``
+        (``M[0]`` is the identity up to round-off). For a face mapped by an affine map
+        ``x -> A x + b``, ``M`` equals ``A`` exactly (up to round-off).
+
+    Notes
+    -----
+    Lee, Wang & Chen 2006, Eq. 1-3, after Sumner & Popović 2004: the fourth vertex
+    ``v4 = v1 + (v2-v1)x(v3-v1) / sqrt(|(v2-v1)x(v3-v1)|)`` makes the 3x3 frame invertible.
+    This helper holds all frames at once; streaming callers use :func:`frame_gradients`.
+    """
+    X = _validate.as_frames(frames, min_frames=1)
+    F = _validate.as_faces(faces, X.shape[1])
+    Vinv, _ = reference_frames_inverse(X[0], F)
+    return np.stack([frame_gradients(Vinv, X[t], F) for t in range(X.shape[0])])

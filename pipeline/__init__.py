@@ -1,0 +1,1 @@
+"""pipeline: everything around the algorithm - files, simplification, propagation, CLI, batch, views."""
