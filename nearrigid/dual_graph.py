@@ -1,0 +1,272 @@
+"""Dual graph of a triangle mesh, the deformation distance ``D_ij`` (Eq. 4) and Eq. 5 weights.
+
+The dual graph has one node per face and one edge per pair of faces sharing a mesh edge.
+Non-manifold edges (shared by three or more faces) link every pair of their faces, so nothing is
+dropped and nothing crashes on messy input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+from . import gradients
+from .constants import GEOD_FLOOR_RTOL
+
+
+@dataclass(frozen=True)
+class DualGraph:
+    """Face adjacency with the reference-pose geometry of every dual edge.
+
+    Attributes
+    ----------
+    pairs : (E, 2) int64
+        Adjacent faces ``(i, j)`` with ``i < j``, sorted, unique.
+    edge_vertices : (E, 2) int64
+        The mesh edge the two faces share (for a pair sharing two edges, one of them).
+    edge_length : (E,) float64
+        Length of that shared edge in the reference pose (Eq. 8's ``edge_ij``).
+    geod : (E,) float64
+        ``Geod(f_i, f_j)``: distance between the two face centroids in the reference pose,
+        floored at ``GEOD_FLOOR_RTOL`` times its mean so Eq. 4 never divides by zero.
+    face_area : (m,) float64
+    centroids : (m, 3) float64
+    """
+
+    pairs: np.ndarray
+    edge_vertices: np.ndarray
+    edge_length: np.ndarray
+    geod: np.ndarray
+    face_area: np.ndarray
+    centroids: np.ndarray
+
+    @property
+    def n_faces(self) -> int:
+        return len(self.face_area)
+
+    @property
+    def n_edges(self) -> int:
+        return len(self.pairs)
+
+    def matrix(self, weights) -> sp.csr_matrix:
+        """Symmetric ``(m, m)`` sparse matrix with ``weights (E,)`` on every dual edge."""
+        w = np.broadcast_to(np.asarray(weights, dtype=np.float64), (self.n_edges,))
+        i, j = self.pairs[:, 0], self.pairs[:, 1]
+        return sp.csr_matrix(
+            (np.concatenate([w, w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
+            shape=(self.n_faces, self.n_faces),
+        )
+
+    def components(self, mask=None) -> tuple[int, np.ndarray]:
+        """Connected components of the faces (optionally of the dual edges with ``mask`` True)."""
+        keep = np.ones(self.n_edges, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        A = self.matrix(1.0)
+        if mask is not None:
+            i, j = self.pairs[keep, 0], self.pairs[keep, 1]
+            A = sp.csr_matrix((np.ones(2 * len(i)), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=A.shape)
+        return connected_components(A, directed=False)
+
+    def label_components(self, labels) -> tuple[int, np.ndarray]:
+        """Components of faces joined only across dual edges whose two faces share a label."""
+        labels = np.asarray(labels)
+        return self.components(labels[self.pairs[:, 0]] == labels[self.pairs[:, 1]])
+
+
+def dual_graph(V, F) -> DualGraph:
+    """Build the dual graph of ``F`` with reference-pose geometry from ``V``.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Reference-pose positions.
+    F : (m, 3) int64
+
+    Returns
+    -------
+    DualGraph
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    m = len(F)
+    corner_edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    corner_edges.sort(axis=1)
+    owner = np.tile(np.arange(m, dtype=np.int64), 3)
+    # Collapsed faces (repeated vertex) produce self-edges; they share nothing meaningful.
+    valid = corner_edges[:, 0] != corner_edges[:, 1]
+    corner_edges, owner = corner_edges[valid], owner[valid]
+    n = max(int(F.max()) + 1, len(V))
+    key = corner_edges[:, 0] * n + corner_edges[:, 1]
+    order = np.lexsort((owner, key))
+    key, owner, corner_edges = key[order], owner[order], corner_edges[order]
+
+    # Pair every face of an edge with every later face of the same edge; the offset loop runs
+    # only up to the largest edge valence (2 on a manifold), never over edges.
+    pieces, edge_of_piece = [], []
+    offset = 1
+    while offset < len(key):
+        same = key[offset:] == key[:-offset]
+        if not same.any():
+            break
+        idx = np.flatnonzero(same)
+        pieces.append(np.stack([owner[idx], owner[idx + offset]], axis=1))
+        edge_of_piece.append(corner_edges[idx])
+        offset += 1
+    if pieces:
+        pairs = np.concatenate(pieces)
+        shared = np.concatenate(edge_of_piece)
+    else:
+        pairs = np.empty((0, 2), dtype=np.int64)
+        shared = np.empty((0, 2), dtype=np.int64)
+    keep = pairs[:, 0] != pairs[:, 1]
+    pairs, shared = np.sort(pairs[keep], axis=1), shared[keep]
+    pairs, first = np.unique(pairs, axis=0, return_index=True)
+    shared = shared[first]
+
+    tri = V[F]
+    centroids = tri.mean(axis=1)
+    face_area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    edge_length = np.linalg.norm(V[shared[:, 0]] - V[shared[:, 1]], axis=1)
+    geod = np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1)
+    if len(geod):
+        floor = GEOD_FLOOR_RTOL * max(geod.mean(), np.finfo(np.float64).tiny)
+        geod = np.maximum(geod, floor)
+    return DualGraph(
+        pairs=np.ascontiguousarray(pairs, dtype=np.int64),
+        edge_vertices=np.ascontiguousarray(shared, dtype=np.int64),
+        edge_length=edge_length,
+        geod=geod,
+        face_area=face_area,
+        centroids=centroids,
+    )
+
+
+def donor_faces(graph: DualGraph, bad: np.ndarray) -> np.ndarray:
+    """For every face, itself if good, else the nearest good face in dual-graph hops.
+
+    Degenerate faces have meaningless Sumner frames; borrowing the gradient of the nearest good
+    face keeps ``D_ij`` finite and lets the cut pass next to (not through) them. Faces in a
+    component with no good face keep themselves.
+    """
+    m = graph.n_faces
+    donor = np.arange(m, dtype=np.int64)
+    bad = np.asarray(bad, dtype=bool)
+    if not bad.any() or bad.all():
+        return donor
+    # One BFS from a virtual node tied to every good face gives each face its nearest good face.
+    i, j = graph.pairs[:, 0], graph.pairs[:, 1]
+    good = np.flatnonzero(~bad)
+    rows = np.concatenate([i, j, np.full(len(good), m)])
+    cols = np.concatenate([j, i, good])
+    A = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(m + 1, m + 1))
+    _, pred = breadth_first_order(A, m, directed=True, return_predecessors=True)
+    pred = pred[:m]
+    reached = pred >= 0
+    # Pointer jumping up the BFS tree to the good face it started from: O(log depth) passes.
+    up = np.where(reached & (pred != m), pred, np.arange(m))
+    while True:
+        nxt = up[up]
+        if np.array_equal(nxt, up):
+            break
+        up = nxt
+    donor[reached] = up[reached]
+    return donor
+
+
+def deformation_distance(frames, F, graph: DualGraph, progress=None) -> np.ndarray:
+    """Deformation distance of every dual edge, Eq. 4.
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64 or an iterable of (n, 3) arrays
+        The first is the reference pose. Frames are consumed one at a time, so an iterator over
+        frames read from disk works and memory stays O(m) beyond one frame's positions.
+    F : (m, 3) int64
+    graph : DualGraph
+        From :func:`dual_graph` on the reference pose.
+    progress : callable, optional
+        ``progress(t, T)`` after each frame (``T`` is None for an iterator).
+
+    Returns
+    -------
+    D : (E,) float64
+        ``D_ij = max_t ||M_i^t - M_j^t||_F^2 / Geod(f_i, f_j)``.
+
+    Notes
+    -----
+    Lee, Wang & Chen 2006, Eq. 4. Units: inverse length (the squared Frobenius norm is
+    dimensionless, ``Geod`` is a length). Degenerate faces take the gradient of their nearest
+    non-degenerate face (:func:`donor_faces`) so that every ``D_ij`` is finite.
+    """
+    total = len(frames) if hasattr(frames, "__len__") else None
+    D = np.zeros(graph.n_edges)
+    for t, M in enumerate(face_gradients(frames, F, graph)):
+        if t:
+            accumulate_max_difference(D, M, graph.pairs)
+        if progress is not None:
+            progress(t + 1, total)
+    return D / graph.geod
+
+
+def face_gradients(frames, F, graph: DualGraph):
+    """Yield the ``(m, 3, 3)`` deformation gradients of each frame, degenerate faces replaced.
+
+    The first yielded value is the reference pose's (identity). Degenerate faces take the
+    gradient of their nearest good face (:func:`donor_faces`).
+    """
+    F = np.asarray(F, dtype=np.int64)
+    it = iter(frames)
+    X0 = np.asarray(next(it), dtype=np.float64)
+    Vinv, degenerate = gradients.reference_frames_inverse(X0, F)
+    donor = donor_faces(graph, degenerate)
+    yield gradients.frame_gradients(Vinv, X0, F)[donor]
+    for X in it:
+        yield gradients.frame_gradients(Vinv, X, F)[donor]
+
+
+def accumulate_max_difference(D, M, pairs) -> None:
+    """``D = max(D, ||M_i - M_j||_F^2)`` over dual edges ``pairs``, in place (Eq. 4's numerator)."""
+    diff = M[pairs[:, 0]] - M[pairs[:, 1]]
+    np.maximum(D, np.einsum("eab,eab->e", diff, diff), out=D)
+
+
+def robust_mean(values) -> float:
+    """The ``avg(D)`` of Eq. 5 and Eq. 8: a mean that a handful of extreme edges cannot set.
+
+    ``D_ij`` is heavy-tailed on real and simplified meshes (sliver faces spanning a joint stretch
+    by factors of 50 or more; on the coarse horse the top 1% of the edges carry half of the plain
+    mean). We winsorize at the 99th percentile. On meshes whose deformation is concentrated in
+    fewer than 1% of the edges (sharp rigid-skinned joints) that percentile lies in the rigid
+    noise, so the clip level is never below 1/1000 of the largest value.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return 1.0
+    clip = max(np.percentile(v, 99.0), 1e-3 * v.max())
+    mean = float(np.minimum(v, clip).mean())
+    return mean if mean > 0 else 1.0
+
+
+def combined_weights(graph: DualGraph, D, delta: float) -> np.ndarray:
+    """Eq. 5 weight of every dual edge: ``delta Geod/avg(Geod) + (1-delta) D/avg(D)``.
+
+    Parameters
+    ----------
+    graph : DualGraph
+    D : (E,) float64
+        From :func:`deformation_distance`.
+    delta : float
+        In [0, 1]; the paper uses 0.1-0.2.
+
+    Returns
+    -------
+    w : (E,) float64, dimensionless and strictly positive when ``delta > 0``
+        (an average edge of a rigid region weighs about ``delta``).
+    """
+    D = np.asarray(D, dtype=np.float64)
+    geod_term = graph.geod / max(graph.geod.mean(), np.finfo(np.float64).tiny)
+    w = delta * geod_term + (1.0 - delta) * D / robust_mean(D)
+    # Dijkstra needs positive weights; delta = 0 with a rigid region would give exact zeros.
+    return np.maximum(w, 1e-12)

@@ -1,0 +1,214 @@
+"""Automatic feature-face extraction with harmonic influence regions (Lee et al. 2006, Sec. 3.2)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+from .constants import HARMONIC_KEEP
+from .dual_graph import DualGraph
+from .paths import multi_source_distance
+from .rotations import closest_rotation
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Features:
+    """Result of Sec. 3.2.
+
+    Attributes
+    ----------
+    faces : (s,) int64
+        Feature faces in extraction order.
+    part : (s,) int64
+        Initial partition of each feature face (``0..K0-1``): faces whose influence regions had
+        similar average rotations (within ``gamma``) share a partition.
+    deformable : (m,) bool
+        Set A of step 1 (before influence regions were added to it).
+    region_area : (s,) float64
+        Area of each feature's influence region.
+    """
+
+    faces: np.ndarray
+    part: np.ndarray
+    deformable: np.ndarray
+    region_area: np.ndarray
+
+
+def deformable_faces(graph: DualGraph, D, epsilon: float, D_scale: float) -> np.ndarray:
+    """Set A of Sec. 3.2 step 1: faces with a dual edge whose ``D_ij / avg(D)`` exceeds ``epsilon``.
+
+    We threshold the normalised deformation distance alone, not the Eq. 5 sum: the geodesic term
+    of Eq. 5 varies with tessellation (large coarse faces would land in A for being large).
+    """
+    over = np.asarray(D) / D_scale > epsilon
+    A = np.zeros(graph.n_faces, dtype=bool)
+    A[graph.pairs[over, 0]] = True
+    A[graph.pairs[over, 1]] = True
+    return A
+
+
+def influence_region(V, F, component_faces, p: int, in_A, usable) -> np.ndarray:
+    """Faces of the harmonic influence region of feature face ``p`` (Sec. 3.2, step 3).
+
+    The field is 1 on the vertices of ``p``, 0 on the vertices of faces in A, harmonic elsewhere
+    (``igl.harmonic``, cotangent Laplacian, on the component of ``p`` without degenerate faces).
+    A face's value is the mean of its vertices'; the region is every face not in A whose value
+    exceeds ``HARMONIC_KEEP`` (0.01, the paper's threshold), plus ``p``.
+
+    Returns
+    -------
+    (r,) int64 face indices.
+    """
+    import igl
+
+    comp = np.asarray(component_faces, dtype=np.int64)
+    free = comp[~in_A[comp]]
+    zero_faces = comp[in_A[comp]]
+    if zero_faces.size == 0:
+        # No deformable face bounds this component: the field is 1 everywhere on it.
+        return free
+    solve_faces = comp[usable[comp]]
+    verts, Fs = np.unique(F[solve_faces], return_inverse=True)
+    Fs = Fs.reshape(-1, 3).astype(np.int64)
+    local = np.full(len(V), -1, dtype=np.int64)
+    local[verts] = np.arange(len(verts))
+    one = np.unique(local[F[p]])
+    zero = np.setdiff1d(np.unique(local[F[zero_faces]]), one)
+    one, zero = one[one >= 0], zero[zero >= 0]
+    values = np.zeros(len(V))
+    if zero.size == 0 or one.size == 0:
+        values[verts] = 1.0 if one.size else 0.0
+    else:
+        b = np.concatenate([one, zero]).astype(np.int64)
+        bc = np.concatenate([np.ones(len(one)), np.zeros(len(zero))])[:, None]
+        h = igl.harmonic(np.ascontiguousarray(V[verts]), Fs, b, bc, 1)[:, 0]
+        if not np.all(np.isfinite(h)):
+            log.warning("harmonic field not finite near face %d; using the B-connected patch instead", p)
+            h = np.where(np.isfinite(h), h, 0.0)
+        values[verts] = h
+    face_value = values[F[free]].mean(axis=1)
+    region = free[face_value > HARMONIC_KEEP]
+    if p not in region:
+        region = np.append(region, p)
+    return region
+
+
+def extract_features(
+    V,
+    F,
+    graph: DualGraph,
+    W: sp.csr_matrix,
+    D,
+    D_scale: float,
+    M,
+    epsilon: float,
+    gamma: float,
+    stop_area: float,
+    max_features: int,
+    usable,
+) -> Features:
+    """Feature faces and their initial partitions (Lee et al. 2006, Sec. 3.2, steps 1-4).
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Reference pose.
+    F : (m, 3) int64
+    graph : DualGraph
+    W : (m, m) sparse
+        Eq. 5 weights on the dual graph.
+    D : (E,) float64
+        Eq. 4 deformation distances; ``D_scale`` is their ``avg(D)``.
+    M : (T, m, 3, 3) float64
+        Deformation gradients (degenerate faces already replaced).
+    epsilon, gamma, stop_area : float
+        Deformable threshold on ``D_ij / avg(D)``; merge threshold on
+        ``max_t ||N_R^t - N_j^t||_F^2`` between rotation parts of average gradients (at most 8;
+        ``4 (1 - cos theta)`` for a relative rotation theta); stop when an influence region covers
+        less than this fraction of the total area.
+    max_features : int
+        Safety cap on the number of feature faces.
+    usable : (m,) bool
+        Non-degenerate faces (the harmonic solve skips the others).
+
+    Returns
+    -------
+    Features
+
+    Notes
+    -----
+    Step 2 picks the face of B farthest (Eq. 5 shortest path) from A; one multi-source Dijkstra
+    per iteration. Step 3 averages the region's gradients per frame, area-weighted, and takes the
+    closest rotation (Moakher's projected mean). Regions merge into the existing partition with the
+    nearest average rotation when within ``gamma``. Choices where the paper is vague: the
+    average gradient of a partition is the projected mean over all of its regions' faces; the
+    region that triggers the stop (area below ``stop_area``) is not added; a mesh component with no
+    feature face after the loop gets one (its face farthest from A), so every component is
+    segmented.
+    """
+    F = np.asarray(F, dtype=np.int64)
+    m = len(F)
+    area = graph.face_area
+    total_area = max(area.sum(), np.finfo(np.float64).tiny)
+    n_comp, comp = graph.components()
+    comp_faces = np.split(np.argsort(comp, kind="stable"), np.cumsum(np.bincount(comp, minlength=n_comp))[:-1])
+    A0 = deformable_faces(graph, D, epsilon, D_scale)
+    in_A = A0.copy()
+    # Per partition: area-weighted sum of gradients (T, 3, 3) and its projected rotation.
+    part_sum: list[np.ndarray] = []
+    part_rot: list[np.ndarray] = []
+    feats, feat_part, feat_area = [], [], []
+
+    def add_region(region, p):
+        a = area[region]
+        S = np.einsum("r,trab->tab", a, M[:, region])
+        N = closest_rotation(S)
+        best, best_d = -1, np.inf
+        if part_rot:
+            d = ((np.stack(part_rot) - N[None]) ** 2).sum(axis=(2, 3)).max(axis=1)
+            best = int(np.argmin(d))
+            best_d = float(d[best])
+        if best >= 0 and best_d <= gamma:
+            part_sum[best] = part_sum[best] + S
+            part_rot[best] = closest_rotation(part_sum[best])
+            part = best
+        else:
+            part_sum.append(S)
+            part_rot.append(N)
+            part = len(part_sum) - 1
+        feats.append(int(p))
+        feat_part.append(part)
+        feat_area.append(float(a.sum()))
+        in_A[region] = True
+
+    while len(feats) < max_features and not in_A.all():
+        dist = multi_source_distance(W, np.flatnonzero(in_A))
+        score = np.where(in_A, -1.0, dist)
+        p = int(np.argmax(score))
+        region = influence_region(V, F, comp_faces[comp[p]], p, in_A, usable)
+        if area[region].sum() < stop_area * total_area and np.isfinite(dist[p]):
+            break
+        add_region(region, p)
+
+    covered = np.zeros(n_comp, dtype=bool)
+    covered[comp[np.asarray(feats, dtype=np.int64)]] = True
+    if not covered.all():
+        dist = multi_source_distance(W, np.flatnonzero(A0))
+        for c in np.flatnonzero(~covered):
+            faces = comp_faces[c]
+            d = np.where(np.isfinite(dist[faces]), dist[faces], 0.0)
+            p = int(faces[np.argmax(d)])
+            add_region(np.array([p]), p)
+    log.debug("%d feature faces in %d partitions", len(feats), len(part_sum))
+    return Features(
+        faces=np.asarray(feats, dtype=np.int64),
+        part=np.asarray(feat_part, dtype=np.int64),
+        deformable=A0,
+        region_area=np.asarray(feat_area),
+    )

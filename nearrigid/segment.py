@@ -1,0 +1,224 @@
+"""``segment()``: the whole method of Lee, Wang & Chen 2006 (Sec. 2-3) on one animation."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import _validate
+from .boundary import cut_capacities, smooth_boundaries
+from .clustering import cluster_faces
+from .dual_graph import accumulate_max_difference, combined_weights, dual_graph, face_gradients, robust_mean
+from .features import extract_features
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    """Parameters of :func:`segment`, named as in the paper. All are dimensionless.
+
+    Attributes
+    ----------
+    delta : float
+        Eq. 5 weight of the geodesic term against the deformation term (paper: 0.1-0.2).
+    epsilon : float
+        Sec. 3.2 step 1: a face is deformable (set A) if one of its dual edges has
+        ``D_ij / avg(D) > epsilon`` (paper: 0.3-0.8 on its own normalisation). ``avg(D)`` is the
+        robust mean of :func:`nearrigid.dual_graph.robust_mean`, so the value means the same on
+        any mesh scale and tessellation.
+    gamma : float
+        Sec. 3.2 step 3: an influence region joins an existing partition when
+        ``max_t ||N^t - N'^t||_F^2 <= gamma`` between the rotation parts of their average
+        deformation gradients. ``||R1 - R2||_F^2 = 4 (1 - cos theta)``: 0.1 is about 13 degrees of
+        relative rotation (paper: 0.4-1.6, i.e. 26-53 degrees, which merges real joints on
+        moderately moving limbs).
+    alpha : float
+        Eq. 8 weight of the deformation term in the min-cut capacities (see
+        :func:`nearrigid.boundary.cut_capacities`).
+    stop_area : float
+        Sec. 3.2 stops when an influence region covers less than this fraction of the mesh area.
+    band_width : float
+        Half-width of the Sec. 3.4 smoothing band, in mean dual-edge lengths (``avg(Geod)``).
+    n_landmarks : int or None
+        Landmark faces standing in for the all-pairs matrix in the Eq. 7 averages; ``None`` uses
+        every face (exact, ``O(m^2)`` memory).
+    max_features : int
+        Cap on feature faces.
+    smooth : bool
+        Run Sec. 3.4.
+    """
+
+    delta: float = 0.15
+    epsilon: float = 0.5
+    gamma: float = 0.1
+    alpha: float = 0.5
+    stop_area: float = 0.005
+    band_width: float = 2.0
+    n_landmarks: int | None = 256
+    max_features: int = 256
+    smooth: bool = True
+
+    def __post_init__(self):
+        checks = {
+            "delta": 0.0 <= self.delta <= 1.0,
+            "epsilon": self.epsilon > 0,
+            "gamma": self.gamma >= 0,
+            "alpha": 0.0 <= self.alpha <= 1.0,
+            "stop_area": 0.0 <= self.stop_area < 1.0,
+            "band_width": self.band_width >= 0,
+            "n_landmarks": self.n_landmarks is None or self.n_landmarks >= 1,
+            "max_features": self.max_features >= 1,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise _validate.InputError(f"invalid segment parameters: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Result of :func:`segment`.
+
+    Attributes
+    ----------
+    labels : (m,) int64
+        Part of every face, ``0..K-1``, each part one connected patch.
+    feature_faces : tuple of (s_k,) int64
+        Feature faces of every part (Sec. 3.2); a part created by the connectivity split or an
+        island merge may have none.
+    pairs : (E, 2) int64
+        Dual edges (adjacent faces).
+    D : (E,) float64
+        Eq. 4 deformation distance of every dual edge (inverse length units).
+    D_scale : float
+        ``avg(D)`` used for normalising (robust mean).
+    deformable : (m,) bool
+        Set A of Sec. 3.2 step 1.
+    face_deformation : (m,) float64
+        Largest ``D_ij`` of each face to a neighbour (the paper's Fig. 2a heat map).
+    params : SegmentParams
+    timings : dict
+        Seconds per stage.
+    info : dict
+        Counts: features, initial partitions, clustering iterations, splits, landmarks.
+    """
+
+    labels: np.ndarray
+    feature_faces: tuple
+    pairs: np.ndarray
+    D: np.ndarray
+    D_scale: float
+    deformable: np.ndarray
+    face_deformation: np.ndarray
+    params: SegmentParams
+    timings: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n_parts(self) -> int:
+        return int(self.labels.max()) + 1
+
+
+def segment(frames, faces, params: SegmentParams | None = None, progress=None, **overrides) -> Segmentation:
+    """Segment a deforming mesh into near-rigid parts (Lee, Wang & Chen 2006).
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float
+        ``frames[0]`` is the reference pose; ``T >= 2``.
+    faces : (m, 3) int
+    params : SegmentParams, optional
+    progress : callable, optional
+        ``progress(stage: str)`` when a stage starts.
+    **overrides
+        Any :class:`SegmentParams` field, e.g. ``segment(X, F, gamma=0.2)``.
+
+    Returns
+    -------
+    Segmentation
+
+    Notes
+    -----
+    Stages: deformation gradients (Eq. 1-3) and ``D_ij`` (Eq. 4); dual graph with Eq. 5 weights;
+    feature faces with harmonic influence regions (Sec. 3.2); Eq. 7 clustering with the
+    connectivity split (Sec. 3.3); min-cut smoothing with Eq. 8 capacities (Sec. 3.4). Nothing
+    of size ``m x m`` is built unless ``n_landmarks=None``. Inputs are not modified.
+    """
+    if params is None:
+        params = SegmentParams(**overrides)
+    elif overrides:
+        params = SegmentParams(**{**params.to_dict(), **overrides})
+    X, F = _validate.as_mesh_animation(frames, faces)
+    timings = {}
+
+    def stage(name):
+        if progress is not None:
+            progress(name)
+        return time.perf_counter()
+
+    t0 = stage("dual graph")
+    graph = dual_graph(X[0], F)
+    timings["dual_graph"] = time.perf_counter() - t0
+
+    t0 = stage("deformation gradients")
+    from .gradients import degenerate_faces
+
+    usable = ~degenerate_faces(X[0], F)
+    M = np.stack(list(face_gradients(X, F, graph)))
+    D = np.zeros(graph.n_edges)
+    for t in range(1, len(M)):
+        accumulate_max_difference(D, M[t], graph.pairs)
+    D /= graph.geod
+    D_scale = robust_mean(D)
+    W = graph.matrix(combined_weights(graph, D, params.delta))
+    face_def = np.zeros(graph.n_faces)
+    np.maximum.at(face_def, graph.pairs[:, 0], D)
+    np.maximum.at(face_def, graph.pairs[:, 1], D)
+    timings["deformation"] = time.perf_counter() - t0
+
+    t0 = stage("feature faces")
+    feats = extract_features(
+        X[0], F, graph, W, D, D_scale, M, params.epsilon, params.gamma, params.stop_area, params.max_features, usable
+    )
+    del M
+    timings["features"] = time.perf_counter() - t0
+
+    t0 = stage("clustering")
+    labels, cinfo = cluster_faces(graph, W, feats.faces, feats.part, params.n_landmarks)
+    timings["clustering"] = time.perf_counter() - t0
+
+    t0 = stage("boundary smoothing")
+    if params.smooth and params.band_width > 0:
+        cap = cut_capacities(graph, D, params.alpha, D_scale)
+        labels = smooth_boundaries(graph, labels, cap, params.band_width * graph.geod.mean(), fixed=feats.faces)
+    timings["smoothing"] = time.perf_counter() - t0
+
+    labels = _validate.compact_labels(labels)
+    K = int(labels.max()) + 1
+    feat_label = labels[feats.faces]
+    feature_faces = tuple(feats.faces[feat_label == k] for k in range(K))
+    info = {
+        "features": int(len(feats.faces)),
+        "initial_partitions": int(feats.part.max()) + 1 if len(feats.part) else 0,
+        "deformable_faces": int(feats.deformable.sum()),
+        **cinfo,
+    }
+    log.info("segmented %d faces into %d parts (%d features)", len(F), K, len(feats.faces))
+    return Segmentation(
+        labels=labels,
+        feature_faces=feature_faces,
+        pairs=graph.pairs,
+        D=D,
+        D_scale=float(D_scale),
+        deformable=feats.deformable,
+        face_deformation=face_def,
+        params=params,
+        timings=timings,
+        info=info,
+    )
