@@ -23,3 +23,11 @@ MAX_SPLIT_ROUNDS = 20
 
 #: Integer scale for capacities handed to scipy's maximum_flow (it needs int32).
 MAXFLOW_CAPACITY_SCALE = 100_000
+
+#: Sec. 3.2 stops after this many influence regions in a row fall below ``stop_area`` (the paper
+#: stops at the first; one small pocket then ends the search while large unexplored parts remain).
+STOP_PATIENCE = 10
+
+#: Rings of faces around a feature face whose mean rotation is the reference an influence
+#: region's faces must stay within ``gamma`` of (a single face's rotation can be noisy).
+CORE_RINGS = 2

@@ -7,15 +7,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import breadth_first_order, connected_components
 
-from .constants import HARMONIC_KEEP
+from .constants import CORE_RINGS, HARMONIC_KEEP, STOP_PATIENCE
 from .dual_graph import DualGraph
 from .paths import multi_source_distance
 from .rotations import closest_rotation
 
 log = logging.getLogger(__name__)
-
 
 @dataclass(frozen=True)
 class Features:
@@ -99,6 +98,46 @@ def influence_region(V, F, component_faces, p: int, in_A, usable) -> np.ndarray:
     return region
 
 
+def _free_patch(adjacency: sp.csr_matrix, blocked, p: int) -> np.ndarray:
+    """The unblocked faces edge-connected to ``p`` plus the blocked ring around them.
+
+    The harmonic field is 0 on blocked faces, so solving on this patch instead of the whole
+    component gives the same region at a fraction of the cost as the blocked set grows.
+    """
+    free = np.flatnonzero(~blocked)
+    sub = adjacency[free][:, free]
+    local = int(np.searchsorted(free, p))
+    piece = free[breadth_first_order(sub, local, directed=False, return_predecessors=False)]
+    mask = np.zeros(adjacency.shape[0], dtype=bool)
+    mask[piece] = True
+    ring = (adjacency @ mask.astype(np.float64)) > 0
+    return np.flatnonzero(mask | ring)
+
+
+def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma):
+    """The part of ``region`` connected to ``p`` whose rotations stay within ``gamma`` of ``p``'s.
+
+    The paper calls an influence region "a near-rigid cluster"; the harmonic field alone spreads
+    over whole bending areas (a spine, a tail) that no single rigid motion describes.
+    """
+    # Compare with the mean rotation of p's neighbourhood, not p's own: one face can be noisy.
+    in_region = np.zeros(graph.n_faces, dtype=bool)
+    in_region[region] = True
+    core = np.zeros(graph.n_faces, dtype=bool)
+    core[p] = True
+    for _ in range(CORE_RINGS):  # noqa: B007
+        core = (adjacency @ core.astype(np.float64) > 0) & in_region | core
+    ref = closest_rotation(np.einsum("f,tfab->tab", graph.face_area[core], rot[:, core]))
+    d = ((rot[:, region] - ref[:, None]) ** 2).sum(axis=(2, 3)).max(axis=0)
+    keep = region[d <= gamma]
+    if p not in keep:
+        keep = np.append(keep, p)
+    keep = np.sort(keep)
+    sub = adjacency[keep][:, keep]
+    local = int(np.searchsorted(keep, p))
+    return keep[breadth_first_order(sub, local, directed=False, return_predecessors=False)]
+
+
 def extract_features(
     V,
     F,
@@ -112,6 +151,7 @@ def extract_features(
     stop_area: float,
     max_features: int,
     usable,
+    extend_into_A: bool = True,
 ) -> Features:
     """Feature faces and their initial partitions (Lee et al. 2006, Sec. 3.2, steps 1-4).
 
@@ -160,10 +200,12 @@ def extract_features(
     comp_faces = np.split(np.argsort(comp, kind="stable"), np.cumsum(np.bincount(comp, minlength=n_comp))[:-1])
     A0 = deformable_faces(graph, D, epsilon, D_scale)
     in_A = A0.copy()
+    rot = closest_rotation(M) if extend_into_A else None
+    adjacency = graph.matrix(1.0)
     # Per partition: area-weighted sum of gradients (T, 3, 3) and its projected rotation.
     part_sum: list[np.ndarray] = []
     part_rot: list[np.ndarray] = []
-    feats, feat_part, feat_area = [], [], []
+    feats, feat_part, feat_area, regions = [], [], [], []
 
     def add_region(region, p):
         a = area[region]
@@ -185,16 +227,34 @@ def extract_features(
         feats.append(int(p))
         feat_part.append(part)
         feat_area.append(float(a.sum()))
-        in_A[region] = True
+        regions.append(np.asarray(region, dtype=np.int64))
 
-    while len(feats) < max_features and not in_A.all():
-        dist = multi_source_distance(W, np.flatnonzero(in_A))
-        score = np.where(in_A, -1.0, dist)
-        p = int(np.argmax(score))
-        region = influence_region(V, F, comp_faces[comp[p]], p, in_A, usable)
-        if area[region].sum() < stop_area * total_area and np.isfinite(dist[p]):
-            break
-        add_region(region, p)
+    def grow(blocked, rigid):
+        """Steps 2-4 until a region is smaller than ``stop_area``; ``blocked`` plays set A."""
+        small = 0
+        while len(feats) < max_features and not blocked.all() and small < STOP_PATIENCE:
+            dist = multi_source_distance(W, np.flatnonzero(blocked))
+            p = int(np.argmax(np.where(blocked, -1.0, dist)))
+            region = influence_region(V, F, _free_patch(adjacency, blocked, p), p, blocked, usable)
+            if rigid:
+                region = _moving_with(graph, adjacency, region, p, rot, gamma)
+            blocked[region] = True
+            if area[region].sum() < stop_area * total_area and np.isfinite(dist[p]):
+                small += 1
+                continue
+            small = 0
+            add_region(region, p)
+
+    # Phase 1, the paper's: features in B, regions bounded by A.
+    grow(in_A, rigid=True)
+    # Phase 2: long regions that deform everywhere (a tail bending along its length) are all in A
+    # and would get no feature. Grow rigid regions in what no region covers, bounded by the
+    # regions; thin joint bands yield regions below stop_area at once and end it.
+    if extend_into_A:
+        assigned = np.zeros(m, dtype=bool)
+        if regions:
+            assigned[np.concatenate(regions)] = True
+        grow(assigned, rigid=True)
 
     covered = np.zeros(n_comp, dtype=bool)
     covered[comp[np.asarray(feats, dtype=np.int64)]] = True

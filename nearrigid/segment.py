@@ -53,10 +53,10 @@ class SegmentParams:
     """
 
     delta: float = 0.15
-    epsilon: float = 0.5
+    epsilon: float = 1.0
     gamma: float = 0.1
     alpha: float = 0.5
-    stop_area: float = 0.005
+    stop_area: float = 0.003
     band_width: float = 2.0
     n_landmarks: int | None = 256
     max_features: int = 256
