@@ -1,0 +1,128 @@
+"""pipeline.propagate: nearest coarse face per fine face, and labels carried along it."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import igl
+import numpy as np
+import pytest
+
+from nearrigid._validate import InputError
+from pipeline.coarse import simplify_animation
+from pipeline.propagate import nearest_faces, propagate_labels
+
+DATA = Path(os.environ.get("NEARRIGID_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+def _read_obj(path: Path):
+    """Vertices and 0-based faces of a plain triangle OBJ (``v x y z`` / ``f i j k`` lines only)."""
+    lines = path.read_text().splitlines()
+    V = np.array(" ".join(line[2:] for line in lines if line.startswith("v ")).split(), dtype=np.float64)
+    F = np.array(" ".join(line[2:] for line in lines if line.startswith("f ")).split(), dtype=np.int64)
+    return V.reshape(-1, 3), F.reshape(-1, 3) - 1
+
+
+def _subdivide(V, F):
+    """Split every triangle into four at its edge midpoints; children of face i are 4i..4i+3."""
+    m = len(F)
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    keys, inverse = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True)
+    mid = len(V) + inverse.reshape(3, m).T  # mid[i, k]: midpoint of edge k of face i
+    Vs = np.vstack([V, 0.5 * (V[keys[:, 0]] + V[keys[:, 1]])])
+    a, b, c = F.T
+    ab, bc, ca = mid.T
+    children = np.stack(
+        [np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1), np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)], axis=1
+    )
+    return Vs, children.reshape(-1, 3), np.repeat(np.arange(m), 4)
+
+
+@pytest.fixture(scope="module")
+def horse():
+    V, F = _read_obj(DATA / "horse-gallop" / "horse-gallop.obj")
+    assert V.shape == (8431, 3) and F.shape == (16843, 3)
+    c = simplify_animation(V[None], F)
+    return V, F, c.frames[0], c.faces
+
+
+def test_mesh_onto_itself_is_the_identity(horse):
+    V, F, Vc, Fc = horse
+    np.testing.assert_array_equal(nearest_faces(V, F, V, F), np.arange(len(F)))
+    np.testing.assert_array_equal(nearest_faces(Vc, Fc, Vc, Fc), np.arange(len(Fc)))
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e4])
+def test_subdivided_children_map_to_their_parent(horse, offset):
+    """Far from the origin too: the float32 conversion inside Open3D happens after centring."""
+    _, _, Vc, Fc = horse
+    Vc = Vc + offset
+    Vs, Fs, parent = _subdivide(Vc, Fc)
+    assert len(Fs) == 4 * len(Fc)
+    np.testing.assert_array_equal(nearest_faces(Vs, Fs, Vc, Fc), parent)
+
+
+def test_subdivide_helper_preserves_the_surface():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    Vs, Fs, parent = _subdivide(V, F)
+    assert Vs.shape == (10, 3) and Fs.shape == (16, 3)
+    area = lambda V, F: 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    np.testing.assert_allclose(np.bincount(parent, weights=area(Vs, Fs)), area(V, F), rtol=1e-12)
+    normal = lambda V, F: np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    unit = lambda n: n / np.linalg.norm(n, axis=1, keepdims=True)
+    np.testing.assert_allclose(unit(normal(Vs, Fs)), unit(normal(V, F))[parent], atol=1e-12)
+
+
+def test_labels_follow_the_parent(horse):
+    _, _, Vc, Fc = horse
+    Vs, Fs, parent = _subdivide(Vc, Fc)
+    rng = np.random.default_rng(0)
+    coarse_labels = rng.integers(0, 12, len(Fc)) * 3 + 5  # values kept as given, not renumbered
+    fine = propagate_labels(Vs, Fs, Vc, Fc, coarse_labels)
+    assert fine.dtype == np.int64
+    np.testing.assert_array_equal(fine, coarse_labels[parent])
+    floats = propagate_labels(Vs, Fs, Vc, Fc, coarse_labels.astype(np.float64))
+    np.testing.assert_array_equal(floats, fine)
+
+
+def test_horse_fine_faces_find_a_closest_coarse_face(horse):
+    """Checked against libigl in float64: the chosen face is at the minimal distance."""
+    V, F, Vc, Fc = horse
+    nearest = nearest_faces(V, F, Vc, Fc)
+    assert nearest.shape == (len(F),) and nearest.dtype == np.int64
+    assert nearest.min() >= 0 and nearest.max() < len(Fc)
+    centroids = V[F].mean(axis=1)
+    best, _, _ = igl.point_mesh_squared_distance(centroids, Vc, Fc)
+    chosen = np.array([igl.point_mesh_squared_distance(centroids[i : i + 1], Vc, Fc[nearest[i] : nearest[i] + 1])[0][0] for i in range(0, len(F), 97)])
+    diag = np.linalg.norm(V.max(axis=0) - V.min(axis=0))
+    np.testing.assert_allclose(np.sqrt(chosen), np.sqrt(best[::97]), rtol=0, atol=1e-5 * diag)
+    # and the coarse mesh is close everywhere, so nothing is mapped across the body
+    assert np.sqrt(best.max()) < 0.01 * diag
+
+
+def test_inputs_are_not_mutated(horse):
+    V, F, Vc, Fc = horse
+    arrays = [a.copy() for a in (V, F, Vc, Fc)]
+    for a in arrays:
+        a.setflags(write=False)
+    labels = np.arange(len(Fc))
+    labels.setflags(write=False)
+    propagate_labels(*arrays, labels)
+    for a, b in zip(arrays, (V, F, Vc, Fc)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(labels, np.arange(len(Fc)))
+
+
+def test_bad_inputs_raise():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    F = np.array([[0, 1, 2]])
+    with pytest.raises(InputError, match="coarse_labels"):
+        propagate_labels(V, F, V, F, np.array([0, 1]))
+    with pytest.raises(InputError, match="coarse_labels"):
+        propagate_labels(V, F, V, F, np.array([0.5]))
+    with pytest.raises(InputError, match="F_coarse"):
+        nearest_faces(V, F, V, np.array([[0, 1, 3]]))
+    with pytest.raises(InputError, match="V_fine"):
+        nearest_faces(np.full((3, 3), np.nan), F, V, F)
