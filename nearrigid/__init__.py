@@ -5,12 +5,38 @@ Arrays in, arrays out: ``frames (T, n, 3) float64`` with ``frames[0]`` the refer
 """
 
 from ._validate import InputError
+from .boundary import cut_capacities, smooth_boundaries
+from .clustering import cluster_faces, merge_islands
+from .compare import adjusted_rand_index
+from .dual_graph import DualGraph, combined_weights, deformation_distance, dual_graph, robust_mean
+from .features import Features, extract_features
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
+from .rigidity import RigidityError, fit_rigid_motions, rigidity_error, vertex_labels
+from .segment import SegmentParams, Segmentation, segment
 
 __all__ = [
+    "DualGraph",
+    "Features",
     "InputError",
+    "RigidityError",
+    "SegmentParams",
+    "Segmentation",
+    "adjusted_rand_index",
+    "cluster_faces",
+    "combined_weights",
+    "cut_capacities",
+    "deformation_distance",
     "deformation_gradients",
     "degenerate_faces",
+    "dual_graph",
+    "extract_features",
+    "fit_rigid_motions",
     "frame_gradients",
+    "merge_islands",
     "reference_frames_inverse",
+    "rigidity_error",
+    "robust_mean",
+    "segment",
+    "smooth_boundaries",
+    "vertex_labels",
 ]

@@ -31,3 +31,7 @@ STOP_PATIENCE = 10
 #: Rings of faces around a feature face whose mean rotation is the reference an influence
 #: region's faces must stay within ``gamma`` of (a single face's rotation can be noisy).
 CORE_RINGS = 2
+
+#: Squared Frobenius differences of deformation gradients below this are round-off (float32
+#: positions give ~1e-14) and count as zero in Eq. 4, so a rigid animation has no deformable face.
+GRADIENT_NOISE = 1e-10

@@ -14,7 +14,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from . import gradients
-from .constants import GEOD_FLOOR_RTOL
+from .constants import GEOD_FLOOR_RTOL, GRADIENT_NOISE
 
 
 @dataclass(frozen=True)
@@ -207,7 +207,7 @@ def deformation_distance(frames, F, graph: DualGraph, progress=None) -> np.ndarr
             accumulate_max_difference(D, M, graph.pairs)
         if progress is not None:
             progress(t + 1, total)
-    return D / graph.geod
+    return finish_deformation_distance(D, graph)
 
 
 def face_gradients(frames, F, graph: DualGraph):
@@ -226,6 +226,11 @@ def face_gradients(frames, F, graph: DualGraph):
         yield gradients.frame_gradients(Vinv, X, F)[donor]
 
 
+def finish_deformation_distance(D_numerator, graph: DualGraph) -> np.ndarray:
+    """Eq. 4 from the accumulated ``max_t ||M_i - M_j||_F^2``: zero out round-off, divide by Geod."""
+    return np.where(D_numerator < GRADIENT_NOISE, 0.0, D_numerator) / graph.geod
+
+
 def accumulate_max_difference(D, M, pairs) -> None:
     """``D = max(D, ||M_i - M_j||_F^2)`` over dual edges ``pairs``, in place (Eq. 4's numerator)."""
     diff = M[pairs[:, 0]] - M[pairs[:, 1]]
@@ -237,14 +242,17 @@ def robust_mean(values) -> float:
 
     ``D_ij`` is heavy-tailed on real and simplified meshes (sliver faces spanning a joint stretch
     by factors of 50 or more; on the coarse horse the top 1% of the edges carry half of the plain
-    mean). We winsorize at the 99th percentile. On meshes whose deformation is concentrated in
-    fewer than 1% of the edges (sharp rigid-skinned joints) that percentile lies in the rigid
-    noise, so the clip level is never below 1/1000 of the largest value.
+    mean). We winsorize at the 99th percentile. When that percentile is numerical noise (below
+    1e-9 of the largest value: all deformation sits in fewer than 1% of the edges, as at sharp
+    rigid-skinned joints) nothing is clipped.
     """
     v = np.asarray(values, dtype=np.float64)
     if v.size == 0:
         return 1.0
-    clip = max(np.percentile(v, 99.0), 1e-3 * v.max())
+    top = v.max()
+    clip = np.percentile(v, 99.0)
+    if clip <= 1e-9 * top:
+        clip = top
     mean = float(np.minimum(v, clip).mean())
     return mean if mean > 0 else 1.0
 

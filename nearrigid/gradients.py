@@ -111,7 +111,9 @@ def deformation_gradients(frames, faces) -> np.ndarray:
     M : (T, m, 3, 3) float64
         ``M[t, i]`` maps the reference Sumner frame of face ``i`` onto its frame at time ``t``
         (``M[0]`` is the identity up to round-off). For a face mapped by an affine map
-        ``x -> A x + b``, ``M`` equals ``A`` exactly (up to round-off).
+        ``x -> A x + b``, ``M`` acts as ``A`` on the triangle's plane exactly; the normal column
+        matches ``A`` when ``A`` is a rotation times a uniform scale ``s`` with the fourth vertex
+        following as ``s`` (the normal is scaled by ``sqrt(|n|)``, which grows as ``s``).
 
     Notes
     -----

@@ -11,7 +11,14 @@ import numpy as np
 from . import _validate
 from .boundary import cut_capacities, smooth_boundaries
 from .clustering import cluster_faces
-from .dual_graph import accumulate_max_difference, combined_weights, dual_graph, face_gradients, robust_mean
+from .dual_graph import (
+    accumulate_max_difference,
+    combined_weights,
+    dual_graph,
+    face_gradients,
+    finish_deformation_distance,
+    robust_mean,
+)
 from .features import extract_features
 
 log = logging.getLogger(__name__)
@@ -174,7 +181,7 @@ def segment(frames, faces, params: SegmentParams | None = None, progress=None, *
     D = np.zeros(graph.n_edges)
     for t in range(1, len(M)):
         accumulate_max_difference(D, M[t], graph.pairs)
-    D /= graph.geod
+    D = finish_deformation_distance(D, graph)
     D_scale = robust_mean(D)
     W = graph.matrix(combined_weights(graph, D, params.delta))
     face_def = np.zeros(graph.n_faces)

@@ -1,0 +1,75 @@
+"""The ``Animation`` record: the frames and the one connectivity every reader returns."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nearrigid import _validate
+
+
+@dataclass(eq=False)
+class Animation:
+    """An animated triangle mesh: ``T`` poses of ``n`` vertices sharing ``m`` faces.
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+        Vertex positions per frame, C-contiguous; ``frames[0]`` is the reference pose.
+    faces : (m, 3) int64
+        Triangles indexing ``0..n-1``, in the input file's order.
+    frame_names : list of str, length T
+        One name per frame (the file stem when read from a folder); defaults to
+        ``"0000", "0001", ...``.
+    source : str
+        Where the animation came from (folder, file or pattern), for messages and reports.
+
+    Notes
+    -----
+    Construction validates and converts through :mod:`nearrigid._validate` (so a bad array
+    raises :class:`nearrigid.InputError`); a single frame (``T = 1``) is allowed here so a lone
+    mesh can be inspected, the algorithm itself asks for at least two. Vertex and face order are
+    exactly the input's: labels and outputs line up with the user's files.
+    """
+
+    frames: np.ndarray
+    faces: np.ndarray
+    frame_names: list[str] = field(default_factory=list)
+    source: str = ""
+
+    def __post_init__(self):
+        self.frames = _validate.as_frames(self.frames, name="frames", min_frames=1)
+        self.faces = _validate.as_faces(self.faces, self.frames.shape[1], name="faces")
+        names = [str(s) for s in self.frame_names]
+        if not names:
+            names = [f"{t:04d}" for t in range(self.frames.shape[0])]
+        if len(names) != self.frames.shape[0]:
+            raise _validate.InputError(
+                f"frame_names: expected {self.frames.shape[0]} names (one per frame), got {len(names)}")
+        self.frame_names = names
+        self.source = str(self.source)
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames ``T`` (the reference pose included)."""
+        return int(self.frames.shape[0])
+
+    @property
+    def n_vertices(self) -> int:
+        """Number of vertices ``n``."""
+        return int(self.frames.shape[1])
+
+    @property
+    def n_faces(self) -> int:
+        """Number of triangles ``m``."""
+        return int(self.faces.shape[0])
+
+    @property
+    def reference(self) -> np.ndarray:
+        """``(n, 3)`` reference pose, ``frames[0]`` (a view)."""
+        return self.frames[0]
+
+    def __repr__(self) -> str:
+        return (f"Animation(T={self.n_frames}, vertices={self.n_vertices}, faces={self.n_faces}, "
+                f"source={self.source!r})")

@@ -1,0 +1,117 @@
+"""What an animation's mesh looks like: sizes, components, boundary, non-manifold edges, bbox."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+import nearrigid
+
+from .animation import Animation
+
+
+def _component_count(n_nodes: int, a: np.ndarray, b: np.ndarray, members: np.ndarray) -> int:
+    """Connected components of the undirected graph ``(a, b)`` that contain a node of ``members``."""
+    g = sp.coo_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n_nodes, n_nodes)).tocsr()
+    _, label = connected_components(g, directed=False)
+    return int(np.unique(label[members]).size)
+
+
+def mesh_info(anim: Animation) -> dict:
+    """Summary of an animation's connectivity and extent, as plain JSON-ready values.
+
+    Parameters
+    ----------
+    anim : Animation
+        ``frames (T, n, 3)``, ``faces (m, 3)``.
+
+    Returns
+    -------
+    dict
+        ``frames``, ``vertices``, ``faces``;
+        ``components``: groups of faces connected through shared vertices (two triangles that
+        touch only at a corner are one component);
+        ``edge_components``: groups connected through shared edges (what the dual graph of the
+        segmentation sees; a corner-only contact splits);
+        ``edges``, ``boundary_edges`` (edges of one face), ``non_manifold_edges`` (edges of three
+        or more faces), ``unreferenced_vertices`` (in no face), ``duplicate_faces`` (same
+        vertex set as an earlier face), ``degenerate_faces`` (:func:`nearrigid.degenerate_faces`
+        on the reference pose), ``watertight`` (no boundary and no non-manifold edge);
+        ``bbox_min``, ``bbox_max``, ``bbox_diagonal`` of the reference pose,
+        ``bbox_diagonal_all_frames`` over every frame, ``max_displacement`` (largest distance
+        of a vertex from its reference position over all frames, as a fraction of the
+        reference bbox diagonal; 0 means nothing moves).
+
+    Notes
+    -----
+    Edges are undirected vertex pairs found with one ``np.unique``; components come from
+    :func:`scipy.sparse.csgraph.connected_components` on the vertex graph (``components``) and
+    on the face-edge incidence graph (``edge_components``). Nothing loops over faces.
+    """
+    X, F = anim.frames, anim.faces
+    T, n, _ = X.shape
+    m = F.shape[0]
+    V0 = X[0]
+
+    corners = F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    e = np.sort(corners, axis=1)
+    key = e[:, 0] * np.int64(n) + e[:, 1]
+    uniq, edge_of, per_edge = np.unique(key, return_inverse=True, return_counts=True)
+    edge_of = edge_of.reshape(-1)
+    n_edges = int(uniq.size)
+
+    components = _component_count(n, e[:, 0], e[:, 1], F[:, 0])
+    # Faces are nodes 0..m-1 and edges nodes m..m+E-1; a face is joined to its three edges.
+    face_of = np.repeat(np.arange(m, dtype=np.int64), 3)
+    edge_components = _component_count(m + n_edges, face_of, m + edge_of, np.arange(m))
+
+    tri_key = np.sort(F, axis=1)
+    duplicate = m - int(np.unique(tri_key, axis=0).shape[0])
+
+    lo, hi = V0.min(axis=0), V0.max(axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    lo_all, hi_all = X.min(axis=(0, 1)), X.max(axis=(0, 1))
+    if T > 1:
+        disp = max(float(np.sqrt(((X[t] - V0) ** 2).sum(axis=1).max())) for t in range(1, T))
+    else:
+        disp = 0.0
+    n_boundary = int(np.count_nonzero(per_edge == 1))
+    n_nonmanifold = int(np.count_nonzero(per_edge >= 3))
+    return {
+        "frames": int(T),
+        "vertices": int(n),
+        "faces": int(m),
+        "edges": n_edges,
+        "components": components,
+        "edge_components": edge_components,
+        "boundary_edges": n_boundary,
+        "non_manifold_edges": n_nonmanifold,
+        "unreferenced_vertices": int(n - np.unique(F).size),
+        "duplicate_faces": duplicate,
+        "degenerate_faces": int(np.count_nonzero(nearrigid.degenerate_faces(V0, F))),
+        "watertight": n_boundary == 0 and n_nonmanifold == 0,
+        "bbox_min": [float(v) for v in lo],
+        "bbox_max": [float(v) for v in hi],
+        "bbox_diagonal": diag,
+        "bbox_diagonal_all_frames": float(np.linalg.norm(hi_all - lo_all)),
+        "max_displacement": disp / diag if diag > 0 else 0.0,
+    }
+
+
+def format_mesh_info(info: dict, name: str = "") -> str:
+    """A few human-readable lines for :func:`mesh_info`'s result (what ``nearrigid info`` prints)."""
+    lo = ", ".join(f"{v:.4g}" for v in info["bbox_min"])
+    hi = ", ".join(f"{v:.4g}" for v in info["bbox_max"])
+    lines = [
+        f"{name + ': ' if name else ''}{info['frames']} frames, {info['vertices']} vertices, {info['faces']} faces, "
+        f"{info['edges']} edges",
+        f"components: {info['components']} (shared vertices), {info['edge_components']} (shared edges)",
+        f"boundary edges: {info['boundary_edges']}, non-manifold edges: {info['non_manifold_edges']}, "
+        f"watertight: {'yes' if info['watertight'] else 'no'}",
+        f"degenerate faces: {info['degenerate_faces']}, duplicate faces: {info['duplicate_faces']}, "
+        f"unreferenced vertices: {info['unreferenced_vertices']}",
+        f"bbox: [{lo}] .. [{hi}], diagonal {info['bbox_diagonal']:.4g} "
+        f"(all frames {info['bbox_diagonal_all_frames']:.4g}); max displacement {info['max_displacement']:.3g} x diagonal",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,95 @@
+import numpy as np
+
+from nearrigid import combined_weights, deformation_distance, dual_graph, robust_mean
+from nearrigid.dual_graph import donor_faces
+
+
+def _strip(n=6):
+    """A flat strip of 2n triangles along x."""
+    xs = np.arange(n + 1, dtype=float)
+    V = np.concatenate([np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], 1), np.stack([xs, np.ones_like(xs), np.zeros_like(xs)], 1)])
+    F = []
+    for i in range(n):
+        a, b, c, d = i, i + 1, n + 1 + i, n + 2 + i
+        F += [[a, b, d], [a, d, c]]
+    return V, np.array(F, dtype=np.int64)
+
+
+def test_adjacency_of_a_strip():
+    V, F = _strip(4)
+    g = dual_graph(V, F)
+    # 8 faces in a row: 7 interior diagonals/rungs are shared.
+    assert g.n_edges == 7
+    degree = np.bincount(g.pairs.ravel(), minlength=8)
+    assert degree.max() == 2 and np.sum(degree == 1) == 2  # a path through all 8 faces
+    assert g.components()[0] == 1
+    assert np.all(g.geod > 0)
+    np.testing.assert_allclose(g.face_area, 0.5)
+
+
+def test_non_manifold_edge_links_every_pair_of_its_faces():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]])
+    F = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])  # edge 0-1 shared by three faces
+    g = dual_graph(V, F)
+    np.testing.assert_array_equal(g.pairs, [[0, 1], [0, 2], [1, 2]])
+    np.testing.assert_allclose(g.edge_length, 1.0)
+
+
+def test_deformation_distance_is_zero_for_rigid_motion_and_peaks_at_a_fold():
+    V, F = _strip(6)
+    g = dual_graph(V, F)
+    c, s = np.cos(0.7), np.sin(0.7)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    rigid = np.stack([V, V @ R.T + 3.0])
+    np.testing.assert_allclose(deformation_distance(rigid, F, g), 0.0, atol=1e-20)
+    # Fold the strip about x = 3 by 90 degrees: only the two faces meeting at x = 3 differ.
+    folded = V.copy()
+    right = V[:, 0] > 3
+    folded[right, 0] = 3.0
+    folded[right, 2] = V[right, 0] - 3.0
+    D = deformation_distance(np.stack([V, folded]), F, g)
+    fold_edge = np.argmax(D)
+    x_mid = g.centroids[g.pairs[fold_edge]].mean(axis=0)[0]
+    assert abs(x_mid - 3.0) < 0.5
+    assert np.sum(D > 1e-9) == 1
+
+
+def test_streaming_iterator_equals_array():
+    V, F = _strip(5)
+    rng = np.random.default_rng(0)
+    frames = np.stack([V] + [V + 0.1 * rng.normal(size=V.shape) for _ in range(4)])
+    g = dual_graph(V, F)
+    np.testing.assert_allclose(deformation_distance(iter(list(frames)), F, g), deformation_distance(frames, F, g), rtol=1e-12)
+
+
+def test_robust_mean_ignores_a_handful_of_huge_edges_but_keeps_sharp_joints():
+    rng = np.random.default_rng(0)
+    d = rng.uniform(0, 1, 10000)
+    with_outliers = d.copy()
+    with_outliers[:20] = 1e6
+    assert robust_mean(with_outliers) < 2 * robust_mean(d)
+    sharp = np.zeros(3000)
+    sharp[:15] = 100.0  # 0.5% of the edges carry all the deformation
+    assert robust_mean(sharp) > 0.1
+
+
+def test_combined_weights_are_positive_and_normalised():
+    V, F = _strip(5)
+    g = dual_graph(V, F)
+    w = combined_weights(g, np.zeros(g.n_edges), delta=0.15)
+    assert np.all(w > 0)
+    np.testing.assert_allclose(w.mean(), 0.15, rtol=1e-9)
+
+
+def test_degenerate_face_borrows_nearest_good_gradient():
+    V, F = _strip(4)
+    g = dual_graph(V, F)
+    bad = np.zeros(len(F), bool)
+    bad[[3, 4]] = True
+    donor = donor_faces(g, bad)
+    np.testing.assert_array_equal(donor[~bad], np.flatnonzero(~bad))
+    assert not bad[donor].any()
+    # Each bad face borrows from a face one dual edge away (both have good neighbours on a path).
+    adjacent = {tuple(p) for p in g.pairs.tolist()}
+    for f in (3, 4):
+        assert tuple(sorted((f, int(donor[f])))) in adjacent

@@ -1,0 +1,105 @@
+import numpy as np
+import pytest
+
+from conftest import random_rotation
+from nearrigid import InputError, deformation_gradients, degenerate_faces, reference_frames_inverse
+
+
+def _mesh():
+    rng = np.random.default_rng(1)
+    V = rng.normal(size=(30, 3))
+    F = np.array([rng.choice(30, 3, replace=False) for _ in range(40)], dtype=np.int64)
+    return V, F
+
+
+def test_affine_map_is_recovered_exactly_per_face():
+    V, F = _mesh()
+    rng = np.random.default_rng(2)
+    A = [rng.normal(size=(3, 3)) + 2 * np.eye(3) for _ in range(3)]
+    frames = np.stack([V] + [V @ a.T + rng.normal(size=3) for a in A])
+    M = deformation_gradients(frames, F)
+    assert M.shape == (4, len(F), 3, 3)
+    np.testing.assert_allclose(M[0], np.broadcast_to(np.eye(3), M[0].shape), atol=1e-10)
+    for t, a in enumerate(A, start=1):
+        # Sumner's fourth vertex is the normal over sqrt(|n|): only an affine map that scales the
+        # normal direction like sqrt(det) is recovered exactly in the third column. Test the in-plane
+        # action instead, which must be exact for any affine map.
+        e1 = V[F[:, 1]] - V[F[:, 0]]
+        e2 = V[F[:, 2]] - V[F[:, 0]]
+        np.testing.assert_allclose(np.einsum("fab,fb->fa", M[t], e1), e1 @ a.T, atol=1e-9)
+        np.testing.assert_allclose(np.einsum("fab,fb->fa", M[t], e2), e2 @ a.T, atol=1e-9)
+
+
+def test_similarity_map_is_recovered_exactly_including_normal_column():
+    V, F = _mesh()
+    rng = np.random.default_rng(3)
+    R = random_rotation(rng)
+    frames = np.stack([V, V @ R.T + 5.0])
+    M = deformation_gradients(frames, F)
+    np.testing.assert_allclose(M[1], np.broadcast_to(R, M[1].shape), atol=1e-10)
+
+
+def test_rigid_motion_gives_identical_gradients_on_all_faces():
+    V, F = _mesh()
+    rng = np.random.default_rng(4)
+    frames = np.stack([V] + [V @ random_rotation(rng).T + rng.normal(size=3) for _ in range(4)])
+    M = deformation_gradients(frames, F)
+    for t in range(5):
+        np.testing.assert_allclose(M[t], np.broadcast_to(M[t, 0], M[t].shape), atol=1e-10)
+
+
+def test_fourth_vertex_is_scaled_by_square_root_of_normal_length():
+    V = np.array([[0.0, 0, 0], [2, 0, 0], [0, 2, 0]])
+    F = np.array([[0, 1, 2]])
+    Vinv, degenerate = reference_frames_inverse(V, F)
+    frame = np.linalg.inv(Vinv[0])
+    # |e1 x e2| = 4, so the third column is the unit normal times sqrt(4) = 2.
+    np.testing.assert_allclose(frame[:, 2], [0, 0, 2.0], atol=1e-12)
+    assert not degenerate.any()
+
+
+def test_degenerate_faces_stay_finite_and_are_flagged():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0]])
+    F = np.array([[0, 1, 2], [0, 1, 3]])  # second face is collinear
+    assert degenerate_faces(V, F).tolist() == [False, True]
+    frames = np.stack([V, V * 2])
+    assert np.all(np.isfinite(deformation_gradients(frames, F)))
+
+
+def test_inputs_are_not_mutated():
+    V, F = _mesh()
+    frames = np.stack([V, V * 1.5])
+    frames_copy, F_copy = frames.copy(), F.copy()
+    deformation_gradients(frames, F)
+    np.testing.assert_array_equal(frames, frames_copy)
+    np.testing.assert_array_equal(F, F_copy)
+
+
+@pytest.mark.parametrize(
+    "frames, faces, match",
+    [
+        (np.zeros((2, 5, 2)), np.zeros((1, 3), int), "shape"),
+        (np.zeros((2, 5, 3)), np.zeros((1, 4), int), "triangles"),
+        (np.zeros((2, 5, 3)), np.array([[0, 1, 7]]), "range"),
+        (np.full((2, 5, 3), np.nan), np.array([[0, 1, 2]]), "finite"),
+    ],
+)
+def test_bad_input_raises(frames, faces, match):
+    with pytest.raises(InputError, match=match):
+        deformation_gradients(frames, faces)
+
+
+def test_a_different_affine_map_per_face_is_recovered_on_each_face():
+    rng = np.random.default_rng(5)
+    m = 25
+    V = rng.normal(size=(3 * m, 3))
+    F = np.arange(3 * m, dtype=np.int64).reshape(m, 3)  # every face has its own vertices
+    A = rng.normal(size=(m, 3, 3)) + 3 * np.eye(3)
+    S = np.stack([random_rotation(rng) * rng.uniform(0.5, 2.0) for _ in range(m)])
+    X_affine = np.einsum("fab,fkb->fka", A, V[F]).reshape(-1, 3)
+    X_similar = np.einsum("fab,fkb->fka", S, V[F]).reshape(-1, 3)
+    M = deformation_gradients(np.stack([V, X_affine, X_similar]), F)
+    e = V[F[:, 1:]] - V[F[:, [0]]]  # (m, 2, 3) in-plane edges
+    Me = np.einsum("fab,fkb->fka", M[1], e)
+    np.testing.assert_allclose(Me, np.einsum("fab,fkb->fka", A, e), atol=1e-9)
+    np.testing.assert_allclose(M[2], S, atol=1e-9)
