@@ -134,3 +134,43 @@ def smooth_boundaries(graph: DualGraph, labels, capacity, band_width: float, fix
         labels[band_faces] = new
     log.debug("min-cut smoothing moved %d faces over %d boundaries", moved, len(part_pairs))
     return merge_islands(graph, labels, keep=fixed)
+
+
+def refine_boundaries(frames, faces, labels, alpha: float, band_width: float, fixed=None, progress=None):
+    """Re-cut propagated part boundaries on a fine mesh (Sec. 3.4 applied after propagation).
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64, or any sequence of (n, 3) frames
+        The fine animation; frames are read one at a time for ``D_ij`` (a lazy sequence that
+        loads frames on access keeps memory at one frame).
+    faces : (m, 3) int64
+    labels : (m,) int64
+        Labels carried over from a coarse segmentation.
+    alpha : float
+        Eq. 8 weight (see :func:`cut_capacities`).
+    band_width : float
+        Half-width of the band, a length: about the coarse mesh's edge length, so the cut can move
+        anywhere the coarse boundary's jaggedness could have put it.
+    fixed : (s,) int64, optional
+        Faces that keep their label.
+    progress : callable, optional
+        ``progress(t, T)`` per frame while ``D_ij`` is accumulated.
+
+    Returns
+    -------
+    labels : (m,) int64
+        New labels, every part one connected patch (stray islands join a neighbour).
+    graph : DualGraph
+        The fine mesh's dual graph.
+    D : (E,) float64
+        Eq. 4 on the fine mesh.
+    """
+    from .dual_graph import deformation_distance, dual_graph
+
+    F = np.asarray(faces, dtype=np.int64)
+    graph = dual_graph(np.asarray(frames[0], dtype=np.float64), F)
+    D = deformation_distance(frames, F, graph, progress=progress)
+    cap = cut_capacities(graph, D, alpha)
+    new = smooth_boundaries(graph, labels, cap, band_width, fixed=fixed)
+    return new, graph, D

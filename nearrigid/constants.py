@@ -26,7 +26,7 @@ MAXFLOW_CAPACITY_SCALE = 100_000
 
 #: Sec. 3.2 stops after this many influence regions in a row fall below ``stop_area`` (the paper
 #: stops at the first; one small pocket then ends the search while large unexplored parts remain).
-STOP_PATIENCE = 10
+STOP_PATIENCE = 30
 
 #: Rings of faces around a feature face whose mean rotation is the reference an influence
 #: region's faces must stay within ``gamma`` of (a single face's rotation can be noisy).

@@ -1,0 +1,199 @@
+"""``segment_animation()``: the end-to-end coarse-to-fine segmentation that the CLI, batch and tests call.
+
+Reference pose -> fast-simplification -> coarse animation with one connectivity ->
+``nearrigid.segment`` on the coarse mesh -> nearest coarse face for every original face ->
+min-cut refinement of the propagated boundaries on the original mesh -> rigid fits and errors.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+import nearrigid
+from nearrigid import SegmentParams
+
+from .animation import Animation
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PipelineParams:
+    """Everything that decides a result (the report serialises it; batch hashes it).
+
+    Attributes
+    ----------
+    target_faces : int
+        Coarse face count for the segmentation; meshes at or below it are segmented as they are.
+    simplify : bool
+        False segments the original mesh directly (slow on large meshes: the paper's setting).
+    refine : bool
+        Re-cut the propagated boundaries on the original mesh (Sec. 3.4 with fine ``D_ij``).
+    fine_band : float
+        Half-width of the fine refinement band in coarse mean dual-edge lengths.
+    segment : SegmentParams
+        The paper's parameters for the coarse segmentation.
+    """
+
+    target_faces: int = 3000
+    simplify: bool = True
+    refine: bool = True
+    fine_band: float = 1.5
+    segment: SegmentParams = field(default_factory=SegmentParams)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["segment"] = self.segment.to_dict()
+        return d
+
+
+@dataclass(frozen=True, eq=False)
+class PipelineResult:
+    """Labels on the original faces and everything a report, a viewer or a transfer needs.
+
+    Attributes
+    ----------
+    labels : (m,) int64
+        Part of every original face, ``0..K-1``, in the input's face order.
+    feature_faces : tuple of (s_k,) int64
+        Original faces covering each part's feature faces.
+    pairs : (E, 2) int64
+        Dual edges of the original mesh.
+    D : (E,) float64
+        Eq. 4 on the original mesh (zeros when not computed: ``refine=False`` with simplification).
+    face_deformation : (m,) float64
+        Largest ``D_ij`` per original face (heat map).
+    coarse : CoarseAnimation or None
+        The coarse animation the segmentation ran on (None with ``simplify=False`` or small meshes).
+    coarse_labels : (mc,) int64 or None
+    coarse_of_face : (m,) int64 or None
+        Nearest coarse face of every original face.
+    segmentation : nearrigid.Segmentation
+        The core result on the mesh it ran on.
+    rigidity : nearrigid.RigidityError
+    R : (K, T, 3, 3) float64
+    t : (K, T, 3) float64
+        Best rigid motion of every part in every frame (rigid-skinning approximation).
+    timings : dict
+        Seconds per stage.
+    """
+
+    labels: np.ndarray
+    feature_faces: tuple
+    pairs: np.ndarray
+    D: np.ndarray
+    face_deformation: np.ndarray
+    coarse: object
+    coarse_labels: np.ndarray | None
+    coarse_of_face: np.ndarray | None
+    segmentation: nearrigid.Segmentation
+    rigidity: nearrigid.RigidityError
+    R: np.ndarray
+    t: np.ndarray
+    timings: dict
+
+    @property
+    def n_parts(self) -> int:
+        return int(self.labels.max()) + 1
+
+
+def _face_max(pairs, D, m):
+    out = np.zeros(m)
+    np.maximum.at(out, pairs[:, 0], D)
+    np.maximum.at(out, pairs[:, 1], D)
+    return out
+
+
+def segment_animation(anim: Animation, params: PipelineParams | None = None, progress=None) -> PipelineResult:
+    """Segment an animation coarse-to-fine.
+
+    Parameters
+    ----------
+    anim : Animation
+    params : PipelineParams, optional
+    progress : callable, optional
+        ``progress(stage) -> callable(i, n) or None``: called when a stage starts; a returned
+        callable receives per-frame progress of that stage.
+
+    Returns
+    -------
+    PipelineResult
+    """
+    from .coarse import simplify_animation
+    from .propagate import nearest_faces
+
+    params = params or PipelineParams()
+    X, F = anim.frames, anim.faces
+    if X.shape[0] < 2:
+        raise nearrigid.InputError(f"{anim.source}: expected at least 2 frames (a reference pose and a deformed one), got {X.shape[0]}")
+    timings: dict[str, float] = {}
+
+    def stage(name):
+        bar = progress(name) if progress is not None else None
+        return bar, time.perf_counter()
+
+    coarse = None
+    if params.simplify and len(F) > params.target_faces:
+        bar, t0 = stage("simplifying")
+        coarse = simplify_animation(X, F, params.target_faces, progress=bar)
+        timings["simplify"] = time.perf_counter() - t0
+    Xs, Fs = (coarse.frames, coarse.faces) if coarse is not None else (X, F)
+
+    bar, t0 = stage("segmenting")
+    seg = nearrigid.segment(Xs, Fs, params.segment)
+    timings["segment"] = time.perf_counter() - t0
+    timings.update({f"segment.{k}": v for k, v in seg.timings.items()})
+
+    coarse_of_face = None
+    if coarse is not None:
+        bar, t0 = stage("propagating")
+        coarse_of_face = nearest_faces(X[0], F, coarse.frames[0], coarse.faces)
+        labels = seg.labels[coarse_of_face]
+        is_feature = np.zeros(len(coarse.faces), dtype=bool)
+        is_feature[np.concatenate(seg.feature_faces)] = True
+        fine_features = np.flatnonzero(is_feature[coarse_of_face])
+        timings["propagate"] = time.perf_counter() - t0
+        if params.refine:
+            bar, t0 = stage("refining boundaries")
+            coarse_geod = nearrigid.dual_graph(coarse.frames[0], coarse.faces).geod.mean()
+            labels, graph, D = nearrigid.refine_boundaries(
+                X, F, labels, params.segment.alpha, params.fine_band * coarse_geod, fixed=fine_features, progress=bar
+            )
+            pairs = graph.pairs
+            timings["refine"] = time.perf_counter() - t0
+        else:
+            graph = nearrigid.dual_graph(X[0], F)
+            labels = nearrigid.merge_islands(graph, labels, keep=fine_features)
+            pairs, D = graph.pairs, np.zeros(graph.n_edges)
+        labels = nearrigid._validate.compact_labels(labels)
+        K = int(labels.max()) + 1
+        feature_faces = tuple(fine_features[labels[fine_features] == k] for k in range(K))
+    else:
+        labels, pairs, D = seg.labels, seg.pairs, seg.D
+        feature_faces = seg.feature_faces
+
+    bar, t0 = stage("rigid fits")
+    vertex_part = nearrigid.vertex_labels(X[0], F, labels)
+    R, trans = nearrigid.fit_rigid_motions(X, vertex_part, int(labels.max()) + 1)
+    rigidity = nearrigid.rigidity_error(X, F, labels)
+    timings["rigid_fits"] = time.perf_counter() - t0
+    log.info("%s: %d parts, rigidity error %.3f", anim.source or "animation", int(labels.max()) + 1, rigidity.overall)
+    return PipelineResult(
+        labels=labels,
+        feature_faces=feature_faces,
+        pairs=pairs,
+        D=D,
+        face_deformation=_face_max(pairs, D, len(F)),
+        coarse=coarse,
+        coarse_labels=seg.labels if coarse is not None else None,
+        coarse_of_face=coarse_of_face,
+        segmentation=seg,
+        rigidity=rigidity,
+        R=R,
+        t=trans,
+        timings=timings,
+    )

@@ -1,0 +1,302 @@
+"""``nearrigid transfer``: retarget a source animation onto a target mesh and write the result.
+
+Reads the source animation and the target mesh, finds the triangle correspondence (identity for
+the same connectivity, Sumner's marker-driven one otherwise, cached on disk), segments the source
+into near-rigid parts unless ``plain``, runs :func:`nearrigid.transfer.transfer` (Lee et al.
+2006, Sec. 5, Eq. 9) and writes, all atomically:
+
+``OUTDIR/frames/<name>.obj`` (or ``OUTDIR/transferred.npz`` for an ``.npz`` source)
+    The target in every source frame, in the target file's vertex and face order, named after the
+    source frames (frame 0 first: the source's reference pose).
+``OUTDIR/labels.npy``, ``OUTDIR/labels.txt``, ``OUTDIR/parts.ply``
+    Part of every target face (the source's part numbers, carried through the correspondence) and
+    the target reference coloured by part. ``OUTDIR/source_labels.npy``: the source segmentation.
+    Not written with ``plain``.
+``OUTDIR/report.json``
+    Inputs, mode, counts, per-part correction angles and timings.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+import nearrigid
+from nearrigid import correspondence as corr
+from nearrigid import transfer as tr
+
+from .errors import InputError
+from .readers import read_animation, read_mesh
+
+log = logging.getLogger(__name__)
+
+#: Bump when the correspondence algorithm or its defaults change, so old cache files are ignored.
+CORRESPONDENCE_CACHE_VERSION = "nearrigid-correspondence-1"
+
+
+def default_cache_dir() -> Path:
+    """``$NEARRIGID_CACHE``, else ``$XDG_CACHE_HOME/nearrigid``, else ``~/.cache/nearrigid``."""
+    env = os.environ.get("NEARRIGID_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "nearrigid"
+
+
+def correspondence_key(source_V, source_F, target_V, target_F, markers) -> str:
+    """Hex SHA-256 of both meshes, the markers and the algorithm version (the cache key)."""
+    h = hashlib.sha256(CORRESPONDENCE_CACHE_VERSION.encode())
+    h.update(repr(corr.DEFAULT_STEPS).encode())
+    for a, dt in ((source_V, np.float64), (source_F, np.int64), (target_V, np.float64),
+                  (target_F, np.int64), (markers, np.int64)):
+        arr = np.ascontiguousarray(a, dtype=dt)
+        h.update(repr(arr.shape).encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
+
+
+def read_markers(path) -> np.ndarray:
+    """Read a marker file: ``N`` then ``src, tgt`` 0-based vertex pairs per line; ``(N, 2)`` int64."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except FileNotFoundError:
+        raise InputError(path, "no such marker file") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read marker file ({exc.strerror or exc})") from None
+    try:
+        return corr.read_markers_text(text, name="markers")
+    except nearrigid.InputError as exc:
+        raise InputError(path, str(exc)) from None
+
+
+def cached_marker_correspondence(source_V, source_F, target_V, target_F, markers, cache_dir=None,
+                                 markers_path=None) -> tuple[np.ndarray, dict]:
+    """:func:`nearrigid.correspondence.marker_correspondence`, cached in a file keyed by the inputs.
+
+    Parameters
+    ----------
+    source_V : (n_s, 3) float64
+    source_F : (m_s, 3) int64
+    target_V : (n_t, 3) float64
+    target_F : (m_t, 3) int64
+    markers : (N, 2) int64
+    cache_dir : path, optional
+        Default :func:`default_cache_dir`; ``False`` disables caching.
+    markers_path : path, optional
+        Named in error messages about the markers.
+
+    Returns
+    -------
+    correspondence : (k, 2) int64
+    info : dict
+        ``cached`` (bool), ``cache_file`` (str or None), ``seconds``.
+    """
+    from .writers import write_npy
+
+    t0 = time.perf_counter()
+    cache_file = None
+    if cache_dir is not False:
+        key = correspondence_key(source_V, source_F, target_V, target_F, markers)
+        cache_file = Path(cache_dir if cache_dir is not None else default_cache_dir()) / f"correspondence-{key[:32]}.npy"
+        if cache_file.is_file():
+            try:
+                C = np.load(cache_file, allow_pickle=False)
+                C = tr._as_correspondence(C, len(source_F), len(target_F))
+                return C, {"cached": True, "cache_file": str(cache_file), "seconds": time.perf_counter() - t0}
+            except (OSError, ValueError) as exc:  # a damaged or foreign file: recompute and replace it
+                log.warning("ignoring unreadable correspondence cache %s (%s)", cache_file, exc)
+    try:
+        C = corr.marker_correspondence(source_V, source_F, target_V, target_F, markers)
+    except nearrigid.InputError as exc:
+        if markers_path is not None and str(exc).startswith("markers"):
+            raise InputError(markers_path, str(exc)) from None
+        raise
+    if cache_file is not None:
+        try:
+            write_npy(cache_file, C)
+        except OSError as exc:  # caching is an optimisation; a read-only home must not fail the run
+            log.warning("could not write correspondence cache %s (%s)", cache_file, exc)
+            cache_file = None
+    return C, {"cached": False, "cache_file": None if cache_file is None else str(cache_file),
+               "seconds": time.perf_counter() - t0}
+
+
+def _angle_deg(R: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def transfer_animation(source_input, target_mesh_path, outdir, markers=None, plain: bool = False,
+                       progress: Callable[[int, int], None] | None = None, *, reference=None,
+                       correspondence_mesh=None, source_labels=None, segment_params: dict | None = None,
+                       weights: str = "area", translation: str = "rigid", fmt: str | None = None,
+                       cache_dir=None, read_progress: Callable[[int, int], None] | None = None) -> dict:
+    """Transfer ``source_input``'s animation onto ``target_mesh_path`` and write ``outdir``.
+
+    Parameters
+    ----------
+    source_input : path, glob or sequence of paths
+        Anything :func:`pipeline.readers.read_animation` reads; frame 0 is the source reference.
+    target_mesh_path : path
+        The target mesh in its reference pose (any pose with ``plain=False``).
+    outdir : path
+        Created if needed; see the module notes for its content.
+    markers : path, optional
+        Marker file (``N`` then ``src, tgt`` 0-based vertex pairs per line) for a target whose
+        connectivity differs from the source's. Without it the meshes must share faces.
+    plain : bool
+        Plain Sumner-Popović transfer: no segmentation and no Sec. 5 correction.
+    progress : callable ``progress(i, n)``, optional
+        After each transferred frame (the CLI passes :func:`pipeline.readers.stderr_progress`).
+    reference : path, optional
+        The source's reference-pose file, passed to ``read_animation``.
+    correspondence_mesh : path, optional
+        A mesh with the target's connectivity in a pose like the source reference's, used only to
+        find the marker correspondence (e.g. ``camel-reference.obj`` when the target is a posed
+        camel): nricp matches shapes, so a target far from the source's pose matches badly.
+    source_labels : (m_s,) int, optional
+        A source segmentation to use instead of running :func:`nearrigid.segment`.
+    segment_params : dict, optional
+        Overrides for :class:`nearrigid.segment.SegmentParams`.
+    weights, translation : str
+        See :func:`nearrigid.transfer.transfer`.
+    fmt : {"obj", "npz"}, optional
+        Output format; default ``"npz"`` for an ``.npz`` source, ``"obj"`` otherwise.
+    cache_dir : path or False, optional
+        Where marker correspondences are cached (default :func:`default_cache_dir`); ``False``
+        recomputes every time.
+    read_progress : callable ``progress(i, n)``, optional
+        While reading the source frames.
+
+    Returns
+    -------
+    dict
+        The report also written to ``outdir/report.json``.
+
+    Raises
+    ------
+    pipeline.errors.InputError
+        Naming the file: unreadable inputs, a marker file that does not fit the meshes, a target
+        with other connectivity and no markers, a one-frame source for the segmentation.
+    """
+    from .palette import part_colors
+    from .writers import write_animation, write_json, write_labels_txt, write_npy, write_ply
+
+    t_start = time.perf_counter()
+    timings: dict = {}
+    outdir = Path(outdir)
+    target_mesh_path = Path(target_mesh_path)
+
+    t0 = time.perf_counter()
+    anim = read_animation(source_input, reference=reference, progress=read_progress)
+    Vt, Ft = read_mesh(target_mesh_path)
+    timings["read"] = time.perf_counter() - t0
+    Vs, Fs = anim.frames[0], anim.faces
+
+    t0 = time.perf_counter()
+    corr_info: dict
+    if markers is None:
+        if correspondence_mesh is not None:
+            raise InputError(correspondence_mesh, "a correspondence mesh is only used with markers")
+        if Ft.shape != Fs.shape or not np.array_equal(Ft, Fs):
+            raise InputError(target_mesh_path, f"has other connectivity than the source ({len(Vt)} vertices / "
+                                               f"{len(Ft)} faces vs {anim.n_vertices} / {anim.n_faces}); give "
+                                               f"--markers FILE with source/target vertex pairs")
+        C = corr.identity_correspondence(len(Ft))
+        corr_info = {"kind": "identity", "cached": False, "cache_file": None}
+    else:
+        mk = read_markers(markers)
+        Vc = Vt
+        if correspondence_mesh is not None:
+            Vc, Fc = read_mesh(correspondence_mesh)
+            if Fc.shape != Ft.shape or not np.array_equal(Fc, Ft):
+                raise InputError(correspondence_mesh, f"must have the target's connectivity ({len(Vt)} vertices / "
+                                                      f"{len(Ft)} faces), got {len(Vc)} / {len(Fc)}")
+        for col, n, what in ((0, anim.n_vertices, "source"), (1, len(Vt), "target")):
+            if mk[:, col].max() >= n:
+                raise InputError(markers, f"{what} vertex index {int(mk[:, col].max())} is out of range: the {what} "
+                                          f"mesh has {n} vertices (indices are 0-based)")
+        C, info = cached_marker_correspondence(Vs, Fs, Vc, Ft, mk, cache_dir=cache_dir, markers_path=markers)
+        corr_info = {"kind": "markers", "markers": str(markers), "n_markers": int(len(mk)),
+                     "correspondence_mesh": None if correspondence_mesh is None else str(correspondence_mesh), **info}
+    corr_info["pairs"] = int(len(C))
+    timings["correspondence"] = time.perf_counter() - t0
+
+    labels_s = None
+    seg_info = None
+    if not plain:
+        t0 = time.perf_counter()
+        if source_labels is not None:
+            labels_s = nearrigid._validate.as_labels(source_labels, anim.n_faces, "source_labels")
+            seg_info = {"given": True, "parts": int(labels_s.max()) + 1}
+        else:
+            if anim.n_frames < 2:
+                raise InputError(anim.source, "the segmentation needs the reference pose and at least one more "
+                                              "frame; got 1 frame (use --plain for a plain transfer)")
+            from nearrigid.segment import segment
+
+            seg = segment(anim.frames, anim.faces, **(segment_params or {}))
+            labels_s = seg.labels
+            seg_info = {"given": False, "parts": seg.n_parts, "params": seg.params.to_dict(), "timings": seg.timings}
+        timings["segmentation"] = time.perf_counter() - t0
+
+    t_info: dict = {}
+    frames = tr.transfer(anim.frames, Fs, Vt, Ft, C, source_labels=labels_s, weights=weights,
+                         translation=translation, progress=progress, timings=t_info)
+    timings["transfer"] = t_info
+    timings["transfer_per_frame"] = t_info["solve"] / anim.n_frames
+
+    t0 = time.perf_counter()
+    if fmt is None:
+        srcs = [source_input] if isinstance(source_input, (str, os.PathLike)) else list(source_input)
+        fmt = "npz" if len(srcs) == 1 and str(srcs[0]).lower().endswith(".npz") else "obj"
+    if fmt not in ("obj", "npz"):
+        raise InputError(outdir, f"unknown output format {fmt!r}; expected 'obj' or 'npz'")
+    out_frames = outdir / "frames" if fmt == "obj" else outdir / "transferred.npz"
+    written = write_animation(out_frames, frames, Ft, anim.frame_names, fmt=fmt)
+    files = {"frames": str(out_frames), "n_frame_files": len(written)}
+    rotations = None
+    if labels_s is not None:
+        P, labels_t = tr.part_rotations(Vs, Fs, Vt, Ft, C, labels_s)
+        rotations = [round(float(a), 3) for a in _angle_deg(P)]
+        write_npy(outdir / "labels.npy", labels_t)
+        write_labels_txt(outdir / "labels.txt", labels_t)
+        write_npy(outdir / "source_labels.npy", labels_s)
+        from nearrigid.dual_graph import dual_graph
+
+        colors = part_colors(labels_t, dual_graph(Vt, Ft).pairs)
+        write_ply(outdir / "parts.ply", Vt, Ft, face_colors=colors[labels_t])
+        files.update(labels="labels.npy", labels_txt="labels.txt", source_labels="source_labels.npy", parts="parts.ply")
+    timings["write"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+
+    report = {
+        "command": "transfer",
+        "source": anim.source,
+        "target": str(target_mesh_path),
+        "mode": "plain" if plain else "variant-pose (Lee et al. 2006, Sec. 5)",
+        "frames": anim.n_frames,
+        "frame_names": anim.frame_names,
+        "source_mesh": {"vertices": anim.n_vertices, "faces": anim.n_faces},
+        "target_mesh": {"vertices": int(len(Vt)), "faces": int(len(Ft))},
+        "correspondence": corr_info,
+        "segmentation": seg_info,
+        "part_rotation_degrees": rotations,
+        "weights": weights,
+        "translation": translation,
+        "translation_note": ("each connected component's vertex centroid follows the source's best rigid motion"
+                             if translation == "rigid" else "each connected component's vertex centroid stays "
+                                                            "where it is in the target reference"),
+        "format": fmt,
+        "files": files,
+        "timings": timings,
+    }
+    write_json(outdir / "report.json", report)
+    log.info("transferred %d frames onto %s in %.2f s", anim.n_frames, target_mesh_path, timings["total"])
+    return report
