@@ -10,6 +10,7 @@ from .clustering import cluster_faces, merge_islands
 from .compare import adjusted_rand_index
 from .dual_graph import DualGraph, combined_weights, deformation_distance, dual_graph, robust_mean
 from .features import Features, extract_features
+from .pooling import PooledDeformation, pool_deformation
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
 from .rigidity import RigidityError, fit_rigid_motions, rigidity_error, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
@@ -38,6 +39,8 @@ __all__ = [
     "fit_rigid_motions",
     "frame_gradients",
     "merge_islands",
+    "pool_deformation",
+    "PooledDeformation",
     "reference_frames_inverse",
     "refine_boundaries",
     "rigidity_error",

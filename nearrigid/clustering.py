@@ -72,6 +72,7 @@ def cluster_faces(
     features,
     feature_part,
     n_landmarks: int | None = 256,
+    min_area: float = 0.0,
 ) -> tuple[np.ndarray, dict]:
     """Partition all faces by Eq. 7, splitting partitions that fall apart (Sec. 3.3).
 
@@ -87,6 +88,8 @@ def cluster_faces(
     n_landmarks : int or None
         Landmarks for the ``avg(Dis(f, F_i))`` term; ``None`` uses every face (the exact
         all-pairs form, ``O(m^2)`` memory: small meshes only).
+    min_area : float
+        Parts smaller than this area join a neighbour (:func:`merge_small_parts`).
 
     Returns
     -------
@@ -135,7 +138,36 @@ def cluster_faces(
     else:
         log.warning("connectivity split did not settle in %d rounds", MAX_SPLIT_ROUNDS)
     labels = merge_islands(graph, labels, keep=features)
+    if min_area > 0:
+        labels = merge_small_parts(graph, labels, min_area)
     return labels, info
+
+
+def merge_small_parts(graph: DualGraph, labels, min_area: float) -> np.ndarray:
+    """Hand every part with less than ``min_area`` to the neighbour it shares most edge length with.
+
+    A feature face whose partition keeps only a few faces after Eq. 7 (a joint ring's face, a
+    sliver) is not a near-rigid part. Smallest parts go first; one pass per part at most.
+    """
+    labels = np.asarray(labels, dtype=np.int64).copy()
+    i, j = graph.pairs[:, 0], graph.pairs[:, 1]
+    while True:
+        K = int(labels.max()) + 1
+        part_area = np.bincount(labels, weights=graph.face_area, minlength=K)
+        present = np.bincount(labels, minlength=K) > 0
+        small = np.flatnonzero(present & (part_area < min_area))
+        if small.size == 0:
+            return labels
+        li, lj = labels[i], labels[j]
+        cross = li != lj
+        S = sp.csr_matrix(
+            (np.concatenate([graph.edge_length[cross]] * 2) + 1e-30, (np.concatenate([li[cross], lj[cross]]), np.concatenate([lj[cross], li[cross]]))),
+            shape=(K, K),
+        ).toarray()
+        victim = small[np.argmin(part_area[small])]
+        if S[victim].max() <= 0:
+            return labels  # a whole small mesh component: nothing to join
+        labels[labels == victim] = int(np.argmax(S[victim]))
 
 
 def merge_islands(graph: DualGraph, labels, keep=None) -> np.ndarray:

@@ -26,12 +26,20 @@ MAXFLOW_CAPACITY_SCALE = 100_000
 
 #: Sec. 3.2 stops after this many influence regions in a row fall below ``stop_area`` (the paper
 #: stops at the first; one small pocket then ends the search while large unexplored parts remain).
-STOP_PATIENCE = 30
+STOP_PATIENCE = 10
 
-#: Rings of faces around a feature face whose mean rotation is the reference an influence
-#: region's faces must stay within ``gamma`` of (a single face's rotation can be noisy).
-CORE_RINGS = 2
+#: An influence region keeps the faces whose rotation stays within ``RIGID_SLACK * gamma`` of the
+#: mean rotation of the faces within ``sqrt(stop_area * area)`` of the feature face (a physical
+#: radius, so the test means the same on coarse and fine tessellations).
+RIGID_SLACK = 1.5
 
 #: Squared Frobenius differences of deformation gradients below this are round-off (float32
 #: positions give ~1e-14) and count as zero in Eq. 4, so a rigid animation has no deformable face.
 GRADIENT_NOISE = 1e-10
+
+#: Parts left with less than this fraction of ``stop_area`` after clustering join a neighbour.
+SMALL_PART_FRACTION = 0.25
+
+#: Sec. 3.2 phase 2 rejects a region whose area / boundary length is below this fraction of
+#: ``sqrt(stop_area * area)``: a ring along a joint, not a near-rigid piece of a bending tail.
+BAND_THICKNESS = 0.5

@@ -9,7 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
-from .constants import CORE_RINGS, HARMONIC_KEEP, STOP_PATIENCE
+from .constants import BAND_THICKNESS, HARMONIC_KEEP, RIGID_SLACK, STOP_PATIENCE
 from .dual_graph import DualGraph
 from .paths import multi_source_distance
 from .rotations import closest_rotation
@@ -114,7 +114,16 @@ def _free_patch(adjacency: sp.csr_matrix, blocked, p: int) -> np.ndarray:
     return np.flatnonzero(mask | ring)
 
 
-def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma):
+def _thickness(graph: DualGraph, region) -> float:
+    """Area over boundary length: half the width of a band, half the length of a tube piece."""
+    inside = np.zeros(graph.n_faces, dtype=bool)
+    inside[region] = True
+    cut = inside[graph.pairs[:, 0]] != inside[graph.pairs[:, 1]]
+    length = graph.edge_length[cut].sum()
+    return float(graph.face_area[region].sum() / length) if length > 0 else np.inf
+
+
+def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma, core_radius):
     """The part of ``region`` connected to ``p`` whose rotations stay within ``gamma`` of ``p``'s.
 
     The paper calls an influence region "a near-rigid cluster"; the harmonic field alone spreads
@@ -123,10 +132,8 @@ def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma):
     # Compare with the mean rotation of p's neighbourhood, not p's own: one face can be noisy.
     in_region = np.zeros(graph.n_faces, dtype=bool)
     in_region[region] = True
-    core = np.zeros(graph.n_faces, dtype=bool)
+    core = in_region & (np.linalg.norm(graph.centroids - graph.centroids[p], axis=1) <= core_radius)
     core[p] = True
-    for _ in range(CORE_RINGS):  # noqa: B007
-        core = (adjacency @ core.astype(np.float64) > 0) & in_region | core
     ref = closest_rotation(np.einsum("f,tfab->tab", graph.face_area[core], rot[:, core]))
     d = ((rot[:, region] - ref[:, None]) ** 2).sum(axis=(2, 3)).max(axis=0)
     keep = region[d <= gamma]
@@ -229,24 +236,27 @@ def extract_features(
         feat_area.append(float(a.sum()))
         regions.append(np.asarray(region, dtype=np.int64))
 
-    def grow(blocked, rigid):
-        """Steps 2-4 until a region is smaller than ``stop_area``; ``blocked`` plays set A."""
+    core_radius = np.sqrt(stop_area * total_area)
+
+    def grow(blocked, reject_bands):
+        """Steps 2-4 until regions stay below ``stop_area``; ``blocked`` plays set A."""
         small = 0
         while len(feats) < max_features and not blocked.all() and small < STOP_PATIENCE:
             dist = multi_source_distance(W, np.flatnonzero(blocked))
             p = int(np.argmax(np.where(blocked, -1.0, dist)))
             region = influence_region(V, F, _free_patch(adjacency, blocked, p), p, blocked, usable)
-            if rigid:
-                region = _moving_with(graph, adjacency, region, p, rot, gamma)
+            region = _moving_with(graph, adjacency, region, p, rot, RIGID_SLACK * gamma, core_radius)
+            # A band along the regions found so far (a joint ring) is not a part of its own.
+            band = reject_bands and _thickness(graph, region) < BAND_THICKNESS * core_radius
             blocked[region] = True
-            if area[region].sum() < stop_area * total_area and np.isfinite(dist[p]):
+            if band or (area[region].sum() < stop_area * total_area and np.isfinite(dist[p])):
                 small += 1
                 continue
             small = 0
             add_region(region, p)
 
     # Phase 1, the paper's: features in B, regions bounded by A.
-    grow(in_A, rigid=True)
+    grow(in_A, reject_bands=False)
     # Phase 2: long regions that deform everywhere (a tail bending along its length) are all in A
     # and would get no feature. Grow rigid regions in what no region covers, bounded by the
     # regions; thin joint bands yield regions below stop_area at once and end it.
@@ -254,7 +264,7 @@ def extract_features(
         assigned = np.zeros(m, dtype=bool)
         if regions:
             assigned[np.concatenate(regions)] = True
-        grow(assigned, rigid=True)
+        grow(assigned, reject_bands=True)
 
     covered = np.zeros(n_comp, dtype=bool)
     covered[comp[np.asarray(feats, dtype=np.int64)]] = True

@@ -19,6 +19,7 @@ from .dual_graph import (
     finish_deformation_distance,
     robust_mean,
 )
+from .constants import SMALL_PART_FRACTION
 from .features import extract_features
 
 log = logging.getLogger(__name__)
@@ -132,7 +133,9 @@ class Segmentation:
         return int(self.labels.max()) + 1
 
 
-def segment(frames, faces, params: SegmentParams | None = None, progress=None, **overrides) -> Segmentation:
+def segment(
+    frames, faces, params: SegmentParams | None = None, progress=None, *, gradients=None, deformation=None, **overrides
+) -> Segmentation:
     """Segment a deforming mesh into near-rigid parts (Lee, Wang & Chen 2006).
 
     Parameters
@@ -143,6 +146,13 @@ def segment(frames, faces, params: SegmentParams | None = None, progress=None, *
     params : SegmentParams, optional
     progress : callable, optional
         ``progress(stage: str)`` when a stage starts.
+    gradients : (T, m, 3, 3) float64, optional
+        Per-face deformation gradients to use instead of computing Eq. 1-3 on ``faces`` (the
+        pipeline passes gradients pooled from the original mesh, see
+        :func:`nearrigid.pooling.pool_deformation`).
+    deformation : (E,) float64, optional
+        ``D_ij`` per dual edge of ``faces`` (in :func:`nearrigid.dual_graph.dual_graph` order) to
+        use instead of Eq. 4 on ``faces``.
     **overrides
         Any :class:`SegmentParams` field, e.g. ``segment(X, F, gamma=0.2)``.
 
@@ -177,11 +187,21 @@ def segment(frames, faces, params: SegmentParams | None = None, progress=None, *
     from .gradients import degenerate_faces
 
     usable = ~degenerate_faces(X[0], F)
-    M = np.stack(list(face_gradients(X, F, graph)))
-    D = np.zeros(graph.n_edges)
-    for t in range(1, len(M)):
-        accumulate_max_difference(D, M[t], graph.pairs)
-    D = finish_deformation_distance(D, graph)
+    if gradients is None:
+        M = np.stack(list(face_gradients(X, F, graph)))
+    else:
+        M = np.asarray(gradients, dtype=np.float64)
+        if M.shape != (X.shape[0], len(F), 3, 3):
+            raise _validate.InputError(f"gradients: expected shape {(X.shape[0], len(F), 3, 3)}, got {M.shape}")
+    if deformation is None:
+        D = np.zeros(graph.n_edges)
+        for t in range(1, len(M)):
+            accumulate_max_difference(D, M[t], graph.pairs)
+        D = finish_deformation_distance(D, graph)
+    else:
+        D = np.asarray(deformation, dtype=np.float64)
+        if D.shape != (graph.n_edges,) or not np.all(np.isfinite(D)) or np.any(D < 0):
+            raise _validate.InputError(f"deformation: expected {graph.n_edges} finite non-negative values, got shape {D.shape}")
     D_scale = robust_mean(D)
     W = graph.matrix(combined_weights(graph, D, params.delta))
     face_def = np.zeros(graph.n_faces)
@@ -197,7 +217,9 @@ def segment(frames, faces, params: SegmentParams | None = None, progress=None, *
     timings["features"] = time.perf_counter() - t0
 
     t0 = stage("clustering")
-    labels, cinfo = cluster_faces(graph, W, feats.faces, feats.part, params.n_landmarks)
+    labels, cinfo = cluster_faces(
+        graph, W, feats.faces, feats.part, params.n_landmarks, min_area=SMALL_PART_FRACTION * params.stop_area * graph.face_area.sum()
+    )
     timings["clustering"] = time.perf_counter() - t0
 
     t0 = stage("boundary smoothing")

@@ -143,32 +143,39 @@ def segment_animation(anim: Animation, params: PipelineParams | None = None, pro
         timings["simplify"] = time.perf_counter() - t0
     Xs, Fs = (coarse.frames, coarse.faces) if coarse is not None else (X, F)
 
-    bar, t0 = stage("segmenting")
-    seg = nearrigid.segment(Xs, Fs, params.segment)
-    timings["segment"] = time.perf_counter() - t0
-    timings.update({f"segment.{k}": v for k, v in seg.timings.items()})
-
     coarse_of_face = None
+    pooled = None
     if coarse is not None:
         bar, t0 = stage("propagating")
         coarse_of_face = nearest_faces(X[0], F, coarse.frames[0], coarse.faces)
+        timings["propagate"] = time.perf_counter() - t0
+        bar, t0 = stage("fine deformation")
+        coarse_graph = nearrigid.dual_graph(coarse.frames[0], coarse.faces)
+        pooled = nearrigid.pool_deformation(X, F, coarse_graph, coarse_of_face, progress=bar)
+        timings["fine_deformation"] = time.perf_counter() - t0
+
+    bar, t0 = stage("segmenting")
+    if pooled is not None:
+        seg = nearrigid.segment(Xs, Fs, params.segment, gradients=pooled.coarse_gradients, deformation=pooled.coarse_D)
+    else:
+        seg = nearrigid.segment(Xs, Fs, params.segment)
+    timings["segment"] = time.perf_counter() - t0
+    timings.update({f"segment.{k}": v for k, v in seg.timings.items()})
+
+    if coarse is not None:
         labels = seg.labels[coarse_of_face]
         is_feature = np.zeros(len(coarse.faces), dtype=bool)
         is_feature[np.concatenate(seg.feature_faces)] = True
         fine_features = np.flatnonzero(is_feature[coarse_of_face])
-        timings["propagate"] = time.perf_counter() - t0
+        graph, D = pooled.fine_graph, pooled.fine_D
         if params.refine:
             bar, t0 = stage("refining boundaries")
-            coarse_geod = nearrigid.dual_graph(coarse.frames[0], coarse.faces).geod.mean()
-            labels, graph, D = nearrigid.refine_boundaries(
-                X, F, labels, params.segment.alpha, params.fine_band * coarse_geod, fixed=fine_features, progress=bar
-            )
-            pairs = graph.pairs
+            cap = nearrigid.cut_capacities(graph, D, params.segment.alpha)
+            labels = nearrigid.smooth_boundaries(graph, labels, cap, params.fine_band * coarse_graph.geod.mean(), fixed=fine_features)
             timings["refine"] = time.perf_counter() - t0
         else:
-            graph = nearrigid.dual_graph(X[0], F)
             labels = nearrigid.merge_islands(graph, labels, keep=fine_features)
-            pairs, D = graph.pairs, np.zeros(graph.n_edges)
+        pairs = graph.pairs
         labels = nearrigid._validate.compact_labels(labels)
         K = int(labels.max()) + 1
         feature_faces = tuple(fine_features[labels[fine_features] == k] for k in range(K))

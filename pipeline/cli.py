@@ -1,0 +1,363 @@
+"""``nearrigid``: the command line. Argument parsing only; every command calls into ``pipeline``.
+
+Commands live in :data:`COMMANDS` (name -> :class:`Command`); adding one means writing a
+``setup(parser)`` that declares its arguments and a ``run(args) -> int``, and adding the entry.
+Heavy modules (numpy, nearrigid, Open3D) are imported inside ``run`` so ``--help`` stays instant.
+
+Errors: bad input (:class:`nearrigid.InputError`, which :class:`pipeline.errors.InputError`
+subclasses), a failed simplification and ``OSError`` print one line ``nearrigid: error: <file>:
+<problem>`` on stderr and exit 2; anything else is an internal error: one line, exit 1. With
+``--debug`` the exception propagates with its traceback. Ctrl-C exits 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+import time
+from typing import Callable, NamedTuple
+
+PROG = "nearrigid"
+
+log = logging.getLogger("nearrigid.cli")
+
+# Defaults shown in --help without importing nearrigid (0.5 s); tests/test_cli.py checks they
+# match nearrigid.SegmentParams() and pipeline.run.PipelineParams().
+HELP_DEFAULTS = {
+    "target_faces": 3000,
+    "delta": 0.15,
+    "epsilon": 1.0,
+    "gamma": 0.1,
+    "alpha": 0.5,
+    "stop_area": 0.003,
+}
+
+
+class Command(NamedTuple):
+    """One subcommand: ``setup(parser)`` adds its arguments, ``run(args)`` does it and returns the exit code."""
+
+    help: str
+    description: str
+    epilog: str
+    setup: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+# ----------------------------------------------------------------------------- argument types
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+# ----------------------------------------------------------------------------- segment
+
+SEGMENT_EPILOG = """\
+examples:
+  nearrigid segment ../shared/data/horse-gallop -o out/horse
+      a folder of per-frame OBJ files; the reference pose is the file without digits
+      (horse-gallop.obj), else one named *reference*, else the first in natural order
+  nearrigid segment data/default.npz -o out/demo --force --parts
+      one .npz (frames, faces); replace earlier results, also write one mesh per part
+  nearrigid segment 'run/frame_*.obj' --reference run/rest.obj -o out/run
+      a glob (quoted) and an explicit reference pose
+  nearrigid segment anim.pc2 mesh.obj -o out/pc2
+      a point cache with the mesh giving its connectivity
+  nearrigid segment ../shared/data/horse-gallop -o out/fine --no-simplify --gamma 0.2
+      segment the original mesh directly (slow) with a looser merge threshold
+
+outputs in OUTDIR (written into a temporary folder, renamed into place at the end):
+  labels.npy, labels.txt   part of every face, in the input's face order
+  report.json              input summary, parameters, parts, rigidity error, timings, versions
+  segments.ply             reference pose coloured by part (face and vertex colours)
+  rigid.npz                best rigid motion R, t of every part in every frame
+  deformation.npz          D_ij heat map data and feature faces; coarse.npz: the coarse mesh
+  parts/                   one mesh per part (--parts)
+"""
+
+
+def _setup_segment(p: argparse.ArgumentParser) -> None:
+    d = HELP_DEFAULTS
+    p.add_argument("input", nargs="+", metavar="INPUT",
+                   help="a folder of per-frame meshes (.obj .ply .off .stl), a glob, a list of mesh files, "
+                        "one .npz, or a .pc2 with its mesh")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="result folder (must not exist or be empty, "
+                   "unless --force)")
+    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of a folder or file list "
+                   "(default: picked by name, see the examples)")
+    p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
+    p.add_argument("--parts", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
+    g = p.add_argument_group("coarse-to-fine")
+    g.add_argument("--target-faces", type=_positive_int, metavar="N",
+                   help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")
+    g.add_argument("--no-simplify", action="store_true", help="segment the original mesh directly (slow on large meshes)")
+    g.add_argument("--no-refine", action="store_true",
+                   help="keep the propagated boundaries instead of re-cutting them on the original mesh")
+    g = p.add_argument_group("segmentation parameters (Lee, Wang & Chen 2006)")
+    g.add_argument("--delta", type=_finite_float, metavar="X",
+                   help=f"Eq. 5 weight of the geodesic term against the deformation term, 0..1 (default {d['delta']})")
+    g.add_argument("--epsilon", type=_finite_float, metavar="X",
+                   help=f"a face is deformable if a dual edge has D_ij / avg(D) above this, > 0 (default {d['epsilon']})")
+    g.add_argument("--gamma", type=_finite_float, metavar="X",
+                   help=f"merge threshold on max_t ||N - N'||_F^2 between regions' rotations, >= 0; "
+                        f"0.1 is about 13 degrees (default {d['gamma']})")
+    g.add_argument("--alpha", type=_finite_float, metavar="X",
+                   help=f"Eq. 8 weight of the deformation term in the boundary min-cut, 0..1 (default {d['alpha']})")
+    g.add_argument("--stop-area", type=_finite_float, metavar="X",
+                   help=f"stop adding feature regions smaller than this fraction of the area (default {d['stop_area']})")
+
+
+def pipeline_params(args: argparse.Namespace):
+    """``PipelineParams`` from parsed ``segment`` arguments (unset options keep the defaults)."""
+    from nearrigid import SegmentParams
+
+    from .run import PipelineParams
+
+    seg = {k: getattr(args, k) for k in ("delta", "epsilon", "gamma", "alpha", "stop_area")
+           if getattr(args, k, None) is not None}
+    kw = {"segment": SegmentParams(**seg), "simplify": not args.no_simplify, "refine": not args.no_refine}
+    if args.target_faces is not None:
+        kw["target_faces"] = args.target_faces
+    return PipelineParams(**kw)
+
+
+def _inputs(args) -> str | list:
+    return args.input[0] if len(args.input) == 1 else list(args.input)
+
+
+def _run_segment(args: argparse.Namespace) -> int:
+    import nearrigid
+
+    from .coarse import SimplificationError
+    from .errors import InputError
+    from .outputs import check_outdir, write_results
+    from .progress import stage_progress
+    from .readers import read_animation
+    from .report import summary_text
+    from .run import segment_animation
+
+    params = pipeline_params(args)
+    inputs = list(args.input) + ([args.reference] if args.reference else [])
+    # Refuse a bad OUTDIR before minutes of work, not after.
+    check_outdir(args.output, inputs, args.force)
+    progress = stage_progress(quiet=args.quiet)
+
+    t0 = time.perf_counter()
+    anim = read_animation(_inputs(args), reference=args.reference, progress=progress("reading frames"))
+    t_read = time.perf_counter() - t0
+    log.info("%s: %d frames, %d vertices, %d faces", anim.source, anim.n_frames, anim.n_vertices, anim.n_faces)
+    try:
+        result = segment_animation(anim, params, progress=progress)
+    except SimplificationError as exc:
+        raise InputError(anim.source, f"simplification failed: {exc}") from exc
+    except InputError:
+        raise
+    except nearrigid.InputError as exc:
+        # Array-level messages do not know the file; run.py's sometimes already start with it.
+        if str(exc).startswith(anim.source):
+            raise
+        raise InputError(anim.source, str(exc)) from exc
+
+    progress("writing results")
+    out = write_results(args.output, anim, result, params, parts=args.parts, force=args.force,
+                        extra_report={"timings": {"read": t_read}, "command": [PROG, *args.argv]}, inputs=inputs)
+    if not args.quiet:
+        import json
+
+        report = json.loads((out / "report.json").read_text(encoding="utf-8"))
+        print(summary_text(report, outdir=args.output))
+    return 0
+
+
+# ----------------------------------------------------------------------------- info
+
+INFO_EPILOG = """\
+examples:
+  nearrigid info ../shared/data/horse-gallop
+      frames, vertices, faces, components, boundary and non-manifold edges, degenerate faces, bbox
+  nearrigid info ../shared/data/horse-gallop/horse-gallop.obj
+      one mesh (a one-frame animation)
+  nearrigid info data/default.npz --json
+      the same numbers as JSON
+"""
+
+
+def _setup_info(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", nargs="+", metavar="INPUT", help="anything `nearrigid segment` reads, or a single mesh")
+    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of a folder or file list")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+
+
+def _run_info(args: argparse.Namespace) -> int:
+    from .info import format_mesh_info, mesh_info
+    from .progress import stage_progress
+    from .readers import read_animation
+
+    progress = stage_progress(quiet=args.quiet)
+    anim = read_animation(_inputs(args), reference=args.reference, progress=progress("reading frames"))
+    info = mesh_info(anim)
+    if args.json:
+        import json
+
+        print(json.dumps({"source": anim.source, **info}, indent=2))
+    else:
+        print(format_mesh_info(info, name=anim.source))
+    return 0
+
+
+#: Subcommands in the order ``--help`` lists them. ``render``, ``view``, ``transfer`` and ``batch``
+#: are added here the same way.
+COMMANDS: dict[str, Command] = {
+    "segment": Command(
+        help="segment an animated mesh into near-rigid parts",
+        description="Segment an animated triangle mesh (one connectivity, T frames; the first is the reference "
+                    "pose) into near-rigid parts (Lee, Wang & Chen 2006) and write the labels, a coloured mesh, "
+                    "the per-part rigid motions and a report to OUTDIR.",
+        epilog=SEGMENT_EPILOG,
+        setup=_setup_segment,
+        run=_run_segment,
+    ),
+    "info": Command(
+        help="print an animation's sizes, components, defects and bounding box",
+        description="Read an animation (or one mesh) and print frames, vertices, faces, connected components, "
+                    "boundary and non-manifold edges, degenerate and duplicate faces, and the bounding box.",
+        epilog=INFO_EPILOG,
+        setup=_setup_info,
+        run=_run_info,
+    ),
+}
+
+MAIN_EPILOG = """\
+examples:
+  nearrigid segment ../shared/data/horse-gallop -o out/horse
+  nearrigid info ../shared/data/horse-gallop
+  nearrigid segment --help      (every option of a command, with more examples)
+
+exit status: 0 success, 2 bad input or arguments (one line naming the file), 1 internal error.
+"""
+
+
+# ----------------------------------------------------------------------------- parser and main
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("nearrigid")
+    except Exception:  # not installed (running from a source tree)
+        return "unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``nearrigid`` parser with every command of :data:`COMMANDS`."""
+    fmt = argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(
+        prog=PROG, formatter_class=fmt, epilog=MAIN_EPILOG,
+        description="Segment animated triangle meshes into near-rigid parts (Lee, Wang & Chen 2006).",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and DEBUG logs")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-q", "--quiet", action="store_true", help="no progress bars, log lines or summary; only errors")
+    # SUPPRESS: a subcommand's unset --debug must not reset `nearrigid --debug segment ...`.
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help="show tracebacks and DEBUG logs")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, cmd in COMMANDS.items():
+        p = sub.add_parser(name, help=cmd.help, description=cmd.description, epilog=cmd.epilog,
+                           formatter_class=fmt, parents=[common])
+        cmd.setup(p)
+    return parser
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _user_error(exc: BaseException) -> str | None:
+    """The message for an expected error (bad input, simplification, file system), else None."""
+    if isinstance(exc, OSError):
+        if exc.filename is not None:
+            target = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
+            return f"{exc.filename}{target}: {exc.strerror or exc}"
+        return str(exc) or type(exc).__name__
+    # Imported here: `nearrigid` pulls in scipy, and --help should not pay for it.
+    if "nearrigid" in sys.modules or "pipeline.coarse" in sys.modules:
+        import nearrigid
+
+        from .coarse import SimplificationError
+
+        if isinstance(exc, (nearrigid.InputError, SimplificationError)):
+            return str(exc)
+    return None
+
+
+def main(argv=None) -> int:
+    """Run ``nearrigid`` with ``argv`` (default ``sys.argv[1:]``) and return the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, usage errors
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        return 2
+    args.argv = argv
+    debug = bool(getattr(args, "debug", False))
+    quiet = bool(getattr(args, "quiet", False))
+
+    handler = logging.StreamHandler(sys.stderr)  # the current stderr: a test's capture, or the terminal
+    handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
+    root = logging.getLogger()
+    old_level = root.level
+    root.addHandler(handler)
+    root.setLevel(logging.DEBUG if debug else logging.WARNING if quiet else logging.INFO)
+    try:
+        return COMMANDS[args.command].run(args)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        if debug:
+            raise
+        print(f"{PROG}: internal error: out of memory (try a smaller --target-faces, or fewer frames)", file=sys.stderr)
+        return 1
+    except Exception as exc:
+        if debug:
+            raise
+        message = _user_error(exc)
+        if message is not None:
+            print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
+            return 2
+        detail = _one_line(f"{type(exc).__name__}: {exc}")
+        print(f"{PROG}: internal error: {detail} (run with --debug for the traceback)", file=sys.stderr)
+        return 1
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(old_level)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,561 @@
+"""The result folder of ``nearrigid segment``: written all at once, read back by viewers and batch.
+
+Files in ``OUTDIR``
+-------------------
+``labels.npy``, ``labels.txt``
+    ``(m,)`` int64: the part ``0..K-1`` of every face, in the input's face order (``.txt``: one
+    label per line).
+``report.json``
+    Input summary, parameters, ``K``, per-part faces / area / rigidity error, overall rigidity
+    error, seconds per stage, versions (see :mod:`pipeline.report`).
+``segments.ply``
+    The reference pose (float32 coordinates), vertices and faces in the input's order, with a
+    colour per face (``face`` element ``red green blue``, what MeshLab shows) and per vertex
+    (the colour of the vertex's part, :func:`nearrigid.vertex_labels`, what Open3D shows).
+``rigid.npz``
+    ``R (K, T, 3, 3)``, ``t (K, T, 3)``: the best rigid motion of each part from the reference
+    pose to each frame, ``x_t ~= R[k, t] @ x_0 + t[k, t]`` (the rigid-skinning approximation);
+    ``vertex_part (n,)`` the part each vertex follows (``-1``: in no face); ``frame_names (T,)``.
+``deformation.npz``
+    ``pairs (E, 2)`` adjacent faces of the input mesh, ``D (E,)`` Eq. 4 deformation distance,
+    ``face_deformation (m,)`` the largest ``D_ij`` of each face (the Fig. 2a heat map),
+    ``D_computed ()`` bool (False when the fine ``D`` was not computed: simplified and
+    ``--no-refine``; the coarse ``D`` in ``coarse.npz`` is then the one to show),
+    ``feature_faces`` / ``feature_offsets (K+1,)``: part ``k``'s feature faces are
+    ``feature_faces[feature_offsets[k]:feature_offsets[k+1]]``.
+``coarse.npz`` (only when the mesh was simplified)
+    ``frames (T, nc, 3)``, ``faces (mc, 3)``, ``labels (mc,)`` the coarse segmentation,
+    ``coarse_of_face (m,)`` the coarse face each input face took its label from,
+    ``vertex_map (n,)`` input vertex -> coarse vertex (``-1``: none), and the coarse
+    ``pairs``, ``D``, ``face_deformation``, ``deformable (mc,)``, ``feature_faces`` /
+    ``feature_offsets``.
+``parts/`` (with ``parts=True``)
+    ``part_XX.ply``: part ``XX``'s faces with only the vertices they use (renumbered in order of
+    original index), in the part's colour; ``parts/index.npz``: ``vertex_ids`` /
+    ``vertex_offsets`` and ``face_ids`` / ``face_offsets`` (flat + offsets, part by part) map each
+    part mesh's vertices and faces back to the input's.
+
+Atomicity
+---------
+Everything is written into a fresh ``OUTDIR.tmp-<pid>-<hex>`` beside ``OUTDIR`` and renamed into
+place at the end. With ``force`` an existing ``OUTDIR`` is first renamed to
+``OUTDIR.old-<pid>-<hex>``, the new folder renamed in, and only then the old one deleted: a failure
+before the swap leaves the old results untouched, a crash never leaves a half-written ``OUTDIR``
+(at worst, between the two renames, the old results sit in the ``.old-`` folder). Inputs are only
+ever read.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import logging
+import os
+import re
+import secrets
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import nearrigid
+
+from .errors import InputError
+from .report import build_report
+from .writers import write_json, write_labels_txt, write_npy, write_npz, write_ply
+
+log = logging.getLogger(__name__)
+
+#: Files every result folder has (``coarse.npz`` and ``parts/`` only sometimes).
+REQUIRED_FILES = ("labels.npy", "labels.txt", "report.json", "segments.ply", "rigid.npz", "deformation.npz")
+
+#: Colour of vertices that belong to no face.
+UNASSIGNED_COLOR = (0.5, 0.5, 0.5)
+
+
+class OutputDirError(InputError):
+    """``OUTDIR`` cannot be used: it exists with results (no ``force``), is a file, or holds the input."""
+
+
+# ------------------------------------------------------------------------------ checking OUTDIR
+
+
+def _input_paths(inputs) -> list[Path]:
+    """Existing paths named by ``inputs`` (paths, glob patterns, or a list of them)."""
+    if inputs is None:
+        return []
+    items = [inputs] if isinstance(inputs, (str, os.PathLike)) else list(inputs)
+    out = []
+    for item in items:
+        if item is None:
+            continue
+        p = Path(item)
+        if p.exists():
+            out.append(p)
+        elif any(c in str(item) for c in "*?["):
+            out += [Path(h) for h in glob.glob(str(item))]
+    return out
+
+
+def _real(p) -> Path:
+    return Path(os.path.realpath(p))
+
+
+def check_outdir(outdir, inputs=None, force: bool = False) -> Path:
+    """Refuse an ``OUTDIR`` that cannot take new results; return its resolved path.
+
+    Parameters
+    ----------
+    outdir : str or os.PathLike
+    inputs : path, pattern or sequence of them, optional
+        What the results are computed from (files, folders, the reference mesh).
+    force : bool
+        Allow replacing an existing non-empty ``OUTDIR`` that holds earlier results.
+
+    Returns
+    -------
+    Path
+        ``outdir`` with symbolic links resolved: the folder that will be replaced.
+
+    Raises
+    ------
+    OutputDirError
+        ``OUTDIR`` is an input, contains one, or lies inside an input folder; is not a folder;
+        is non-empty and ``force`` is off; or is non-empty without a ``report.json`` (it does not
+        look like results, so even ``force`` will not delete it); or, with ``force``, it is the
+        current folder or one of its parents.
+    """
+    given = Path(outdir)
+    target = _real(given)
+    for p in _input_paths(inputs):
+        rp = _real(p)
+        if rp == target:
+            raise OutputDirError(given, "is the input itself; choose another output folder")
+        if target in rp.parents:
+            raise OutputDirError(given, f"contains the input {p}; choose an output folder outside the inputs")
+        if rp.is_dir() and rp in target.parents:
+            raise OutputDirError(given, f"is inside the input folder {p}; choose an output folder outside the inputs")
+    if not (target.exists() or given.is_symlink()):
+        return target
+    if not target.is_dir():
+        raise OutputDirError(given, "exists and is not a folder")
+    try:
+        entries = [e.name for e in os.scandir(target)]
+    except OSError as exc:
+        raise OutputDirError(given, f"cannot list the folder ({exc.strerror or exc})") from None
+    if not entries:
+        return target
+    if not force:
+        raise OutputDirError(given, f"already exists and is not empty ({len(entries)} entries, results of an earlier "
+                                    f"run?); use --force to replace it")
+    if "report.json" not in entries:
+        raise OutputDirError(given, "exists, is not empty and has no report.json: it does not look like nearrigid "
+                                    "results, so --force will not delete it; choose another output folder")
+    cwd = _real(os.getcwd())
+    if target == cwd or target in cwd.parents:
+        raise OutputDirError(given, "is the current folder or contains it; --force would delete it")
+    return target
+
+
+# ------------------------------------------------------------------------------ writing
+
+
+def _flat(groups, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat ``int64`` values and ``(count + 1,)`` offsets of a sequence of index arrays."""
+    groups = [np.asarray(g, dtype=np.int64).reshape(-1) for g in groups]
+    groups += [np.zeros(0, dtype=np.int64)] * max(0, count - len(groups))
+    sizes = np.array([len(g) for g in groups], dtype=np.int64)
+    offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+    flat = np.concatenate(groups) if groups else np.zeros(0, dtype=np.int64)
+    return flat.astype(np.int64), offsets
+
+
+def _unflat(flat: np.ndarray, offsets: np.ndarray) -> tuple:
+    return tuple(flat[offsets[k]:offsets[k + 1]] for k in range(len(offsets) - 1))
+
+
+def result_colors(labels, pairs) -> np.ndarray:
+    """``(K, 3)`` float part colours in ``[0, 1]`` (:func:`pipeline.palette.part_colors`)."""
+    from .palette import part_colors
+
+    return part_colors(labels, pairs)
+
+
+def _vertex_colors(vertex_part: np.ndarray, colors: np.ndarray) -> np.ndarray:
+    out = np.tile(np.asarray(UNASSIGNED_COLOR, dtype=np.float64), (len(vertex_part), 1))
+    ok = vertex_part >= 0
+    out[ok] = colors[vertex_part[ok]]
+    return out
+
+
+def _write_parts(folder: Path, V, F, labels, colors) -> list[str]:
+    K = len(colors)
+    order = np.argsort(labels, kind="stable")
+    face_offsets = np.concatenate(([0], np.cumsum(np.bincount(labels, minlength=K)))).astype(np.int64)
+    width = max(2, len(str(K - 1)))
+    vertex_ids, names = [], []
+    for k in range(K):  # one mesh per part: a loop over parts, each step vectorised
+        fk = order[face_offsets[k]:face_offsets[k + 1]]
+        vids, local = np.unique(F[fk], return_inverse=True)
+        local = local.reshape(-1, 3)
+        vertex_ids.append(vids)
+        name = f"part_{k:0{width}d}.ply"
+        col = np.tile(colors[k], (len(vids), 1))
+        write_ply(folder / name, V[vids], local, face_colors=np.tile(colors[k], (len(fk), 1)), vertex_colors=col)
+        names.append(name)
+    flat_v, voff = _flat(vertex_ids, K)
+    write_npz(folder / "index.npz", {"vertex_ids": flat_v, "vertex_offsets": voff,
+                                     "face_ids": order.astype(np.int64), "face_offsets": face_offsets})
+    return names + ["index.npz"]
+
+
+def _write_all(folder: Path, anim, result, params, parts: bool) -> tuple[list[str], np.ndarray]:
+    V0, F = anim.frames[0], anim.faces
+    labels = np.asarray(result.labels, dtype=np.int64)
+    K = int(labels.max()) + 1
+    colors = result_colors(labels, result.pairs)
+    vertex_part = nearrigid.vertex_labels(V0, F, labels)
+
+    write_npy(folder / "labels.npy", labels)
+    write_labels_txt(folder / "labels.txt", labels)
+    write_ply(folder / "segments.ply", V0, F, face_colors=colors[labels],
+              vertex_colors=_vertex_colors(vertex_part, colors))
+    write_npz(folder / "rigid.npz", {
+        "R": np.asarray(result.R, dtype=np.float64),
+        "t": np.asarray(result.t, dtype=np.float64),
+        "vertex_part": vertex_part,
+        "frame_names": np.array(anim.frame_names, dtype=str),
+    })
+    feat, feat_off = _flat(result.feature_faces, K)
+    coarse = result.coarse
+    write_npz(folder / "deformation.npz", {
+        "pairs": np.asarray(result.pairs, dtype=np.int64),
+        "D": np.asarray(result.D, dtype=np.float64),
+        "face_deformation": np.asarray(result.face_deformation, dtype=np.float64),
+        # run.py leaves the fine D at zero when it simplified and did not refine.
+        "D_computed": np.array(bool(coarse is None or getattr(params, "refine", True))),
+        "feature_faces": feat,
+        "feature_offsets": feat_off,
+    })
+    files = ["labels.npy", "labels.txt", "segments.ply", "rigid.npz", "deformation.npz"]
+    if coarse is not None:
+        seg = result.segmentation
+        cl = np.asarray(result.coarse_labels, dtype=np.int64)
+        cfeat, cfeat_off = _flat(seg.feature_faces, int(cl.max()) + 1)
+        write_npz(folder / "coarse.npz", {
+            "frames": np.asarray(coarse.frames, dtype=np.float64),
+            "faces": np.asarray(coarse.faces, dtype=np.int64),
+            "labels": cl,
+            "coarse_of_face": np.asarray(result.coarse_of_face, dtype=np.int64),
+            "vertex_map": np.asarray(coarse.vertex_map, dtype=np.int64),
+            "pairs": np.asarray(seg.pairs, dtype=np.int64),
+            "D": np.asarray(seg.D, dtype=np.float64),
+            "face_deformation": np.asarray(seg.face_deformation, dtype=np.float64),
+            "deformable": np.asarray(seg.deformable, dtype=bool),
+            "feature_faces": cfeat,
+            "feature_offsets": cfeat_off,
+        })
+        files.append("coarse.npz")
+    if parts:
+        files += [f"parts/{n}" for n in _write_parts(folder / "parts", V0, F, labels, colors)]
+    return files, colors
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _warn_leftovers(parent: Path, name: str) -> None:
+    pattern = re.compile(rf"{re.escape(name)}\.(tmp|old)-\d+-[0-9a-f]+")
+    try:
+        stale = [e.name for e in os.scandir(parent) if pattern.fullmatch(e.name)]
+    except OSError:
+        return
+    if stale:
+        log.warning("%s: %s left by an interrupted run (safe to delete once no run is writing %s)",
+                    parent, ", ".join(sorted(stale)), name)
+
+
+def _swap_in(tmp: Path, target: Path) -> None:
+    """Rename ``tmp`` onto ``target``; an existing ``target`` is moved aside first, deleted last."""
+    if not target.exists():
+        os.rename(tmp, target)
+        return
+    if not any(os.scandir(target)):
+        os.rmdir(target)
+        os.rename(tmp, target)
+        return
+    old = target.parent / f"{target.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
+    os.rename(target, old)
+    try:
+        os.rename(tmp, target)
+    except BaseException:
+        os.rename(old, target)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+    if old.exists():
+        log.warning("could not delete the previous results in %s", old)
+
+
+def write_results(outdir, anim, result, params, parts: bool = False, force: bool = False,
+                  extra_report: dict | None = None, inputs=None) -> Path:
+    """Write a segmentation's result folder atomically (see the module docstring for the files).
+
+    Parameters
+    ----------
+    outdir : str or os.PathLike
+        The result folder; its parent is created if needed.
+    anim : pipeline.animation.Animation
+        The input animation (``frames (T, n, 3)``, ``faces (m, 3)``).
+    result : pipeline.run.PipelineResult
+        ``segment_animation(anim, params)``.
+    params : pipeline.run.PipelineParams
+    parts : bool
+        Also write ``parts/`` (one mesh per part).
+    force : bool
+        Replace an existing non-empty ``OUTDIR`` holding earlier results (see :func:`check_outdir`).
+    extra_report : dict, optional
+        Added to ``report.json`` at the top level; a ``"timings"`` entry is merged into the
+        report's timings instead (e.g. ``{"timings": {"read": 0.8}, "command": [...]}``).
+    inputs : path, pattern or sequence, optional
+        The input paths, so an ``OUTDIR`` that is or contains an input is refused; default
+        ``anim.source`` when it names an existing path.
+
+    Returns
+    -------
+    Path
+        The result folder (symbolic links resolved).
+
+    Raises
+    ------
+    OutputDirError
+        ``OUTDIR`` refused (nothing is written).
+    OSError
+        Writing failed (the temporary folder is removed; an old ``OUTDIR`` is left as it was).
+    """
+    if inputs is None and anim.source and os.path.exists(anim.source):
+        inputs = [anim.source]
+    target = check_outdir(outdir, inputs, force)
+    extra = dict(extra_report or {})
+    extra_timings = dict(extra.pop("timings", {}) or {})
+
+    parent = target.parent
+    parent.mkdir(parents=True, exist_ok=True)
+    _warn_leftovers(parent, target.name)
+    tmp = parent / f"{target.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+    t0 = time.perf_counter()
+    os.mkdir(tmp)
+    try:
+        files, colors = _write_all(tmp, anim, result, params, parts)
+        timings = {**extra_timings, **result.timings, "write": time.perf_counter() - t0}
+        report = build_report(anim, result, params, timings, colors=colors)
+        report.update(extra)
+        report["outputs"] = {"dir": str(target), "files": ["report.json"] + files}
+        write_json(tmp / "report.json", report)
+        _fsync_dir(tmp)
+        # Checked again: the run may have taken minutes since the caller's first check.
+        check_outdir(outdir, inputs, force)
+        _swap_in(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _fsync_dir(parent)
+    log.info("wrote %s (%d files) in %.2f s", target, len(files) + 1, time.perf_counter() - t0)
+    return target
+
+
+# ------------------------------------------------------------------------------ reading back
+
+
+@dataclass(frozen=True, eq=False)
+class CoarseResults:
+    """``coarse.npz`` of a result folder (see the module docstring)."""
+
+    frames: np.ndarray
+    faces: np.ndarray
+    labels: np.ndarray
+    coarse_of_face: np.ndarray
+    vertex_map: np.ndarray
+    pairs: np.ndarray
+    D: np.ndarray
+    face_deformation: np.ndarray
+    deformable: np.ndarray
+    feature_faces: tuple
+
+
+@dataclass(frozen=True, eq=False)
+class Results:
+    """A result folder read back by :func:`load_results`.
+
+    Attributes
+    ----------
+    outdir : Path
+    report : dict
+        ``report.json``.
+    labels : (m,) int64
+    reference : (n, 3) float64
+        Reference pose from ``segments.ply`` (float32 precision).
+    faces : (m, 3) int64
+    part_colors : (K, 3) float64 in [0, 1]
+    R : (K, T, 3, 3) float64
+    t : (K, T, 3) float64
+    vertex_part : (n,) int64
+    frame_names : list of str
+    pairs : (E, 2) int64
+    D : (E,) float64
+    face_deformation : (m,) float64
+    D_computed : bool
+    feature_faces : tuple of (s_k,) int64
+    coarse : CoarseResults or None
+    parts : list of Path
+        ``parts/part_XX.ply`` files (empty when not written).
+    """
+
+    outdir: Path
+    report: dict
+    labels: np.ndarray
+    reference: np.ndarray
+    faces: np.ndarray
+    part_colors: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    vertex_part: np.ndarray
+    frame_names: list
+    pairs: np.ndarray
+    D: np.ndarray
+    face_deformation: np.ndarray
+    D_computed: bool
+    feature_faces: tuple
+    coarse: CoarseResults | None
+    parts: list
+
+    @property
+    def n_parts(self) -> int:
+        return int(self.labels.max()) + 1
+
+
+def _load_npz(path: Path, keys) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise InputError(path, f"missing arrays {', '.join(missing)}; not written by this nearrigid version?")
+            return {k: z[k] for k in z.files}
+    except InputError:
+        raise
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError(path, f"not a readable .npz archive ({exc})") from None
+
+
+def _expect(path, name, arr, shape) -> None:
+    if arr.ndim != len(shape) or any(s is not None and a != s for a, s in zip(arr.shape, shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise InputError(path, f"'{name}' has shape {arr.shape}, expected {want}")
+
+
+def _hex_to_rgb(text: str) -> list:
+    return [int(text[i:i + 2], 16) / 255.0 for i in (1, 3, 5)]
+
+
+def load_results(outdir) -> Results:
+    """Read a result folder written by :func:`write_results`.
+
+    Parameters
+    ----------
+    outdir : str or os.PathLike
+
+    Returns
+    -------
+    Results
+
+    Raises
+    ------
+    InputError
+        Naming the file: a missing file, an unreadable one, or arrays whose sizes disagree.
+    """
+    from .readers import read_mesh
+
+    outdir = Path(outdir)
+    if not outdir.is_dir():
+        raise InputError(outdir, "no such result folder")
+    missing = [f for f in REQUIRED_FILES if not (outdir / f).is_file()]
+    if missing:
+        raise InputError(outdir, f"not a complete nearrigid result folder: missing {', '.join(missing)}")
+    try:
+        report = json.loads((outdir / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(outdir / "report.json", f"not readable JSON ({exc})") from None
+    try:
+        labels = np.load(outdir / "labels.npy", allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(outdir / "labels.npy", f"not a readable .npy array ({exc})") from None
+    labels = labels.astype(np.int64, copy=False)
+    V, F = read_mesh(outdir / "segments.ply")
+    m, n = len(F), len(V)
+    _expect(outdir / "labels.npy", "labels", labels, (m,))
+    K = int(labels.max()) + 1
+
+    rig = _load_npz(outdir / "rigid.npz", ("R", "t", "vertex_part", "frame_names"))
+    T = len(rig["frame_names"])
+    _expect(outdir / "rigid.npz", "R", rig["R"], (K, T, 3, 3))
+    _expect(outdir / "rigid.npz", "t", rig["t"], (K, T, 3))
+    _expect(outdir / "rigid.npz", "vertex_part", rig["vertex_part"], (n,))
+
+    de = _load_npz(outdir / "deformation.npz", ("pairs", "D", "face_deformation", "D_computed",
+                                                "feature_faces", "feature_offsets"))
+    E = len(de["pairs"])
+    _expect(outdir / "deformation.npz", "pairs", de["pairs"], (E, 2))
+    _expect(outdir / "deformation.npz", "D", de["D"], (E,))
+    _expect(outdir / "deformation.npz", "face_deformation", de["face_deformation"], (m,))
+    _expect(outdir / "deformation.npz", "feature_offsets", de["feature_offsets"], (K + 1,))
+
+    coarse = None
+    if (outdir / "coarse.npz").is_file():
+        c = _load_npz(outdir / "coarse.npz", ("frames", "faces", "labels", "coarse_of_face", "vertex_map", "pairs",
+                                              "D", "face_deformation", "deformable", "feature_faces",
+                                              "feature_offsets"))
+        _expect(outdir / "coarse.npz", "coarse_of_face", c["coarse_of_face"], (m,))
+        _expect(outdir / "coarse.npz", "labels", c["labels"], (len(c["faces"]),))
+        coarse = CoarseResults(
+            frames=c["frames"], faces=c["faces"], labels=c["labels"], coarse_of_face=c["coarse_of_face"],
+            vertex_map=c["vertex_map"], pairs=c["pairs"], D=c["D"], face_deformation=c["face_deformation"],
+            deformable=c["deformable"], feature_faces=_unflat(c["feature_faces"], c["feature_offsets"]),
+        )
+
+    parts_meta = report.get("parts") or []
+    if len(parts_meta) == K and all("color" in p for p in parts_meta):
+        colors = np.array([_hex_to_rgb(p["color"]) for p in parts_meta], dtype=np.float64)
+    else:
+        colors = result_colors(labels, de["pairs"])
+    parts_dir = outdir / "parts"
+    part_files = sorted(parts_dir.glob("part_*.ply")) if parts_dir.is_dir() else []
+    return Results(
+        outdir=outdir,
+        report=report,
+        labels=labels,
+        reference=V,
+        faces=F,
+        part_colors=colors,
+        R=rig["R"],
+        t=rig["t"],
+        vertex_part=rig["vertex_part"].astype(np.int64, copy=False),
+        frame_names=[str(s) for s in rig["frame_names"]],
+        pairs=de["pairs"].astype(np.int64, copy=False),
+        D=de["D"],
+        face_deformation=de["face_deformation"],
+        D_computed=bool(de["D_computed"]),
+        feature_faces=_unflat(de["feature_faces"], de["feature_offsets"]),
+        coarse=coarse,
+        parts=part_files,
+    )

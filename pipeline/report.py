@@ -1,0 +1,215 @@
+"""``report.json`` of a segmentation, and the short summary the command line prints.
+
+The report is plain JSON (:func:`pipeline.writers.write_json` turns numpy values into numbers and
+non-finite floats into ``null``). Keys, in order:
+
+``report_version``, ``tool``, ``created``
+    Schema version (bumped when a key changes meaning), ``"nearrigid segment"``, UTC time.
+``input``
+    ``source`` (as given), ``frame_names``, and :func:`pipeline.info.mesh_info` of the input.
+``parameters``
+    Every parameter that decided the result, :meth:`pipeline.run.PipelineParams.to_dict`.
+``n_parts``, ``rigidity_error``
+    ``K`` and the overall Kavan et al. 2010 error (:func:`nearrigid.rigidity_error`:
+    ``1000 * RMS / bbox diagonal``).
+``parts``
+    One entry per part ``k = 0..K-1``: ``faces``, ``vertices`` (vertices assigned to the part by
+    :func:`nearrigid.vertex_labels`), ``area`` and ``area_fraction`` (reference pose),
+    ``feature_faces``, ``rigidity_error``, ``color`` (``#rrggbb``, as in ``segments.ply``).
+``coarse``
+    ``faces``, ``vertices`` of the coarse mesh the segmentation ran on, or ``null`` when the
+    input was segmented as it is.
+``segmentation``
+    Counts from :attr:`nearrigid.Segmentation.info` (features, partitions, iterations...).
+``timings``
+    Seconds per stage: ``read``, ``simplify``, ``segment`` (and its ``segment.*`` sub-stages),
+    ``propagate``, ``refine``, ``rigid_fits``, ``write``, ``total`` (the stages that ran).
+``versions``, ``machine``
+    Python and package versions (``null`` when not installed), platform and CPU count.
+``outputs``
+    Added by :func:`pipeline.outputs.write_results`: the result folder and its files.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+
+import numpy as np
+
+import nearrigid
+
+from .info import mesh_info
+
+REPORT_VERSION = 1
+
+#: Distribution names whose versions the report records.
+PACKAGES = ("numpy", "scipy", "libigl", "open3d", "fast-simplification", "nearrigid")
+
+
+def package_versions() -> dict:
+    """``{"python": ..., "<package>": version or None}`` without importing the packages."""
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def machine_info() -> dict:
+    """Platform string, machine type, CPU count (and the CPUs this process may use, on Linux)."""
+    info = {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+    }
+    if hasattr(os, "sched_getaffinity"):
+        info["cpus_available"] = len(os.sched_getaffinity(0))
+    return info
+
+
+def _hex(rgb) -> str:
+    r, g, b = (int(round(float(c) * 255)) for c in rgb[:3])
+    return f"#{r:02x}{g:02x}{b:02x}"
+
+
+def face_areas(V, F) -> np.ndarray:
+    """``(m,)`` triangle areas of ``V[F]``."""
+    tri = np.asarray(V, dtype=np.float64)[np.asarray(F, dtype=np.int64)]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def build_report(anim, result, params, timings: dict | None = None, colors=None) -> dict:
+    """Everything ``report.json`` says about one segmentation (see the module docstring).
+
+    Parameters
+    ----------
+    anim : pipeline.animation.Animation
+        The input animation (``frames (T, n, 3)``, ``faces (m, 3)``).
+    result : pipeline.run.PipelineResult
+        Its segmentation (``labels (m,)``, ``rigidity``, ``feature_faces``, ``coarse`` ...).
+    params : pipeline.run.PipelineParams
+        The parameters that produced ``result``.
+    timings : dict, optional
+        Seconds per stage; default ``result.timings``. Pass the merged dict including ``read``
+        and ``write`` to have them reported; ``total`` is added when missing (sum of the
+        top-level stages, i.e. the keys without a dot).
+    colors : (K, 3) float64 in [0, 1], optional
+        Part colours, recorded as ``#rrggbb`` per part.
+
+    Returns
+    -------
+    dict
+        JSON-ready (numpy values are converted by :func:`pipeline.writers.write_json`).
+    """
+    labels = np.asarray(result.labels, dtype=np.int64)
+    K = int(labels.max()) + 1
+    V0, F = anim.frames[0], anim.faces
+    area = face_areas(V0, F)
+    part_area = np.bincount(labels, weights=area, minlength=K)
+    total_area = float(area.sum())
+    part_faces = np.bincount(labels, minlength=K)
+    vertex_part = nearrigid.vertex_labels(V0, F, labels)
+    part_vertices = np.bincount(vertex_part[vertex_part >= 0], minlength=K)
+    per_part_error = np.asarray(result.rigidity.per_part, dtype=np.float64)
+    n_features = [int(len(f)) for f in result.feature_faces] + [0] * max(0, K - len(result.feature_faces))
+
+    parts = []
+    for k in range(K):  # one entry per part (a few dozen), not per face
+        entry = {
+            "part": k,
+            "faces": int(part_faces[k]),
+            "vertices": int(part_vertices[k]),
+            "area": float(part_area[k]),
+            "area_fraction": float(part_area[k] / total_area) if total_area > 0 else None,
+            "feature_faces": n_features[k],
+            "rigidity_error": float(per_part_error[k]) if k < len(per_part_error) else None,
+        }
+        if colors is not None:
+            entry["color"] = _hex(colors[k])
+        parts.append(entry)
+
+    timings = dict(result.timings if timings is None else timings)
+    if "total" not in timings:
+        timings["total"] = float(sum(v for k, v in timings.items() if "." not in k))
+
+    coarse = result.coarse
+    return {
+        "report_version": REPORT_VERSION,
+        "tool": "nearrigid segment",
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "input": {"source": anim.source, "frame_names": list(anim.frame_names), **mesh_info(anim)},
+        "parameters": params.to_dict(),
+        "n_parts": K,
+        "rigidity_error": float(result.rigidity.overall),
+        "parts": parts,
+        "coarse": None if coarse is None else {
+            "faces": int(len(coarse.faces)),
+            "vertices": int(coarse.frames.shape[1]),
+            "positions": getattr(coarse, "positions", None),
+        },
+        "segmentation": dict(getattr(result.segmentation, "info", {}) or {}),
+        "timings": {k: float(v) for k, v in timings.items()},
+        "versions": package_versions(),
+        "machine": machine_info(),
+    }
+
+
+def summary_text(report: dict, outdir=None) -> str:
+    """The few lines ``nearrigid segment`` prints: K, faces, rigidity error, stage times, files.
+
+    Parameters
+    ----------
+    report : dict
+        As built by :func:`build_report` (with ``outputs`` once written).
+    outdir : str or os.PathLike, optional
+        Folder name to show instead of ``report["outputs"]["dir"]`` (e.g. as the user typed it).
+
+    Returns
+    -------
+    str
+        Lines joined by ``\\n``, no trailing newline.
+    """
+    inp = report["input"]
+    coarse = report.get("coarse")
+    lines = [
+        f"{inp['source']}: {inp['frames']} frames, {inp['vertices']} vertices, {inp['faces']} faces"
+        + (f" (segmented at {coarse['faces']} faces)" if coarse else ""),
+        f"{report['n_parts']} near-rigid parts, rigidity error {report['rigidity_error']:.3f} "
+        f"(1000 x RMS / bbox diagonal)",
+    ]
+    parts = report.get("parts") or []
+    if parts:
+        faces = sorted(p["faces"] for p in parts)
+        errs = [p["rigidity_error"] for p in parts if p.get("rigidity_error") is not None]
+        lines.append(
+            f"part sizes {faces[0]}..{faces[-1]} faces (median {int(np.median(faces))})"
+            + (f", worst part error {max(errs):.3f}" if errs else "")
+        )
+    t = report.get("timings", {})
+    # Top-level stages in the order they ran (the dict's order), reading first and writing last.
+    stages = [k for k in t if "." not in k and k != "total"]
+    stages = [k for k in ("read",) if k in stages] + [k for k in stages if k not in ("read", "write")] + \
+        [k for k in ("write",) if k in stages]
+    if stages:
+        timing = ", ".join(f"{k} {t[k]:.2f}" for k in stages)
+        total = t.get("total")
+        lines.append(f"time (s): {timing}" + (f"; total {total:.2f}" if total is not None else ""))
+    out = report.get("outputs")
+    if out:
+        where = os.fspath(outdir) if outdir is not None else out["dir"]
+        top, sub = [], {}
+        for f in out["files"]:
+            head, sep, _ = f.partition("/")
+            if sep:
+                sub[head] = sub.get(head, 0) + 1
+            else:
+                top.append(f)
+        names = top + [f"{d}/ ({k} files)" for d, k in sub.items()]
+        lines.append(f"results in {where.rstrip('/')}/: {', '.join(names)}")
+    return "\n".join(lines)
