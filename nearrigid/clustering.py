@@ -24,13 +24,13 @@ class _Landmarks:
     inequality). With every face a landmark this is the exact form.
     """
 
-    def __init__(self, W, n_landmarks, start, face_component):
+    def __init__(self, W, n_landmarks, start, face_component, progress=None):
         m = W.shape[0]
         if n_landmarks is None or n_landmarks >= m:
             self.faces = np.arange(m, dtype=np.int64)
             self.rows = distance_rows(W, self.faces)
         else:
-            self.faces, self.rows = farthest_point_landmarks(W, n_landmarks, start, face_component)
+            self.faces, self.rows = farthest_point_landmarks(W, n_landmarks, start, face_component, progress)
         self.cell = np.argmin(self.rows, axis=0)
 
     def averages(self, labels, n_parts, area) -> np.ndarray:
@@ -73,6 +73,7 @@ def cluster_faces(
     feature_part,
     n_landmarks: int | None = 256,
     min_area: float = 0.0,
+    progress=None,
 ) -> tuple[np.ndarray, dict]:
     """Partition all faces by Eq. 7, splitting partitions that fall apart (Sec. 3.3).
 
@@ -90,6 +91,8 @@ def cluster_faces(
         all-pairs form, ``O(m^2)`` memory: small meshes only).
     min_area : float
         Parts smaller than this area join a neighbour (:func:`merge_small_parts`).
+    progress : callable, optional
+        ``progress(i, n)`` while the landmark shortest paths are computed.
 
     Returns
     -------
@@ -112,7 +115,7 @@ def cluster_faces(
     area = graph.face_area
     _, comp = graph.components()
     feat_rows = distance_rows(W, features)
-    landmarks = _Landmarks(W, n_landmarks, features, comp)
+    landmarks = _Landmarks(W, n_landmarks, features, comp, progress)
     info = {"iterations": [], "splits": 0, "landmarks": int(len(landmarks.faces))}
     for _ in range(MAX_SPLIT_ROUNDS):
         n_parts = int(part.max()) + 1

@@ -31,7 +31,7 @@ STOP_PATIENCE = 10
 #: An influence region keeps the faces whose rotation stays within ``RIGID_SLACK * gamma`` of the
 #: mean rotation of the faces within ``sqrt(stop_area * area)`` of the feature face (a physical
 #: radius, so the test means the same on coarse and fine tessellations).
-RIGID_SLACK = 1.5
+RIGID_SLACK = 1.25
 
 #: Squared Frobenius differences of deformation gradients below this are round-off (float32
 #: positions give ~1e-14) and count as zero in Eq. 4, so a rigid animation has no deformable face.

@@ -159,6 +159,7 @@ def extract_features(
     max_features: int,
     usable,
     extend_into_A: bool = True,
+    progress=None,
 ) -> Features:
     """Feature faces and their initial partitions (Lee et al. 2006, Sec. 3.2, steps 1-4).
 
@@ -254,6 +255,8 @@ def extract_features(
                 continue
             small = 0
             add_region(region, p)
+            if progress is not None:
+                progress(len(feats), max_features)
 
     # Phase 1, the paper's: features in B, regions bounded by A.
     grow(in_A, reject_bands=False)

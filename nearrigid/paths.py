@@ -40,7 +40,7 @@ def distance_rows(W: sp.csr_matrix, sources) -> np.ndarray:
     return dijkstra(W, directed=False, indices=sources).astype(np.float32)
 
 
-def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_component=None):
+def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_component=None, progress=None):
     """Landmark faces by farthest-point sampling in the Eq. 5 metric, with their distance rows.
 
     Parameters
@@ -53,6 +53,8 @@ def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_com
     face_component : (m,) int64, optional
         Component of each face; every component gets a landmark so that no face is ``inf`` away
         from all of them.
+    progress : callable, optional
+        ``progress(i, n)`` after each landmark.
 
     Returns
     -------
@@ -86,4 +88,6 @@ def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_com
         rows.append(row)
         np.minimum(nearest, row[0], out=nearest)
         chosen.append(f)
+        if progress is not None:
+            progress(len(chosen), n_landmarks)
     return np.asarray(chosen, dtype=np.int64), np.concatenate(rows)

@@ -133,6 +133,12 @@ class Segmentation:
         return int(self.labels.max()) + 1
 
 
+def _tick(bar, t, total, value):
+    if bar is not None:
+        bar(t + 1, total)
+    return value
+
+
 def segment(
     frames, faces, params: SegmentParams | None = None, progress=None, *, gradients=None, deformation=None, **overrides
 ) -> Segmentation:
@@ -145,7 +151,8 @@ def segment(
     faces : (m, 3) int
     params : SegmentParams, optional
     progress : callable, optional
-        ``progress(stage: str)`` when a stage starts.
+        ``progress(stage: str)`` when a stage starts; it may return a callable ``(i, n)`` that
+        then receives the stage's progress (frames, feature faces, landmark shortest paths).
     gradients : (T, m, 3, 3) float64, optional
         Per-face deformation gradients to use instead of computing Eq. 1-3 on ``faces`` (the
         pipeline passes gradients pooled from the original mesh, see
@@ -174,9 +181,10 @@ def segment(
     X, F = _validate.as_mesh_animation(frames, faces)
     timings = {}
 
+    bars = {}
+
     def stage(name):
-        if progress is not None:
-            progress(name)
+        bars[name] = progress(name) if progress is not None else None
         return time.perf_counter()
 
     t0 = stage("dual graph")
@@ -188,7 +196,7 @@ def segment(
 
     usable = ~degenerate_faces(X[0], F)
     if gradients is None:
-        M = np.stack(list(face_gradients(X, F, graph)))
+        M = np.stack([_tick(bars.get("deformation gradients"), t, X.shape[0], M_t) for t, M_t in enumerate(face_gradients(X, F, graph))])
     else:
         M = np.asarray(gradients, dtype=np.float64)
         if M.shape != (X.shape[0], len(F), 3, 3):
@@ -211,14 +219,16 @@ def segment(
 
     t0 = stage("feature faces")
     feats = extract_features(
-        X[0], F, graph, W, D, D_scale, M, params.epsilon, params.gamma, params.stop_area, params.max_features, usable
+        X[0], F, graph, W, D, D_scale, M, params.epsilon, params.gamma, params.stop_area, params.max_features, usable,
+        progress=bars.get("feature faces"),
     )
     del M
     timings["features"] = time.perf_counter() - t0
 
     t0 = stage("clustering")
     labels, cinfo = cluster_faces(
-        graph, W, feats.faces, feats.part, params.n_landmarks, min_area=SMALL_PART_FRACTION * params.stop_area * graph.face_area.sum()
+        graph, W, feats.faces, feats.part, params.n_landmarks, min_area=SMALL_PART_FRACTION * params.stop_area * graph.face_area.sum(),
+        progress=bars.get("clustering"),
     )
     timings["clustering"] = time.perf_counter() - t0
 

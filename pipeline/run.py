@@ -155,10 +155,11 @@ def segment_animation(anim: Animation, params: PipelineParams | None = None, pro
         timings["fine_deformation"] = time.perf_counter() - t0
 
     bar, t0 = stage("segmenting")
+    inner = (lambda name: progress(f"segmenting: {name}")) if progress is not None else None
     if pooled is not None:
-        seg = nearrigid.segment(Xs, Fs, params.segment, gradients=pooled.coarse_gradients, deformation=pooled.coarse_D)
+        seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, gradients=pooled.coarse_gradients, deformation=pooled.coarse_D)
     else:
-        seg = nearrigid.segment(Xs, Fs, params.segment)
+        seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner)
     timings["segment"] = time.perf_counter() - t0
     timings.update({f"segment.{k}": v for k, v in seg.timings.items()})
 
