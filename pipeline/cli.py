@@ -223,6 +223,59 @@ def _run_info(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- transfer
+
+TRANSFER_EPILOG = """\
+examples:
+  nearrigid transfer ../shared/data/horse-poses --target ../shared/data/camel-poses/camel-reference.obj \\
+      --markers ../shared/data/horse-camel-markers/horse_camel.cons -o out/camel
+      horse poses onto the camel through a marker correspondence, with the Sec. 5 per-part correction
+  nearrigid transfer ../shared/data/horse-poses --target ../shared/data/camel-poses/camel-05.obj \\
+      --markers ../shared/data/horse-camel-markers/horse_camel.cons \\
+      --correspondence-mesh ../shared/data/camel-poses/camel-reference.obj -o out/camel05
+      a target whose rest pose differs (camel-05): find the correspondence on the camel's reference
+  nearrigid transfer anim.npz --target other.obj --plain -o out/plain
+      plain Sumner-Popovic transfer between meshes with the same connectivity
+
+outputs in OUTDIR: frames/*.obj (or transferred.npz for an .npz source; the target's vertex order),
+labels.npy / labels.txt (parts on the target), source_labels.npy, parts.ply, report.json (timings).
+"""
+
+
+def _setup_transfer(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", nargs="+", metavar="SOURCE_ANIM", help="the source animation (anything `segment` reads)")
+    p.add_argument("--target", required=True, metavar="TARGET_MESH", help="the target mesh")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="result folder")
+    p.add_argument("--markers", metavar="FILE", help="marker pairs (N, then `src, tgt` 0-based per line) for a target with other connectivity")
+    p.add_argument("--plain", action="store_true", help="plain deformation transfer, no segmentation or Sec. 5 correction")
+    p.add_argument("--reference", metavar="FILE", help="the source's reference-pose mesh")
+    p.add_argument("--correspondence-mesh", metavar="FILE", help="the target in a pose like the source reference, used only for the correspondence")
+    p.add_argument("--format", choices=("obj", "npz"), help="output format (default: the source's family)")
+    p.add_argument("--no-cache", action="store_true", help="recompute the marker correspondence instead of using the cache")
+
+
+def _run_transfer(args: argparse.Namespace) -> int:
+    import json
+
+    from .progress import stage_progress
+    from .readers import stderr_progress
+    from .transfer_job import transfer_animation
+
+    progress = stage_progress(quiet=args.quiet)
+    report = transfer_animation(
+        _inputs(args), args.target, args.output, markers=args.markers, plain=args.plain,
+        progress=None if args.quiet else stderr_progress("transferring"), reference=args.reference,
+        correspondence_mesh=args.correspondence_mesh, fmt=args.format, cache_dir=False if args.no_cache else None,
+        read_progress=progress("reading frames"),
+    )
+    if not args.quiet:
+        timings = report.get("timings", {}) if isinstance(report, dict) else {}
+        print(f"transferred onto {args.target}; results in {args.output}/")
+        if timings:
+            print("time (s): " + ", ".join(f"{k} {v:.2f}" for k, v in timings.items() if isinstance(v, (int, float))))
+    return 0
+
+
 #: Subcommands in the order ``--help`` lists them. ``render``, ``view``, ``transfer`` and ``batch``
 #: are added here the same way.
 COMMANDS: dict[str, Command] = {
@@ -242,6 +295,15 @@ COMMANDS: dict[str, Command] = {
         epilog=INFO_EPILOG,
         setup=_setup_info,
         run=_run_info,
+    ),
+    "transfer": Command(
+        help="transfer a source animation onto another character (deformation transfer, Sec. 5)",
+        description="Deformation transfer (Sumner & Popovic 2004) of a source animation onto a target mesh. Unless "
+                    "--plain, the source is segmented into near-rigid parts and each part's rest-pose rotation is "
+                    "corrected first (Lee, Wang & Chen 2006, Sec. 5), so the target's rest pose may differ.",
+        epilog=TRANSFER_EPILOG,
+        setup=_setup_transfer,
+        run=_run_transfer,
     ),
 }
 
