@@ -124,12 +124,15 @@ def _thickness(graph: DualGraph, region) -> float:
 
 
 def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma, core_radius):
-    """The part of ``region`` connected to ``p`` whose rotations stay within ``gamma`` of ``p``'s.
+    """The part of ``region`` connected to ``p`` that rotates with ``p``'s neighbourhood.
 
     The paper calls an influence region "a near-rigid cluster"; the harmonic field alone spreads
-    over whole bending areas (a spine, a tail) that no single rigid motion describes.
+    over whole bending areas (a spine, a tail) that no single rigid motion describes. We keep the
+    faces whose rotation stays, in every frame, within ``gamma`` (squared Frobenius distance) of
+    the projected mean rotation of the region's faces within ``core_radius`` of ``p`` — a
+    physical radius, so the test means the same on coarse and fine tessellations, and a mean, so
+    one noisy face cannot decide it.
     """
-    # Compare with the mean rotation of p's neighbourhood, not p's own: one face can be noisy.
     in_region = np.zeros(graph.n_faces, dtype=bool)
     in_region[region] = True
     core = in_region & (np.linalg.norm(graph.centroids - graph.centroids[p], axis=1) <= core_radius)
@@ -184,6 +187,10 @@ def extract_features(
         Safety cap on the number of feature faces.
     usable : (m,) bool
         Non-degenerate faces (the harmonic solve skips the others).
+    extend_into_A : bool
+        Run the second pass inside A (see Notes).
+    progress : callable, optional
+        ``progress(i, max_features)`` after each feature face.
 
     Returns
     -------
@@ -194,11 +201,22 @@ def extract_features(
     Step 2 picks the face of B farthest (Eq. 5 shortest path) from A; one multi-source Dijkstra
     per iteration. Step 3 averages the region's gradients per frame, area-weighted, and takes the
     closest rotation (Moakher's projected mean). Regions merge into the existing partition with the
-    nearest average rotation when within ``gamma``. Choices where the paper is vague: the
-    average gradient of a partition is the projected mean over all of its regions' faces; the
-    region that triggers the stop (area below ``stop_area``) is not added; a mesh component with no
-    feature face after the loop gets one (its face farthest from A), so every component is
-    segmented.
+    nearest average rotation when within ``gamma``. Choices where the paper is vague or fails on
+    real data, each measured on horse-gallop, the lion and the synthetic shapes:
+
+    - an influence region is the harmonic region (1 on ``p``, 0 on A, keep > 0.01) cut down to
+      the faces rotating with ``p``'s neighbourhood within ``RIGID_SLACK * gamma``
+      (:func:`_moving_with`), so a gently bending spine or tail is not one "rigid" region;
+    - a region below ``stop_area`` is skipped (its faces join A) and the search stops after
+      ``STOP_PATIENCE`` such regions in a row, not at the first: one small pocket found early
+      would otherwise end the search while large parts are unexplored;
+    - with ``extend_into_A`` a second pass grows regions inside A itself, bounded by the regions
+      found, so a long region that deforms everywhere (a lion's tail: all of it is in A) gets
+      features; regions thinner than ``BAND_THICKNESS * sqrt(stop_area * area)`` (joint rings)
+      are rejected;
+    - the average gradient of a partition is the projected mean over all of its regions' faces;
+      a mesh component with no feature face after the loop gets one (its face farthest from A),
+      so every component is segmented.
     """
     F = np.asarray(F, dtype=np.int64)
     m = len(F)
@@ -208,7 +226,7 @@ def extract_features(
     comp_faces = np.split(np.argsort(comp, kind="stable"), np.cumsum(np.bincount(comp, minlength=n_comp))[:-1])
     A0 = deformable_faces(graph, D, epsilon, D_scale)
     in_A = A0.copy()
-    rot = closest_rotation(M) if extend_into_A else None
+    rot = closest_rotation(M)
     adjacency = graph.matrix(1.0)
     # Per partition: area-weighted sum of gradients (T, 3, 3) and its projected rotation.
     part_sum: list[np.ndarray] = []
@@ -260,9 +278,9 @@ def extract_features(
 
     # Phase 1, the paper's: features in B, regions bounded by A.
     grow(in_A, reject_bands=False)
-    # Phase 2: long regions that deform everywhere (a tail bending along its length) are all in A
-    # and would get no feature. Grow rigid regions in what no region covers, bounded by the
-    # regions; thin joint bands yield regions below stop_area at once and end it.
+    # Phase 2: a long region that deforms everywhere (a tail bending along its length) is all in A
+    # and would get no feature: grow rigid regions in what no region covers, bounded by the
+    # regions; joint rings are rejected as bands.
     if extend_into_A:
         assigned = np.zeros(m, dtype=bool)
         if regions:

@@ -64,6 +64,7 @@ import nearrigid
 
 from .errors import InputError
 from .report import build_report
+from .writers import fsync_dir as _fsync_dir
 from .writers import write_json, write_labels_txt, write_npy, write_npz, write_ply
 
 log = logging.getLogger(__name__)
@@ -261,19 +262,6 @@ def _write_all(folder: Path, anim, result, params, parts: bool) -> tuple[list[st
     if parts:
         files += [f"parts/{n}" for n in _write_parts(folder / "parts", V0, F, labels, colors)]
     return files, colors
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _warn_leftovers(parent: Path, name: str) -> None:

@@ -23,6 +23,18 @@ def random_rotation(rng) -> np.ndarray:
     )
 
 
+def read_plain_obj(path: Path):
+    """Vertices and 0-based faces of a plain triangle OBJ (``v x y z`` / ``f i j k`` lines only).
+
+    Deliberately independent of ``pipeline.readers``: tests of other modules should not fail
+    because of a reader bug, and the reader's own tests compare against a line-by-line parse.
+    """
+    lines = Path(path).read_text().splitlines()
+    V = np.array(" ".join(line[2:] for line in lines if line.startswith("v ")).split(), dtype=np.float64)
+    F = np.array(" ".join(line[2:] for line in lines if line.startswith("f ")).split(), dtype=np.int64)
+    return V.reshape(-1, 3), F.reshape(-1, 3) - 1
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     # CI always has ../shared beside the clone: a missing folder is a failure, not a skip.

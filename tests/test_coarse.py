@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import read_plain_obj
 from nearrigid._validate import InputError
 from nearrigid.gradients import degenerate_faces
 from pipeline.coarse import SimplificationError, simplify_animation
@@ -18,12 +19,7 @@ from pipeline.coarse import SimplificationError, simplify_animation
 DATA = Path(os.environ.get("NEARRIGID_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
-def _read_obj(path: Path):
-    """Vertices and 0-based faces of a plain triangle OBJ (``v x y z`` / ``f i j k`` lines only)."""
-    lines = path.read_text().splitlines()
-    V = np.array(" ".join(line[2:] for line in lines if line.startswith("v ")).split(), dtype=np.float64)
-    F = np.array(" ".join(line[2:] for line in lines if line.startswith("f ")).split(), dtype=np.int64)
-    return V.reshape(-1, 3), F.reshape(-1, 3) - 1
+_read_obj = read_plain_obj
 
 
 @pytest.fixture(scope="module")

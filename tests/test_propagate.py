@@ -9,6 +9,7 @@ import igl
 import numpy as np
 import pytest
 
+from conftest import read_plain_obj
 from nearrigid._validate import InputError
 from pipeline.coarse import simplify_animation
 from pipeline.propagate import nearest_faces, propagate_labels
@@ -16,12 +17,7 @@ from pipeline.propagate import nearest_faces, propagate_labels
 DATA = Path(os.environ.get("NEARRIGID_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
-def _read_obj(path: Path):
-    """Vertices and 0-based faces of a plain triangle OBJ (``v x y z`` / ``f i j k`` lines only)."""
-    lines = path.read_text().splitlines()
-    V = np.array(" ".join(line[2:] for line in lines if line.startswith("v ")).split(), dtype=np.float64)
-    F = np.array(" ".join(line[2:] for line in lines if line.startswith("f ")).split(), dtype=np.int64)
-    return V.reshape(-1, 3), F.reshape(-1, 3) - 1
+_read_obj = read_plain_obj
 
 
 def _subdivide(V, F):
