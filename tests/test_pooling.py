@@ -1,0 +1,60 @@
+import numpy as np
+
+import nearrigid
+from nearrigid import deformation_distance, deformation_gradients, dual_graph, pool_deformation
+
+
+def _subdivide(V, F):
+    """1-to-4 midpoint subdivision; returns the new mesh and each child's parent face."""
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+    mid = V.shape[-2] + inv.reshape(3, -1).T  # (m, 3): midpoints of edges 01, 12, 20
+    V2 = np.concatenate([V, 0.5 * (V[..., uniq[:, 0], :] + V[..., uniq[:, 1], :])], axis=-2)
+    a, b, c = F.T
+    ab, bc, ca = mid.T
+    F2 = np.concatenate([np.stack(x, 1) for x in ([a, ab, ca], [ab, b, bc], [ca, bc, c], [ab, bc, ca])])
+    parent = np.tile(np.arange(len(F)), 4)
+    return V2, F2, parent
+
+
+def test_identity_pooling_reproduces_the_fine_quantities(chain):
+    X, F = chain.frames, chain.faces
+    g = dual_graph(X[0], F)
+    pooled = pool_deformation(X, F, g, np.arange(len(F)))
+    np.testing.assert_allclose(pooled.coarse_gradients, deformation_gradients(X, F), atol=1e-12)
+    np.testing.assert_allclose(pooled.fine_D, deformation_distance(X, F, g), rtol=1e-12)
+    np.testing.assert_allclose(pooled.coarse_D, pooled.fine_D, rtol=1e-12)
+
+
+def test_pooling_onto_parents_of_a_subdivision(two_bone):
+    X, F = two_bone.frames, two_bone.faces
+    X2, F2, parent = _subdivide(X, F)
+    coarse = dual_graph(X[0], F)
+    pooled = pool_deformation(X2, F2, coarse, parent)
+    # Children of a parent are mapped by the parent's affine map: their mean is the parent's.
+    np.testing.assert_allclose(pooled.coarse_gradients, deformation_gradients(X, F), atol=1e-9)
+    # A coarse edge is at least as deforming as any fine edge inside or across its two faces.
+    fine = pooled.fine_graph
+    a, b = parent[fine.pairs[:, 0]], parent[fine.pairs[:, 1]]
+    key = {tuple(p): k for k, p in enumerate(coarse.pairs.tolist())}
+    for e in np.flatnonzero(a != b)[:200]:
+        k = key[tuple(sorted((int(a[e]), int(b[e]))))]
+        assert pooled.coarse_D[k] >= pooled.fine_D[e] - 1e-12
+    # The joint sits where the fine D peaks: the coarse D peaks on the same coarse edges.
+    top_fine = parent[fine.pairs[np.argmax(pooled.fine_D)]]
+    assert set(top_fine.tolist()) & set(coarse.pairs[np.argmax(pooled.coarse_D)].tolist())
+
+
+def test_segment_accepts_pooled_inputs_and_checks_their_shapes(two_bone):
+    X, F = two_bone.frames, two_bone.faces
+    g = dual_graph(X[0], F)
+    pooled = pool_deformation(X, F, g, np.arange(len(F)))
+    seg = nearrigid.segment(X, F, gradients=pooled.coarse_gradients, deformation=pooled.coarse_D)
+    ref = nearrigid.segment(X, F)
+    np.testing.assert_array_equal(seg.labels, ref.labels)
+    import pytest
+
+    with pytest.raises(ValueError, match="gradients"):
+        nearrigid.segment(X, F, gradients=pooled.coarse_gradients[:, :-1])
+    with pytest.raises(ValueError, match="deformation"):
+        nearrigid.segment(X, F, deformation=-pooled.coarse_D)
