@@ -276,6 +276,8 @@ def _run_transfer(args: argparse.Namespace) -> int:
     return 0
 
 
+from . import batch as _batch  # noqa: E402  (standard library only at import time)
+
 #: Subcommands in the order ``--help`` lists them. ``render``, ``view``, ``transfer`` and ``batch``
 #: are added here the same way.
 COMMANDS: dict[str, Command] = {
@@ -304,6 +306,16 @@ COMMANDS: dict[str, Command] = {
         epilog=TRANSFER_EPILOG,
         setup=_setup_transfer,
         run=_run_transfer,
+    ),
+    "batch": Command(
+        help="segment many animations: resumable, one failure never stops the rest, local or Dask",
+        description="Segment many animations (inputs, folder trees searched for them, or a TOML manifest) into "
+                    "OUTROOT/<name>/, exactly as `segment` would, on a local process pool or a Dask cluster. "
+                    "Items already done with unchanged inputs and parameters are skipped; failures are "
+                    "recorded in OUTROOT/batch-summary.json and the rest go on.",
+        epilog=_batch.EPILOG,
+        setup=_batch.setup,
+        run=_batch.run,
     ),
 }
 
