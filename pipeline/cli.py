@@ -105,6 +105,7 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
                    "(default: picked by name, see the examples)")
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--parts", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
+    p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
     g = p.add_argument_group("coarse-to-fine")
     g.add_argument("--target-faces", type=_positive_int, metavar="N",
                    help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")
@@ -179,11 +180,19 @@ def _run_segment(args: argparse.Namespace) -> int:
     progress("writing results")
     out = write_results(args.output, anim, result, params, parts=args.parts, force=args.force,
                         extra_report={"timings": {"read": t_read}, "command": [PROG, *args.argv]}, inputs=inputs)
+    if args.render:
+        from .render import render_sheet
+
+        progress("rendering sheet.png")
+        heat = result.face_deformation if result.D.any() else None
+        render_sheet(anim.frames, anim.faces, result.labels, heat, result.rigidity.per_part, path=out / "sheet.png")
     if not args.quiet:
         import json
 
         report = json.loads((out / "report.json").read_text(encoding="utf-8"))
         print(summary_text(report, outdir=args.output))
+        if args.render:
+            print(f"contact sheet: {out / 'sheet.png'}")
     return 0
 
 
@@ -278,6 +287,84 @@ def _run_transfer(args: argparse.Namespace) -> int:
 
 from . import batch as _batch  # noqa: E402  (standard library only at import time)
 
+
+# ----------------------------------------------------------------------------- render and view
+
+RENDER_EPILOG = """\
+examples:
+  nearrigid render out/horse -o out/horse/sheet.png
+      six frames of the animation: parts coloured (top), deformation heat map (bottom), and a bar
+      chart of the rigidity error per part; the animation is re-read from the input recorded in
+      out/horse/report.json
+  nearrigid render out/horse -o sheet.png --input ../shared/data/horse-gallop --columns 8
+      the input moved: say where it is; eight frames
+  nearrigid segment ../shared/data/horse-gallop -o out/horse --render
+      the same sheet written as out/horse/sheet.png right after segmenting
+"""
+
+
+def _setup_render(p: argparse.ArgumentParser) -> None:
+    p.add_argument("outdir", metavar="OUTDIR", help="a result folder written by `nearrigid segment`")
+    p.add_argument("-o", "--output", required=True, metavar="PNG", help="the contact sheet to write")
+    p.add_argument("--input", nargs="+", metavar="INPUT", help="the animation (default: the input recorded in OUTDIR's report)")
+    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of --input")
+    p.add_argument("--columns", type=_positive_int, default=6, help="frames per row (default 6)")
+    p.add_argument("--tile", type=_positive_int, nargs=2, default=(320, 240), metavar=("W", "H"), help="tile size in pixels (default 320 240)")
+    p.add_argument("--backend", choices=("numpy", "open3d"), default="numpy",
+                   help="rasteriser: the built-in numpy z-buffer (default; fast and predictable) or Open3D's OffscreenRenderer")
+
+
+def _run_render(args: argparse.Namespace) -> int:
+    from .display import load_for_display
+    from .render import render_sheet
+
+    shown = load_for_display(args.outdir, args.input, args.reference)
+    render_sheet(shown.frames, shown.faces, shown.labels, shown.face_heat, shown.rigidity_per_part, path=args.output,
+                 n_columns=args.columns, size=tuple(args.tile), backend=args.backend)
+    if not args.quiet:
+        print(f"wrote {args.output}")
+    return 0
+
+
+def _view_epilog() -> str:
+    from .viewer import KEY_HELP
+
+    return """\
+examples:
+  nearrigid view out/horse
+      the result folder's parts over its animation (re-read from the input in report.json)
+  nearrigid view ../shared/data/horse-gallop --labels out/horse/labels.npy
+      any animation with any labels file (one label per face)
+
+""" + KEY_HELP
+
+
+def _setup_view(p: argparse.ArgumentParser) -> None:
+    p.add_argument("source", nargs="+", metavar="OUTDIR_OR_INPUT", help="a result folder, or an animation with --labels")
+    p.add_argument("--labels", metavar="NPY", help="labels (.npy or .txt, one per face) for an animation INPUT")
+    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of the input")
+    p.add_argument("--fps", type=float, default=12.0, help="playback frames per second (default 12)")
+
+
+def _run_view(args: argparse.Namespace) -> int:
+    from .errors import InputError
+    from .display import load_for_display
+    from .viewer import NoDisplayError, view
+
+    if args.labels:
+        shown = load_for_display(None, args.source, args.reference, labels_path=args.labels)
+    else:
+        if len(args.source) != 1:
+            raise InputError(" ".join(args.source), "expected one result folder (or an animation with --labels)")
+        shown = load_for_display(args.source[0], None, args.reference)
+    try:
+        view(shown.frames, shown.faces, shown.labels, face_heat=shown.face_heat, feature_faces=shown.feature_faces,
+             coarse=shown.coarse, fps=args.fps)
+    except NoDisplayError as exc:
+        raise InputError("view", str(exc)) from None
+    return 0
+
+
 #: Subcommands in the order ``--help`` lists them. ``render``, ``view``, ``transfer`` and ``batch``
 #: are added here the same way.
 COMMANDS: dict[str, Command] = {
@@ -297,6 +384,22 @@ COMMANDS: dict[str, Command] = {
         epilog=INFO_EPILOG,
         setup=_setup_info,
         run=_run_info,
+    ),
+    "render": Command(
+        help="write a contact sheet PNG of a result (parts, heat map, rigidity per part)",
+        description="Render a result folder headless into one PNG: several frames of the animation with parts "
+                    "coloured, the same frames with the deformation heat map (each face's largest D_ij, the "
+                    "paper's Fig. 2a), and the rigidity error of every part as a bar chart.",
+        epilog=RENDER_EPILOG,
+        setup=_setup_render,
+        run=_run_render,
+    ),
+    "view": Command(
+        help="open an Open3D window on a result: play, step, boundaries, heat map, features, coarse mesh",
+        description="Interactive visual QA in an Open3D window: the mesh coloured by part over the animation.",
+        epilog=_view_epilog,
+        setup=_setup_view,
+        run=_run_view,
     ),
     "transfer": Command(
         help="transfer a source animation onto another character (deformation transfer, Sec. 5)",
@@ -357,7 +460,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="show tracebacks and DEBUG logs")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, cmd in COMMANDS.items():
-        p = sub.add_parser(name, help=cmd.help, description=cmd.description, epilog=cmd.epilog,
+        p = sub.add_parser(name, help=cmd.help, description=cmd.description,
+                           epilog=cmd.epilog() if callable(cmd.epilog) else cmd.epilog,
                            formatter_class=fmt, parents=[common])
         cmd.setup(p)
     return parser

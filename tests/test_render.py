@@ -1,0 +1,334 @@
+"""Palette, heat map and headless contact sheets (Open3D OffscreenRenderer on software Vulkan).
+
+The sheet checks look at the pixels: which part colours are visible, how much is background,
+whether the heat row really shows something else than the part row, and where the bars are.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nearrigid._validate import InputError
+from nearrigid.dual_graph import deformation_distance, dual_graph
+from pipeline.palette import HEAT_STOPS, PALETTE, _srgb_to_lab, heat_colors, part_adjacency, part_colors
+from pipeline.render import (
+    HEADER,
+    Camera,
+    face_heat,
+    face_max,
+    frame_camera,
+    rasterize,
+    read_png,
+    render_frame,
+    render_sheet,
+    sample_frames,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------- pixel helpers
+
+
+def tiles(sheet, size, row):
+    """The tiles of one row (0 parts, 1 heat) of a sheet, ``(c, H, W, 3)``."""
+    w, h = size
+    y0 = row * (HEADER + h) + HEADER
+    strip = sheet[y0 : y0 + h]
+    return np.stack([strip[:, c * w : (c + 1) * w] for c in range(sheet.shape[1] // w)])
+
+
+def background(img):
+    return np.all(img == 255, axis=-1)
+
+
+def match_colors(pixels, colors, tol=0.025):
+    """Index of the colour each pixel is a shaded copy of (same r:g:b ratios), or -1."""
+    p = pixels.reshape(-1, 3).astype(np.float64)
+    s = p.sum(axis=1, keepdims=True)
+    chroma = np.divide(p, s, out=np.zeros_like(p), where=s > 0)
+    ref = colors / colors.sum(axis=1, keepdims=True)
+    d = np.linalg.norm(chroma[:, None, :] - ref[None], axis=2)
+    best = d.argmin(axis=1)
+    # The brightness must also be a shade of that colour (0.5..0.92 of it), not any grey-ish blend.
+    scale = p.max(axis=1) / (255 * colors[best].max(axis=1))
+    ok = (d[np.arange(len(p)), best] < tol) & (scale > 0.45) & (scale < 0.97)
+    return np.where(ok, best, -1)
+
+
+def visible_parts(part_tiles, colors, min_pixels=15):
+    fg = ~background(part_tiles)
+    idx = match_colors(part_tiles[fg], colors)
+    counts = np.bincount(idx[idx >= 0], minlength=len(colors))
+    return counts >= min_pixels, idx
+
+
+def check_sheet(sheet, size, labels, colors, rigidity):
+    K = int(labels.max()) + 1
+    top, bottom = tiles(sheet, size, 0), tiles(sheet, size, 1)
+    # The camera frames the whole motion: something in every tile, never the whole tile, and
+    # nothing cut off at a tile border.
+    for tile in np.concatenate([top, bottom]):
+        bg = background(tile)
+        assert 0.3 < bg.mean() < 0.98, bg.mean()
+        assert bg[0].all() and bg[-1].all() and bg[:, 0].all() and bg[:, -1].all()
+    seen, idx = visible_parts(top, colors)
+    # Some small parts hide behind others in a side view; most must show, none extra exists.
+    assert seen.sum() >= K - 2, (seen.sum(), K)
+    fg_top = ~background(top)
+    dark = np.all(top[fg_top] < 60, axis=-1)  # boundary lines, if drawn
+    assert (idx[~dark] >= 0).mean() > 0.97  # the rest of the mesh is part colours
+    # The heat row shows other colours: almost no pixel there is a part colour...
+    idx_heat = match_colors(bottom[~background(bottom)], colors)
+    assert (idx_heat >= 0).mean() < 0.25, (idx_heat >= 0).mean()
+    # ...and it is white-to-blue: blue never weaker than red where the mesh is.
+    heat_px = bottom[~background(bottom)].astype(int)
+    assert np.mean(heat_px[:, 2] >= heat_px[:, 0] - 3) > 0.97
+    # Same silhouettes in both rows (same camera and poses; boundary lines may poke out a
+    # pixel at the outline), different colours.
+    assert (fg_top != ~background(bottom)).mean() < 0.003
+    assert np.abs(top.astype(int) - bottom.astype(int))[fg_top].mean() > 30
+    if rigidity is not None:
+        chart = sheet[2 * (HEADER + size[1]) :]
+        assert chart.shape[0] == max(120, size[1] // 2)
+        # Every bar is drawn in its part's colour, the tallest at the worst part.
+        rgb = (colors * 255).astype(np.uint8)
+        heights = np.array([np.all(chart == rgb[k], axis=-1).sum(axis=0).max() for k in range(K)])
+        assert heights.argmax() == int(np.argmax(rigidity))
+        nonzero = rigidity > 0.02 * rigidity.max()
+        assert (heights[nonzero] > 0).all()
+        order = np.argsort(rigidity[nonzero])
+        assert np.all(np.diff(heights[nonzero][order]) >= -1)  # bar heights grow with the error
+
+
+# ----------------------------------------------------------------------------- palette
+
+
+def test_part_colors_all_distinct_and_neighbours_far_apart(quadruped):
+    F, L = quadruped.faces, quadruped.face_parts
+    pairs = dual_graph(quadruped.frames[0], F).pairs
+    colors = part_colors(L, pairs)
+    K = int(L.max()) + 1
+    assert colors.shape == (K, 3) and np.all((colors >= 0) & (colors <= 1))
+    # K <= 20: every part its own palette colour, the K best-separated ones.
+    assert len(np.unique(colors, axis=0)) == K
+    assert {tuple(c) for c in colors} == {tuple(c) for c in PALETTE[:K]}
+    adj = part_adjacency(L, pairs)
+    assert len(adj) >= K - 1  # a connected skeleton
+    lab = _srgb_to_lab(colors)
+    assert np.linalg.norm(lab[adj[:, 0]] - lab[adj[:, 1]], axis=1).min() > 15
+    np.testing.assert_array_equal(part_colors(L, pairs), colors)  # fixed, not random
+
+
+def test_part_colors_more_parts_than_palette():
+    # A 9 x 9 grid of parts (4-neighbours) and a clique of 26 parts.
+    g = np.arange(81).reshape(9, 9)
+    pairs = np.concatenate([np.stack([g[:, :-1].ravel(), g[:, 1:].ravel()], 1), np.stack([g[:-1].ravel(), g[1:].ravel()], 1)])
+    colors = part_colors(np.arange(81), pairs)
+    assert np.all(np.any(colors[pairs[:, 0]] != colors[pairs[:, 1]], axis=1))
+    assert len(np.unique(colors, axis=0)) <= len(PALETTE)  # reuse when it can
+    clique = np.array([(a, b) for a in range(26) for b in range(a + 1, 26)])
+    colors = part_colors(np.arange(26), clique)
+    assert len(np.unique(colors, axis=0)) == 26  # the palette grows when it must
+
+
+def test_part_colors_rejects_bad_labels():
+    with pytest.raises(InputError, match="labels"):
+        part_colors(np.array([0, -1, 2]), np.zeros((0, 2), dtype=np.int64))
+    with pytest.raises(InputError, match="pairs"):
+        part_colors(np.array([0, 1, 2]), np.array([[0, 3]]))
+
+
+def test_heat_colors_white_to_blue_robust_to_outliers():
+    rng = np.random.default_rng(0)
+    v = np.concatenate([rng.lognormal(3, 1.5, 2000), [3e5, 1e7]])  # heavy tail like the horse
+    c = heat_colors(v)
+    order = np.argsort(v)
+    # Monotone: more deformation, darker (no lighter step along the sorted values).
+    assert np.all(np.diff(c[order].sum(axis=1)) <= 1e-12)
+    np.testing.assert_allclose(c[np.argmin(v)], HEAT_STOPS[0], atol=1e-12)
+    np.testing.assert_allclose(c[np.argmax(v)], HEAT_STOPS[-1], atol=1e-12)
+    # The outliers do not squash the rest to white: the middle half spans a good part of the ramp.
+    mid = c[order[500:1500]].sum(axis=1)
+    assert mid.max() - mid.min() > 0.6  # a max-normalised scale would give ~0
+    assert np.all(c[:, 2] >= c[:, 0])  # blue, never red
+    # Float noise on rigid faces next to real deformation stays white (log scale is clipped).
+    c2 = heat_colors(np.array([1e-30, 2e-30, 5e-31] * 30 + [1.0, 2.0, 3.0]))
+    np.testing.assert_allclose(c2[:90], 1.0, atol=1e-12)
+    assert c2[-1].sum() < 1.0
+    np.testing.assert_allclose(heat_colors(np.zeros(5)), 1.0)
+    np.testing.assert_allclose(heat_colors(np.array([np.nan, 1.0]))[0], [0.6, 0.6, 0.6])
+
+
+def test_face_max_matches_a_loop():
+    rng = np.random.default_rng(1)
+    pairs = np.sort(rng.integers(0, 30, size=(80, 2)), axis=1)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    vals = rng.random(len(pairs))
+    expect = np.zeros(32)
+    for (i, j), v in zip(pairs, vals):
+        expect[i] = max(expect[i], v)
+        expect[j] = max(expect[j], v)
+    np.testing.assert_allclose(face_max(pairs, vals, 32), expect, rtol=0, atol=0)
+
+
+def test_face_heat_is_largest_dij(two_bone):
+    X, F = two_bone.frames, two_bone.faces
+    g = dual_graph(X[0], F)
+    D = deformation_distance(X, F, g)
+    heat = face_heat(X, F)
+    np.testing.assert_allclose(heat, face_max(g.pairs, D, len(F)), rtol=1e-12)
+    # Rigid bones, bent joint: the seam faces carry the heat.
+    L = two_bone.face_parts
+    seam = np.zeros(len(F), bool)
+    cut = L[g.pairs[:, 0]] != L[g.pairs[:, 1]]
+    seam[g.pairs[cut].ravel()] = True
+    assert np.median(heat[seam]) > 100 * max(np.median(heat[~seam]), 1e-12)
+
+
+def test_frame_camera_contains_every_pose(quadruped):
+    X = quadruped.frames
+    cam = frame_camera(X, aspect=4 / 3)
+    right = np.cross(cam.up, cam.forward)
+    P = X.reshape(-1, 3) - cam.center
+    assert np.abs(P @ right).max() <= cam.half_width * 0.97
+    assert np.abs(P @ cam.up).max() <= cam.half_height * 0.97
+    np.testing.assert_allclose(cam.half_width / cam.half_height, 4 / 3, rtol=1e-12)
+    # Tight on at least one axis (the margin is 4 % per side).
+    fill = max(np.abs(P @ right).max() / cam.half_width, np.abs(P @ cam.up).max() / cam.half_height)
+    assert fill > 0.85
+
+
+def test_sample_frames():
+    np.testing.assert_array_equal(sample_frames(48, 6), [0, 9, 19, 28, 38, 47])
+    np.testing.assert_array_equal(sample_frames(3, 6), [0, 1, 2])
+    np.testing.assert_array_equal(sample_frames(1, 6), [0])
+
+
+# ----------------------------------------------------------------------------- rendering
+
+
+def _square_camera(half=1.0):
+    return Camera(center=np.zeros(3), forward=np.array([0.0, 0.0, 1.0]), up=np.array([0.0, 1.0, 0.0]),
+                  half_width=half, half_height=half, depth=10.0)
+
+
+def test_rasterize_coverage_and_depth_order():
+    # Two axis-aligned squares seen from +z: the far one (z=-1) covers [-0.5, 0.5]^2, the near
+    # one (z=+1) covers [0, 1] x [0, 1]. 100 x 100 pixels over [-1, 1]^2: 50 px per unit.
+    V = np.array([[-0.5, -0.5, -1], [0.5, -0.5, -1], [0.5, 0.5, -1], [-0.5, 0.5, -1],
+                  [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], dtype=np.float64)
+    F = np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]])  # the near square wound backwards
+    colors = np.array([[1, 0, 0], [1, 0, 0], [0, 0, 1], [0, 0, 1]], dtype=np.float64)
+    img = rasterize(V, F, colors, _square_camera(), size=(100, 100))
+    red = np.all(img == [255, 0, 0], axis=-1)
+    blue = np.all(img == [0, 0, 255], axis=-1)
+    assert red.sum() + blue.sum() + background(img).sum() == 100 * 100
+    assert blue.sum() == 50 * 50  # the near square, whole (pixel centres strictly inside)
+    assert red.sum() == 50 * 50 - 25 * 25  # the far one minus the quarter hidden behind
+    # Screen y points down: the near square is in the upper-right quadrant.
+    assert blue[:50, 50:].all() and not blue[50:].any() and not blue[:, :50].any()
+    # Swap depths: now the red square hides the blue one's corner.
+    V2 = V.copy()
+    V2[:, 2] *= -1
+    img2 = rasterize(V2, F, colors, _square_camera(), size=(100, 100))
+    assert np.all(img2 == [255, 0, 0], axis=-1).sum() == 50 * 50
+    # Tiny chunks give the same image (chunking over triangles is exact).
+    import pipeline.render as R
+
+    old = R._RASTER_CHUNK
+    try:
+        R._RASTER_CHUNK = 700
+        np.testing.assert_array_equal(rasterize(V, F, colors, _square_camera(), size=(100, 100)), img)
+    finally:
+        R._RASTER_CHUNK = old
+
+
+def test_rasterize_agrees_with_open3d(two_bone):
+    """The default numpy renderer and Open3D's OffscreenRenderer draw the same pixels."""
+    X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
+    colors = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])[L]
+    a = render_frame(X[-1], F, colors, size=(200, 160), shade=False, backend="numpy")
+    b = render_frame(X[-1], F, colors, size=(200, 160), shade=False, backend="open3d")
+    fa, fb = ~background(a), ~background(b)
+    assert 0.05 < fa.mean() < 0.9
+    assert (fa != fb).mean() < 0.002
+    assert np.all(a == b, axis=-1)[fa & fb].mean() > 0.995
+
+
+def test_render_frame_exact_colors(two_bone):
+    X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
+    colors = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    img = render_frame(X[-1], F, colors[L], size=(200, 160), shade=False)
+    assert img.shape == (160, 200, 3) and img.dtype == np.uint8
+    fg = ~background(img)
+    assert 0.05 < fg.mean() < 0.9
+    px = img[fg].astype(int)
+    red = np.all(px == [255, 0, 0], axis=1).mean()
+    blue = np.all(px == [0, 0, 255], axis=1).mean()
+    # Unshaded, unlit, no post-processing: pixels are the face colours exactly (a few edge blends).
+    assert red > 0.25 and blue > 0.25 and red + blue > 0.97
+    shaded = render_frame(X[-1], F, colors[L], size=(200, 160))
+    np.testing.assert_array_equal(~background(shaded), fg)
+    assert shaded[fg].max() <= int(0.92 * 255) + 1 and shaded[fg].astype(int).sum() < img[fg].astype(int).sum()
+
+
+def test_sheet_of_the_bundled_default(tmp_path):
+    d = np.load(REPO / "data" / "default.npz")
+    X, F, L = d["frames"].astype(np.float64), d["faces"].astype(np.int64), d["face_parts"].astype(np.int64)
+    K = int(L.max()) + 1
+    rigidity = np.linspace(0.01, 0.05, K)
+    rigidity[K // 2] = 0.4  # one bad part
+    size = (240, 180)
+    path = tmp_path / "sheet.png"
+    sheet = render_sheet(X, F, L, None, rigidity, path, n_columns=4, size=size)
+    assert sheet.shape == (2 * (HEADER + 180) + 120, 4 * 240, 3)
+    np.testing.assert_array_equal(read_png(path), sheet)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sheet.png"]  # no temp file left
+    colors = part_colors(L, dual_graph(X[0], F).pairs)
+    check_sheet(sheet, size, L, colors, rigidity)
+    # Columns are different poses.
+    top = tiles(sheet, size, 0)
+    assert np.abs(top[0].astype(int) - top[-1].astype(int)).mean() > 5
+
+
+def test_sheet_of_horse_gallop(shared_data, tmp_path):
+    from pipeline.readers import read_animation
+
+    d = shared_data / "horse-gallop"
+    files = [d / "horse-gallop.obj"] + [d / f"{i:04d}.obj" for i in (1, 9, 17, 25, 33, 41)]
+    anim = read_animation(files, reference=files[0])
+    X, F = anim.frames, anim.faces
+    # Any reasonable labelling will do here: bins of the reference centroids along the body
+    # (z) and the height (y), renumbered.
+    c = X[0][F].mean(axis=1)
+    raw = np.digitize(c[:, 2], np.quantile(c[:, 2], [0.25, 0.5, 0.75])) * 3 + np.digitize(c[:, 1], [0.45, 0.9])
+    L = np.unique(raw, return_inverse=True)[1].astype(np.int64)
+    K = int(L.max()) + 1
+    assert 8 <= K <= 12
+    size = (260, 200)
+    sheet = render_sheet(X, F, L, None, None, tmp_path / "horse.png", n_columns=3, size=size, boundaries=True)
+    assert sheet.shape == (2 * (HEADER + 200), 3 * 260, 3)
+    colors = part_colors(L, dual_graph(X[0], F).pairs)
+    # Boundary lines are dark: they cover a little of the part row and match no part colour.
+    top = tiles(sheet, size, 0)
+    dark = np.all(top < 60, axis=-1).mean()
+    assert 0.001 < dark < 0.08
+    check_sheet(sheet, size, L, colors, None)
+
+
+def test_sheet_rejects_bad_arrays(two_bone, tmp_path):
+    X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
+    with pytest.raises(InputError, match="labels"):
+        render_sheet(X, F, L[:-1])
+    with pytest.raises(InputError, match="rigidity_per_part"):
+        render_sheet(X, F, L, None, np.ones(5))
+    with pytest.raises(InputError, match="face_heat"):
+        render_sheet(X, F, L, np.ones(3))
+    with pytest.raises(InputError, match="does not exist"):
+        render_sheet(X, F, L, path=tmp_path / "missing" / "s.png", n_columns=1, size=(64, 64))
+    with pytest.raises(InputError, match="size"):
+        render_sheet(X, F, L, size=(0, 10))

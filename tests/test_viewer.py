@@ -1,0 +1,193 @@
+"""The Open3D viewer: its state without a window, and a real window under Xvfb.
+
+The window test starts its own Xvfb (``-displayfd`` picks a free display), drives the viewer in a
+child process through the very callbacks the keys are bound to, captures the screen buffer after
+each action, and checks the pictures here. The child keeps DISPLAY and GLFW out of this process.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nearrigid._validate import InputError
+from nearrigid.dual_graph import dual_graph
+from pipeline.palette import heat_colors, part_colors
+from pipeline.viewer import KEY_HELP, KEYS, AnimationViewer, MeshView, NoDisplayError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_state_without_a_window(two_bone, quadruped):
+    X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
+    feats = np.array([3, 40])
+    v = AnimationViewer(X, F, L, feature_faces=feats, coarse=(quadruped.frames[:4], quadruped.faces, quadruped.face_parts))
+    expect_parts = part_colors(L, dual_graph(X[0], F).pairs)[L]
+    np.testing.assert_array_equal(v.face_colors(), expect_parts)
+    v.toggle_heat()
+    np.testing.assert_allclose(v.face_colors(), heat_colors(v.mesh.face_heat), atol=0)
+    v.toggle_features()
+    c = v.face_colors()
+    np.testing.assert_allclose(c[feats], 0.05)
+    keep = np.setdiff1d(np.arange(len(F)), feats)
+    np.testing.assert_allclose(c[keep], heat_colors(v.mesh.face_heat)[keep], atol=0)
+    v.toggle_heat()
+    v.toggle_features()
+    np.testing.assert_array_equal(v.face_colors(), expect_parts)
+    # Stepping wraps around both ways; vertices follow the frame.
+    v.step(-1)
+    assert v.frame == len(X) - 1
+    np.testing.assert_array_equal(v.vertices(), X[-1])
+    v.step(2)
+    assert v.frame == 1
+    # The coarse mesh takes the frame modulo its own length.
+    v.toggle_coarse()
+    assert v.mesh.name == "coarse" and len(v.mesh.faces) == len(quadruped.faces)
+    v.step(4)
+    np.testing.assert_array_equal(v.vertices(), quadruped.frames[5 % 4])
+    v.toggle_coarse()
+    assert v.mesh.name == "original"
+    assert "frame" in v.status() and "parts" in v.status()
+    with pytest.raises(RuntimeError, match="not open"):
+        v.capture()
+
+
+def test_bad_inputs(two_bone):
+    X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
+    with pytest.raises(InputError, match="coarse"):
+        AnimationViewer(X, F, L, coarse=(X, F))
+    with pytest.raises(InputError, match="feature_faces"):
+        AnimationViewer(X, F, L, feature_faces=[len(F)])
+    with pytest.raises(InputError, match="labels"):
+        AnimationViewer(X, F, L[:-1])
+    with pytest.raises(InputError, match="face_heat"):
+        MeshView(X, F, L, face_heat=np.ones(2))
+    with pytest.raises(InputError, match="fps"):
+        AnimationViewer(X, F, L, fps=0)
+
+
+def test_no_display_is_one_clear_error(two_bone, monkeypatch):
+    # Open3D itself would fall back to an invisible EGL context and run() would never return.
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    v = AnimationViewer(two_bone.frames, two_bone.faces, two_bone.face_parts)
+    with pytest.raises(NoDisplayError, match="DISPLAY"):
+        v.open()
+    assert v.vis is None
+
+
+def test_key_help_lists_every_key():
+    for _, names, method, what in KEYS:
+        assert names in KEY_HELP and what in KEY_HELP
+        assert callable(getattr(AnimationViewer, method))
+    codes = [c for codes, *_ in KEYS for c in codes]
+    assert len(codes) == len(set(codes))
+    for key in ("space", "n", "p", "b", "h", "f", "c"):
+        assert any(key in names.split(" / ") for _, names, _, _ in KEYS), key
+
+
+# ----------------------------------------------------------------------------- real window
+
+
+@pytest.fixture(scope="module")
+def xvfb_display():
+    assert shutil.which("Xvfb"), "Xvfb is needed for the viewer test (scripts/_env.sh installs it)"
+    r, w = os.pipe()
+    proc = subprocess.Popen(
+        ["Xvfb", "-displayfd", str(w), "-screen", "0", "1024x768x24", "-nolisten", "tcp"],
+        pass_fds=(w,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    os.close(w)
+    try:
+        ready, _, _ = select.select([r], [], [], 20)
+        assert ready, "Xvfb did not report a display within 20 s"
+        number = os.read(r, 32).decode().strip()
+        assert number.isdigit(), f"Xvfb reported {number!r}"
+        yield f":{number}"
+    finally:
+        os.close(r)
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+
+
+DRIVER = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    from nearrigid.synthetic import articulated_animation
+    from pipeline.viewer import AnimationViewer
+
+    d = np.load("data/default.npz")
+    X, F, L = d["frames"].astype(float), d["faces"].astype(np.int64), d["face_parts"].astype(np.int64)
+    c = articulated_animation("quadruped", n_frames=6, target_faces=600)
+    v = AnimationViewer(X, F, L, feature_faces=np.arange(0, len(F), 400),
+                        coarse=(c.frames, c.faces, c.face_parts), size=(480, 360))
+    v.open()
+    press = lambda code: v.key_callbacks[code](v.vis)
+    caps, frames = [v.capture()], [v.frame]
+    press(ord("N")); caps.append(v.capture()); frames.append(v.frame)
+    press(262); caps.append(v.capture()); frames.append(v.frame)          # right arrow
+    press(ord("H")); caps.append(v.capture())                             # heat map
+    press(ord("H")); press(ord("B")); caps.append(v.capture())            # parts + boundaries
+    press(ord("C")); caps.append(v.capture()); coarse_faces = len(v.mesh.faces)
+    press(ord("P")); frames.append(v.frame)
+    part_rgb = v.meshes[0].part_rgb
+    press(ord("Q"))
+    np.savez(sys.argv[1], caps=np.stack(caps), frames=frames, coarse_faces=coarse_faces,
+             closed=v.vis is None, part_colors=np.unique(part_rgb, axis=0))
+    """
+)
+
+
+def test_window_steps_and_toggles_under_xvfb(xvfb_display, tmp_path):
+    script = tmp_path / "drive.py"
+    script.write_text(DRIVER)
+    out = tmp_path / "caps.npz"
+    runtime = tmp_path / "xdg"
+    runtime.mkdir(mode=0o700)
+    env = dict(os.environ, DISPLAY=xvfb_display, XDG_RUNTIME_DIR=str(runtime))
+    res = subprocess.run([sys.executable, str(script), str(out)], cwd=REPO, env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert KEY_HELP in res.stderr  # the keys are printed when the window opens
+    r = np.load(out)
+    caps = r["caps"]
+    assert caps.shape == (6, 360, 480, 3) and caps.dtype == np.float32
+    assert caps.min() >= 0 and caps.max() <= 1
+    np.testing.assert_array_equal(r["frames"], [0, 1, 2, 1])
+    assert bool(r["closed"])
+    bg = np.all(caps > 0.999, axis=-1)
+    for i, b in enumerate(bg):
+        assert 0.03 < (~b).mean() < 0.9, (i, (~b).mean())  # a mesh, and not the whole window
+
+    def changed(a, b):
+        return np.any(np.abs(caps[a] - caps[b]) > 0.02, axis=-1).mean()
+
+    # Each step moves the animation; two steps move it further than one.
+    assert changed(0, 1) > 0.01 and changed(0, 2) > changed(0, 1) * 0.8 and changed(0, 2) > 0.02
+    # The heat map recolours the same pose: same silhouette, other colours, white-to-blue.
+    assert (bg[2] != bg[3]).mean() < 0.01
+    assert changed(2, 3) > 0.5 * (~bg[2]).mean()
+    heat_px = caps[3][~bg[3]]
+    assert np.mean(heat_px[:, 2] >= heat_px[:, 0] - 0.01) > 0.97
+    # Parts again (with boundary lines): mostly shaded part colours.
+    px = caps[4][~bg[4]]
+    ref = r["part_colors"]
+    chroma = px / np.maximum(px.sum(axis=1, keepdims=True), 1e-9)
+    refc = ref / ref.sum(axis=1, keepdims=True)
+    near = np.linalg.norm(chroma[:, None] - refc[None], axis=2).min(axis=1) < 0.03
+    assert near.mean() > 0.85
+    # The coarse mesh is another mesh.
+    assert int(r["coarse_faces"]) < 1000 and changed(4, 5) > 0.02
