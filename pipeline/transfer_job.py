@@ -161,7 +161,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         find the marker correspondence (e.g. ``camel-reference.obj`` when the target is a posed
         camel): nricp matches shapes, so a target far from the source's pose matches badly.
     source_labels : (m_s,) int, optional
-        A source segmentation to use instead of running :func:`nearrigid.segment`.
+        A source segmentation to use instead of running :func:`pipeline.run.segment_animation`.
     segment_params : dict, optional
         Overrides for :class:`nearrigid.segment.SegmentParams`.
     weights, translation : str
@@ -239,11 +239,15 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
             if anim.n_frames < 2:
                 raise InputError(anim.source, "the segmentation needs the reference pose and at least one more "
                                               "frame; got 1 frame (use --plain for a plain transfer)")
-            from nearrigid.segment import segment
+            from nearrigid import SegmentParams
 
-            seg = segment(anim.frames, anim.faces, **(segment_params or {}))
-            labels_s = seg.labels
-            seg_info = {"given": False, "parts": seg.n_parts, "params": seg.params.to_dict(), "timings": seg.timings}
+            from .run import PipelineParams, segment_animation
+
+            # The same coarse-to-fine segmentation as `nearrigid segment`, so large sources stay fast.
+            params = PipelineParams(segment=SegmentParams(**(segment_params or {})))
+            result = segment_animation(anim, params)
+            labels_s = result.labels
+            seg_info = {"given": False, "parts": result.n_parts, "params": params.to_dict(), "timings": result.timings}
         timings["segmentation"] = time.perf_counter() - t0
 
     t_info: dict = {}
