@@ -91,15 +91,18 @@ def dual_graph(V, F) -> DualGraph:
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
     m = len(F)
-    corner_edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    # Corners in face order (face f's three edges at rows 3f..3f+2), so that a stable sort by
+    # edge key alone leaves equal keys in face order: the (edge, face) order of a two-key
+    # lexsort at half the cost.
+    corner_edges = F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     corner_edges.sort(axis=1)
-    owner = np.tile(np.arange(m, dtype=np.int64), 3)
+    owner = np.repeat(np.arange(m, dtype=np.int64), 3)
     # Collapsed faces (repeated vertex) produce self-edges; they share nothing meaningful.
     valid = corner_edges[:, 0] != corner_edges[:, 1]
     corner_edges, owner = corner_edges[valid], owner[valid]
     n = max(int(F.max()) + 1, len(V))
     key = corner_edges[:, 0] * n + corner_edges[:, 1]
-    order = np.lexsort((owner, key))
+    order = np.argsort(key, kind="stable")
     key, owner, corner_edges = key[order], owner[order], corner_edges[order]
 
     # Pair every face of an edge with every later face of the same edge; the offset loop runs
@@ -122,8 +125,10 @@ def dual_graph(V, F) -> DualGraph:
         shared = np.empty((0, 2), dtype=np.int64)
     keep = pairs[:, 0] != pairs[:, 1]
     pairs, shared = np.sort(pairs[keep], axis=1), shared[keep]
-    pairs, first = np.unique(pairs, axis=0, return_index=True)
-    shared = shared[first]
+    # Unique rows through one int64 key per pair (sorts like the rows, 1-D unique is ~10x faster
+    # than np.unique(axis=0) on 1.6M pairs); return_index keeps the first occurrence as before.
+    _, first = np.unique(pairs[:, 0] * np.int64(max(m, 1)) + pairs[:, 1], return_index=True)
+    pairs, shared = pairs[first], shared[first]
 
     tri = V[F]
     centroids = tri.mean(axis=1)

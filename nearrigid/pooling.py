@@ -5,6 +5,12 @@ single coarse faces reach from knee to fetlock). Such a face's own deformation g
 bones and its Eq. 4 distances put no barrier at the joint it contains. Measured on the original
 faces instead, ``D_ij`` peaks in clean rings at the joints; pooling those values and the gradients
 onto the coarse faces keeps the coarse segmentation cheap and the joints where they are.
+
+Streaming: the original mesh is visited one frame at a time, and within a frame in blocks of
+``FACE_CHUNK`` faces (gradients) and ``EDGE_CHUNK`` dual edges (``D_ij``). Memory beyond the
+frames themselves is ``O(m + E)`` plus one frame of ``(m, 3, 3)`` gradients, never
+``(T, m, 3, 3)``; the blocks keep the temporaries in cache, which on a 1M-face mesh is worth a
+factor of 2-3 over whole-array passes.
 """
 
 from __future__ import annotations
@@ -14,7 +20,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .dual_graph import DualGraph, accumulate_max_difference, dual_graph, face_gradients, finish_deformation_distance
+from . import gradients
+from .dual_graph import DualGraph, donor_faces, dual_graph, finish_deformation_distance
+
+#: Faces per block for the gradients and dual edges per block for ``D_ij``. Measured on a
+#: 1.08M-face mesh (49 frames, busy 2-core machine): gradients 220-240 ms per frame for 4k-32k
+#: blocks against 430 ms in one pass; ``D_ij`` 83 ms with 4k blocks, 145 ms with 64k, 300 ms in one.
+FACE_CHUNK = 16384
+EDGE_CHUNK = 4096
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,13 +53,72 @@ class PooledDeformation:
     coarse_D: np.ndarray
 
 
-def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, progress=None) -> PooledDeformation:
+def _blocks(n: int, size: int):
+    return [(a, min(a + size, n)) for a in range(0, n, size)]
+
+
+class _FrameGradients:
+    """Deformation gradients of one frame into a reused ``(m, 3, 3)`` buffer, block by block.
+
+    Block-wise :func:`nearrigid.gradients.frame_gradients` gives bit-for-bit the values of one
+    call on all faces (every face is computed on its own); degenerate faces then take their
+    donor's gradient, as :func:`nearrigid.dual_graph.face_gradients` does.
+    """
+
+    def __init__(self, X0, F, graph: DualGraph, chunk: int):
+        self.F = F
+        self.Vinv, degenerate = gradients.reference_frames_inverse(X0, F)
+        donor = donor_faces(graph, degenerate)
+        self.donor = None if np.array_equal(donor, np.arange(len(F))) else donor
+        self.blocks = _blocks(len(F), chunk)
+        self.out = np.empty((len(F), 3, 3))
+
+    def __call__(self, X) -> np.ndarray:
+        X = np.asarray(X, dtype=np.float64)
+        for a, b in self.blocks:
+            self.out[a:b] = gradients.frame_gradients(self.Vinv[a:b], X, self.F[a:b])
+        if self.donor is not None:
+            return self.out[self.donor]
+        return self.out
+
+
+class _MaxDifference:
+    """``D = max(D, ||M_i - M_j||_F^2)`` over dual edges, block by block into reused buffers.
+
+    The same arithmetic as :func:`nearrigid.dual_graph.accumulate_max_difference` (one
+    subtraction and one ``einsum`` over the 9 entries per edge), so the result is bit-for-bit equal.
+    """
+
+    def __init__(self, pairs: np.ndarray, chunk: int):
+        self.i = np.ascontiguousarray(pairs[:, 0])
+        self.j = np.ascontiguousarray(pairs[:, 1])
+        self.blocks = _blocks(len(pairs), chunk)
+        size = min(chunk, len(pairs))
+        self.a = np.empty((size, 9))
+        self.b = np.empty((size, 9))
+        self.sq = np.empty(size)
+
+    def __call__(self, D: np.ndarray, M: np.ndarray) -> None:
+        M9 = M.reshape(len(M), 9)
+        for lo, hi in self.blocks:
+            k = hi - lo
+            a, b, sq = self.a[:k], self.b[:k], self.sq[:k]
+            np.take(M9, self.i[lo:hi], axis=0, out=a)
+            np.take(M9, self.j[lo:hi], axis=0, out=b)
+            np.subtract(a, b, out=a)
+            np.einsum("ea,ea->e", a, a, out=sq)
+            np.maximum(D[lo:hi], sq, out=D[lo:hi])
+
+
+def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, progress=None, *,
+                     fine_graph: DualGraph | None = None, chunk: int | None = None) -> PooledDeformation:
     """One pass over the original frames: fine ``D_ij`` and the coarse pooled gradients and distances.
 
     Parameters
     ----------
     frames : (T, n, 3) float64, or a sequence of (n, 3) frames
-        Original animation; frames are read one at a time.
+        Original animation; frames are used one at a time (``frames[0]`` first, then iteration),
+        so a lazy sequence that loads frames on access keeps one frame in memory.
     faces : (m, 3) int64
     coarse_graph : DualGraph
         Dual graph of the coarse mesh.
@@ -54,25 +126,41 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
         Coarse face of every original face (nearest face in the reference pose).
     progress : callable, optional
         ``progress(t, T)`` per frame.
+    fine_graph : DualGraph, optional
+        :func:`nearrigid.dual_graph.dual_graph` of ``(frames[0], faces)`` if already built.
+    chunk : int, optional
+        Faces and dual edges per block (memory and cache behaviour only; results do not depend
+        on it).
 
     Returns
     -------
     PooledDeformation
+
+    Notes
+    -----
+    ``fine_D`` is Eq. 4 (Lee, Wang & Chen 2006) on the original mesh, equal bit for bit to
+    :func:`nearrigid.dual_graph.deformation_distance`. Peak memory beyond the frames: one frame
+    of gradients ``(m, 3, 3)``, ``D (E,)``, the graph, and ``(T, m_c, 3, 3)`` pooled gradients.
     """
     F = np.asarray(faces, dtype=np.int64)
     cof = np.asarray(coarse_of_face, dtype=np.int64)
-    fine = dual_graph(np.asarray(frames[0], dtype=np.float64), F)
+    X0 = np.asarray(frames[0], dtype=np.float64)
+    fine = dual_graph(X0, F) if fine_graph is None else fine_graph
+    m = len(F)
     mc = coarse_graph.n_faces
-    S = sp.csr_matrix((fine.face_area, (cof, np.arange(len(F)))), shape=(mc, len(F)))
+    S = sp.csr_matrix((fine.face_area, (cof, np.arange(m))), shape=(mc, m))
     weight = np.asarray(S.sum(axis=1)).ravel()
     weight[weight <= 0] = 1.0
     T = len(frames)
     pooled = np.empty((T, mc, 3, 3))
     D = np.zeros(fine.n_edges)
-    for t, M in enumerate(face_gradients(frames, F, fine)):
-        pooled[t] = (S @ M.reshape(len(F), 9)).reshape(mc, 3, 3) / weight[:, None, None]
+    grad = _FrameGradients(X0, F, fine, FACE_CHUNK if chunk is None else max(int(chunk), 1))
+    accumulate = _MaxDifference(fine.pairs, EDGE_CHUNK if chunk is None else max(int(chunk), 1))
+    for t, X in enumerate(frames):
+        M = grad(X)
+        pooled[t] = (S @ M.reshape(m, 9)).reshape(mc, 3, 3) / weight[:, None, None]
         if t:
-            accumulate_max_difference(D, M, fine.pairs)
+            accumulate(D, M)
         if progress is not None:
             progress(t + 1, T)
     fine_D = finish_deformation_distance(D, fine)

@@ -30,20 +30,38 @@ def vertex_labels(V, F, labels) -> np.ndarray:
     """Part of every vertex: the part of its incident face with the largest reference area.
 
     Vertices on a boundary belong to several parts; one must be chosen for a per-vertex rigid
-    motion. Unreferenced vertices get -1.
+    motion. Among faces of equal area the lowest face index wins. Unreferenced vertices get -1.
     """
     F = np.asarray(F, dtype=np.int64)
     tri = np.asarray(V, dtype=np.float64)[F]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    vert = F.ravel()
-    face_area = np.repeat(area, 3)
-    lab = np.repeat(np.asarray(labels, dtype=np.int64), 3)
-    order = np.lexsort((-face_area, vert))
-    vert, lab = vert[order], lab[order]
-    first = np.r_[True, vert[1:] != vert[:-1]]
+    m = len(F)
+    # Rank faces by decreasing area (ties: lower index first); each vertex keeps its best rank.
+    # O(m log m) on faces instead of a sort of all 3m corners.
+    order = np.argsort(-area, kind="stable")
+    rank = np.empty(m, dtype=np.int64)
+    rank[order] = np.arange(m, dtype=np.int64)
+    best = np.full(len(V), m, dtype=np.int64)
+    np.minimum.at(best, F.ravel(), np.repeat(rank, 3))
     out = np.full(len(V), -1, dtype=np.int64)
-    out[vert[first]] = lab[first]
+    used = best < m
+    out[used] = np.asarray(labels, dtype=np.int64)[order[best[used]]]
     return out
+
+
+def _part_matrices(P: np.ndarray, vp: np.ndarray, K: int):
+    """Sparse part-membership ``S (K, n)`` and ``W (3K, n)`` with ``W[3k + a, v] = P[v, a]``.
+
+    ``W @ Q`` is ``sum_v p_v q_v^T`` per part, the same products summed in the same order as
+    ``S @ (p q^T)``, without the ``(n, 9)`` temporary.
+    """
+    n = len(vp)
+    use = np.flatnonzero(vp >= 0)
+    S = sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n))
+    rows = (3 * vp[use, None] + np.arange(3)).ravel()
+    cols = np.repeat(use, 3)
+    W = sp.csr_matrix((P[use].ravel(), (rows, cols)), shape=(3 * K, n))
+    return S, W
 
 
 def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
@@ -66,10 +84,9 @@ def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
     vp = np.asarray(vertex_part, dtype=np.int64)
     K = int(vp.max()) + 1 if n_parts is None else int(n_parts)
     T, n, _ = X.shape
-    use = vp >= 0
-    S = sp.csr_matrix((np.ones(int(use.sum())), (vp[use], np.flatnonzero(use))), shape=(K, n))
-    count = np.maximum(np.asarray(S.sum(axis=1)).ravel(), 1.0)
     P = X[0]
+    S, W = _part_matrices(P, vp, K)
+    count = np.maximum(np.asarray(S.sum(axis=1)).ravel(), 1.0)
     cP = (S @ P) / count[:, None]
     R = np.empty((K, T, 3, 3))
     trans = np.empty((K, T, 3))
@@ -77,7 +94,7 @@ def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
         Q = X[t]
         cQ = (S @ Q) / count[:, None]
         # H_k = sum_v (p - cP)(q - cQ)^T = sum p q^T - n cP cQ^T
-        H = (S @ (P[:, :, None] * Q[:, None, :]).reshape(n, 9)).reshape(K, 3, 3)
+        H = (W @ Q).reshape(K, 3, 3)
         H -= count[:, None, None] * cP[:, :, None] * cQ[:, None, :]
         U, _, Vt = np.linalg.svd(H)
         d = np.sign(np.linalg.det(np.swapaxes(Vt, 1, 2) @ np.swapaxes(U, 1, 2)))
@@ -90,7 +107,7 @@ def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
     return R, trans
 
 
-def rigidity_error(frames, faces, labels) -> RigidityError:
+def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> RigidityError:
     """Piecewise-rigid reconstruction error of a segmentation (Kavan et al. 2010 form).
 
     Parameters
@@ -100,6 +117,13 @@ def rigidity_error(frames, faces, labels) -> RigidityError:
     faces : (m, 3) int64
     labels : (m,) int64
         Part of every face.
+    vertex_part : (n,) int64, optional
+        :func:`vertex_labels` of ``(frames[0], faces, labels)`` if already computed.
+    motions : tuple of (K, T, 3, 3) and (K, T, 3) float64, optional
+        :func:`fit_rigid_motions` ``(R, t)`` for ``vertex_part`` if already computed.
+        With either of these, ``labels`` must already be ``0..K-1`` numbered in order of first
+        appearance (as :func:`nearrigid._validate.compact_labels` leaves them), so that their
+        part numbers are the ones used here.
 
     Returns
     -------
@@ -112,16 +136,36 @@ def rigidity_error(frames, faces, labels) -> RigidityError:
     X, F = _validate.as_mesh_animation(frames, faces)
     lab = _validate.as_labels(labels, len(F))
     K = int(lab.max()) + 1
-    vp = vertex_labels(X[0], F, lab)
-    R, trans = fit_rigid_motions(X, vp, K)
+    if (vertex_part is not None or motions is not None) and not np.array_equal(lab, np.asarray(labels)):
+        raise _validate.InputError("labels: expected 0..K-1 in order of first appearance when vertex_part or "
+                                   "motions are given (their part numbers must match)")
+    vp = vertex_labels(X[0], F, lab) if vertex_part is None else np.asarray(vertex_part, dtype=np.int64)
+    if vp.shape != (X.shape[1],):
+        raise _validate.InputError(f"vertex_part: expected shape ({X.shape[1]},), got {vp.shape}")
+    R, trans = fit_rigid_motions(X, vp, K) if motions is None else motions
+    T = X.shape[0]
+    if np.shape(R) != (K, T, 3, 3) or np.shape(trans) != (K, T, 3):
+        raise _validate.InputError(f"motions: expected R {(K, T, 3, 3)} and t {(K, T, 3)}, got {np.shape(R)} and {np.shape(trans)}")
     use = np.flatnonzero(vp >= 0)
     part = vp[use]
-    sq = np.zeros(len(use))
-    for t in range(X.shape[0]):  # per frame keeps memory at O(n), not O(n T)
-        pred = np.einsum("vab,vb->va", R[part, t], X[0, use]) + trans[part, t]
-        sq += ((X[t, use] - pred) ** 2).sum(axis=1)
+    # Vertices grouped by part: one (3, 3) motion per run instead of an (n, 3, 3) gather per
+    # frame. Squared residuals are accumulated per vertex in frame order as before, so every sum
+    # below sees the same numbers in the same order.
+    order = use[np.argsort(part, kind="stable")]
+    bounds = np.searchsorted(vp[order], np.arange(K + 1))
+    P = X[0, order]
+    sq_sorted = np.zeros(len(order))
+    for t in range(T):  # per frame keeps memory at O(n), not O(n T)
+        Q = X[t, order]
+        for k in range(K):
+            a, b = bounds[k], bounds[k + 1]
+            if a == b:
+                continue
+            pred = np.einsum("ab,vb->va", R[k, t], P[a:b]) + trans[k, t]
+            sq_sorted[a:b] += ((Q[a:b] - pred) ** 2).sum(axis=1)
+    sq = np.empty(len(use))
+    sq[np.searchsorted(use, order)] = sq_sorted
     diag = float(np.linalg.norm(X[0].max(axis=0) - X[0].min(axis=0))) or 1.0
-    T = X.shape[0]
     overall = 1000.0 * np.sqrt(sq.sum() / (3 * len(use) * T)) / diag
     per_sq = np.bincount(part, weights=sq, minlength=K)
     per_n = np.maximum(np.bincount(part, minlength=K), 1)

@@ -180,6 +180,11 @@ def simplify_animation(
     else:
         log.info("simplify and replay disagree on the coarse reference; using replay's float32 positions")
     log.info("simplified %d -> %d faces (target %d, agg %g, %d collapses)", len(F), len(coarse_faces), target_faces, agg, len(collapses))
+    if len(coarse_faces) > 2 * target_faces:
+        # Seen on a 1M-face mesh of exactly planar facets (midpoint-subdivided horse): 32,450
+        # faces for a 3,000 target, and every later stage slowed by the larger coarse mesh.
+        log.warning("fast-simplification stopped at %d faces for a target of %d (flat or degenerate regions "
+                    "block further collapses); the segmentation will run on the larger mesh", len(coarse_faces), target_faces)
 
     anchor_faces = anchor_coords = None
     if progress is not None and positions != "survivor":
@@ -328,7 +333,9 @@ def _canonical_ties(F: np.ndarray, idx: np.ndarray, bary: np.ndarray, n: int, to
     at_edge = np.flatnonzero(n_on == 2)
     if at_edge.size:
         edges = np.sort(np.concatenate([F[:, [1, 2]], F[:, [2, 0]], F[:, [0, 1]]]), axis=1)
-        keys, inverse = np.unique(edges, axis=0, return_inverse=True)
+        # One int64 key per edge sorts like the rows (lexicographically) and is ~10x faster to
+        # unique than rows on a 1M-face mesh.
+        keys, inverse = np.unique(edges[:, 0] * np.int64(n) + edges[:, 1], return_inverse=True)
         first_face = np.full(len(keys), m, dtype=np.int64)
         np.minimum.at(first_face, inverse.reshape(-1), np.tile(faces_idx, 3))
         # Edge k of face f is the one opposite corner k, stored at row k * m + f above.

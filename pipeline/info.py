@@ -67,11 +67,16 @@ def mesh_info(anim: Animation) -> dict:
     edge_components = _component_count(m + n_edges, face_of, m + edge_of, np.arange(m))
 
     tri_key = np.sort(F, axis=1)
-    duplicate = m - int(np.unique(tri_key, axis=0).shape[0])
+    # Distinct vertex triples by sorting the rows (np.unique(axis=0) is ~5x slower on 1M faces).
+    rows = tri_key[np.lexsort(tri_key.T[::-1])]
+    duplicate = int(np.count_nonzero(np.all(rows[1:] == rows[:-1], axis=1)))
 
     lo, hi = V0.min(axis=0), V0.max(axis=0)
     diag = float(np.linalg.norm(hi - lo))
-    lo_all, hi_all = X.min(axis=(0, 1)), X.max(axis=(0, 1))
+    # One long strided pass per coordinate: reducing axes (0, 1) of (T, n, 3) runs an inner loop
+    # of length 3 and is ~10x slower on 1M faces x 49 frames.
+    lo_all = np.array([X[..., k].min() for k in range(3)])
+    hi_all = np.array([X[..., k].max() for k in range(3)])
     if T > 1:
         disp = max(float(np.sqrt(((X[t] - V0) ** 2).sum(axis=1).max())) for t in range(1, T))
     else:

@@ -8,6 +8,8 @@ Formats
     ``a/b/c`` and ``a//c`` forms with 1-based or negative (relative) indices; ``#`` comments,
     ``\\r\\n`` line ends, leading blanks and every other statement (``vt``, ``vn``, ``o``, ``g``,
     ``usemtl`` ...) are allowed and ignored. Line continuations (``\\``) are not supported.
+    Frames of an animation whose text from the first ``f`` line on is the reference's (line ends
+    aside) have the reference's faces; only their vertex lines are parsed.
 ``.ply``
     Own reader for ``ascii``, ``binary_little_endian`` and ``binary_big_endian``: the ``vertex``
     element's ``x y z`` (any other properties ignored) and the ``face`` element's one list
@@ -25,6 +27,7 @@ Formats
 ``.npz``
     ``frames (T, V, 3)`` and ``faces (F, 3)`` arrays, optional ``frame_names (T,)`` strings;
     ``frames[0]`` is the reference pose (what :func:`pipeline.writers.write_animation` writes).
+    Uncompressed members are read straight from the file (no copy through the zip reader).
 ``.pc2``
     A point cache (``POINTCACHE2``) plus one mesh giving the connectivity, passed together as
     ``read_animation(["anim.pc2", "mesh.obj"])`` (or ``read_animation("anim.pc2",
@@ -298,8 +301,8 @@ def _check_face_range(path, F: np.ndarray, n: int, line_numbers=None, base: int 
 # OBJ
 # ----------------------------------------------------------------------------------------------
 
-def _parse_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
-    buf = _as_buffer(data)
+def _obj_lines(buf: np.ndarray):
+    """Line table of an OBJ buffer and the indices of its ``v`` and ``f`` lines."""
     starts, ends = _line_table(buf)
     first = _first_nonblank(buf, starts)
     c0 = buf[first]
@@ -307,12 +310,11 @@ def _parse_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     one_letter = c1 <= 32  # "v " / "f " but not "vt", "vn", "fo"
     vlines = np.flatnonzero((c0 == ord("v")) & one_letter)
     flines = np.flatnonzero((c0 == ord("f")) & one_letter)
-    if vlines.size == 0:
-        raise InputError(path, "no vertices ('v x y z' lines); is this an OBJ file?")
-    if flines.size == 0:
-        raise InputError(path, "no faces ('f a b c' lines); expected a triangle mesh")
+    return starts, ends, first, vlines, flines
 
-    # Vertices: the "v" lines glued together with the keyword blanked.
+
+def _obj_vertices(path: Path, data: bytes, buf, starts, ends, first, vlines) -> np.ndarray:
+    """``(n, 3)`` positions of the ``v`` lines (the keyword blanked, comments ignored)."""
     vblock, vstarts = _select_lines(buf, starts, ends, vlines, blank_at=first[vlines])
     if (vblock == _HASH).any():
         vblock = _blank_comments(vblock)
@@ -327,6 +329,30 @@ def _parse_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
                                f"expected 3 (file cut off or corrupted?)")
     V = _columns(values, counts, (0, 1, 2))
     _check_finite(path, V, vlines)
+    return V
+
+
+def _parse_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    V, F, _ = _parse_obj_with_tail(path, data)
+    return V, F
+
+
+def _parse_obj_with_tail(path: Path, data: bytes):
+    """``V, F`` and where the face tail starts: the first ``f`` line, if no ``v`` line follows it.
+
+    Two files with the same tail and no face line before it have the same faces (relative
+    indices included, once their vertex counts agree): :func:`_obj_frame_vertices` then parses
+    only the vertices of a frame.
+    """
+    buf = _as_buffer(data)
+    starts, ends, first, vlines, flines = _obj_lines(buf)
+    if vlines.size == 0:
+        raise InputError(path, "no vertices ('v x y z' lines); is this an OBJ file?")
+    if flines.size == 0:
+        raise InputError(path, "no faces ('f a b c' lines); expected a triangle mesh")
+
+    # Vertices: the "v" lines glued together with the keyword blanked.
+    V = _obj_vertices(path, data, buf, starts, ends, first, vlines)
     n = V.shape[0]
 
     fblock, fstarts = _select_lines(buf, starts, ends, flines, blank_at=first[flines])
@@ -358,7 +384,34 @@ def _parse_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
     else:
         F = F - 1
     _check_face_range(path, F, n, flines, base=1)
-    return V, np.ascontiguousarray(F)
+    tail_start = int(starts[flines[0]]) if vlines[-1] < flines[0] else None
+    return V, np.ascontiguousarray(F), tail_start
+
+
+def _line_end_variants(tail: bytes) -> tuple:
+    """``tail`` as it is, with ``\\r\\n`` line ends and with ``\\n`` ones (blanks to the parser)."""
+    lf = tail.replace(b"\r\n", b"\n")
+    return tuple(dict.fromkeys((tail, lf, lf.replace(b"\n", b"\r\n"))))
+
+
+def _obj_frame_vertices(path: Path, data: bytes, tails: tuple):
+    """Vertices of an OBJ frame that ends with one of the reference's face ``tails``, else None.
+
+    Only the part before the tail is parsed; it must hold no face line. Errors in it are
+    reported with the same line numbers as a full parse (it is a prefix of the file).
+    """
+    for tail in tails:
+        cut = len(data) - len(tail)
+        if cut > 0 and data[cut - 1] == _NL and data.endswith(tail):
+            break
+    else:
+        return None
+    head = data[:cut]
+    buf = np.frombuffer(head, dtype=np.uint8)
+    starts, ends, first, vlines, flines = _obj_lines(buf)
+    if flines.size or vlines.size == 0:
+        return None
+    return _obj_vertices(path, data, buf, starts, ends, first, vlines)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -671,20 +724,23 @@ def _merge_corners(path: Path, C: np.ndarray):
 # ----------------------------------------------------------------------------------------------
 
 class _MeshFile:
-    __slots__ = ("path", "V", "F", "stl_first")
+    __slots__ = ("path", "V", "F", "stl_first", "obj_tail")
 
-    def __init__(self, path, V, F, stl_first=None):
-        self.path, self.V, self.F, self.stl_first = path, V, F, stl_first
+    def __init__(self, path, V, F, stl_first=None, obj_tail=None):
+        self.path, self.V, self.F, self.stl_first, self.obj_tail = path, V, F, stl_first, obj_tail
 
 
-def _read_mesh_file(path: Path) -> _MeshFile:
+def _read_mesh_file(path: Path, reference: bool = False) -> _MeshFile:
     ext = path.suffix.lower()
     if ext not in MESH_EXTENSIONS:
         raise InputError(path, f"unknown extension {path.suffix!r}; expected one of "
                                f"{', '.join(MESH_EXTENSIONS + ANIMATION_EXTENSIONS)}")
     data = _read_bytes(path)
     if ext == ".obj":
-        V, F = _parse_obj(path, data)
+        V, F, tail_start = _parse_obj_with_tail(path, data)
+        # A reference keeps its face text so frames sharing it skip parsing their faces.
+        tail = _line_end_variants(data[tail_start:]) if reference and tail_start is not None else None
+        return _MeshFile(path, V, F, obj_tail=tail)
     elif ext == ".ply":
         V, F = _parse_ply(path, data)
     elif ext == ".off":
@@ -743,6 +799,41 @@ def _stl_frame(ref: _MeshFile, path: Path) -> np.ndarray:
 # Whole-animation formats
 # ----------------------------------------------------------------------------------------------
 
+_ZIP_LOCAL_HEADER = struct.Struct("<4s5H3L2H")
+
+
+def _stored_npy(path: Path, zf: zipfile.ZipFile, name: str):
+    """Fast path: an uncompressed ``.npz`` member read straight from the file, else None.
+
+    ``np.load`` copies a member through the zip reader (a bytes object, then the array: twice
+    the memory, 1.6-2.0 s for 634 MB); ``np.lib.format.read_array`` on the file itself, seeked
+    to the member's data, reads it once with ``np.fromfile`` (about 3x faster).
+    """
+    try:
+        info = zf.getinfo(name + ".npy")
+    except KeyError:
+        return None
+    if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 0x1:  # compressed or encrypted
+        return None
+    with open(path, "rb") as f:
+        f.seek(info.header_offset)
+        head = f.read(_ZIP_LOCAL_HEADER.size)
+        if len(head) != _ZIP_LOCAL_HEADER.size:
+            return None
+        fields = _ZIP_LOCAL_HEADER.unpack(head)
+        if fields[0] != b"PK\x03\x04":
+            return None
+        start = info.header_offset + _ZIP_LOCAL_HEADER.size + fields[-2] + fields[-1]
+        f.seek(start)
+        try:
+            arr = np.lib.format.read_array(f, allow_pickle=False)
+        except (ValueError, OSError, EOFError):
+            return None
+        if f.tell() - start != info.file_size:  # header and member size disagree: let np.load judge
+            return None
+    return arr
+
+
 def _read_npz(path: Path) -> Animation:
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -751,7 +842,10 @@ def _read_npz(path: Path) -> Animation:
             if missing:
                 raise InputError(path, f"npz needs arrays 'frames' (T, V, 3) and 'faces' (F, 3); missing "
                                        f"{', '.join(sorted(missing))} (has: {', '.join(sorted(keys)) or 'none'})")
-            frames, faces = z["frames"], z["faces"]
+            frames = _stored_npy(path, z.zip, "frames")
+            if frames is None:
+                frames = z["frames"]
+            faces = z["faces"]
             names = z["frame_names"] if "frame_names" in keys else None
     except InputError:
         raise
@@ -1009,7 +1103,7 @@ def read_animation(inputs, reference=None, progress: Progress | None = None,
     files = order_frames(files, ref_path)
     T = len(files)
     t0 = time.perf_counter()
-    ref = _read_mesh_file(files[0])
+    ref = _read_mesh_file(files[0], reference=True)
     frames = np.empty((T,) + ref.V.shape, dtype=np.float64)
     frames[0] = ref.V
     if progress is not None:
@@ -1035,7 +1129,16 @@ def _frame_positions(ref: _MeshFile, path: Path) -> np.ndarray:
     """Vertex positions of one frame file, checked against the reference's connectivity."""
     if ref.stl_first is not None and path.suffix.lower() == ".stl":
         return _stl_frame(ref, path)
-    mesh = _read_mesh_file(path)
+    if ref.obj_tail is not None and path.suffix.lower() == ".obj":
+        # Fast path: the frame's face text is byte for byte the reference's (the usual case for
+        # exported animations), so its faces are the reference's; parse only the vertices.
+        data = _read_bytes(path)
+        V = _obj_frame_vertices(path, data, ref.obj_tail)
+        if V is not None and V.shape[0] == ref.V.shape[0]:
+            return V
+        mesh = _MeshFile(path, *_parse_obj(path, data))
+    else:
+        mesh = _read_mesh_file(path)
     n = ref.V.shape[0]
     if mesh.V.shape[0] != n:
         raise InputError(path, f"{mesh.V.shape[0]} vertices, but the reference {ref.path.name} has {n}; every "

@@ -187,7 +187,8 @@ def segment_animation(anim: Animation, params: PipelineParams | None = None, pro
     bar, t0 = stage("rigid fits")
     vertex_part = nearrigid.vertex_labels(X[0], F, labels)
     R, trans = nearrigid.fit_rigid_motions(X, vertex_part, int(labels.max()) + 1)
-    rigidity = nearrigid.rigidity_error(X, F, labels)
+    # labels are compact here, so the fits above are the ones rigidity_error would redo.
+    rigidity = nearrigid.rigidity_error(X, F, labels, vertex_part=vertex_part, motions=(R, trans))
     timings["rigid_fits"] = time.perf_counter() - t0
     log.info("%s: %d parts, rigidity error %.3f", anim.source or "animation", int(labels.max()) + 1, rigidity.overall)
     return PipelineResult(
