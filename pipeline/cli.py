@@ -327,7 +327,7 @@ def _run_render(args: argparse.Namespace) -> int:
 
 
 def _view_epilog() -> str:
-    from .viewer import KEY_HELP
+    from .viewer_keys import KEY_HELP
 
     return """\
 examples:

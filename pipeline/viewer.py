@@ -26,20 +26,7 @@ from .render import BACKGROUND, boundary_edges, check_labels, face_heat, flat_sh
 
 log = logging.getLogger(__name__)
 
-#: ``(GLFW key codes, key names, method name, what it does)``, in the order the help lists them.
-KEYS = (
-    ((32,), "space", "toggle_play", "play / pause the animation"),
-    ((78, 262), "n / right", "step_forward", "next frame"),
-    ((80, 263), "p / left", "step_back", "previous frame"),
-    ((66,), "b", "toggle_boundaries", "part boundaries as lines on / off"),
-    ((72,), "h", "toggle_heat", "deformation heat map (each face's largest D_ij) / part colours"),
-    ((70,), "f", "toggle_features", "feature faces on / off"),
-    ((67,), "c", "toggle_coarse", "coarse / original mesh"),
-    ((81, 256), "q / esc", "close", "close the window"),
-)
-
-#: The key list as printed when the window opens (and for the CLI's ``--help``).
-KEY_HELP = "keys:\n" + "\n".join(f"  {names:<10} {what}" for _, names, _, what in KEYS) + "\n"
+from .viewer_keys import KEY_HELP, KEYS  # noqa: E402  (re-exported)
 
 _FEATURE_COLOR = np.array([0.05, 0.05, 0.05])
 
