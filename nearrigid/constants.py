@@ -24,9 +24,13 @@ MAX_SPLIT_ROUNDS = 20
 #: Integer scale for capacities handed to scipy's maximum_flow (it needs int32).
 MAXFLOW_CAPACITY_SCALE = 100_000
 
-#: Sec. 3.2 stops after this many influence regions in a row fall below ``stop_area`` (the paper
-#: stops at the first; one small pocket then ends the search while large unexplored parts remain).
-STOP_PATIENCE = 10
+#: Sec. 3.2 ends when no unblocked patch of ``stop_area`` is left, or after this many influence
+#: regions in a row fall below ``stop_area`` (the paper stops at the first: one small pocket found
+#: early then ends the search while large parts are unexplored).
+STOP_PATIENCE = 40
+
+#: Safety cap on influence regions tried in one pass of Sec. 3.2.
+MAX_REGION_TRIES = 600
 
 #: An influence region keeps the faces whose rotation stays within ``RIGID_SLACK * gamma`` of the
 #: mean rotation of the faces within ``sqrt(stop_area * area)`` of the feature face (a physical

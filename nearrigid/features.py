@@ -9,7 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
-from .constants import BAND_THICKNESS, HARMONIC_KEEP, RIGID_SLACK, STOP_PATIENCE
+from .constants import BAND_THICKNESS, HARMONIC_KEEP, MAX_REGION_TRIES, RIGID_SLACK, STOP_PATIENCE
 from .dual_graph import DualGraph
 from .paths import multi_source_distance
 from .rotations import closest_rotation
@@ -112,6 +112,22 @@ def _free_patch(adjacency: sp.csr_matrix, blocked, p: int) -> np.ndarray:
     mask[piece] = True
     ring = (adjacency @ mask.astype(np.float64)) > 0
     return np.flatnonzero(mask | ring)
+
+
+def _large_free_faces(adjacency: sp.csr_matrix, blocked, area, min_area: float) -> np.ndarray:
+    """Unblocked faces whose unblocked connected patch has at least ``min_area``.
+
+    Only such a patch can still yield an influence region that passes the stop test, so the
+    search ends when none is left rather than after a run of small regions elsewhere.
+    """
+    free = np.flatnonzero(~blocked)
+    out = np.zeros(len(blocked), dtype=bool)
+    if free.size == 0:
+        return out
+    n, comp = connected_components(adjacency[free][:, free], directed=False)
+    big = np.bincount(comp, weights=area[free], minlength=n) >= min_area
+    out[free[big[comp]]] = True
+    return out
 
 
 def _thickness(graph: DualGraph, region) -> float:
@@ -258,11 +274,16 @@ def extract_features(
     core_radius = np.sqrt(stop_area * total_area)
 
     def grow(blocked, reject_bands):
-        """Steps 2-4 until regions stay below ``stop_area``; ``blocked`` plays set A."""
+        """Steps 2-4 while a free patch could still hold a region of ``stop_area``; ``blocked`` plays A."""
         small = 0
-        while len(feats) < max_features and not blocked.all() and small < STOP_PATIENCE:
+        for _ in range(MAX_REGION_TRIES):
+            if len(feats) >= max_features or small >= STOP_PATIENCE:
+                break
+            candidates = _large_free_faces(adjacency, blocked, area, stop_area * total_area)
+            if not candidates.any():
+                break
             dist = multi_source_distance(W, np.flatnonzero(blocked))
-            p = int(np.argmax(np.where(blocked, -1.0, dist)))
+            p = int(np.argmax(np.where(candidates, dist, -1.0)))
             region = influence_region(V, F, _free_patch(adjacency, blocked, p), p, blocked, usable)
             region = _moving_with(graph, adjacency, region, p, rot, RIGID_SLACK * gamma, core_radius)
             # A band along the regions found so far (a joint ring) is not a part of its own.
