@@ -223,9 +223,12 @@ def extract_features(
     - an influence region is the harmonic region (1 on ``p``, 0 on A, keep > 0.01) cut down to
       the faces rotating with ``p``'s neighbourhood within ``RIGID_SLACK * gamma``
       (:func:`_moving_with`), so a gently bending spine or tail is not one "rigid" region;
-    - a region below ``stop_area`` is skipped (its faces join A) and the search stops after
-      ``STOP_PATIENCE`` such regions in a row, not at the first: one small pocket found early
-      would otherwise end the search while large parts are unexplored;
+    - a region below ``stop_area`` is skipped (its faces join A) rather than ending the search:
+      one small pocket found early would otherwise end it while large parts are unexplored. The
+      search ends when no unblocked patch of ``stop_area`` is left (candidates for ``p`` are
+      taken from such patches only), or after ``STOP_PATIENCE`` small regions in a row. Measured
+      on the subdivided horse ladder: K 30/30/26/32 over 17k-1.08M faces, against 20/10/20/15
+      when stopping after 10 small regions in a row;
     - with ``extend_into_A`` a second pass grows regions inside A itself, bounded by the regions
       found, so a long region that deforms everywhere (a lion's tail: all of it is in A) gets
       features; regions thinner than ``BAND_THICKNESS * sqrt(stop_area * area)`` (joint rings)
