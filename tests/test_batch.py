@@ -357,10 +357,14 @@ def alive(pid: int) -> bool:
 
 @pytest.fixture(scope="module")
 def interrupt_inputs(data, tmp_path_factory) -> list[Path]:
-    """Eight good items (copies), enough that a kill after the first lands is mid-batch."""
+    """Good items (copies), enough that a kill after the first lands is mid-batch.
+
+    Each takes ~0.2 s on an idle machine; with eight, a SIGINT taking effect a second late could
+    find the batch finished, so there are twenty-four.
+    """
     folder = tmp_path_factory.mktemp("many")
     paths = []
-    for i in range(8):
+    for i in range(24):
         src = data / ("chain.npz", "two_bone.npz")[i % 2]
         paths.append(folder / f"anim{i}.npz")
         shutil.copyfile(src, paths[-1])
