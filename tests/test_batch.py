@@ -371,10 +371,16 @@ def interrupt_inputs(data, tmp_path_factory) -> list[Path]:
     return paths
 
 
+def _default_sigint():
+    # A test run launched in the background (CI scripts, `cmd &`) inherits SIGINT ignored, and
+    # Python then installs no KeyboardInterrupt handler: give the batch the terminal's default.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def start_batch(inputs, out) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "pipeline.cli", "batch", *map(str, inputs), "-o", str(out), "-j", "1"],
                             cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint)
 
 
 def wait_for_first_item(proc, out: Path, names, timeout=120.0) -> list[str]:
