@@ -96,7 +96,8 @@ def part_colors(labels, pairs) -> np.ndarray:
     Notes
     -----
     Greedy graph colouring, largest degree first (Welsh-Powell order). Each part takes, among the
-    palette colours no neighbour uses, the one farthest in CIE Lab from its neighbours' colours;
+    palette colours no neighbour uses, the least used so far and among those the one farthest in
+    CIE Lab from its neighbours' colours;
     while ``K <= len(PALETTE)`` the candidates are the first ``K`` palette colours not yet taken by
     any part, so all parts differ and the set used is the best-separated one.
     Beyond that, colours are reused only between parts that do not touch, and the palette grows
@@ -135,13 +136,16 @@ def part_colors(labels, pairs) -> np.ndarray:
             used = np.concatenate([used, np.zeros(len(palette) - len(used), dtype=np.int64)])
             allowed = np.concatenate([allowed, np.ones(len(palette) - len(allowed), dtype=bool)])
         cand = np.flatnonzero(allowed)
+        if (cand < len(PALETTE)).any():
+            cand = cand[cand < len(PALETTE)]  # shades only when every base colour is taken nearby
         if taken:
             t = np.array(sorted(taken))
             dist = np.linalg.norm(lab[cand, None, :] - lab[None, t, :], axis=2).min(axis=1)
         else:
             dist = np.zeros(len(cand))
-        # Farthest from the neighbours first, then least used, then palette order.
-        best = cand[np.lexsort((cand, used[cand], -np.round(dist, 6)))[0]]
+        # Least used first (beyond 20 parts every palette colour gets its share instead of the
+        # four most extreme ones), then farthest from the neighbours, then palette order.
+        best = cand[np.lexsort((cand, -np.round(dist, 6), used[cand]))[0]]
         choice[part] = best
         used[best] += 1
     return palette[choice].copy()
