@@ -321,7 +321,9 @@ def test_a_dead_worker_and_an_exception_fail_only_their_items(data, first_run, t
     got = {o["name"]: o for o in summary.items}
     assert {n: o["status"] for n, o in got.items()} == {"chain": "failed", "quadruped": "done", "two_bone": "failed",
                                                         "chain_obj": "done"}
-    assert got["chain"]["error_kind"] == "internal" and "exit code 3" in got["chain"]["error"]
+    # The pool may notice the death before the exit status is known: either message is right.
+    assert got["chain"]["error_kind"] == "internal"
+    assert "exit code 3" in got["chain"]["error"] or "worker process died" in got["chain"]["error"]
     assert got["two_bone"]["error"] == "RuntimeError: bug in the algorithm"
     assert "Traceback" in got["two_bone"]["traceback"] and "broken" in got["two_bone"]["traceback"]
     assert summary.exit_code == 1
