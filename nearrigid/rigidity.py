@@ -8,6 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _validate
+from .rotations import closest_rotation
 
 
 @dataclass(frozen=True)
@@ -96,12 +97,8 @@ def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
         # H_k = sum_v (p - cP)(q - cQ)^T = sum p q^T - n cP cQ^T
         H = (W @ Q).reshape(K, 3, 3)
         H -= count[:, None, None] * cP[:, :, None] * cQ[:, None, :]
-        U, _, Vt = np.linalg.svd(H)
-        d = np.sign(np.linalg.det(np.swapaxes(Vt, 1, 2) @ np.swapaxes(U, 1, 2)))
-        d[d == 0] = 1.0
-        Dm = np.ones((K, 3))
-        Dm[:, 2] = d
-        Rt = np.swapaxes(Vt, 1, 2) @ (Dm[:, :, None] * np.swapaxes(U, 1, 2))
+        # Kabsch: the rotation maximising trace(R H) is the closest rotation to H^T.
+        Rt = closest_rotation(np.swapaxes(H, 1, 2))
         R[:, t] = Rt
         trans[:, t] = cQ - np.einsum("kab,kb->ka", Rt, cP)
     return R, trans

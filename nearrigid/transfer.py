@@ -22,6 +22,7 @@ import scipy.sparse.linalg as spla
 
 from . import _validate
 from .gradients import degenerate_faces, frame_gradients, reference_frames_inverse
+from .rotations import closest_rotation
 
 log = logging.getLogger(__name__)
 
@@ -79,15 +80,9 @@ def _kabsch_rotations(H: np.ndarray) -> np.ndarray:
 
     With ``H = sum w a b^T`` this is the rotation taking the ``a`` onto the ``b``: ``R a ~ b``.
     """
-    U, _, Wt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.matmul(U, Wt)))
-    d[d == 0] = 1.0
-    D = np.zeros(H.shape, dtype=np.float64)
-    D[..., 0, 0] = 1.0
-    D[..., 1, 1] = 1.0
-    D[..., 2, 2] = d
-    # R = W D U^T, i.e. the transpose of U D W^T.
-    return np.swapaxes(np.matmul(np.matmul(U, D), Wt), -1, -2)
+    # Maximising trace(R H) over rotations is the closest rotation to H^T (one SVD sign fix,
+    # kept in nearrigid.rotations).
+    return closest_rotation(np.swapaxes(np.asarray(H, dtype=np.float64), -1, -2))
 
 
 def rigid_motions(frames) -> tuple[np.ndarray, np.ndarray]:
