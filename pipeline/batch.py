@@ -552,11 +552,11 @@ def item_files(item: BatchItem) -> list[Path]:
     pipeline.errors.InputError
         As ``read_animation`` would: a missing path, an empty folder, a pattern matching nothing.
     """
-    from .readers import _expand_inputs, _resolve_reference
+    from .readers import expand_inputs, resolve_reference
 
-    files, _source, folder = _expand_inputs(item.read_arg)
+    files, _source, folder = expand_inputs(item.read_arg)
     if item.reference is not None:
-        files = files + [_resolve_reference(item.reference, folder)]
+        files = files + [resolve_reference(item.reference, folder)]
     return files
 
 

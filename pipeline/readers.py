@@ -954,7 +954,7 @@ def _folder_meshes(folder: Path) -> list[Path]:
     return natural_sorted(files)
 
 
-def _expand_inputs(inputs) -> tuple[list[Path], str, Path | None]:
+def expand_inputs(inputs) -> tuple[list[Path], str, Path | None]:
     """Files named by ``inputs``, the source description, and the folder if one was given."""
     if isinstance(inputs, (str, os.PathLike)):
         items = [inputs]
@@ -990,7 +990,8 @@ def _expand_inputs(inputs) -> tuple[list[Path], str, Path | None]:
     return unique, source, folder
 
 
-def _resolve_reference(reference, folder: Path | None) -> Path:
+def resolve_reference(reference, folder: Path | None) -> Path:
+    """The reference-pose file: ``reference`` as given, else looked up inside the input ``folder``."""
     rp = Path(reference)
     if not rp.exists() and folder is not None and (folder / rp).exists():
         rp = folder / rp
@@ -1077,8 +1078,8 @@ def read_animation(inputs, reference=None, progress: Progress | None = None,
         Naming the file and the problem (see the module notes), including a frame whose vertex
         count or faces differ from the reference's.
     """
-    files, source, folder = _expand_inputs(inputs)
-    ref_path = _resolve_reference(reference, folder) if reference is not None else None
+    files, source, folder = expand_inputs(inputs)
+    ref_path = resolve_reference(reference, folder) if reference is not None else None
     exts = [f.suffix.lower() for f in files]
     for f, e in zip(files, exts):
         if e not in MESH_EXTENSIONS + ANIMATION_EXTENSIONS:
