@@ -35,10 +35,12 @@ def nearest_faces(V_fine, F_fine, V_coarse, F_coarse) -> np.ndarray:
 
     Notes
     -----
-    Queries Open3D's ``RaycastingScene.compute_closest_points`` (an Embree BVH) at fine face
-    centroids. Open3D works in float32: both meshes are shifted by the coarse bounding-box centre
-    before the conversion, so precision depends on the mesh size, not on its distance from the
-    origin; faces closer than ~1e-7 of the mesh size are ties broken by Embree.
+    Queries libigl's ``point_mesh_squared_distance`` (an AABB tree, float64) at fine face
+    centroids. Equally distant coarse faces (a centroid on a shared coarse edge or vertex) are
+    ties that libigl breaks deterministically. Until 0.1 this used Open3D's
+    ``RaycastingScene.compute_closest_points``: float32, 30x slower on horse-gallop, and it chose
+    a different face for 68 of 16,843 fine faces, every one of them a tie (distances equal to
+    1e-17 of the diagonal); importing Open3D also cost 0.8 s of the 3 s command.
 
     Centroids alone were measured against the majority vote of 4 and 7 interior points per face
     on horse-gallop (16,843 fine -> 2,999 coarse faces): the chosen coarse face differs for 1.7%
@@ -50,25 +52,17 @@ def nearest_faces(V_fine, F_fine, V_coarse, F_coarse) -> np.ndarray:
     Ff = _validate.as_faces(F_fine, len(Vf), name="F_fine")
     Vc = _validate.as_vertices(V_coarse, name="V_coarse")
     Fc = _validate.as_faces(F_coarse, len(Vc), name="F_coarse")
-    if len(Fc) >= np.iinfo(np.uint32).max:
-        raise _validate.InputError(f"F_coarse: expected fewer than 2^32 - 1 faces, got {len(Fc)}")
+    if len(Fc) == 0:
+        raise _validate.InputError("F_coarse: expected at least one coarse face, got 0")
 
-    import open3d as o3d
+    import igl
 
-    centre = 0.5 * (Vc.min(axis=0) + Vc.max(axis=0))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.ascontiguousarray(Vc - centre, dtype=np.float32)),
-        o3d.core.Tensor(np.ascontiguousarray(Fc, dtype=np.uint32)),
-    )
-    centroids = Vf[Ff].mean(axis=1) - centre
-    result = scene.compute_closest_points(o3d.core.Tensor(np.ascontiguousarray(centroids, dtype=np.float32)))
-    nearest = result["primitive_ids"].numpy().astype(np.int64)
-    bad = nearest >= len(Fc)
-    if bad.any():
-        # Open3D reports "nothing found" as an invalid id (2^32 - 1); never seen, but never let it index.
+    centroids = Vf[Ff].mean(axis=1)
+    _, nearest, _ = igl.point_mesh_squared_distance(centroids, Vc, Fc)
+    nearest = np.asarray(nearest, dtype=np.int64).reshape(-1)
+    if nearest.shape != (len(Ff),) or (len(Ff) and (nearest.min() < 0 or nearest.max() >= len(Fc))):
         raise _validate.InputError(
-            f"F_coarse: no coarse face found for {int(bad.sum())} of {len(Ff)} fine faces "
+            f"F_coarse: no coarse face found for some of the {len(Ff)} fine faces "
             "(is the coarse mesh empty or not finite?)"
         )
     return nearest
@@ -94,7 +88,7 @@ def propagate_labels(V_fine, F_fine, V_coarse, F_coarse, coarse_labels) -> np.nd
 
     Notes
     -----
-    See :func:`nearest_faces` for the query and its float32 precision.
+    See :func:`nearest_faces` for the query and its ties.
     """
     nearest = nearest_faces(V_fine, F_fine, V_coarse, F_coarse)
     n_coarse = len(np.asarray(F_coarse))

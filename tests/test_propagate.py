@@ -83,19 +83,42 @@ def test_labels_follow_the_parent(horse):
     np.testing.assert_array_equal(floats, fine)
 
 
+def _distance_to_triangles(p, A, B, C):
+    """Exact distance from point ``p`` to each triangle (A, B, C): an independent brute force.
+
+    The closest point is the orthogonal projection when it falls inside the triangle, otherwise the
+    closest point on one of the three edges.
+    """
+    n = np.cross(B - A, C - A)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    q = p - np.sum((p - A) * n, axis=1, keepdims=True) * n
+    inside = np.ones(len(A), dtype=bool)
+    for P0, P1 in ((A, B), (B, C), (C, A)):
+        inside &= np.sum(np.cross(P1 - P0, q - P0) * n, axis=1) >= 0
+    best = np.where(inside, np.linalg.norm(p - q, axis=1), np.inf)
+    for P0, P1 in ((A, B), (B, C), (C, A)):
+        e = P1 - P0
+        s = np.clip(np.sum((p - P0) * e, axis=1) / np.sum(e * e, axis=1), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(p - (P0 + s[:, None] * e), axis=1))
+    return best
+
+
 def test_horse_fine_faces_find_a_closest_coarse_face(horse):
-    """Checked against libigl in float64: the chosen face is at the minimal distance."""
+    """Checked against a brute force over all coarse faces: the chosen face is at the minimal distance."""
     V, F, Vc, Fc = horse
     nearest = nearest_faces(V, F, Vc, Fc)
     assert nearest.shape == (len(F),) and nearest.dtype == np.int64
     assert nearest.min() >= 0 and nearest.max() < len(Fc)
     centroids = V[F].mean(axis=1)
-    best, _, _ = igl.point_mesh_squared_distance(centroids, Vc, Fc)
-    chosen = np.array([igl.point_mesh_squared_distance(centroids[i : i + 1], Vc, Fc[nearest[i] : nearest[i] + 1])[0][0] for i in range(0, len(F), 97)])
     diag = np.linalg.norm(V.max(axis=0) - V.min(axis=0))
-    np.testing.assert_allclose(np.sqrt(chosen), np.sqrt(best[::97]), rtol=0, atol=1e-5 * diag)
+    A, B, C = (Vc[Fc[:, k]] for k in range(3))
+    worst = 0.0
+    for i in range(0, len(F), 53):
+        d = _distance_to_triangles(centroids[i], A, B, C)
+        np.testing.assert_allclose(d[nearest[i]], d.min(), rtol=0, atol=1e-9 * diag)
+        worst = max(worst, d.min())
     # and the coarse mesh is close everywhere, so nothing is mapped across the body
-    assert np.sqrt(best.max()) < 0.01 * diag
+    assert worst < 0.01 * diag
 
 
 def test_inputs_are_not_mutated(horse):
