@@ -98,36 +98,39 @@ def influence_region(V, F, component_faces, p: int, in_A, usable) -> np.ndarray:
     return region
 
 
-def _free_patch(adjacency: sp.csr_matrix, blocked, p: int) -> np.ndarray:
+def _free_components(adjacency: sp.csr_matrix, blocked) -> np.ndarray:
+    """Connected patch of every unblocked face (edge adjacency), ``-1`` on blocked faces."""
+    free = np.flatnonzero(~blocked)
+    label = np.full(len(blocked), -1, dtype=np.int64)
+    if free.size:
+        _, label[free] = connected_components(adjacency[free][:, free], directed=False)
+    return label
+
+
+def _large_free_faces(patch: np.ndarray, area, min_area: float) -> np.ndarray:
+    """Unblocked faces whose unblocked patch (``patch`` from :func:`_free_components`) has ``min_area``.
+
+    Only such a patch can still yield an influence region that passes the stop test, so the
+    search ends when none is left rather than after a run of small regions elsewhere.
+    """
+    free = patch >= 0
+    if not free.any():
+        return free
+    big = np.bincount(patch[free], weights=area[free]) >= min_area
+    out = np.zeros(len(patch), dtype=bool)
+    out[free] = big[patch[free]]
+    return out
+
+
+def _free_patch(adjacency: sp.csr_matrix, patch: np.ndarray, p: int) -> np.ndarray:
     """The unblocked faces edge-connected to ``p`` plus the blocked ring around them.
 
     The harmonic field is 0 on blocked faces, so solving on this patch instead of the whole
     component gives the same region at a fraction of the cost as the blocked set grows.
     """
-    free = np.flatnonzero(~blocked)
-    sub = adjacency[free][:, free]
-    local = int(np.searchsorted(free, p))
-    piece = free[breadth_first_order(sub, local, directed=False, return_predecessors=False)]
-    mask = np.zeros(adjacency.shape[0], dtype=bool)
-    mask[piece] = True
+    mask = patch == patch[p]
     ring = (adjacency @ mask.astype(np.float64)) > 0
     return np.flatnonzero(mask | ring)
-
-
-def _large_free_faces(adjacency: sp.csr_matrix, blocked, area, min_area: float) -> np.ndarray:
-    """Unblocked faces whose unblocked connected patch has at least ``min_area``.
-
-    Only such a patch can still yield an influence region that passes the stop test, so the
-    search ends when none is left rather than after a run of small regions elsewhere.
-    """
-    free = np.flatnonzero(~blocked)
-    out = np.zeros(len(blocked), dtype=bool)
-    if free.size == 0:
-        return out
-    n, comp = connected_components(adjacency[free][:, free], directed=False)
-    big = np.bincount(comp, weights=area[free], minlength=n) >= min_area
-    out[free[big[comp]]] = True
-    return out
 
 
 def _thickness(graph: DualGraph, region) -> float:
@@ -282,12 +285,13 @@ def extract_features(
         for _ in range(MAX_REGION_TRIES):
             if len(feats) >= max_features or small >= STOP_PATIENCE:
                 break
-            candidates = _large_free_faces(adjacency, blocked, area, stop_area * total_area)
+            patch = _free_components(adjacency, blocked)
+            candidates = _large_free_faces(patch, area, stop_area * total_area)
             if not candidates.any():
                 break
             dist = multi_source_distance(W, np.flatnonzero(blocked))
             p = int(np.argmax(np.where(candidates, dist, -1.0)))
-            region = influence_region(V, F, _free_patch(adjacency, blocked, p), p, blocked, usable)
+            region = influence_region(V, F, _free_patch(adjacency, patch, p), p, blocked, usable)
             region = _moving_with(graph, adjacency, region, p, rot, RIGID_SLACK * gamma, core_radius)
             # A band along the regions found so far (a joint ring) is not a part of its own.
             band = reject_bands and _thickness(graph, region) < BAND_THICKNESS * core_radius

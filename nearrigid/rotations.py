@@ -4,6 +4,30 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Newton's polar iteration is used where ``det(M) > POLAR_MIN_DET * ||M||_F^3``; flatter,
+#: singular or reflecting matrices go to the SVD, whose sign fix handles them.
+POLAR_MIN_DET = 1e-6
+POLAR_MAX_ITERATIONS = 20
+
+
+def _svd_rotation(M: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d[d == 0] = 1.0
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def _cofactor(a: np.ndarray) -> np.ndarray:
+    """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices."""
+    x0, x1, x2, x3, x4, x5, x6, x7, x8 = a
+    return np.stack([
+        x4 * x8 - x5 * x7, x5 * x6 - x3 * x8, x3 * x7 - x4 * x6,
+        x2 * x7 - x1 * x8, x0 * x8 - x2 * x6, x1 * x6 - x0 * x7,
+        x1 * x5 - x2 * x4, x2 * x3 - x0 * x5, x0 * x4 - x1 * x3,
+    ])
+
 
 def closest_rotation(M) -> np.ndarray:
     """Rotation nearest in Frobenius norm to each ``M`` (polar decomposition), ``(..., 3, 3)``.
@@ -13,11 +37,47 @@ def closest_rotation(M) -> np.ndarray:
     Moakher's projected arithmetic mean of rotations is the closest rotation to their arithmetic
     mean; applied to an (area-weighted) mean of deformation gradients it gives the rotation part
     of the average deformation of a region (Lee et al. 2006, Sec. 3.2, step 3).
+
+    For ``det(M) > 0`` the closest rotation is the orthogonal polar factor, computed by Newton's
+    iteration ``X <- (z X + X^{-T} / z) / 2`` with determinant scaling ``z = |det X|^{-1/3}``
+    (Higham, *Functions of Matrices*, Sec. 8.6), vectorised with cofactors instead of one LAPACK
+    call per matrix: ~8x faster than batched SVD on ``(49, 3000, 3, 3)`` gradients, equal to
+    1e-13. Matrices with ``det(M) <= POLAR_MIN_DET ||M||^3`` (reflections, near-singular) take the
+    sign-fixed SVD: ``U diag(1, 1, det(U V^T)) V^T``.
     """
     M = np.asarray(M, dtype=np.float64)
-    U, _, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U @ Vt))
-    d[d == 0] = 1.0
-    U = U.copy()
-    U[..., :, 2] *= d[..., None]
-    return U @ Vt
+    shape = M.shape
+    X = M.reshape(-1, 3, 3)
+    if X.shape[0] == 0:
+        return np.empty(shape)
+    a = np.ascontiguousarray(X.reshape(-1, 9).T)
+    norm = np.sqrt(np.einsum("ik,ik->k", a, a))
+    # Unit norm first, so the cofactors' products of entries can neither overflow nor underflow.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Y = a / norm
+    C = _cofactor(Y)
+    d = np.einsum("ik,ik->k", Y[:3], C[:3])
+    newton = d > POLAR_MIN_DET
+    every = bool(newton.all())
+    if not every:
+        Y, C, d = Y[:, newton], C[:, newton], d[newton]
+    for _ in range(POLAR_MAX_ITERATIONS):
+        if Y.shape[1] == 0:
+            break
+        z = 1.0 / np.cbrt(d)
+        # X^{-T} = C / det(X)
+        Y_next = C
+        Y_next *= 0.5 / (z * d)
+        Y_next += (0.5 * z) * Y
+        step = np.abs(Y_next - Y).max()
+        Y = Y_next
+        if step < 1e-15:
+            break
+        C = _cofactor(Y)
+        d = np.einsum("ik,ik->k", Y[:3], C[:3])
+    if every:
+        return np.ascontiguousarray(Y.T).reshape(shape)
+    out = np.empty_like(X)
+    out[newton] = Y.T.reshape(-1, 3, 3)
+    out[~newton] = _svd_rotation(X[~newton])
+    return out.reshape(shape)

@@ -1,0 +1,79 @@
+"""nearrigid.rotations.closest_rotation: the polar factor, checked without trusting any one method."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nearrigid.rotations import _svd_rotation, closest_rotation
+
+
+def _random_rotations(rng, k):
+    q = rng.normal(size=(k, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], 1)
+
+
+def _assert_rotations(R):
+    I = np.broadcast_to(np.eye(3), R.shape)
+    np.testing.assert_allclose(np.swapaxes(R, -1, -2) @ R, I, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, rtol=0, atol=1e-12)
+
+
+def test_rotation_times_stretch_returns_the_rotation():
+    """M = R S with S symmetric positive definite: the polar factor is exactly R."""
+    rng = np.random.default_rng(1)
+    R = _random_rotations(rng, 500)
+    A = rng.normal(size=(500, 3, 3))
+    S = np.swapaxes(A, 1, 2) @ A + 0.05 * np.eye(3)
+    np.testing.assert_allclose(closest_rotation(R @ S), R, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 0.3, 1.0, 4.0])
+def test_nearer_than_any_other_rotation(scale):
+    """The Frobenius-closest property itself, against many random rotations (reflections included)."""
+    rng = np.random.default_rng(2)
+    M = np.eye(3) + scale * rng.normal(size=(200, 3, 3))
+    R = closest_rotation(M)
+    _assert_rotations(R)
+    Q = _random_rotations(rng, 300)
+    best = np.linalg.norm(R - M, axis=(1, 2))
+    others = np.linalg.norm(Q[None] - M[:, None], axis=(2, 3)).min(axis=1)
+    assert np.all(best <= others + 1e-12)
+    # and it is the sign-fixed SVD's answer
+    np.testing.assert_allclose(R, _svd_rotation(M), rtol=0, atol=1e-9)
+
+
+def test_degenerate_and_extreme_matrices():
+    rng = np.random.default_rng(3)
+    R0 = _random_rotations(rng, 1)[0]
+    cases = np.stack([
+        np.eye(3) * 1e-300,               # norm underflows
+        np.eye(3) * 1e200,                # cofactors would overflow unscaled
+        np.diag([1.0, 1.0, -1.0]),        # a reflection: closest rotation flips the smallest axis
+        np.diag([3.0, 2.0, 0.0]),         # singular
+        np.zeros((3, 3)),
+        R0 * 1e-160,
+    ])
+    R = closest_rotation(cases)
+    _assert_rotations(R)
+    np.testing.assert_allclose(R[:3], np.broadcast_to(np.eye(3), (3, 3, 3)), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(R[3], np.eye(3), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(R[5], R0, rtol=0, atol=1e-12)
+
+
+def test_shapes_and_inputs_kept():
+    rng = np.random.default_rng(4)
+    M = np.eye(3) + 0.2 * rng.normal(size=(4, 5, 3, 3))
+    M.setflags(write=False)
+    keep = M.copy()
+    R = closest_rotation(M)
+    assert R.shape == (4, 5, 3, 3) and R.flags.c_contiguous and R.dtype == np.float64
+    np.testing.assert_array_equal(M, keep)
+    np.testing.assert_allclose(closest_rotation(M[1, 2]), R[1, 2], rtol=0, atol=1e-14)
+    assert closest_rotation(np.empty((0, 3, 3))).shape == (0, 3, 3)
