@@ -15,6 +15,8 @@ import numpy as np
 
 import nearrigid
 from nearrigid import SegmentParams
+from nearrigid.clustering import merge_small_parts
+from nearrigid.constants import SMALL_PART_FRACTION
 
 from .animation import Animation
 
@@ -176,6 +178,9 @@ def segment_animation(anim: Animation, params: PipelineParams | None = None, pro
             timings["refine"] = time.perf_counter() - t0
         else:
             labels = nearrigid.merge_islands(graph, labels, keep=fine_features)
+        # The fine cuts can squeeze a coarse part to a few faces (a sliver at a joint): the same
+        # size rule as on the coarse mesh hands it to a neighbour.
+        labels = merge_small_parts(graph, labels, SMALL_PART_FRACTION * params.segment.stop_area * graph.face_area.sum())
         pairs = graph.pairs
         labels = nearrigid._validate.compact_labels(labels)
         K = int(labels.max()) + 1

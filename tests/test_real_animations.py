@@ -51,6 +51,16 @@ def test_horse_gallop_default_parts(horse, horse_default):
     assert tail_tip != body, "the tail must be cut from the body"
 
 
+def test_horse_gallop_has_no_sliver_parts(horse, horse_default):
+    """The fine boundary cuts may not leave a part of a few faces: each keeps the coarse size rule."""
+    from nearrigid.constants import SMALL_PART_FRACTION
+
+    g = nearrigid.dual_graph(horse.frames[0], horse.faces)
+    part_area = np.bincount(horse_default.labels, weights=g.face_area)
+    smallest = part_area.min() / g.face_area.sum()
+    assert smallest >= SMALL_PART_FRACTION * PipelineParams().segment.stop_area, smallest
+
+
 def test_horse_gallop_coarse_path_is_as_rigid_as_the_full_resolution_run(horse, horse_default):
     full = segment_animation(horse, PipelineParams(simplify=False))
     assert _one_patch_per_part(horse.frames, horse.faces, full.labels)
