@@ -150,14 +150,16 @@ def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma, core_radius
     faces whose rotation stays, in every frame, within ``gamma`` (squared Frobenius distance) of
     the projected mean rotation of the region's faces within ``core_radius`` of ``p`` — a
     physical radius, so the test means the same on coarse and fine tessellations, and a mean, so
-    one noisy face cannot decide it.
+    one noisy face cannot decide it. ``rot`` is ``(m, T * 9)``: each face's rotations, row-major.
     """
-    in_region = np.zeros(graph.n_faces, dtype=bool)
-    in_region[region] = True
-    core = in_region & (np.linalg.norm(graph.centroids - graph.centroids[p], axis=1) <= core_radius)
-    core[p] = True
-    ref = closest_rotation(np.einsum("f,tfab->tab", graph.face_area[core], rot[:, core]))
-    d = ((rot[:, region] - ref[:, None]) ** 2).sum(axis=(2, 3)).max(axis=0)
+    region = np.asarray(region, dtype=np.int64)
+    offset = graph.centroids[region] - graph.centroids[p]
+    near = np.einsum("fk,fk->f", offset, offset)
+    core = np.union1d(region[near <= core_radius**2], [p])
+    T = rot.shape[1] // 9
+    ref = closest_rotation((graph.face_area[core] @ rot[core]).reshape(T, 3, 3)).reshape(T * 9)
+    # Both are rotations: ||R - Q||_F^2 = 6 - 2 <R, Q>, per frame; the largest over frames.
+    d = 6.0 - 2.0 * np.einsum("rtk,tk->rt", rot[region].reshape(len(region), T, 9), ref.reshape(T, 9)).min(axis=1)
     keep = region[d <= gamma]
     if p not in keep:
         keep = np.append(keep, p)
@@ -248,7 +250,8 @@ def extract_features(
     comp_faces = np.split(np.argsort(comp, kind="stable"), np.cumsum(np.bincount(comp, minlength=n_comp))[:-1])
     A0 = deformable_faces(graph, D, epsilon, D_scale)
     in_A = A0.copy()
-    rot = closest_rotation(M)
+    # Face-major (m, T * 9): one contiguous row per face for the many region gathers below.
+    rot = np.ascontiguousarray(np.moveaxis(closest_rotation(M), 0, 1)).reshape(m, -1)
     adjacency = graph.matrix(1.0)
     # Per partition: area-weighted sum of gradients (T, 3, 3) and its projected rotation.
     part_sum: list[np.ndarray] = []

@@ -40,7 +40,9 @@ class PooledDeformation:
     fine_D : (E_f,) float64
         Eq. 4 on the original mesh.
     coarse_gradients : (T, m_c, 3, 3) float64
-        Area-weighted mean of the original faces' gradients per coarse face and frame.
+        Area-weighted mean of the original faces' gradients per coarse face and frame (faces
+        nearest to it); a coarse face no original face maps to takes the gradients of the
+        original face nearest to its centroid.
     coarse_D : (E_c,) float64
         For each coarse dual edge ``(i, j)``: the largest fine ``D`` on any fine dual edge whose
         faces both map into ``{i, j}`` (inside ``i``, inside ``j`` or across them). A joint that
@@ -148,7 +150,19 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
     fine = dual_graph(X0, F) if fine_graph is None else fine_graph
     m = len(F)
     mc = coarse_graph.n_faces
-    S = sp.csr_matrix((fine.face_area, (cof, np.arange(m))), shape=(mc, m))
+    rows, cols, vals = cof, np.arange(m), fine.face_area
+    empty = np.flatnonzero(np.bincount(cof, minlength=mc) == 0)
+    if empty.size:
+        # A coarse face that is no original face's nearest (a sliver, a fold) would pool nothing,
+        # a zero gradient that reads as a rotation unlike every neighbour's: it takes the gradients
+        # of the original face nearest to its centroid instead.
+        from scipy.spatial import cKDTree
+
+        _, nearest = cKDTree(fine.centroids).query(coarse_graph.centroids[empty])
+        rows = np.concatenate([rows, empty])
+        cols = np.concatenate([cols, np.asarray(nearest, dtype=np.int64)])
+        vals = np.concatenate([vals, np.ones(empty.size)])
+    S = sp.csr_matrix((vals, (rows, cols)), shape=(mc, m))
     weight = np.asarray(S.sum(axis=1)).ravel()
     weight[weight <= 0] = 1.0
     T = len(frames)

@@ -19,14 +19,23 @@ def _svd_rotation(M: np.ndarray) -> np.ndarray:
     return U @ Vt
 
 
-def _cofactor(a: np.ndarray) -> np.ndarray:
+def _cofactor(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices."""
-    x0, x1, x2, x3, x4, x5, x6, x7, x8 = a
-    return np.stack([
-        x4 * x8 - x5 * x7, x5 * x6 - x3 * x8, x3 * x7 - x4 * x6,
-        x2 * x7 - x1 * x8, x0 * x8 - x2 * x6, x1 * x6 - x0 * x7,
-        x1 * x5 - x2 * x4, x2 * x3 - x0 * x5, x0 * x4 - x1 * x3,
-    ])
+    out = np.empty_like(a) if out is None else out
+    tmp = np.empty_like(a[0])
+    for row, (p, q, r, s) in enumerate(_COFACTOR_TERMS):
+        np.multiply(a[p], a[q], out=out[row])
+        np.multiply(a[r], a[s], out=tmp)
+        out[row] -= tmp
+    return out
+
+
+#: Entry ``row`` of the cofactor matrix is ``a[p] a[q] - a[r] a[s]`` (row-major 3x3 indices).
+_COFACTOR_TERMS = (
+    (4, 8, 5, 7), (5, 6, 3, 8), (3, 7, 4, 6),
+    (2, 7, 1, 8), (0, 8, 2, 6), (1, 6, 0, 7),
+    (1, 5, 2, 4), (2, 3, 0, 5), (0, 4, 1, 3),
+)
 
 
 def closest_rotation(M) -> np.ndarray:

@@ -58,3 +58,19 @@ def test_segment_accepts_pooled_inputs_and_checks_their_shapes(two_bone):
         nearrigid.segment(X, F, gradients=pooled.coarse_gradients[:, :-1])
     with pytest.raises(ValueError, match="deformation"):
         nearrigid.segment(X, F, deformation=-pooled.coarse_D)
+
+
+def test_coarse_face_without_original_faces_takes_its_nearest_faces_gradients(two_bone):
+    """No coarse face pools a zero gradient: an empty one copies the original face nearest to it."""
+    X, F = two_bone.frames, two_bone.faces
+    X2, F2, parent = _subdivide(X, F)
+    coarse = dual_graph(X[0], F)
+    empty = int(np.argmax(coarse.face_area))
+    # Hand the empty face's children to a neighbour, as a nearest-face query can.
+    neighbour = int(coarse.pairs[np.flatnonzero((coarse.pairs == empty).any(axis=1))[0]].sum() - empty)
+    mapping = np.where(parent == empty, neighbour, parent)
+    pooled = pool_deformation(X2, F2, coarse, mapping)
+    fine = dual_graph(X2[0], F2)
+    nearest = int(np.argmin(np.linalg.norm(fine.centroids - coarse.centroids[empty], axis=1)))
+    np.testing.assert_allclose(pooled.coarse_gradients[:, empty], deformation_gradients(X2, F2)[:, nearest], atol=1e-12)
+    assert np.all(np.linalg.norm(pooled.coarse_gradients, axis=(2, 3)) > 0.5)
