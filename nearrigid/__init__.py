@@ -4,18 +4,46 @@ Arrays in, arrays out: ``frames (T, n, 3) float64`` with ``frames[0]`` the refer
 ``faces (m, 3) int64``. No file formats and no Open3D here; see ``pipeline`` for those.
 """
 
+from importlib import import_module
+
 from ._validate import InputError
 from .boundary import cut_capacities, refine_boundaries, smooth_boundaries
 from .clustering import cluster_faces, merge_islands
-from .compare import adjusted_rand_index
 from .dual_graph import DualGraph, combined_weights, deformation_distance, dual_graph, robust_mean
 from .features import Features, extract_features
 from .pooling import PooledDeformation, pool_deformation
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
 from .rigidity import RigidityError, fit_rigid_motions, rigidity_error, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
-from .synthetic import SyntheticAnimation, articulated_animation, two_bone_bend
-from .transfer import DeformationTransfer
+
+#: Names imported from their module on first use (PEP 562): the segmentation never needs them,
+#: and ``synthetic`` alone pulls in ``scipy.ndimage`` (about 0.1 s of every command's start).
+_LAZY = {
+    "adjusted_rand_index": "compare",
+    "SyntheticAnimation": "synthetic",
+    "articulated_animation": "synthetic",
+    "two_bone_bend": "synthetic",
+    "DeformationTransfer": "transfer",
+}
+
+#: Their modules, which ``import nearrigid`` used to load too (``nearrigid.transfer.transfer``).
+_LAZY_MODULES = frozenset(_LAZY.values())
+
+
+def __getattr__(name: str):
+    if name in _LAZY_MODULES:
+        return import_module(f".{name}", __name__)  # the import binds it as an attribute
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(f".{module}", __name__), name)
+    globals()[name] = value  # later look-ups skip this hook
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY) | _LAZY_MODULES)
+
 
 __all__ = [
     "DeformationTransfer",

@@ -55,6 +55,20 @@ class PooledDeformation:
     coarse_D: np.ndarray
 
 
+def _nearest_points(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Index of the nearest of ``points (n, 3)`` to each of ``queries (k, 3)``.
+
+    Brute force for a few queries (typically tens of empty coarse faces; importing and building
+    a k-d tree costs more), ``cKDTree`` beyond.
+    """
+    if len(queries) * len(points) > 50_000_000:
+        from scipy.spatial import cKDTree
+
+        return np.asarray(cKDTree(points).query(queries)[1], dtype=np.int64)
+    sq = np.einsum("ij,ij->i", points, points)
+    return np.asarray([int(np.argmin(sq - 2.0 * (points @ q))) for q in queries], dtype=np.int64)
+
+
 def _blocks(n: int, size: int):
     return [(a, min(a + size, n)) for a in range(0, n, size)]
 
@@ -156,9 +170,7 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
         # A coarse face that is no original face's nearest (a sliver, a fold) would pool nothing,
         # a zero gradient that reads as a rotation unlike every neighbour's: it takes the gradients
         # of the original face nearest to its centroid instead.
-        from scipy.spatial import cKDTree
-
-        _, nearest = cKDTree(fine.centroids).query(coarse_graph.centroids[empty])
+        nearest = _nearest_points(fine.centroids, coarse_graph.centroids[empty])
         rows = np.concatenate([rows, empty])
         cols = np.concatenate([cols, np.asarray(nearest, dtype=np.int64)])
         vals = np.concatenate([vals, np.ones(empty.size)])

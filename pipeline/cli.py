@@ -285,7 +285,23 @@ def _run_transfer(args: argparse.Namespace) -> int:
     return 0
 
 
-from . import batch as _batch  # noqa: E402  (standard library only at import time)
+def _batch():
+    """``pipeline.batch``, imported when ``batch`` is the command (about 30 ms of every start otherwise)."""
+    from . import batch
+
+    return batch
+
+
+def _batch_epilog() -> str:
+    return _batch().EPILOG
+
+
+def _setup_batch(p: argparse.ArgumentParser) -> None:
+    _batch().setup(p)
+
+
+def _run_batch(args: argparse.Namespace) -> int:
+    return _batch().run(args)
 
 
 # ----------------------------------------------------------------------------- render and view
@@ -416,9 +432,9 @@ COMMANDS: dict[str, Command] = {
                     "OUTROOT/<name>/, exactly as `segment` would, on a local process pool or a Dask cluster. "
                     "Items already done with unchanged inputs and parameters are skipped; failures are "
                     "recorded in OUTROOT/batch-summary.json and the rest go on.",
-        epilog=_batch.EPILOG,
-        setup=_batch.setup,
-        run=_batch.run,
+        epilog=_batch_epilog,
+        setup=_setup_batch,
+        run=_run_batch,
     ),
 }
 
@@ -444,14 +460,40 @@ def _version() -> str:
         return "unknown"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``nearrigid`` parser with every command of :data:`COMMANDS`."""
+class _VersionAction(argparse.Action):
+    """``--version``: looks the version up only when asked (``importlib.metadata`` costs ~20 ms)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show program's version number and exit"):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{parser.prog} {_version()}")  # stdout, as argparse's own "version" action
+        parser.exit()
+
+
+def _command_in(argv: list) -> str | None:
+    """The subcommand ``argv`` names: its first word not starting with ``-`` (the top-level
+    options take no values), or None."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``nearrigid`` parser with every command of :data:`COMMANDS`.
+
+    Parameters
+    ----------
+    only : str, optional
+        Declare the arguments of this command alone (``main`` passes the one being run, so a
+        run does not import what the others' ``setup`` needs); every command is still listed in
+        ``--help``. Default, or a name not in :data:`COMMANDS`: all of them.
+    """
     fmt = argparse.RawDescriptionHelpFormatter
     parser = argparse.ArgumentParser(
         prog=PROG, formatter_class=fmt, epilog=MAIN_EPILOG,
         description="Segment animated triangle meshes into near-rigid parts (Lee, Wang & Chen 2006).",
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action=_VersionAction)
     parser.add_argument("--debug", action="store_true", help="show tracebacks and DEBUG logs")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-q", "--quiet", action="store_true", help="no progress bars, log lines or summary; only errors")
@@ -459,7 +501,11 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show tracebacks and DEBUG logs")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    setup = set(COMMANDS) if only not in COMMANDS else {only}
     for name, cmd in COMMANDS.items():
+        if name not in setup:
+            sub.add_parser(name, help=cmd.help, add_help=False)  # listed, never parsed
+            continue
         p = sub.add_parser(name, help=cmd.help, description=cmd.description,
                            epilog=cmd.epilog() if callable(cmd.epilog) else cmd.epilog,
                            formatter_class=fmt, parents=[common])
@@ -490,9 +536,27 @@ def _user_error(exc: BaseException) -> str | None:
 
 
 def main(argv=None) -> int:
-    """Run ``nearrigid`` with ``argv`` (default ``sys.argv[1:]``) and return the exit code."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
+    """Run ``nearrigid`` with ``argv`` (default ``sys.argv[1:]``) and return the exit code.
+
+    Without ``argv`` (the ``nearrigid`` program, ``python -m pipeline.cli``) the process is
+    about to exit when this returns, and :func:`gc.freeze` is called first: the interpreter's
+    shutdown then skips re-scanning every object scipy and the run created for cycles (about
+    60 ms of each command). Shutdown is otherwise the normal one (``atexit``, flushing, module
+    clean-up); only ``__del__`` of objects left in reference cycles may not run, which Python
+    does not promise at exit anyway.
+    """
+    if argv is None:
+        try:
+            return _main(list(sys.argv[1:]))
+        finally:
+            import gc
+
+            gc.freeze()
+    return _main(list(argv))
+
+
+def _main(argv: list) -> int:
+    parser = build_parser(only=_command_in(argv))
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, usage errors

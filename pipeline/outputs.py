@@ -212,7 +212,7 @@ def _write_parts(folder: Path, V, F, labels, colors) -> list[str]:
     return names + ["index.npz"]
 
 
-def _write_all(folder: Path, anim, result, params, parts: bool) -> tuple[list[str], np.ndarray]:
+def _write_all(folder: Path, anim, result, params, parts: bool) -> tuple[list[str], np.ndarray, np.ndarray]:
     V0, F = anim.frames[0], anim.faces
     labels = np.asarray(result.labels, dtype=np.int64)
     K = int(labels.max()) + 1
@@ -261,7 +261,7 @@ def _write_all(folder: Path, anim, result, params, parts: bool) -> tuple[list[st
         files.append("coarse.npz")
     if parts:
         files += [f"parts/{n}" for n in _write_parts(folder / "parts", V0, F, labels, colors)]
-    return files, colors
+    return files, colors, vertex_part
 
 
 def _warn_leftovers(parent: Path, name: str) -> None:
@@ -345,9 +345,9 @@ def write_results(outdir, anim, result, params, parts: bool = False, force: bool
     t0 = time.perf_counter()
     os.mkdir(tmp)
     try:
-        files, colors = _write_all(tmp, anim, result, params, parts)
+        files, colors, vertex_part = _write_all(tmp, anim, result, params, parts)
         timings = {**extra_timings, **result.timings, "write": time.perf_counter() - t0}
-        report = build_report(anim, result, params, timings, colors=colors)
+        report = build_report(anim, result, params, timings, colors=colors, vertex_part=vertex_part)
         report.update(extra)
         report["outputs"] = {"dir": str(target), "files": ["report.json"] + files}
         write_json(tmp / "report.json", report)

@@ -84,7 +84,7 @@ def face_areas(V, F) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
 
-def build_report(anim, result, params, timings: dict | None = None, colors=None) -> dict:
+def build_report(anim, result, params, timings: dict | None = None, colors=None, vertex_part=None) -> dict:
     """Everything ``report.json`` says about one segmentation (see the module docstring).
 
     Parameters
@@ -101,6 +101,9 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None)
         top-level stages, i.e. the keys without a dot).
     colors : (K, 3) float64 in [0, 1], optional
         Part colours, recorded as ``#rrggbb`` per part.
+    vertex_part : (n,) int64, optional
+        :func:`nearrigid.vertex_labels` of the reference pose and ``result.labels``, when the
+        caller has it already (``write_results`` does); computed otherwise.
 
     Returns
     -------
@@ -114,7 +117,9 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None)
     part_area = np.bincount(labels, weights=area, minlength=K)
     total_area = float(area.sum())
     part_faces = np.bincount(labels, minlength=K)
-    vertex_part = nearrigid.vertex_labels(V0, F, labels)
+    if vertex_part is None:
+        vertex_part = nearrigid.vertex_labels(V0, F, labels)
+    vertex_part = np.asarray(vertex_part, dtype=np.int64)
     part_vertices = np.bincount(vertex_part[vertex_part >= 0], minlength=K)
     per_part_error = np.asarray(result.rigidity.per_part, dtype=np.float64)
     n_features = [int(len(f)) for f in result.feature_faces] + [0] * max(0, K - len(result.feature_faces))
