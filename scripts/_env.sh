@@ -29,5 +29,8 @@ if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; 
   "$VENV/bin/python" -m pip install -q -e "$ROOT[test]" >&2
   echo "$want" > "$stamp"
 fi
+# Byte-compile our own sources: environments that set PYTHONDONTWRITEBYTECODE (this one does)
+# would otherwise recompile them on every start, ~50 ms of a 2 s command. Up to date: ~30 ms.
+"$VENV/bin/python" -m compileall -q "$ROOT/nearrigid" "$ROOT/pipeline" >/dev/null || true
 export PATH="$VENV/bin:$PATH"
 export PYTHONNOUSERSITE=1
