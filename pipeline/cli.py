@@ -48,14 +48,24 @@ class Command(NamedTuple):
 # ----------------------------------------------------------------------------- argument types
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
+def _int_at_least(minimum: int, what: str, bound: str) -> Callable[[str], int]:
+    """An argparse type: an integer of at least ``minimum``; "expected <what>" when ``text`` is not
+    an integer, "expected <bound>" when it is too small."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"expected {bound}, got {v}")
+        return v
+
+    return parse
+
+
+_positive_int = _int_at_least(1, "a positive integer", "a positive integer")
+_worker_count = _int_at_least(0, "a number of workers", "0 or more workers")  # batch --jobs: 0 = in-process
 
 
 def _finite_float(text: str) -> float:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import batch
+from pipeline import batch, batch_items
 from pipeline.cli import main
 from pipeline.errors import InputError
 from pipeline.outputs import REQUIRED_FILES, load_results
@@ -518,9 +518,9 @@ def test_names_are_safe_unique_and_deterministic(tmp_path):
     assert names[str(tmp_path / "a" / "run 1.npz")] == "run_1"
     again = {str(it.inputs[0]): it.name for it in batch.collect_items(paths[::-1])}
     assert again == names
-    assert batch._safe_name("../we!rd name") == "we_rd_name" and batch._safe_name("...") == "item"
-    long = batch._safe_name("x" * 300)
-    assert len(long) <= 96 and long != batch._safe_name("x" * 301)
+    assert batch_items._safe_name("../we!rd name") == "we_rd_name" and batch_items._safe_name("...") == "item"
+    long = batch_items._safe_name("x" * 300)
+    assert len(long) <= 96 and long != batch_items._safe_name("x" * 301)
     # The same animation reached twice is one item.
     assert len(batch.collect_items([tmp_path / "a", tmp_path / "a" / "run 1.npz"])) == 1
 

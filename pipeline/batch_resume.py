@@ -1,0 +1,183 @@
+"""Resume: an item's content hash and the skip / run / fail decision of :func:`plan`.
+
+An item's hash (:func:`item_hash`) is the sha256 of its input files' names and bytes (streamed;
+for a folder every mesh file in natural order, the reference pose included), of the canonical JSON
+of its parameters (:func:`params_json`) and of the nearrigid version. An item whose
+``report.json`` records the same hash and whose listed output files all exist is skipped; anything
+else is (re)computed. Standard library only at import time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+import shutil
+from pathlib import Path
+from typing import Sequence
+
+from .batch_items import BatchItem
+from .batch_task import classify_error
+
+log = logging.getLogger(__name__)
+
+#: Bumped when the hash recipe changes (every item is then recomputed once).
+HASH_VERSION = 1
+
+
+def nearrigid_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("nearrigid")
+    except Exception:  # running from a source tree that is not installed
+        return "unknown"
+
+
+def item_files(item: BatchItem) -> list[Path]:
+    """The files ``read_animation`` reads for ``item``: frames in order, then the reference.
+
+    Raises
+    ------
+    pipeline.errors.InputError
+        As ``read_animation`` would: a missing path, an empty folder, a pattern matching nothing.
+    """
+    from .readers import expand_inputs, resolve_reference
+
+    files, _source, folder = expand_inputs(item.read_arg)
+    if item.reference is not None:
+        files = files + [resolve_reference(item.reference, folder)]
+    return files
+
+
+def _file_digest(path: Path) -> tuple[int, str]:
+    from .errors import InputError
+
+    h = hashlib.sha256()
+    size = 0
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+                size += len(chunk)
+    except OSError as exc:
+        raise InputError(path, f"cannot read ({exc.strerror or exc})") from None
+    return size, h.hexdigest()
+
+
+def params_json(item: BatchItem) -> str:
+    """Canonical JSON of everything besides the input bytes that decides an item's results."""
+    return json.dumps({"hash_version": HASH_VERSION, "nearrigid": nearrigid_version(),
+                       "parameters": item.params.to_dict(), "parts": bool(item.parts),
+                       "reference": Path(item.reference).name if item.reference else None},
+                      sort_keys=True, separators=(",", ":"))
+
+
+def item_hash(item: BatchItem) -> dict:
+    """``{"hash", "input_hash", "params_hash"}`` (sha256 hex) of an item.
+
+    ``input_hash`` covers every input file's name (not its folder: moving a data tree keeps the
+    results), size and bytes in reading order; ``params_hash`` :func:`params_json`; ``hash``
+    both. Content only: touching a file without changing it does not recompute.
+
+    Raises
+    ------
+    pipeline.errors.InputError
+        An input path is missing or unreadable.
+    """
+    h = hashlib.sha256(b"nearrigid-batch-inputs\0")
+    for path in item_files(item):
+        size, digest = _file_digest(path)
+        h.update(f"{path.name}\0{size}\0{digest}\n".encode())
+    input_hash = h.hexdigest()
+    params_hash = hashlib.sha256(params_json(item).encode()).hexdigest()
+    both = hashlib.sha256(f"{input_hash}:{params_hash}".encode()).hexdigest()
+    return {"hash": both, "input_hash": input_hash, "params_hash": params_hash}
+
+
+def _recorded(outdir: Path) -> dict | None:
+    """``report.json`` of a complete result folder, or None."""
+    try:
+        report = json.loads((outdir / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    files = ((report.get("outputs") or {}).get("files")) or []
+    if not files or not all((outdir / f).is_file() for f in files):
+        return None
+    return report
+
+
+def _remove_stale(outroot: Path, name: str) -> None:
+    """Delete ``<name>.tmp-PID-*`` / ``<name>.old-PID-*`` left by a killed run whose PID is gone.
+
+    Only this machine's processes can be checked: two batches writing one ``OUTROOT`` from
+    different machines at the same time are not supported.
+    """
+    pattern = re.compile(rf"{re.escape(name)}\.(tmp|old)-(\d+)-[0-9a-f]+")
+    try:
+        entries = list(os.scandir(outroot))
+    except OSError:
+        return
+    for e in entries:
+        m = pattern.fullmatch(e.name)
+        if not m:
+            continue
+        pid = int(m.group(2))
+        try:
+            os.kill(pid, 0)
+            continue  # still running (or another user's): leave it
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        shutil.rmtree(e.path, ignore_errors=True)
+        log.info("removed %s left by an interrupted run", e.path)
+
+
+def plan(items: Sequence[BatchItem], outroot, force: bool = False, threads: int = 4) -> list[dict]:
+    """Decide what each item needs: ``{"name", "action", "hashes", "reason", "error"...}``.
+
+    ``action`` is ``"skip"`` (results complete with the same hash), ``"run"`` (with ``reason``
+    ``new``, ``incomplete``, ``input changed``, ``parameters changed``, ``forced``) or ``"fail"``
+    (the inputs cannot be listed or read, or ``OUTROOT/<name>`` cannot take results).
+    Input files are hashed on ``threads`` threads (hashlib releases the GIL).
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .outputs import check_outdir
+
+    outroot = Path(outroot)
+
+    def one(item: BatchItem) -> dict:
+        entry = {"name": item.name}
+        try:
+            entry["hashes"] = item_hash(item)
+        except Exception as exc:
+            kind, message = classify_error(exc, item.inputs[0])
+            return {**entry, "action": "fail", "error_kind": kind, "error": message}
+        outdir = outroot / item.name
+        report = None if force else _recorded(outdir)
+        batch = (report or {}).get("batch") or {}
+        if report is not None and batch.get("hash") == entry["hashes"]["hash"]:
+            return {**entry, "action": "skip", "report": report}
+        try:
+            check_outdir(outdir, item.all_inputs, force=True)
+        except Exception as exc:
+            kind, message = classify_error(exc, item.inputs[0])
+            return {**entry, "action": "fail", "error_kind": kind, "error": message}
+        if force and (outdir / "report.json").exists():
+            reason = "forced"
+        elif not outdir.exists() and report is None:
+            reason = "new"
+        elif report is None:
+            reason = "incomplete"
+        elif batch.get("input_hash") != entry["hashes"]["input_hash"]:
+            reason = "input changed"
+        else:
+            reason = "parameters changed"
+        return {**entry, "action": "run", "reason": reason}
+
+    with ThreadPoolExecutor(max(1, threads), thread_name_prefix="batch-hash") as pool:
+        return list(pool.map(one, items))
