@@ -274,8 +274,6 @@ def _setup_transfer(p: argparse.ArgumentParser) -> None:
 
 
 def _run_transfer(args: argparse.Namespace) -> int:
-    import json
-
     from .progress import stage_progress
     from .readers import stderr_progress
     from .transfer_job import transfer_animation
