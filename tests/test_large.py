@@ -286,16 +286,16 @@ def obj_folder(tmp_path, quadruped):
 
 
 def count_full_parses(monkeypatch):
-    import pipeline.readers as readers
+    import pipeline.mesh_formats as mesh_formats
 
     calls = []
-    full = readers._parse_obj_with_tail
+    full = mesh_formats._parse_obj_with_tail
 
     def counted(path, data):
         calls.append(Path(path).name)
         return full(path, data)
 
-    monkeypatch.setattr(readers, "_parse_obj_with_tail", counted)
+    monkeypatch.setattr(mesh_formats, "_parse_obj_with_tail", counted)
     return calls
 
 

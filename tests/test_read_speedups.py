@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 import nearrigid
-import pipeline.readers as readers
+import pipeline.mesh_formats as mesh_formats
+import pipeline.parallel_read as parallel_read
 from pipeline.errors import InputError
 from pipeline.readers import read_animation
 from pipeline.writers import write_ply
@@ -139,20 +140,20 @@ def test_default_reads_small_inputs_here_and_large_ones_forked(tmp_path, monkeyp
     folder, _ = box_folder(tmp_path / "box")
     frames = sorted(p for p in folder.iterdir() if p.stem != "rest")
     monkeypatch.setattr(threading, "active_count", lambda: 1)  # whatever other tests left running
-    monkeypatch.setattr(readers, "_usable_cpus", lambda: 2)
-    assert readers._reader_processes(None, frames) == 1  # 8 tiny files: forking costs more
-    assert readers._reader_processes(1, frames) == 1
-    assert readers._reader_processes(3, frames) == 3  # as asked
-    assert readers._reader_processes(50, frames) == len(frames)
-    assert readers._reader_processes(4, frames[:1]) == 1
-    monkeypatch.setattr(readers, "_FORK_MIN_BYTES", 1)
-    assert readers._reader_processes(None, frames) == 2
-    assert readers._reader_processes(None, frames[:3]) == 1  # too few files
+    monkeypatch.setattr(parallel_read, "_usable_cpus", lambda: 2)
+    assert parallel_read._reader_processes(None, frames) == 1  # 8 tiny files: forking costs more
+    assert parallel_read._reader_processes(1, frames) == 1
+    assert parallel_read._reader_processes(3, frames) == 3  # as asked
+    assert parallel_read._reader_processes(50, frames) == len(frames)
+    assert parallel_read._reader_processes(4, frames[:1]) == 1
+    monkeypatch.setattr(parallel_read, "_FORK_MIN_BYTES", 1)
+    assert parallel_read._reader_processes(None, frames) == 2
+    assert parallel_read._reader_processes(None, frames[:3]) == 1  # too few files
     monkeypatch.setattr(threading, "active_count", lambda: 2)
-    assert readers._reader_processes(None, frames) == 1  # never fork beside another thread
+    assert parallel_read._reader_processes(None, frames) == 1  # never fork beside another thread
     monkeypatch.setattr(threading, "active_count", lambda: 1)
-    monkeypatch.setattr(readers, "_usable_cpus", lambda: 1)
-    assert readers._reader_processes(None, frames) == 1
+    monkeypatch.setattr(parallel_read, "_usable_cpus", lambda: 1)
+    assert parallel_read._reader_processes(None, frames) == 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -196,7 +197,7 @@ def slowed(monkeypatch, who: str, seconds: float = 0.05):
     """Make ``who`` ("parent" or "children") sleep before each frame file, so the other process
     reads most of them; returns the list of files this process read."""
     parent = os.getpid()
-    plain = readers._frame_positions
+    plain = mesh_formats._frame_positions
     read_here = []
 
     def frame_positions(ref, path):
@@ -207,7 +208,7 @@ def slowed(monkeypatch, who: str, seconds: float = 0.05):
             time.sleep(seconds)
         return plain(ref, path)
 
-    monkeypatch.setattr(readers, "_frame_positions", frame_positions)  # forked readers inherit it
+    monkeypatch.setattr(mesh_formats, "_frame_positions", frame_positions)  # forked readers inherit it
     return read_here
 
 
@@ -246,7 +247,7 @@ def test_a_worker_that_dies_neither_hangs_nor_changes_the_result(tmp_path, monke
     folder, _ = box_folder(tmp_path / "box")
     serial = read_animation(folder, workers=1)
     slowed(monkeypatch, "parent")  # the forked readers surely get a file each...
-    plain = readers._frame_positions
+    plain = mesh_formats._frame_positions
     parent = os.getpid()
 
     def killed_on_first_file(ref, path):
@@ -254,9 +255,9 @@ def test_a_worker_that_dies_neither_hangs_nor_changes_the_result(tmp_path, monke
             os.kill(os.getpid(), signal.SIGKILL)  # ...and is killed on it, as by the out-of-memory killer
         return plain(ref, path)
 
-    monkeypatch.setattr(readers, "_frame_positions", killed_on_first_file)
+    monkeypatch.setattr(mesh_formats, "_frame_positions", killed_on_first_file)
     forks = record_forks(monkeypatch)
-    caplog.set_level(logging.WARNING, logger="pipeline.readers")
+    caplog.set_level(logging.WARNING, logger="pipeline.parallel_read")
     with deadline(60):
         forked = read_animation(folder, workers=3)
     assert_same_animation(forked, serial)
@@ -314,14 +315,14 @@ def test_when_fork_fails_this_process_reads_everything(tmp_path, monkeypatch):
 
 def test_a_worker_exception_other_than_input_error_is_raised_as_serially(tmp_path, monkeypatch):
     folder, _ = box_folder(tmp_path / "box")
-    plain = readers._frame_positions
+    plain = mesh_formats._frame_positions
 
     def broken(ref, path):
         if path.name == "f07.off":
             raise RuntimeError(f"internal problem with {path.name}")
         return plain(ref, path)
 
-    monkeypatch.setattr(readers, "_frame_positions", broken)
+    monkeypatch.setattr(mesh_formats, "_frame_positions", broken)
     for workers in (1, 2):
         with deadline(60), pytest.raises(RuntimeError, match=r"internal problem with f07\.off"):
             read_animation(folder, workers=workers)

@@ -1,0 +1,553 @@
+"""The per-frame mesh formats (OBJ, PLY, OFF, STL) and the reading of one frame file.
+
+What each format accepts is described in :mod:`pipeline.readers`, which finds and orders the files
+and is what callers use; this module parses them, with two shortcuts for the frames of one
+animation: an OBJ frame whose face text is the reference's has only its vertex lines parsed, and
+an STL frame reuses the reference's merge of corners into vertices (:func:`_frame_positions`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .text_scan import (
+    _HASH,
+    _NL,
+    _as_buffer,
+    _bad_number_error,
+    _BadNumbers,
+    _blank_comments,
+    _check_face_range,
+    _check_finite,
+    _columns,
+    _count_per_line,
+    _first_nonblank,
+    _line_table,
+    _lines_numbers,
+    _nonblank_lines,
+    _numbers,
+    _parse,
+    _read_bytes,
+    _select_lines,
+    _token_starts,
+)
+
+#: Per-frame mesh formats read from folders, globs and lists.
+MESH_EXTENSIONS = (".obj", ".ply", ".off", ".stl")
+#: Whole-animation formats.
+ANIMATION_EXTENSIONS = (".npz", ".pc2")
+
+_SLASH = 47
+
+
+# ----------------------------------------------------------------------------------------------
+# OBJ
+# ----------------------------------------------------------------------------------------------
+
+def _obj_corner_indices(block: np.ndarray, line_starts: np.ndarray):
+    """Vertex index of every corner of the ``f`` lines in ``block``, and the corners per line.
+
+    Corners may be ``v``, ``v/vt``, ``v/vt/vn`` or ``v//vn``: slashes become blanks, all the
+    numbers are parsed, and the first number of each corner is kept.
+    """
+    if not (block == _SLASH).any():
+        return _numbers(block, np.int64, line_starts)
+    corner = _token_starts(block)
+    spaced = block.copy()
+    spaced[spaced == _SLASH] = 32
+    number_pos = np.flatnonzero(_token_starts(spaced))
+    values = _parse(spaced, np.int64, number_pos.size)
+    # A corner starting with "/" has no vertex index and is simply not counted (a short face).
+    keep = np.flatnonzero(corner[number_pos])
+    return values[keep], _count_per_line(number_pos[keep], line_starts)
+
+
+def _obj_lines(buf: np.ndarray):
+    """Line table of an OBJ buffer and the indices of its ``v`` and ``f`` lines."""
+    starts, ends = _line_table(buf)
+    first = _first_nonblank(buf, starts)
+    c0 = buf[first]
+    c1 = buf[np.minimum(first + 1, buf.size - 1)]
+    one_letter = c1 <= 32  # "v " / "f " but not "vt", "vn", "fo"
+    vlines = np.flatnonzero((c0 == ord("v")) & one_letter)
+    flines = np.flatnonzero((c0 == ord("f")) & one_letter)
+    return starts, ends, first, vlines, flines
+
+
+def _obj_vertices(path: Path, data: bytes, buf, starts, ends, first, vlines) -> np.ndarray:
+    """``(n, 3)`` positions of the ``v`` lines (the keyword blanked, comments ignored)."""
+    vblock, vstarts = _select_lines(buf, starts, ends, vlines, blank_at=first[vlines])
+    if (vblock == _HASH).any():
+        vblock = _blank_comments(vblock)
+    try:
+        values, counts = _numbers(vblock, np.float64, vstarts)
+    except _BadNumbers:
+        raise _bad_number_error(path, data, vlines, False, "vertex", keyword=True) from None
+    short = counts < 3
+    if short.any():
+        k = int(np.argmax(short))
+        raise InputError(path, f"line {int(vlines[k]) + 1}: vertex with {int(counts[k])} coordinates, "
+                               f"expected 3 (file cut off or corrupted?)")
+    V = _columns(values, counts, (0, 1, 2))
+    _check_finite(path, V, vlines)
+    return V
+
+
+def _parse_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    V, F, _ = _parse_obj_with_tail(path, data)
+    return V, F
+
+
+def _parse_obj_with_tail(path: Path, data: bytes):
+    """``V, F`` and where the face tail starts: the first ``f`` line, if no ``v`` line follows it.
+
+    Two files with the same tail and no face line before it have the same faces (relative
+    indices included, once their vertex counts agree): :func:`_obj_frame_vertices` then parses
+    only the vertices of a frame.
+    """
+    buf = _as_buffer(data)
+    starts, ends, first, vlines, flines = _obj_lines(buf)
+    if vlines.size == 0:
+        raise InputError(path, "no vertices ('v x y z' lines); is this an OBJ file?")
+    if flines.size == 0:
+        raise InputError(path, "no faces ('f a b c' lines); expected a triangle mesh")
+
+    # Vertices: the "v" lines glued together with the keyword blanked.
+    V = _obj_vertices(path, data, buf, starts, ends, first, vlines)
+    n = V.shape[0]
+
+    fblock, fstarts = _select_lines(buf, starts, ends, flines, blank_at=first[flines])
+    if (fblock == _HASH).any():
+        fblock = _blank_comments(fblock)
+    try:
+        idx, counts = _obj_corner_indices(fblock, fstarts)
+    except _BadNumbers:
+        raise _bad_number_error(path, data, flines, True, "face", keyword=True, obj_face=True) from None
+    wrong = counts != 3
+    if wrong.any():
+        k = int(np.argmax(wrong))
+        c = int(counts[k])
+        if c > 3:
+            problem = f"face with {c} vertices; only triangles are supported (triangulate the mesh first)"
+        else:
+            problem = f"face with {c} vertices, expected 3 (file cut off or corrupted?)"
+        raise InputError(path, f"line {int(flines[k]) + 1}: {problem}")
+    F = idx.reshape(-1, 3)
+    if (F == 0).any():
+        k = int(np.argmax((F == 0).any(axis=1)))
+        raise InputError(path, f"line {int(flines[k]) + 1}: vertex index 0; OBJ indices start at 1 "
+                               f"(or count back from -1)")
+    neg = F < 0
+    if neg.any():
+        # -1 is the latest vertex defined above the face's line.
+        before = np.searchsorted(vlines, flines)
+        F = np.where(neg, before[:, None] + F, F - 1)
+    else:
+        F = F - 1
+    _check_face_range(path, F, n, flines, base=1)
+    tail_start = int(starts[flines[0]]) if vlines[-1] < flines[0] else None
+    return V, np.ascontiguousarray(F), tail_start
+
+
+def _line_end_variants(tail: bytes) -> tuple:
+    """``tail`` as it is, with ``\\r\\n`` line ends and with ``\\n`` ones (blanks to the parser)."""
+    lf = tail.replace(b"\r\n", b"\n")
+    return tuple(dict.fromkeys((tail, lf, lf.replace(b"\n", b"\r\n"))))
+
+
+def _obj_frame_vertices(path: Path, data: bytes, tails: tuple):
+    """Vertices of an OBJ frame that ends with one of the reference's face ``tails``, else None.
+
+    Only the part before the tail is parsed; it must hold no face line. Errors in it are
+    reported with the same line numbers as a full parse (it is a prefix of the file).
+    """
+    for tail in tails:
+        cut = len(data) - len(tail)
+        if cut > 0 and data[cut - 1] == _NL and data.endswith(tail):
+            break
+    else:
+        return None
+    head = data[:cut]
+    buf = np.frombuffer(head, dtype=np.uint8)
+    starts, ends, first, vlines, flines = _obj_lines(buf)
+    if flines.size or vlines.size == 0:
+        return None
+    return _obj_vertices(path, data, buf, starts, ends, first, vlines)
+
+
+# ----------------------------------------------------------------------------------------------
+# OFF
+# ----------------------------------------------------------------------------------------------
+
+def _parse_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    buf = _as_buffer(data)
+    if (buf == _HASH).any():
+        buf = _blank_comments(buf)
+    starts, ends, lines = _nonblank_lines(buf)
+    text = lambda i: buf[starts[lines[i]]:ends[lines[i]]].tobytes().split()  # noqa: E731 - header only
+    head = text(0)
+    keyword = head[0].upper()
+    if not keyword.endswith(b"OFF") or keyword.startswith(b"4") or keyword.startswith(b"N4"):
+        raise InputError(path, f"expected an 'OFF' header on the first line, got {head[0][:20].decode('ascii', 'replace')!r}")
+    if b"BINARY" in (t.upper() for t in head[1:]):
+        raise InputError(path, "binary OFF is not supported; save it as ASCII OFF, OBJ or PLY")
+    counts_tokens, body = head[1:], 1
+    if not counts_tokens:
+        if lines.size < 2:
+            raise InputError(path, "missing the 'vertices faces edges' counts line after the header")
+        counts_tokens, body = text(1), 2
+    try:
+        nv, nf = int(counts_tokens[0]), int(counts_tokens[1])
+    except (ValueError, IndexError):
+        raise InputError(path, f"expected 'vertices faces edges' counts, got {b' '.join(counts_tokens)[:60].decode('ascii', 'replace')!r}") from None
+    if nv <= 0 or nf <= 0:
+        raise InputError(path, f"header declares {nv} vertices and {nf} faces; expected a non-empty triangle mesh")
+    have = lines.size - body
+    if have < nv + nf:
+        raise InputError(path, f"header declares {nv} vertices and {nf} faces but only {have} data lines follow "
+                               f"(file cut off?)")
+    vsel = lines[body:body + nv]
+    fsel = lines[body + nv:body + nv + nf]
+    try:
+        vvals, vcounts = _lines_numbers(buf, starts, ends, vsel)
+    except _BadNumbers:
+        raise _bad_number_error(path, data, vsel, False, "vertex") from None
+    if (vcounts < 3).any():
+        k = int(np.argmax(vcounts < 3))
+        raise InputError(path, f"line {int(vsel[k]) + 1}: vertex with {int(vcounts[k])} coordinates, expected 3")
+    V = _columns(vvals, vcounts, (0, 1, 2))
+    _check_finite(path, V, vsel)
+    try:
+        fvals, fcounts = _lines_numbers(buf, starts, ends, fsel)
+    except _BadNumbers:
+        raise _bad_number_error(path, data, fsel, False, "face") from None
+    offsets = np.cumsum(fcounts) - fcounts
+    sizes = fvals[offsets]
+    wrong = (sizes != 3) | (fcounts < 4)
+    if wrong.any():
+        k = int(np.argmax(wrong))
+        c = int(sizes[k]) if sizes[k] == sizes[k] else -1
+        if c > 3:
+            problem = f"face {k} has {c} vertices; only triangles are supported (triangulate the mesh first)"
+        else:
+            problem = f"face {k} has {max(int(fcounts[k]) - 1, 0)} vertex indices, expected 3 (file cut off or corrupted?)"
+        raise InputError(path, f"line {int(fsel[k]) + 1}: {problem}")
+    Ff = _columns(fvals, fcounts, (1, 2, 3))
+    if not np.all(Ff == np.round(Ff)):
+        k = int(np.argmax((Ff != np.round(Ff)).any(axis=1)))
+        raise InputError(path, f"line {int(fsel[k]) + 1}: face {k} has non-integer vertex indices")
+    F = Ff.astype(np.int64)
+    _check_face_range(path, F, nv, fsel)
+    return V, F
+
+
+# ----------------------------------------------------------------------------------------------
+# PLY
+# ----------------------------------------------------------------------------------------------
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+
+
+def _ply_header(path: Path, data: bytes):
+    if not data.startswith(b"ply"):
+        raise InputError(path, "expected a PLY file starting with 'ply'")
+    end = data.find(b"end_header")
+    if end < 0:
+        raise InputError(path, "PLY header has no 'end_header' line (file cut off?)")
+    nl = data.find(b"\n", end)
+    body_start = len(data) if nl < 0 else nl + 1
+    fmt = None
+    elements = []  # [name, count, [(name, type) | (name, "list", count_type, item_type)]]
+    for raw in data[:end].decode("ascii", "replace").splitlines()[1:]:
+        words = raw.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        try:
+            if words[0] == "format":
+                fmt = words[1]
+            elif words[0] == "element":
+                elements.append([words[1], int(words[2]), []])
+            elif words[0] == "property":
+                if not elements:
+                    raise ValueError
+                if words[1] == "list":
+                    elements[-1][2].append((words[4], "list", _PLY_TYPES[words[2]], _PLY_TYPES[words[3]]))
+                else:
+                    elements[-1][2].append((words[2], _PLY_TYPES[words[1]]))
+            else:
+                raise ValueError
+        except (ValueError, IndexError, KeyError):
+            raise InputError(path, f"bad PLY header line {raw.strip()[:60]!r}") from None
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(path, f"unknown PLY format {fmt!r}; expected ascii or binary_little/big_endian")
+    names = [e[0] for e in elements]
+    for need in ("vertex", "face"):
+        if need not in names:
+            raise InputError(path, f"PLY file has no '{need}' element (elements: {', '.join(names) or 'none'})")
+    vprops = [p[0] for p in elements[names.index("vertex")][2]]
+    for axis in "xyz":
+        if axis not in vprops:
+            raise InputError(path, f"PLY vertex element has no '{axis}' property (properties: {', '.join(vprops)})")
+    return fmt, elements, body_start
+
+
+def _face_list_position(path, props):
+    lists = [i for i, p in enumerate(props) if len(p) == 4]
+    if len(lists) != 1:
+        raise InputError(path, f"PLY face element must have exactly one list property (vertex_indices), got {len(lists)}")
+    return lists[0]
+
+
+def _parse_ply(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    fmt, elements, body = _ply_header(path, data)
+    if fmt == "ascii":
+        return _parse_ply_ascii(path, data, elements, body)
+    endian = "<" if fmt == "binary_little_endian" else ">"
+    offset = body
+    V = F = None
+    for name, count, props in elements:
+        if name == "face":
+            pos = _face_list_position(path, props)
+            fields = []
+            for i, p in enumerate(props):
+                if i == pos:
+                    fields += [("__n", endian + p[2]), ("__idx", endian + p[3], (3,))]
+                else:
+                    fields.append((f"__{i}", endian + p[1]))
+        else:
+            if any(len(p) == 4 for p in props):
+                if V is not None and F is not None:
+                    break
+                raise InputError(path, f"PLY element '{name}' with list properties before the mesh is not supported")
+            fields = [(f"__{i}", endian + p[1]) for i, p in enumerate(props)]
+        dt = np.dtype(fields)
+        avail = (len(data) - offset) // dt.itemsize if dt.itemsize else 0
+        got = min(count, max(avail, 0))
+        rec = np.frombuffer(data, dtype=dt, count=got, offset=offset) if got else np.zeros(0, dt)
+        if name == "face":
+            # Records are fixed-size only while faces are triangles, so the first record whose
+            # count is not 3 is exactly the first non-triangle face.
+            wrong = np.flatnonzero(rec["__n"] != 3)
+            if wrong.size:
+                k = int(wrong[0])
+                c = int(rec["__n"][k])
+                raise InputError(path, f"face {k} has {c} vertices; only triangles are supported"
+                                       + (" (triangulate the mesh first)" if c > 3 else ""))
+        if got < count:
+            raise InputError(path, f"PLY element '{name}' declares {count} records but the file holds only "
+                                   f"{got} (file cut off?)")
+        if name == "vertex":
+            names = [p[0] for p in props]
+            V = np.stack([rec[f"__{names.index(a)}"].astype(np.float64) for a in "xyz"], axis=1)
+        elif name == "face":
+            F = rec["__idx"].astype(np.int64)
+        offset += count * dt.itemsize
+        if V is not None and F is not None:
+            break
+    return _finish_ply(path, V, F)
+
+
+def _parse_ply_ascii(path, data, elements, body):
+    buf = _as_buffer(data[body:])
+    starts, ends, lines = _nonblank_lines(buf)
+    header_lines = data[:body].count(b"\n")
+    line = 0
+    V = F = None
+    for name, count, props in elements:
+        if line + count > lines.size:
+            raise InputError(path, f"PLY element '{name}' declares {count} lines but only {lines.size - line} "
+                                   f"remain (file cut off?)")
+        sel = lines[line:line + count]
+        if name in ("vertex", "face"):
+            try:
+                vals, counts = _lines_numbers(buf, starts, ends, sel)
+            except _BadNumbers:
+                raise _bad_number_error(path, data, sel + header_lines, False, name) from None
+            if name == "vertex":
+                names = [p[0] for p in props]
+                if any(len(p) == 4 for p in props):
+                    raise InputError(path, "PLY vertex element with list properties is not supported")
+                wrong = counts != len(props)
+                if wrong.any():
+                    k = int(np.argmax(wrong))
+                    raise InputError(path, f"line {int(sel[k]) + header_lines + 1}: vertex {k} has "
+                                           f"{int(counts[k])} values, expected {len(props)}")
+                V = _columns(vals, counts, [names.index(a) for a in "xyz"])
+                _check_finite(path, V, sel + header_lines)
+            else:
+                pos = _face_list_position(path, props)
+                offsets = np.cumsum(counts) - counts
+                sizes = vals[np.minimum(offsets + pos, vals.size - 1)]
+                wrong = (sizes != 3) | (counts != len(props) + 3)
+                if wrong.any():
+                    k = int(np.argmax(wrong))
+                    c = int(sizes[k]) if np.isfinite(sizes[k]) else -1
+                    where = f"line {int(sel[k]) + header_lines + 1}: face {k}"
+                    if c > 3:
+                        raise InputError(path, f"{where} has {c} vertices; only triangles are supported "
+                                               f"(triangulate the mesh first)")
+                    raise InputError(path, f"{where} has {int(counts[k])} values, expected {len(props) + 3} "
+                                           f"(3 vertex indices; file cut off or corrupted?)")
+                Ff = _columns(vals, counts, (pos + 1, pos + 2, pos + 3))
+                if not np.all(Ff == np.round(Ff)):
+                    raise InputError(path, "PLY face element has non-integer vertex indices")
+                F = Ff.astype(np.int64)
+        line += count
+        if V is not None and F is not None:
+            break
+    return _finish_ply(path, V, F)
+
+
+def _finish_ply(path, V, F):
+    if V is None or F is None:
+        raise InputError(path, "PLY file holds no vertex or face data")
+    if V.shape[0] == 0 or F.shape[0] == 0:
+        raise InputError(path, f"PLY file has {V.shape[0]} vertices and {F.shape[0]} faces; expected a non-empty triangle mesh")
+    _check_finite(path, V)
+    _check_face_range(path, F, V.shape[0])
+    return np.ascontiguousarray(V), np.ascontiguousarray(F)
+
+
+# ----------------------------------------------------------------------------------------------
+# STL
+# ----------------------------------------------------------------------------------------------
+
+_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
+
+
+def _stl_corners(path: Path, data: bytes) -> np.ndarray:
+    """``(m, 3, 3)`` float64 triangle corners of a binary or ASCII STL, in file order."""
+    if len(data) >= 84:
+        m = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+        if len(data) == 84 + 50 * m:
+            if m == 0:
+                raise InputError(path, "STL file has no triangles")
+            rec = np.frombuffer(data, dtype=_STL_RECORD, count=m, offset=84)
+            C = rec["corners"].astype(np.float64)
+            return C
+    if not data.lstrip()[:5].lower() == b"solid":
+        size_hint = ""
+        if len(data) >= 84:
+            m = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
+            size_hint = f"; as binary STL its header says {m} triangles = {84 + 50 * m} bytes, the file has {len(data)}"
+        raise InputError(path, f"neither an ASCII STL (starting with 'solid') nor a binary STL of consistent size{size_hint}")
+    buf = _as_buffer(data)
+    starts, ends = _line_table(buf)
+    first = _first_nonblank(buf, starts)
+    word = buf[np.minimum(first[:, None] + np.arange(7), buf.size - 1)]  # "vertex " at line starts
+    lower = word | 0x20
+    is_vertex = np.all(lower[:, :6] == np.frombuffer(b"vertex", np.uint8), axis=1) & (word[:, 6] <= 32)
+    vlines = np.flatnonzero(is_vertex)
+    if vlines.size == 0:
+        raise InputError(path, "ASCII STL has no 'vertex x y z' lines")
+    try:
+        block, bstarts = _select_lines(buf, starts, ends, vlines, blank_at=first[vlines, None] + np.arange(6))
+        vals, counts = _numbers(block, np.float64, bstarts)
+    except _BadNumbers:
+        raise _bad_number_error(path, data, vlines, False, "vertex", keyword=True) from None
+    wrong = counts != 3
+    if wrong.any():
+        k = int(np.argmax(wrong))
+        raise InputError(path, f"line {int(vlines[k]) + 1}: vertex with {int(counts[k])} coordinates, expected 3")
+    if vlines.size % 3:
+        raise InputError(path, f"ASCII STL has {vlines.size} vertex lines, not a multiple of 3 (file cut off?)")
+    return vals.reshape(-1, 3, 3)
+
+
+def _merge_corners(path: Path, C: np.ndarray):
+    """Merge exactly equal corners. Returns ``V, F, first`` (corner index of each vertex)."""
+    flat = C.reshape(-1, 3) + 0.0  # -0.0 becomes 0.0 so bitwise equality is value equality
+    _check_finite(path, flat)
+    rows = np.ascontiguousarray(flat).view(np.dtype((np.void, 24))).ravel()
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    first = first[order]
+    V = flat[first]
+    F = rank[inverse.reshape(-1)].reshape(-1, 3).astype(np.int64)
+    return V, F, first
+
+
+# ----------------------------------------------------------------------------------------------
+# One frame file
+# ----------------------------------------------------------------------------------------------
+
+class _MeshFile:
+    __slots__ = ("path", "V", "F", "stl_first", "obj_tail")
+
+    def __init__(self, path, V, F, stl_first=None, obj_tail=None):
+        self.path, self.V, self.F, self.stl_first, self.obj_tail = path, V, F, stl_first, obj_tail
+
+
+def _read_mesh_file(path: Path, reference: bool = False) -> _MeshFile:
+    ext = path.suffix.lower()
+    if ext not in MESH_EXTENSIONS:
+        raise InputError(path, f"unknown extension {path.suffix!r}; expected one of "
+                               f"{', '.join(MESH_EXTENSIONS + ANIMATION_EXTENSIONS)}")
+    data = _read_bytes(path)
+    if ext == ".obj":
+        V, F, tail_start = _parse_obj_with_tail(path, data)
+        # A reference keeps its face text so frames sharing it skip parsing their faces.
+        tail = _line_end_variants(data[tail_start:]) if reference and tail_start is not None else None
+        return _MeshFile(path, V, F, obj_tail=tail)
+    elif ext == ".ply":
+        V, F = _parse_ply(path, data)
+    elif ext == ".off":
+        V, F = _parse_off(path, data)
+    else:
+        V, F, first = _merge_corners(path, _stl_corners(path, data))
+        return _MeshFile(path, V, F, first)
+    return _MeshFile(path, V, F)
+
+
+def _stl_frame(ref: _MeshFile, path: Path) -> np.ndarray:
+    """Positions of an STL frame numbered like the STL reference (see the ``.stl`` notes in :mod:`pipeline.readers`)."""
+    C = _stl_corners(path, _read_bytes(path)).reshape(-1, 3) + 0.0
+    _check_finite(path, C)
+    m_ref = ref.F.shape[0]
+    if C.shape[0] != 3 * m_ref:
+        raise InputError(path, f"{C.shape[0] // 3} triangles, but the reference {ref.path.name} has {m_ref}")
+    V = C[ref.stl_first]
+    split = np.any(C != V[ref.F.reshape(-1)], axis=1)
+    if split.any():
+        k = int(np.argmax(split))
+        raise InputError(path, f"facet {k // 3}, corner {k % 3}: corners shared in the reference "
+                               f"{ref.path.name} have different positions here; not the same connectivity")
+    return V
+
+
+def _frame_positions(ref: _MeshFile, path: Path) -> np.ndarray:
+    """Vertex positions of one frame file, checked against the reference's connectivity."""
+    if ref.stl_first is not None and path.suffix.lower() == ".stl":
+        return _stl_frame(ref, path)
+    if ref.obj_tail is not None and path.suffix.lower() == ".obj":
+        # Fast path: the frame's face text is byte for byte the reference's (the usual case for
+        # exported animations), so its faces are the reference's; parse only the vertices.
+        data = _read_bytes(path)
+        V = _obj_frame_vertices(path, data, ref.obj_tail)
+        if V is not None and V.shape[0] == ref.V.shape[0]:
+            return V
+        mesh = _MeshFile(path, *_parse_obj(path, data))
+    else:
+        mesh = _read_mesh_file(path)
+    n = ref.V.shape[0]
+    if mesh.V.shape[0] != n:
+        raise InputError(path, f"{mesh.V.shape[0]} vertices, but the reference {ref.path.name} has {n}; every "
+                               f"frame must have the reference's vertices in the same order")
+    if mesh.F.shape != ref.F.shape:
+        raise InputError(path, f"{mesh.F.shape[0]} faces, but the reference {ref.path.name} has "
+                               f"{ref.F.shape[0]}; every frame must share the reference's connectivity")
+    if not np.array_equal(mesh.F, ref.F):
+        k = int(np.argmax(np.any(mesh.F != ref.F, axis=1)))
+        raise InputError(path, f"face {k} is {tuple(int(i) for i in mesh.F[k])} here but "
+                               f"{tuple(int(i) for i in ref.F[k])} in the reference {ref.path.name} "
+                               f"(0-based vertex indices); every frame must share the reference's connectivity")
+    return mesh.V
