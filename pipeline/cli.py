@@ -264,7 +264,9 @@ labels.npy / labels.txt (parts on the target), source_labels.npy, parts.ply, rep
 def _setup_transfer(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", nargs="+", metavar="SOURCE_ANIM", help="the source animation (anything `segment` reads)")
     p.add_argument("--target", required=True, metavar="TARGET_MESH", help="the target mesh")
-    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="result folder")
+    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="result folder (must not exist or be empty, "
+                   "unless --force); written in a temporary folder and renamed into place")
+    p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--markers", metavar="FILE", help="marker pairs (N, then `src, tgt` 0-based per line) for a target with other connectivity")
     p.add_argument("--plain", action="store_true", help="plain deformation transfer, no segmentation or Sec. 5 correction")
     p.add_argument("--reference", metavar="FILE", help="the source's reference-pose mesh")
@@ -283,7 +285,7 @@ def _run_transfer(args: argparse.Namespace) -> int:
         _inputs(args), args.target, args.output, markers=args.markers, plain=args.plain,
         progress=None if args.quiet else stderr_progress("transferring"), reference=args.reference,
         correspondence_mesh=args.correspondence_mesh, fmt=args.format, cache_dir=False if args.no_cache else None,
-        read_progress=progress("reading frames"),
+        read_progress=progress("reading frames"), force=args.force,
     )
     if not args.quiet:
         timings = report.get("timings", {}) if isinstance(report, dict) else {}

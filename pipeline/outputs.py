@@ -275,7 +275,7 @@ def _warn_leftovers(parent: Path, name: str) -> None:
                     parent, ", ".join(sorted(stale)), name)
 
 
-def _swap_in(tmp: Path, target: Path) -> None:
+def swap_in(tmp: Path, target: Path) -> None:
     """Rename ``tmp`` onto ``target``; an existing ``target`` is moved aside first, deleted last."""
     if not target.exists():
         os.rename(tmp, target)
@@ -354,7 +354,7 @@ def write_results(outdir, anim, result, params, parts: bool = False, force: bool
         _fsync_dir(tmp)
         # Checked again: the run may have taken minutes since the caller's first check.
         check_outdir(outdir, inputs, force)
-        _swap_in(tmp, target)
+        swap_in(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -3,7 +3,9 @@
 Reads the source animation and the target mesh, finds the triangle correspondence (identity for
 the same connectivity, Sumner's marker-driven one otherwise, cached on disk), segments the source
 into near-rigid parts unless ``plain``, runs :func:`nearrigid.transfer.transfer` (Lee et al.
-2006, Sec. 5, Eq. 9) and writes, all atomically:
+2006, Sec. 5, Eq. 9) and writes the result folder as a whole: built in ``OUTDIR.tmp-*`` beside it
+and renamed into place (an earlier result is replaced only with ``force``), so a failure or a
+rerun never leaves a mix of old and new frames:
 
 ``OUTDIR/frames/<name>.obj`` (or ``OUTDIR/transferred.npz`` for an ``.npz`` source)
     The target in every source frame, in the target file's vertex and face order, named after the
@@ -21,6 +23,8 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import secrets
+import shutil
 import time
 from pathlib import Path
 from typing import Callable
@@ -32,6 +36,7 @@ from nearrigid import correspondence as corr
 from nearrigid import transfer as tr
 
 from .errors import InputError
+from .outputs import check_outdir, swap_in
 from .readers import read_animation, read_mesh
 
 log = logging.getLogger(__name__)
@@ -136,7 +141,8 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
                        progress: Callable[[int, int], None] | None = None, *, reference=None,
                        correspondence_mesh=None, source_labels=None, segment_params: dict | None = None,
                        weights: str = "area", translation: str = "rigid", fmt: str | None = None,
-                       cache_dir=None, read_progress: Callable[[int, int], None] | None = None) -> dict:
+                       cache_dir=None, read_progress: Callable[[int, int], None] | None = None,
+                       force: bool = False) -> dict:
     """Transfer ``source_input``'s animation onto ``target_mesh_path`` and write ``outdir``.
 
     Parameters
@@ -146,7 +152,9 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     target_mesh_path : path
         The target mesh in its reference pose (any pose with ``plain=False``).
     outdir : path
-        Created if needed; see the module notes for its content.
+        The result folder, built in a temporary folder beside it and renamed into place at the
+        end (the rules of :func:`pipeline.outputs.check_outdir`: never an input or inside one;
+        an existing non-empty one only with ``force`` and only if it holds earlier results).
     markers : path, optional
         Marker file (``N`` then ``src, tgt`` 0-based vertex pairs per line) for a target whose
         connectivity differs from the source's. Without it the meshes must share faces.
@@ -173,6 +181,8 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         recomputes every time.
     read_progress : callable ``progress(i, n)``, optional
         While reading the source frames.
+    force : bool
+        Replace an existing ``outdir`` holding earlier results.
 
     Returns
     -------
@@ -184,14 +194,19 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     pipeline.errors.InputError
         Naming the file: unreadable inputs, a marker file that does not fit the meshes, a target
         with other connectivity and no markers, a one-frame source for the segmentation.
+    pipeline.outputs.OutputDirError
+        ``outdir`` refused, before any work is done (nothing is written).
     """
     from .palette import part_colors
-    from .writers import write_animation, write_json, write_labels_txt, write_npy, write_ply
+    from .writers import fsync_dir, write_animation, write_json, write_labels_txt, write_npy, write_ply
 
     t_start = time.perf_counter()
     timings: dict = {}
     outdir = Path(outdir)
     target_mesh_path = Path(target_mesh_path)
+    sources = [source_input] if isinstance(source_input, (str, os.PathLike)) else list(source_input)
+    inputs = [*sources, target_mesh_path] + [p for p in (markers, correspondence_mesh, reference) if p is not None]
+    check_outdir(outdir, inputs, force)
 
     t0 = time.perf_counter()
     anim = read_animation(source_input, reference=reference, progress=read_progress)
@@ -258,29 +273,52 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
 
     t0 = time.perf_counter()
     if fmt is None:
-        srcs = [source_input] if isinstance(source_input, (str, os.PathLike)) else list(source_input)
-        fmt = "npz" if len(srcs) == 1 and str(srcs[0]).lower().endswith(".npz") else "obj"
+        fmt = "npz" if len(sources) == 1 and str(sources[0]).lower().endswith(".npz") else "obj"
     if fmt not in ("obj", "npz"):
         raise InputError(outdir, f"unknown output format {fmt!r}; expected 'obj' or 'npz'")
-    out_frames = outdir / "frames" if fmt == "obj" else outdir / "transferred.npz"
-    written = write_animation(out_frames, frames, Ft, anim.frame_names, fmt=fmt)
-    files = {"frames": str(out_frames), "n_frame_files": len(written)}
-    rotations = None
-    if labels_s is not None:
-        P, labels_t = tr.part_rotations(Vs, Fs, Vt, Ft, C, labels_s)
-        rotations = [round(float(a), 3) for a in _angle_deg(P)]
-        write_npy(outdir / "labels.npy", labels_t)
-        write_labels_txt(outdir / "labels.txt", labels_t)
-        write_npy(outdir / "source_labels.npy", labels_s)
-        from nearrigid.dual_graph import dual_graph
+    # Everything goes into a fresh folder beside OUTDIR, renamed into place at the end: a failure
+    # or a rerun never leaves a mix of old and new frames.
+    final = check_outdir(outdir, inputs, force)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f"{final.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+    os.mkdir(tmp)
+    try:
+        frames_name = "frames" if fmt == "obj" else "transferred.npz"
+        written = write_animation(tmp / frames_name, frames, Ft, anim.frame_names, fmt=fmt)
+        files = {"frames": str(outdir / frames_name), "n_frame_files": len(written)}
+        rotations = None
+        if labels_s is not None:
+            P, labels_t = tr.part_rotations(Vs, Fs, Vt, Ft, C, labels_s)
+            rotations = [round(float(a), 3) for a in _angle_deg(P)]
+            write_npy(tmp / "labels.npy", labels_t)
+            write_labels_txt(tmp / "labels.txt", labels_t)
+            write_npy(tmp / "source_labels.npy", labels_s)
+            from nearrigid.dual_graph import dual_graph
 
-        colors = part_colors(labels_t, dual_graph(Vt, Ft).pairs)
-        write_ply(outdir / "parts.ply", Vt, Ft, face_colors=colors[labels_t])
-        files.update(labels="labels.npy", labels_txt="labels.txt", source_labels="source_labels.npy", parts="parts.ply")
-    timings["write"] = time.perf_counter() - t0
-    timings["total"] = time.perf_counter() - t_start
+            colors = part_colors(labels_t, dual_graph(Vt, Ft).pairs)
+            write_ply(tmp / "parts.ply", Vt, Ft, face_colors=colors[labels_t])
+            files.update(labels="labels.npy", labels_txt="labels.txt", source_labels="source_labels.npy", parts="parts.ply")
+        timings["write"] = time.perf_counter() - t0
+        timings["total"] = time.perf_counter() - t_start
+        report = _report(anim, target_mesh_path, plain, Vt, Ft, corr_info, seg_info, rotations, weights,
+                         translation, fmt, files, timings)
+        write_json(tmp / "report.json", report)
+        fsync_dir(tmp)
+        check_outdir(outdir, inputs, force)  # again: the run may have taken minutes
+        swap_in(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    fsync_dir(final.parent)
 
-    report = {
+    log.info("transferred %d frames onto %s in %.2f s", anim.n_frames, target_mesh_path, timings["total"])
+    return report
+
+
+def _report(anim, target_mesh_path, plain, Vt, Ft, corr_info, seg_info, rotations, weights, translation, fmt,
+            files, timings) -> dict:
+    """The ``report.json`` of a transfer."""
+    return {
         "command": "transfer",
         "source": anim.source,
         "target": str(target_mesh_path),
@@ -301,6 +339,3 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         "files": files,
         "timings": timings,
     }
-    write_json(outdir / "report.json", report)
-    log.info("transferred %d frames onto %s in %.2f s", anim.n_frames, target_mesh_path, timings["total"])
-    return report

@@ -36,3 +36,46 @@ def test_transfer_command_reports_a_missing_target_in_one_line(tmp_path, capsys)
     errors = [line for line in err.splitlines() if line.startswith("nearrigid: error:")]
     assert len(errors) == 1 and "nope.obj" in errors[0]
     assert "Traceback" not in err
+
+
+def _obj_source(folder, anim, n_frames):
+    folder.mkdir()
+    for t in range(n_frames):
+        write_obj(folder / ("rest.obj" if t == 0 else f"{t:04d}.obj"), anim.frames[t], anim.faces)
+    return folder
+
+
+def test_transfer_output_folder_is_replaced_whole_and_only_with_force(tmp_path, capsys):
+    """A rerun never mixes old and new frames; without --force an earlier result is kept."""
+    anim = articulated_animation("two_bone", n_frames=4, target_faces=400)
+    target = tmp_path / "target.obj"
+    write_obj(target, anim.frames[0] * 1.2, anim.faces)
+    out = tmp_path / "out"
+    assert main(["transfer", str(_obj_source(tmp_path / "long", anim, 4)), "--target", str(target),
+                 "-o", str(out), "--plain", "--quiet"]) == 0
+    assert len(list((out / "frames").glob("*.obj"))) == 4
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "frames").iterdir()}
+
+    short = _obj_source(tmp_path / "short", anim, 2)
+    code = main(["transfer", str(short), "--target", str(target), "-o", str(out), "--plain", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--force" in err and "Traceback" not in err
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "frames").iterdir()} == before
+
+    assert main(["transfer", str(short), "--target", str(target), "-o", str(out), "--plain", "--quiet", "--force"]) == 0
+    assert sorted(p.name for p in (out / "frames").iterdir()) == ["0001.obj", "rest.obj"]
+    assert not (out / "labels.npy").exists()  # --plain writes no labels; none are left over
+    assert read_animation(out / "frames").n_frames == 2
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name or ".old-" in p.name]
+
+
+def test_transfer_refuses_an_output_inside_its_input(tmp_path, capsys):
+    anim = articulated_animation("two_bone", n_frames=3, target_faces=400)
+    src = _obj_source(tmp_path / "src", anim, 3)
+    target = tmp_path / "target.obj"
+    write_obj(target, anim.frames[0], anim.faces)
+    listing = sorted(p.name for p in src.iterdir())
+    code = main(["transfer", str(src), "--target", str(target), "-o", str(src / "out"), "--plain", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "inside the input folder" in err
+    assert sorted(p.name for p in src.iterdir()) == listing
