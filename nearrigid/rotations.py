@@ -8,6 +8,8 @@ import numpy as np
 #: singular or reflecting matrices go to the SVD, whose sign fix handles them.
 POLAR_MIN_DET = 1e-6
 POLAR_MAX_ITERATIONS = 20
+#: Matrices per chunk of the iteration (and per thread task).
+POLAR_CHUNK = 32768
 
 
 def _svd_rotation(M: np.ndarray) -> np.ndarray:
@@ -59,6 +61,39 @@ def closest_rotation(M) -> np.ndarray:
     X = M.reshape(-1, 3, 3)
     if X.shape[0] == 0:
         return np.empty(shape)
+    # Fixed chunks, so the values (the iteration stops per chunk) never depend on the thread
+    # count; numpy releases the GIL in these elementwise kernels, so chunks run in parallel:
+    # (49, 3000) gradients take 0.11 s on 2 cores instead of 0.20 s.
+    chunks = [X[a:a + POLAR_CHUNK] for a in range(0, X.shape[0], POLAR_CHUNK)]
+    n_threads = _threads(len(chunks))
+    if n_threads > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(n_threads) as pool:
+            parts = list(pool.map(_polar, chunks))
+    else:
+        parts = [_polar(c) for c in chunks]
+    return (parts[0] if len(parts) == 1 else np.concatenate(parts)).reshape(shape)
+
+
+def _threads(n_chunks: int) -> int:
+    """Threads for ``n_chunks`` chunks: the usable CPUs, at most 4, at most the chunks, and at
+    most ``OMP_NUM_THREADS`` when set (as ``nearrigid batch`` sets it per worker)."""
+    if n_chunks < 2:
+        return 1
+    import os
+
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    try:
+        cap = int(os.environ.get("OMP_NUM_THREADS", "") or cpus)
+    except ValueError:
+        cap = cpus
+    return max(1, min(cpus, cap, 4, n_chunks))
+
+
+def _polar(X: np.ndarray) -> np.ndarray:
+    """:func:`closest_rotation` of ``X (k, 3, 3)``, ``k >= 1``, in this thread."""
+    shape = X.shape
     a = np.ascontiguousarray(X.reshape(-1, 9).T)
     norm = np.sqrt(np.einsum("ik,ik->k", a, a))
     # Unit norm first, so the cofactors' products of entries can neither overflow nor underflow.

@@ -77,3 +77,17 @@ def test_shapes_and_inputs_kept():
     np.testing.assert_array_equal(M, keep)
     np.testing.assert_allclose(closest_rotation(M[1, 2]), R[1, 2], rtol=0, atol=1e-14)
     assert closest_rotation(np.empty((0, 3, 3))).shape == (0, 3, 3)
+
+
+def test_chunked_threads_give_the_same_values_as_one_thread(monkeypatch):
+    import nearrigid.rotations as rotations
+
+    rng = np.random.default_rng(5)
+    M = np.eye(3) + 0.4 * rng.normal(size=(3 * rotations.POLAR_CHUNK + 17, 3, 3))
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert rotations._threads(4) == 1
+    one = closest_rotation(M)
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    many = closest_rotation(M)
+    np.testing.assert_array_equal(one, many)
+    np.testing.assert_allclose(one, _svd_rotation(M), rtol=0, atol=1e-9)
