@@ -172,7 +172,7 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
         # of the original face nearest to its centroid instead.
         nearest = _nearest_points(fine.centroids, coarse_graph.centroids[empty])
         rows = np.concatenate([rows, empty])
-        cols = np.concatenate([cols, np.asarray(nearest, dtype=np.int64)])
+        cols = np.concatenate([cols, nearest])
         vals = np.concatenate([vals, np.ones(empty.size)])
     S = sp.csr_matrix((vals, (rows, cols)), shape=(mc, m))
     weight = np.asarray(S.sum(axis=1)).ravel()

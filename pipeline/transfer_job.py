@@ -206,7 +206,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     target_mesh_path = Path(target_mesh_path)
     sources = [source_input] if isinstance(source_input, (str, os.PathLike)) else list(source_input)
     inputs = [*sources, target_mesh_path] + [p for p in (markers, correspondence_mesh, reference) if p is not None]
-    check_outdir(outdir, inputs, force)
+    final = check_outdir(outdir, inputs, force)  # refused before any work is done
 
     t0 = time.perf_counter()
     anim = read_animation(source_input, reference=reference, progress=read_progress)
@@ -278,7 +278,6 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         raise InputError(outdir, f"unknown output format {fmt!r}; expected 'obj' or 'npz'")
     # Everything goes into a fresh folder beside OUTDIR, renamed into place at the end: a failure
     # or a rerun never leaves a mix of old and new frames.
-    final = check_outdir(outdir, inputs, force)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.parent / f"{final.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
     os.mkdir(tmp)
