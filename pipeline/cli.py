@@ -14,25 +14,16 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 import time
 from typing import Callable, NamedTuple
+
+from .options import HELP_DEFAULTS, finite_float, positive_int
 
 PROG = "nearrigid"
 
 log = logging.getLogger("nearrigid.cli")
 
-# Defaults shown in --help without importing nearrigid (0.5 s); tests/test_cli.py checks they
-# match nearrigid.SegmentParams() and pipeline.run.PipelineParams().
-HELP_DEFAULTS = {
-    "target_faces": 3000,
-    "delta": 0.15,
-    "epsilon": 1.0,
-    "gamma": 0.1,
-    "alpha": 0.5,
-    "stop_area": 0.003,
-}
 
 
 class Command(NamedTuple):
@@ -43,39 +34,6 @@ class Command(NamedTuple):
     epilog: str
     setup: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
-
-
-# ----------------------------------------------------------------------------- argument types
-
-
-def _int_at_least(minimum: int, what: str, bound: str) -> Callable[[str], int]:
-    """An argparse type: an integer of at least ``minimum``; "expected <what>" when ``text`` is not
-    an integer, "expected <bound>" when it is too small."""
-
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if v < minimum:
-            raise argparse.ArgumentTypeError(f"expected {bound}, got {v}")
-        return v
-
-    return parse
-
-
-_positive_int = _int_at_least(1, "a positive integer", "a positive integer")
-_worker_count = _int_at_least(0, "a number of workers", "0 or more workers")  # batch --jobs: 0 = in-process
-
-
-def _finite_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return v
 
 
 # ----------------------------------------------------------------------------- segment
@@ -117,22 +75,22 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parts", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
     g = p.add_argument_group("coarse-to-fine")
-    g.add_argument("--target-faces", type=_positive_int, metavar="N",
+    g.add_argument("--target-faces", type=positive_int, metavar="N",
                    help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")
     g.add_argument("--no-simplify", action="store_true", help="segment the original mesh directly (slow on large meshes)")
     g.add_argument("--no-refine", action="store_true",
                    help="keep the propagated boundaries instead of re-cutting them on the original mesh")
     g = p.add_argument_group("segmentation parameters (Lee, Wang & Chen 2006)")
-    g.add_argument("--delta", type=_finite_float, metavar="X",
+    g.add_argument("--delta", type=finite_float, metavar="X",
                    help=f"Eq. 5 weight of the geodesic term against the deformation term, 0..1 (default {d['delta']})")
-    g.add_argument("--epsilon", type=_finite_float, metavar="X",
+    g.add_argument("--epsilon", type=finite_float, metavar="X",
                    help=f"a face is deformable if a dual edge has D_ij / avg(D) above this, > 0 (default {d['epsilon']})")
-    g.add_argument("--gamma", type=_finite_float, metavar="X",
+    g.add_argument("--gamma", type=finite_float, metavar="X",
                    help=f"merge threshold on max_t ||N - N'||_F^2 between regions' rotations, >= 0; "
                         f"0.1 is about 13 degrees (default {d['gamma']})")
-    g.add_argument("--alpha", type=_finite_float, metavar="X",
+    g.add_argument("--alpha", type=finite_float, metavar="X",
                    help=f"Eq. 8 weight of the deformation term in the boundary min-cut, 0..1 (default {d['alpha']})")
-    g.add_argument("--stop-area", type=_finite_float, metavar="X",
+    g.add_argument("--stop-area", type=finite_float, metavar="X",
                    help=f"stop adding feature regions smaller than this fraction of the area (default {d['stop_area']})")
 
 
@@ -159,9 +117,9 @@ def _run_segment(args: argparse.Namespace) -> int:
 
     from .coarse import SimplificationError
     from .errors import InputError
-    from .outputs import check_outdir, write_results
+    from .io.outputs import check_outdir, write_results
     from .progress import stage_progress
-    from .readers import read_animation
+    from .io.readers import read_animation
     from .report import summary_text
     from .run import segment_animation
 
@@ -191,7 +149,7 @@ def _run_segment(args: argparse.Namespace) -> int:
     out = write_results(args.output, anim, result, params, parts=args.parts, force=args.force,
                         extra_report={"timings": {"read": t_read}, "command": [PROG, *args.argv]}, inputs=inputs)
     if args.render:
-        from .render import render_sheet
+        from .qa.render import render_sheet
 
         progress("rendering sheet.png")
         heat = result.face_deformation if result.D.any() else None
@@ -228,7 +186,7 @@ def _setup_info(p: argparse.ArgumentParser) -> None:
 def _run_info(args: argparse.Namespace) -> int:
     from .info import format_mesh_info, mesh_info
     from .progress import stage_progress
-    from .readers import read_animation
+    from .io.readers import read_animation
 
     progress = stage_progress(quiet=args.quiet)
     anim = read_animation(_inputs(args), reference=args.reference, progress=progress("reading frames"))
@@ -277,7 +235,7 @@ def _setup_transfer(p: argparse.ArgumentParser) -> None:
 
 def _run_transfer(args: argparse.Namespace) -> int:
     from .progress import stage_progress
-    from .readers import stderr_progress
+    from .io.readers import stderr_progress
     from .transfer_job import transfer_animation
 
     progress = stage_progress(quiet=args.quiet)
@@ -334,15 +292,15 @@ def _setup_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", required=True, metavar="PNG", help="the contact sheet to write")
     p.add_argument("--input", nargs="+", metavar="INPUT", help="the animation (default: the input recorded in OUTDIR's report)")
     p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of --input")
-    p.add_argument("--columns", type=_positive_int, default=6, help="frames per row (default 6)")
-    p.add_argument("--tile", type=_positive_int, nargs=2, default=(320, 240), metavar=("W", "H"), help="tile size in pixels (default 320 240)")
+    p.add_argument("--columns", type=positive_int, default=6, help="frames per row (default 6)")
+    p.add_argument("--tile", type=positive_int, nargs=2, default=(320, 240), metavar=("W", "H"), help="tile size in pixels (default 320 240)")
     p.add_argument("--backend", choices=("numpy", "open3d"), default="numpy",
                    help="rasteriser: the built-in numpy z-buffer (default; fast and predictable) or Open3D's OffscreenRenderer")
 
 
 def _run_render(args: argparse.Namespace) -> int:
-    from .display import load_for_display
-    from .render import render_sheet
+    from .qa.display import load_for_display
+    from .qa.render import render_sheet
 
     shown = load_for_display(args.outdir, args.input, args.reference)
     render_sheet(shown.frames, shown.faces, shown.labels, shown.face_heat, shown.rigidity_per_part, path=args.output,
@@ -353,7 +311,7 @@ def _run_render(args: argparse.Namespace) -> int:
 
 
 def _view_epilog() -> str:
-    from .viewer_keys import KEY_HELP
+    from .qa.viewer_keys import KEY_HELP
 
     return """\
 examples:
@@ -374,8 +332,8 @@ def _setup_view(p: argparse.ArgumentParser) -> None:
 
 def _run_view(args: argparse.Namespace) -> int:
     from .errors import InputError
-    from .display import load_for_display
-    from .viewer import NoDisplayError, view
+    from .qa.display import load_for_display
+    from .qa.viewer import NoDisplayError, view
 
     if args.labels:
         shown = load_for_display(None, args.source, args.reference, labels_path=args.labels)

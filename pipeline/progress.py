@@ -2,8 +2,8 @@
 
 :func:`stage_progress` builds the ``progress`` argument of :func:`pipeline.run.segment_animation`
 (``progress(stage) -> callable(i, n) or None``); the same object, called with a stage name, also
-serves :func:`pipeline.readers.read_animation` through :meth:`StageProgress.bar`. Bars are
-:func:`pipeline.readers.stderr_progress`: redrawn in place on a terminal, only the final line
+serves :func:`pipeline.io.readers.read_animation` through :meth:`StageProgress.bar`. Bars are
+:func:`pipeline.io.readers.stderr_progress`: redrawn in place on a terminal, only the final line
 otherwise (logs and CI output stay short). No dependency beyond the standard library.
 """
 
@@ -14,7 +14,7 @@ import sys
 import time
 from typing import Callable
 
-from .readers import stderr_progress
+from .io.readers import stderr_progress
 
 log = logging.getLogger("nearrigid.cli")
 

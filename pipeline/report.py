@@ -1,6 +1,6 @@
 """``report.json`` of a segmentation, and the short summary the command line prints.
 
-The report is plain JSON (:func:`pipeline.writers.write_json` turns numpy values into numbers and
+The report is plain JSON (:func:`pipeline.io.writers.write_json` turns numpy values into numbers and
 non-finite floats into ``null``). Keys, in order:
 
 ``report_version``, ``tool``, ``created``
@@ -27,7 +27,7 @@ non-finite floats into ``null``). Keys, in order:
 ``versions``, ``machine``
     Python and package versions (``null`` when not installed), platform and CPU count.
 ``outputs``
-    Added by :func:`pipeline.outputs.write_results`: the result folder and its files.
+    Added by :func:`pipeline.io.outputs.write_results`: the result folder and its files.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
     Returns
     -------
     dict
-        JSON-ready (numpy values are converted by :func:`pipeline.writers.write_json`).
+        JSON-ready (numpy values are converted by :func:`pipeline.io.writers.write_json`).
     """
     labels = np.asarray(result.labels, dtype=np.int64)
     K = int(labels.max()) + 1

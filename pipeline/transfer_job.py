@@ -36,8 +36,8 @@ from nearrigid import correspondence as corr
 from nearrigid import transfer as tr
 
 from .errors import InputError
-from .outputs import check_outdir, swap_in
-from .readers import read_animation, read_mesh
+from .io.outputs import check_outdir, swap_in
+from .io.readers import read_animation, read_mesh
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ def cached_marker_correspondence(source_V, source_F, target_V, target_F, markers
     info : dict
         ``cached`` (bool), ``cache_file`` (str or None), ``seconds``.
     """
-    from .writers import write_npy
+    from .io.writers import write_npy
 
     t0 = time.perf_counter()
     cache_file = None
@@ -148,12 +148,12 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     Parameters
     ----------
     source_input : path, glob or sequence of paths
-        Anything :func:`pipeline.readers.read_animation` reads; frame 0 is the source reference.
+        Anything :func:`pipeline.io.readers.read_animation` reads; frame 0 is the source reference.
     target_mesh_path : path
         The target mesh in its reference pose (any pose with ``plain=False``).
     outdir : path
         The result folder, built in a temporary folder beside it and renamed into place at the
-        end (the rules of :func:`pipeline.outputs.check_outdir`: never an input or inside one;
+        end (the rules of :func:`pipeline.io.outputs.check_outdir`: never an input or inside one;
         an existing non-empty one only with ``force`` and only if it holds earlier results).
     markers : path, optional
         Marker file (``N`` then ``src, tgt`` 0-based vertex pairs per line) for a target whose
@@ -161,7 +161,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     plain : bool
         Plain Sumner-Popović transfer: no segmentation and no Sec. 5 correction.
     progress : callable ``progress(i, n)``, optional
-        After each transferred frame (the CLI passes :func:`pipeline.readers.stderr_progress`).
+        After each transferred frame (the CLI passes :func:`pipeline.io.readers.stderr_progress`).
     reference : path, optional
         The source's reference-pose file, passed to ``read_animation``.
     correspondence_mesh : path, optional
@@ -194,11 +194,11 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     pipeline.errors.InputError
         Naming the file: unreadable inputs, a marker file that does not fit the meshes, a target
         with other connectivity and no markers, a one-frame source for the segmentation.
-    pipeline.outputs.OutputDirError
+    pipeline.io.outputs.OutputDirError
         ``outdir`` refused, before any work is done (nothing is written).
     """
-    from .palette import part_colors
-    from .writers import fsync_dir, write_animation, write_json, write_labels_txt, write_npy, write_ply
+    from .qa.palette import part_colors
+    from .io.writers import fsync_dir, write_animation, write_json, write_labels_txt, write_npy, write_ply
 
     t_start = time.perf_counter()
     timings: dict = {}

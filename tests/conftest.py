@@ -26,7 +26,7 @@ def random_rotation(rng) -> np.ndarray:
 def read_plain_obj(path: Path):
     """Vertices and 0-based faces of a plain triangle OBJ (``v x y z`` / ``f i j k`` lines only).
 
-    Deliberately independent of ``pipeline.readers``: tests of other modules should not fail
+    Deliberately independent of ``pipeline.io.readers``: tests of other modules should not fail
     because of a reader bug, and the reader's own tests compare against a line-by-line parse.
     """
     lines = Path(path).read_text().splitlines()
@@ -65,6 +65,6 @@ def chain():
 
 @pytest.fixture(scope="session")
 def lion(shared_data):
-    from pipeline.readers import read_animation
+    from pipeline.io.readers import read_animation
 
     return read_animation(shared_data / "lion-poses")

@@ -19,11 +19,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import batch, batch_items
+from pipeline import batch
+from pipeline.batch import items as batch_items
 from pipeline.cli import main
 from pipeline.errors import InputError
-from pipeline.outputs import REQUIRED_FILES, load_results
-from pipeline.writers import write_animation
+from pipeline.io.outputs import REQUIRED_FILES, load_results
+from pipeline.io.writers import write_animation
 
 ROOT = Path(__file__).resolve().parents[1]
 GOOD = ("quadruped", "chain", "two_bone", "chain_obj", "walk")
@@ -253,12 +254,12 @@ def test_incomplete_or_foreign_item_folders(data, tmp_path, capsys):
 
 
 def test_failed_write_leaves_no_half_item_and_keeps_old_results(data, tmp_path, capsys, monkeypatch):
-    import pipeline.outputs
+    import pipeline.io.outputs
 
     out = tmp_path / "out"
     assert run(capsys, "batch", data / "two_bone.npz", "-o", out, "-j", "0", "-q")[0] == 0
     old = (out / "two_bone" / "report.json").read_bytes()
-    real = pipeline.outputs.write_npz
+    real = pipeline.io.outputs.write_npz
     calls = []
 
     def fail_second(path, arrays, *a, **k):  # rigid.npz is written, deformation.npz fails
@@ -267,7 +268,7 @@ def test_failed_write_leaves_no_half_item_and_keeps_old_results(data, tmp_path, 
             raise OSError(28, "No space left on device", str(path))
         return real(path, arrays, *a, **k)
 
-    monkeypatch.setattr(pipeline.outputs, "write_npz", fail_second)
+    monkeypatch.setattr(pipeline.io.outputs, "write_npz", fail_second)
     code, _, err = run(capsys, "batch", data / "two_bone.npz", "-o", out, "-j", "0", "--force", "--gamma", "0.3")
     assert code == 2 and "No space left on device" in err and calls == ["rigid.npz", "deformation.npz"]
     assert (out / "two_bone" / "report.json").read_bytes() == old  # the earlier results, complete
@@ -600,7 +601,7 @@ def test_hash_follows_content_parameters_and_names(data, tmp_path):
 
 
 def test_cli_help_usage_and_dry_run(data, tmp_path, capsys):
-    from pipeline.readers import MESH_EXTENSIONS
+    from pipeline.io.readers import MESH_EXTENSIONS
 
     assert batch.MESH_EXTENSIONS == MESH_EXTENSIONS
     code, out, _ = run(capsys, "batch", "--help")

@@ -14,8 +14,8 @@ import pytest
 
 from pipeline.cli import HELP_DEFAULTS, main
 from pipeline.errors import InputError
-from pipeline.outputs import REQUIRED_FILES, load_results
-from pipeline.writers import write_animation
+from pipeline.io.outputs import REQUIRED_FILES, load_results
+from pipeline.io.writers import write_animation
 
 ROOT = Path(__file__).resolve().parents[1]
 

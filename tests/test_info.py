@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.animation import Animation
 from pipeline.info import format_mesh_info, mesh_info
-from pipeline.readers import read_animation
+from pipeline.io.readers import read_animation
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -23,8 +23,8 @@ from nearrigid.constants import GEOD_FLOOR_RTOL
 from nearrigid.gradients import reference_frames_inverse
 from pipeline.animation import Animation
 from pipeline.errors import InputError
-from pipeline.readers import read_animation, read_mesh
-from pipeline.writers import write_animation
+from pipeline.io.readers import read_animation, read_mesh
+from pipeline.io.writers import write_animation
 
 DG = sys.modules["nearrigid.dual_graph"]  # the module (the package exports a function of that name)
 DEFAULT = Path(__file__).resolve().parents[1] / "data" / "default.npz"
@@ -286,7 +286,7 @@ def obj_folder(tmp_path, quadruped):
 
 
 def count_full_parses(monkeypatch):
-    import pipeline.mesh_formats as mesh_formats
+    import pipeline.io.mesh_formats as mesh_formats
 
     calls = []
     full = mesh_formats._parse_obj_with_tail

@@ -1,4 +1,4 @@
-"""pipeline.outputs / report / progress: the result folder, its atomic swap, and reading it back."""
+"""pipeline.io.outputs / report / progress: the result folder, its atomic swap, and reading it back."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import pytest
 import nearrigid
 from pipeline.animation import Animation
 from pipeline.errors import InputError
-from pipeline.outputs import REQUIRED_FILES, OutputDirError, check_outdir, load_results, write_results
-from pipeline.palette import part_colors
+from pipeline.io.outputs import REQUIRED_FILES, OutputDirError, check_outdir, load_results, write_results
+from pipeline.qa.palette import part_colors
 from pipeline.progress import stage_progress
-from pipeline.readers import read_mesh
+from pipeline.io.readers import read_mesh
 from pipeline.report import build_report, summary_text
 from pipeline.run import PipelineParams, segment_animation
 
@@ -47,7 +47,7 @@ def leftovers(folder: Path) -> list[str]:
 
 
 def read_ply_colors(path: Path):
-    """Vertex and face colour columns of a binary PLY as written by pipeline.writers.write_ply."""
+    """Vertex and face colour columns of a binary PLY as written by pipeline.io.writers.write_ply."""
     data = path.read_bytes()
     end = data.index(b"end_header\n") + len(b"end_header\n")
     header = data[:end].decode().splitlines()
@@ -263,7 +263,7 @@ def test_force_never_deletes_a_folder_that_is_not_results(segmented, tmp_path):
 
 
 def test_failure_while_writing_keeps_old_results_and_cleans_up(segmented, tmp_path, monkeypatch):
-    import pipeline.outputs as outputs
+    import pipeline.io.outputs as outputs
 
     anim, result, params = segmented
     out = tmp_path / "out"

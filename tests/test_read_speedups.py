@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 
 import nearrigid
-import pipeline.mesh_formats as mesh_formats
-import pipeline.parallel_read as parallel_read
+import pipeline.io.mesh_formats as mesh_formats
+import pipeline.io.parallel_read as parallel_read
 from pipeline.errors import InputError
-from pipeline.readers import read_animation
-from pipeline.writers import write_ply
+from pipeline.io.readers import read_animation
+from pipeline.io.writers import write_ply
 
 ROOT = Path(__file__).resolve().parents[1]
 GALLOP = ROOT.parent / "shared" / "data" / "horse-gallop"
@@ -80,7 +80,7 @@ def assert_same_animation(a, b):
 
 def processes_used(caplog) -> int:
     """The number of reader processes the last read's log line reports (1: none)."""
-    lines = [r.getMessage() for r in caplog.records if r.name == "pipeline.readers" and "read " in r.getMessage()]
+    lines = [r.getMessage() for r in caplog.records if r.name == "pipeline.io.readers" and "read " in r.getMessage()]
     assert lines, "read_animation logged no summary line"
     last = lines[-1]
     return int(last.rsplit("(", 1)[1].split()[0]) if last.endswith("processes)") else 1
@@ -106,7 +106,7 @@ def deadline(seconds: int):
 # --------------------------------------------------------------------------------------------
 
 def test_forked_read_equals_serial_read_on_horse_gallop(caplog):
-    caplog.set_level(logging.INFO, logger="pipeline.readers")
+    caplog.set_level(logging.INFO, logger="pipeline.io.readers")
     serial = read_animation(GALLOP, workers=1)
     assert processes_used(caplog) == 1
     calls = []
@@ -120,7 +120,7 @@ def test_forked_read_equals_serial_read_on_horse_gallop(caplog):
 
 
 def test_forked_read_equals_serial_read_on_mixed_formats(tmp_path, caplog):
-    caplog.set_level(logging.INFO, logger="pipeline.readers")
+    caplog.set_level(logging.INFO, logger="pipeline.io.readers")
     folder, X = box_folder(tmp_path / "box")
     serial_calls, forked_calls = [], []
     serial = read_animation(folder, workers=1, progress=lambda i, n: serial_calls.append((i, n)))
@@ -257,7 +257,7 @@ def test_a_worker_that_dies_neither_hangs_nor_changes_the_result(tmp_path, monke
 
     monkeypatch.setattr(mesh_formats, "_frame_positions", killed_on_first_file)
     forks = record_forks(monkeypatch)
-    caplog.set_level(logging.WARNING, logger="pipeline.parallel_read")
+    caplog.set_level(logging.WARNING, logger="pipeline.io.parallel_read")
     with deadline(60):
         forked = read_animation(folder, workers=3)
     assert_same_animation(forked, serial)
@@ -370,8 +370,8 @@ def _modules_after(code: str) -> set:
 
 
 def test_start_up_does_not_import_what_segment_never_uses():
-    loaded = _modules_after("import nearrigid, pipeline.run, pipeline.outputs, pipeline.readers")
-    assert "nearrigid.segment" in loaded and "pipeline.readers" in loaded
+    loaded = _modules_after("import nearrigid, pipeline.run, pipeline.io.outputs, pipeline.io.readers")
+    assert "nearrigid.segment" in loaded and "pipeline.io.readers" in loaded
     for unused in ("nearrigid.synthetic", "scipy.ndimage", "nearrigid.transfer", "pipeline.batch"):
         assert unused not in loaded, unused
     parsed = _modules_after("from pipeline.cli import build_parser, _command_in\n"
@@ -402,7 +402,7 @@ def test_report_reuses_the_written_vertex_parts(tmp_path):
 
     from nearrigid.synthetic import articulated_animation
     from pipeline.animation import Animation
-    from pipeline.outputs import write_results
+    from pipeline.io.outputs import write_results
     from pipeline.report import build_report
     from pipeline.run import PipelineParams, segment_animation
 

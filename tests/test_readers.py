@@ -1,4 +1,4 @@
-"""pipeline.readers: formats, vertex/face order, frame ordering, and one clear error per bad file."""
+"""pipeline.io.readers: formats, vertex/face order, frame ordering, and one clear error per bad file."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 import nearrigid
 from pipeline.animation import Animation
 from pipeline.errors import InputError
-from pipeline.readers import natural_sorted, order_frames, read_animation, read_mesh, read_pc2
-from pipeline.writers import write_animation, write_ply
+from pipeline.io.readers import natural_sorted, order_frames, read_animation, read_mesh, read_pc2
+from pipeline.io.writers import write_animation, write_ply
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 GALLOP = DATA / "horse-gallop"
@@ -484,7 +484,7 @@ def test_input_error_pickles():
 def test_stderr_progress_draws_only_the_final_line_off_a_terminal():
     import io
 
-    from pipeline.readers import stderr_progress
+    from pipeline.io.readers import stderr_progress
 
     class Tty(io.StringIO):
         def isatty(self):

@@ -10,7 +10,7 @@ from pipeline.run import PipelineParams, segment_animation
 
 @pytest.fixture(scope="module")
 def horse(shared_data):
-    from pipeline.readers import read_animation
+    from pipeline.io.readers import read_animation
 
     return read_animation(shared_data / "horse-gallop")
 

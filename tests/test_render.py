@@ -13,8 +13,8 @@ import pytest
 
 from nearrigid._validate import InputError
 from nearrigid.dual_graph import deformation_distance, dual_graph
-from pipeline.palette import HEAT_STOPS, PALETTE, _srgb_to_lab, heat_colors, part_adjacency, part_colors
-from pipeline.render import (
+from pipeline.qa.palette import HEAT_STOPS, PALETTE, _srgb_to_lab, heat_colors, part_adjacency, part_colors
+from pipeline.qa.render import (
     HEADER,
     Camera,
     face_heat,
@@ -237,7 +237,7 @@ def test_rasterize_coverage_and_depth_order():
     img2 = rasterize(V2, F, colors, _square_camera(), size=(100, 100))
     assert np.all(img2 == [255, 0, 0], axis=-1).sum() == 50 * 50
     # Tiny chunks give the same image (chunking over triangles is exact).
-    import pipeline.render as R
+    import pipeline.qa.render as R
 
     old = R._RASTER_CHUNK
     try:
@@ -296,7 +296,7 @@ def test_sheet_of_the_bundled_default(tmp_path):
 
 
 def test_sheet_of_horse_gallop(shared_data, tmp_path):
-    from pipeline.readers import read_animation
+    from pipeline.io.readers import read_animation
 
     d = shared_data / "horse-gallop"
     files = [d / "horse-gallop.obj"] + [d / f"{i:04d}.obj" for i in (1, 9, 17, 25, 33, 41)]

@@ -310,7 +310,7 @@ def test_marker_correspondence_ignores_source_units_and_placement():
 
 @pytest.fixture()
 def files(tmp_path, scene):
-    from pipeline.writers import write_animation, write_obj
+    from pipeline.io.writers import write_animation, write_obj
 
     names = ["rest"] + [f"{t:04d}" for t in range(1, len(scene["src"]))]
     write_animation(tmp_path / "src", scene["src"], scene["F"], names, fmt="obj")
@@ -319,7 +319,7 @@ def files(tmp_path, scene):
 
 
 def test_transfer_job_writes_frames_labels_and_report(files, scene):
-    from pipeline.readers import read_animation
+    from pipeline.io.readers import read_animation
     from pipeline.transfer_job import transfer_animation
 
     calls = []
@@ -346,7 +346,7 @@ def test_transfer_job_writes_frames_labels_and_report(files, scene):
 def test_transfer_job_errors_name_the_file(files, scene, tmp_path):
     from pipeline.errors import InputError as FileError
     from pipeline.transfer_job import transfer_animation
-    from pipeline.writers import write_obj
+    from pipeline.io.writers import write_obj
 
     other = tmp_path / "other.obj"
     write_obj(other, scene["target_rest"], scene["F"][:-3])

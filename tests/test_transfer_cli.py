@@ -2,8 +2,8 @@ import numpy as np
 
 from nearrigid.synthetic import articulated_animation
 from pipeline.cli import main
-from pipeline.readers import read_animation, read_mesh
-from pipeline.writers import write_obj
+from pipeline.io.readers import read_animation, read_mesh
+from pipeline.io.writers import write_obj
 
 
 def test_transfer_command_onto_a_same_connectivity_target(tmp_path, capsys):

@@ -15,7 +15,7 @@ import pytest
 
 from nearrigid.segment import segment
 from nearrigid.transfer import transfer
-from pipeline.readers import read_animation, read_mesh
+from pipeline.io.readers import read_animation, read_mesh
 from pipeline.transfer_job import cached_marker_correspondence, read_markers, transfer_animation
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -20,8 +20,8 @@ import pytest
 
 from nearrigid._validate import InputError
 from nearrigid.dual_graph import dual_graph
-from pipeline.palette import heat_colors, part_colors
-from pipeline.viewer import KEY_HELP, KEYS, AnimationViewer, MeshView, NoDisplayError
+from pipeline.qa.palette import heat_colors, part_colors
+from pipeline.qa.viewer import KEY_HELP, KEYS, AnimationViewer, MeshView, NoDisplayError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -127,7 +127,7 @@ DRIVER = textwrap.dedent(
     import sys
     import numpy as np
     from nearrigid.synthetic import articulated_animation
-    from pipeline.viewer import AnimationViewer
+    from pipeline.qa.viewer import AnimationViewer
 
     d = np.load("data/default.npz")
     X, F, L = d["frames"].astype(float), d["faces"].astype(np.int64), d["face_parts"].astype(np.int64)

@@ -1,4 +1,4 @@
-"""pipeline.writers: atomic writes, and every format reads back with its order intact."""
+"""pipeline.io.writers: atomic writes, and every format reads back with its order intact."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import writers
-from pipeline.readers import read_animation, read_mesh
-from pipeline.writers import (atomic_open, atomic_write_bytes, atomic_write_text, write_animation, write_json,
+from pipeline.io import writers
+from pipeline.io.readers import read_animation, read_mesh
+from pipeline.io.writers import (atomic_open, atomic_write_bytes, atomic_write_text, write_animation, write_json,
                               write_labels_txt, write_npy, write_npz, write_obj, write_ply)
 
 
@@ -216,7 +216,7 @@ def test_animation_obj_folder_and_npz(tmp_path):
 def test_animation_warns_when_read_back_would_reorder(tmp_path, caplog):
     V, F = random_mesh()
     frames = np.stack([V, V + 1])
-    with caplog.at_level("WARNING", logger="pipeline.writers"):
+    with caplog.at_level("WARNING", logger="pipeline.io.writers"):
         write_animation(tmp_path / "anim", frames, F, ["b", "a"])
     assert "needs reference=b.obj" in caplog.text
     anim = read_animation(tmp_path / "anim", reference="b.obj")

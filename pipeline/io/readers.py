@@ -26,7 +26,7 @@ Formats
     the reference's vertices; corners shared in the reference must stay together in each frame.
 ``.npz``
     ``frames (T, V, 3)`` and ``faces (F, 3)`` arrays, optional ``frame_names (T,)`` strings;
-    ``frames[0]`` is the reference pose (what :func:`pipeline.writers.write_animation` writes).
+    ``frames[0]`` is the reference pose (what :func:`pipeline.io.writers.write_animation` writes).
     Uncompressed members are read straight from the file (no copy through the zip reader).
 ``.pc2``
     A point cache (``POINTCACHE2``) plus one mesh giving the connectivity, passed together as
@@ -37,9 +37,9 @@ Formats
 Every problem with a file raises :class:`pipeline.errors.InputError` naming the file (and the
 line for text formats) and saying what was expected and what was found.
 
-The parsers are in :mod:`pipeline.mesh_formats` (on :mod:`pipeline.text_scan`), ``.npz`` and
-``.pc2`` in :mod:`pipeline.animation_files`, the forked reading of frame files in
-:mod:`pipeline.parallel_read`; this module finds the files, orders the frames and puts them together.
+The parsers are in :mod:`pipeline.io.mesh_formats` (on :mod:`pipeline.io.text_scan`), ``.npz`` and
+``.pc2`` in :mod:`pipeline.io.animation_files`, the forked reading of frame files in
+:mod:`pipeline.io.parallel_read`; this module finds the files, orders the frames and puts them together.
 """
 
 from __future__ import annotations
@@ -56,9 +56,9 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from . import mesh_formats
-from .animation import Animation
+from ..animation import Animation
 from .animation_files import _read_npz, _read_pc2_animation, read_pc2  # noqa: F401 - read_pc2 is public here
-from .errors import InputError
+from ..errors import InputError
 from .mesh_formats import ANIMATION_EXTENSIONS, MESH_EXTENSIONS, _read_mesh_file
 from .parallel_read import _read_frames_forked, _reader_processes, _shared_array
 

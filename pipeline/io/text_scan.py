@@ -1,6 +1,6 @@
 """Vectorised scanning of mesh files' bytes, and the checks and error messages every reader shares.
 
-Apart from :mod:`pipeline.mesh_formats` because it knows no format: it turns a file's bytes into
+Apart from :mod:`pipeline.io.mesh_formats` because it knows no format: it turns a file's bytes into
 line tables and columns of numbers with numpy (no Python loop over lines), and only on the error
 path goes back to the text to name the line and the token at fault. Bytes <= 0x20 (space, tab,
 ``\\r``, ``\\n``, ...) are whitespace; every block ends with ``b"\\n"``.
@@ -14,7 +14,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 _NL = 10
 _HASH = 35

@@ -37,10 +37,10 @@ listed in ``OUTROOT/batch-summary.json`` (:func:`run_batch`).
 Modules
 -------
 This one is the entry: :func:`run_batch` and the command line (:func:`setup`, :func:`run`); the
-names below are importable from it. :mod:`pipeline.batch_find` finds animations in folder trees;
-:mod:`pipeline.batch_items` holds parameters, the manifest and :func:`collect_items`;
-:mod:`pipeline.batch_resume` the hashes and :func:`plan`; :mod:`pipeline.batch_task` the worker's
-:func:`run_item`; :mod:`pipeline.batch_exec` the process pool and Dask; :mod:`pipeline.batch_summary`
+names below are importable from it. :mod:`pipeline.batch.find` finds animations in folder trees;
+:mod:`pipeline.batch.items` holds parameters, the manifest and :func:`collect_items`;
+:mod:`pipeline.batch.resume` the hashes and :func:`plan`; :mod:`pipeline.batch.task` the worker's
+:func:`run_item`; :mod:`pipeline.batch.executors` the process pool and Dask; :mod:`pipeline.batch.summary`
 the progress, ``batch-summary.json`` and the final table. They import only the standard library at
 import time (the CLI builds its parser from :func:`setup`); numpy, the pipeline and dask are
 imported where they are used.
@@ -55,12 +55,12 @@ import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
-from .batch_exec import _cpus, _run_dask, _run_here, _run_local, worker_threads
-from .batch_find import MESH_EXTENSIONS, find_animations
-from .batch_items import MANIFEST_EXAMPLE, BatchItem, collect_items, make_params, read_manifest
-from .batch_resume import HASH_VERSION, _remove_stale, item_files, item_hash, nearrigid_version, params_json, plan
-from .batch_summary import SUMMARY_NAME, SUMMARY_VERSION, BatchSummary, _Tracker, describe, summary_table
-from .batch_task import THREAD_VARIABLES, ItemTask, _failed, classify_error, run_item
+from .executors import _cpus, _run_dask, _run_here, _run_local, worker_threads
+from .find import MESH_EXTENSIONS, find_animations
+from .items import MANIFEST_EXAMPLE, BatchItem, collect_items, make_params, read_manifest
+from .resume import HASH_VERSION, _remove_stale, item_files, item_hash, nearrigid_version, params_json, plan
+from .summary import SUMMARY_NAME, SUMMARY_VERSION, BatchSummary, _Tracker, describe, summary_table
+from .task import THREAD_VARIABLES, ItemTask, _failed, classify_error, run_item
 
 __all__ = ["HASH_VERSION", "MANIFEST_EXAMPLE", "MESH_EXTENSIONS", "SUMMARY_NAME", "SUMMARY_VERSION",
            "THREAD_VARIABLES", "BatchItem", "BatchSummary", "ItemTask", "classify_error", "collect_items",
@@ -114,8 +114,8 @@ def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, sche
         After stopping the workers (their items' temporary folders removed) and writing the
         summary with ``interrupted`` and ``pending`` items; a rerun redoes exactly those.
     """
-    from .errors import InputError
-    from .report import machine_info, package_versions
+    from ..errors import InputError
+    from ..report import machine_info, package_versions
 
     outroot = Path(outroot)
     if outroot.exists() and not outroot.is_dir():
@@ -217,14 +217,14 @@ exit status: 0 every item done or unchanged, 2 an item failed on bad input (or b
 
 def setup(p: argparse.ArgumentParser) -> None:
     """Arguments of ``nearrigid batch``."""
-    from .cli import HELP_DEFAULTS as d
-    from .cli import _finite_float, _positive_int, _worker_count
+    from ..options import HELP_DEFAULTS as d
+    from ..options import finite_float, positive_int, worker_count
 
     p.add_argument("input", nargs="*", metavar="INPUT",
                    help="an animation (anything `nearrigid segment` reads) or a folder tree searched for them")
     p.add_argument("-o", "--output", required=True, metavar="OUTROOT", help="one result folder per item goes here")
     p.add_argument("--manifest", metavar="FILE", help="TOML file listing inputs with per-item parameters (see below)")
-    p.add_argument("-j", "--jobs", type=_worker_count, metavar="N",
+    p.add_argument("-j", "--jobs", type=worker_count, metavar="N",
                    help=f"worker processes (default: all {_cpus()} usable CPUs); 0 runs the items in this process "
                         f"(debugging)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster, e.g. tcp://host:8786")
@@ -232,11 +232,11 @@ def setup(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="list the items and what would be done, compute nothing")
     p.add_argument("--parts", action="store_true", help="also write parts/part_XX.ply for every item")
     g = p.add_argument_group("parameters for every item (as in `nearrigid segment`)")
-    g.add_argument("--target-faces", type=_positive_int, metavar="N", help=f"coarse face count (default {d['target_faces']})")
+    g.add_argument("--target-faces", type=positive_int, metavar="N", help=f"coarse face count (default {d['target_faces']})")
     g.add_argument("--no-simplify", action="store_true", help="segment the original meshes directly (slow)")
     g.add_argument("--no-refine", action="store_true", help="keep the propagated boundaries")
     for name in ("delta", "epsilon", "gamma", "alpha", "stop_area"):
-        g.add_argument(f"--{name.replace('_', '-')}", type=_finite_float, metavar="X", dest=name,
+        g.add_argument(f"--{name.replace('_', '-')}", type=finite_float, metavar="X", dest=name,
                        help=f"see `nearrigid segment --help` (default {d[name]})")
 
 
@@ -254,7 +254,7 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     """``nearrigid batch``: collect, plan, run, print the table; the exit code of :class:`BatchSummary`."""
-    from .errors import InputError
+    from ..errors import InputError
 
     if not args.input and not args.manifest:
         raise InputError("batch", "no inputs: give animations or folders, or --manifest FILE")

@@ -6,7 +6,7 @@ SIGTERM into a clean exit and, on Linux, die with the parent. A worker that dies
 the items that were running are rerun one at a time in their own pool, so only the culprit is
 recorded as failed. On Dask a task whose worker keeps dying (``KilledWorker``) is resubmitted
 alone once, then recorded as failed. Outcomes go to the batch's tracker
-(:class:`pipeline.batch_summary._Tracker`). Standard library only at import time.
+(:class:`pipeline.batch.summary._Tracker`). Standard library only at import time.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import sys
 import time
 from collections import deque
 
-from .batch_task import THREAD_VARIABLES, ItemTask, _failed, _one_line, run_item
+from .task import THREAD_VARIABLES, ItemTask, _failed, _one_line, run_item
 
 log = logging.getLogger(__name__)
 
@@ -242,7 +242,7 @@ def _run_dask(tasks: list, scheduler: str, tracker, fn=None) -> dict:
     such tasks are submitted again one at a time, as the local pool does: only a task that kills
     a worker while alone on the cluster is recorded as failed.
     """
-    from .errors import InputError
+    from ..errors import InputError
 
     fn = fn or run_item
     try:

@@ -148,7 +148,7 @@ class _Tracker:
         }
 
     def save(self):
-        from .writers import write_json
+        from ..io.writers import write_json
 
         self._saved = time.monotonic()
         try:

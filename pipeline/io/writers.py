@@ -22,7 +22,7 @@ import numpy as np
 
 from nearrigid import _validate
 
-from .errors import InputError
+from ..errors import InputError
 from .readers import order_frames
 
 log = logging.getLogger(__name__)
@@ -302,7 +302,7 @@ def write_animation(out, frames, faces, names=None, fmt: str = "obj") -> list[Pa
     Notes
     -----
     Each file is written atomically; a failure part way through an OBJ folder leaves the
-    complete frames written so far and no partial file. :func:`pipeline.readers.read_animation`
+    complete frames written so far and no partial file. :func:`pipeline.io.readers.read_animation`
     reads either form back with ``frames[0]`` first as long as its reference rule picks
     ``names[0]`` (a warning is logged when it would not; pass ``reference=`` then).
     """

@@ -1,6 +1,6 @@
 """The per-frame mesh formats (OBJ, PLY, OFF, STL) and the reading of one frame file.
 
-What each format accepts is described in :mod:`pipeline.readers`, which finds and orders the files
+What each format accepts is described in :mod:`pipeline.io.readers`, which finds and orders the files
 and is what callers use; this module parses them, with two shortcuts for the frames of one
 animation: an OBJ frame whose face text is the reference's has only its vertex lines parsed, and
 an STL frame reuses the reference's merge of corners into vertices (:func:`_frame_positions`).
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 from .text_scan import (
     _HASH,
     _NL,
@@ -509,7 +509,7 @@ def _read_mesh_file(path: Path, reference: bool = False) -> _MeshFile:
 
 
 def _stl_frame(ref: _MeshFile, path: Path) -> np.ndarray:
-    """Positions of an STL frame numbered like the STL reference (see the ``.stl`` notes in :mod:`pipeline.readers`)."""
+    """Positions of an STL frame numbered like the STL reference (see the ``.stl`` notes in :mod:`pipeline.io.readers`)."""
     C = _stl_corners(path, _read_bytes(path)).reshape(-1, 3) + 0.0
     _check_finite(path, C)
     m_ref = ref.F.shape[0]

@@ -13,7 +13,7 @@ import re
 from pathlib import Path
 from typing import Sequence
 
-MESH_EXTENSIONS = (".obj", ".ply", ".off", ".stl")  # pipeline.readers.MESH_EXTENSIONS (checked in the tests)
+MESH_EXTENSIONS = (".obj", ".ply", ".off", ".stl")  # pipeline.io.readers.MESH_EXTENSIONS (checked in the tests)
 
 _GLOB_CHARS = re.compile(r"[*?\[]")
 _LEFTOVER = re.compile(r"\.(tmp|old)-(\d+)-[0-9a-f]+")
@@ -97,7 +97,7 @@ def find_animations(root, exclude: Sequence = ()) -> list[tuple[tuple, tuple]]:
 
 def _expand_cli_input(text: str, exclude: Sequence) -> list[tuple[tuple, str]]:
     """``(inputs, wanted name)`` for one command-line or manifest input."""
-    from .errors import InputError
+    from ..errors import InputError
 
     p = Path(text)
     if not p.exists():

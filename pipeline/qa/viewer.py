@@ -4,7 +4,7 @@
 the key callbacks only call those methods, so a test or a script drives the viewer exactly as a
 person would, without a keyboard: ``viewer.step(1); img = viewer.capture()``.
 
-Colours are the ones :mod:`pipeline.render` puts on the sheets (:func:`part_colors`,
+Colours are the ones :mod:`pipeline.qa.render` puts on the sheets (:func:`part_colors`,
 :func:`heat_colors`), so a part in the window is the same colour as in ``sheet.png``.
 """
 

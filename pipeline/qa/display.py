@@ -13,14 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
 class Shown:
-    """Arrays for :func:`pipeline.render.render_sheet` and :func:`pipeline.viewer.view`."""
+    """Arrays for :func:`pipeline.qa.render.render_sheet` and :func:`pipeline.qa.viewer.view`."""
 
     frames: np.ndarray
     faces: np.ndarray
@@ -58,7 +58,7 @@ def load_for_display(outdir, inputs=None, reference=None, labels_path=None) -> S
     """
     from nearrigid import rigidity_error
 
-    from .readers import read_animation
+    from ..io.readers import read_animation
 
     if outdir is None:
         anim = read_animation(inputs[0] if len(inputs) == 1 else list(inputs), reference=reference)
@@ -66,7 +66,7 @@ def load_for_display(outdir, inputs=None, reference=None, labels_path=None) -> S
         rig = rigidity_error(anim.frames, anim.faces, labels).per_part if anim.n_frames > 1 else None
         return Shown(anim.frames, anim.faces, labels, None, rig, None, None)
 
-    from .outputs import load_results
+    from ..io.outputs import load_results
 
     res = load_results(outdir)
     if inputs is None:

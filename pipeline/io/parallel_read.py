@@ -1,6 +1,6 @@
 """Frame files parsed by forked processes at once, each writing its frames into one shared array.
 
-Apart from :mod:`pipeline.readers` because it is process plumbing (pipes, ``fork``, ``os._exit``)
+Apart from :mod:`pipeline.io.readers` because it is process plumbing (pipes, ``fork``, ``os._exit``)
 and knows nothing of file formats: the caller hands it ``read_frame(t)``. Linux only; elsewhere,
 for small inputs, beside other threads or in a pool's worker :func:`_reader_processes` says 1 and
 the caller reads the files itself.

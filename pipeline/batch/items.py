@@ -2,7 +2,7 @@
 
 :func:`make_params` checks flat parameter values (manifest tables, command-line overrides) and
 builds ``PipelineParams``; :func:`read_manifest` reads ``[defaults]`` and ``[[item]]`` tables;
-:func:`collect_items` expands every input (:mod:`pipeline.batch_find`), merges the parameters
+:func:`collect_items` expands every input (:mod:`pipeline.batch.find`), merges the parameters
 (built-in < ``[defaults]`` < command line < the item's own), drops duplicates and gives each item
 a unique, filesystem-safe name. Standard library only at import time.
 """
@@ -18,8 +18,8 @@ import re
 from pathlib import Path
 from typing import Sequence
 
-from .batch_find import _expand_cli_input
-from .batch_summary import SUMMARY_NAME
+from .find import _expand_cli_input
+from .summary import SUMMARY_NAME
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
 _MAX_NAME = 96
@@ -32,7 +32,7 @@ def _param_types() -> dict[str, type]:
     """Flat parameter name -> type: ``PipelineParams`` fields, ``SegmentParams`` fields, ``parts``."""
     from nearrigid import SegmentParams
 
-    from .run import PipelineParams
+    from ..run import PipelineParams
 
     out = {}
     for cls in (PipelineParams, SegmentParams):
@@ -69,8 +69,8 @@ def make_params(values: dict, where: str = "parameters"):
     import nearrigid
     from nearrigid import SegmentParams
 
-    from .errors import InputError
-    from .run import PipelineParams
+    from ..errors import InputError
+    from ..run import PipelineParams
 
     types = _param_types()
     seg_names = {f.name for f in dataclasses.fields(SegmentParams)}
@@ -116,7 +116,7 @@ class BatchItem:
     name : str
         Its result folder ``OUTROOT/<name>``: filesystem-safe, unique in the batch.
     inputs : tuple of str
-        What :func:`pipeline.readers.read_animation` is given: one path or pattern, or several
+        What :func:`pipeline.io.readers.read_animation` is given: one path or pattern, or several
         files (a ``.pc2`` and its mesh, a list of frames).
     reference : str or None
         The reference-pose mesh of a folder or file list (``segment --reference``).
@@ -158,7 +158,7 @@ def _assign_names(wanted: list[tuple[str, bool, str]]) -> list[str]:
     Within a group of colliding automatic names the one with the smallest ``key`` (the resolved
     input) keeps the plain name, so the result depends only on the set of inputs.
     """
-    from .errors import InputError
+    from ..errors import InputError
 
     taken = {SUMMARY_NAME.lower()}
     out: list[str | None] = [None] * len(wanted)
@@ -226,7 +226,7 @@ def read_manifest(path) -> tuple[dict, list[dict]]:
     pipeline.errors.InputError
         Naming the manifest: unreadable, not TOML, unknown keys or wrong types.
     """
-    from .errors import InputError
+    from ..errors import InputError
 
     try:
         import tomllib
@@ -315,7 +315,7 @@ def collect_items(inputs: Sequence = (), manifest=None, overrides: dict | None =
     pipeline.errors.InputError
         A missing input, a folder tree without animations, a bad manifest or parameter.
     """
-    from .errors import InputError
+    from ..errors import InputError
 
     overrides = dict(overrides or {})
     exclude = [outroot] if outroot is not None else []

@@ -62,8 +62,8 @@ import numpy as np
 
 import nearrigid
 
-from .errors import InputError
-from .report import build_report
+from ..errors import InputError
+from ..report import build_report
 from .writers import fsync_dir as _fsync_dir
 from .writers import write_json, write_labels_txt, write_npy, write_npz, write_ply
 
@@ -178,8 +178,8 @@ def _unflat(flat: np.ndarray, offsets: np.ndarray) -> tuple:
 
 
 def result_colors(labels, pairs) -> np.ndarray:
-    """``(K, 3)`` float part colours in ``[0, 1]`` (:func:`pipeline.palette.part_colors`)."""
-    from .palette import part_colors
+    """``(K, 3)`` float part colours in ``[0, 1]`` (:func:`pipeline.qa.palette.part_colors`)."""
+    from ..qa.palette import part_colors
 
     return part_colors(labels, pairs)
 

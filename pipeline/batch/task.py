@@ -47,8 +47,8 @@ def classify_error(exc: BaseException, source: str = "") -> tuple[str, str]:
     simplification and file-system errors (``segment`` exits 2 on those), ``"internal"`` else."""
     import nearrigid
 
-    from .coarse import SimplificationError
-    from .errors import InputError
+    from ..coarse import SimplificationError
+    from ..errors import InputError
 
     if isinstance(exc, SimplificationError):
         return "input", _one_line(f"{source}: simplification failed: {exc}")
@@ -86,9 +86,9 @@ def run_item(task: ItemTask) -> dict:
     out = {"name": task.name, "status": "failed", "worker": _worker_info()}
     source = str(task.inputs[0])
     try:
-        from .outputs import write_results
-        from .readers import read_animation
-        from .run import segment_animation
+        from ..io.outputs import write_results
+        from ..io.readers import read_animation
+        from ..run import segment_animation
 
         read_arg = task.inputs[0] if len(task.inputs) == 1 else list(task.inputs)
         anim = read_animation(read_arg, reference=task.reference)

@@ -1,6 +1,6 @@
 """Whole-animation files: ``.npz`` archives and ``.pc2`` point caches.
 
-Apart from :mod:`pipeline.mesh_formats` because each holds every frame in one binary file (no
+Apart from :mod:`pipeline.io.mesh_formats` because each holds every frame in one binary file (no
 text to scan, no frame files to match up); a ``.pc2`` takes its connectivity and reference pose
 from one mesh file read there.
 """
@@ -15,8 +15,8 @@ import numpy as np
 
 import nearrigid
 
-from .animation import Animation
-from .errors import InputError
+from ..animation import Animation
+from ..errors import InputError
 from .mesh_formats import _read_mesh_file
 from .text_scan import _read_bytes
 

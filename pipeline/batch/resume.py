@@ -18,8 +18,8 @@ import shutil
 from pathlib import Path
 from typing import Sequence
 
-from .batch_items import BatchItem
-from .batch_task import classify_error
+from .items import BatchItem
+from .task import classify_error
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ def item_files(item: BatchItem) -> list[Path]:
     pipeline.errors.InputError
         As ``read_animation`` would: a missing path, an empty folder, a pattern matching nothing.
     """
-    from .readers import expand_inputs, resolve_reference
+    from ..io.readers import expand_inputs, resolve_reference
 
     files, _source, folder = expand_inputs(item.read_arg)
     if item.reference is not None:
@@ -53,7 +53,7 @@ def item_files(item: BatchItem) -> list[Path]:
 
 
 def _file_digest(path: Path) -> tuple[int, str]:
-    from .errors import InputError
+    from ..errors import InputError
 
     h = hashlib.sha256()
     size = 0
@@ -146,7 +146,7 @@ def plan(items: Sequence[BatchItem], outroot, force: bool = False, threads: int 
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    from .outputs import check_outdir
+    from ..io.outputs import check_outdir
 
     outroot = Path(outroot)
 

@@ -1,0 +1,1 @@
+"""pipeline.io: reading and writing files: animations, meshes, results (atomic)."""

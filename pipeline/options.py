@@ -1,0 +1,51 @@
+"""Command-line option types and the defaults ``--help`` shows: one home for ``cli`` and ``batch``.
+
+Standard library only, so building a parser imports nothing heavy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Callable
+
+# Defaults shown in --help without importing nearrigid (0.5 s); tests/test_cli.py checks they
+# match nearrigid.SegmentParams() and pipeline.run.PipelineParams().
+HELP_DEFAULTS = {
+    "target_faces": 3000,
+    "delta": 0.15,
+    "epsilon": 1.0,
+    "gamma": 0.1,
+    "alpha": 0.5,
+    "stop_area": 0.003,
+}
+
+
+def int_at_least(minimum: int, what: str, bound: str) -> Callable[[str], int]:
+    """An argparse type: an integer of at least ``minimum``; "expected <what>" when ``text`` is not
+    an integer, "expected <bound>" when it is too small."""
+
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"expected {bound}, got {v}")
+        return v
+
+    return parse
+
+
+positive_int = int_at_least(1, "a positive integer", "a positive integer")
+worker_count = int_at_least(0, "a number of workers", "0 or more workers")  # batch --jobs: 0 = in-process
+
+
+def finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
