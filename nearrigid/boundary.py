@@ -15,6 +15,16 @@ from .dual_graph import DualGraph, robust_mean
 log = logging.getLogger(__name__)
 
 
+def deformation_weight(D, D_scale: float) -> np.ndarray:
+    """``avg(D) / (avg(D) + D_ij)``: 1 on rigid dual edges, falling towards 0 where ``D`` is large.
+
+    The deformation factor of :func:`cut_capacities` (and of the refinement's boundary weight).
+    """
+    D = np.asarray(D, dtype=np.float64)
+    scale = max(float(D_scale), np.finfo(np.float64).tiny)
+    return scale / (scale + D)
+
+
 def cut_capacities(graph: DualGraph, D, alpha: float, D_scale: float | None = None) -> np.ndarray:
     """Eq. 8 capacity of every dual edge, with the deformation term made cheap where ``D`` is large.
 
@@ -31,7 +41,7 @@ def cut_capacities(graph: DualGraph, D, alpha: float, D_scale: float | None = No
     D = np.asarray(D, dtype=np.float64)
     scale = robust_mean(D) if D_scale is None else D_scale
     edge = graph.edge_length / max(graph.edge_length.mean(), np.finfo(np.float64).tiny)
-    return alpha * scale / (scale + D) + (1.0 - alpha) * edge
+    return alpha * deformation_weight(D, scale) + (1.0 - alpha) * edge
 
 
 def _min_cut(n_nodes, a, b, cap, source, sink):

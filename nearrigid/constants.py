@@ -47,3 +47,20 @@ SMALL_PART_FRACTION = 0.25
 #: Sec. 3.2 phase 2 rejects a region whose area / boundary length is below this fraction of
 #: ``sqrt(stop_area * area)``: a ring along a joint, not a near-rigid piece of a bending tail.
 BAND_THICKNESS = 0.5
+
+#: Weight of the refinement's boundary term (``nearrigid.refine``), dimensionless: a cut of length
+#: ``sqrt(area)`` costs as much as raising the squared rigidity error (per mille) by this much.
+REFINE_LAMBDA = 0.5
+
+#: Weight of the deformation factor in the refinement's boundary weight ``c_ij`` (Eq. 8 style).
+REFINE_ALPHA = 0.5
+
+#: How far a part may grow in one expansion sweep, as a fraction of ``sqrt(area)``.
+REFINE_REACH = 0.05
+
+#: Rounds of (rigid fits, expansion sweeps), and sweeps per round.
+REFINE_MAX_ITERATIONS = 6
+REFINE_MAX_SWEEPS = 2
+
+#: A move is kept if it lowers the energy by more than this relative amount (round-off guard).
+REFINE_RTOL = 1e-12

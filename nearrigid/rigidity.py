@@ -10,6 +10,9 @@ import scipy.sparse as sp
 from . import _validate
 from .rotations import closest_rotation
 
+#: Values per block of frames in the fits (8 bytes each): bounds the centred copy of the frames.
+_FIT_BLOCK_VALUES = 8_000_000
+
 
 @dataclass(frozen=True)
 class RigidityError:
@@ -50,19 +53,77 @@ def vertex_labels(V, F, labels) -> np.ndarray:
     return out
 
 
-def _part_matrices(P: np.ndarray, vp: np.ndarray, K: int):
-    """Sparse part-membership ``S (K, n)`` and ``W (3K, n)`` with ``W[3k + a, v] = P[v, a]``.
+def fit_weighted_rigid_motions(frames, part, vertex, weight, n_parts: int, *, residuals: bool = False):
+    """Weighted least-squares rigid motion (Kabsch) of every part, vertices shared between parts.
 
-    ``W @ Q`` is ``sum_v p_v q_v^T`` per part, the same products summed in the same order as
-    ``S @ (p q^T)``, without the ``(n, 9)`` temporary.
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+    part, vertex : (P,) int64
+        Membership entries: vertex ``vertex[p]`` belongs to part ``part[p]`` ...
+    weight : (P,) float64
+        ... with this non-negative weight (a vertex may belong to several parts).
+    n_parts : int
+    residuals : bool
+        Also return each part's summed squared residual.
+
+    Returns
+    -------
+    R : (K, T, 3, 3) float64
+        Rotations (det +1) minimising ``sum_p w_p ||R x^0_v + t - x^t_v||^2`` per part and frame.
+    t : (K, T, 3) float64
+    sq : (K,) float64, only with ``residuals``
+        ``sum_t sum_p w_p ||R x^0_v + t - x^t_v||^2`` at the optimum, from the weighted moments:
+        ``sum w |x - cx|^2 + sum w |y - cy|^2 - 2 trace(R H)`` per frame, so no per-vertex work.
+
+    Notes
+    -----
+    ``H_k = sum_p w_p (x^0 - c^0)(x^t - c^t)^T``; the rotation maximising ``trace(R H)`` is the
+    closest rotation to ``H^T`` (:func:`nearrigid.rotations.closest_rotation`). Each frame is
+    centred at its vertex mean first: the residual does not change, and the moments lose fewer
+    digits to cancellation.
     """
-    n = len(vp)
-    use = np.flatnonzero(vp >= 0)
-    S = sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n))
-    rows = (3 * vp[use, None] + np.arange(3)).ravel()
-    cols = np.repeat(use, 3)
-    W = sp.csr_matrix((P[use].ravel(), (rows, cols)), shape=(3 * K, n))
-    return S, W
+    X = np.asarray(frames, dtype=np.float64)
+    part = np.asarray(part, dtype=np.int64)
+    vertex = np.asarray(vertex, dtype=np.int64)
+    w = np.asarray(weight, dtype=np.float64)
+    K = int(n_parts)
+    T, n, _ = X.shape
+    P = X[0] - X[0].mean(axis=0)
+    S = sp.csr_matrix((w, (part, vertex)), shape=(K, n))
+    S.sum_duplicates()
+    # W @ Q is sum_v w p q^T per part without an (n, 9) temporary: W[3k + a, v] = w P[v, a].
+    Wm = sp.csr_matrix(((w[:, None] * P[vertex]).ravel(), ((3 * part[:, None] + np.arange(3)).ravel(), np.repeat(vertex, 3))),
+                       shape=(3 * K, n))
+    total = np.asarray(S.sum(axis=1)).ravel()
+    count = np.maximum(total, np.finfo(np.float64).tiny)
+    cP = (S @ P) / count[:, None]
+    if residuals:
+        sxx = S @ np.einsum("va,va->v", P, P) - total * np.einsum("ka,ka->k", cP, cP)
+    centre = X.mean(axis=1)  # (T, 3)
+    H = np.empty((K, T, 3, 3))
+    cQ = np.empty((K, T, 3))
+    syy = np.zeros((K, T))
+    # Frames in blocks: one sparse product per block instead of per frame.
+    block = max(1, min(T, _FIT_BLOCK_VALUES // max(3 * n, 1)))
+    for t0 in range(0, T, block):
+        ts = slice(t0, min(t0 + block, T))
+        Q = np.swapaxes(X[ts] - centre[ts, None, :], 0, 1).reshape(n, -1)  # (n, 3b): frame-major columns
+        b = Q.shape[1] // 3
+        cq = (S @ Q).reshape(K, b, 3) / count[:, None, None]
+        cQ[:, ts] = cq
+        # H_k = sum_v w (p - cP)(q - cQ)^T = sum w p q^T - W cP cQ^T
+        h = (Wm @ Q).reshape(K, 3, b, 3).transpose(0, 2, 1, 3)
+        H[:, ts] = h - total[:, None, None, None] * cP[:, None, :, None] * cq[:, :, None, :]
+        if residuals:
+            syy[:, ts] = (S @ (Q * Q).reshape(n, b, 3).sum(axis=2)) - total[:, None] * np.einsum("kta,kta->kt", cq, cq)
+    # Kabsch: the rotation maximising trace(R H) is the closest rotation to H^T.
+    R = closest_rotation(np.swapaxes(H, 2, 3))
+    trans = cQ + centre[None] - np.einsum("ktab,kb->kta", R, cP + X[0].mean(axis=0))
+    if residuals:
+        sq = (T * sxx + syy.sum(axis=1)) - 2.0 * np.einsum("ktab,ktba->k", R, H)
+        return R, trans, np.maximum(sq, 0.0)
+    return R, trans
 
 
 def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
@@ -80,28 +141,15 @@ def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
     R : (K, T, 3, 3) float64
         Rotations (det +1) with ``x_t ~= R x_0 + t``.
     t : (K, T, 3) float64
+
+    Notes
+    -----
+    :func:`fit_weighted_rigid_motions` with every vertex of weight one in its own part.
     """
-    X = np.asarray(frames, dtype=np.float64)
     vp = np.asarray(vertex_part, dtype=np.int64)
     K = int(vp.max()) + 1 if n_parts is None else int(n_parts)
-    T, n, _ = X.shape
-    P = X[0]
-    S, W = _part_matrices(P, vp, K)
-    count = np.maximum(np.asarray(S.sum(axis=1)).ravel(), 1.0)
-    cP = (S @ P) / count[:, None]
-    R = np.empty((K, T, 3, 3))
-    trans = np.empty((K, T, 3))
-    for t in range(T):
-        Q = X[t]
-        cQ = (S @ Q) / count[:, None]
-        # H_k = sum_v (p - cP)(q - cQ)^T = sum p q^T - n cP cQ^T
-        H = (W @ Q).reshape(K, 3, 3)
-        H -= count[:, None, None] * cP[:, :, None] * cQ[:, None, :]
-        # Kabsch: the rotation maximising trace(R H) is the closest rotation to H^T.
-        Rt = closest_rotation(np.swapaxes(H, 1, 2))
-        R[:, t] = Rt
-        trans[:, t] = cQ - np.einsum("kab,kb->ka", Rt, cP)
-    return R, trans
+    use = np.flatnonzero(vp >= 0)
+    return fit_weighted_rigid_motions(frames, vp[use], use, np.ones(len(use)), K)
 
 
 def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> RigidityError:

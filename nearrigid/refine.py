@@ -1,0 +1,372 @@
+"""Global rigid-fit refinement of a segmentation: rigid fits and α-expansion on one energy.
+
+Beyond the paper (whose Sec. 3.2 greedy search decides where cuts land across continuous bends and
+never asks whether the parts move rigidly): minimise
+
+``E(L) = sum_f a_f r_f(L_f) + lambda sum_(i,j) l_ij c_ij [L_i != L_j]``
+
+by alternating area-weighted Kabsch fits per part and frame with α-expansion moves, every part
+kept one connected patch.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import _validate
+from .boundary import deformation_weight
+from .clustering import merge_islands
+from .constants import REFINE_ALPHA, REFINE_LAMBDA, REFINE_MAX_ITERATIONS, REFINE_MAX_SWEEPS, REFINE_REACH, REFINE_RTOL
+from .dual_graph import DualGraph, dual_graph, robust_mean
+from .rigidity import fit_weighted_rigid_motions
+
+log = logging.getLogger(__name__)
+
+#: Values per block of frames in the expanded-square product and the fits (8 bytes each).
+_BLOCK_VALUES = 4_000_000
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """Result of :func:`refine`.
+
+    Attributes
+    ----------
+    labels : (m,) int64
+        Part of every face, ``0..K-1`` (same numbering as the input), each part one connected patch.
+    energy : (s,) float64
+        ``E`` after every rigid fit: the input labels first, then after each round of expansions.
+    R : (K, T, 3, 3) float64
+    t : (K, T, 3) float64
+        Area-weighted best rigid motion of every part for ``labels``.
+    moves : int
+        Accepted expansion moves.
+    """
+
+    labels: np.ndarray
+    energy: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    moves: int
+
+    @property
+    def n_parts(self) -> int:
+        return int(self.labels.max()) + 1
+
+
+class RigidEnergy:
+    """The energy's fixed ingredients on one mesh: areas, scales, boundary weights, fits and costs.
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+    faces : (m, 3) int64
+    graph : DualGraph
+    D : (E,) float64
+        Eq. 4 deformation distance per dual edge (``c_ij`` falls where it is large).
+    lam : float
+        Weight of the boundary term (dimensionless, see Notes).
+    alpha : float
+        Weight of the deformation factor in ``c_ij = (1 - alpha) + alpha avg(D) / (avg(D) + D_ij)``.
+
+    Notes
+    -----
+    Both terms are normalised to be dimensionless and independent of the tessellation: the data
+    term is ``sum_f (a_f / A) r_f(L_f) (1000 / d)^2 / 3`` (``A`` the total area, ``d`` the
+    bounding-box diagonal: an area integral of the squared residual in per-mille of the diagonal,
+    about the square of the Kavan rigidity error) and the boundary term
+    ``lambda sum l_ij c_ij / sqrt(A)`` (a length integral). ``D_ij / avg(D)`` is a ratio and so
+    also keeps its meaning under refinement. In the issue's form ``E = sum a_f r_f + lambda' sum
+    l c [.]`` this is ``lambda' = 3 lambda sqrt(A) (d / 1000)^2``.
+    """
+
+    def __init__(self, frames, faces, graph: DualGraph, D, lam: float = REFINE_LAMBDA, alpha: float = REFINE_ALPHA):
+        self.X = frames
+        self.F = faces
+        self.graph = graph
+        self.T = frames.shape[0]
+        self.area = graph.face_area
+        A = max(float(self.area.sum()), np.finfo(np.float64).tiny)
+        d = float(np.linalg.norm(frames[0].max(axis=0) - frames[0].min(axis=0))) or 1.0
+        self.scale = (1000.0 / d) ** 2 / 3.0
+        self.total_area = A
+        self.lam = float(lam)
+        D = np.asarray(D, dtype=np.float64)
+        c = (1.0 - alpha) + alpha * deformation_weight(D, robust_mean(D))
+        self.pair_weight = self.lam * graph.edge_length / np.sqrt(A) * c
+        self.centre = frames.mean(axis=1)  # (T, 3): each frame centred, which leaves residuals unchanged
+
+    def fit(self, labels, n_parts: int, residuals: bool = False):
+        """Area-weighted Kabsch per part and frame: vertex ``v`` weighs ``sum a_f / 3`` over its faces in the part."""
+        F = self.F
+        return fit_weighted_rigid_motions(self.X, np.repeat(labels, 3), F.ravel(), np.repeat(self.area / 3.0, 3), n_parts, residuals=residuals)
+
+    def data_total(self, sq) -> float:
+        """Data term from the fits' summed squared residuals (:meth:`fit` with ``residuals``)."""
+        return float(np.sum(sq)) * self.scale / (self.total_area * self.T)
+
+    def vertex_residuals(self, vertices, R, t) -> np.ndarray:
+        """``(len(vertices), K)`` mean over frames of ``||R_k x^0 + t_k - x^t||^2``.
+
+        Notes
+        -----
+        The square is expanded so that nothing of size ``(n, K, T)`` is built:
+        ``|p|^2 + |q|^2 + |tau|^2 + 2 tau.R p - 2 q.R p - 2 tau.q`` with frame-centred ``p, q``;
+        the ``q.R p + tau.q`` terms of all frames are one product of the per-vertex ``(q p^T, q)``
+        rows with the parts' ``(vec R, tau)`` columns.
+        """
+        X, c = self.X, self.centre
+        K, T = R.shape[0], self.T
+        nv = len(vertices)
+        P = X[0, vertices] - c[0]
+        # Translation in centred coordinates: q = R p + tau.
+        tau = t - c[None, :, :] + np.einsum("ktab,b->kta", R, c[0])
+        e = np.einsum("va,va->v", P, P)[:, None] * T + np.einsum("kta,kta->k", tau, tau)[None, :]
+        e += 2.0 * P @ np.einsum("ktba,ktb->ka", R, tau).T  # 2 p . sum_t R^T tau
+        B = np.concatenate([R.reshape(K, T, 9), tau], axis=2)  # (K, T, 12)
+        block = max(1, min(T, _BLOCK_VALUES // max(12 * nv, 1)))
+        for t0 in range(0, T, block):
+            ts = slice(t0, min(t0 + block, T))
+            Q = np.swapaxes(X[ts, vertices] - c[ts, None, :], 0, 1)  # (v, b, 3)
+            e += np.einsum("vta,vta->v", Q, Q)[:, None]
+            Y = np.empty(Q.shape[:2] + (12,))
+            Y[:, :, :9] = (Q[:, :, :, None] * P[:, None, None, :]).reshape(nv, -1, 9)
+            Y[:, :, 9:] = Q
+            e -= 2.0 * (Y.reshape(nv, -1) @ np.ascontiguousarray(B[:, ts].reshape(K, -1).T))
+        return np.maximum(e, 0.0) / T
+
+    def face_costs(self, faces_idx, R, t) -> np.ndarray:
+        """``(len(faces_idx), K)`` data cost ``(a_f / A) r_f(k) (1000 / d)^2 / 3`` of every listed face."""
+        tri = self.F[faces_idx]
+        verts, inv = np.unique(tri.ravel(), return_inverse=True)
+        e = self.vertex_residuals(verts, R, t)
+        w = np.repeat(self.area[faces_idx] / (3.0 * self.total_area) * self.scale, 3)
+        inc = sp.csr_matrix((w, (np.repeat(np.arange(len(faces_idx)), 3), inv.ravel())), shape=(len(faces_idx), len(verts)))
+        return np.asarray(inc @ e)
+
+    def boundary_total(self, labels) -> float:
+        p = self.graph.pairs
+        return float(self.pair_weight[labels[p[:, 0]] != labels[p[:, 1]]].sum())
+
+    def energy(self, labels, n_parts: int | None = None) -> float:
+        """``E(L)`` with every part's best rigid motion fitted (the quantity :func:`refine` lowers)."""
+        K = int(labels.max()) + 1 if n_parts is None else n_parts
+        _, _, sq = self.fit(labels, K, residuals=True)
+        return self.data_total(sq) + self.boundary_total(labels)
+
+
+class _NodeGraph:
+    """The faces that may move, with every fixed same-label patch contracted to one node.
+
+    Expansions and the connectivity rule then run on a graph of band size however large the mesh:
+    a fixed patch is connected through itself, so a label stays connected iff it is on this graph.
+    """
+
+    def __init__(self, graph: DualGraph, labels, active, pair_weight):
+        m = graph.n_faces
+        act = np.flatnonzero(active)
+        n_act = len(act)
+        node = np.full(m, -1, dtype=np.int64)
+        node[act] = np.arange(n_act)
+        i, j = graph.pairs[:, 0], graph.pairs[:, 1]
+        if n_act < m:
+            fixed = ~active
+            same = fixed[i] & fixed[j] & (labels[i] == labels[j])
+            n_patch, patch = graph.components(same)
+            used = np.unique(patch[fixed])
+            remap = np.full(n_patch, -1, dtype=np.int64)
+            remap[used] = n_act + np.arange(len(used))
+            node[fixed] = remap[patch[fixed]]
+        N = int(node.max()) + 1
+        a, b = node[i], node[j]
+        keep = a != b
+        lo, hi = np.minimum(a[keep], b[keep]), np.maximum(a[keep], b[keep])
+        key, inv = np.unique(lo * N + hi, return_inverse=True)
+        self.pairs = np.stack([key // N, key % N], axis=1)
+        self.weight = np.bincount(inv, weights=pair_weight[keep], minlength=len(key))
+        length = np.bincount(inv, weights=graph.edge_length[keep], minlength=len(key))
+        self.node, self.active_faces, self.n_active, self.n_nodes = node, act, n_act, N
+        self.node_label = np.zeros(N, dtype=np.int64)
+        self.node_label[node] = labels
+        self.graph = DualGraph(
+            pairs=self.pairs,
+            edge_vertices=np.zeros((len(key), 2), dtype=np.int64),
+            edge_length=length,
+            geod=np.ones(len(key)),
+            face_area=np.bincount(node, weights=graph.face_area, minlength=N),
+            centroids=np.zeros((N, 3)),
+        )
+        self.adjacency = self.graph.matrix(1.0)
+
+
+def _candidates(ng: _NodeGraph, labels, K: int, rings: int) -> sp.csr_matrix:
+    """``(N, K)`` boolean: the labels within ``rings`` dual rings of each node."""
+    M = sp.csr_matrix((np.ones(ng.n_nodes), (np.arange(ng.n_nodes), labels)), shape=(ng.n_nodes, K))
+    step = ng.adjacency + sp.identity(ng.n_nodes, format="csr")
+    for _ in range(rings):
+        M = step @ M
+        M.data[:] = 1.0
+    return M.tocsc()
+
+
+def _expansion(ng: _NodeGraph, labels, cost, alpha: int, nodes):
+    """Best α-expansion of ``labels`` restricted to ``nodes`` (active, may take α, not α now).
+
+    The move is submodular for the Potts term, so one s-t min cut solves it (Kolmogorov & Zabih
+    2004): per edge ``A = w [L_p != L_q]``, ``B = C = w``, ``D = 0``.
+    """
+    import maxflow
+
+    N = ng.n_nodes
+    local = np.full(N, -1, dtype=np.int64)
+    local[nodes] = np.arange(len(nodes))
+    u = cost[nodes, alpha] - cost[nodes, labels[nodes]]
+    p, q = ng.pairs[:, 0], ng.pairs[:, 1]
+    w = ng.weight
+    lp, lq = local[p], local[q]
+    both = (lp >= 0) & (lq >= 0)
+    # One end movable: its switch changes the edge from [L_p != L_q] to [alpha != L_q].
+    for mov, other, lm in ((p, q, lp), (q, p, lq)):
+        one = (lm >= 0) & (local[other] < 0)
+        delta = w[one] * ((labels[other[one]] != alpha).astype(np.float64) - (labels[mov[one]] != labels[other[one]]))
+        u += np.bincount(lm[one], weights=delta, minlength=len(nodes))
+    bp, bq, bw = lp[both], lq[both], w[both]
+    A = bw * (labels[p[both]] != labels[q[both]])
+    # A + (C - A) x_p + (D - C) x_q + (B + C - A - D) (1 - x_p) x_q
+    u += np.bincount(bp, weights=bw - A, minlength=len(nodes)) - np.bincount(bq, weights=bw, minlength=len(nodes))
+    g = maxflow.Graph[float](len(nodes), len(bp))
+    ids = g.add_nodes(len(nodes))
+    g.add_edges(ids[bp], ids[bq], 2.0 * bw - A, np.zeros(len(bp)))
+    g.add_grid_tedges(ids, np.maximum(u, 0.0), np.maximum(-u, 0.0))
+    g.maxflow()
+    take = g.get_grid_segments(ids)  # sink side: x = 1, switch to alpha
+    return nodes[take]
+
+
+def _connected(ng: _NodeGraph, labels, which) -> bool:
+    """True if each of the labels ``which`` is one connected patch of the node graph."""
+    from scipy.sparse.csgraph import connected_components
+
+    sel = np.isin(labels, which)
+    idx = np.flatnonzero(sel)
+    loc = np.full(ng.n_nodes, -1, dtype=np.int64)
+    loc[idx] = np.arange(len(idx))
+    p, q = ng.pairs[:, 0], ng.pairs[:, 1]
+    e = sel[p] & sel[q] & (labels[p] == labels[q])
+    A = sp.csr_matrix((np.ones(int(e.sum())), (loc[p[e]], loc[q[e]])), shape=(len(idx), len(idx)))
+    n_comp, _ = connected_components(A, directed=False)
+    return n_comp == len(np.unique(labels[idx]))
+
+
+def _node_energy(ng: _NodeGraph, labels, cost) -> float:
+    p, q = ng.pairs[:, 0], ng.pairs[:, 1]
+    na = ng.n_active
+    return float(cost[np.arange(na), labels[:na]].sum() + ng.weight[labels[p] != labels[q]].sum())
+
+
+def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, keep_all: bool):
+    """α-expansion sweeps over all labels; a move is kept if, made connected, it lowers the energy."""
+    current = _node_energy(ng, labels, cost)
+    moves = 0
+    for _ in range(max_sweeps):
+        cand = _candidates(ng, labels, K, rings)
+        changed = False
+        for alpha in range(K):
+            col = cand.indices[cand.indptr[alpha]:cand.indptr[alpha + 1]]
+            nodes = col[(col < ng.n_active) & (labels[col] != alpha)]
+            if nodes.size == 0:
+                continue
+            flip = _expansion(ng, labels, cost, alpha, nodes)
+            if flip.size == 0:
+                continue
+            new = labels.copy()
+            new[flip] = alpha
+            if not _connected(ng, new, np.union1d(labels[flip], alpha)):
+                new = merge_islands(ng.graph, new)
+            if new.max() >= K or (keep_all and np.count_nonzero(np.bincount(new, minlength=K)) < K):
+                continue
+            value = _node_energy(ng, new, cost)
+            if value < current - REFINE_RTOL * max(abs(current), 1.0):
+                labels, current, changed = new, value, True
+                moves += 1
+        if not changed:
+            break
+    return labels, moves
+
+
+def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, lam: float = REFINE_LAMBDA,
+           alpha: float = REFINE_ALPHA, active=None, reach: float = REFINE_REACH,
+           max_iterations: int = REFINE_MAX_ITERATIONS, max_sweeps: int = REFINE_MAX_SWEEPS,
+           energy: RigidEnergy | None = None) -> Refinement:
+    """Move part boundaries to where the parts move most rigidly (a global rigid-fit energy).
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+        ``frames[0]`` is the reference pose.
+    faces : (m, 3) int64
+    labels : (m,) int64
+        Starting parts (e.g. :func:`nearrigid.segment`'s), ``0..K-1``.
+    D : (E,) float64, optional
+        Eq. 4 per dual edge of ``graph``; zeros (a plain length-weighted Potts term) if omitted.
+    graph : DualGraph, optional
+        :func:`nearrigid.dual_graph` of ``(frames[0], faces)``.
+    lam : float
+        Dimensionless weight of the boundary term (:class:`RigidEnergy`).
+    alpha : float
+        Weight of the deformation factor in ``c_ij``.
+    active : (m,) bool, optional
+        Faces that may change part (default all); the others keep theirs (a band on a fine mesh).
+    reach : float
+        How far, as a fraction of ``sqrt(area)``, a part may grow in one sweep.
+    max_iterations, max_sweeps : int
+        Rounds of (rigid fits, expansion sweeps) and sweeps per round.
+    energy : RigidEnergy, optional
+        Reuse one built for the same mesh.
+
+    Returns
+    -------
+    Refinement
+
+    Notes
+    -----
+    Minimises ``E(L) = sum_f a_f r_f(L_f) + lambda sum_(i,j) l_ij c_ij [L_i != L_j]`` (see
+    :class:`RigidEnergy` for the normalisation), ``r_f(k)`` the mean over frames and over f's
+    vertices of ``||R_k^t x + t_k^t - x^t||^2`` under part ``k``'s area-weighted best rigid motion,
+    ``c_ij`` the Eq. 8 capacity made cheap where ``D_ij`` is large. Block coordinate descent: the
+    weighted Kabsch fit is the exact minimiser over the motions for fixed labels, each accepted
+    α-expansion lowers ``E`` for fixed motions (moves are made connected with
+    :func:`nearrigid.merge_islands` first and kept only if ``E`` still falls), so ``E`` never rises
+    (with ``active`` all faces). A face may take the labels within ``reach`` of it. No label is
+    lost: the part count stays ``K``. Inputs are not modified.
+    """
+    X, F = _validate.as_mesh_animation(frames, faces)
+    L = _validate.as_labels(labels, len(F)).copy()
+    K = int(L.max()) + 1
+    graph = dual_graph(X[0], F) if graph is None else graph
+    D = np.zeros(graph.n_edges) if D is None else np.asarray(D, dtype=np.float64)
+    en = RigidEnergy(X, F, graph, D, lam, alpha) if energy is None else energy
+    act = np.ones(len(F), dtype=bool) if active is None else np.asarray(active, dtype=bool)
+    step = float(np.median(graph.geod)) if graph.n_edges else 1.0
+    rings = int(np.clip(np.ceil(reach * np.sqrt(en.total_area) / max(step, np.finfo(np.float64).tiny)), 1, 64))
+    history, moves = [], 0
+    R, t, sq = en.fit(L, K, residuals=True)
+    history.append(en.data_total(sq) + en.boundary_total(L))
+    for _ in range(max_iterations):
+        if not act.any():
+            break
+        ng = _NodeGraph(graph, L, act, en.pair_weight)
+        cost = en.face_costs(ng.active_faces, R, t)
+        new, m = _sweeps(ng, ng.node_label.copy(), cost, K, rings, max_sweeps, keep_all=True)
+        moves += m
+        if m == 0:
+            break
+        L = new[ng.node]
+        R, t, sq = en.fit(L, K, residuals=True)
+        history.append(en.data_total(sq) + en.boundary_total(L))
+    log.debug("refinement: %d moves, E %s", moves, " -> ".join(f"{e:.4g}" for e in history))
+    return Refinement(labels=L, energy=np.asarray(history), R=R, t=t, moves=moves)
