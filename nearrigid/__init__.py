@@ -12,9 +12,11 @@ from .clustering import cluster_faces, merge_islands
 from .dual_graph import DualGraph, combined_weights, deformation_distance, dual_graph, robust_mean
 from .features import Features, extract_features
 from .pooling import PooledDeformation, pool_deformation
+from .refine import Refinement, RigidEnergy, refine
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
 from .rigidity import RigidityError, fit_rigid_motions, rigidity_error, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
+from .split_merge import PartCount, UnreachablePartCount, split_merge
 
 #: Names imported from their module on first use (PEP 562): the segmentation never needs them,
 #: and ``synthetic`` alone pulls in ``scipy.ndimage`` (about 0.1 s of every command's start).
@@ -50,7 +52,11 @@ __all__ = [
     "DualGraph",
     "Features",
     "InputError",
+    "PartCount",
+    "Refinement",
+    "RigidEnergy",
     "RigidityError",
+    "UnreachablePartCount",
     "SegmentParams",
     "SyntheticAnimation",
     "Segmentation",
@@ -70,11 +76,13 @@ __all__ = [
     "pool_deformation",
     "PooledDeformation",
     "reference_frames_inverse",
+    "refine",
     "refine_boundaries",
     "rigidity_error",
     "robust_mean",
     "segment",
     "smooth_boundaries",
+    "split_merge",
     "two_bone_bend",
     "vertex_labels",
 ]

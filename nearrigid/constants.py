@@ -64,3 +64,16 @@ REFINE_MAX_SWEEPS = 2
 
 #: A move is kept if it lowers the energy by more than this relative amount (round-off guard).
 REFINE_RTOL = 1e-12
+
+#: Parts (largest data term first) whose split is tried at each split step.
+SPLIT_CANDIDATES = 4
+
+#: Fit / binary-cut rounds inside a part being split.
+SPLIT_ITERATIONS = 4
+
+#: Refinement rounds after each split or merge (a full refinement follows the last step).
+SPLIT_MERGE_STEP_ITERATIONS = 2
+
+#: Default part count: a split is made if it lowers the refinement energy by more than this, a
+#: merge if it raises it by less (the energy's data term is about the squared rigidity error).
+SPLIT_MERGE_PART_COST = 0.5

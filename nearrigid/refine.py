@@ -37,7 +37,8 @@ class Refinement:
     Attributes
     ----------
     labels : (m,) int64
-        Part of every face, ``0..K-1`` (same numbering as the input), each part one connected patch.
+        Part of every face, ``0..K-1`` (the input's parts renumbered in order of first appearance),
+        each part one connected patch.
     energy : (s,) float64
         ``E`` after every rigid fit: the input labels first, then after each round of expansions.
     R : (K, T, 3, 3) float64

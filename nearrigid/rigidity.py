@@ -88,6 +88,11 @@ def fit_weighted_rigid_motions(frames, part, vertex, weight, n_parts: int, *, re
     vertex = np.asarray(vertex, dtype=np.int64)
     w = np.asarray(weight, dtype=np.float64)
     K = int(n_parts)
+    used = np.unique(vertex)
+    if 2 * len(used) < X.shape[1]:
+        # A few parts of a large mesh: work on their vertices only.
+        X = X[:, used]
+        vertex = np.searchsorted(used, vertex)
     T, n, _ = X.shape
     P = X[0] - X[0].mean(axis=0)
     S = sp.csr_matrix((w, (part, vertex)), shape=(K, n))

@@ -115,6 +115,11 @@ class Segmentation:
         Seconds per stage.
     info : dict
         Counts: features, initial partitions, clustering iterations, splits, landmarks.
+    paper_labels : (m,) int64
+        The paper's parts (Sec. 3), before the refinement (equal to ``labels`` with
+        ``method="paper"``).
+    part_history : list of (int, float)
+        ``(K, rigidity error)`` along the refinement's part-count search (empty for ``"paper"``).
     """
 
     labels: np.ndarray
@@ -127,6 +132,8 @@ class Segmentation:
     params: SegmentParams
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    paper_labels: np.ndarray | None = None
+    part_history: list = field(default_factory=list)
 
     @property
     def n_parts(self) -> int:
@@ -140,7 +147,8 @@ def _tick(bar, t, total, value):
 
 
 def segment(
-    frames, faces, params: SegmentParams | None = None, progress=None, *, gradients=None, deformation=None, **overrides
+    frames, faces, params: SegmentParams | None = None, progress=None, *, gradients=None, deformation=None,
+    method: str = "refined", parts: int | None = None, max_error: float | None = None, **overrides
 ) -> Segmentation:
     """Segment a deforming mesh into near-rigid parts (Lee, Wang & Chen 2006).
 
@@ -160,6 +168,13 @@ def segment(
     deformation : (E,) float64, optional
         ``D_ij`` per dual edge of ``faces`` (in :func:`nearrigid.dual_graph.dual_graph` order) to
         use instead of Eq. 4 on ``faces``.
+    method : {"refined", "paper"}
+        ``"refined"`` (default): the paper's parts, then the global rigid-fit refinement and
+        part count (:func:`nearrigid.split_merge.split_merge`); ``"paper"``: Sec. 2-3 only.
+    parts : int, optional
+        Exactly this many connected parts (``"refined"``).
+    max_error : float, optional
+        The fewest parts whose rigidity error is at most this (``"refined"``).
     **overrides
         Any :class:`SegmentParams` field, e.g. ``segment(X, F, gamma=0.2)``.
 
@@ -174,6 +189,16 @@ def segment(
     connectivity split (Sec. 3.3); min-cut smoothing with Eq. 8 capacities (Sec. 3.4). Nothing
     of size ``m x m`` is built unless ``n_landmarks=None``. Inputs are not modified.
     """
+    if method not in ("refined", "paper"):
+        raise _validate.InputError(f"method: expected 'refined' or 'paper', got {method!r}")
+    if (parts is not None or max_error is not None) and method != "refined":
+        raise _validate.InputError("parts and max_error need method='refined'")
+    if parts is not None and max_error is not None:
+        raise _validate.InputError("parts and max_error: give one of them, not both")
+    if parts is not None and (isinstance(parts, bool) or not isinstance(parts, (int, np.integer)) or parts < 1):
+        raise _validate.InputError(f"parts: expected a positive integer, got {parts!r}")
+    if max_error is not None and not (np.isfinite(max_error) and max_error >= 0):
+        raise _validate.InputError(f"max_error: expected a finite rigidity error of 0 or more, got {max_error!r}")
     if params is None:
         params = SegmentParams(**overrides)
     elif overrides:
@@ -239,6 +264,15 @@ def segment(
     timings["smoothing"] = time.perf_counter() - t0
 
     labels = _validate.compact_labels(labels)
+    paper_labels = labels
+    history = []
+    if method == "refined":
+        from .split_merge import split_merge
+
+        t0 = stage("rigid refinement")
+        counted = split_merge(X, F, labels, parts=parts, max_error=max_error, D=D, graph=graph)
+        labels, history = _validate.compact_labels(counted.labels), counted.history
+        timings["refinement"] = time.perf_counter() - t0
     K = int(labels.max()) + 1
     feat_label = labels[feats.faces]
     feature_faces = tuple(feats.faces[feat_label == k] for k in range(K))
@@ -260,4 +294,6 @@ def segment(
         params=params,
         timings=timings,
         info=info,
+        paper_labels=paper_labels,
+        part_history=history,
     )

@@ -18,7 +18,7 @@ import sys
 import time
 from typing import Callable, NamedTuple
 
-from .options import HELP_DEFAULTS, finite_float, positive_int
+from .options import HELP_DEFAULTS, add_part_count_options, finite_float, positive_int
 
 PROG = "nearrigid"
 
@@ -43,8 +43,10 @@ examples:
   nearrigid segment ../shared/data/horse-gallop -o out/horse
       a folder of per-frame OBJ files; the reference pose is the file without digits
       (horse-gallop.obj), else one named *reference*, else the first in natural order
-  nearrigid segment data/default.npz -o out/demo --force --parts
+  nearrigid segment data/default.npz -o out/demo --force --part-meshes
       one .npz (frames, faces); replace earlier results, also write one mesh per part
+  nearrigid segment ../shared/data/horse-gallop -o out/horse20 --parts 20
+      exactly 20 connected parts (--max-error 4 instead: the fewest parts with rigidity error <= 4)
   nearrigid segment 'run/frame_*.obj' --reference run/rest.obj -o out/run
       a glob (quoted) and an explicit reference pose
   nearrigid segment anim.pc2 mesh.obj -o out/pc2
@@ -58,7 +60,7 @@ outputs in OUTDIR (written into a temporary folder, renamed into place at the en
   segments.ply             reference pose coloured by part (face and vertex colours)
   rigid.npz                best rigid motion R, t of every part in every frame
   deformation.npz          D_ij heat map data and feature faces; coarse.npz: the coarse mesh
-  parts/                   one mesh per part (--parts)
+  parts/                   one mesh per part (--part-meshes)
 """
 
 
@@ -72,7 +74,7 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of a folder or file list "
                    "(default: picked by name, see the examples)")
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
-    p.add_argument("--parts", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
+    p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
     g = p.add_argument_group("coarse-to-fine")
     g.add_argument("--target-faces", type=positive_int, metavar="N",
@@ -80,6 +82,7 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-simplify", action="store_true", help="segment the original mesh directly (slow on large meshes)")
     g.add_argument("--no-refine", action="store_true",
                    help="keep the propagated boundaries instead of re-cutting them on the original mesh")
+    add_part_count_options(p.add_argument_group("parts"))
     g = p.add_argument_group("segmentation parameters (Lee, Wang & Chen 2006)")
     g.add_argument("--delta", type=finite_float, metavar="X",
                    help=f"Eq. 5 weight of the geodesic term against the deformation term, 0..1 (default {d['delta']})")
@@ -103,6 +106,9 @@ def pipeline_params(args: argparse.Namespace):
     seg = {k: getattr(args, k) for k in ("delta", "epsilon", "gamma", "alpha", "stop_area")
            if getattr(args, k, None) is not None}
     kw = {"segment": SegmentParams(**seg), "simplify": not args.no_simplify, "refine": not args.no_refine}
+    for k in ("method", "parts", "max_error"):
+        if getattr(args, k, None) is not None:
+            kw[k] = getattr(args, k)
     if args.target_faces is not None:
         kw["target_faces"] = args.target_faces
     return PipelineParams(**kw)
@@ -139,6 +145,8 @@ def _run_segment(args: argparse.Namespace) -> int:
         raise InputError(anim.source, f"simplification failed: {exc}") from exc
     except InputError:
         raise
+    except nearrigid.UnreachablePartCount as exc:
+        raise InputError("--parts", str(exc)) from None
     except nearrigid.InputError as exc:
         # Array-level messages do not know the file; run.py's sometimes already start with it.
         if str(exc).startswith(anim.source):
@@ -146,14 +154,15 @@ def _run_segment(args: argparse.Namespace) -> int:
         raise InputError(anim.source, str(exc)) from exc
 
     progress("writing results")
-    out = write_results(args.output, anim, result, params, parts=args.parts, force=args.force,
+    out = write_results(args.output, anim, result, params, part_meshes=args.part_meshes, force=args.force,
                         extra_report={"timings": {"read": t_read}, "command": [PROG, *args.argv]}, inputs=inputs)
     if args.render:
         from .qa.render import render_sheet
 
         progress("rendering sheet.png")
         heat = result.face_deformation if result.D.any() else None
-        render_sheet(anim.frames, anim.faces, result.labels, heat, result.rigidity.per_part, path=out / "sheet.png")
+        render_sheet(anim.frames, anim.faces, result.labels, heat, result.rigidity.per_part, path=out / "sheet.png",
+                     part_history=result.part_history or None)
     if not args.quiet:
         import json
 
@@ -304,7 +313,7 @@ def _run_render(args: argparse.Namespace) -> int:
 
     shown = load_for_display(args.outdir, args.input, args.reference)
     render_sheet(shown.frames, shown.faces, shown.labels, shown.face_heat, shown.rigidity_per_part, path=args.output,
-                 n_columns=args.columns, size=tuple(args.tile), backend=args.backend)
+                 n_columns=args.columns, size=tuple(args.tile), backend=args.backend, part_history=shown.part_history)
     if not args.quiet:
         print(f"wrote {args.output}")
     return 0

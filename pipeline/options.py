@@ -18,6 +18,7 @@ HELP_DEFAULTS = {
     "gamma": 0.1,
     "alpha": 0.5,
     "stop_area": 0.003,
+    "method": "refined",
 }
 
 
@@ -49,3 +50,22 @@ def finite_float(text: str) -> float:
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return v
+
+
+def non_negative_error(text: str) -> float:
+    """``--max-error``: a finite rigidity error of 0 or more."""
+    v = finite_float(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a rigidity error of 0 or more, got {text!r}")
+    return v
+
+
+def add_part_count_options(g) -> None:
+    """``--method``, ``--parts K`` and ``--max-error E`` (``segment`` and ``batch``); the last two exclude each other."""
+    g.add_argument("--method", choices=("refined", "paper"),
+                   help=f"'refined': the paper's segmentation, then parts moved to where they move most rigidly "
+                        f"(a global rigid-fit refinement); 'paper': the paper's steps only (default {HELP_DEFAULTS['method']})")
+    x = g.add_mutually_exclusive_group()
+    x.add_argument("--parts", type=positive_int, metavar="K", help="exactly K connected parts (refined method)")
+    x.add_argument("--max-error", type=non_negative_error, metavar="E",
+                   help="the fewest parts whose rigidity error (as in report.json) is at most E (refined method)")

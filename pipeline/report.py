@@ -159,9 +159,20 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
             "positions": getattr(coarse, "positions", None),
         },
         "segmentation": dict(getattr(result.segmentation, "info", {}) or {}),
+        "part_count": _part_count(result, K),
         "timings": {k: float(v) for k, v in timings.items()},
         "versions": package_versions(),
         "machine": machine_info(),
+    }
+
+
+def _part_count(result, K: int) -> dict:
+    """Rigidity error against K along the refinement's split / merge search (the mesh it ran on)."""
+    history = [{"parts": int(k), "rigidity_error": float(e)} for k, e in getattr(result, "part_history", []) or []]
+    return {
+        "history": history,
+        "history_mesh": "coarse" if result.coarse is not None else "original",
+        "final": {"parts": K, "rigidity_error": float(result.rigidity.overall)},
     }
 
 

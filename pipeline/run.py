@@ -22,6 +22,9 @@ from .animation import Animation
 
 log = logging.getLogger(__name__)
 
+#: ``PipelineParams.method`` values (``--method``).
+METHODS = ("refined", "paper")
+
 
 @dataclass(frozen=True)
 class PipelineParams:
@@ -39,6 +42,15 @@ class PipelineParams:
         Half-width of the fine refinement band in coarse mean dual-edge lengths.
     segment : SegmentParams
         The paper's parameters for the coarse segmentation.
+    method : {"refined", "paper"}
+        ``"refined"``: the paper's segmentation, then the global rigid-fit refinement and part
+        count (:func:`nearrigid.refine.refine`, :func:`nearrigid.split_merge.split_merge`) on
+        the coarse mesh and in a band around the boundaries on the original one; ``"paper"``:
+        the paper's steps only.
+    parts : int or None
+        Exactly this many connected parts (``method="refined"``).
+    max_error : float or None
+        The fewest parts whose rigidity error is at most this (``method="refined"``).
     """
 
     target_faces: int = 3000
@@ -46,6 +58,21 @@ class PipelineParams:
     refine: bool = True
     fine_band: float = 1.5
     segment: SegmentParams = field(default_factory=SegmentParams)
+    method: str = "refined"
+    parts: int | None = None
+    max_error: float | None = None
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise nearrigid.InputError(f"method: expected one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.parts is not None and self.max_error is not None:
+            raise nearrigid.InputError("parts and max_error: give one of them, not both")
+        if self.parts is not None and self.parts < 1:
+            raise nearrigid.InputError(f"parts: expected a positive number of parts, got {self.parts}")
+        if self.max_error is not None and not (self.max_error >= 0 and np.isfinite(self.max_error)):
+            raise nearrigid.InputError(f"max_error: expected a finite non-negative rigidity error, got {self.max_error}")
+        if (self.parts is not None or self.max_error is not None) and self.method != "refined":
+            raise nearrigid.InputError("parts and max_error need method 'refined'")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -82,6 +109,9 @@ class PipelineResult:
         Best rigid motion of every part in every frame (rigid-skinning approximation).
     timings : dict
         Seconds per stage.
+    part_history : list of (int, float)
+        ``(K, rigidity error)`` along the part-count search (on the mesh it ran on); empty with
+        ``method="paper"``.
     """
 
     labels: np.ndarray
@@ -97,6 +127,7 @@ class PipelineResult:
     R: np.ndarray
     t: np.ndarray
     timings: dict
+    part_history: list = field(default_factory=list)
 
     @property
     def n_parts(self) -> int:
@@ -132,6 +163,8 @@ def segment_animation(anim: Animation, params: PipelineParams | None = None, pro
     X, F = anim.frames, anim.faces
     if X.shape[0] < 2:
         raise nearrigid.InputError(f"{anim.source}: expected at least 2 frames (a reference pose and a deformed one), got {X.shape[0]}")
+    if params.parts is not None and params.parts > len(F):
+        raise nearrigid.UnreachablePartCount(f"{params.parts} parts asked of a mesh of {len(F)} faces; nearest reachable: {len(F)}", len(F))
     timings: dict[str, float] = {}
 
     def stage(name):
@@ -159,35 +192,53 @@ def segment_animation(anim: Animation, params: PipelineParams | None = None, pro
     bar, t0 = stage("segmenting")
     inner = (lambda name: progress(f"segmenting: {name}")) if progress is not None else None
     if pooled is not None:
-        seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, gradients=pooled.coarse_gradients, deformation=pooled.coarse_D)
+        seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, gradients=pooled.coarse_gradients, deformation=pooled.coarse_D,
+                               method="paper")
     else:
-        seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner)
+        seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, method="paper")
     timings["segment"] = time.perf_counter() - t0
     timings.update({f"segment.{k}": v for k, v in seg.timings.items()})
 
+    seg_labels = seg.labels
+    history = []
+    if params.method == "refined":
+        bar, t0 = stage("rigid refinement")
+        seg_labels, history = _refine_parts(X, F, Xs, Fs, seg, params, coarse_of_face)
+        timings["rigid_refinement"] = time.perf_counter() - t0
+
     if coarse is not None:
-        labels = seg.labels[coarse_of_face]
+        labels = seg_labels[coarse_of_face]
         is_feature = np.zeros(len(coarse.faces), dtype=bool)
         is_feature[np.concatenate(seg.feature_faces)] = True
         fine_features = np.flatnonzero(is_feature[coarse_of_face])
         graph, D = pooled.fine_graph, pooled.fine_D
-        if params.refine:
+        if params.method == "refined":
+            bar, t0 = stage("refining boundaries")
+            labels = nearrigid.merge_islands(graph, labels)
+            band = _boundary_band(graph, labels, params.fine_band * coarse_graph.geod.mean())
+            labels = nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=FINE_ITERATIONS).labels
+            timings["refine"] = time.perf_counter() - t0
+        elif params.refine:
             bar, t0 = stage("refining boundaries")
             cap = nearrigid.cut_capacities(graph, D, params.segment.alpha)
             labels = nearrigid.smooth_boundaries(graph, labels, cap, params.fine_band * coarse_graph.geod.mean(), fixed=fine_features)
             timings["refine"] = time.perf_counter() - t0
         else:
             labels = nearrigid.merge_islands(graph, labels, keep=fine_features)
-        # The fine cuts can squeeze a coarse part to a few faces (a sliver at a joint): the same
-        # size rule as on the coarse mesh hands it to a neighbour.
-        labels = merge_small_parts(graph, labels, SMALL_PART_FRACTION * params.segment.stop_area * graph.face_area.sum())
+        if params.method == "paper":
+            # The fine cuts can squeeze a coarse part to a few faces (a sliver at a joint): the same
+            # size rule as on the coarse mesh hands it to a neighbour.
+            labels = merge_small_parts(graph, labels, SMALL_PART_FRACTION * params.segment.stop_area * graph.face_area.sum())
         pairs = graph.pairs
         labels = nearrigid._validate.compact_labels(labels)
         K = int(labels.max()) + 1
         feature_faces = tuple(fine_features[labels[fine_features] == k] for k in range(K))
     else:
-        labels, pairs, D = seg.labels, seg.pairs, seg.D
-        feature_faces = seg.feature_faces
+        labels, pairs, D = seg_labels, seg.pairs, seg.D
+        labels = nearrigid._validate.compact_labels(labels)
+        K = int(labels.max()) + 1
+        feats = np.concatenate(seg.feature_faces)
+        feature_faces = tuple(feats[labels[feats] == k] for k in range(K))
 
     bar, t0 = stage("rigid fits")
     vertex_part = nearrigid.vertex_labels(X[0], F, labels)
@@ -203,11 +254,44 @@ def segment_animation(anim: Animation, params: PipelineParams | None = None, pro
         D=D,
         face_deformation=_face_max(pairs, D, len(F)),
         coarse=coarse,
-        coarse_labels=seg.labels if coarse is not None else None,
+        coarse_labels=seg_labels if coarse is not None else None,
         coarse_of_face=coarse_of_face,
         segmentation=seg,
         rigidity=rigidity,
         R=R,
         t=trans,
         timings=timings,
+        part_history=history,
     )
+
+
+#: Refinement rounds on the original mesh's band (the coarse refinement already placed the parts).
+FINE_ITERATIONS = 2
+
+
+def _boundary_band(graph, labels, width: float) -> np.ndarray:
+    """Faces within ``width`` (centroid paths) of a part boundary."""
+    from scipy.sparse.csgraph import dijkstra
+
+    cross = labels[graph.pairs[:, 0]] != labels[graph.pairs[:, 1]]
+    seeds = np.unique(graph.pairs[cross])
+    if seeds.size == 0:
+        return np.zeros(graph.n_faces, dtype=bool)
+    return np.isfinite(dijkstra(graph.matrix(graph.geod), directed=False, indices=seeds, min_only=True, limit=width))
+
+
+def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face):
+    """The rigid-fit refinement and the part count on the mesh that was segmented.
+
+    ``max_error`` is the report's figure on the original mesh; the search runs on the coarse one,
+    so the threshold is carried over by the ratio of the two errors of the starting parts.
+    """
+    graph = nearrigid.dual_graph(Xs[0], Fs)
+    scale = 1.0
+    if params.max_error is not None and coarse_of_face is not None:
+        fine = nearrigid.rigidity_error(X, F, nearrigid._validate.compact_labels(seg.labels[coarse_of_face])).overall
+        here = nearrigid.rigidity_error(Xs, Fs, seg.labels).overall
+        scale = fine / here if here > 0 else 1.0
+    result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D, graph=graph,
+                                   error_scale=scale)
+    return result.labels, result.history

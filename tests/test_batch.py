@@ -542,7 +542,7 @@ def test_manifest_precedence_and_errors(data, tmp_path):
     shutil.copyfile(data / "chain.npz", tmp_path / "tree" / "b.npz")
     man = tmp_path / "m.toml"
     # Relative paths are relative to the manifest; a named tree prefixes its items' names.
-    man.write_text(f'[defaults]\ngamma = 0.3\nalpha = 0.25\nparts = true\n\n'
+    man.write_text(f'[defaults]\ngamma = 0.3\nalpha = 0.25\npart_meshes = true\n\n'
                    f'[[item]]\ninput = "{data / "chain.npz"}"\nname = "c"\ngamma = 0.05\n\n'
                    f'[[item]]\ninput = "tree"\nname = "t"\n\n'
                    f'[[item]]\ninput = "tree/deep"\nname = "one"\nsmooth = false\n')
@@ -550,7 +550,7 @@ def test_manifest_precedence_and_errors(data, tmp_path):
                                                       overrides={"alpha": 0.75, "gamma": 0.2})}
     assert list(items) == ["two_bone", "c", "t__b", "t__deep__chain_obj", "one"]
     assert items["t__b"].inputs == (str(tmp_path / "tree" / "b.npz"),)
-    assert (items["c"].params.segment.gamma, items["c"].params.segment.alpha, items["c"].parts) == (0.05, 0.75, True)
+    assert (items["c"].params.segment.gamma, items["c"].params.segment.alpha, items["c"].part_meshes) == (0.05, 0.75, True)
     assert (items["two_bone"].params.segment.gamma, items["t__b"].params.segment.gamma) == (0.2, 0.2)
     assert items["one"].params.segment.smooth is False and items["t__deep__chain_obj"].params.segment.smooth is True
     for text, needle in [('[[item]]\ninput = "x.npz"\ngama = 1\n', "unknown parameter 'gama'"),
@@ -567,7 +567,7 @@ def test_manifest_precedence_and_errors(data, tmp_path):
         assert str(man) in str(info.value) and needle in str(info.value), (text, str(info.value))
     man.write_text(batch.MANIFEST_EXAMPLE)  # the example in --help is a valid manifest
     defaults, entries = batch.read_manifest(man)
-    assert defaults == {"target_faces": 3000, "gamma": 0.12, "parts": False}
+    assert defaults == {"target_faces": 3000, "gamma": 0.12, "part_meshes": False}
     assert [e["input"] for e in entries] == [(str(tmp_path / "horse-gallop"),),
                                              (str(tmp_path / "run.pc2"), str(tmp_path / "run.obj"))]
     assert entries[0]["params"] == {"gamma": 0.2} and entries[0]["reference"] == str(tmp_path / "horse-gallop.obj")

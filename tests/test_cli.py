@@ -140,7 +140,7 @@ def test_existing_outdir_refused_without_force(capsys, anim_npz, tmp_path):
 
 def test_parameters_reach_the_report(capsys, anim_npz, tmp_path):
     out = tmp_path / "out"
-    code, _, err = run(capsys, "segment", anim_npz, "-o", out, "-q", "--parts", "--delta", "0.2", "--epsilon", "1.5",
+    code, _, err = run(capsys, "segment", anim_npz, "-o", out, "-q", "--part-meshes", "--delta", "0.2", "--epsilon", "1.5",
                        "--gamma", "0.3", "--alpha", "0.4", "--stop-area", "0.01", "--target-faces", "1500",
                        "--no-refine")
     assert code == 0, err

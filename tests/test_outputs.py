@@ -38,7 +38,7 @@ def segmented():
 def written(segmented, tmp_path_factory):
     anim, result, params = segmented
     out = tmp_path_factory.mktemp("written") / "out"
-    write_results(out, anim, result, params, parts=True, extra_report={"timings": {"read": 0.25}, "note": "x"})
+    write_results(out, anim, result, params, part_meshes=True, extra_report={"timings": {"read": 0.25}, "note": "x"})
     return out
 
 
@@ -238,7 +238,7 @@ def test_existing_results_refused_without_force_and_kept(segmented, tmp_path):
 def test_force_replaces_and_leaves_nothing_behind(segmented, tmp_path):
     anim, result, params = segmented
     out = tmp_path / "out"
-    write_results(out, anim, result, params, parts=True)
+    write_results(out, anim, result, params, part_meshes=True)
     (out / "stale.txt").write_text("from before")
     write_results(out, anim, result, params, force=True)
     assert not (out / "stale.txt").exists() and not (out / "parts").exists()

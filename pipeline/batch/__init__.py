@@ -152,9 +152,9 @@ def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, sche
             _remove_stale(outroot, it.name)
             tracker.outcomes[it.name] = {**base, "status": "pending", "reason": entry["reason"]}
             batch = {"name": it.name, **entry["hashes"], "inputs": list(it.inputs), "reference": it.reference,
-                     "parts": it.parts, "nearrigid": nearrigid_version()}
+                     "part_meshes": it.part_meshes, "nearrigid": nearrigid_version()}
             tasks.append(ItemTask(name=it.name, inputs=it.inputs, reference=it.reference, params=it.params,
-                                  parts=it.parts, outdir=str(outroot / it.name), batch=batch, command=tuple(command)))
+                                  part_meshes=it.part_meshes, outdir=str(outroot / it.name), batch=batch, command=tuple(command)))
     skipped = tracker.counts()["skipped"]
     if skipped:
         tracker.line(f"{skipped} of {len(items)} items unchanged since their last run: skipped")
@@ -199,7 +199,8 @@ examples:
       see the input and output folders under the same paths)
 
 manifest (TOML; parameters: the segment options' names with underscores, plus band_width,
-fine_band, n_landmarks, max_features, smooth, simplify, refine, parts; precedence: built-in
+fine_band, n_landmarks, max_features, smooth, simplify, refine, method, parts, max_error,
+part_meshes; precedence: built-in
 defaults < [defaults] < command-line options < the item's own values):
 {MANIFEST_EXAMPLE}
 resume: an item whose OUTROOT/<name>/report.json records the same hash of its input files,
@@ -218,7 +219,7 @@ exit status: 0 every item done or unchanged, 2 an item failed on bad input (or b
 def setup(p: argparse.ArgumentParser) -> None:
     """Arguments of ``nearrigid batch``."""
     from ..options import HELP_DEFAULTS as d
-    from ..options import finite_float, positive_int, worker_count
+    from ..options import add_part_count_options, finite_float, positive_int, worker_count
 
     p.add_argument("input", nargs="*", metavar="INPUT",
                    help="an animation (anything `nearrigid segment` reads) or a folder tree searched for them")
@@ -230,11 +231,12 @@ def setup(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster, e.g. tcp://host:8786")
     p.add_argument("--force", action="store_true", help="recompute every item, even those that are up to date")
     p.add_argument("--dry-run", action="store_true", help="list the items and what would be done, compute nothing")
-    p.add_argument("--parts", action="store_true", help="also write parts/part_XX.ply for every item")
+    p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply for every item")
     g = p.add_argument_group("parameters for every item (as in `nearrigid segment`)")
     g.add_argument("--target-faces", type=positive_int, metavar="N", help=f"coarse face count (default {d['target_faces']})")
     g.add_argument("--no-simplify", action="store_true", help="segment the original meshes directly (slow)")
     g.add_argument("--no-refine", action="store_true", help="keep the propagated boundaries")
+    add_part_count_options(g)
     for name in ("delta", "epsilon", "gamma", "alpha", "stop_area"):
         g.add_argument(f"--{name.replace('_', '-')}", type=finite_float, metavar="X", dest=name,
                        help=f"see `nearrigid segment --help` (default {d[name]})")
@@ -247,8 +249,11 @@ def _overrides(args: argparse.Namespace) -> dict:
         out["simplify"] = False
     if args.no_refine:
         out["refine"] = False
-    if args.parts:
-        out["parts"] = True
+    if args.part_meshes:
+        out["part_meshes"] = True
+    for k in ("method", "parts", "max_error"):
+        if getattr(args, k, None) is not None:
+            out[k] = getattr(args, k)
     return out
 
 

@@ -40,7 +40,9 @@ def _param_types() -> dict[str, type]:
         for f in dataclasses.fields(cls):
             if f.name != "segment":
                 out[f.name] = type(getattr(obj, f.name))
-    out["parts"] = bool
+    # Fields whose default is None: their type when given.
+    out["parts"], out["max_error"] = int, float
+    out["part_meshes"] = bool
     return out
 
 
@@ -50,8 +52,8 @@ def make_params(values: dict, where: str = "parameters"):
     Parameters
     ----------
     values : dict
-        ``{"gamma": 0.2, "target_faces": 2000, "parts": True, ...}``: any field of
-        :class:`pipeline.run.PipelineParams` or :class:`nearrigid.SegmentParams`, and ``parts``
+        ``{"gamma": 0.2, "target_faces": 2000, "part_meshes": True, ...}``: any field of
+        :class:`pipeline.run.PipelineParams` or :class:`nearrigid.SegmentParams`, and ``part_meshes``
         (also write one mesh per part). Dashes in names are read as underscores.
     where : str
         What to name in error messages (the manifest and item).
@@ -59,7 +61,7 @@ def make_params(values: dict, where: str = "parameters"):
     Returns
     -------
     params : PipelineParams
-    parts : bool
+    part_meshes : bool
 
     Raises
     ------
@@ -74,7 +76,7 @@ def make_params(values: dict, where: str = "parameters"):
 
     types = _param_types()
     seg_names = {f.name for f in dataclasses.fields(SegmentParams)}
-    pipe, seg, parts = {}, {}, False
+    pipe, seg, part_meshes = {}, {}, False
     for raw, value in values.items():
         key = str(raw).replace("-", "_")
         want = types.get(key)
@@ -89,8 +91,8 @@ def make_params(values: dict, where: str = "parameters"):
             value = float(value) if ok else value
         if not ok:
             raise InputError(where, f"{key} = {value!r}: expected {'a finite number' if want is float else want.__name__}")
-        if key == "parts":
-            parts = value
+        if key == "part_meshes":
+            part_meshes = value
         elif key in seg_names:
             seg[key] = value
         else:
@@ -101,7 +103,7 @@ def make_params(values: dict, where: str = "parameters"):
         raise InputError(where, str(exc)) from None
     if params.target_faces < 1:
         raise InputError(where, f"target_faces = {params.target_faces}: expected a positive integer")
-    return params, parts
+    return params, part_meshes
 
 
 # ============================================================================== items
@@ -121,8 +123,8 @@ class BatchItem:
     reference : str or None
         The reference-pose mesh of a folder or file list (``segment --reference``).
     params : PipelineParams
-    parts : bool
-        Also write ``parts/`` (``segment --parts``).
+    part_meshes : bool
+        Also write ``parts/`` (``segment --part-meshes``).
     origin : str
         Where the item came from (command-line input or manifest entry), for messages.
     """
@@ -131,7 +133,7 @@ class BatchItem:
     inputs: tuple
     reference: str | None
     params: object
-    parts: bool = False
+    part_meshes: bool = False
     origin: str = ""
 
     @property
@@ -191,7 +193,7 @@ MANIFEST_EXAMPLE = """\
 [defaults]                 # any segment parameter, for every item
 target_faces = 3000
 gamma = 0.12
-parts = false
+part_meshes = false
 
 [[item]]
 input = "horse-gallop"     # a folder of frames, an .npz, a glob, or a folder tree
@@ -346,14 +348,14 @@ def collect_items(inputs: Sequence = (), manifest=None, overrides: dict | None =
 
     items, wanted_names, seen = [], [], set()
     for found, reference, values, wanted, explicit, origin in raw:
-        params, parts = make_params(values, origin)
+        params, part_meshes = make_params(values, origin)
         real = tuple(os.path.realpath(f) for f in found)
         key = (real, os.path.realpath(reference) if reference else None, json.dumps(params.to_dict(), sort_keys=True),
-               parts)
+               part_meshes)
         if key in seen:
             continue
         seen.add(key)
-        items.append(BatchItem(name="", inputs=tuple(found), reference=reference, params=params, parts=parts,
+        items.append(BatchItem(name="", inputs=tuple(found), reference=reference, params=params, part_meshes=part_meshes,
                                origin=origin))
         wanted_names.append((wanted, explicit, "\0".join(real)))
     return [dataclasses.replace(it, name=n) for it, n in zip(items, _assign_names(wanted_names))]

@@ -70,7 +70,7 @@ def _file_digest(path: Path) -> tuple[int, str]:
 def params_json(item: BatchItem) -> str:
     """Canonical JSON of everything besides the input bytes that decides an item's results."""
     return json.dumps({"hash_version": HASH_VERSION, "nearrigid": nearrigid_version(),
-                       "parameters": item.params.to_dict(), "parts": bool(item.parts),
+                       "parameters": item.params.to_dict(), "part_meshes": bool(item.part_meshes),
                        "reference": Path(item.reference).name if item.reference else None},
                       sort_keys=True, separators=(",", ":"))
 

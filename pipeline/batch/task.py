@@ -27,7 +27,7 @@ class ItemTask:
     inputs: tuple
     reference: str | None
     params: object
-    parts: bool
+    part_meshes: bool
     outdir: str
     batch: dict  # recorded in report.json: name, hashes, inputs
     command: tuple = ()
@@ -96,7 +96,7 @@ def run_item(task: ItemTask) -> dict:
         t_read = time.perf_counter() - t0
         result = segment_animation(anim, task.params)
         inputs = list(task.inputs) + ([task.reference] if task.reference else [])
-        write_results(task.outdir, anim, result, task.params, parts=task.parts, force=True, inputs=inputs,
+        write_results(task.outdir, anim, result, task.params, part_meshes=task.part_meshes, force=True, inputs=inputs,
                       extra_report={"timings": {"read": t_read}, "command": list(task.command),
                                     "batch": dict(task.batch)})
         out.update(status="done", n_parts=int(result.n_parts), rigidity_error=float(result.rigidity.overall))

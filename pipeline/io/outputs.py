@@ -29,7 +29,7 @@ Files in ``OUTDIR``
     ``vertex_map (n,)`` input vertex -> coarse vertex (``-1``: none), and the coarse
     ``pairs``, ``D``, ``face_deformation``, ``deformable (mc,)``, ``feature_faces`` /
     ``feature_offsets``.
-``parts/`` (with ``parts=True``)
+``parts/`` (with ``part_meshes=True``)
     ``part_XX.ply``: part ``XX``'s faces with only the vertices they use (renumbered in order of
     original index), in the part's colour; ``parts/index.npz``: ``vertex_ids`` /
     ``vertex_offsets`` and ``face_ids`` / ``face_offsets`` (flat + offsets, part by part) map each
@@ -212,7 +212,7 @@ def _write_parts(folder: Path, V, F, labels, colors) -> list[str]:
     return names + ["index.npz"]
 
 
-def _write_all(folder: Path, anim, result, params, parts: bool) -> tuple[list[str], np.ndarray, np.ndarray]:
+def _write_all(folder: Path, anim, result, params, part_meshes: bool) -> tuple[list[str], np.ndarray, np.ndarray]:
     V0, F = anim.frames[0], anim.faces
     labels = np.asarray(result.labels, dtype=np.int64)
     K = int(labels.max()) + 1
@@ -259,7 +259,7 @@ def _write_all(folder: Path, anim, result, params, parts: bool) -> tuple[list[st
             "feature_offsets": cfeat_off,
         })
         files.append("coarse.npz")
-    if parts:
+    if part_meshes:
         files += [f"parts/{n}" for n in _write_parts(folder / "parts", V0, F, labels, colors)]
     return files, colors, vertex_part
 
@@ -296,7 +296,7 @@ def swap_in(tmp: Path, target: Path) -> None:
         log.warning("could not delete the previous results in %s", old)
 
 
-def write_results(outdir, anim, result, params, parts: bool = False, force: bool = False,
+def write_results(outdir, anim, result, params, part_meshes: bool = False, force: bool = False,
                   extra_report: dict | None = None, inputs=None) -> Path:
     """Write a segmentation's result folder atomically (see the module docstring for the files).
 
@@ -345,7 +345,7 @@ def write_results(outdir, anim, result, params, parts: bool = False, force: bool
     t0 = time.perf_counter()
     os.mkdir(tmp)
     try:
-        files, colors, vertex_part = _write_all(tmp, anim, result, params, parts)
+        files, colors, vertex_part = _write_all(tmp, anim, result, params, part_meshes)
         timings = {**extra_timings, **result.timings, "write": time.perf_counter() - t0}
         report = build_report(anim, result, params, timings, colors=colors, vertex_part=vertex_part)
         report.update(extra)

@@ -29,6 +29,7 @@ class Shown:
     rigidity_per_part: np.ndarray | None
     feature_faces: np.ndarray | None
     coarse: tuple | None
+    part_history: list | None = None
 
 
 def _read_labels(path, n_faces: int) -> np.ndarray:
@@ -92,4 +93,6 @@ def load_for_display(outdir, inputs=None, reference=None, labels_path=None) -> S
     if res.coarse is not None:
         c = res.coarse
         coarse = (c.frames, c.faces, c.labels, c.face_deformation, np.concatenate(c.feature_faces) if len(c.feature_faces) else None)
-    return Shown(anim.frames, anim.faces, res.labels, heat, rig if rig.size == res.labels.max() + 1 else None, features, coarse)
+    history = [(h["parts"], h["rigidity_error"]) for h in (res.report.get("part_count") or {}).get("history", [])] or None
+    return Shown(anim.frames, anim.faces, res.labels, heat, rig if rig.size == res.labels.max() + 1 else None, features, coarse,
+                 history)

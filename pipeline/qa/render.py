@@ -492,6 +492,7 @@ def render_sheet(
     up=None,
     graph: DualGraph | None = None,
     backend: str = "numpy",
+    part_history=None,
 ) -> np.ndarray:
     """Contact sheet: parts and heat map at frames spread over the animation, plus rigidity bars.
 
@@ -520,6 +521,9 @@ def render_sheet(
         ``dual_graph(frames[0], faces)`` if already built.
     backend : {"numpy", "open3d"}
         See :func:`render_frame`.
+    part_history : sequence of (int, float), optional
+        Rigidity error against the number of parts along the part-count search (report.json's
+        ``part_count.history``); adds a chart of it (:func:`history_chart`) at the bottom.
 
     Returns
     -------
@@ -567,6 +571,8 @@ def render_sheet(
     ]
     if rigidity is not None:
         rows.append(bar_chart(rigidity, colors, width=rows[0].shape[1], height=max(120, h // 2)))
+    if part_history is not None and len(part_history):
+        rows.append(history_chart(part_history, width=rows[0].shape[1], height=max(120, h // 2)))
     sheet = np.concatenate(rows, axis=0)
     if path is not None:
         write_png(path, sheet)
@@ -625,6 +631,38 @@ def bar_chart(values, colors, width: int, height: int, title: str = "RIGIDITY ER
         med = y1 - int(round(np.clip(np.median(v[finite]) / vmax, 0, 1) * (y1 - y0)))
         dash = (np.arange(x0, x1) // 4) % 2 == 0
         img[med, np.arange(x0, x1)[dash]] = 128
+    return img
+
+
+def history_chart(history, width: int, height: int, title: str = "RIGIDITY ERROR AGAINST K") -> np.ndarray:
+    """``(height, width, 3) uint8``: the error after every split / merge step against K, in step order.
+
+    Points are joined by grey segments in the order the search visited them; the last one (the
+    result) is drawn larger and dark.
+    """
+    h = np.asarray(history, dtype=np.float64).reshape(-1, 2)
+    img = np.full((height, width, 3), 255, dtype=np.uint8)
+    pad_l, pad_r, pad_t, pad_b = 40, 20, 24, 20
+    x0, x1, y0, y1 = pad_l, width - pad_r, pad_t, height - pad_b
+    ks, errs = h[:, 0], h[:, 1]
+    emax = float(np.nanmax(errs)) if np.isfinite(errs).any() and np.nanmax(errs) > 0 else 1.0
+    klo, khi = float(ks.min()) - 1.0, float(ks.max()) + 1.0
+    _draw_text(img, f"{title}  K {int(ks.min())}..{int(ks.max())}  MAX {_fmt(emax)}", pad_l, 4, scale=2)
+    img[y1, x0:x1] = 120
+    img[y0:y1, x0] = 120
+    px = np.round(x0 + (ks - klo) / (khi - klo) * (x1 - x0)).astype(np.int64)
+    py = np.round(y1 - np.clip(np.nan_to_num(errs) / emax, 0, 1) * (y1 - y0)).astype(np.int64)
+    if len(h) > 1:  # segments sampled densely enough to be unbroken
+        s = np.linspace(0.0, 1.0, 2 * max(width, height))[None, :]
+        sx = np.round(px[:-1, None] + s * (px[1:] - px[:-1])[:, None]).astype(np.int64).ravel()
+        sy = np.round(py[:-1, None] + s * (py[1:] - py[:-1])[:, None]).astype(np.int64).ravel()
+        img[np.clip(sy, 0, height - 1), np.clip(sx, 0, width - 1)] = 170
+    for r, shade, idx in ((2, 90, slice(None, -1)), (4, 20, slice(-1, None))):
+        dy, dx = np.mgrid[-r:r + 1, -r:r + 1]
+        yy = np.clip(py[idx, None, None] + dy, 0, height - 1)
+        xx = np.clip(px[idx, None, None] + dx, 0, width - 1)
+        img[yy, xx] = shade
+    _draw_text(img, f"K={int(ks[-1])} {_fmt(errs[-1])}", int(min(px[-1] + 8, width - 80)), int(max(py[-1] - 10, y0)), scale=1)
     return img
 
 

@@ -1,0 +1,209 @@
+"""The global rigid-fit refinement (nearrigid.refine) and the part count (nearrigid.split_merge)."""
+
+import numpy as np
+import pytest
+
+import nearrigid
+from nearrigid.refine import RigidEnergy, refine
+from nearrigid.rigidity import fit_weighted_rigid_motions
+from nearrigid.split_merge import UnreachablePartCount, split_merge
+
+
+@pytest.fixture(scope="module")
+def quadruped():
+    return nearrigid.articulated_animation(target_faces=2500, n_frames=12, seed=3)
+
+
+@pytest.fixture(scope="module")
+def bend():
+    return nearrigid.two_bone_bend(n_frames=8, target_faces=1500, angle_deg=80.0)
+
+
+def _area_agreement(area, a, b) -> float:
+    """Area fraction on which ``a`` (each part mapped to the ``b`` part it overlaps most) equals ``b``."""
+    overlap = np.zeros((a.max() + 1, b.max() + 1))
+    np.add.at(overlap, (a, b), area)
+    return float(area[overlap.argmax(axis=1)[a] == b].sum() / area.sum())
+
+
+def _misplaced(anim, shift):
+    """Two-bone labels cut at ``x = shift`` instead of the joint at ``x = 0``."""
+    c = anim.frames[0][anim.faces].mean(axis=1)
+    return (c[:, 0] > shift).astype(np.int64)
+
+
+def _grown(graph, labels, rings):
+    """Every boundary pushed ``rings`` faces into the lower-numbered part (a connected, wrong start)."""
+    L = np.asarray(labels).copy()
+    p, q = graph.pairs[:, 0], graph.pairs[:, 1]
+    for _ in range(rings):
+        lp, lq = L[p].copy(), L[q].copy()
+        L[p[lq > lp]] = lq[lq > lp]
+        L[q[lp > lq]] = lp[lp > lq]
+    return L
+
+
+def test_expanded_square_equals_direct_residuals(quadruped):
+    X, F = quadruped.frames, quadruped.faces
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    L = quadruped.face_parts
+    K = int(L.max()) + 1
+    R, t = en.fit(L, K)
+    # Perturb the motions so the parts do not fit exactly: every term of the expansion matters.
+    rng = np.random.default_rng(0)
+    t = t + 0.01 * rng.standard_normal(t.shape)
+    v = np.arange(0, X.shape[1], 7)
+    e = en.vertex_residuals(v, R, t)
+    pred = np.einsum("ktab,vb->ktva", R, X[0, v]) + t[:, :, None, :]
+    direct = ((pred - X[None, :, v]) ** 2).sum(axis=-1).mean(axis=1).T
+    np.testing.assert_allclose(e, direct, rtol=1e-9, atol=1e-12 * direct.max())
+
+
+def test_weighted_fit_residuals_match_direct_sum(quadruped):
+    X, F = quadruped.frames, quadruped.faces
+    rng = np.random.default_rng(1)
+    n = X.shape[1]
+    part = rng.integers(0, 3, 2 * n)
+    vertex = np.concatenate([np.arange(n), np.arange(n)])
+    w = rng.uniform(0.1, 2.0, 2 * n)
+    R, t, sq = fit_weighted_rigid_motions(X, part, vertex, w, 3, residuals=True)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-10)
+    pred = np.einsum("ktab,pb->ktpa", R, X[0, vertex])[part, :, np.arange(2 * n)] + t[part]  # (P, T, 3)
+    direct = np.bincount(part, weights=w * ((pred - np.swapaxes(X[:, vertex], 0, 1)) ** 2).sum(axis=(1, 2)), minlength=3)
+    np.testing.assert_allclose(sq, direct, rtol=1e-8)
+    # The fit is the weighted optimum: moving the translation raises every part's residual.
+    R2, t2 = R, t + 1e-3
+    pred2 = np.einsum("ktab,pb->ktpa", R2, X[0, vertex])[part, :, np.arange(2 * n)] + t2[part]
+    worse = np.bincount(part, weights=w * ((pred2 - np.swapaxes(X[:, vertex], 0, 1)) ** 2).sum(axis=(1, 2)), minlength=3)
+    assert np.all(worse > sq)
+
+
+def test_energy_never_rises_and_parts_stay_connected(quadruped):
+    X, F = quadruped.frames, quadruped.faces
+    g = nearrigid.dual_graph(X[0], F)
+    truth = quadruped.face_parts
+    # Start from the truth with a band of faces around every joint handed to a neighbour.
+    start = _grown(g, truth, 4)
+    assert nearrigid.adjusted_rand_index(start, truth) < 0.9
+    D = nearrigid.deformation_distance(X, F, g)
+    r = refine(X, F, start, graph=g, D=D)
+    assert len(r.energy) >= 3
+    assert np.all(np.diff(r.energy) <= 1e-9 * r.energy[0])
+    assert r.energy[-1] < 0.9 * r.energy[0]
+    n_pieces, _ = g.label_components(r.labels)
+    assert n_pieces == r.n_parts == int(start.max()) + 1
+    # The energy's optimum is not the generator's labels exactly (the seams' faces are split by
+    # majority vote and the boundary term prefers short cuts): near them, far from the start.
+    assert nearrigid.adjusted_rand_index(r.labels, truth) > 0.93
+    assert _area_agreement(g.face_area, r.labels, truth) > 0.96
+
+
+def test_misplaced_boundary_moves_to_the_joint(bend):
+    X, F = bend.frames, bend.faces
+    start = _misplaced(bend, 0.4)  # the joint is at x = 0; the bar is 2 long
+    area = nearrigid.dual_graph(X[0], F).face_area
+    assert _area_agreement(area, start, bend.face_parts) < 0.85
+    r = refine(X, F, start)
+    assert _area_agreement(area, r.labels, bend.face_parts) > 0.97
+    err = nearrigid.rigidity_error(X, F, r.labels).overall
+    assert err <= 1.05 * nearrigid.rigidity_error(X, F, bend.face_parts).overall
+
+
+def _subdivide(frames, faces):
+    """Midpoint subdivision, faces ``4i..4i+3`` from face ``i``, every frame moving the same surface."""
+    F = np.asarray(faces)
+    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    uniq, inv = np.unique(e, axis=0, return_inverse=True)
+    n = frames.shape[1]
+    mid = n + inv.reshape(-1, 3)  # midpoints of edges (0,1), (1,2), (2,0)
+    X = np.concatenate([frames, 0.5 * (frames[:, uniq[:, 0]] + frames[:, uniq[:, 1]])], axis=1)
+    a, b, c = F[:, 0], F[:, 1], F[:, 2]
+    m01, m12, m20 = mid[:, 0], mid[:, 1], mid[:, 2]
+    sub = np.stack([np.stack([a, m01, m20], 1), np.stack([m01, b, m12], 1), np.stack([m20, m12, c], 1),
+                    np.stack([m01, m12, m20], 1)], axis=1).reshape(-1, 3)
+    return X, sub
+
+
+def test_optimum_stays_put_under_midpoint_subdivision(bend):
+    X, F = bend.frames, bend.faces
+    start = _misplaced(bend, 0.35)
+    g = nearrigid.dual_graph(X[0], F)
+    coarse = refine(X, F, start, graph=g)
+    Xs, Fs = _subdivide(X, F)
+    parent = np.repeat(np.arange(len(F)), 4)
+    gs = nearrigid.dual_graph(Xs[0], Fs)
+    fine = refine(Xs, Fs, start[parent], graph=gs)
+    assert _area_agreement(gs.face_area, fine.labels, coarse.labels[parent]) > 0.97
+    # The energy is an area integral plus a length integral: the same labels score alike (away
+    # from the cut: faces straddling the bend cost less when they are smaller).
+    e_coarse = RigidEnergy(X, F, g, np.zeros(g.n_edges)).energy(start)
+    e_fine = RigidEnergy(Xs, Fs, gs, np.zeros(gs.n_edges)).energy(start[parent])
+    np.testing.assert_allclose(e_fine, e_coarse, rtol=0.05)
+
+
+@pytest.mark.parametrize("K", [4, 9, 16])
+def test_exact_part_count_gives_connected_parts(quadruped, K):
+    X, F = quadruped.frames, quadruped.faces
+    g = nearrigid.dual_graph(X[0], F)
+    start = nearrigid.segment(X, F, method="paper").labels
+    res = split_merge(X, F, start, parts=K, graph=g)
+    assert res.n_parts == K
+    n_pieces, _ = g.label_components(res.labels)
+    assert n_pieces == K
+    assert [k for k, _ in res.history][-1] == K
+
+
+def test_more_parts_lower_the_error(quadruped):
+    X, F = quadruped.frames, quadruped.faces
+    start = nearrigid.segment(X, F, method="paper").labels
+    errs = [nearrigid.rigidity_error(X, F, split_merge(X, F, start, parts=K).labels).overall for K in (3, 8, 13)]
+    assert errs[0] > errs[1] > errs[2]
+
+
+def test_max_error_gives_the_fewest_parts_within_it(quadruped):
+    X, F = quadruped.frames, quadruped.faces
+    start = nearrigid.segment(X, F, method="paper").labels
+    loose = split_merge(X, F, start, max_error=40.0)
+    tight = split_merge(X, F, start, max_error=2.0)
+    assert nearrigid.rigidity_error(X, F, tight.labels).overall <= 2.0
+    assert nearrigid.rigidity_error(X, F, loose.labels).overall <= 40.0
+    assert loose.n_parts < tight.n_parts
+
+
+def test_unreachable_part_counts_name_the_nearest():
+    a = nearrigid.two_bone_bend(n_frames=4, target_faces=400)
+    X = np.concatenate([a.frames, a.frames + np.array([5.0, 0, 0])], axis=1)
+    F = np.concatenate([a.faces, a.faces + a.frames.shape[1]])
+    start = np.concatenate([a.face_parts, a.face_parts + 2])
+    with pytest.raises(UnreachablePartCount, match="nearest reachable: 2") as info:
+        split_merge(X, F, start, parts=1)
+    assert info.value.nearest == 2
+    with pytest.raises(UnreachablePartCount, match=f"nearest reachable: {len(F)}"):
+        split_merge(X, F, start, parts=len(F) + 1)
+
+
+def test_inputs_are_not_modified(bend):
+    X, F = bend.frames.copy(), bend.faces.copy()
+    start = _misplaced(bend, 0.4)
+    keep = (X.copy(), F.copy(), start.copy())
+    refine(X, F, start)
+    split_merge(X, F, start, parts=3)
+    nearrigid.segment(X, F, parts=3)
+    for before, after in zip(keep, (X, F, start)):
+        np.testing.assert_array_equal(before, after)
+
+
+def test_segment_api_counts_and_methods(bend):
+    X, F = bend.frames, bend.faces
+    paper = nearrigid.segment(X, F, method="paper")
+    np.testing.assert_array_equal(paper.labels, paper.paper_labels)
+    assert paper.part_history == []
+    three = nearrigid.segment(X, F, parts=3)
+    assert three.n_parts == 3 and three.part_history[-1][0] == 3
+    with pytest.raises(nearrigid.InputError, match="parts"):
+        nearrigid.segment(X, F, parts=0)
+    with pytest.raises(nearrigid.InputError, match="max_error"):
+        nearrigid.segment(X, F, max_error=float("nan"))
+    with pytest.raises(nearrigid.InputError, match="one of them"):
+        nearrigid.segment(X, F, parts=2, max_error=1.0)
