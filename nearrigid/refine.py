@@ -59,6 +59,14 @@ class Refinement:
         return int(self.labels.max()) + 1
 
 
+def _principal_diagonal(V) -> float:
+    """Diagonal of the bounding box of ``V (n, 3)`` in its principal axes (rotation invariant)."""
+    P = V - V.mean(axis=0)
+    axes = np.linalg.eigh(P.T @ P)[1]
+    Q = P @ axes
+    return float(np.linalg.norm(Q.max(axis=0) - Q.min(axis=0))) or 1.0
+
+
 class RigidEnergy:
     """The energy's fixed ingredients on one mesh: areas, scales, boundary weights, fits and costs.
 
@@ -78,7 +86,8 @@ class RigidEnergy:
     -----
     Both terms are normalised to be dimensionless and independent of the tessellation: the data
     term is ``sum_f (a_f / A) r_f(L_f) (1000 / d)^2 / 3`` (``A`` the total area, ``d`` the
-    bounding-box diagonal: an area integral of the squared residual in per-mille of the diagonal,
+    diagonal of the reference pose's bounding box along its principal axes, so that a rigid
+    motion of the input changes nothing: an area integral of the squared residual in per-mille of the diagonal,
     about the square of the Kavan rigidity error) and the boundary term
     ``lambda sum l_ij c_ij / sqrt(A)`` (a length integral). ``D_ij / avg(D)`` is a ratio and so
     also keeps its meaning under refinement. In the issue's form ``E = sum a_f r_f + lambda' sum
@@ -92,7 +101,7 @@ class RigidEnergy:
         self.T = frames.shape[0]
         self.area = graph.face_area
         A = max(float(self.area.sum()), np.finfo(np.float64).tiny)
-        d = float(np.linalg.norm(frames[0].max(axis=0) - frames[0].min(axis=0))) or 1.0
+        d = _principal_diagonal(frames[0])
         self.scale = (1000.0 / d) ** 2 / 3.0
         self.total_area = A
         self.lam = float(lam)
@@ -276,7 +285,8 @@ def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, k
     for _ in range(max_sweeps):
         cand = _candidates(ng, labels, K, rings)
         changed = False
-        for alpha in range(K):
+        # Largest parts first: an order that does not depend on how the input numbers faces or parts.
+        for alpha in np.argsort(-np.bincount(labels, weights=ng.graph.face_area, minlength=K), kind="stable").tolist():
             col = cand.indices[cand.indptr[alpha]:cand.indptr[alpha + 1]]
             nodes = col[(col < ng.n_active) & (labels[col] != alpha)]
             if nodes.size == 0:

@@ -140,13 +140,17 @@ def _two_patches(sub: DualGraph, side) -> bool:
     return n == 2
 
 
-def _best_split(en, labels, K):
+def _best_split(en, labels, K, cache: dict):
+    """The best split among the parts with the largest data terms; ``cache`` keeps each part's by its faces."""
     data = _part_data(en, labels, K)
     order = np.argsort(-data)
     best = None
     for start in range(0, K, SPLIT_CANDIDATES):  # the next candidates only if none of these splits
         for k in order[start:start + SPLIT_CANDIDATES]:
-            s = _split(en, labels, int(k), float(data[k]))
+            key = np.flatnonzero(labels == k).tobytes()
+            if key not in cache:
+                cache[key] = _split(en, labels, int(k), float(data[k]))
+            s = cache[key]
             if s is not None and (best is None or s[0] > best[0]):
                 best = s
         if best is not None:
@@ -228,10 +232,11 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     L = step_refine(L, refine_options.get("max_iterations", REFINE_MAX_ITERATIONS))
     K = int(L.max()) + 1
     history = [(K, _error(en, L))]
+    split_cache: dict = {}
 
     def do_split():
         nonlocal L, K
-        s = _best_split(en, L, K)
+        s = _best_split(en, L, K, split_cache)
         if s is None:
             return None
         gain, fcs, side = s
