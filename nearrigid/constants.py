@@ -59,7 +59,7 @@ REFINE_ALPHA = 0.5
 REFINE_REACH = 0.05
 
 #: Rounds of (rigid fits, expansion sweeps), and sweeps per round.
-REFINE_MAX_ITERATIONS = 6
+REFINE_MAX_ITERATIONS = 4
 REFINE_MAX_SWEEPS = 2
 
 #: A move is kept if it lowers the energy by more than this relative amount (round-off guard).
@@ -77,3 +77,6 @@ SPLIT_MERGE_STEP_ITERATIONS = 2
 #: Default part count: a split is made if it lowers the refinement energy by more than this, a
 #: merge if it raises it by less (the energy's data term is about the squared rigidity error).
 SPLIT_MERGE_PART_COST = 0.5
+
+#: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
+SPLIT_OVERSHOOT = 0.2

@@ -9,7 +9,7 @@ import numpy as np
 
 from . import _validate
 from .clustering import merge_islands
-from .constants import REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_ITERATIONS, SPLIT_MERGE_PART_COST, SPLIT_MERGE_STEP_ITERATIONS
+from .constants import REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_OVERSHOOT, SPLIT_ITERATIONS, SPLIT_MERGE_PART_COST, SPLIT_MERGE_STEP_ITERATIONS
 from .dual_graph import DualGraph, dual_graph
 from .refine import RigidEnergy, refine
 from .rigidity import fit_weighted_rigid_motions, rigidity_error
@@ -262,10 +262,15 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
         history.append((K, _error(en, L)))
 
     if parts is not None:
-        while K < parts:
+        # Over-split first, then merge down: the merges then choose among more cuts than the
+        # start had (merging down alone keeps the start's cuts, wherever they landed).
+        over = max(parts, K) + int(np.ceil(SPLIT_OVERSHOOT * parts))
+        while K < over:
             s = do_split()
             if s is None:
-                raise UnreachablePartCount(f"{parts} connected parts cannot be made: none of {K} parts splits into two connected patches; nearest reachable: {K}", K)
+                if K < parts:
+                    raise UnreachablePartCount(f"{parts} connected parts cannot be made: none of {K} parts splits into two connected patches; nearest reachable: {K}", K)
+                break
             accept(s)
         while K > parts:
             accept(do_merge())
