@@ -13,7 +13,7 @@ from .dual_graph import DualGraph, combined_weights, deformation_distance, dual_
 from .features import Features, extract_features
 from .pooling import PooledDeformation, pool_deformation
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
-from .rigidity import RigidityError, fit_rigid_motions, rigidity_error, vertex_labels
+from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
 
 #: Names imported from their module on first use (PEP 562): the segmentation never needs them,
@@ -67,6 +67,7 @@ __all__ = [
     "fit_rigid_motions",
     "frame_gradients",
     "merge_islands",
+    "piecewise_rigid_error",
     "pool_deformation",
     "PooledDeformation",
     "reference_frames_inverse",

@@ -28,25 +28,55 @@ class RigidityError:
 
 
 def vertex_labels(V, F, labels) -> np.ndarray:
-    """Part of every vertex: the part of its incident face with the largest reference area.
+    """Part of every vertex: the part holding most of its incident reference area.
 
-    Vertices on a boundary belong to several parts; one must be chosen for a per-vertex rigid
-    motion. Among faces of equal area the lowest face index wins. Unreferenced vertices get -1.
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Reference pose.
+    F : (m, 3) int64
+    labels : (m,) int64
+        Part of every face.
+
+    Returns
+    -------
+    (n,) int64
+        For every vertex the part whose incident faces have the largest total area; ties (and
+        vertices touched only by zero-area faces) go to the lowest part number. Unreferenced
+        vertices get ``-1``.
+
+    Notes
+    -----
+    Vertices on a boundary belong to several parts; a per-vertex rigid motion (the Kavan et al.
+    2010 error, :func:`rigidity_error`) must pick one. Summed area, not the single largest face,
+    so that the choice does not depend on how the boundary is triangulated.
     """
     F = np.asarray(F, dtype=np.int64)
+    lab = np.asarray(labels, dtype=np.int64)
     tri = np.asarray(V, dtype=np.float64)[F]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    m = len(F)
-    # Rank faces by decreasing area (ties: lower index first); each vertex keeps its best rank.
-    # O(m log m) on faces instead of a sort of all 3m corners.
-    order = np.argsort(-area, kind="stable")
-    rank = np.empty(m, dtype=np.int64)
-    rank[order] = np.arange(m, dtype=np.int64)
-    best = np.full(len(V), m, dtype=np.int64)
-    np.minimum.at(best, F.ravel(), np.repeat(rank, 3))
-    out = np.full(len(V), -1, dtype=np.int64)
-    used = best < m
-    out[used] = np.asarray(labels, dtype=np.int64)[order[best[used]]]
+    n = len(V)
+    corner_v = F.ravel()
+    corner_l = np.repeat(lab, 3)
+    lo = np.full(n, np.iinfo(np.int64).max)
+    hi = np.full(n, -1, dtype=np.int64)
+    np.minimum.at(lo, corner_v, corner_l)
+    np.maximum.at(hi, corner_v, corner_l)
+    out = np.where(hi >= 0, lo, -1)
+    # Only vertices touching two or more parts need the area sums: sort just their corners.
+    mixed = lo < hi
+    if mixed.any():
+        sel = np.flatnonzero(mixed[corner_v])
+        cv, cl, ca = corner_v[sel], corner_l[sel], np.repeat(area, 3)[sel]
+        order = np.lexsort((cl, cv))
+        cv, cl, ca = cv[order], cl[order], ca[order]
+        start = np.flatnonzero(np.r_[True, (cv[1:] != cv[:-1]) | (cl[1:] != cl[:-1])])
+        pv, pl, pa = cv[start], cl[start], np.add.reduceat(ca, start)
+        # Per vertex: largest summed area first, then lowest part; first of each vertex wins.
+        best = np.lexsort((pl, -pa, pv))
+        pv, pl = pv[best], pl[best]
+        first = np.r_[True, pv[1:] != pv[:-1]]
+        out[pv[first]] = pl[first]
     return out
 
 
@@ -104,50 +134,50 @@ def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
     return R, trans
 
 
-def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> RigidityError:
-    """Piecewise-rigid reconstruction error of a segmentation (Kavan et al. 2010 form).
+def piecewise_rigid_error(frames, vertex_part, n_parts: int | None = None, *, motions=None) -> RigidityError:
+    """Error of the model in which every vertex follows its part's best rigid motion.
 
     Parameters
     ----------
     frames : (T, n, 3) float64
         ``frames[0]`` is the reference pose.
-    faces : (m, 3) int64
-    labels : (m,) int64
-        Part of every face.
-    vertex_part : (n,) int64, optional
-        :func:`vertex_labels` of ``(frames[0], faces, labels)`` if already computed.
+    vertex_part : (n,) int64
+        Part of every vertex in ``0..K-1`` (``-1``: not counted), e.g. :func:`vertex_labels` of a
+        face segmentation or the bone of every vertex of a rigid skin.
     motions : tuple of (K, T, 3, 3) and (K, T, 3) float64, optional
         :func:`fit_rigid_motions` ``(R, t)`` for ``vertex_part`` if already computed.
-        With either of these, ``labels`` must already be ``0..K-1`` numbered in order of first
-        appearance (as :func:`nearrigid._validate.compact_labels` leaves them), so that their
-        part numbers are the ones used here.
 
     Returns
     -------
     RigidityError
-        ``overall = 1000 * sqrt(sum_{v,t} ||x_v^t - x'_v^t||^2 / (3 n T)) / d`` where ``x'``
-        follows the best rigid motion of the vertex's part (:func:`vertex_labels`,
-        :func:`fit_rigid_motions`) and ``d`` is the reference bounding-box diagonal; ``per_part``
-        restricts the sum and ``n`` to a part's vertices.
+        ``overall = 1000 * sqrt(sum_{v,t} ||x_v^t - x'_v^t||^2 / (3 n T)) / d``, ``x'_v^t`` the
+        vertex moved by its part's motion, ``n`` the counted vertices, ``d`` the reference
+        bounding-box diagonal; ``per_part`` restricts the sum and ``n`` to a part's vertices.
+
+    Notes
+    -----
+    The Kavan et al. 2010 form (their Eq. 11 scaled by 1000 / d), the figure skinning papers
+    report. It is independent of the tessellation only through the vertex density, so compare
+    models on the same mesh.
     """
-    X, F = _validate.as_mesh_animation(frames, faces)
-    lab = _validate.as_labels(labels, len(F))
-    K = int(lab.max()) + 1
-    if (vertex_part is not None or motions is not None) and not np.array_equal(lab, np.asarray(labels)):
-        raise _validate.InputError("labels: expected 0..K-1 in order of first appearance when vertex_part or "
-                                   "motions are given (their part numbers must match)")
-    vp = vertex_labels(X[0], F, lab) if vertex_part is None else np.asarray(vertex_part, dtype=np.int64)
-    if vp.shape != (X.shape[1],):
-        raise _validate.InputError(f"vertex_part: expected shape ({X.shape[1]},), got {vp.shape}")
-    R, trans = fit_rigid_motions(X, vp, K) if motions is None else motions
+    X = _validate.as_frames(frames)
+    vp = np.asarray(vertex_part)
+    if vp.shape != (X.shape[1],) or not np.issubdtype(vp.dtype, np.integer):
+        raise _validate.InputError(f"vertex_part: expected shape ({X.shape[1]},) integers, got {vp.shape} {vp.dtype}")
+    vp = vp.astype(np.int64, copy=False)
+    use = np.flatnonzero(vp >= 0)
+    if len(use) == 0:
+        raise _validate.InputError("vertex_part: no vertex belongs to a part")
+    K = int(vp.max()) + 1 if n_parts is None else int(n_parts)
+    if vp.max() >= K:
+        raise _validate.InputError(f"vertex_part: expected parts below n_parts = {K}, got {int(vp.max())}")
     T = X.shape[0]
+    R, trans = fit_rigid_motions(X, vp, K) if motions is None else motions
     if np.shape(R) != (K, T, 3, 3) or np.shape(trans) != (K, T, 3):
         raise _validate.InputError(f"motions: expected R {(K, T, 3, 3)} and t {(K, T, 3)}, got {np.shape(R)} and {np.shape(trans)}")
-    use = np.flatnonzero(vp >= 0)
     part = vp[use]
     # Vertices grouped by part: one (3, 3) motion per run instead of an (n, 3, 3) gather per
-    # frame. Squared residuals are accumulated per vertex in frame order as before, so every sum
-    # below sees the same numbers in the same order.
+    # frame. Squared residuals are accumulated per vertex in frame order.
     order = use[np.argsort(part, kind="stable")]
     bounds = np.searchsorted(vp[order], np.arange(K + 1))
     P = X[0, order]
@@ -168,3 +198,45 @@ def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> 
     per_n = np.maximum(np.bincount(part, minlength=K), 1)
     per_part = 1000.0 * np.sqrt(per_sq / (3 * per_n * T)) / diag
     return RigidityError(overall=float(overall), per_part=per_part)
+
+
+def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> RigidityError:
+    """Piecewise-rigid reconstruction error of a face segmentation (Kavan et al. 2010 form).
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+        ``frames[0]`` is the reference pose.
+    faces : (m, 3) int64
+    labels : (m,) int64
+        Part of every face.
+    vertex_part : (n,) int64, optional
+        :func:`vertex_labels` of ``(frames[0], faces, labels)`` if already computed.
+    motions : tuple of (K, T, 3, 3) and (K, T, 3) float64, optional
+        :func:`fit_rigid_motions` ``(R, t)`` for ``vertex_part`` if already computed.
+        With either of these, ``labels`` must already be ``0..K-1`` numbered in order of first
+        appearance (as :func:`nearrigid._validate.compact_labels` leaves them), so that their
+        part numbers are the ones used here.
+
+    Returns
+    -------
+    RigidityError
+        :func:`piecewise_rigid_error` with every vertex in the part holding most of its
+        incident area (:func:`vertex_labels`); ``per_part`` has one entry per face part.
+
+    Notes
+    -----
+    Each vertex follows the best rigid motion (Kabsch, :func:`fit_rigid_motions`) of its part;
+    ``1000 * RMS / bbox diagonal`` as in Kavan et al. 2010, so that a segmentation and a rigid
+    skin (one bone per vertex) are compared by the same figure.
+    """
+    X, F = _validate.as_mesh_animation(frames, faces)
+    lab = _validate.as_labels(labels, len(F))
+    K = int(lab.max()) + 1
+    if (vertex_part is not None or motions is not None) and not np.array_equal(lab, np.asarray(labels)):
+        raise _validate.InputError("labels: expected 0..K-1 in order of first appearance when vertex_part or "
+                                   "motions are given (their part numbers must match)")
+    vp = vertex_labels(X[0], F, lab) if vertex_part is None else np.asarray(vertex_part, dtype=np.int64)
+    if vp.shape != (X.shape[1],):
+        raise _validate.InputError(f"vertex_part: expected shape ({X.shape[1]},), got {vp.shape}")
+    return piecewise_rigid_error(X, vp, K, motions=motions)

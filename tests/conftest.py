@@ -2,12 +2,25 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+def _shared_data() -> Path:
+    """``$NEARRIGID_DATA``, else ``shared/data`` beside the clone or beside a folder above it
+    (worktrees under ``wt/``)."""
+    if os.environ.get("NEARRIGID_DATA"):
+        return Path(os.environ["NEARRIGID_DATA"])
+    root = Path(__file__).resolve().parents[1]
+    for up in root.parents:
+        if (up / "shared" / "data").is_dir():
+            return up / "shared" / "data"
+    return root.parent / "shared" / "data"
+
+
+SHARED_DATA = _shared_data()
 
 
 def random_rotation(rng) -> np.ndarray:

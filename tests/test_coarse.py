@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 
 import fast_simplification
 import igl
@@ -11,12 +9,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from conftest import read_plain_obj
+from conftest import SHARED_DATA, read_plain_obj
 from nearrigid._validate import InputError
 from nearrigid.gradients import degenerate_faces
 from pipeline.coarse import SimplificationError, simplify_animation
 
-DATA = Path(os.environ.get("NEARRIGID_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = SHARED_DATA
 
 
 _read_obj = read_plain_obj

@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import SHARED_DATA
 from pipeline.animation import Animation
 from pipeline.info import format_mesh_info, mesh_info
 from pipeline.io.readers import read_animation
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = SHARED_DATA
 
 # Part A: three triangles on the edge (0, 1), a non-manifold fin.
 # Part B: triangle (5, 6, 7) and a "bowtie" triangle (7, 8, 9) touching it only at vertex 7.

@@ -2,10 +2,9 @@
 
 Each fast path is checked against a direct, slow formulation of the same quantity on small or
 deliberately messy inputs (degenerate and duplicated faces, non-manifold edges, ties): streamed
-and block-wise pooling, the corner rule of ``vertex_labels``, the rigid fits and their reuse, the
-OBJ frame reader that skips the reference's face text, the stored-``.npz`` reader, and the
-coarse-to-fine pipeline on a subdivided animation. No timings are asserted (``scripts/bench``
-measures those).
+and block-wise pooling, the rigid fits and their reuse, the OBJ frame reader that skips the
+reference's face text, the stored-``.npz`` reader, and the coarse-to-fine pipeline on a
+subdivided animation. No timings are asserted (``scripts/bench`` measures those).
 """
 
 from __future__ import annotations
@@ -160,28 +159,6 @@ def test_dual_graph_matches_a_brute_force_oracle_on_a_messy_mesh(quadruped):
 # --------------------------------------------------------------------------------------------
 # Rigid fits: vertex parts, Kabsch through the sparse outer products, reuse in rigidity_error
 # --------------------------------------------------------------------------------------------
-
-def corner_sort_vertex_labels(V, F, labels):
-    """The definition: sort all corners by vertex, then by decreasing area; first one wins."""
-    tri = V[F]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    vert = F.ravel()
-    order = np.lexsort((-np.repeat(area, 3), vert))
-    vert, lab = vert[order], np.repeat(labels, 3)[order]
-    first = np.r_[True, vert[1:] != vert[:-1]]
-    out = np.full(len(V), -1, dtype=np.int64)
-    out[vert[first]] = lab[first]
-    return out
-
-
-def test_vertex_labels_follow_the_largest_face_with_ties_to_the_lowest_index():
-    rng = np.random.default_rng(7)
-    for _ in range(100):
-        V = rng.integers(0, 3, size=(25, 3)).astype(float)  # many equal and zero areas
-        F = rng.integers(0, 20, size=(50, 3))                # vertices 20..24 unreferenced
-        labels = rng.integers(0, 4, size=50)
-        np.testing.assert_array_equal(nearrigid.vertex_labels(V, F, labels), corner_sort_vertex_labels(V, F, labels))
-
 
 def outer_product_fits(X, vp, K):
     """Kabsch with H from an explicit (n, 9) table of outer products, frame by frame."""

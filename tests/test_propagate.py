@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 
 import igl
 import numpy as np
 import pytest
 
-from conftest import read_plain_obj
+from conftest import SHARED_DATA, read_plain_obj
 from nearrigid._validate import InputError
 from pipeline.coarse import simplify_animation
 from pipeline.propagate import nearest_faces, propagate_labels
 
-DATA = Path(os.environ.get("NEARRIGID_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+DATA = SHARED_DATA
 
 
 _read_obj = read_plain_obj

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import SHARED_DATA
 import nearrigid
 import pipeline.io.mesh_formats as mesh_formats
 import pipeline.io.parallel_read as parallel_read
@@ -28,7 +29,7 @@ from pipeline.io.readers import read_animation
 from pipeline.io.writers import write_ply
 
 ROOT = Path(__file__).resolve().parents[1]
-GALLOP = ROOT.parent / "shared" / "data" / "horse-gallop"
+GALLOP = SHARED_DATA / "horse-gallop"
 
 # A unit cube: 8 vertices, 12 triangles (closed), its corners moved a little in every frame.
 BOX_V = np.array([[x, y, z] for x in (0.0, 1.0) for y in (0.0, 1.0) for z in (0.0, 1.0)])

@@ -8,13 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import SHARED_DATA
 import nearrigid
 from pipeline.animation import Animation
 from pipeline.errors import InputError
 from pipeline.io.readers import natural_sorted, order_frames, read_animation, read_mesh, read_pc2
 from pipeline.io.writers import write_animation, write_ply
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = SHARED_DATA
 GALLOP = DATA / "horse-gallop"
 LION = DATA / "lion-poses"
 

@@ -8,17 +8,18 @@ The marker correspondence (~20 s) is computed once per session into a temporary 
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import SHARED_DATA
 
 from nearrigid.segment import segment
 from nearrigid.transfer import transfer
 from pipeline.io.readers import read_animation, read_mesh
 from pipeline.transfer_job import cached_marker_correspondence, read_markers, transfer_animation
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = SHARED_DATA
 MARKERS = DATA / "horse-camel-markers" / "horse_camel.cons"
 POSED_TARGET = 5  # camel-05.obj as the target's reference pose in (b)
 
