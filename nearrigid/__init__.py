@@ -14,7 +14,7 @@ from .features import Features, extract_features
 from .pooling import PooledDeformation, pool_deformation
 from .refine import Refinement, RigidEnergy, refine
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
-from .rigidity import RigidityError, fit_rigid_motions, rigidity_error, vertex_labels
+from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
 from .split_merge import PartCount, UnreachablePartCount, split_merge
 
@@ -73,6 +73,7 @@ __all__ = [
     "fit_rigid_motions",
     "frame_gradients",
     "merge_islands",
+    "piecewise_rigid_error",
     "pool_deformation",
     "PooledDeformation",
     "reference_frames_inverse",
