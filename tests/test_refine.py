@@ -107,7 +107,7 @@ def test_misplaced_boundary_moves_to_the_joint(bend):
     r = refine(X, F, start)
     assert _area_agreement(area, r.labels, bend.face_parts) > 0.97
     err = nearrigid.rigidity_error(X, F, r.labels).overall
-    assert err <= 1.05 * nearrigid.rigidity_error(X, F, bend.face_parts).overall
+    assert err <= 1.05 * nearrigid.rigidity_error(X, F, bend.face_parts).overall + 1e-6  # the known parts: exactly rigid
 
 
 def _subdivide(frames, faces):
