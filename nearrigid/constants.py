@@ -47,3 +47,8 @@ SMALL_PART_FRACTION = 0.25
 #: Sec. 3.2 phase 2 rejects a region whose area / boundary length is below this fraction of
 #: ``sqrt(stop_area * area)``: a ring along a joint, not a near-rigid piece of a bending tail.
 BAND_THICKNESS = 0.5
+
+#: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
+#: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ
+#: by round-off, which must not decide, or the same mesh in other units gets other rigid fits.
+AREA_TIE_RTOL = 1e-9

@@ -8,7 +8,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _validate
+from .constants import AREA_TIE_RTOL
 from .rotations import closest_rotation
+from .unit_frame import unit_frame
 
 
 @dataclass(frozen=True)
@@ -31,11 +33,17 @@ def vertex_labels(V, F, labels) -> np.ndarray:
     """Part of every vertex: the part of its incident face with the largest reference area.
 
     Vertices on a boundary belong to several parts; one must be chosen for a per-vertex rigid
-    motion. Among faces of equal area the lowest face index wins. Unreferenced vertices get -1.
+    motion. Among faces of equal area (within ``AREA_TIE_RTOL`` of the largest, so that round-off
+    does not decide) the lowest face index wins. Unreferenced vertices get -1. Areas are compared
+    in the unit frame of ``V`` (:func:`nearrigid.unit_frame.unit_frame`): any finite units work.
     """
     F = np.asarray(F, dtype=np.int64)
-    tri = np.asarray(V, dtype=np.float64)[F]
+    V = np.asarray(V, dtype=np.float64)
+    tri = unit_frame(V).to_unit(V)[F]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    top = area.max() if len(area) else 0.0
+    if top > 0:
+        area = np.round(area / (top * AREA_TIE_RTOL))
     m = len(F)
     # Rank faces by decreasing area (ties: lower index first); each vertex keeps its best rank.
     # O(m log m) on faces instead of a sort of all 3m corners.
@@ -80,9 +88,22 @@ def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
     R : (K, T, 3, 3) float64
         Rotations (det +1) with ``x_t ~= R x_0 + t``.
     t : (K, T, 3) float64
+        In the units of ``frames``.
+
+    Notes
+    -----
+    Fitted in the unit frame of ``frames[0]`` (:func:`nearrigid.unit_frame.unit_frame`): the
+    cross-covariances are sums of products of coordinates, which overflow at 1e160 and
+    underflow at 1e-160.
     """
     X = np.asarray(frames, dtype=np.float64)
-    vp = np.asarray(vertex_part, dtype=np.int64)
+    frame = unit_frame(X[0])
+    R, t = _fit_rigid_motions(frame.to_unit(X), np.asarray(vertex_part, dtype=np.int64), n_parts)
+    return R, frame.translations_from_unit(R, t)
+
+
+def _fit_rigid_motions(X, vp, n_parts):
+    """:func:`fit_rigid_motions` in the coordinates given."""
     K = int(vp.max()) + 1 if n_parts is None else int(n_parts)
     T, n, _ = X.shape
     P = X[0]
@@ -139,10 +160,17 @@ def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> 
     vp = vertex_labels(X[0], F, lab) if vertex_part is None else np.asarray(vertex_part, dtype=np.int64)
     if vp.shape != (X.shape[1],):
         raise _validate.InputError(f"vertex_part: expected shape ({X.shape[1]},), got {vp.shape}")
-    R, trans = fit_rigid_motions(X, vp, K) if motions is None else motions
+    # Residuals in the unit frame of the reference: the same ratio to the diagonal, no overflow.
+    frame = unit_frame(X[0])
+    X = frame.to_unit(X)
     T = X.shape[0]
-    if np.shape(R) != (K, T, 3, 3) or np.shape(trans) != (K, T, 3):
-        raise _validate.InputError(f"motions: expected R {(K, T, 3, 3)} and t {(K, T, 3)}, got {np.shape(R)} and {np.shape(trans)}")
+    if motions is None:
+        R, trans = _fit_rigid_motions(X, vp, K)
+    else:
+        R, trans = motions
+        if np.shape(R) != (K, T, 3, 3) or np.shape(trans) != (K, T, 3):
+            raise _validate.InputError(f"motions: expected R {(K, T, 3, 3)} and t {(K, T, 3)}, got {np.shape(R)} and {np.shape(trans)}")
+        trans = frame.translations_to_unit(R, trans)
     use = np.flatnonzero(vp >= 0)
     part = vp[use]
     # Vertices grouped by part: one (3, 3) motion per run instead of an (n, 3, 3) gather per

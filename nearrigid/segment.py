@@ -21,6 +21,7 @@ from .dual_graph import (
 )
 from .constants import SMALL_PART_FRACTION
 from .features import extract_features
+from .unit_frame import unit_frame
 
 log = logging.getLogger(__name__)
 
@@ -172,13 +173,21 @@ def segment(
     Stages: deformation gradients (Eq. 1-3) and ``D_ij`` (Eq. 4); dual graph with Eq. 5 weights;
     feature faces with harmonic influence regions (Sec. 3.2); Eq. 7 clustering with the
     connectivity split (Sec. 3.3); min-cut smoothing with Eq. 8 capacities (Sec. 3.4). Nothing
-    of size ``m x m`` is built unless ``n_landmarks=None``. Inputs are not modified.
+    of size ``m x m`` is built unless ``n_landmarks=None``. Inputs are not modified. All of it
+    runs in the unit frame of ``frames[0]`` (:func:`nearrigid.unit_frame.unit_frame`), so any
+    finite coordinates work (1e-200 or 1e200); ``D``, ``D_scale`` and ``face_deformation`` are
+    returned in the input's units (inverse length).
     """
     if params is None:
         params = SegmentParams(**overrides)
     elif overrides:
         params = SegmentParams(**{**params.to_dict(), **overrides})
     X, F = _validate.as_mesh_animation(frames, faces)
+    # Work in the reference's unit frame (areas of 1e200-unit meshes overflow); D_ij is an inverse
+    # length, so a given one is scaled in and every one handed back is scaled out.
+    frame = unit_frame(X[0])
+    X = frame.to_unit(X)
+    length = frame.scale
     timings = {}
 
     bars = {}
@@ -210,6 +219,7 @@ def segment(
         D = np.asarray(deformation, dtype=np.float64)
         if D.shape != (graph.n_edges,) or not np.all(np.isfinite(D)) or np.any(D < 0):
             raise _validate.InputError(f"deformation: expected {graph.n_edges} finite non-negative values, got shape {D.shape}")
+        D = D * length
     D_scale = robust_mean(D)
     W = graph.matrix(combined_weights(graph, D, params.delta))
     face_def = np.zeros(graph.n_faces)
@@ -253,10 +263,10 @@ def segment(
         labels=labels,
         feature_faces=feature_faces,
         pairs=graph.pairs,
-        D=D,
-        D_scale=float(D_scale),
+        D=D / length,
+        D_scale=float(D_scale / length),
         deformable=feats.deformable,
-        face_deformation=face_def,
+        face_deformation=face_def / length,
         params=params,
         timings=timings,
         info=info,

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 import nearrigid
+from nearrigid.unit_frame import unit_frame
 
 from .animation import Animation
 
@@ -16,6 +19,11 @@ def _component_count(n_nodes: int, a: np.ndarray, b: np.ndarray, members: np.nda
     g = sp.coo_matrix((np.ones(a.size, dtype=np.int8), (a, b)), shape=(n_nodes, n_nodes)).tocsr()
     _, label = connected_components(g, directed=False)
     return int(np.unique(label[members]).size)
+
+
+def _diagonal(lo, hi) -> float:
+    """Length of the box diagonal without overflow (``math.hypot`` rescales; halves never overflow)."""
+    return 2.0 * math.hypot(*(0.5 * np.asarray(hi, dtype=np.float64) - 0.5 * np.asarray(lo, dtype=np.float64)))
 
 
 def mesh_info(anim: Animation) -> dict:
@@ -72,15 +80,20 @@ def mesh_info(anim: Animation) -> dict:
     duplicate = int(np.count_nonzero(np.all(rows[1:] == rows[:-1], axis=1)))
 
     lo, hi = V0.min(axis=0), V0.max(axis=0)
-    diag = float(np.linalg.norm(hi - lo))
+    diag = _diagonal(lo, hi)
     # One long strided pass per coordinate: reducing axes (0, 1) of (T, n, 3) runs an inner loop
     # of length 3 and is ~10x slower on 1M faces x 49 frames.
     lo_all = np.array([X[..., k].min() for k in range(3)])
     hi_all = np.array([X[..., k].max() for k in range(3)])
+    # Displacements and degeneracy in the reference's unit frame: squared lengths of 1e200-unit
+    # meshes overflow, of 1e-200-unit meshes underflow.
+    frame = unit_frame(V0)
+    U0 = frame.to_unit(V0)
     if T > 1:
-        disp = max(float(np.sqrt(((X[t] - V0) ** 2).sum(axis=1).max())) for t in range(1, T))
+        disp = max(float(np.sqrt(((frame.to_unit(X[t]) - U0) ** 2).sum(axis=1).max())) for t in range(1, T))
     else:
         disp = 0.0
+    diag_unit = _diagonal(U0.min(axis=0), U0.max(axis=0))
     n_boundary = int(np.count_nonzero(per_edge == 1))
     n_nonmanifold = int(np.count_nonzero(per_edge >= 3))
     return {
@@ -94,13 +107,13 @@ def mesh_info(anim: Animation) -> dict:
         "non_manifold_edges": n_nonmanifold,
         "unreferenced_vertices": int(n - np.unique(F).size),
         "duplicate_faces": duplicate,
-        "degenerate_faces": int(np.count_nonzero(nearrigid.degenerate_faces(V0, F))),
+        "degenerate_faces": int(np.count_nonzero(nearrigid.degenerate_faces(U0, F))),
         "watertight": n_boundary == 0 and n_nonmanifold == 0,
         "bbox_min": [float(v) for v in lo],
         "bbox_max": [float(v) for v in hi],
         "bbox_diagonal": diag,
-        "bbox_diagonal_all_frames": float(np.linalg.norm(hi_all - lo_all)),
-        "max_displacement": disp / diag if diag > 0 else 0.0,
+        "bbox_diagonal_all_frames": _diagonal(lo_all, hi_all),
+        "max_displacement": disp / diag_unit if diag_unit > 0 else 0.0,
     }
 
 

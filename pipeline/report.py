@@ -14,7 +14,8 @@ non-finite floats into ``null``). Keys, in order:
     ``1000 * RMS / bbox diagonal``).
 ``parts``
     One entry per part ``k = 0..K-1``: ``faces``, ``vertices`` (vertices assigned to the part by
-    :func:`nearrigid.vertex_labels`), ``area`` and ``area_fraction`` (reference pose),
+    :func:`nearrigid.vertex_labels`), ``area`` (reference pose, input units; ``null`` when
+    float64 cannot hold it, as at 1e200 units) and ``area_fraction``,
     ``feature_faces``, ``rigidity_error``, ``color`` (``#rrggbb``, as in ``segments.ply``).
 ``coarse``
     ``faces``, ``vertices`` of the coarse mesh the segmentation ran on, or ``null`` when the
@@ -39,6 +40,7 @@ import platform
 import numpy as np
 
 import nearrigid
+from nearrigid.unit_frame import unit_frame
 
 from .info import mesh_info
 
@@ -113,9 +115,15 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
     labels = np.asarray(result.labels, dtype=np.int64)
     K = int(labels.max()) + 1
     V0, F = anim.frames[0], anim.faces
-    area = face_areas(V0, F)
-    part_area = np.bincount(labels, weights=area, minlength=K)
+    # Areas summed in the reference's unit frame (they overflow at 1e160 units and underflow at
+    # 1e-160) and scaled back; one not representable in the input's units is reported as null.
+    frame = unit_frame(V0)
+    area = face_areas(frame.to_unit(V0), F)
+    part_area_unit = np.bincount(labels, weights=area, minlength=K)
     total_area = float(area.sum())
+    with np.errstate(over="ignore", under="ignore"):
+        part_area = part_area_unit * frame.scale * frame.scale
+    part_area[(part_area == 0) & (part_area_unit > 0)] = np.nan
     part_faces = np.bincount(labels, minlength=K)
     if vertex_part is None:
         vertex_part = nearrigid.vertex_labels(V0, F, labels)
@@ -131,7 +139,7 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
             "faces": int(part_faces[k]),
             "vertices": int(part_vertices[k]),
             "area": float(part_area[k]),
-            "area_fraction": float(part_area[k] / total_area) if total_area > 0 else None,
+            "area_fraction": float(part_area_unit[k] / total_area) if total_area > 0 else None,
             "feature_faces": n_features[k],
             "rigidity_error": float(per_part_error[k]) if k < len(per_part_error) else None,
         }

@@ -124,14 +124,29 @@ def segment_animation(anim: Animation, params: PipelineParams | None = None, pro
     Returns
     -------
     PipelineResult
+        In the input's units (translations, coarse positions, ``D_ij``).
+
+    Notes
+    -----
+    The work is done in the unit frame of the reference pose's bounding box
+    (:func:`pipeline.units.unit_animation`), so any finite coordinates work, 1e-200 or 1e200
+    alike; every stage is scale-invariant, so the labels do not depend on the units.
     """
+    from .units import result_in_input_units, unit_animation
+
+    if anim.frames.shape[0] < 2:
+        raise nearrigid.InputError(f"{anim.source}: expected at least 2 frames (a reference pose and a deformed one), "
+                                   f"got {anim.frames.shape[0]}")
+    unit, frame = unit_animation(anim)
+    return result_in_input_units(_segment_unit(unit, params or PipelineParams(), progress), frame)
+
+
+def _segment_unit(anim: Animation, params: PipelineParams, progress) -> PipelineResult:
+    """:func:`segment_animation` on an animation already in unit coordinates."""
     from .coarse import simplify_animation
     from .propagate import nearest_faces
 
-    params = params or PipelineParams()
     X, F = anim.frames, anim.faces
-    if X.shape[0] < 2:
-        raise nearrigid.InputError(f"{anim.source}: expected at least 2 frames (a reference pose and a deformed one), got {X.shape[0]}")
     timings: dict[str, float] = {}
 
     def stage(name):

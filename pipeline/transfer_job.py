@@ -34,10 +34,12 @@ import numpy as np
 import nearrigid
 from nearrigid import correspondence as corr
 from nearrigid import transfer as tr
+from nearrigid.unit_frame import unit_frame
 
 from .errors import InputError
 from .io.outputs import check_outdir, swap_in
 from .io.readers import read_animation, read_mesh
+from .units import to_unit
 
 log = logging.getLogger(__name__)
 
@@ -265,9 +267,13 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
             seg_info = {"given": False, "parts": result.n_parts, "params": params.to_dict(), "timings": result.timings}
         timings["segmentation"] = time.perf_counter() - t0
 
+    # Transfer in the source reference's unit frame (one frame for source and target, so the
+    # rigid translations keep meaning), written back in the input's units.
+    frame = unit_frame(Vs)
+    Xu, Vtu = to_unit(anim.frames, frame, anim.source), to_unit(Vt, frame, target_mesh_path)
     t_info: dict = {}
-    frames = tr.transfer(anim.frames, Fs, Vt, Ft, C, source_labels=labels_s, weights=weights,
-                         translation=translation, progress=progress, timings=t_info)
+    frames = frame.from_unit(tr.transfer(Xu, Fs, Vtu, Ft, C, source_labels=labels_s, weights=weights,
+                                         translation=translation, progress=progress, timings=t_info))
     timings["transfer"] = t_info
     timings["transfer_per_frame"] = t_info["solve"] / anim.n_frames
 
@@ -287,14 +293,14 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         files = {"frames": str(outdir / frames_name), "n_frame_files": len(written)}
         rotations = None
         if labels_s is not None:
-            P, labels_t = tr.part_rotations(Vs, Fs, Vt, Ft, C, labels_s)
+            P, labels_t = tr.part_rotations(Xu[0], Fs, Vtu, Ft, C, labels_s)
             rotations = [round(float(a), 3) for a in _angle_deg(P)]
             write_npy(tmp / "labels.npy", labels_t)
             write_labels_txt(tmp / "labels.txt", labels_t)
             write_npy(tmp / "source_labels.npy", labels_s)
             from nearrigid.dual_graph import dual_graph
 
-            colors = part_colors(labels_t, dual_graph(Vt, Ft).pairs)
+            colors = part_colors(labels_t, dual_graph(Vtu, Ft).pairs)
             write_ply(tmp / "parts.ply", Vt, Ft, face_colors=colors[labels_t])
             files.update(labels="labels.npy", labels_txt="labels.txt", source_labels="source_labels.npy", parts="parts.ply")
         timings["write"] = time.perf_counter() - t0

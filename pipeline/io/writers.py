@@ -181,7 +181,7 @@ def _colors_u8(colors, count: int, name: str) -> np.ndarray:
     raise ValueError(f"{name}: expected uint8 or float colours, got dtype {c.dtype}")
 
 
-def write_ply(path, V, F, face_colors=None, vertex_colors=None, double: bool = False) -> Path:
+def write_ply(path, V, F, face_colors=None, vertex_colors=None, double: bool | None = None) -> Path:
     """Write a binary little-endian PLY with the given vertex and face order.
 
     Parameters
@@ -195,8 +195,10 @@ def write_ply(path, V, F, face_colors=None, vertex_colors=None, double: bool = F
     vertex_colors : (n, 3) or (n, 4), optional
         Per-vertex colour, written as uchar properties of the ``vertex`` element (what Open3D
         and most viewers read).
-    double : bool
+    double : bool, optional
         Write coordinates as ``double`` (exact) instead of ``float`` (smaller, read everywhere).
+        Default: ``float`` unless a coordinate is outside float32's normal range (beyond
+        3.4e38, or non-zero below 1.2e-38), where ``float`` would write inf or lose the digits.
 
     Notes
     -----
@@ -207,6 +209,10 @@ def write_ply(path, V, F, face_colors=None, vertex_colors=None, double: bool = F
     V = _validate.as_vertices(V, name="V")
     F = _validate.as_faces(F, V.shape[0], name="F")
     n, m = V.shape[0], F.shape[0]
+    if double is None:
+        f32 = np.finfo(np.float32)
+        mag = np.abs(V)
+        double = bool(mag.max(initial=0.0) > f32.max or np.any((mag > 0) & (mag < f32.tiny)))
     vfields = [("x", "<f8" if double else "<f4"), ("y", "<f8" if double else "<f4"), ("z", "<f8" if double else "<f4")]
     header = ["ply", "format binary_little_endian 1.0", "comment written by nearrigid",
               f"element vertex {n}"]
