@@ -160,17 +160,16 @@ def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> 
     vp = vertex_labels(X[0], F, lab) if vertex_part is None else np.asarray(vertex_part, dtype=np.int64)
     if vp.shape != (X.shape[1],):
         raise _validate.InputError(f"vertex_part: expected shape ({X.shape[1]},), got {vp.shape}")
+    # Fitted motions take the same path as given ones (input units, then back), so that passing
+    # fit_rigid_motions' result gives exactly the same error.
+    R, trans = fit_rigid_motions(X, vp, K) if motions is None else motions
+    T = X.shape[0]
+    if np.shape(R) != (K, T, 3, 3) or np.shape(trans) != (K, T, 3):
+        raise _validate.InputError(f"motions: expected R {(K, T, 3, 3)} and t {(K, T, 3)}, got {np.shape(R)} and {np.shape(trans)}")
     # Residuals in the unit frame of the reference: the same ratio to the diagonal, no overflow.
     frame = unit_frame(X[0])
     X = frame.to_unit(X)
-    T = X.shape[0]
-    if motions is None:
-        R, trans = _fit_rigid_motions(X, vp, K)
-    else:
-        R, trans = motions
-        if np.shape(R) != (K, T, 3, 3) or np.shape(trans) != (K, T, 3):
-            raise _validate.InputError(f"motions: expected R {(K, T, 3, 3)} and t {(K, T, 3)}, got {np.shape(R)} and {np.shape(trans)}")
-        trans = frame.translations_to_unit(R, trans)
+    trans = frame.translations_to_unit(R, trans)
     use = np.flatnonzero(vp >= 0)
     part = vp[use]
     # Vertices grouped by part: one (3, 3) motion per run instead of an (n, 3, 3) gather per

@@ -21,6 +21,7 @@ import nearrigid
 from nearrigid import _validate
 from nearrigid.constants import GEOD_FLOOR_RTOL
 from nearrigid.gradients import reference_frames_inverse
+from nearrigid.unit_frame import unit_frame
 from pipeline.animation import Animation
 from pipeline.errors import InputError
 from pipeline.io.readers import read_animation, read_mesh
@@ -214,7 +215,11 @@ def test_rigid_fits_and_error_match_the_direct_formulas(quadruped):
     vp = nearrigid.vertex_labels(X[0], F, labels)
     assert (vp < 0).sum() == 1  # the unreferenced vertex
     R, tr = nearrigid.fit_rigid_motions(X, vp, K)
-    R_ref, t_ref = outer_product_fits(X, vp, K)
+    # The fits run in the reference's unit frame (any coordinate scale); the direct formula is
+    # evaluated in the same frame so that both see the same numbers.
+    frame = unit_frame(X[0])
+    R_ref, t_ref = outer_product_fits(frame.to_unit(X), vp, K)
+    t_ref = frame.translations_from_unit(R_ref, t_ref)
     np.testing.assert_allclose(R, R_ref, rtol=0, atol=1e-12)
     np.testing.assert_allclose(tr, t_ref, rtol=0, atol=1e-12)
 
@@ -229,7 +234,9 @@ def test_rigid_fits_and_error_match_the_direct_formulas(quadruped):
     diag = np.linalg.norm(X[0].max(axis=0) - X[0].min(axis=0))
     np.testing.assert_allclose(err.overall, 1000 * np.sqrt(sq.sum() / (3 * len(use) * len(X))) / diag, rtol=1e-12)
     per = np.bincount(vp[use], weights=sq, minlength=K) / (3 * np.bincount(vp[use], minlength=K) * len(X))
-    np.testing.assert_allclose(err.per_part, 1000 * np.sqrt(per) / diag, rtol=1e-12)
+    # Rigid parts' errors are round-off (~4e-11): the unit frame's round-off differs from the
+    # direct formula's by ~1e-15, hence the absolute floor.
+    np.testing.assert_allclose(err.per_part, 1000 * np.sqrt(per) / diag, rtol=1e-12, atol=1e-13)
 
 
 def test_rigidity_error_refuses_reuse_with_labels_it_would_renumber(quadruped):

@@ -25,6 +25,8 @@ from pipeline.qa.render import (
     render_frame,
     render_sheet,
     sample_frames,
+    tile_cameras,
+    view_axes,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -332,3 +334,100 @@ def test_sheet_rejects_bad_arrays(two_bone, tmp_path):
         render_sheet(X, F, L, path=tmp_path / "missing" / "s.png", n_columns=1, size=(64, 64))
     with pytest.raises(InputError, match="size"):
         render_sheet(X, F, L, size=(0, 10))
+
+
+# ----------------------------------------------------------------------------- travelling characters
+
+
+def walker(z_up: bool, n_frames: int = 12):
+    """A figure 2 high and 0.3 wide, bending at its middle while walking a circle of radius 3.
+
+    ``nearrigid.synthetic.two_bone_bend`` (a bar along x bending about z) stood on its end, then
+    each frame turned to face along the circle and moved onto it; ``z_up`` turns the whole scene
+    so that +z is up instead of +y. Returns frames, faces, part labels.
+    """
+    from nearrigid.synthetic import two_bone_bend
+
+    bar = two_bone_bend(n_frames=n_frames, angle_deg=45.0)
+    X = bar.frames * [1.0, 0.75, 0.75]  # 2 long, 0.3 wide
+    X = X @ np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # x -> y: standing, bending in x-y
+    X[..., 1] += 1.0  # feet on the floor
+    theta = 2 * np.pi * np.arange(n_frames) / n_frames
+    c, s = np.cos(theta), np.sin(theta)
+    # Yaw about y by -theta (facing along the circle), then onto the circle in the x-z floor.
+    yaw = np.zeros((n_frames, 3, 3))
+    yaw[:, 0, 0], yaw[:, 0, 2], yaw[:, 1, 1], yaw[:, 2, 0], yaw[:, 2, 2] = c, -s, 1.0, s, c
+    X = np.einsum("tab,tvb->tva", yaw, X) + (3.0 * np.stack([c, np.zeros(n_frames), s], axis=1))[:, None]
+    if z_up:
+        X = X @ np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # y -> z, z -> -y
+    return X, bar.faces, bar.face_parts
+
+
+def silhouette(tile):
+    """Height and width in pixels of the non-background region of a tile."""
+    fg = ~background(tile)
+    rows, cols = np.flatnonzero(fg.any(axis=1)), np.flatnonzero(fg.any(axis=0))
+    return int(np.ptp(rows)) + 1, int(np.ptp(cols)) + 1
+
+
+@pytest.mark.parametrize("z_up", [False, True], ids=["y-up", "z-up"])
+def test_a_walker_is_drawn_from_the_side_at_one_scale(z_up, tmp_path):
+    X, F, L = walker(z_up)
+    assert np.ptp(X[0], axis=0)[2 if z_up else 1] == pytest.approx(2.0, abs=0.1)
+    size = (160, 160)
+    sheet = render_sheet(X, F, L, None, None, tmp_path / "walker.png", n_columns=6, size=size)
+    for row in (0, 1):
+        for tile in tiles(sheet, size, row):
+            h, w = silhouette(tile)
+            assert h > 1.4 * w, (h, w)  # standing, seen from the side (from above it is a blob)
+            # Framed on the figure, not on the 6-unit circle it walks: it fills the tile's height.
+            assert h > 0.75 * size[1], h
+            bg = background(tile)
+            assert bg[0].all() and bg[-1].all() and bg[:, 0].all() and bg[:, -1].all()  # nothing cut off
+
+
+def test_sheet_is_the_same_at_any_coordinate_scale(two_bone):
+    X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
+    size = (96, 72)
+    base = render_sheet(X, F, L, None, None, None, n_columns=3, size=size)
+    for s in (1e-200, 1e200):
+        sheet = render_sheet(X * s + 7.0 * s, F, L, None, None, None, n_columns=3, size=size)
+        assert (np.abs(sheet.astype(int) - base.astype(int)).max(axis=-1) > 2).mean() < 1e-3, s
+
+
+def box_animation(extent, path):
+    """A box of the given extents (corners as vertices) translated along ``path (T, 3)``."""
+    corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=float) * extent
+    return corners[None] + np.asarray(path, dtype=float)[:, None]
+
+
+@pytest.mark.parametrize("extent, path, up", [
+    ((0.4, 1.5, 1.7), np.zeros((5, 3)), 1),                                     # a Y-up horse in place
+    ((0.4, 0.3, 1.8), np.zeros((5, 3)), 2),                                     # a Z-up figure in place
+    ((0.3, 0.3, 2.0), 3 * np.c_[np.cos(np.arange(8)), np.sin(np.arange(8)), np.zeros(8)], 2),  # walks a circle in x-y
+    ((0.3, 2.0, 0.3), 3 * np.c_[np.cos(np.arange(8)), np.zeros(8), np.sin(np.arange(8))], 1),  # walks a circle in x-z
+    ((1.7, 0.4, 1.5), np.c_[np.zeros(6), np.linspace(0, 5, 6), np.zeros(6)], 2),  # walks straight along y: z is up
+])
+def test_view_axes_up_from_the_reference_and_the_path(extent, path, up):
+    X = box_animation(extent, path)
+    u, d = view_axes(X)
+    np.testing.assert_array_equal(u, np.eye(3)[up])
+    # Seen from the side: mostly along the thinnest horizontal axis, raised 15 degrees.
+    assert d @ u == pytest.approx(np.sin(np.radians(15.0)), abs=1e-12)
+    side = min((k for k in range(3) if k != up), key=lambda k: extent[k])
+    assert abs(d[side]) > 0.8
+
+
+def test_tile_cameras_centre_every_frame_at_one_scale(quadruped):
+    X = quadruped.frames + np.linspace(0, 20, len(quadruped.frames))[:, None, None] * [1.0, 0.0, 0.0]
+    chosen = [0, 5, 10, 15]
+    cams = tile_cameras(X, chosen, aspect=4 / 3)
+    assert len({(c.half_width, c.half_height) for c in cams}) == 1
+    fills = []
+    for t, cam in zip(chosen, cams):
+        right = np.cross(cam.up, cam.forward)
+        P = X[t] - cam.center
+        x, y = np.abs(P @ right).max(), np.abs(P @ cam.up).max()
+        assert x <= cam.half_width * 0.97 and y <= cam.half_height * 0.97  # nothing cut off
+        fills.append(max(x / cam.half_width, y / cam.half_height))
+    assert max(fills) > 0.9  # the largest frame fills its tile: the 20-unit travel is not in the frame

@@ -22,7 +22,7 @@ from nearrigid._validate import InputError, as_faces, as_frames
 from nearrigid.dual_graph import dual_graph
 
 from .palette import heat_colors, part_colors
-from .render import BACKGROUND, boundary_edges, check_labels, face_heat, flat_shade, frame_camera
+from .render import BACKGROUND, boundary_edges, check_labels, face_heat, flat_shade, frame_camera, view_axes
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +148,10 @@ class AnimationViewer:
         self.key_callbacks: dict = {}
         self._last_tick = 0.0
         all_points = np.concatenate([mv.frames.reshape(-1, 3) for mv in self.meshes])
-        self.camera = frame_camera(all_points[None], aspect=self.size[0] / self.size[1])
+        # Oriented on the original animation's reference pose (see render.view_axes); framed on
+        # every point, since the window's camera stays put while the animation plays.
+        up, view_dir = view_axes(self.meshes[0].frames)
+        self.camera = frame_camera(all_points[None], aspect=self.size[0] / self.size[1], view_dir=view_dir, up=up)
         self._lo, self._hi = all_points.min(axis=0), all_points.max(axis=0)
         self._marker_radius = 0.012 * float(np.linalg.norm(self._hi - self._lo))
 
