@@ -12,6 +12,7 @@ import logging
 import numpy as np
 
 from . import _validate
+from .unit_frame import unit_frame
 
 log = logging.getLogger(__name__)
 
@@ -141,8 +142,9 @@ def marker_correspondence(source_V, source_F, target_V, target_F, markers, *, st
     markers as constraints and smoothness/identity regularisation (trimesh's ``nricp_sumner``,
     which implements that step; its marker term is a heavily weighted soft constraint, ``wl``,
     rather than an exact one), then triangles are matched by closest centroid among those whose
-    normals differ by less than 90°. nricp works in the source's normalised frame and fits the
-    markers first, so the source's units and placement do not matter (the 1.68x larger
+    normals differ by less than 90°. Both meshes are mapped to the source's unit frame
+    (:func:`nearrigid.unit_frame.unit_frame`) first, and nricp fits the markers first, so the
+    source's units (1e-200 or 1e200 alike) and placement do not matter (the 1.68x larger
     horse-gallop reference gives exactly the horse-reference correspondence). Closest points are
     taken on the target's vertices (a k-d tree), so no spatial-index package is needed. Cost: a
     sparse factorisation per step over ``n_s + m_s`` unknowns: 10-20 s in all for the 16.8k-face
@@ -164,6 +166,10 @@ def marker_correspondence(source_V, source_F, target_V, target_F, markers, *, st
         if lo < 0 or hi >= n:
             raise _validate.InputError(f"markers: {what} vertex indices must be in [0, {n - 1}], got range [{lo}, {hi}]")
 
+    # Both meshes in the source's unit frame: nricp normalises by the source too, but its sparse
+    # system is built first and becomes singular at 1e200 units.
+    frame = unit_frame(Vs)
+    Vs, Vt = frame.to_unit(Vs), frame.to_unit(Vt)
     src = trimesh.Trimesh(Vs.copy(), Fs.copy(), process=False, validate=False)
     tgt = trimesh.Trimesh(Vt.copy(), Ft.copy(), process=False, validate=False)
     deformed = nricp_sumner(
@@ -173,7 +179,8 @@ def marker_correspondence(source_V, source_F, target_V, target_F, markers, *, st
     )
     deformed = np.ascontiguousarray(deformed, dtype=np.float64)
     miss = np.linalg.norm(deformed[mk[:, 0]] - Vt[mk[:, 1]], axis=1)
-    log.info("marker_correspondence: markers fitted to %.3g max / %.3g mean", miss.max(), miss.mean())
+    log.info("marker_correspondence: markers fitted to %.3g max / %.3g mean", miss.max() * frame.scale,
+             miss.mean() * frame.scale)
 
     cs, ns = _centroids_normals(deformed, Fs)
     ct, nt = _centroids_normals(Vt, Ft)
@@ -185,5 +192,5 @@ def marker_correspondence(source_V, source_F, target_V, target_F, markers, *, st
     C = np.unique(np.concatenate(pairs).astype(np.int64), axis=0)
     C = C[np.lexsort((C[:, 0], C[:, 1]))]
     if return_deformed:
-        return C, deformed
+        return C, frame.from_unit(deformed)
     return C

@@ -206,3 +206,16 @@ def test_transfer_at_1e6_and_1e200_is_the_unit_transfer_scaled(small, tmp_path):
         np.testing.assert_allclose(frames[s] / s, frames[1.0], rtol=0, atol=1e-9 * size, err_msg=f"scale {s}")
     # The transfer really moved the target (not a copy of it).
     assert np.abs(frames[1.0][1:] - frames[1.0][0]).max() > 0.05 * size
+
+
+def test_marker_correspondence_at_1e200_is_the_unit_one(small):
+    from nearrigid.correspondence import marker_correspondence
+
+    V, F, target = small.frames[0], small.faces, small.frames[3]
+    rng = np.random.default_rng(0)
+    markers = np.repeat(rng.choice(len(V), 12, replace=False)[:, None], 2, axis=1)
+    C0, D0 = marker_correspondence(V, F, target, F, markers, return_deformed=True)
+    # Unit frame or not, nricp's sparse system was exactly singular here at 1e200.
+    C, D = marker_correspondence(V * 1e200, F, target * 1e200, F, markers, return_deformed=True)
+    np.testing.assert_array_equal(C, C0)
+    np.testing.assert_allclose(D / 1e200, D0, rtol=0, atol=1e-9 * np.ptp(V, axis=0).max())
