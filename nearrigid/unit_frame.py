@@ -41,11 +41,24 @@ class UnitFrame:
         return self.scale == 1.0 and not np.any(self.center)
 
     def to_unit(self, X) -> np.ndarray:
-        """Points ``(..., 3)`` in unit coordinates (``X`` itself when the frame is the identity)."""
+        """Points ``(..., 3)`` in unit coordinates (``X`` itself when the frame is the identity).
+
+        Raises :class:`nearrigid.InputError` when a point is too far from the reference pose for
+        float64 (more than ~1e308 reference sizes away).
+        """
         X = np.asarray(X, dtype=np.float64)
         if self.is_identity:
             return X
-        return (X - self.center) / self.scale
+        with np.errstate(over="ignore", invalid="ignore"):
+            U = np.subtract(X, self.center)
+            U /= self.scale  # in place: one (T, n, 3) array, not two
+            # One pass: a non-finite term makes the sum non-finite (a finite sum overflows only
+            # with points ~1e300 reference sizes away, refused just the same).
+            ok = np.isfinite(U.sum())
+        if not ok:
+            raise _validate.InputError(f"coordinates span more than float64 can hold relative to the reference pose "
+                                       f"(bounding-box half-size {self.scale:.3g})")
+        return U
 
     def from_unit(self, X) -> np.ndarray:
         """Points ``(..., 3)`` back in the input's units."""

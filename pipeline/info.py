@@ -12,6 +12,7 @@ import nearrigid
 from nearrigid.unit_frame import unit_frame
 
 from .animation import Animation
+from .units import to_unit
 
 
 def _component_count(n_nodes: int, a: np.ndarray, b: np.ndarray, members: np.ndarray) -> int:
@@ -90,7 +91,7 @@ def mesh_info(anim: Animation) -> dict:
     frame = unit_frame(V0)
     U0 = frame.to_unit(V0)
     if T > 1:
-        disp = max(float(np.sqrt(((frame.to_unit(X[t]) - U0) ** 2).sum(axis=1).max())) for t in range(1, T))
+        disp = max(float(np.sqrt(((to_unit(X[t], frame, anim.source) - U0) ** 2).sum(axis=1).max())) for t in range(1, T))
     else:
         disp = 0.0
     diag_unit = _diagonal(U0.min(axis=0), U0.max(axis=0))

@@ -9,10 +9,12 @@ length), transferred frames.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import replace
 
 import numpy as np
 
+import nearrigid
 from nearrigid.unit_frame import UnitFrame, unit_frame
 
 from .animation import Animation
@@ -20,26 +22,11 @@ from .errors import InputError
 
 
 def to_unit(X, frame: UnitFrame, source="") -> np.ndarray:
-    """``frame.to_unit(X)``, refusing the one case it cannot represent (a span beyond float64).
-
-    Parameters
-    ----------
-    X : (..., 3) float64
-        Finite points in input units.
-    frame : UnitFrame
-    source : str
-        Named in the error.
-
-    Raises
-    ------
-    pipeline.errors.InputError
-        Some point lies more than ~1.8e308 reference sizes from the reference pose.
-    """
-    U = frame.to_unit(X)
-    if U is not X and not (np.isfinite(U.min()) and np.isfinite(U.max())):
-        raise InputError(source, f"coordinates span more than float64 can hold relative to the reference pose "
-                                 f"(bounding-box size {frame.scale:.3g})")
-    return U
+    """``frame.to_unit(X)``, its one refusal (a span beyond float64) naming ``source``."""
+    try:
+        return frame.to_unit(X)
+    except nearrigid.InputError as exc:
+        raise InputError(source, str(exc)) from None
 
 
 def unit_animation(anim: Animation) -> tuple[Animation, UnitFrame]:
@@ -47,8 +34,9 @@ def unit_animation(anim: Animation) -> tuple[Animation, UnitFrame]:
     frame = unit_frame(anim.frames[0])
     if frame.is_identity:
         return anim, frame
-    U = to_unit(anim.frames, frame, anim.source)
-    return Animation(U, anim.faces, list(anim.frame_names), anim.source), frame
+    unit = copy.copy(anim)  # not Animation(...): the frames were validated once, on reading
+    unit.frames = to_unit(anim.frames, frame, anim.source)
+    return unit, frame
 
 
 def result_in_input_units(result, frame: UnitFrame):

@@ -219,3 +219,12 @@ def test_marker_correspondence_at_1e200_is_the_unit_one(small):
     C, D = marker_correspondence(V * 1e200, F, target * 1e200, F, markers, return_deformed=True)
     np.testing.assert_array_equal(C, C0)
     np.testing.assert_allclose(D / 1e200, D0, rtol=0, atol=1e-9 * np.ptp(V, axis=0).max())
+
+
+def test_a_frame_too_far_for_float64_is_one_clear_error(small):
+    from pipeline.errors import InputError
+
+    X = small.frames * 1e-300
+    X[-1] += 1e300  # 1e600 reference sizes away: not representable in the unit frame
+    with pytest.raises(InputError, match="far.npz: coordinates span more than float64 can hold"):
+        segment_animation(Animation(X, small.faces, source="far.npz"))
