@@ -15,6 +15,7 @@ from .pooling import PooledDeformation, pool_deformation
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
 from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
+from .unit_frame import UnitFrame, unit_frame
 
 #: Names imported from their module on first use (PEP 562): the segmentation never needs them,
 #: and ``synthetic`` alone pulls in ``scipy.ndimage`` (about 0.1 s of every command's start).
@@ -77,5 +78,7 @@ __all__ = [
     "segment",
     "smooth_boundaries",
     "two_bone_bend",
+    "UnitFrame",
+    "unit_frame",
     "vertex_labels",
 ]
