@@ -14,19 +14,16 @@ import pytest
 from nearrigid._validate import InputError
 from nearrigid.dual_graph import deformation_distance, dual_graph
 from pipeline.qa.palette import HEAT_STOPS, PALETTE, _srgb_to_lab, heat_colors, part_adjacency, part_colors
+from pipeline.qa.camera import Camera, frame_camera, tile_cameras, view_axes
 from pipeline.qa.render import (
     HEADER,
-    Camera,
     face_heat,
     face_max,
-    frame_camera,
     rasterize,
     read_png,
     render_frame,
     render_sheet,
     sample_frames,
-    tile_cameras,
-    view_axes,
 )
 
 REPO = Path(__file__).resolve().parents[1]

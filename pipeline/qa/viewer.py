@@ -22,7 +22,8 @@ from nearrigid._validate import InputError, as_faces, as_frames
 from nearrigid.dual_graph import dual_graph
 
 from .palette import heat_colors, part_colors
-from .render import BACKGROUND, boundary_edges, check_labels, face_heat, flat_shade, frame_camera, view_axes
+from .camera import frame_camera, view_axes
+from .render import BACKGROUND, boundary_edges, check_labels, face_heat, flat_shade
 
 log = logging.getLogger(__name__)
 
