@@ -123,7 +123,7 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
     total_area = float(area.sum())
     with np.errstate(over="ignore", under="ignore"):
         part_area = part_area_unit * frame.scale * frame.scale
-    part_area[(part_area == 0) & (part_area_unit > 0)] = np.nan
+    part_area[(part_area < np.finfo(np.float64).tiny) & (part_area_unit > 0)] = np.nan  # underflow, or subnormal digits
     part_faces = np.bincount(labels, minlength=K)
     if vertex_part is None:
         vertex_part = nearrigid.vertex_labels(V0, F, labels)
