@@ -387,7 +387,10 @@ def test_sheet_is_the_same_at_any_coordinate_scale(two_bone):
     X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
     size = (96, 72)
     base = render_sheet(X, F, L, None, None, None, n_columns=3, size=size)
+    heat = face_heat(X, F)
+    assert heat.max() > 0
     for s in (1e-200, 1e200):
+        np.testing.assert_allclose(face_heat(X * s, F) * s, heat, rtol=1e-9, atol=1e-12 * heat.max())  # inverse length
         sheet = render_sheet(X * s + 7.0 * s, F, L, None, None, None, n_columns=3, size=size)
         assert (np.abs(sheet.astype(int) - base.astype(int)).max(axis=-1) > 2).mean() < 1e-3, s
 

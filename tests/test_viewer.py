@@ -191,3 +191,18 @@ def test_window_steps_and_toggles_under_xvfb(xvfb_display, tmp_path):
     assert near.mean() > 0.85
     # The coarse mesh is another mesh.
     assert int(r["coarse_faces"]) < 1000 and changed(4, 5) > 0.02
+
+
+def test_viewer_draws_in_the_unit_frame_at_any_scale(two_bone):
+    X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
+    base = AnimationViewer(X, F, L)
+    for s in (1e-200, 1e200):
+        v = AnimationViewer(X * s, F, L)
+        np.testing.assert_array_equal(v.vertices(), X[0] * s)  # the state stays in the input's units
+        cam = v.camera  # Open3D (float32) gets unit coordinates: the same camera at every scale
+        np.testing.assert_allclose(cam.center, base.camera.center, rtol=0, atol=1e-12)
+        np.testing.assert_allclose([cam.half_width, cam.half_height], [base.camera.half_width, base.camera.half_height],
+                                   rtol=1e-12)
+        np.testing.assert_allclose(v.unit.to_unit(v.vertices()), base.unit.to_unit(base.vertices()), rtol=0, atol=1e-12)
+        assert v._marker_radius == pytest.approx(base._marker_radius, rel=1e-12)
+        np.testing.assert_allclose(v.mesh.heat_rgb, base.mesh.heat_rgb, rtol=0, atol=1e-9)

@@ -94,15 +94,24 @@ def face_heat(frames, faces, graph: DualGraph | None = None) -> np.ndarray:
     Returns
     -------
     (m,) float64
-        ``max_j D_ij`` (Eq. 4) over the neighbours ``j`` of face ``i``; zeros for a single frame.
+        ``max_j D_ij`` (Eq. 4) over the neighbours ``j`` of face ``i``, in inverse units of the
+        graph's lengths (of ``frames`` when the graph is built here); zeros for a single frame.
+
+    Notes
+    -----
+    The gradients are computed in the unit frame of ``frames[0]`` (their cross products
+    overflow at 1e154 units); ``D_ij``'s length is ``graph.geod``.
     """
     X = as_frames(frames, min_frames=1)
     F = as_faces(faces, X.shape[1])
+    frame = unit_frame(X[0])
+    X = frame.to_unit(X)
+    length = 1.0
     if graph is None:
-        graph = dual_graph(X[0], F)
+        graph, length = dual_graph(X[0], F), frame.scale
     if len(X) < 2:
         return np.zeros(len(F))
-    return face_max(graph.pairs, deformation_distance(X, F, graph), len(F))
+    return face_max(graph.pairs, deformation_distance(X, F, graph), len(F)) / length
 
 
 _face_heat = face_heat  # render_sheet's parameter of the same name shadows it

@@ -20,9 +20,10 @@ import numpy as np
 
 from nearrigid._validate import InputError, as_faces, as_frames
 from nearrigid.dual_graph import dual_graph
+from nearrigid.unit_frame import unit_frame
 
-from .palette import heat_colors, part_colors
 from .camera import frame_camera, view_axes
+from .palette import heat_colors, part_colors
 from .render import BACKGROUND, boundary_edges, check_labels, face_heat, flat_shade
 
 log = logging.getLogger(__name__)
@@ -62,7 +63,8 @@ class MeshView:
             if self.face_heat.shape != (m,):
                 raise InputError(f"{self.name} face_heat: expected shape ({m},), got {self.face_heat.shape}")
         self.feature_faces = _feature_indices(self.feature_faces, m, self.name)
-        self.graph = dual_graph(self.frames[0], self.faces)
+        # Pairs and boundary edges only: built in unit coordinates, where areas cannot overflow.
+        self.graph = dual_graph(unit_frame(self.frames[0]).to_unit(self.frames[0]), self.faces)
         self.part_rgb = part_colors(self.labels, self.graph.pairs)[self.labels]
         self.boundary = boundary_edges(self.labels, self.graph)
         self._heat_rgb = None
@@ -148,10 +150,14 @@ class AnimationViewer:
         #: GLFW key code -> the callback registered for it (what a key press calls), once open.
         self.key_callbacks: dict = {}
         self._last_tick = 0.0
-        all_points = np.concatenate([mv.frames.reshape(-1, 3) for mv in self.meshes])
-        # Oriented on the original animation's reference pose (see render.view_axes); framed on
+        # Drawn in the unit frame of the original reference pose: Open3D holds float32, which
+        # cannot hold coordinates of 1e40 or 1e-40 units. vertices() stays in the input's units.
+        self.unit = unit_frame(self.meshes[0].frames[0])
+        unit_frames = [self.unit.to_unit(mv.frames) for mv in self.meshes]
+        all_points = np.concatenate([U.reshape(-1, 3) for U in unit_frames])
+        # Oriented on the original animation's reference pose (see camera.view_axes); framed on
         # every point, since the window's camera stays put while the animation plays.
-        up, view_dir = view_axes(self.meshes[0].frames)
+        up, view_dir = view_axes(unit_frames[0])
         self.camera = frame_camera(all_points[None], aspect=self.size[0] / self.size[1], view_dir=view_dir, up=up)
         self._lo, self._hi = all_points.min(axis=0), all_points.max(axis=0)
         self._marker_radius = 0.012 * float(np.linalg.norm(self._hi - self._lo))
@@ -338,7 +344,7 @@ class AnimationViewer:
             return
         o3d = self._o3d
         mv = self.mesh
-        V = self.vertices()
+        V = self.unit.to_unit(self.vertices())
         corners = V[mv.faces].reshape(-1, 3)
         tri = self._tri
         # Duplicated vertices per face: flat colours that never blend across faces.
