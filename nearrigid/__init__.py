@@ -17,6 +17,7 @@ from .gradients import deformation_gradients, degenerate_faces, frame_gradients,
 from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
 from .split_merge import PartCount, UnreachablePartCount, split_merge
+from .unit_frame import UnitFrame, unit_frame
 
 #: Names imported from their module on first use (PEP 562): the segmentation never needs them,
 #: and ``synthetic`` alone pulls in ``scipy.ndimage`` (about 0.1 s of every command's start).
@@ -85,5 +86,7 @@ __all__ = [
     "smooth_boundaries",
     "split_merge",
     "two_bone_bend",
+    "UnitFrame",
+    "unit_frame",
     "vertex_labels",
 ]

@@ -80,3 +80,8 @@ SPLIT_MERGE_PART_COST = 0.5
 
 #: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
 SPLIT_OVERSHOOT = 0.2
+
+#: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
+#: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ
+#: by round-off, which must not decide, or the same mesh in other units gets other rigid fits.
+AREA_TIE_RTOL = 1e-9

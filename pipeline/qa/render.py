@@ -3,8 +3,10 @@
 A sheet has one column per sampled frame: row 1 shows the parts in their palette colours, row 2
 the per-face deformation heat map (Lee, Wang & Chen 2006, Fig. 2a: each face's largest ``D_ij``
 to a neighbour, Eq. 4), and an optional bottom strip a bar chart of the rigidity error per part,
-bars coloured like the parts. One orthographic camera frames the bounding box of the whole motion,
-so the columns are comparable.
+bars coloured like the parts. The camera looks at the reference pose from its side, with "up" from
+the plane the character travels in (:func:`view_axes`); every tile is centred on its own frame at
+one common scale (:func:`tile_cameras`), so a figure that walks far keeps its size and the columns
+are comparable.
 
 Faces are flat-coloured and the shading (a two-sided headlight, computed here) only scales a
 face's colour, so every pixel is exactly a shaded face colour or the background, which is what
@@ -25,14 +27,15 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from nearrigid._validate import InputError, as_faces, as_frames
 from nearrigid.dual_graph import DualGraph, deformation_distance, dual_graph
+from nearrigid.unit_frame import unit_frame
 
+from .camera import Camera, frame_camera, tile_cameras
 from .palette import heat_colors, part_colors
 
 log = logging.getLogger(__name__)
@@ -91,15 +94,24 @@ def face_heat(frames, faces, graph: DualGraph | None = None) -> np.ndarray:
     Returns
     -------
     (m,) float64
-        ``max_j D_ij`` (Eq. 4) over the neighbours ``j`` of face ``i``; zeros for a single frame.
+        ``max_j D_ij`` (Eq. 4) over the neighbours ``j`` of face ``i``, in inverse units of the
+        graph's lengths (of ``frames`` when the graph is built here); zeros for a single frame.
+
+    Notes
+    -----
+    The gradients are computed in the unit frame of ``frames[0]`` (their cross products
+    overflow at 1e154 units); ``D_ij``'s length is ``graph.geod``.
     """
     X = as_frames(frames, min_frames=1)
     F = as_faces(faces, X.shape[1])
+    frame = unit_frame(X[0])
+    X = frame.to_unit(X)
+    length = 1.0
     if graph is None:
-        graph = dual_graph(X[0], F)
+        graph, length = dual_graph(X[0], F), frame.scale
     if len(X) < 2:
         return np.zeros(len(F))
-    return face_max(graph.pairs, deformation_distance(X, F, graph), len(F))
+    return face_max(graph.pairs, deformation_distance(X, F, graph), len(F)) / length
 
 
 _face_heat = face_heat  # render_sheet's parameter of the same name shadows it
@@ -136,84 +148,6 @@ def check_labels(labels, n_faces: int, name: str = "labels") -> np.ndarray:
     if arr.min() < 0:
         raise InputError(f"{name}: expected labels >= 0, got minimum {arr.min()}")
     return arr.astype(np.int64)
-
-
-# ----------------------------------------------------------------------------- camera
-
-
-@dataclass(frozen=True)
-class Camera:
-    """An orthographic camera: looks along ``-forward`` at ``center``, ``up`` is screen-up.
-
-    ``half_width`` / ``half_height`` are the half extents of the visible rectangle in world units.
-    """
-
-    center: np.ndarray
-    forward: np.ndarray
-    up: np.ndarray
-    half_width: float
-    half_height: float
-    depth: float
-
-    @property
-    def eye(self) -> np.ndarray:
-        return self.center + self.forward * self.depth
-
-
-def frame_camera(frames, aspect: float = 1.0, view_dir=None, up=None, margin: float = 0.04) -> Camera:
-    """One orthographic camera that frames every vertex of every frame.
-
-    Parameters
-    ----------
-    frames : (T, n, 3) float64
-    aspect : float
-        Width / height of the image.
-    view_dir : (3,) float64, optional
-        Direction from the scene to the camera. Default: the bounding box's thinnest axis (a
-        horse or a human is seen from the side), turned 25 degrees about ``up`` and raised 15
-        degrees so that depth reads.
-    up : (3,) float64, optional
-        Default ``+y``, or ``+z`` when ``y`` is the thinnest axis.
-    margin : float
-        Empty border, as a fraction of the image size on each side.
-    """
-    X = np.asarray(frames, dtype=np.float64).reshape(-1, 3)
-    lo, hi = X.min(axis=0), X.max(axis=0)
-    extent = hi - lo
-    thin = int(np.argmin(extent))
-    if up is None:
-        up = np.eye(3)[2 if thin == 1 else 1]
-    up = np.asarray(up, dtype=np.float64)
-    up = up / np.linalg.norm(up)
-    if view_dir is None:
-        base = np.eye(3)[thin]
-        if abs(base @ up) > 0.99:  # thinnest axis is up: look from the next thinnest one instead
-            base = np.eye(3)[np.argsort(extent)[1]]
-        side = np.cross(up, base)
-        az, el = np.radians(25.0), np.radians(15.0)
-        view_dir = np.cos(el) * (np.cos(az) * base + np.sin(az) * side) + np.sin(el) * up
-    f = np.asarray(view_dir, dtype=np.float64)
-    f = f / np.linalg.norm(f)
-    right = np.cross(up, f)
-    if np.linalg.norm(right) < 1e-9:
-        raise InputError(f"camera: view_dir {tuple(f)} is parallel to up {tuple(up)}")
-    right /= np.linalg.norm(right)
-    true_up = np.cross(f, right)
-    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
-    # The exact screen extent of all points (not just box corners) keeps the framing tight.
-    px, py = X @ right, X @ true_up
-    cx, cy = 0.5 * (px.min() + px.max()), 0.5 * (py.min() + py.max())
-    hw, hh = 0.5 * (px.max() - px.min()), 0.5 * (py.max() - py.min())
-    scale = 1.0 / (1.0 - 2.0 * margin)
-    hw, hh = max(hw, 1e-9) * scale, max(hh, 1e-9) * scale
-    if hw / hh < aspect:
-        hw = hh * aspect
-    else:
-        hh = hw / aspect
-    mid = 0.5 * (lo + hi)
-    center = mid + right * (cx - mid @ right) + true_up * (cy - mid @ true_up)
-    depth = float(np.ptp(corners @ f)) + float(np.linalg.norm(extent)) + 1e-9
-    return Camera(center=center, forward=f, up=true_up, half_width=float(hw), half_height=float(hh), depth=depth)
 
 
 # ----------------------------------------------------------------------------- Open3D rendering
@@ -535,6 +469,9 @@ def render_sheet(
     X = as_frames(frames, min_frames=1)
     F = as_faces(faces, X.shape[1])
     L = check_labels(labels, len(F))
+    # Drawn in the reference's unit frame: a picture has no units, and at 1e200 the areas of the
+    # heat map and the camera's extents would overflow.
+    X = unit_frame(X[0]).to_unit(X)
     w, h = _check_size(size)
     if path is not None:
         _check_png_path(Path(path))
@@ -557,10 +494,10 @@ def render_sheet(
     heat_rgb = heat_colors(face_heat_values)
     lines = boundary_edges(L, graph) if boundaries else None
     chosen = sample_frames(len(X), int(n_columns))
-    camera = frame_camera(X, aspect=w / h, view_dir=view_dir, up=up)
+    cameras = tile_cameras(X, chosen.tolist(), aspect=w / h, view_dir=view_dir, up=up)
     draw = _renderer(backend, (w, h))
     top, bottom = [], []
-    for t in chosen.tolist():
+    for t, camera in zip(chosen.tolist(), cameras):
         shade = flat_shade(X[t], F, np.ones((len(F), 3)), camera.forward)
         top.append(draw(X[t], F, part_rgb * shade, camera, lines=lines))
         bottom.append(draw(X[t], F, heat_rgb * shade, camera))
