@@ -197,8 +197,18 @@ def test_rigid_fits_and_error_match_the_direct_formulas(quadruped):
     frame = unit_frame(X[0])
     R_ref, t_ref = outer_product_fits(frame.to_unit(X), vp, K)
     t_ref = frame.translations_from_unit(R_ref, t_ref)
-    np.testing.assert_allclose(R, R_ref, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(tr, t_ref, rtol=0, atol=1e-12)
+    # The fits centre every frame at its vertex mean before the products (the refinement's
+    # moment residuals need that) and run frames in blocks: other rounding than the direct
+    # formula's, up to 2e-10 here; both are least-squares optima, so their residuals agree.
+    np.testing.assert_allclose(R, R_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(tr, t_ref, rtol=0, atol=1e-9)
+    use = np.flatnonzero(vp >= 0)
+
+    def residual(RR, tt):
+        pred = np.einsum("vtab,vb->tva", RR[vp[use]], X[0, use]) + np.swapaxes(tt[vp[use]], 0, 1)
+        return ((X[:, use] - pred) ** 2).sum()
+
+    np.testing.assert_allclose(residual(R, tr), residual(R_ref, t_ref), rtol=1e-12)
 
     err = nearrigid.rigidity_error(X, F, labels)
     reused = nearrigid.rigidity_error(X, F, labels, vertex_part=vp, motions=(R, tr))
