@@ -76,6 +76,24 @@ def as_labels(labels, n_faces: int, name: str = "labels") -> np.ndarray:
     return compact_labels(arr)
 
 
+def as_part_labels(labels, n_faces: int, name: str = "labels") -> np.ndarray:
+    """Return ``labels`` as ``(m,)`` int64 keeping their numbers, which must be ``0..K-1``, each used.
+
+    For arrays indexed by part next to the labels (rigid motions, joints): renumbering would
+    silently pair a part with another part's motion.
+    """
+    arr = np.asarray(labels)
+    if arr.shape != (n_faces,) or not np.issubdtype(arr.dtype, np.integer):
+        raise InputError(f"{name}: expected ({n_faces},) integer part labels, got shape {arr.shape} dtype {arr.dtype}")
+    arr = arr.astype(np.int64)
+    if n_faces and arr.min() < 0:
+        raise InputError(f"{name}: expected parts numbered from 0, got {arr.min()}")
+    used = np.bincount(arr, minlength=1) > 0
+    if not used.all():
+        raise InputError(f"{name}: parts {np.flatnonzero(~used)[:5].tolist()} have no face (expected 0..K-1, each used)")
+    return arr
+
+
 def compact_labels(labels: np.ndarray) -> np.ndarray:
     """Renumber labels to ``0..K-1`` in order of first appearance (a new array)."""
     _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)

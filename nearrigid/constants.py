@@ -47,3 +47,25 @@ SMALL_PART_FRACTION = 0.25
 #: Sec. 3.2 phase 2 rejects a region whose area / boundary length is below this fraction of
 #: ``sqrt(stop_area * area)``: a ring along a joint, not a near-rigid piece of a bending tail.
 BAND_THICKNESS = 0.5
+
+#: Relative ridge added to the Gram matrix of a vertex's skinning weights (its trace / c times
+#: this): two candidate joints that move identically in every frame make the system singular,
+#: and the ridge then splits the weight between them instead of failing. 1e-9 moves a weight by
+#: ~1e-9 where the system is well posed.
+SKIN_RIDGE = 1e-9
+
+#: Smooth-skin weights below this are left out of the joint-motion step (their pull on the fit is
+#: below round-off, and the step divides by the weight).
+SKIN_MIN_WEIGHT = 1e-6
+
+#: Temporaries of the smooth-skin weight step, per chunk of vertices: bounds memory at any size.
+SKIN_CHUNK_BYTES = 64 * 2**20
+
+#: Joints a smooth-skin vertex's weights are solved over (its part and the nearest adjacent
+#: parts), at least the 4 influences kept. Horse gallop, 31 parts, 3 iterations: 8 candidates
+#: fit as well as all adjacent parts (up to 21) at a fraction of the time.
+SKIN_CANDIDATES = 8
+
+#: Weight / joint-motion alternations of the smooth skin (SSDR). Horse gallop, 31 parts: the
+#: error falls 5.68 (rigid) -> 2.01 after 3, 1.81 after 5, 1.66 after 8.
+SKIN_ITERATIONS = 8

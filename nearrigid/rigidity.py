@@ -168,3 +168,38 @@ def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> 
     per_n = np.maximum(np.bincount(part, minlength=K), 1)
     per_part = 1000.0 * np.sqrt(per_sq / (3 * per_n * T)) / diag
     return RigidityError(overall=float(overall), per_part=per_part)
+
+
+def fit_weighted_rigid_motion(P, Q, weights):
+    """Rigid motion minimising ``sum_v w_v ||R p_v + t - q_v||^2`` in every frame (weighted Kabsch).
+
+    Parameters
+    ----------
+    P : (n, 3) float64
+        Rest positions.
+    Q : (T, n, 3) float64
+        Targets in every frame.
+    weights : (n,) float64
+        ``w_v >= 0``, not all zero.
+
+    Returns
+    -------
+    R : (T, 3, 3) float64
+        Rotations (det +1).
+    t : (T, 3) float64
+
+    Notes
+    -----
+    The transformation step of SSDR (Le & Deng 2012, Sec. 4.2) for one bone, all frames at once:
+    centre both point sets at their weighted means and take the rotation closest to the
+    weighted cross-covariance, as :func:`fit_rigid_motions` does per part.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    sw = w.sum()
+    cP = (w @ P) / sw
+    cQ = np.matmul(w, Q) / sw  # (T, 3)
+    H = np.matmul((w[:, None] * P).T, Q) - sw * cP[None, :, None] * cQ[:, None, :]
+    Rt = closest_rotation(np.swapaxes(H, 1, 2))
+    return Rt, cQ - Rt @ cP

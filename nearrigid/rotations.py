@@ -125,3 +125,64 @@ def _polar(X: np.ndarray) -> np.ndarray:
     out[newton] = Y.T.reshape(-1, 3, 3)
     out[~newton] = _svd_rotation(X[~newton])
     return out.reshape(shape)
+
+
+def matrix_quaternions(R) -> np.ndarray:
+    """Unit quaternions ``(..., 4)`` as ``(x, y, z, w)`` (glTF's order) of rotations ``R (..., 3, 3)``.
+
+    Notes
+    -----
+    Shepperd's method: the quaternion's largest component is found from the trace and the
+    diagonal and the others are divided by it, so no case loses precision near 180 degrees.
+    The sign is chosen with ``w >= 0``; :func:`continuous_quaternions` makes a sequence smooth.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    shape = R.shape[:-2]
+    M = R.reshape(-1, 3, 3)
+    m00, m11, m22 = M[:, 0, 0], M[:, 1, 1], M[:, 2, 2]
+    big = np.stack([m00 + m11 + m22, m00, m11, m22], axis=1)
+    case = np.argmax(big, axis=1)
+    q = np.empty((len(M), 4))
+    # Each case's largest component is sqrt(1 + 2 big - trace) / 2; the others follow from sums
+    # and differences of the off-diagonal entries.
+    s = 2.0 * np.sqrt(np.maximum(1.0 + 2.0 * big[np.arange(len(M)), case] - big[:, 0], 1e-300))
+    d21, d02, d10 = M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]
+    a01, a02, a12 = M[:, 0, 1] + M[:, 1, 0], M[:, 0, 2] + M[:, 2, 0], M[:, 1, 2] + M[:, 2, 1]
+    cols = {  # case -> (x, y, z, w) numerators, the largest one being s^2 / 4
+        0: (d21, d02, d10, 0.25 * s * s),
+        1: (0.25 * s * s, a01, a02, d21),
+        2: (a01, 0.25 * s * s, a12, d02),
+        3: (a02, a12, 0.25 * s * s, d10),
+    }
+    for c, comps in cols.items():  # four cases, each vectorised
+        sel = case == c
+        if sel.any():
+            q[sel] = np.stack([v[sel] for v in comps], axis=1) / s[sel, None]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0
+    return q.reshape(*shape, 4)
+
+
+def continuous_quaternions(q, axis: int = -2) -> np.ndarray:
+    """Flip signs along ``axis`` (the sequence axis of ``q (..., 4)``) so neighbours have ``dot >= 0``.
+
+    ``q`` and ``-q`` are the same rotation, but spherical interpolation between keys goes the
+    long way round when their dot product is negative.
+    """
+    q = np.moveaxis(np.array(q, dtype=np.float64), axis, 0)
+    dots = np.einsum("t...i,t...i->t...", q[1:], q[:-1])
+    flips = np.cumsum(dots < 0, axis=0) % 2
+    q[1:] *= np.where(flips == 1, -1.0, 1.0)[..., None]
+    return np.moveaxis(q, 0, axis)
+
+
+def quaternion_matrices(q) -> np.ndarray:
+    """Rotations ``(..., 3, 3)`` of quaternions ``q (..., 4)`` as ``(x, y, z, w)``, normalised first."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], axis=-1).reshape(*q.shape[:-1], 3, 3)

@@ -70,6 +70,21 @@ class Animation:
         """``(n, 3)`` reference pose, ``frames[0]`` (a view)."""
         return self.frames[0]
 
+    def digest(self) -> str:
+        """sha256 (hex) of the frames and faces as read: shapes, float64 and int64 bytes.
+
+        Independent of the file format and of where the files are, so a moved input still
+        matches and an edited one does not (``report.json`` records it; ``nearrigid export``
+        checks it). About 1 s per GB of frames.
+        """
+        import hashlib
+
+        h = hashlib.sha256(b"nearrigid-animation\0")
+        h.update(np.array(self.frames.shape + self.faces.shape, dtype="<i8").tobytes())
+        h.update(memoryview(np.ascontiguousarray(self.frames, dtype="<f8")).cast("B"))
+        h.update(memoryview(np.ascontiguousarray(self.faces, dtype="<i8")).cast("B"))
+        return h.hexdigest()
+
     def __repr__(self) -> str:
         return (f"Animation(T={self.n_frames}, vertices={self.n_vertices}, faces={self.n_faces}, "
                 f"source={self.source!r})")

@@ -18,7 +18,7 @@ import sys
 import time
 from typing import Callable, NamedTuple
 
-from .options import HELP_DEFAULTS, finite_float, positive_int
+from .options import HELP_DEFAULTS, add_export_options, finite_float, positive_int
 
 PROG = "nearrigid"
 
@@ -59,6 +59,7 @@ outputs in OUTDIR (written into a temporary folder, renamed into place at the en
   rigid.npz                best rigid motion R, t of every part in every frame
   deformation.npz          D_ij heat map data and feature faces; coarse.npz: the coarse mesh
   parts/                   one mesh per part (--parts)
+  animation.glb            skinned glTF, one joint per part (--export glb); export.json: its error and size
 """
 
 
@@ -74,6 +75,7 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--parts", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
+    add_export_options(p, "also write OUTDIR/animation.glb (a skinned glTF: one joint per part) and OUTDIR/export.json")
     g = p.add_argument_group("coarse-to-fine")
     g.add_argument("--target-faces", type=positive_int, metavar="N",
                    help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")
@@ -125,8 +127,12 @@ def _run_segment(args: argparse.Namespace) -> int:
 
     params = pipeline_params(args)
     inputs = list(args.input) + ([args.reference] if args.reference else [])
-    # Refuse a bad OUTDIR before minutes of work, not after.
+    # Refuse a bad OUTDIR (or --fps) before minutes of work, not after.
     check_outdir(args.output, inputs, args.force)
+    if args.export:
+        from .export_job import check_fps
+
+        check_fps(args.fps)
     progress = stage_progress(quiet=args.quiet)
 
     t0 = time.perf_counter()
@@ -146,8 +152,14 @@ def _run_segment(args: argparse.Namespace) -> int:
         raise InputError(anim.source, str(exc)) from exc
 
     progress("writing results")
+    also = None
+    if args.export:
+        from .export_job import export_into_results
+
+        also = export_into_results(anim, args.skin, args.fps, progress=progress)
     out = write_results(args.output, anim, result, params, parts=args.parts, force=args.force,
-                        extra_report={"timings": {"read": t_read}, "command": [PROG, *args.argv]}, inputs=inputs)
+                        extra_report={"timings": {"read": t_read}, "command": [PROG, *args.argv]}, inputs=inputs,
+                        also=also)
     if args.render:
         from .qa.render import render_sheet
 
@@ -161,6 +173,51 @@ def _run_segment(args: argparse.Namespace) -> int:
         print(summary_text(report, outdir=args.output))
         if args.render:
             print(f"contact sheet: {out / 'sheet.png'}")
+        if args.export:
+            from .export_job import REPORT_NAME
+            from .export_job import summary_text as export_summary
+
+            print(export_summary(json.loads((out / REPORT_NAME).read_text(encoding="utf-8"))))
+    return 0
+
+
+# ----------------------------------------------------------------------------- export
+
+EXPORT_EPILOG = """\
+examples:
+  nearrigid export out/horse -o out/horse.glb
+      one joint per part, every vertex bound rigidly to its part, keys at 30 fps
+  nearrigid export out/horse -o out/horse-smooth.glb --skin smooth --fps 24
+      up to 4 joints per vertex, weights and joint motions fitted to the animation (SSDR)
+  nearrigid export out/horse -o horse.glb --input ../data/horse-gallop
+      the animation moved: say where it is (it must be the same animation)
+
+The animation is re-read from the input recorded in OUTDIR/report.json and must be unchanged.
+export.json is written beside the file: the error of the written animation (read back and
+played: 1000 x RMS / bbox diagonal, as report.json), its size against the raw float32 vertex
+cache, the joints. Coordinates are written as they are; glTF reads them as +Y up.
+"""
+
+
+def _setup_export(p: argparse.ArgumentParser) -> None:
+    p.add_argument("outdir", metavar="OUTDIR", help="a result folder written by `nearrigid segment`")
+    p.add_argument("-o", "--output", required=True, metavar="FILE.glb", help="the glTF binary to write (atomically)")
+    p.add_argument("--skin", choices=("rigid", "smooth"), default="rigid",
+                   help="rigid: every vertex follows its part; smooth: up to 4 joints per vertex from its part "
+                        "and the adjacent ones, weights fitted to the animation (default rigid)")
+    p.add_argument("--fps", type=finite_float, default=30.0, help="frames per second of the keys, > 0 (default 30)")
+    p.add_argument("--input", nargs="+", metavar="INPUT", help="the animation (default: the input recorded in OUTDIR's report)")
+    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of --input")
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    from .export_job import export_animation, summary_text
+    from .progress import stage_progress
+
+    report = export_animation(args.outdir, args.output, skin=args.skin, fps=args.fps, inputs=args.input,
+                              reference=args.reference, progress=stage_progress(quiet=args.quiet))
+    if not args.quiet:
+        print(summary_text(report))
     return 0
 
 
@@ -393,6 +450,16 @@ COMMANDS: dict[str, Command] = {
         epilog=TRANSFER_EPILOG,
         setup=_setup_transfer,
         run=_run_transfer,
+    ),
+    "export": Command(
+        help="write a segment result as a skinned glTF (.glb): one joint per part, a key per frame",
+        description="Turn a `nearrigid segment` result folder into a rigged animation that Blender, game engines "
+                    "and web viewers play: a skeleton with one joint per part (a tree over the part adjacency, "
+                    "joints at the shared boundaries), a rigid or smooth linear-blend skin, and one keyframe per "
+                    "input frame.",
+        epilog=EXPORT_EPILOG,
+        setup=_setup_export,
+        run=_run_export,
     ),
     "batch": Command(
         help="segment many animations: resumable, one failure never stops the rest, local or Dask",

@@ -49,3 +49,14 @@ def finite_float(text: str) -> float:
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return v
+
+
+def add_export_options(p: argparse.ArgumentParser, what: str) -> None:
+    """``--export glb``, ``--skin``, ``--fps`` of ``segment`` and ``batch`` (``nearrigid export``'s own
+    ``--skin`` / ``--fps`` mean the same)."""
+    g = p.add_argument_group("rigged export (glTF)")
+    g.add_argument("--export", choices=("glb",), help=what)
+    g.add_argument("--skin", choices=("rigid", "smooth"), default="rigid",
+                   help="rigid: every vertex follows its part; smooth: up to 4 joints per vertex from its part and "
+                        "the adjacent ones, weights fitted to the animation (default rigid)")
+    g.add_argument("--fps", type=finite_float, default=30.0, help="frames per second of the keys, > 0 (default 30)")

@@ -6,7 +6,9 @@ non-finite floats into ``null``). Keys, in order:
 ``report_version``, ``tool``, ``created``
     Schema version (bumped when a key changes meaning), ``"nearrigid segment"``, UTC time.
 ``input``
-    ``source`` (as given), ``frame_names``, and :func:`pipeline.info.mesh_info` of the input.
+    ``source`` (as given), ``frame_names``, ``content_sha256``
+    (:meth:`pipeline.animation.Animation.digest`: the frames and faces as read), and
+    :func:`pipeline.info.mesh_info` of the input.
 ``parameters``
     Every parameter that decided the result, :meth:`pipeline.run.PipelineParams.to_dict`.
 ``n_parts``, ``rigidity_error``
@@ -148,7 +150,8 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
         "report_version": REPORT_VERSION,
         "tool": "nearrigid segment",
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "input": {"source": anim.source, "frame_names": list(anim.frame_names), **mesh_info(anim)},
+        "input": {"source": anim.source, "frame_names": list(anim.frame_names), "content_sha256": anim.digest(),
+                  **mesh_info(anim)},
         "parameters": params.to_dict(),
         "n_parts": K,
         "rigidity_error": float(result.rigidity.overall),

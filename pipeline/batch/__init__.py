@@ -153,8 +153,11 @@ def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, sche
             tracker.outcomes[it.name] = {**base, "status": "pending", "reason": entry["reason"]}
             batch = {"name": it.name, **entry["hashes"], "inputs": list(it.inputs), "reference": it.reference,
                      "parts": it.parts, "nearrigid": nearrigid_version()}
+            if it.export:
+                batch["export"] = list(it.export)
             tasks.append(ItemTask(name=it.name, inputs=it.inputs, reference=it.reference, params=it.params,
-                                  parts=it.parts, outdir=str(outroot / it.name), batch=batch, command=tuple(command)))
+                                  parts=it.parts, outdir=str(outroot / it.name), batch=batch, command=tuple(command),
+                                  export=it.export))
     skipped = tracker.counts()["skipped"]
     if skipped:
         tracker.line(f"{skipped} of {len(items)} items unchanged since their last run: skipped")
@@ -218,7 +221,7 @@ exit status: 0 every item done or unchanged, 2 an item failed on bad input (or b
 def setup(p: argparse.ArgumentParser) -> None:
     """Arguments of ``nearrigid batch``."""
     from ..options import HELP_DEFAULTS as d
-    from ..options import finite_float, positive_int, worker_count
+    from ..options import add_export_options, finite_float, positive_int, worker_count
 
     p.add_argument("input", nargs="*", metavar="INPUT",
                    help="an animation (anything `nearrigid segment` reads) or a folder tree searched for them")
@@ -231,6 +234,7 @@ def setup(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="recompute every item, even those that are up to date")
     p.add_argument("--dry-run", action="store_true", help="list the items and what would be done, compute nothing")
     p.add_argument("--parts", action="store_true", help="also write parts/part_XX.ply for every item")
+    add_export_options(p, "also write OUTROOT/<name>/animation.glb and export.json for every item (as segment --export)")
     g = p.add_argument_group("parameters for every item (as in `nearrigid segment`)")
     g.add_argument("--target-faces", type=positive_int, metavar="N", help=f"coarse face count (default {d['target_faces']})")
     g.add_argument("--no-simplify", action="store_true", help="segment the original meshes directly (slow)")
@@ -260,9 +264,17 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("batch", "no inputs: give animations or folders, or --manifest FILE")
     if args.scheduler and args.jobs is not None:
         log.warning("--jobs is ignored with --scheduler (the cluster's workers run the items)")
+    if args.export:
+        from ..export_job import check_fps
+
+        check_fps(args.fps)
     items = collect_items(args.input, manifest=args.manifest, overrides=_overrides(args), outroot=args.output)
     if not items:
         raise InputError(args.manifest or "batch", "no items to run")
+    if args.export:
+        import dataclasses
+
+        items = [dataclasses.replace(it, export=(args.export, args.skin, float(args.fps))) for it in items]
     command = ["nearrigid", *getattr(args, "argv", ["batch"])]
     if args.dry_run:
         entries = plan(items, args.output, args.force)

@@ -125,6 +125,8 @@ class BatchItem:
         Also write ``parts/`` (``segment --parts``).
     origin : str
         Where the item came from (command-line input or manifest entry), for messages.
+    export : tuple or None
+        ``("glb", skin, fps)``: also write ``animation.glb`` and ``export.json`` (``segment --export``).
     """
 
     name: str
@@ -133,6 +135,7 @@ class BatchItem:
     params: object
     parts: bool = False
     origin: str = ""
+    export: tuple | None = None
 
     @property
     def read_arg(self):

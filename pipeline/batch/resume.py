@@ -69,10 +69,12 @@ def _file_digest(path: Path) -> tuple[int, str]:
 
 def params_json(item: BatchItem) -> str:
     """Canonical JSON of everything besides the input bytes that decides an item's results."""
-    return json.dumps({"hash_version": HASH_VERSION, "nearrigid": nearrigid_version(),
-                       "parameters": item.params.to_dict(), "parts": bool(item.parts),
-                       "reference": Path(item.reference).name if item.reference else None},
-                      sort_keys=True, separators=(",", ":"))
+    fields = {"hash_version": HASH_VERSION, "nearrigid": nearrigid_version(),
+              "parameters": item.params.to_dict(), "parts": bool(item.parts),
+              "reference": Path(item.reference).name if item.reference else None}
+    if getattr(item, "export", None):  # absent otherwise: results without an export keep their hash
+        fields["export"] = list(item.export)
+    return json.dumps(fields, sort_keys=True, separators=(",", ":"))
 
 
 def item_hash(item: BatchItem) -> dict:

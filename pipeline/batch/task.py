@@ -31,6 +31,7 @@ class ItemTask:
     outdir: str
     batch: dict  # recorded in report.json: name, hashes, inputs
     command: tuple = ()
+    export: tuple | None = None  # ("glb", skin, fps)
 
 
 def _worker_info() -> dict:
@@ -96,9 +97,15 @@ def run_item(task: ItemTask) -> dict:
         t_read = time.perf_counter() - t0
         result = segment_animation(anim, task.params)
         inputs = list(task.inputs) + ([task.reference] if task.reference else [])
+        also = None
+        if task.export:
+            from ..export_job import export_into_results
+
+            _, skin, fps = task.export
+            also = export_into_results(anim, skin, fps)
         write_results(task.outdir, anim, result, task.params, parts=task.parts, force=True, inputs=inputs,
                       extra_report={"timings": {"read": t_read}, "command": list(task.command),
-                                    "batch": dict(task.batch)})
+                                    "batch": dict(task.batch)}, also=also)
         out.update(status="done", n_parts=int(result.n_parts), rigidity_error=float(result.rigidity.overall))
     except Exception as exc:
         kind, message = classify_error(exc, source)

@@ -297,7 +297,7 @@ def swap_in(tmp: Path, target: Path) -> None:
 
 
 def write_results(outdir, anim, result, params, parts: bool = False, force: bool = False,
-                  extra_report: dict | None = None, inputs=None) -> Path:
+                  extra_report: dict | None = None, inputs=None, also=None) -> Path:
     """Write a segmentation's result folder atomically (see the module docstring for the files).
 
     Parameters
@@ -319,6 +319,11 @@ def write_results(outdir, anim, result, params, parts: bool = False, force: bool
     inputs : path, pattern or sequence, optional
         The input paths, so an ``OUTDIR`` that is or contains an input is refused; default
         ``anim.source`` when it names an existing path.
+    also : callable, optional
+        ``also(folder, target) -> list of str``: writes more files into the temporary ``folder``
+        (a complete result folder by then, ``report.json`` included) that will become
+        ``target``, and returns their names; they are listed in ``report.json`` and swapped in
+        with the rest, so a failure leaves no ``OUTDIR`` (``segment --export``).
 
     Returns
     -------
@@ -351,6 +356,9 @@ def write_results(outdir, anim, result, params, parts: bool = False, force: bool
         report.update(extra)
         report["outputs"] = {"dir": str(target), "files": ["report.json"] + files}
         write_json(tmp / "report.json", report)
+        if also is not None:
+            report["outputs"]["files"] += list(also(tmp, target))
+            write_json(tmp / "report.json", report)
         _fsync_dir(tmp)
         # Checked again: the run may have taken minutes since the caller's first check.
         check_outdir(outdir, inputs, force)

@@ -1,0 +1,253 @@
+"""``nearrigid export``: a segment result folder -> a skinned, animated glTF (``.glb``) + ``export.json``.
+
+The result folder holds the parts (``labels.npy``) and their rigid motions (``rigid.npz``) but
+not the animation, which is re-read from the input ``report.json`` records and checked against
+the content hash recorded there. The skeleton and the skin are fitted (:mod:`nearrigid.part_skeleton`,
+:mod:`nearrigid.skinning`), the file is written atomically, then read back and played
+(:func:`pipeline.io.gltf.skin_motions`) to measure the error of what was written.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+log = logging.getLogger(__name__)
+
+SKINS = ("rigid", "smooth")
+DEFAULT_FPS = 30.0
+#: The report written beside the exported file.
+REPORT_NAME = "export.json"
+
+
+def check_destination(dest) -> Path:
+    """Refuse a destination that cannot be written, before any work; return it as a Path."""
+    dest = Path(dest)
+    if dest.suffix.lower() != ".glb":
+        raise InputError(dest, "expected a .glb file name")
+    if dest.is_dir():
+        raise InputError(dest, "is a folder; give a file name ending in .glb")
+    parent = dest.parent
+    existing = parent
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise InputError(dest, f"cannot be created: {existing} is not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(dest, f"cannot be written: no permission to write in {existing}")
+    if existing == parent:
+        import tempfile
+
+        # What the atomic writer will do; some folders refuse new files whatever the mode bits say.
+        try:
+            fd, probe = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".probe", dir=parent)
+        except OSError as exc:
+            raise InputError(dest, f"cannot be written in {parent} ({exc.strerror or exc})") from None
+        os.close(fd)
+        os.unlink(probe)
+    if dest.exists() and not os.access(dest, os.W_OK):
+        raise InputError(dest, "exists and is not writable")
+    return dest
+
+
+def check_fps(fps) -> float:
+    """``fps`` as a float, or InputError naming ``--fps`` when it is not a rate > 0."""
+    fps = float(fps)
+    if not np.isfinite(fps) or fps <= 0:
+        raise InputError("--fps", f"expected a frame rate > 0, got {fps:g}")
+    return fps
+
+
+def load_segment_input(outdir, inputs=None, reference=None, progress=None):
+    """The result folder and its animation, checked to be the one the result was made from.
+
+    Returns
+    -------
+    results : pipeline.io.outputs.Results
+    anim : pipeline.animation.Animation
+    """
+    from .io.outputs import load_results
+    from .io.readers import read_animation
+
+    outdir = Path(outdir)
+    if not (outdir / "report.json").is_file() and outdir.is_dir():
+        raise InputError(outdir, "not a `nearrigid segment` result folder (no report.json)")
+    res = load_results(outdir)
+    if res.report.get("tool") != "nearrigid segment":
+        raise InputError(outdir / "report.json", f"not written by `nearrigid segment` (tool: {res.report.get('tool')!r})")
+    recorded = res.report.get("input") or {}
+    if inputs is None:
+        source = recorded.get("source")
+        if not source:
+            raise InputError(outdir / "report.json", "names no input animation; pass it with --input")
+        inputs = [source]
+    inputs = [str(p) for p in inputs]
+    try:
+        anim = read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=progress)
+    except InputError as exc:
+        raise InputError(exc.path, f"{exc.problem} (the input of {outdir}; pass --input if it moved)") from None
+    what = f"differs from the animation {outdir} was made from"
+    if anim.n_vertices != len(res.reference) or anim.n_faces != len(res.labels) or anim.n_frames != res.R.shape[1]:
+        raise InputError(anim.source, f"{what}: {anim.n_frames} frames / {anim.n_vertices} vertices / "
+                                      f"{anim.n_faces} faces, the result has {res.R.shape[1]} / "
+                                      f"{len(res.reference)} / {len(res.labels)}")
+    digest = recorded.get("content_sha256")
+    if digest is not None and digest != anim.digest():
+        raise InputError(anim.source, f"{what} (its content hash changed: edited, or another reference pose)")
+    if digest is None and not np.array_equal(anim.faces, res.faces):
+        raise InputError(anim.source, f"{what}: other faces")
+    return res, anim
+
+
+def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS, inputs=None, reference=None,
+                     iterations: int | None = None, progress=None, anim=None, results=None,
+                     recorded_path=None) -> dict:
+    """Export a segment result folder as a skinned glTF and write ``export.json`` beside it.
+
+    Parameters
+    ----------
+    outdir : path
+        A ``nearrigid segment`` result folder.
+    dest : path
+        The ``.glb`` to write (atomically; its folder is created).
+    skin : {"rigid", "smooth"}
+    fps : float
+        Frames per second of the keys.
+    inputs, reference : optional
+        The animation when it moved (default: the input recorded in ``report.json``).
+    iterations : int, optional
+        Smooth-skin alternations (default :data:`nearrigid.constants.SKIN_ITERATIONS`).
+    progress : callable, optional
+        ``progress(stage)`` returning a bar ``(i, n)`` or None (:class:`pipeline.progress.StageProgress`).
+    anim, results : optional
+        The animation and the loaded result folder when the caller has them (``segment --export``).
+    recorded_path : path, optional
+        Where ``dest`` will end up, for the report (``dest`` is then inside a temporary folder).
+
+    Returns
+    -------
+    dict
+        The content of ``export.json``.
+    """
+    import nearrigid
+    from nearrigid.constants import SKIN_ITERATIONS
+    from nearrigid.part_skeleton import joint_poses, part_skeleton
+    from nearrigid.rotations import continuous_quaternions, matrix_quaternions
+    from nearrigid.skinning import rigid_skin, skinning_error, smooth_skin
+
+    from .io.gltf import read_glb, skin_motions, write_glb
+    from .io.writers import write_json
+
+    if skin not in SKINS:
+        raise InputError("--skin", f"expected one of {', '.join(SKINS)}, got {skin!r}")
+    fps = check_fps(fps)
+    dest = check_destination(dest)
+    stage = progress if progress is not None else (lambda name: None)
+    timings = {}
+    t0 = time.perf_counter()
+    if anim is None or results is None:
+        results, anim = load_segment_input(outdir, inputs, reference, progress=stage("reading the input animation"))
+    timings["read"] = time.perf_counter() - t0
+
+    t1 = time.perf_counter()
+    stage("fitting the skeleton and the skin")
+    X, F, labels = anim.frames, anim.faces, results.labels
+    skeleton = part_skeleton(X[0], F, labels)
+    vp = results.vertex_part
+    if skin == "rigid":
+        fit = rigid_skin(vp, results.R, results.t, fallback=skeleton.root)
+    else:
+        fit = smooth_skin(X, vp, skeleton.adjacency, results.R, results.t,
+                          iterations=SKIN_ITERATIONS if iterations is None else int(iterations),
+                          progress=stage("smooth skin (SSDR)"))
+        if (vp < 0).any():
+            joints = fit.joints.copy()
+            joints[vp < 0, 0] = skeleton.root
+            fit = type(fit)(joints=joints, weights=fit.weights, R=fit.R, t=fit.t)
+    rot, trans = joint_poses(skeleton, fit.R, fit.t)
+    quats = continuous_quaternions(matrix_quaternions(rot), axis=1)
+    timings["fit"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    stage(f"writing {recorded_path or dest}")
+    import importlib.metadata as md
+
+    try:
+        version = md.version("nearrigid")
+    except md.PackageNotFoundError:
+        version = "unknown"
+    write_glb(dest, X[0], F, fit.joints, fit.weights, skeleton.parents, skeleton.joints, quats, trans, fps,
+              generator=f"nearrigid {version}")
+    timings["write"] = time.perf_counter() - t2
+
+    t3 = time.perf_counter()
+    stage("measuring the written file")
+    glb = read_glb(dest)
+    R_w, t_w = skin_motions(glb)
+    used = vp >= 0
+    error = skinning_error(X, glb.joints, glb.weights.astype(np.float64), R_w, t_w,
+                           rest=glb.positions.astype(np.float64), used=used)
+    timings["measure"] = time.perf_counter() - t3
+    timings["total"] = time.perf_counter() - t0
+
+    size = dest.stat().st_size
+    raw = int(anim.n_frames) * int(anim.n_vertices) * 3 * 4
+    K = len(skeleton.parents)
+    width = max(2, len(str(K - 1)))
+    report = {
+        "tool": "nearrigid export",
+        "file": str(recorded_path or dest),
+        "result": str(Path(recorded_path).parent if recorded_path else outdir),
+        "input": anim.source,
+        "skin": skin,
+        "fps": fps,
+        "frames": int(anim.n_frames),
+        "keyframes": int(len(glb.times)),
+        "joints": K,
+        "root": f"part_{skeleton.root:0{width}d}",
+        "parents": [None if p < 0 else f"part_{p:0{width}d}" for p in skeleton.parents],
+        "max_influences": int((glb.weights > 0).sum(axis=1).max()),
+        "error": float(error),
+        "rigidity_error": results.report.get("rigidity_error"),
+        "file_bytes": int(size),
+        "raw_cache_bytes": raw,
+        "compression_ratio": float(raw / size),
+        "axes": "input coordinates written unchanged; glTF reads them as +Y up",
+        "timings": timings,
+    }
+    write_json(dest.parent / REPORT_NAME, report)
+    log.debug("export: %s", report)
+    return report
+
+
+def summary_text(report: dict) -> str:
+    """Lines the command prints after an export."""
+    rig = report.get("rigidity_error")
+    rig_text = f" (parts' piecewise-rigid error {rig:.3f})" if isinstance(rig, (int, float)) else ""
+    return "\n".join([
+        f"wrote {report['file']}: {report['joints']} joints (root {report['root']}), {report['skin']} skin, "
+        f"{report['keyframes']} keyframes at {report['fps']:g} fps",
+        f"error of the written animation: {report['error']:.3f} (1000 x RMS / bbox diagonal){rig_text}",
+        f"size: {report['file_bytes'] / 1e6:.2f} MB, raw float32 vertex cache {report['raw_cache_bytes'] / 1e6:.2f} MB "
+        f"(ratio {report['compression_ratio']:.1f}:1)",
+        f"time: {report['timings']['total']:.2f} s; report: {Path(report['file']).parent / REPORT_NAME}",
+    ])
+
+
+def export_into_results(anim, skin: str, fps: float, progress=None):
+    """``write_results(also=...)`` hook: ``animation.glb`` and ``export.json`` in the new result folder."""
+
+    def also(folder: Path, target: Path) -> list[str]:
+        from .io.outputs import load_results
+
+        export_animation(folder, folder / "animation.glb", skin=skin, fps=fps, progress=progress, anim=anim,
+                         results=load_results(folder), recorded_path=target / "animation.glb")
+        return ["animation.glb", REPORT_NAME]
+
+    return also

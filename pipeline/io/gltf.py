@@ -1,0 +1,362 @@
+"""Skinned, animated glTF 2.0 binary files (``.glb``): our own numpy packer and its reader.
+
+One mesh (the reference pose, the input's vertex and face order), one skin whose joints are the
+parts' skeleton (``part_00``, ``part_01``, ...), one animation with a keyframe per input frame
+(local rotation quaternion and translation of every joint, ``LINEAR``). Coordinates are written
+as they are: glTF calls +Y up, so an input modelled Z-up lies on its back in a glTF viewer
+(Blender's importer turns +Y up into its +Z up). The frame rate is the key times' spacing
+(``t / fps`` seconds) and ``scenes[0].extras.fps``.
+
+:func:`read_glb` reads such a file back (any glTF 2.0 GLB with one skinned mesh and one
+animation sampled at the same times in every channel), and :func:`skin_motions` evaluates the
+written joint hierarchy: what a player shows at each key.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .writers import atomic_write_bytes
+
+_MAGIC, _JSON, _BIN = 0x46546C67, 0x4E4F534A, 0x004E4942
+_FLOAT, _UBYTE, _USHORT, _UINT = 5126, 5121, 5123, 5125
+_DTYPES = {_FLOAT: "<f4", _UBYTE: "u1", _USHORT: "<u2", _UINT: "<u4", 5120: "i1", 5122: "<i2"}
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+
+
+@dataclass(frozen=True, eq=False)
+class GlbAnimation:
+    """What :func:`read_glb` finds in a skinned, animated GLB.
+
+    Attributes
+    ----------
+    positions : (n, 3) float32
+    faces : (m, 3) int64
+    joints : (n, 4) int64
+        Skin joint index (position in the skin's joint list) per influence.
+    weights : (n, 4) float32
+    joint_names : list of str
+    parents : (K,) int64
+        Parent in the skin's joint list, ``-1`` for a root.
+    rest_local : (K, 4, 4) float64
+        Each joint node's own (unanimated) local matrix.
+    inverse_bind : (K, 4, 4) float64
+    times : (T,) float32
+        Key times in seconds.
+    rotations : (K, T, 4) float32
+        Local rotation keys ``(x, y, z, w)``; a joint without a channel repeats its rest value.
+    translations : (K, T, 3) float32
+    interpolation : set of str
+    fps : float or None
+        ``scenes[0].extras.fps``.
+    """
+
+    positions: np.ndarray
+    faces: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+    joint_names: list
+    parents: np.ndarray
+    rest_local: np.ndarray
+    inverse_bind: np.ndarray
+    times: np.ndarray
+    rotations: np.ndarray
+    translations: np.ndarray
+    interpolation: set
+    fps: float | None
+
+
+class _Packer:
+    """Buffer views and accessors over one binary chunk, every view 4-byte aligned."""
+
+    def __init__(self):
+        self.blobs: list[bytes] = []
+        self.size = 0
+        self.views: list[dict] = []
+        self.accessors: list[dict] = []
+
+    def add(self, array: np.ndarray, kind: str, component: int, target: int | None = None,
+            bounds: bool = False) -> int:
+        data = np.ascontiguousarray(array, dtype=_DTYPES[component])
+        raw = data.tobytes()
+        view = {"buffer": 0, "byteOffset": self.size, "byteLength": len(raw)}
+        if target is not None:
+            view["target"] = target
+        self.views.append(view)
+        pad = (-len(raw)) % 4
+        self.blobs += [raw, b"\0" * pad]
+        self.size += len(raw) + pad
+        acc = {"bufferView": len(self.views) - 1, "componentType": component,
+               "count": int(data.shape[0]), "type": kind}
+        if bounds:
+            flat = data.reshape(data.shape[0], -1)
+            acc["min"] = [_num(v) for v in flat.min(axis=0)]
+            acc["max"] = [_num(v) for v in flat.max(axis=0)]
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+
+def _num(v):
+    # A float32 value printed as the float64 holding it exactly: the validator compares bounds
+    # with the stored data bit for bit.
+    return int(v) if np.issubdtype(type(v), np.integer) else float(v)
+
+
+def glb_bytes(rest, faces, joints, weights, parents, joint_positions, rotations, translations, fps: float,
+              names=None, generator: str = "nearrigid") -> bytes:
+    """Pack a skinned animation into GLB bytes.
+
+    Parameters
+    ----------
+    rest : (n, 3) float64
+        Bind-pose vertices (written as float32).
+    faces : (m, 3) int64
+    joints : (n, J) int64, J <= 4
+        Influencing joints per vertex (padded to 4 with joint 0, weight 0).
+    weights : (n, J) float64
+        Rows summing to 1.
+    parents : (K,) int64
+        ``-1`` for the root; parents need not precede children.
+    joint_positions : (K, 3) float64
+        Joints in the bind pose (unrotated there), world coordinates.
+    rotations : (K, T, 4) float64
+        Local rotation keys ``(x, y, z, w)`` relative to the parent.
+    translations : (K, T, 3) float64
+        Local translation keys in the parent's frame.
+    fps : float
+        Keys at ``t / fps`` seconds.
+    names : sequence of str, optional
+        Joint names, default ``part_00``, ``part_01``, ...
+    generator : str
+
+    Returns
+    -------
+    bytes
+    """
+    rest = np.asarray(rest, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    parents = np.asarray(parents, dtype=np.int64)
+    K, T = rotations.shape[:2]
+    n = len(rest)
+    width = max(2, len(str(K - 1)))
+    names = [f"part_{k:0{width}d}" for k in range(K)] if names is None else [str(s) for s in names]
+
+    J4 = np.zeros((n, 4), dtype=np.int64)
+    W4 = np.zeros((n, 4), dtype=np.float32)
+    J4[:, :joints.shape[1]] = joints
+    W4[:, :weights.shape[1]] = weights
+    J4[W4 == 0] = 0
+    # Sum to 1 in float32 (the validator's check): the largest weight takes the round-off.
+    big = np.argmax(W4, axis=1)
+    W4[np.arange(n), big] = 0
+    W4[np.arange(n), big] = np.float32(1) - W4.sum(axis=1, dtype=np.float32)
+
+    pk = _Packer()
+    pos = pk.add(rest.astype(np.float32), "VEC3", _FLOAT, _ARRAY_BUFFER, bounds=True)
+    jnt = pk.add(J4, "VEC4", _UBYTE if K <= 256 else _USHORT, _ARRAY_BUFFER)
+    wgt = pk.add(W4, "VEC4", _FLOAT, _ARRAY_BUFFER)
+    idx_type = _USHORT if n <= 65535 else _UINT
+    idx = pk.add(faces.reshape(-1), "SCALAR", idx_type, _ELEMENT_ARRAY_BUFFER, bounds=True)
+    ibm = np.tile(np.eye(4), (K, 1, 1))
+    ibm[:, :3, 3] = -np.asarray(joint_positions, dtype=np.float64)
+    ibm_acc = pk.add(np.ascontiguousarray(ibm.transpose(0, 2, 1)).reshape(K, 16), "MAT4", _FLOAT)
+    times = pk.add(np.arange(T, dtype=np.float64) / float(fps), "SCALAR", _FLOAT, bounds=True)
+
+    jp = np.asarray(joint_positions, dtype=np.float64)
+    rest_t = jp - np.where(parents[:, None] >= 0, jp[np.maximum(parents, 0)], 0.0)
+    children = [[] for _ in range(K)]
+    for k in np.flatnonzero(parents >= 0):  # joints (tens)
+        children[int(parents[k])].append(int(k))
+    nodes = []
+    for k in range(K):
+        node = {"name": names[k], "translation": [float(v) for v in rest_t[k].astype(np.float32)]}
+        if children[k]:
+            node["children"] = children[k]
+        nodes.append(node)
+    nodes.append({"name": "mesh", "mesh": 0, "skin": 0})
+    roots = [int(k) for k in np.flatnonzero(parents < 0)]
+
+    samplers, channels = [], []
+    for k in range(K):  # two channels per joint
+        for path, keys, kind in (("rotation", rotations[k], "VEC4"), ("translation", translations[k], "VEC3")):
+            out = pk.add(np.asarray(keys, dtype=np.float64), kind, _FLOAT)
+            samplers.append({"input": times, "output": out, "interpolation": "LINEAR"})
+            channels.append({"sampler": len(samplers) - 1, "target": {"node": k, "path": path}})
+
+    gltf = {
+        "asset": {"version": "2.0", "generator": generator},
+        "scene": 0,
+        "scenes": [{"name": "nearrigid", "nodes": [K] + roots, "extras": {"fps": float(fps)}}],
+        "nodes": nodes,
+        "meshes": [{"name": "mesh", "primitives": [{
+            "attributes": {"POSITION": pos, "JOINTS_0": jnt, "WEIGHTS_0": wgt}, "indices": idx, "mode": 4}]}],
+        "skins": [{"name": "parts", "joints": list(range(K)), "inverseBindMatrices": ibm_acc,
+                   "skeleton": roots[0]}],
+        "animations": [{"name": "animation", "samplers": samplers, "channels": channels}],
+        "accessors": pk.accessors,
+        "bufferViews": pk.views,
+        "buffers": [{"byteLength": pk.size}],
+    }
+    text = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
+    text += b" " * ((-len(text)) % 4)
+    binary = b"".join(pk.blobs)
+    total = 12 + 8 + len(text) + 8 + len(binary)
+    return b"".join([struct.pack("<III", _MAGIC, 2, total), struct.pack("<II", len(text), _JSON), text,
+                     struct.pack("<II", len(binary), _BIN), binary])
+
+
+def write_glb(path, *args, **kwargs) -> Path:
+    """:func:`glb_bytes` written atomically to ``path``. Returns the path."""
+    return atomic_write_bytes(path, glb_bytes(*args, **kwargs))
+
+
+# ------------------------------------------------------------------------------------ reading
+
+
+def _chunks(data: bytes, path) -> tuple[dict, bytes]:
+    if len(data) < 20:
+        raise InputError(path, "not a GLB file (too short)")
+    magic, version, length = struct.unpack_from("<III", data, 0)
+    if magic != _MAGIC or version != 2 or length > len(data):
+        raise InputError(path, "not a glTF 2.0 binary (.glb) file")
+    off, doc, binary = 12, None, b""
+    while off + 8 <= length:
+        size, kind = struct.unpack_from("<II", data, off)
+        body = data[off + 8:off + 8 + size]
+        if kind == _JSON:
+            doc = json.loads(body.decode("utf-8"))
+        elif kind == _BIN:
+            binary = body
+        off += 8 + size
+    if doc is None:
+        raise InputError(path, "GLB has no JSON chunk")
+    return doc, binary
+
+
+def _accessor(doc: dict, binary: bytes, i: int) -> np.ndarray:
+    acc = doc["accessors"][i]
+    view = doc["bufferViews"][acc["bufferView"]]
+    dtype = np.dtype(_DTYPES[acc["componentType"]])
+    width = _WIDTH[acc["type"]]
+    start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+    stride = view.get("byteStride", width * dtype.itemsize)
+    count = acc["count"]
+    raw = np.frombuffer(binary, dtype=np.uint8, count=stride * (count - 1) + width * dtype.itemsize, offset=start)
+    if stride == width * dtype.itemsize:
+        return raw.view(dtype).reshape(count, width).copy()
+    rows = np.lib.stride_tricks.as_strided(raw, shape=(count, width * dtype.itemsize), strides=(stride, 1))
+    return np.ascontiguousarray(rows).view(dtype).reshape(count, width)
+
+
+def _trs(rotation, translation, scale=None) -> np.ndarray:
+    """``(..., 4, 4)`` matrices ``T R S`` from quaternions ``(..., 4)`` and translations ``(..., 3)``."""
+    from nearrigid.rotations import quaternion_matrices
+
+    R = quaternion_matrices(rotation)
+    out = np.zeros(R.shape[:-2] + (4, 4))
+    out[..., :3, :3] = R if scale is None else R * np.asarray(scale)[..., None, :]
+    out[..., :3, 3] = translation
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def read_glb(path) -> GlbAnimation:
+    """Read a skinned, animated GLB (see the module docstring).
+
+    Raises
+    ------
+    InputError
+        Not a GLB, or no skinned mesh / animation in the expected form.
+    """
+    path = Path(path)
+    doc, binary = _chunks(path.read_bytes(), path)
+    try:
+        node_mesh = next(nd for nd in doc["nodes"] if "mesh" in nd and "skin" in nd)
+        prim = doc["meshes"][node_mesh["mesh"]]["primitives"][0]
+        skin = doc["skins"][node_mesh["skin"]]
+        attrs = prim["attributes"]
+        positions = _accessor(doc, binary, attrs["POSITION"]).astype(np.float32)
+        faces = _accessor(doc, binary, prim["indices"]).reshape(-1, 3).astype(np.int64)
+        joints = _accessor(doc, binary, attrs["JOINTS_0"]).astype(np.int64)
+        weights = _accessor(doc, binary, attrs["WEIGHTS_0"]).astype(np.float32)
+        joint_nodes = list(skin["joints"])
+        K = len(joint_nodes)
+        slot = {node: k for k, node in enumerate(joint_nodes)}
+        parents = np.full(K, -1, dtype=np.int64)
+        for i, nd in enumerate(doc["nodes"]):
+            for ch in nd.get("children", []):
+                if ch in slot and i in slot:
+                    parents[slot[ch]] = slot[i]
+        rest_rot = np.array([doc["nodes"][j].get("rotation", [0, 0, 0, 1]) for j in joint_nodes], dtype=np.float64)
+        rest_tr = np.array([doc["nodes"][j].get("translation", [0, 0, 0]) for j in joint_nodes], dtype=np.float64)
+        rest_sc = np.array([doc["nodes"][j].get("scale", [1, 1, 1]) for j in joint_nodes], dtype=np.float64)
+        rest_local = _trs(rest_rot, rest_tr, rest_sc)
+        inverse_bind = _accessor(doc, binary, skin["inverseBindMatrices"]).reshape(K, 4, 4).transpose(0, 2, 1)
+        anim = doc["animations"][0]
+        times = None
+        rot = np.repeat(rest_rot[:, None], 1, axis=1)
+        tr = np.repeat(rest_tr[:, None], 1, axis=1)
+        interp = set()
+        keyed = {}
+        for chn in anim["channels"]:
+            smp = anim["samplers"][chn["sampler"]]
+            interp.add(smp.get("interpolation", "LINEAR"))
+            t = _accessor(doc, binary, smp["input"]).ravel()
+            if times is None:
+                times = t
+            elif not np.array_equal(times, t):
+                raise InputError(path, "animation channels are keyed at different times")
+            node = chn["target"]["node"]
+            if node in slot:
+                keyed[(slot[node], chn["target"]["path"])] = _accessor(doc, binary, smp["output"])
+    except (KeyError, IndexError, StopIteration, TypeError, ValueError) as exc:
+        raise InputError(path, f"not a skinned, animated glTF this reader understands ({type(exc).__name__}: {exc})") from None
+    T = len(times)
+    rot = np.repeat(rest_rot[:, None], T, axis=1).astype(np.float32)
+    tr = np.repeat(rest_tr[:, None], T, axis=1).astype(np.float32)
+    for (k, kind), vals in keyed.items():
+        if kind == "rotation":
+            rot[k] = vals
+        elif kind == "translation":
+            tr[k] = vals
+    fps = (doc.get("scenes") or [{}])[doc.get("scene", 0)].get("extras", {}).get("fps")
+    return GlbAnimation(positions=positions, faces=faces, joints=joints, weights=weights,
+                        joint_names=[doc["nodes"][j].get("name", "") for j in joint_nodes], parents=parents,
+                        rest_local=rest_local, inverse_bind=inverse_bind, times=times, rotations=rot,
+                        translations=tr, interpolation=interp, fps=fps)
+
+
+def skin_motions(glb: GlbAnimation):
+    """Skinning transforms ``x_t = R p + t`` of every joint at every key, from the file's hierarchy.
+
+    Parameters
+    ----------
+    glb : GlbAnimation
+
+    Returns
+    -------
+    R : (K, T, 3, 3) float64
+    t : (K, T, 3) float64
+        ``global_joint(t) @ inverse_bind`` of every joint, the matrix a glTF player applies.
+    """
+    K, T = glb.rotations.shape[:2]
+    local = _trs(glb.rotations.astype(np.float64), glb.translations.astype(np.float64))
+    G = np.empty((K, T, 4, 4))
+    done = np.zeros(K, dtype=bool)
+    while not done.all():  # joints in hierarchy order (tens of passes at most)
+        ready = np.flatnonzero(~done & ((glb.parents < 0) | done[np.maximum(glb.parents, 0)]))
+        if ready.size == 0:
+            raise ValueError("joint hierarchy has a cycle")
+        for k in ready:
+            p = glb.parents[k]
+            G[k] = local[k] if p < 0 else G[p] @ local[k]
+            done[k] = True
+    S = G @ glb.inverse_bind[:, None]
+    return S[..., :3, :3], S[..., :3, 3]
