@@ -29,10 +29,10 @@ REPORT_NAME = "export.json"
 def check_destination(dest) -> Path:
     """Refuse a destination that cannot be written, before any work; return it as a Path."""
     dest = Path(dest)
-    if dest.suffix.lower() != ".glb":
-        raise InputError(dest, "expected a .glb file name")
     if dest.is_dir():
         raise InputError(dest, "is a folder; give a file name ending in .glb")
+    if dest.suffix.lower() != ".glb":
+        raise InputError(dest, "expected a .glb file name")
     parent = dest.parent
     existing = parent
     while not existing.exists():

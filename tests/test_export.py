@@ -1,0 +1,220 @@
+"""``nearrigid export``, ``segment --export glb``, ``batch --export glb`` and Blender playing the files."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.io.gltf import read_glb
+from pipeline.io.writers import write_animation
+from test_gltf import validate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def one_error_line(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("reading", "smooth skin"))
+             and " ..." not in ln and "nearrigid: read " not in ln]
+    assert len(lines) == 1 and lines[0].startswith("nearrigid: error: "), err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def segmented(tmp_path_factory):
+    """A quadruped animation (.npz) and its segment result folder."""
+    from nearrigid.synthetic import articulated_animation
+
+    anim = articulated_animation("quadruped", n_frames=8, blend=0.1)
+    base = tmp_path_factory.mktemp("export")
+    npz = write_animation(base / "quadruped.npz", anim.frames, anim.faces, fmt="npz")[0]
+    out = base / "seg"
+    assert main(["segment", str(npz), "-o", str(out), "-q"]) == 0
+    return anim, npz, out
+
+
+@pytest.mark.parametrize("skin", ["rigid", "smooth"])
+def test_export_writes_a_valid_glb_and_its_report(segmented, tmp_path, capsys, skin):
+    anim, npz, out = segmented
+    dest = tmp_path / "sub" / f"{skin}.glb"
+    code, stdout, err = run(capsys, "export", out, "-o", dest, "--skin", skin, "--fps", 24)
+    assert code == 0, err
+    rep = json.loads((dest.parent / "export.json").read_text())
+    seg = json.loads((out / "report.json").read_text())
+    T, n = anim.frames.shape[:2]
+    assert rep["keyframes"] == rep["frames"] == T and rep["fps"] == 24 and rep["skin"] == skin
+    assert rep["joints"] == seg["n_parts"] == len(read_glb(dest).joint_names)
+    assert rep["file_bytes"] == dest.stat().st_size and rep["raw_cache_bytes"] == T * n * 12
+    if skin == "rigid":
+        # The same assignment and motions as rigid.npz: the error report.json states, to float32.
+        assert rep["error"] == pytest.approx(seg["rigidity_error"], rel=1e-3)
+    else:
+        assert rep["error"] < 0.8 * seg["rigidity_error"] and rep["max_influences"] <= 4
+    assert "error of the written animation" in stdout and f"{rep['joints']} joints" in stdout
+    assert validate(dest)["numErrors"] == 0
+
+
+def test_segment_export_puts_the_glb_in_the_result_folder(segmented, tmp_path, capsys):
+    anim, npz, _ = segmented
+    out = tmp_path / "with-glb"
+    code, stdout, err = run(capsys, "segment", npz, "-o", out, "--export", "glb", "--fps", 12)
+    assert code == 0, err
+    rep = json.loads((out / "report.json").read_text())
+    assert {"animation.glb", "export.json"} <= set(rep["outputs"]["files"])
+    exp = json.loads((out / "export.json").read_text())
+    assert exp["file"] == str(out.resolve() / "animation.glb") and exp["fps"] == 12
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+    assert "wrote " in stdout and "animation.glb" in stdout
+
+
+def test_bad_input_one_line_exit_2_no_file(segmented, tmp_path, capsys):
+    anim, npz, out = segmented
+    dest = tmp_path / "x.glb"
+    for argv, needle in [
+        (["export", out, "-o", dest, "--fps", "0"], "--fps"),
+        (["export", out, "-o", dest, "--fps", "-3"], "--fps"),
+        (["export", tmp_path, "-o", dest], "not a `nearrigid segment` result"),
+        (["export", out, "-o", tmp_path / "x.txt"], ".glb"),
+        (["export", out, "-o", tmp_path], "folder"),
+    ]:
+        code, _, err = run(capsys, *argv)
+        assert code == 2, (argv, err)
+        assert needle in one_error_line(err)
+        assert not dest.exists() and not (tmp_path / "export.json").exists()
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    code, _, err = run(capsys, "export", out, "-o", blocker / "a.glb")
+    assert code == 2 and str(blocker) in one_error_line(err)
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if os.geteuid() != 0:  # root writes anywhere; the probe file catches what it cannot
+            code, _, err = run(capsys, "export", out, "-o", ro / "a.glb")
+            assert code == 2 and "cannot be written" in one_error_line(err)
+    finally:
+        ro.chmod(0o700)
+    code, _, err = run(capsys, "segment", npz, "-o", tmp_path / "never", "--export", "glb", "--fps", "0")
+    assert code == 2 and "--fps" in one_error_line(err) and not (tmp_path / "never").exists()
+
+
+def test_changed_or_missing_input_is_refused(segmented, tmp_path, capsys):
+    anim, npz, _ = segmented
+    copy = tmp_path / "anim.npz"
+    copy.write_bytes(npz.read_bytes())
+    out = tmp_path / "seg"
+    assert run(capsys, "segment", copy, "-o", out, "-q")[0] == 0
+    dest = tmp_path / "a.glb"
+    frames = anim.frames.copy()
+    frames[3] += 1e-3  # same sizes, other content
+    write_animation(copy, frames, anim.faces, fmt="npz")
+    code, _, err = run(capsys, "export", out, "-o", dest)
+    assert code == 2 and "content hash changed" in one_error_line(err) and not dest.exists()
+    moved = tmp_path / "moved.npz"
+    copy.rename(moved)
+    code, _, err = run(capsys, "export", out, "-o", dest)
+    assert code == 2 and "pass --input" in one_error_line(err) and not dest.exists()
+    # The original animation under another name is accepted with --input; the edited one is not.
+    code, _, err = run(capsys, "export", out, "-o", dest, "--input", moved)
+    assert code == 2 and not dest.exists()
+    code, _, err = run(capsys, "export", out, "-o", dest, "--input", npz, "-q")
+    assert code == 0, err
+    assert dest.exists()
+
+
+def test_batch_export_resumes_and_isolates_failures(segmented, tmp_path, capsys):
+    anim, npz, _ = segmented
+    src = tmp_path / "in"
+    src.mkdir()
+    (src / "good.npz").write_bytes(npz.read_bytes())
+    np.savez(src / "bad.npz", frames=np.zeros((3, 4, 3)), faces=np.array([[0, 1, 7]]))
+    outroot = tmp_path / "out"
+    code, _, err = run(capsys, "batch", src, "-o", outroot, "--jobs", "0", "--export", "glb", "-q")
+    assert code != 0  # bad.npz fails ...
+    good = outroot / "good"
+    assert (good / "animation.glb").is_file() and (good / "export.json").is_file()  # ... good.npz does not
+    assert not (outroot / "bad").exists()
+    summary = json.loads((outroot / "batch-summary.json").read_text())
+    status = {o["name"]: o["status"] for o in summary["items"]}
+    assert status == {"good": "done", "bad": "failed"}
+    stamp = (good / "animation.glb").stat().st_mtime_ns
+    run(capsys, "batch", src / "good.npz", "-o", outroot, "--jobs", "0", "--export", "glb", "-q")
+    assert (good / "animation.glb").stat().st_mtime_ns == stamp  # unchanged: skipped
+    (good / "animation.glb").unlink()
+    run(capsys, "batch", src / "good.npz", "-o", outroot, "--jobs", "0", "--export", "glb", "-q")
+    assert (good / "animation.glb").is_file()  # a listed output missing: recomputed
+    run(capsys, "batch", src / "good.npz", "-o", outroot, "--jobs", "0", "--export", "glb", "--skin", "smooth", "-q")
+    assert json.loads((good / "export.json").read_text())["skin"] == "smooth"  # parameters changed
+    code, _, err = run(capsys, "batch", src, "-o", outroot, "--export", "glb", "--fps", "0")
+    assert code == 2 and "--fps" in one_error_line(err)
+
+
+# ------------------------------------------------------------------------------ Blender
+
+
+def blender_frames(path: Path, fps: float, tmp_path: Path):
+    out = tmp_path / (path.stem + "-blender.npz")
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender_play.py"), str(path), str(out), str(fps)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return np.load(out)
+
+
+def blender_error(played, X, used) -> float:
+    """The report's measure on Blender's frames, after the one rigid map of its rest pose onto ours."""
+    from scipy.spatial import cKDTree
+
+    import nearrigid
+
+    rest = played["rest"]
+    assert rest.shape == X[0].shape
+    vp = np.zeros(len(rest), dtype=np.int64)
+    R, t = nearrigid.fit_rigid_motions(np.stack([rest, X[0]]), vp, 1)
+    # Blender turns glTF's +Y up into +Z up: (x, y, z) -> (x, -z, y).
+    np.testing.assert_allclose(R[0, 1], [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-6)
+    aligned = lambda P: P @ R[0, 1].T + t[0, 1]  # noqa: E731
+    dist, order = cKDTree(aligned(rest)).query(X[0])
+    assert dist.max() < 1e-5 * np.linalg.norm(X[0].max(0) - X[0].min(0))  # one Blender vertex per input vertex
+    frames = played["frames"][:, order]
+    sq = sum(((aligned(frames[k]) - X[k])[used] ** 2).sum() for k in range(len(X)))
+    diag = np.linalg.norm(X[0].max(0) - X[0].min(0))
+    return 1000 * np.sqrt(sq / (3 * used.sum() * len(X))) / diag
+
+
+@pytest.mark.slow
+def test_blender_plays_the_horse_as_the_report_says(shared_data, tmp_path, capsys):
+    from pipeline.io.readers import read_animation
+
+    horse = shared_data / "horse-gallop"
+    out = tmp_path / "horse"
+    code, _, err = run(capsys, "segment", horse, "-o", out, "--export", "glb", "--skin", "smooth", "-q")
+    assert code == 0, err
+    assert run(capsys, "export", out, "-o", tmp_path / "rigid.glb", "--fps", 25, "-q")[0] == 0
+    X = read_animation(horse).frames
+    seg = json.loads((out / "report.json").read_text())
+    rigidity = seg["rigidity_error"]
+    vp = np.load(out / "rigid.npz")["vertex_part"]
+    for glb, report in ((tmp_path / "rigid.glb", tmp_path / "export.json"), (out / "animation.glb", out / "export.json")):
+        rep = json.loads(report.read_text())
+        played = blender_frames(glb, rep["fps"], tmp_path)
+        assert played["frames"].shape[0] == len(X)  # every frame of the action
+        assert set(played["keyframes"].tolist()) == {len(X)}  # one key per input frame on every curve
+        err = blender_error(played, X, vp >= 0)
+        assert err == pytest.approx(rep["error"], rel=0.01), (glb.name, err, rep["error"])
+        if rep["skin"] == "rigid":
+            assert err <= 1.02 * rigidity
+        else:
+            assert err < 0.5 * rigidity
+        assert validate(glb)["numErrors"] == 0
