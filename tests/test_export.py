@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +11,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.io.gltf import read_glb
+from pipeline.qa.blender_play import aligned_error, blender_playback, rest_alignment
 from pipeline.io.writers import write_animation
 from test_gltf import validate
 
@@ -164,35 +163,6 @@ def test_batch_export_resumes_and_isolates_failures(segmented, tmp_path, capsys)
 # ------------------------------------------------------------------------------ Blender
 
 
-def blender_frames(path: Path, fps: float, tmp_path: Path):
-    out = tmp_path / (path.stem + "-blender.npz")
-    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "blender_play.py"), str(path), str(out), str(fps)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return np.load(out)
-
-
-def blender_error(played, X, used) -> float:
-    """The report's measure on Blender's frames, after the one rigid map of its rest pose onto ours."""
-    from scipy.spatial import cKDTree
-
-    import nearrigid
-
-    rest = played["rest"]
-    assert rest.shape == X[0].shape
-    vp = np.zeros(len(rest), dtype=np.int64)
-    R, t = nearrigid.fit_rigid_motions(np.stack([rest, X[0]]), vp, 1)
-    # Blender turns glTF's +Y up into +Z up: (x, y, z) -> (x, -z, y).
-    np.testing.assert_allclose(R[0, 1], [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-6)
-    aligned = lambda P: P @ R[0, 1].T + t[0, 1]  # noqa: E731
-    dist, order = cKDTree(aligned(rest)).query(X[0])
-    assert dist.max() < 1e-5 * np.linalg.norm(X[0].max(0) - X[0].min(0))  # one Blender vertex per input vertex
-    frames = played["frames"][:, order]
-    sq = sum(((aligned(frames[k]) - X[k])[used] ** 2).sum() for k in range(len(X)))
-    diag = np.linalg.norm(X[0].max(0) - X[0].min(0))
-    return 1000 * np.sqrt(sq / (3 * used.sum() * len(X))) / diag
-
-
 @pytest.mark.slow
 def test_blender_plays_the_horse_as_the_report_says(shared_data, tmp_path, capsys):
     from pipeline.io.readers import read_animation
@@ -208,10 +178,12 @@ def test_blender_plays_the_horse_as_the_report_says(shared_data, tmp_path, capsy
     vp = np.load(out / "rigid.npz")["vertex_part"]
     for glb, report in ((tmp_path / "rigid.glb", tmp_path / "export.json"), (out / "animation.glb", out / "export.json")):
         rep = json.loads(report.read_text())
-        played = blender_frames(glb, rep["fps"], tmp_path)
+        played = blender_playback(glb, rep["fps"], tmp_path)
         assert played["frames"].shape[0] == len(X)  # every frame of the action
         assert set(played["keyframes"].tolist()) == {len(X)}  # one key per input frame on every curve
-        err = blender_error(played, X, vp >= 0)
+        # Blender turns glTF's +Y up into +Z up: (x, y, z) -> (x, -z, y), undone by the alignment.
+        np.testing.assert_allclose(rest_alignment(played["rest"], X[0]), [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-6)
+        err = aligned_error(played["rest"], played["frames"], X, vp >= 0)
         assert err == pytest.approx(rep["error"], rel=0.01), (glb.name, err, rep["error"])
         if rep["skin"] == "rigid":
             assert err <= 1.02 * rigidity

@@ -160,8 +160,9 @@ def test_smooth_skin_recovers_blended_weights_and_beats_the_rigid_skin():
     assert 0.05 < blended.mean() < 0.9
 
 
-def test_smooth_skin_never_does_worse_than_more_rigid_iterations(two_bone):
-    X, F, labels = two_bone.frames, two_bone.faces, two_bone.face_parts
+def test_smooth_skin_error_falls_with_every_iteration():
+    bend = nearrigid.two_bone_bend(n_frames=10, blend=0.15)
+    X, F, labels = bend.frames, bend.faces, bend.face_parts
     vp = nearrigid.vertex_labels(X[0], F, labels)
     R, t = nearrigid.fit_rigid_motions(X, vp)
     sk = part_skeleton(X[0], F, labels)
