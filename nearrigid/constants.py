@@ -62,10 +62,11 @@ SKIN_MIN_WEIGHT = 1e-6
 SKIN_CHUNK_BYTES = 64 * 2**20
 
 #: Joints a smooth-skin vertex's weights are solved over (its part and the nearest adjacent
-#: parts), at least the 4 influences kept. Horse gallop, 31 parts, 3 iterations: 8 candidates
-#: fit as well as all adjacent parts (up to 21) at a fraction of the time.
-SKIN_CANDIDATES = 8
+#: parts), at least the 4 influences kept. Horse gallop, 31 parts, 8 iterations: 6 candidates
+#: 1.664, 8 candidates 1.641, all adjacent parts (up to 21) no better, at 1.0x / 1.5x / 10x the time.
+SKIN_CANDIDATES = 6
 
-#: Weight / joint-motion alternations of the smooth skin (SSDR). Horse gallop, 31 parts: the
-#: error falls 5.68 (rigid) -> 2.01 after 3, 1.81 after 5, 1.66 after 8.
+#: Weight / joint-motion alternations of the smooth skin (SSDR). Horse gallop, 31 parts, 6
+#: candidates: the error falls 5.64 (rigid) -> 2.04 after 3, 1.76 after 6, 1.66 after 8; each
+#: costs ~0.25 s there.
 SKIN_ITERATIONS = 8

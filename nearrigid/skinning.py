@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _validate
-from .constants import SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_MIN_WEIGHT, SKIN_RIDGE
+from .constants import SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_ITERATIONS, SKIN_MIN_WEIGHT, SKIN_RIDGE
 from .rigidity import fit_weighted_rigid_motion
 
 log = logging.getLogger(__name__)
@@ -57,29 +57,6 @@ def rigid_skin(vertex_part, R, t, fallback: int = 0) -> Skin:
     return Skin(joints=joints, weights=np.ones((len(vp), 1)), R=np.asarray(R, float), t=np.asarray(t, float))
 
 
-def skinned_frame(rest, joints, weights, R, t) -> np.ndarray:
-    """Linear blend skinning of one frame: ``sum_j w_j (R_j p + t_j)``.
-
-    Parameters
-    ----------
-    rest : (n, 3) float64
-    joints : (n, J) int64
-    weights : (n, J) float64
-    R : (K, 3, 3) float64
-        Every joint's motion in this frame.
-    t : (K, 3) float64
-
-    Returns
-    -------
-    (n, 3) float64
-    """
-    out = np.zeros((len(rest), 3))
-    for a in range(joints.shape[1]):  # influence slots (<= 4)
-        j = joints[:, a]
-        out += weights[:, a, None] * (np.einsum("vab,vb->va", R[j], rest) + t[j])
-    return out
-
-
 def skinning_error(frames, joints, weights, R, t, rest=None, used=None) -> float:
     """``1000 * RMS / bbox diagonal`` of a skin against the animation (the ``report.json`` measure).
 
@@ -105,12 +82,19 @@ def skinning_error(frames, joints, weights, R, t, rest=None, used=None) -> float
     X = np.asarray(frames, dtype=np.float64)
     P = X[0] if rest is None else np.asarray(rest, dtype=np.float64)
     use = np.ones(X.shape[1], dtype=bool) if used is None else np.asarray(used, dtype=bool)
-    J, W = np.asarray(joints)[use], np.asarray(weights, dtype=np.float64)[use]
+    idx = np.flatnonzero(use)
+    J, W = np.asarray(joints)[idx], np.asarray(weights, dtype=np.float64)[idx]
+    T = X.shape[0]
+    M = np.concatenate([np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)[..., None]], axis=-1)
+    P1 = np.concatenate([P[idx], np.ones((len(idx), 1))], axis=1)
     sq = 0.0
-    for k in range(X.shape[0]):  # frame by frame: O(n) memory
-        sq += float(((X[k, use] - skinned_frame(P[use], J, W, R[:, k], t[:, k])) ** 2).sum())
+    step = max(1, SKIN_CHUNK_BYTES // (8 * 6 * T))
+    for lo in range(0, len(idx), step):  # vertex chunks: O(chunk T) memory
+        sl = slice(lo, lo + step)
+        pred = _skinned_frames(P1[sl], J[sl], W[sl], M)
+        sq += float(((X[:, idx[sl]].transpose(1, 0, 2) - pred) ** 2).sum())
     diag = float(np.linalg.norm(X[0].max(axis=0) - X[0].min(axis=0))) or 1.0
-    return 1000.0 * np.sqrt(sq / (3 * max(int(use.sum()), 1) * X.shape[0])) / diag
+    return 1000.0 * np.sqrt(sq / (3 * max(len(idx), 1) * T)) / diag
 
 
 # ------------------------------------------------------------------------------------ smooth
@@ -224,7 +208,7 @@ def _weight_step(X, P1, C, valid, W, M, max_influences, progress_chunk):
     costs ``O(c^2)`` plus one row of ``X (n, 3T) @ M (3T, 4K)``. A vertex keeps its old weights
     when the new ones fit worse, so the step never increases the error.
     """
-    T, n, _ = X.shape
+    n, T, _ = X.shape
     K = M.shape[0]
     S = np.einsum("itra,jtrb->ijab", M, M)  # (K, K, 4, 4)
     Mmat = M.transpose(1, 2, 0, 3).reshape(T * 3, K * 4)
@@ -235,7 +219,7 @@ def _weight_step(X, P1, C, valid, W, M, max_influences, progress_chunk):
         sl = slice(lo, min(n, lo + chunk))
         Cs, p = C[sl], P1[sl]
         G = np.einsum("vabij,vi,vj->vab", S[Cs[:, :, None], Cs[:, None, :]], p, p, optimize=True)
-        U = (X[:, sl].transpose(1, 0, 2).reshape(-1, 3 * T) @ Mmat).reshape(-1, K, 4)
+        U = (X[sl].reshape(-1, 3 * T) @ Mmat).reshape(-1, K, 4)
         h = np.einsum("vai,vi->va", np.take_along_axis(U, Cs[:, :, None], axis=1), p)
         w = _constrained_ls(G, h, valid[sl])
         over = (w > 0).sum(axis=1) > max_influences
@@ -252,7 +236,7 @@ def _weight_step(X, P1, C, valid, W, M, max_influences, progress_chunk):
 
 
 def _skinned_frames(P1, C, W, M) -> np.ndarray:
-    """``(T, n, 3)`` linear blend skinning of every frame as one sparse-dense product.
+    """``(n, T, 3)`` linear blend skinning of every frame as one sparse-dense product.
 
     Row ``v`` of ``Z (n, 4K)`` holds ``w_a p~_v`` in the four columns of joint ``C[v, a]``, so
     ``Z @ M (4K, 3T)`` is every frame of every vertex.
@@ -267,7 +251,7 @@ def _skinned_frames(P1, C, W, M) -> np.ndarray:
     keep = vals != 0
     Z = sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n, 4 * K))
     Mmat = M.transpose(0, 3, 1, 2).reshape(4 * K, 3 * T)
-    return np.ascontiguousarray((Z @ Mmat).reshape(n, T, 3).transpose(1, 0, 2))
+    return (Z @ Mmat).reshape(n, T, 3)
 
 
 def _bone_step(X, P, C, W, R, t, Y):
@@ -275,8 +259,9 @@ def _bone_step(X, P, C, W, R, t, Y):
 
     Joint ``j`` is re-fitted to the residual its vertices leave for it, ``q = x - sum_{k != j}
     w_k M_k p``: ``min sum_v ||w_vj (R p_v + t) - q_v||^2`` is a Kabsch fit with weights
-    ``w_vj^2`` and targets ``q_v / w_vj``. ``Y (T, n, 3)``, the current skinned frames, is
-    updated in place.
+    ``w_vj^2`` and targets ``q_v / w_vj``. ``X`` and ``Y``, the current skinned frames, are
+    vertex-major ``(n, T, 3)`` (a joint's vertices are gathered as whole rows); ``Y`` is updated
+    in place.
     """
     flat = (W > SKIN_MIN_WEIGHT).ravel()
     vid = np.repeat(np.arange(len(P)), C.shape[1])[flat]
@@ -292,16 +277,16 @@ def _bone_step(X, P, C, W, R, t, Y):
         v, w = vid[sel], wv[sel]
         Pj = P[v]
         old = np.matmul(Pj, np.swapaxes(R[j], 1, 2)) + t[j][:, None, :]
-        q = X[:, v] - Y[:, v] + w[None, :, None] * old
+        q = (X[v] - Y[v]).transpose(1, 0, 2) + w[None, :, None] * old
         Rj, tj = fit_weighted_rigid_motion(Pj, q / w[None, :, None], w * w)
         new = np.matmul(Pj, np.swapaxes(Rj, 1, 2)) + tj[:, None, :]
         # A vertex influenced twice by j cannot happen: candidate slots are distinct joints.
-        Y[:, v] += w[None, :, None] * (new - old)
+        Y[v] += (w[None, :, None] * (new - old)).transpose(1, 0, 2)
         R[j], t[j] = Rj, tj
     return R, t
 
 
-def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4, iterations: int = 3,
+def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4, iterations: int = SKIN_ITERATIONS,
                 candidates: int = SKIN_CANDIDATES, progress=None) -> Skin:
     """Smooth linear blend skin of a part skeleton, fitted to the animation (SSDR).
 
@@ -352,7 +337,7 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     t = np.array(t, dtype=np.float64)
     use = np.flatnonzero(vp >= 0)
     P = X[0, use]
-    Xu = X[:, use]
+    Xu = np.ascontiguousarray(X[:, use].transpose(1, 0, 2))  # vertex-major (n, T, 3)
     C, valid = _candidates(P, vp[use], adjacency, int(candidates))
     W = np.zeros(C.shape)
     W[:, 0] = 1.0
