@@ -67,6 +67,8 @@ def check_fps(fps) -> float:
 def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     """The result folder and its animation, checked to be the one the result was made from.
 
+    ``progress(stage)`` (optional) is told when the reading starts and gives its bar.
+
     Returns
     -------
     results : pipeline.io.outputs.Results
@@ -88,8 +90,9 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
             raise InputError(outdir / "report.json", "names no input animation; pass it with --input")
         inputs = [source]
     inputs = [str(p) for p in inputs]
+    bar = progress("reading the input animation") if progress is not None else None
     try:
-        anim = read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=progress)
+        anim = read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=bar)
     except InputError as exc:
         raise InputError(exc.path, f"{exc.problem} (the input of {outdir}; pass --input if it moved)") from None
     what = f"differs from the animation {outdir} was made from"
@@ -152,7 +155,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     timings = {}
     t0 = time.perf_counter()
     if anim is None or results is None:
-        results, anim = load_segment_input(outdir, inputs, reference, progress=stage("reading the input animation"))
+        results, anim = load_segment_input(outdir, inputs, reference, progress=progress)
     timings["read"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()

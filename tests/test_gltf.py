@@ -132,3 +132,20 @@ def test_read_glb_refuses_other_files(tmp_path):
     p.write_bytes(b"not a glb at all, just text")
     with pytest.raises(InputError, match="not a glTF 2.0"):
         read_glb(p)
+
+
+def test_one_part_and_an_unreferenced_vertex(two_bone, tmp_path):
+    """K = 1 (a one-joint skeleton) and a vertex in no face (bound to the root, not measured)."""
+    X = np.concatenate([two_bone.frames, two_bone.frames[:, :1] + 5.0], axis=1)
+    F = two_bone.faces
+    labels = np.zeros(len(F), dtype=np.int64)
+    vp = nearrigid.vertex_labels(X[0], F, labels)
+    assert vp[-1] == -1
+    for skin in ("rigid", "smooth"):
+        path = tmp_path / f"{skin}.glb"
+        sk, fit = export_arrays(X, F, labels, vp, skin, path)
+        assert sk.parents.tolist() == [-1] and fit.joints[-1, 0] == 0
+        R, t = nearrigid.fit_rigid_motions(X, vp)
+        expected = nearrigid.rigidity.piecewise_rigid_error(X, vp, 1).overall
+        assert written_error(path, X, vp) == pytest.approx(expected, rel=1e-4)
+        assert validate(path)["numErrors"] == 0
