@@ -18,7 +18,7 @@ import sys
 import time
 from typing import Callable, NamedTuple
 
-from .options import HELP_DEFAULTS, add_export_options, finite_float, positive_int
+from .options import HELP_DEFAULTS, add_export_options, add_skin_options, finite_float, positive_int
 
 PROG = "nearrigid"
 
@@ -202,10 +202,7 @@ cache, the joints. Coordinates are written as they are; glTF reads them as +Y up
 def _setup_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("outdir", metavar="OUTDIR", help="a result folder written by `nearrigid segment`")
     p.add_argument("-o", "--output", required=True, metavar="FILE.glb", help="the glTF binary to write (atomically)")
-    p.add_argument("--skin", choices=("rigid", "smooth"), default="rigid",
-                   help="rigid: every vertex follows its part; smooth: up to 4 joints per vertex from its part "
-                        "and the adjacent ones, weights fitted to the animation (default rigid)")
-    p.add_argument("--fps", type=finite_float, default=30.0, help="frames per second of the keys, > 0 (default 30)")
+    add_skin_options(p)
     p.add_argument("--input", nargs="+", metavar="INPUT", help="the animation (default: the input recorded in OUTDIR's report)")
     p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of --input")
 

@@ -51,12 +51,16 @@ def finite_float(text: str) -> float:
     return v
 
 
-def add_export_options(p: argparse.ArgumentParser, what: str) -> None:
-    """``--export glb``, ``--skin``, ``--fps`` of ``segment`` and ``batch`` (``nearrigid export``'s own
-    ``--skin`` / ``--fps`` mean the same)."""
-    g = p.add_argument_group("rigged export (glTF)")
-    g.add_argument("--export", choices=("glb",), help=what)
-    g.add_argument("--skin", choices=("rigid", "smooth"), default="rigid",
+def add_skin_options(p) -> None:
+    """``--skin`` and ``--fps`` of a glTF export, on a parser or an argument group."""
+    p.add_argument("--skin", choices=("rigid", "smooth"), default="rigid",
                    help="rigid: every vertex follows its part; smooth: up to 4 joints per vertex from its part and "
                         "the adjacent ones, weights fitted to the animation (default rigid)")
-    g.add_argument("--fps", type=finite_float, default=30.0, help="frames per second of the keys, > 0 (default 30)")
+    p.add_argument("--fps", type=finite_float, default=30.0, help="frames per second of the keys, > 0 (default 30)")
+
+
+def add_export_options(p: argparse.ArgumentParser, what: str) -> None:
+    """``--export glb`` with ``--skin`` / ``--fps``, for ``segment`` and ``batch``."""
+    g = p.add_argument_group("rigged export (glTF)")
+    g.add_argument("--export", choices=("glb",), help=what)
+    add_skin_options(g)
