@@ -200,6 +200,11 @@ def _objective(G, h, w):
     return np.einsum("va,vab,vb->v", w, G, w) - 2.0 * np.einsum("va,va->v", h, w)
 
 
+def _chunk_size(c: int, T: int, K: int) -> int:
+    """Vertices per chunk of the weight step: its largest temporaries stay near SKIN_CHUNK_BYTES."""
+    return int(max(256, SKIN_CHUNK_BYTES // (8 * max(c * c * 16, 3 * T, 4 * K))))
+
+
 def _weight_step(X, P1, C, valid, W, M, max_influences, progress_chunk):
     """One SSDR weight update (Le & Deng 2012, Sec. 4.1) for every vertex, chunk by chunk.
 
@@ -213,7 +218,7 @@ def _weight_step(X, P1, C, valid, W, M, max_influences, progress_chunk):
     S = np.einsum("itra,jtrb->ijab", M, M)  # (K, K, 4, 4)
     Mmat = M.transpose(1, 2, 0, 3).reshape(T * 3, K * 4)
     c = C.shape[1]
-    chunk = int(max(256, SKIN_CHUNK_BYTES // (8 * max(c * c * 16, 3 * T, 4 * K))))
+    chunk = _chunk_size(c, T, K)
     out = W.copy()
     for lo in range(0, n, chunk):  # vertex chunks bound the temporaries
         sl = slice(lo, min(n, lo + chunk))
@@ -343,7 +348,7 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     W[:, 0] = 1.0
     P1 = np.concatenate([P, np.ones((len(P), 1))], axis=1)
     c = C.shape[1]
-    chunk = int(max(256, SKIN_CHUNK_BYTES // (8 * max(c * c * 16, 3 * T, 4 * K))))
+    chunk = _chunk_size(c, T, K)
     n_chunks = -(-len(P) // chunk) if len(P) else 0
     total, done = int(iterations) * (n_chunks + 1), [0]
 

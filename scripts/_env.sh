@@ -45,6 +45,18 @@ if [ ! -f "$NODE_TOOLS/node_modules/gltf-validator/package.json" ] || \
   npm install --silent --no-audit --no-fund --prefix "$NODE_TOOLS" "gltf-validator@$GLTF_VALIDATOR_VERSION" >&2
 fi
 export NEARRIGID_NODE_TOOLS="$NODE_TOOLS"
+# Blender (bpy) for the export tests, in its own venv: bpy pins numpy < 2. The requirement is the
+# `blender` extra of pyproject.toml.
+BLENDER_VENV="$VENV/blender"
+bpy_req="$("$VENV/bin/python" -c 'import tomllib; print(" ".join(tomllib.load(open("'"$ROOT"'/pyproject.toml", "rb"))["project"]["optional-dependencies"]["blender"]))')"
+if [ ! -x "$BLENDER_VENV/bin/python" ] || [ "$(cat "$BLENDER_VENV/.requirement" 2>/dev/null)" != "$bpy_req" ]; then
+  echo "[nearrigid] setting up $BLENDER_VENV ($bpy_req)" >&2
+  [ -x "$BLENDER_VENV/bin/python" ] || "$PY" -m venv "$BLENDER_VENV"
+  # shellcheck disable=SC2086
+  "$BLENDER_VENV/bin/python" -m pip install -q $bpy_req >&2
+  echo "$bpy_req" > "$BLENDER_VENV/.requirement"
+fi
+export NEARRIGID_BLENDER_PYTHON="$BLENDER_VENV/bin/python"
 # Byte-compile our own sources: environments that set PYTHONDONTWRITEBYTECODE (this one does)
 # would otherwise recompile them on every start, ~50 ms of a 2 s command. Up to date: ~30 ms.
 "$VENV/bin/python" -m compileall -q "$ROOT/nearrigid" "$ROOT/pipeline" >/dev/null || true

@@ -52,18 +52,34 @@ def main(path, out, fps):
     np.savez(out, rest=rest.reshape(-1, 3), frames=np.array(frames), keyframes=keys, first=first, last=last)
 
 
+def blender_python():
+    """The interpreter that has ``bpy``: ``$NEARRIGID_BLENDER_PYTHON``, else ``.venv/blender`` (scripts/_env.sh)."""
+    import os
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    return Path(os.environ.get("NEARRIGID_BLENDER_PYTHON") or root / ".venv" / "blender" / "bin" / "python")
+
+
 def blender_playback(path, fps: float, workdir, timeout: float = 600) -> dict:
-    """Play ``path`` in Blender in a child process; ``{"rest", "frames", "keyframes"}`` arrays."""
+    """Play ``path`` in Blender in a child process; ``{"rest", "frames", "keyframes"}`` arrays.
+
+    The child is :func:`blender_python` (bpy pins numpy < 2, so it lives in a venv of its own)
+    running this module; it imports nothing of ours beyond it.
+    """
     import os
     import subprocess
     import tempfile
     from pathlib import Path
 
+    python = blender_python()
+    if not python.is_file():
+        raise RuntimeError(f"no Blender Python at {python}: run scripts/_env.sh (it installs bpy there)")
     fd, out = tempfile.mkstemp(suffix=".npz", dir=workdir)
     os.close(fd)
     root = Path(__file__).resolve().parents[2]
     try:
-        proc = subprocess.run([sys.executable, "-m", "pipeline.qa.blender_play", str(path), out, str(float(fps))],
+        proc = subprocess.run([str(python), "-m", "pipeline.qa.blender_play", str(path), out, str(float(fps))],
                               capture_output=True, text=True, timeout=timeout, cwd=root)
         if proc.returncode != 0:
             raise RuntimeError(f"Blender could not play {path}: {proc.stderr.strip()[-2000:]}")
