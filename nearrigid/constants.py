@@ -48,6 +48,11 @@ SMALL_PART_FRACTION = 0.25
 #: ``sqrt(stop_area * area)``: a ring along a joint, not a near-rigid piece of a bending tail.
 BAND_THICKNESS = 0.5
 
+#: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
+#: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ
+#: by round-off, which must not decide, or the same mesh in other units gets other rigid fits.
+AREA_TIE_RTOL = 1e-9
+
 #: Relative ridge added to the Gram matrix of a vertex's skinning weights (its trace / c times
 #: this): two candidate joints that move identically in every frame make the system singular,
 #: and the ridge then splits the weight between them instead of failing. 1e-9 moves a weight by
