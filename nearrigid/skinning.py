@@ -10,6 +10,7 @@ import numpy as np
 from . import _validate
 from .constants import SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_ITERATIONS, SKIN_MIN_WEIGHT, SKIN_RIDGE
 from .rigidity import fit_weighted_rigid_motion
+from .unit_frame import unit_frame
 
 log = logging.getLogger(__name__)
 
@@ -339,10 +340,12 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     if int(max_influences) < 1 or int(iterations) < 0:
         raise _validate.InputError("max_influences: expected >= 1 and iterations >= 0")
     R = np.array(R, dtype=np.float64)
-    t = np.array(t, dtype=np.float64)
+    # Fitted in the unit frame of the reference pose: the Gram matrices square coordinates.
+    frame = unit_frame(X[0])
+    t = frame.translations_to_unit(R, np.asarray(t, dtype=np.float64))
     use = np.flatnonzero(vp >= 0)
-    P = X[0, use]
-    Xu = np.ascontiguousarray(X[:, use].transpose(1, 0, 2))  # vertex-major (n, T, 3)
+    Xu = np.ascontiguousarray(frame.to_unit(X[:, use]).transpose(1, 0, 2))  # vertex-major (n, T, 3)
+    P = np.ascontiguousarray(Xu[:, 0])
     C, valid = _candidates(P, vp[use], adjacency, int(candidates))
     W = np.zeros(C.shape)
     W[:, 0] = 1.0
@@ -363,7 +366,8 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
         Y = _skinned_frames(P1, C, W, M)
         R, t = _bone_step(Xu, P, C, W, R, t, Y)
         tick()
-        log.debug("smooth skin iteration %d: %.4g RMS", it, float(np.sqrt(((Y - Xu) ** 2).mean())))
+        if log.isEnabledFor(logging.DEBUG):  # an (n, T, 3) temporary: only when asked
+            log.debug("smooth skin iteration %d: %.4g RMS (unit frame)", it, float(np.sqrt(((Y - Xu) ** 2).mean())))
     J = min(int(max_influences), c)
     top = np.argsort(-W, axis=1, kind="stable")[:, :J]
     joints = np.zeros((n, J), dtype=np.int64)
@@ -372,4 +376,4 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     weights[use] = np.take_along_axis(W, top, axis=1)
     joints[use] = np.where(weights[use] > 0, joints[use], 0)
     weights[vp < 0, 0] = 1.0
-    return Skin(joints=joints, weights=weights, R=R, t=t)
+    return Skin(joints=joints, weights=weights, R=R, t=frame.translations_from_unit(R, t))

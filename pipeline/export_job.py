@@ -159,8 +159,16 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     timings["read"] = time.perf_counter() - t0
 
     t1 = time.perf_counter()
-    stage("fitting the skeleton and the skin")
     X, F, labels = anim.frames, anim.faces, results.labels
+    # glTF stores float32: coordinates beyond its range (or so small that it flushes them to
+    # zero) cannot be written faithfully.
+    f32 = np.finfo(np.float32)
+    big = float(np.abs(X).max())
+    diag = float(np.linalg.norm(X[0].max(axis=0) - X[0].min(axis=0)))
+    if not big < float(f32.max) / 16 or not diag > float(f32.tiny) * 2**23:
+        raise InputError(anim.source, f"coordinates (largest {big:.3g}, reference size {diag:.3g}) are outside what "
+                                      f"glTF's float32 can store; rescale the animation first")
+    stage("fitting the skeleton and the skin")
     skeleton = part_skeleton(X[0], F, labels)
     vp = results.vertex_part
     if skin == "rigid":

@@ -109,6 +109,16 @@ def test_bad_input_one_line_exit_2_no_file(segmented, tmp_path, capsys):
     assert code == 2 and "--fps" in one_error_line(err) and not (tmp_path / "never").exists()
 
 
+def test_coordinates_beyond_float32_are_refused(segmented, tmp_path, capsys):
+    anim, _, _ = segmented
+    huge = write_animation(tmp_path / "huge.npz", anim.frames * 1e40, anim.faces, fmt="npz")[0]
+    out = tmp_path / "seg"
+    assert run(capsys, "segment", huge, "-o", out, "-q")[0] == 0  # segmenting works at any scale ...
+    code, _, err = run(capsys, "export", out, "-o", tmp_path / "a.glb")
+    assert code == 2 and "float32" in one_error_line(err)  # ... but glTF holds float32
+    assert not (tmp_path / "a.glb").exists()
+
+
 def test_changed_or_missing_input_is_refused(segmented, tmp_path, capsys):
     anim, npz, _ = segmented
     copy = tmp_path / "anim.npz"

@@ -183,3 +183,18 @@ def test_smooth_skin_rejects_bad_arguments(two_bone):
         smooth_skin(X, vp[:-1], np.zeros((1, 1), bool), R, t)
     with pytest.raises(nearrigid.InputError, match="max_influences"):
         smooth_skin(X, vp, np.zeros((1, 1), bool), R, t, max_influences=0)
+
+
+def test_smooth_skin_is_the_same_at_any_scale():
+    """Fitted in the unit frame: 1e150 and 1e-150 units give the same weights and scaled motions."""
+    bend = nearrigid.two_bone_bend(n_frames=6, blend=0.15)
+    X, F, labels = bend.frames, bend.faces, bend.face_parts
+    vp = nearrigid.vertex_labels(X[0], F, labels)
+    sk = part_skeleton(X[0], F, labels)
+    R, t = nearrigid.fit_rigid_motions(X, vp)
+    ref = smooth_skin(X, vp, sk.adjacency, R, t, iterations=3)
+    for s in (1e150, 1e-150):
+        got = smooth_skin(X * s, vp, sk.adjacency, R, t * s, iterations=3)
+        np.testing.assert_allclose(got.weights, ref.weights, atol=1e-9)
+        np.testing.assert_allclose(got.R, ref.R, atol=1e-9)
+        np.testing.assert_allclose(got.t / s, ref.t, atol=1e-9)
