@@ -88,3 +88,28 @@ def as_mesh_animation(frames, faces):
     X = as_frames(frames)
     F = as_faces(faces, X.shape[1])
     return X, F
+
+
+def as_markers(markers, n_source: int, n_target: int, name: str = "markers") -> np.ndarray:
+    """Return marker pairs as ``(N, 2)`` int64 (source vertex, target vertex), checked.
+
+    Every index must exist on its mesh, and no vertex may be used by two pairs: one source
+    vertex sent to two places, or two source vertices sent to one target vertex, asks the
+    correspondence fit for a tear or a fold.
+    """
+    mk = np.asarray(markers)
+    if mk.ndim != 2 or mk.shape[1] != 2 or len(mk) == 0 or not np.issubdtype(mk.dtype, np.integer):
+        raise InputError(f"{name}: expected a non-empty (N, 2) integer array of vertex pairs, got shape {mk.shape}, dtype {mk.dtype}")
+    mk = np.ascontiguousarray(mk, dtype=np.int64)
+    for col, n, what in ((0, n_source, "source"), (1, n_target, "target")):
+        bad = np.flatnonzero((mk[:, col] < 0) | (mk[:, col] >= n))
+        if bad.size:
+            raise InputError(f"{name}: pair {bad[0] + 1} has {what} vertex {mk[bad[0], col]}, out of range: the {what} "
+                             f"mesh has {n} vertices (indices are 0-based)")
+        _, first, counts = np.unique(mk[:, col], return_index=True, return_counts=True)
+        if (counts > 1).any():
+            v = np.flatnonzero(counts > 1)[0]
+            again = np.flatnonzero(mk[:, col] == mk[first[v], col])
+            raise InputError(f"{name}: pairs {again[0] + 1} and {again[1] + 1} both use {what} vertex "
+                             f"{mk[first[v], col]}; each vertex may be a marker once")
+    return mk

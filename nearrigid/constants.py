@@ -47,3 +47,18 @@ SMALL_PART_FRACTION = 0.25
 #: Sec. 3.2 phase 2 rejects a region whose area / boundary length is below this fraction of
 #: ``sqrt(stop_area * area)``: a ring along a joint, not a near-rigid piece of a bending tail.
 BAND_THICKNESS = 0.5
+
+#: Weight of a seam face (one with a neighbour in another part) in the Sec. 5 per-part rotation
+#: fit, against 1 for the others. Mean transfer error, % of the diagonal, for seam weights
+#: 0 / 0.3 / 1 with the blended correction: bent jointed tube of the tests 0.66 / 0.61 / 0.99;
+#: horse -> camel with every camel pose as the target's reference, the command's 37-part
+#: segmentation 6.28 / 6.15 / 6.04, a 26-part one 4.93 / 5.00 / 5.15. 0.3 is the one setting
+#: better than the paper's plain fit (weight 1, per-part rotations: 0.87, 6.11, 5.17) on the
+#: tube and on the 26 parts, and 0.03 behind on the 37.
+SEAM_FACE_WEIGHT = 0.3
+
+#: Face -> vertex -> face averaging rounds that blend the Sec. 5 per-part rotations across part
+#: boundaries (``nearrigid.smooth_rotations``). One round blends the seam faces and their
+#: neighbours; with exact part rotations (seam weight 0) on the bent jointed tube: 0.66 %
+#: against 0.71 % unblended, 0.67 % with 2 rounds, 0.72 % with 3.
+ROTATION_BLEND_STEPS = 1

@@ -155,14 +155,7 @@ def marker_correspondence(source_V, source_F, target_V, target_F, markers, *, st
     Fs = _validate.as_faces(source_F, len(Vs), "source_F")
     Vt = _validate.as_vertices(target_V, "target_V")
     Ft = _validate.as_faces(target_F, len(Vt), "target_F")
-    mk = np.asarray(markers)
-    if mk.ndim != 2 or mk.shape[1] != 2 or len(mk) == 0 or not np.issubdtype(mk.dtype, np.integer):
-        raise _validate.InputError(f"markers: expected a non-empty (N, 2) integer array of vertex pairs, got shape {mk.shape}, dtype {mk.dtype}")
-    mk = mk.astype(np.int64)
-    for col, n, what in ((0, len(Vs), "source"), (1, len(Vt), "target")):
-        lo, hi = int(mk[:, col].min()), int(mk[:, col].max())
-        if lo < 0 or hi >= n:
-            raise _validate.InputError(f"markers: {what} vertex indices must be in [0, {n - 1}], got range [{lo}, {hi}]")
+    mk = _validate.as_markers(markers, len(Vs), len(Vt))
 
     src = trimesh.Trimesh(Vs.copy(), Fs.copy(), process=False, validate=False)
     tgt = trimesh.Trimesh(Vt.copy(), Ft.copy(), process=False, validate=False)

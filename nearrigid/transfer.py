@@ -21,8 +21,11 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
 from . import _validate
+from .constants import SEAM_FACE_WEIGHT
+from .dual_graph import dual_graph
 from .gradients import degenerate_faces, frame_gradients, reference_frames_inverse
 from .rotations import closest_rotation
+from .smooth_rotations import smooth_rotations
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +35,7 @@ __all__ = [
     "carry_labels",
     "part_rotations",
     "rigid_motions",
+    "require_one_piece",
 ]
 
 
@@ -73,6 +77,23 @@ def _as_correspondence(correspondence, m_source: int | None, m_target: int) -> n
             f"correspondence: every target face needs at least one source face; {missing} of {m_target} have none"
         )
     return C
+
+
+def require_one_piece(n_vertices: int, F: np.ndarray, name: str = "target_F") -> None:
+    """Raise :class:`InputError` unless the faces ``F`` form one piece (through shared vertices).
+
+    The Sec. 5 correction turns faces, not pieces: a second piece (an eye, a separate hoof) would
+    be turned about its own centroid and left where it was, detached from the body it belongs to.
+    """
+    F = np.asarray(F, dtype=np.int64)
+    used = np.unique(F)
+    ring = sp.coo_matrix((np.ones(2 * len(F)), (np.r_[F[:, 0], F[:, 1]], np.r_[F[:, 1], F[:, 2]])),
+                         shape=(n_vertices, n_vertices))
+    _, comp = csgraph.connected_components(ring, directed=False)
+    pieces = np.unique(comp[used]).size
+    if pieces > 1:
+        raise _validate.InputError(f"{name}: the variant-pose correction needs the target to be one connected piece, "
+                                   f"got {pieces} separate pieces (use a plain transfer, or join the pieces)")
 
 
 def _kabsch_rotations(H: np.ndarray) -> np.ndarray:
@@ -164,8 +185,13 @@ def part_rotations(source_V, source_F, target_V, target_F, correspondence, sourc
     -----
     Besl & McKay's closed form (Kabsch) on unit face normals, each pair weighted by the target
     face's area, with the pairs of a part being those whose *target* face carries that part's
-    label. Normals alone fix a rotation only when a part's normals span at least two directions;
-    for a flat part the spin about its normal is arbitrary (logged as a warning).
+    label. Seam faces (a dual-graph neighbour on the target carries another label) vote with the
+    reduced weight ``SEAM_FACE_WEIGHT``: they are stretched across the joint and follow neither
+    part (on the bent jointed tube of the tests, voting fully they pull the fit 4-5 degrees off
+    the bend), but on the small parts of a real character they are much of the part (see the
+    constant for the measurements). Normals alone fix a rotation only when a part's normals span
+    at least two directions; for a flat part the spin about its normal is arbitrary (logged as a
+    warning).
     """
     Vs = _validate.as_vertices(source_V, "source_V")
     Fs = _validate.as_faces(source_F, len(Vs), "source_F")
@@ -178,9 +204,12 @@ def part_rotations(source_V, source_F, target_V, target_F, correspondence, sourc
     ns, _ = _face_normals_areas(Vs, Fs)
     nt, at = _face_normals_areas(Vt, Ft)
     part = labels_t[C[:, 1]]
-    contrib = (at[C[:, 1]])[:, None, None] * nt[C[:, 1]][:, :, None] * ns[C[:, 0]][:, None, :]
+    pairs = dual_graph(Vt, Ft).pairs
+    seam = np.zeros(len(Ft), dtype=bool)
+    seam[pairs[labels_t[pairs[:, 0]] != labels_t[pairs[:, 1]]].ravel()] = True
+    w = (at * np.where(seam, SEAM_FACE_WEIGHT, 1.0))[C[:, 1]]
     H = np.zeros((K, 3, 3))
-    np.add.at(H, part, contrib)
+    np.add.at(H, part, w[:, None, None] * nt[C[:, 1]][:, :, None] * ns[C[:, 0]][:, None, :])
     P = _kabsch_rotations(H)
     # Parts the correspondence never reached on the target get no correction.
     empty = np.bincount(part, minlength=K) == 0
@@ -365,8 +394,12 @@ class DeformationTransfer:
         return X[0] if single else X
 
 
+#: ``correction`` values of :func:`transfer` (with ``source_labels``).
+CORRECTIONS = ("smooth", "parts")
+
+
 def transfer(source_frames, source_faces, target_V, target_F, correspondence=None, source_labels=None, *,
-             weights: str = "area", translation: str = "rigid", batch: int = 1,
+             correction: str = "smooth", weights: str = "area", translation: str = "rigid", batch: int = 1,
              progress: Callable[[int, int], None] | None = None, timings: dict | None = None) -> np.ndarray:
     """Transfer a source animation onto a target mesh (Sumner & Popović 2004; Lee et al. 2006, Eq. 9).
 
@@ -385,6 +418,10 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
         A segmentation of the source into near-rigid parts. When given, the variant-pose mode of
         Sec. 5 is used: per part, the rotation ``P`` aligning the target's reference normals to the
         source's (:func:`part_rotations`) is composed into each face's source gradient.
+    correction : {"smooth", "parts"}
+        With ``source_labels``: ``"parts"`` turns every face of a part by the part's ``P`` (Eq. 9
+        as written); ``"smooth"`` blends those rotations across the part boundaries first
+        (:func:`nearrigid.smooth_rotations.smooth_rotations`), so no boundary is a seam.
     weights : {"uniform", "area"}
         See :class:`DeformationTransfer`.
     translation : {"rigid", "fixed"}
@@ -424,6 +461,8 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
     Ft = _validate.as_faces(target_F, len(Vt), "target_F")
     if translation not in ("rigid", "fixed"):
         raise _validate.InputError(f"translation: expected 'rigid' or 'fixed', got {translation!r}")
+    if correction not in CORRECTIONS:
+        raise _validate.InputError(f"correction: expected one of {', '.join(CORRECTIONS)}, got {correction!r}")
     C = _as_correspondence(correspondence, len(Fs), len(Ft))
     clock = time.perf_counter()
     Vinv, src_degenerate = reference_frames_inverse(X[0], Fs)
@@ -433,8 +472,11 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
         pair_w = (~src_degenerate[C[:, 0]]).astype(np.float64)
     corrections = None
     if source_labels is not None:
+        require_one_piece(len(Vt), Ft)
         P, labels_t = part_rotations(X[0], Fs, Vt, Ft, C, source_labels)
         corrections = P[labels_t]
+        if correction == "smooth":
+            corrections = smooth_rotations(Vt, Ft, corrections)
     if translation == "rigid":
         R, b = rigid_motions(X)
     else:

@@ -227,6 +227,9 @@ def _setup_transfer(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--markers", metavar="FILE", help="marker pairs (N, then `src, tgt` 0-based per line) for a target with other connectivity")
     p.add_argument("--plain", action="store_true", help="plain deformation transfer, no segmentation or Sec. 5 correction")
+    p.add_argument("--correction", choices=("smooth", "parts"), default="smooth",
+                   help="Sec. 5 rest-pose correction: per-part rotations blended across part boundaries (smooth, "
+                        "default) or one rotation per part (parts, the paper's Eq. 9 as written)")
     p.add_argument("--reference", metavar="FILE", help="the source's reference-pose mesh")
     p.add_argument("--correspondence-mesh", metavar="FILE", help="the target in a pose like the source reference, used only for the correspondence")
     p.add_argument("--format", choices=("obj", "npz"), help="output format (default: the source's family)")
@@ -243,7 +246,7 @@ def _run_transfer(args: argparse.Namespace) -> int:
         _inputs(args), args.target, args.output, markers=args.markers, plain=args.plain,
         progress=None if args.quiet else stderr_progress("transferring"), reference=args.reference,
         correspondence_mesh=args.correspondence_mesh, fmt=args.format, cache_dir=False if args.no_cache else None,
-        read_progress=progress("reading frames"), force=args.force,
+        read_progress=progress("reading frames"), force=args.force, correction=args.correction,
     )
     if not args.quiet:
         timings = report.get("timings", {}) if isinstance(report, dict) else {}

@@ -78,7 +78,7 @@ def read_markers(path) -> np.ndarray:
     try:
         return corr.read_markers_text(text, name="markers")
     except nearrigid.InputError as exc:
-        raise InputError(path, str(exc)) from None
+        raise InputError(path, str(exc).removeprefix("markers: ")) from None
 
 
 def cached_marker_correspondence(source_V, source_F, target_V, target_F, markers, cache_dir=None,
@@ -142,7 +142,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
                        correspondence_mesh=None, source_labels=None, segment_params: dict | None = None,
                        weights: str = "area", translation: str = "rigid", fmt: str | None = None,
                        cache_dir=None, read_progress: Callable[[int, int], None] | None = None,
-                       force: bool = False) -> dict:
+                       force: bool = False, correction: str = "smooth") -> dict:
     """Transfer ``source_input``'s animation onto ``target_mesh_path`` and write ``outdir``.
 
     Parameters
@@ -183,6 +183,9 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         While reading the source frames.
     force : bool
         Replace an existing ``outdir`` holding earlier results.
+    correction : {"smooth", "parts"}
+        The Sec. 5 rotations blended across part boundaries, or one rotation per part (Eq. 9 as
+        written); see :func:`nearrigid.transfer.transfer`. Ignored with ``plain``.
 
     Returns
     -------
@@ -192,8 +195,10 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     Raises
     ------
     pipeline.errors.InputError
-        Naming the file: unreadable inputs, a marker file that does not fit the meshes, a target
-        with other connectivity and no markers, a one-frame source for the segmentation.
+        Naming the file: unreadable inputs, a marker file that does not fit the meshes (an index
+        out of range, a vertex used by two pairs, a count that disagrees with its header), a
+        target with other connectivity and no markers, a target in several pieces for the
+        correction, a one-frame source for the segmentation.
     pipeline.io.outputs.OutputDirError
         ``outdir`` refused, before any work is done (nothing is written).
     """
@@ -233,10 +238,10 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
             if Fc.shape != Ft.shape or not np.array_equal(Fc, Ft):
                 raise InputError(correspondence_mesh, f"must have the target's connectivity ({len(Vt)} vertices / "
                                                       f"{len(Ft)} faces), got {len(Vc)} / {len(Fc)}")
-        for col, n, what in ((0, anim.n_vertices, "source"), (1, len(Vt), "target")):
-            if mk[:, col].max() >= n:
-                raise InputError(markers, f"{what} vertex index {int(mk[:, col].max())} is out of range: the {what} "
-                                          f"mesh has {n} vertices (indices are 0-based)")
+        try:
+            mk = nearrigid._validate.as_markers(mk, anim.n_vertices, len(Vt))
+        except nearrigid.InputError as exc:
+            raise InputError(markers, str(exc).removeprefix("markers: ")) from None
         C, info = cached_marker_correspondence(Vs, Fs, Vc, Ft, mk, cache_dir=cache_dir, markers_path=markers)
         corr_info = {"kind": "markers", "markers": str(markers), "n_markers": int(len(mk)),
                      "correspondence_mesh": None if correspondence_mesh is None else str(correspondence_mesh), **info}
@@ -246,6 +251,10 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     labels_s = None
     seg_info = None
     if not plain:
+        try:  # before the segmentation: a refused target costs nothing
+            tr.require_one_piece(len(Vt), Ft)
+        except nearrigid.InputError as exc:
+            raise InputError(target_mesh_path, str(exc).removeprefix("target_F: ")) from None
         t0 = time.perf_counter()
         if source_labels is not None:
             labels_s = nearrigid._validate.as_labels(source_labels, anim.n_faces, "source_labels")
@@ -266,7 +275,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         timings["segmentation"] = time.perf_counter() - t0
 
     t_info: dict = {}
-    frames = tr.transfer(anim.frames, Fs, Vt, Ft, C, source_labels=labels_s, weights=weights,
+    frames = tr.transfer(anim.frames, Fs, Vt, Ft, C, source_labels=labels_s, correction=correction, weights=weights,
                          translation=translation, progress=progress, timings=t_info)
     timings["transfer"] = t_info
     timings["transfer_per_frame"] = t_info["solve"] / anim.n_frames
@@ -299,8 +308,8 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
             files.update(labels="labels.npy", labels_txt="labels.txt", source_labels="source_labels.npy", parts="parts.ply")
         timings["write"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
-        report = _report(anim, target_mesh_path, plain, Vt, Ft, corr_info, seg_info, rotations, weights,
-                         translation, fmt, files, timings)
+        report = _report(anim, target_mesh_path, plain, correction, Vt, Ft, corr_info, seg_info, rotations,
+                         weights, translation, fmt, files, timings)
         write_json(tmp / "report.json", report)
         fsync_dir(tmp)
         check_outdir(outdir, inputs, force)  # again: the run may have taken minutes
@@ -314,14 +323,15 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     return report
 
 
-def _report(anim, target_mesh_path, plain, Vt, Ft, corr_info, seg_info, rotations, weights, translation, fmt,
-            files, timings) -> dict:
+def _report(anim, target_mesh_path, plain, correction, Vt, Ft, corr_info, seg_info, rotations, weights, translation,
+            fmt, files, timings) -> dict:
     """The ``report.json`` of a transfer."""
     return {
         "command": "transfer",
         "source": anim.source,
         "target": str(target_mesh_path),
         "mode": "plain" if plain else "variant-pose (Lee et al. 2006, Sec. 5)",
+        "correction": None if plain else correction,
         "frames": anim.n_frames,
         "frame_names": anim.frame_names,
         "source_mesh": {"vertices": anim.n_vertices, "faces": anim.n_faces},

@@ -114,10 +114,16 @@ def test_variant_pose_correction_recovers_ground_truth(scene):
     src, F, diag = scene["src"], scene["F"], scene["diag"]
     plain = shape_error(transfer(src, F, scene["target_rest"], F), scene["truth"], diag)
     fixed = shape_error(transfer(src, F, scene["target_rest"], F, source_labels=scene["labels"]), scene["truth"], diag)
+    parts = shape_error(transfer(src, F, scene["target_rest"], F, source_labels=scene["labels"], correction="parts"),
+                        scene["truth"], diag)
     # Only the stretched seam faces between bones keep the corrected result off the truth.
-    assert fixed.max() < 2.5, fixed
+    # Measured: smooth 0.612 % mean / 0.706 % max, parts 0.590 / 0.833 (0.866 / 1.017 when the
+    # seam faces voted fully in the part rotations), plain 20 %.
+    assert fixed.mean() < 0.63 and fixed.max() < 0.75, fixed
+    assert parts.mean() < 0.62 and parts.max() < 0.87, parts
+    assert fixed.max() < parts.max() - 0.1, (fixed.max(), parts.max())  # no seam: the worst frame improves
     assert plain.mean() > 15.0, plain
-    assert fixed.mean() <= 0.1 * plain.mean(), (fixed.mean(), plain.mean())
+    assert fixed.mean() <= 0.05 * plain.mean(), (fixed.mean(), plain.mean())
     # Plain transfer onto the unbent target is the baseline the correction should reach.
     straight = shape_error(transfer(src, F, scene["target_straight"], F), scene["truth"], diag)
     assert straight.max() < 1.0, straight
@@ -151,13 +157,14 @@ def test_part_rotations_recover_the_rest_bend(scene):
     P, lt = part_rotations(scene["src"][0], scene["F"], scene["target_rest"], scene["F"], None, scene["labels"])
     np.testing.assert_array_equal(lt, scene["labels"])
     # World rotation of each bone in the bent rest pose; P undoes it. The stretched seam faces
-    # (a sixth of a bone's faces at each joint, half bent) pull the fit by a few degrees.
+    # (a sixth of a bone's faces at each joint, half bent) vote with a reduced weight: measured
+    # residuals 0.26, 1.24, 0.08, 1.70 degrees (0.8, 3.7, 0.2, 5.1 voting fully).
     R = np.eye(3)
     for b in range(4):
         R = R @ rotation(AXES[b], REST_BEND[b])
         residual = np.degrees(np.arccos(np.clip((np.trace(P[b] @ R) - 1) / 2, -1, 1)))
         bend = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-        assert residual < 8.0 and (b == 0 or bend > 35.0), (b, residual, bend)
+        assert residual < 2.0 and (b == 0 or bend > 35.0), (b, residual, bend)
         np.testing.assert_allclose(P[b] @ P[b].T, np.eye(3), atol=1e-12)
         assert np.linalg.det(P[b]) == pytest.approx(1.0, abs=1e-12)
 
@@ -352,16 +359,34 @@ def test_transfer_job_errors_name_the_file(files, scene, tmp_path):
     write_obj(other, scene["target_rest"], scene["F"][:-3])
     with pytest.raises(FileError, match=r"other\.obj: has other connectivity.*--markers"):
         transfer_animation(files / "src", other, tmp_path / "o1", plain=True)
-    bad = tmp_path / "bad.cons"
-    bad.write_text("2\n0, 1\n")
-    with pytest.raises(FileError, match=r"bad\.cons: .*header says 2"):
-        transfer_animation(files / "src", other, tmp_path / "o2", markers=bad, plain=True, cache_dir=False)
-    far = tmp_path / "far.cons"
-    far.write_text("1\n0, 99999\n")
-    with pytest.raises(FileError, match=r"far\.cons: target vertex index 99999 is out of range"):
-        transfer_animation(files / "src", other, tmp_path / "o3", markers=far, plain=True, cache_dir=False)
+    marker_files = {
+        "bad.cons": ("2\n0, 1\n", r"header says 2"),
+        "far.cons": ("1\n0, 99999\n", r"pair 1 has target vertex 99999, out of range: the target mesh has \d+ vertices"),
+        "negative.cons": ("2\n0, 1\n-4, 2\n", r"pair 2 has source vertex -4, out of range"),
+        "twice.cons": ("3\n0, 1\n5, 2\n7, 1\n", r"pairs 1 and 3 both use target vertex 1"),
+    }
+    for i, (name, (text, message)) in enumerate(marker_files.items(), start=2):
+        (tmp_path / name).write_text(text)
+        with pytest.raises(FileError, match=name.replace(".", r"\.") + ": " + message):
+            transfer_animation(files / "src", other, tmp_path / f"o{i}", markers=tmp_path / name, plain=True,
+                               cache_dir=False)
     with pytest.raises(FileError, match=r"missing\.cons: no such marker file"):
-        transfer_animation(files / "src", other, tmp_path / "o4", markers=tmp_path / "missing.cons", plain=True)
+        transfer_animation(files / "src", other, tmp_path / "o6", markers=tmp_path / "missing.cons", plain=True)
+    # Two pieces: the correction would turn the second one in place, detached from the first.
+    from pipeline.io.writers import write_animation
+
+    V, F, src = scene["target_rest"], scene["F"], scene["src"]
+    F2 = np.concatenate([F, F + len(V)])
+    write_animation(tmp_path / "src2", np.concatenate([src, src + [5.0, 0.0, 0.0]], axis=1), F2,
+                    ["rest"] + [f"{t:04d}" for t in range(1, len(src))], fmt="obj")
+    pieces = tmp_path / "pieces.obj"
+    write_obj(pieces, np.concatenate([V, V + [5.0, 0.0, 0.0]]), F2)
+    with pytest.raises(FileError, match=r"pieces\.obj: the variant-pose correction needs the target to be one "
+                                         r"connected piece, got 2 separate pieces"):
+        transfer_animation(tmp_path / "src2", pieces, tmp_path / "o7", source_labels=np.r_[scene["labels"], scene["labels"]])
+    transfer_animation(tmp_path / "src2", pieces, tmp_path / "plain2", plain=True)  # plain transfer takes it
+    written = {p.name for p in tmp_path.iterdir()}
+    assert not written & {f"o{i}" for i in range(1, 8)} and not [n for n in written if ".tmp-" in n]  # nothing written
 
 
 def test_transfer_job_caches_marker_correspondence(tmp_path):

@@ -79,3 +79,48 @@ def test_transfer_refuses_an_output_inside_its_input(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "inside the input folder" in err
     assert sorted(p.name for p in src.iterdir()) == listing
+
+
+def test_transfer_correction_option_is_recorded(tmp_path, capsys):
+    import json
+
+    anim = articulated_animation("chain", n_frames=4, target_faces=600)
+    src = tmp_path / "src.npz"
+    np.savez(src, frames=anim.frames, faces=anim.faces)
+    target = tmp_path / "target.obj"
+    write_obj(target, anim.frames[2] * np.array([1.0, 1.3, 1.3]), anim.faces)  # posed: parts turn differently
+    results = {}
+    for correction in ("parts", "smooth"):
+        out = tmp_path / correction
+        assert main(["transfer", str(src), "--target", str(target), "-o", str(out), "--quiet",
+                     "--correction", correction]) == 0
+        assert json.loads((out / "report.json").read_text())["correction"] == correction
+        results[correction] = read_animation(out / "transferred.npz").frames
+    # The blend changes the result only near part boundaries, and only a little.
+    d = np.linalg.norm(results["parts"] - results["smooth"], axis=2)
+    assert 0 < d.max() < 0.05 * np.ptp(anim.frames[0], axis=0).max()
+    code = main(["transfer", str(src), "--target", str(target), "-o", str(tmp_path / "x"), "--correction", "quat"])
+    assert code == 2 and "--correction" in capsys.readouterr().err
+
+
+def test_transfer_refuses_bad_markers_in_one_line_and_writes_nothing(tmp_path, capsys):
+    anim = articulated_animation("two_bone", n_frames=3, target_faces=400)
+    src = tmp_path / "src.npz"
+    np.savez(src, frames=anim.frames, faces=anim.faces)
+    target = tmp_path / "target.obj"
+    write_obj(target, anim.frames[0] * 1.1, anim.faces)
+    n = len(anim.frames[0])
+    cases = {
+        "range.cons": (f"2\n0, 1\n3, {n}\n", f"pair 2 has target vertex {n}, out of range"),
+        "twice.cons": ("2\n4, 1\n4, 2\n", "pairs 1 and 2 both use source vertex 4"),
+        "count.cons": ("3\n0, 1\n2, 3\n", "header says 3 marker pairs, found 2"),
+    }
+    for name, (text, message) in cases.items():
+        (tmp_path / name).write_text(text)
+        out = tmp_path / f"out-{name}"
+        code = main(["transfer", str(src), "--target", str(target), "--markers", str(tmp_path / name), "-o", str(out),
+                     "--quiet"])
+        err = capsys.readouterr().err
+        lines = [line for line in err.splitlines() if line.strip()]
+        assert code == 2 and len(lines) == 1 and name in lines[0] and message in lines[0], err
+        assert not out.exists() and not list(tmp_path.glob(f"out-{name}*"))

@@ -80,9 +80,9 @@ def test_plain_transfer_reproduces_sumners_camel_poses(horse, camel, corresponde
     err = errors(X[1:], camel.frames[1:], diag)
     untouched = errors(np.broadcast_to(camel.frames[0], camel.frames[1:].shape), camel.frames[1:], diag)
     print("\n(a) plain onto camel-reference, % of diagonal per pose:", np.round(err, 2), "mean", round(err.mean(), 3))
-    # Measured: 1.10-2.30 %, mean 1.55 %, while the poses are 6.6-23 % away from the reference.
-    assert err.max() < 3.0, err
-    assert err.mean() < 2.0, err
+    # Measured: 1.10-2.30 %, mean 1.546 %, while the poses are 6.6-23 % away from the reference.
+    assert err.max() < 2.35, err
+    assert err.mean() < 1.56, err
     assert np.all(err < 0.25 * untouched), (err, untouched)
     # Frame 0 is the source reference: the target comes back unchanged.
     np.testing.assert_allclose(X[0], camel.frames[0], atol=1e-7)
@@ -95,11 +95,18 @@ def test_variant_pose_correction_on_a_posed_camel(horse, camel, correspondence, 
                    camel.frames[1:], diag)
     fixed = errors(transfer(horse.frames, horse.faces, target, camel.faces, correspondence,
                             source_labels=horse_labels)[1:], camel.frames[1:], diag)
+    parts = errors(transfer(horse.frames, horse.faces, target, camel.faces, correspondence,
+                            source_labels=horse_labels, correction="parts")[1:], camel.frames[1:], diag)
     print(f"\n(b) onto camel-{POSED_TARGET:02d}, {horse_labels.max() + 1} parts; plain:", np.round(plain, 2),
           "mean", round(plain.mean(), 3), "\n    corrected:", np.round(fixed, 2), "mean", round(fixed.mean(), 3),
-          "ratio", round(fixed.mean() / plain.mean(), 3))
+          "ratio", round(fixed.mean() / plain.mean(), 3), "\n    per part:", np.round(parts, 2), "mean",
+          round(parts.mean(), 3))
     assert plain.mean() > 2.0 * 2.0  # the posed reference really breaks plain transfer
-    assert fixed.mean() <= 0.5 * plain.mean(), (fixed.mean(), plain.mean())
+    # Measured with the 26 parts of nearrigid.segment: plain 11.11 %, smooth 5.03 %, parts 5.02 %
+    # (5.08 % before seam faces were down-weighted in the rotation fit). What is left is mostly
+    # the camel's own rest stance, which Eq. 9 replaces by the horse's (scripts/bench_transfer).
+    assert fixed.mean() <= 0.46 * plain.mean(), (fixed.mean(), plain.mean())
+    assert fixed.mean() < 5.1 and parts.mean() < 5.1, (fixed.mean(), parts.mean())
 
 
 def test_transfer_job_end_to_end(tmp_path, horse, camel, cache, correspondence, horse_labels):
