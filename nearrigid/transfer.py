@@ -400,7 +400,8 @@ CORRECTIONS = ("smooth", "parts")
 
 def transfer(source_frames, source_faces, target_V, target_F, correspondence=None, source_labels=None, *,
              correction: str = "smooth", weights: str = "area", translation: str = "rigid", batch: int = 1,
-             progress: Callable[[int, int], None] | None = None, timings: dict | None = None) -> np.ndarray:
+             progress: Callable[[int, int], None] | None = None, timings: dict | None = None,
+             correction_out: dict | None = None) -> np.ndarray:
     """Transfer a source animation onto a target mesh (Sumner & Popović 2004; Lee et al. 2006, Eq. 9).
 
     Parameters
@@ -437,6 +438,9 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
     timings : dict, optional
         If given, filled with seconds: ``setup`` (gradients of the source reference, Sec. 5
         rotations), ``factor`` (building and factoring the system) and ``solve`` (all frames).
+    correction_out : dict, optional
+        With ``source_labels``, filled with the Sec. 5 rotations used: ``P`` ``(K, 3, 3)`` and
+        ``target_labels`` ``(m_t,)`` as :func:`part_rotations` returns them.
 
     Returns
     -------
@@ -474,6 +478,8 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
     if source_labels is not None:
         require_one_piece(len(Vt), Ft)
         P, labels_t = part_rotations(X[0], Fs, Vt, Ft, C, source_labels)
+        if correction_out is not None:
+            correction_out.update(P=P, target_labels=labels_t)
         corrections = P[labels_t]
         if correction == "smooth":
             corrections = smooth_rotations(Vt, Ft, corrections)

@@ -275,8 +275,9 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         timings["segmentation"] = time.perf_counter() - t0
 
     t_info: dict = {}
+    used: dict = {}
     frames = tr.transfer(anim.frames, Fs, Vt, Ft, C, source_labels=labels_s, correction=correction, weights=weights,
-                         translation=translation, progress=progress, timings=t_info)
+                         translation=translation, progress=progress, timings=t_info, correction_out=used)
     timings["transfer"] = t_info
     timings["transfer_per_frame"] = t_info["solve"] / anim.n_frames
 
@@ -296,7 +297,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         files = {"frames": str(outdir / frames_name), "n_frame_files": len(written)}
         rotations = None
         if labels_s is not None:
-            P, labels_t = tr.part_rotations(Vs, Fs, Vt, Ft, C, labels_s)
+            P, labels_t = used["P"], used["target_labels"]
             rotations = [round(float(a), 3) for a in _angle_deg(P)]
             write_npy(tmp / "labels.npy", labels_t)
             write_labels_txt(tmp / "labels.txt", labels_t)
