@@ -205,12 +205,14 @@ def _run_info(args: argparse.Namespace) -> int:
 TRANSFER_EPILOG = """\
 examples:
   nearrigid transfer ../shared/data/horse-poses --target ../shared/data/camel-poses/camel-reference.obj \\
-      --markers ../shared/data/horse-camel-markers/horse_camel.cons -o out/camel
-      horse poses onto the camel through a marker correspondence, with the Sec. 5 per-part correction
+      --markers ../shared/data/horse-camel-markers/horse_camel.cons --plain -o out/camel
+      horse poses onto the camel, whose rest pose matches the horse's: plain transfer through a
+      marker correspondence (the Sec. 5 correction would turn the camel's parts to the horse's stance)
   nearrigid transfer ../shared/data/horse-poses --target ../shared/data/camel-poses/camel-05.obj \\
       --markers ../shared/data/horse-camel-markers/horse_camel.cons \\
       --correspondence-mesh ../shared/data/camel-poses/camel-reference.obj -o out/camel05
-      a target whose rest pose differs (camel-05): find the correspondence on the camel's reference
+      a target whose rest pose differs (camel-05): the Sec. 5 correction (--correction smooth, the
+      default, or parts); the correspondence is found on the camel's reference
   nearrigid transfer anim.npz --target other.obj --plain -o out/plain
       plain Sumner-Popovic transfer between meshes with the same connectivity
 
