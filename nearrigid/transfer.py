@@ -82,8 +82,18 @@ def _as_correspondence(correspondence, m_source: int | None, m_target: int) -> n
 def require_one_piece(n_vertices: int, F: np.ndarray, name: str = "target_F") -> None:
     """Raise :class:`InputError` unless the faces ``F`` form one piece (through shared vertices).
 
+    Parameters
+    ----------
+    n_vertices : int
+    F : (m, 3) int64
+    name : str
+        Named in the message.
+
+    Notes
+    -----
     The Sec. 5 correction turns faces, not pieces: a second piece (an eye, a separate hoof) would
     be turned about its own centroid and left where it was, detached from the body it belongs to.
+    Vertices no face uses are not pieces.
     """
     F = np.asarray(F, dtype=np.int64)
     used = np.unique(F)

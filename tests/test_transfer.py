@@ -225,6 +225,10 @@ def test_two_components_are_pinned_separately(scene):
     np.testing.assert_allclose(X[1, n:].mean(0), V.mean(0) + [10.0, 0, 0], atol=1e-12)
     d = X[1, :n] - X[1, :n].mean(0) - (scene["src"][3] - scene["src"][3].mean(0))
     np.testing.assert_allclose(d, 0.0, atol=1e-9)
+    # The Sec. 5 correction would turn each piece in place: refused, in one line.
+    with pytest.raises(InputError, match="target_F: the variant-pose correction needs the target to be one connected "
+                                         "piece, got 2 separate pieces"):
+        transfer(frames, F2, V2, F2, source_labels=np.r_[scene["labels"], scene["labels"]])
 
 
 def test_carry_labels_majority_and_ties():
