@@ -67,3 +67,26 @@ SEAM_FACE_WEIGHT = 0.3
 #: neighbours; with exact part rotations (seam weight 0) on the bent jointed tube: 0.66 %
 #: against 0.71 % unblended, 0.67 % with 2 rounds, 0.72 % with 3.
 ROTATION_BLEND_STEPS = 1
+
+#: Relative ridge added to the Gram matrix of a vertex's skinning weights (its trace / c times
+#: this): two candidate joints that move identically in every frame make the system singular,
+#: and the ridge then splits the weight between them instead of failing. 1e-9 moves a weight by
+#: ~1e-9 where the system is well posed.
+SKIN_RIDGE = 1e-9
+
+#: Smooth-skin weights below this are left out of the joint-motion step (their pull on the fit is
+#: below round-off, and the step divides by the weight).
+SKIN_MIN_WEIGHT = 1e-6
+
+#: Temporaries of the smooth-skin weight step, per chunk of vertices: bounds memory at any size.
+SKIN_CHUNK_BYTES = 64 * 2**20
+
+#: Joints a smooth-skin vertex's weights are solved over (its part and the nearest adjacent
+#: parts), at least the 4 influences kept. Horse gallop, 31 parts, 8 iterations: 6 candidates
+#: 1.664, 8 candidates 1.641, all adjacent parts (up to 21) no better, at 1.0x / 1.5x / 10x the time.
+SKIN_CANDIDATES = 6
+
+#: Weight / joint-motion alternations of the smooth skin (SSDR). Horse gallop, 31 parts, 6
+#: candidates: the error falls 5.64 (rigid) -> 2.04 after 3, 1.76 after 6, 1.66 after 8; each
+#: costs ~0.25 s there.
+SKIN_ITERATIONS = 8
