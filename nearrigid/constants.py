@@ -85,3 +85,41 @@ SPLIT_OVERSHOOT = 0.2
 #: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ
 #: by round-off, which must not decide, or the same mesh in other units gets other rigid fits.
 AREA_TIE_RTOL = 1e-9
+
+#: Weight of a seam face (one with a neighbour in another part) in the Sec. 5 per-part rotation
+#: fit, against 1 for the others. Mean transfer error, % of the diagonal, for seam weights
+#: 0 / 0.3 / 1 with the blended correction: bent jointed tube of the tests 0.66 / 0.61 / 0.99;
+#: horse -> camel with every camel pose as the target's reference, the command's 37-part
+#: segmentation 6.28 / 6.15 / 6.04, a 26-part one 4.93 / 5.00 / 5.15. 0.3 is the one setting
+#: better than the paper's plain fit (weight 1, per-part rotations: 0.87, 6.11, 5.17) on the
+#: tube and on the 26 parts, and 0.03 behind on the 37.
+SEAM_FACE_WEIGHT = 0.3
+
+#: Face -> vertex -> face averaging rounds that blend the Sec. 5 per-part rotations across part
+#: boundaries (``nearrigid.smooth_rotations``). One round blends the seam faces and their
+#: neighbours; with exact part rotations (seam weight 0) on the bent jointed tube: 0.66 %
+#: against 0.71 % unblended, 0.67 % with 2 rounds, 0.72 % with 3.
+ROTATION_BLEND_STEPS = 1
+
+#: Relative ridge added to the Gram matrix of a vertex's skinning weights (its trace / c times
+#: this): two candidate joints that move identically in every frame make the system singular,
+#: and the ridge then splits the weight between them instead of failing. 1e-9 moves a weight by
+#: ~1e-9 where the system is well posed.
+SKIN_RIDGE = 1e-9
+
+#: Smooth-skin weights below this are left out of the joint-motion step (their pull on the fit is
+#: below round-off, and the step divides by the weight).
+SKIN_MIN_WEIGHT = 1e-6
+
+#: Temporaries of the smooth-skin weight step, per chunk of vertices: bounds memory at any size.
+SKIN_CHUNK_BYTES = 64 * 2**20
+
+#: Joints a smooth-skin vertex's weights are solved over (its part and the nearest adjacent
+#: parts), at least the 4 influences kept. Horse gallop, 31 parts, 8 iterations: 6 candidates
+#: 1.664, 8 candidates 1.641, all adjacent parts (up to 21) no better, at 1.0x / 1.5x / 10x the time.
+SKIN_CANDIDATES = 6
+
+#: Weight / joint-motion alternations of the smooth skin (SSDR). Horse gallop, 31 parts, 6
+#: candidates: the error falls 5.64 (rigid) -> 2.04 after 3, 1.76 after 6, 1.66 after 8; each
+#: costs ~0.25 s there.
+SKIN_ITERATIONS = 8

@@ -69,3 +69,18 @@ def add_part_count_options(g) -> None:
     x.add_argument("--parts", type=positive_int, metavar="K", help="exactly K connected parts (refined method)")
     x.add_argument("--max-error", type=non_negative_error, metavar="E",
                    help="the fewest parts whose rigidity error (as in report.json) is at most E (refined method)")
+
+
+def add_skin_options(p) -> None:
+    """``--skin`` and ``--fps`` of a glTF export, on a parser or an argument group."""
+    p.add_argument("--skin", choices=("rigid", "smooth"), default="rigid",
+                   help="rigid: every vertex follows its part; smooth: up to 4 joints per vertex from its part and "
+                        "the adjacent ones, weights fitted to the animation (default rigid)")
+    p.add_argument("--fps", type=finite_float, default=30.0, help="frames per second of the keys, > 0 (default 30)")
+
+
+def add_export_options(p: argparse.ArgumentParser, what: str) -> None:
+    """``--export glb`` with ``--skin`` / ``--fps``, for ``segment`` and ``batch``."""
+    g = p.add_argument_group("rigged export (glTF)")
+    g.add_argument("--export", choices=("glb",), help=what)
+    add_skin_options(g)

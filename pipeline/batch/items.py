@@ -47,7 +47,7 @@ def _param_types() -> dict[str, type]:
 
 
 def make_params(values: dict, where: str = "parameters"):
-    """``(PipelineParams, parts)`` from flat parameter values (unset ones keep their defaults).
+    """``(PipelineParams, part_meshes)`` from flat parameter values (unset ones keep their defaults).
 
     Parameters
     ----------
@@ -127,6 +127,8 @@ class BatchItem:
         Also write ``parts/`` (``segment --part-meshes``).
     origin : str
         Where the item came from (command-line input or manifest entry), for messages.
+    export : tuple or None
+        ``("glb", skin, fps)``: also write ``animation.glb`` and ``export.json`` (``segment --export``).
     """
 
     name: str
@@ -135,6 +137,7 @@ class BatchItem:
     params: object
     part_meshes: bool = False
     origin: str = ""
+    export: tuple | None = None
 
     @property
     def read_arg(self):
