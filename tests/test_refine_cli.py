@@ -111,3 +111,16 @@ def test_batch_takes_the_part_options(capsys, tmp_path, creature):
     labels = np.load(item / "labels.npy")
     assert labels.max() + 1 == 5
     assert len(list((item / "parts").glob("part_*.ply"))) == 5
+
+
+def test_batch_method_paper_and_a_bad_manifest_method(capsys, tmp_path, creature):
+    out = tmp_path / "batch"
+    code, _, err = _run(capsys, "batch", creature[0], "-o", out, "-j", "0", "--method", "paper", "--target-faces", "2000")
+    assert code == 0, err
+    (item,) = [p for p in out.iterdir() if p.is_dir()]
+    report = json.loads((item / "report.json").read_text())
+    assert report["parameters"]["method"] == "paper" and report["part_count"]["history"] == []
+    man = tmp_path / "batch.toml"
+    man.write_text(f'[[item]]\ninput = "{creature[0]}"\nmethod = "best"\n')
+    code, _, err = _run(capsys, "batch", "--manifest", man, "-o", tmp_path / "bad", "-j", "0")
+    assert code == 2 and "method" in err.strip().splitlines()[-1]

@@ -53,7 +53,9 @@ def correspondence(horse, camel, cache):
 
 @pytest.fixture(scope="module")
 def horse_labels(horse):
-    return segment(horse.frames, horse.faces).labels
+    # The paper's Sec. 5 with the paper's parts (the figures below were measured with them; the
+    # refined default's parts give smooth 5.20 %, ratio 0.468 against plain).
+    return segment(horse.frames, horse.faces, method="paper").labels
 
 
 def errors(X, truth, diag):

@@ -86,11 +86,13 @@ def make_params(values: dict, where: str = "parameters"):
             ok = isinstance(value, bool)
         elif want is int:
             ok = isinstance(value, int) and not isinstance(value, bool)
+        elif want is str:
+            ok = isinstance(value, str)
         else:
             ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
             value = float(value) if ok else value
         if not ok:
-            raise InputError(where, f"{key} = {value!r}: expected {'a finite number' if want is float else want.__name__}")
+            raise InputError(where, f"{key} = {value!r}: expected {'a finite number' if want is float else 'a string' if want is str else want.__name__}")
         if key == "part_meshes":
             part_meshes = value
         elif key in seg_names:
