@@ -31,9 +31,9 @@ validator.validateBytes(data, {maxIssues: 100}).then(
 
 
 def validate(path: Path) -> dict:
-    """The Khronos validator's ``issues`` for ``path`` (installed by scripts/_env.sh)."""
+    """The Khronos validator's ``issues`` for ``path`` (installed by scripts/_client_tools.sh)."""
     tools = Path(os.environ.get("NEARRIGID_NODE_TOOLS", ROOT / ".venv" / "node_tools"))
-    assert (tools / "node_modules" / "gltf-validator").is_dir(), f"gltf-validator missing under {tools}: run scripts/_env.sh"
+    assert (tools / "node_modules" / "gltf-validator").is_dir(), f"gltf-validator missing under {tools}: run scripts/_client_tools.sh"
     proc = subprocess.run(["node", "-e", VALIDATE_JS, str(path)], capture_output=True, text=True, timeout=120,
                           env={**os.environ, "NODE_PATH": str(tools / "node_modules")})
     assert proc.returncode == 0, proc.stderr

@@ -53,7 +53,7 @@ def main(path, out, fps):
 
 
 def blender_python():
-    """The interpreter that has ``bpy``: ``$NEARRIGID_BLENDER_PYTHON``, else ``.venv/blender`` (scripts/_env.sh)."""
+    """The interpreter that has ``bpy``: ``$NEARRIGID_BLENDER_PYTHON``, else ``.venv/blender`` (scripts/_client_tools.sh)."""
     import os
     from pathlib import Path
 
@@ -74,7 +74,7 @@ def blender_playback(path, fps: float, workdir, timeout: float = 600) -> dict:
 
     python = blender_python()
     if not python.is_file():
-        raise RuntimeError(f"no Blender Python at {python}: run scripts/_env.sh (it installs bpy there)")
+        raise RuntimeError(f"no Blender Python at {python}: run scripts/_client_tools.sh (it installs bpy there)")
     fd, out = tempfile.mkstemp(suffix=".npz", dir=workdir)
     os.close(fd)
     root = Path(__file__).resolve().parents[2]
