@@ -4,8 +4,9 @@ Reads the source animation and the target mesh, finds the triangle correspondenc
 the same connectivity, Sumner's marker-driven one otherwise, cached on disk), segments the source
 into near-rigid parts unless ``plain``, runs :func:`nearrigid.transfer.transfer` (Lee et al.
 2006, Sec. 5, Eq. 9) and writes the result folder as a whole: built in ``OUTDIR.tmp-*`` beside it
-and renamed into place (an earlier result is replaced only with ``force``), so a failure or a
-rerun never leaves a mix of old and new frames:
+and swapped into place in one step by :func:`pipeline.io.atomic.replace_dir` (an earlier result
+is replaced only with ``force``), so a failure, a kill at any instant or a rerun never leaves a
+mix of old and new frames, nor no folder at all:
 
 ``OUTDIR/frames/<name>.obj`` (or ``OUTDIR/transferred.npz`` for an ``.npz`` source)
     The target in every source frame, in the target file's vertex and face order, named after the
@@ -23,8 +24,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import secrets
-import shutil
 import time
 from pathlib import Path
 from typing import Callable
@@ -36,7 +35,8 @@ from nearrigid import correspondence as corr
 from nearrigid import transfer as tr
 
 from .errors import InputError
-from .io.outputs import check_outdir, swap_in
+from .io.atomic import replace_dir, staging_dir
+from .io.outputs import check_outdir
 from .io.readers import read_animation, read_mesh
 
 log = logging.getLogger(__name__)
@@ -198,7 +198,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         ``outdir`` refused, before any work is done (nothing is written).
     """
     from .qa.palette import part_colors
-    from .io.writers import fsync_dir, write_animation, write_json, write_labels_txt, write_npy, write_ply
+    from .io.writers import write_animation, write_json, write_labels_txt, write_npy, write_ply
 
     t_start = time.perf_counter()
     timings: dict = {}
@@ -276,12 +276,9 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         fmt = "npz" if len(sources) == 1 and str(sources[0]).lower().endswith(".npz") else "obj"
     if fmt not in ("obj", "npz"):
         raise InputError(outdir, f"unknown output format {fmt!r}; expected 'obj' or 'npz'")
-    # Everything goes into a fresh folder beside OUTDIR, renamed into place at the end: a failure
+    # Everything goes into a fresh folder beside OUTDIR, swapped into place at the end: a failure
     # or a rerun never leaves a mix of old and new frames.
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / f"{final.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
-    os.mkdir(tmp)
-    try:
+    with staging_dir(final) as tmp:
         frames_name = "frames" if fmt == "obj" else "transferred.npz"
         written = write_animation(tmp / frames_name, frames, Ft, anim.frame_names, fmt=fmt)
         files = {"frames": str(outdir / frames_name), "n_frame_files": len(written)}
@@ -302,13 +299,8 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         report = _report(anim, target_mesh_path, plain, Vt, Ft, corr_info, seg_info, rotations, weights,
                          translation, fmt, files, timings)
         write_json(tmp / "report.json", report)
-        fsync_dir(tmp)
         check_outdir(outdir, inputs, force)  # again: the run may have taken minutes
-        swap_in(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    fsync_dir(final.parent)
+        replace_dir(tmp, final)
 
     log.info("transferred %d frames onto %s in %.2f s", anim.n_frames, target_mesh_path, timings["total"])
     return report

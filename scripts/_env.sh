@@ -6,8 +6,9 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
 PY="${PYTHON:-python3}"
 
-# open3d needs libusb at import time; OffscreenRenderer needs software Vulkan; the viewer test Xvfb.
-SYSTEM_PACKAGES=(libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers xvfb)
+# open3d needs libusb at import time; OffscreenRenderer needs software Vulkan; the viewer test Xvfb;
+# the fault-injection test strace.
+SYSTEM_PACKAGES=(libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers xvfb strace)
 missing=()
 for pkg in "${SYSTEM_PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || missing+=("$pkg")

@@ -23,6 +23,7 @@ from pipeline import batch
 from pipeline.batch import items as batch_items
 from pipeline.cli import main
 from pipeline.errors import InputError
+from pipeline.io.atomic import staging_dir
 from pipeline.io.outputs import REQUIRED_FILES, load_results
 from pipeline.io.writers import write_animation
 
@@ -286,10 +287,15 @@ def test_stale_temporary_folders_of_dead_runs_are_removed(data, tmp_path, capsys
     stale = out / f"two_bone.tmp-{dead.pid}-0123abcd"
     stale.mkdir(parents=True)
     (stale / "labels.npy").write_bytes(b"half")
-    live = out / f"two_bone.tmp-{os.getpid()}-89abcdef"  # a live process's: left alone
-    live.mkdir()
-    assert run(capsys, "batch", data / "two_bone.npz", "-o", out, "-j", "0", "-q")[0] == 0
-    assert not stale.exists() and live.exists()
+    # A live writer's folder (it holds the lock, as every writer does): left alone.
+    with staging_dir(out / "two_bone", cleanup=False) as live:
+        assert run(capsys, "batch", data / "two_bone.npz", "-o", out, "-j", "0", "-q")[0] == 0
+        assert not stale.exists() and live.exists()
+    # Unlocked, the same folder is a dead run's, whatever the PID in its name says.
+    unlocked = out / f"two_bone.tmp-{os.getpid()}-89abcdef"
+    unlocked.mkdir()
+    assert run(capsys, "batch", data / "two_bone.npz", "-o", out, "-j", "0", "-q", "--force")[0] == 0
+    assert not unlocked.exists() and leftovers(out) == []
 
 
 # ------------------------------------------------------------------------------ crashes inside items

@@ -58,7 +58,7 @@ from typing import Callable, Sequence
 from .executors import _cpus, _run_dask, _run_here, _run_local, worker_threads
 from .find import MESH_EXTENSIONS, find_animations
 from .items import MANIFEST_EXAMPLE, BatchItem, collect_items, make_params, read_manifest
-from .resume import HASH_VERSION, _remove_stale, item_files, item_hash, nearrigid_version, params_json, plan
+from .resume import HASH_VERSION, item_files, item_hash, nearrigid_version, params_json, plan
 from .summary import SUMMARY_NAME, SUMMARY_VERSION, BatchSummary, _Tracker, describe, summary_table
 from .task import THREAD_VARIABLES, ItemTask, _failed, classify_error, run_item
 
@@ -149,7 +149,6 @@ def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, sche
         elif entry["action"] == "fail":
             tracker.finished({**_failed(it.name, entry["error_kind"], entry["error"]), **base}, computed=False)
         else:
-            _remove_stale(outroot, it.name)
             tracker.outcomes[it.name] = {**base, "status": "pending", "reason": entry["reason"]}
             batch = {"name": it.name, **entry["hashes"], "inputs": list(it.inputs), "reference": it.reference,
                      "parts": it.parts, "nearrigid": nearrigid_version()}

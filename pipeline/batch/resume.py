@@ -12,9 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import re
-import shutil
 from pathlib import Path
 from typing import Sequence
 
@@ -107,33 +104,6 @@ def _recorded(outdir: Path) -> dict | None:
     if not files or not all((outdir / f).is_file() for f in files):
         return None
     return report
-
-
-def _remove_stale(outroot: Path, name: str) -> None:
-    """Delete ``<name>.tmp-PID-*`` / ``<name>.old-PID-*`` left by a killed run whose PID is gone.
-
-    Only this machine's processes can be checked: two batches writing one ``OUTROOT`` from
-    different machines at the same time are not supported.
-    """
-    pattern = re.compile(rf"{re.escape(name)}\.(tmp|old)-(\d+)-[0-9a-f]+")
-    try:
-        entries = list(os.scandir(outroot))
-    except OSError:
-        return
-    for e in entries:
-        m = pattern.fullmatch(e.name)
-        if not m:
-            continue
-        pid = int(m.group(2))
-        try:
-            os.kill(pid, 0)
-            continue  # still running (or another user's): leave it
-        except ProcessLookupError:
-            pass
-        except PermissionError:
-            continue
-        shutil.rmtree(e.path, ignore_errors=True)
-        log.info("removed %s left by an interrupted run", e.path)
 
 
 def plan(items: Sequence[BatchItem], outroot, force: bool = False, threads: int = 4) -> list[dict]:

@@ -48,6 +48,7 @@ class _Tracker:
         self.computed = 0
         self.save_interval = save_interval
         self._saved = 0.0
+        self._recovered = False
         self._bar_drawn = False
         self._drawn_at = 0.0
 
@@ -148,10 +149,14 @@ class _Tracker:
         }
 
     def save(self):
+        from ..io.atomic import recover
         from ..io.writers import write_json
 
         self._saved = time.monotonic()
         try:
+            if not self._recovered:  # a killed batch may have left batch-summary.json.tmp-* behind
+                self._recovered = True
+                recover(self.outroot / SUMMARY_NAME)
             write_json(self.outroot / SUMMARY_NAME, self.summary())
         except OSError as exc:
             log.warning("could not write %s (%s)", self.outroot / SUMMARY_NAME, exc)

@@ -37,12 +37,13 @@ Files in ``OUTDIR``
 
 Atomicity
 ---------
-Everything is written into a fresh ``OUTDIR.tmp-<pid>-<hex>`` beside ``OUTDIR`` and renamed into
-place at the end. With ``force`` an existing ``OUTDIR`` is first renamed to
-``OUTDIR.old-<pid>-<hex>``, the new folder renamed in, and only then the old one deleted: a failure
-before the swap leaves the old results untouched, a crash never leaves a half-written ``OUTDIR``
-(at worst, between the two renames, the old results sit in the ``.old-`` folder). Inputs are only
-ever read.
+Everything is written into a fresh, locked ``OUTDIR.tmp-<pid>-<hex>`` beside ``OUTDIR`` and put
+in place by :func:`pipeline.io.atomic.replace_dir`: on Linux one ``renameat2(RENAME_EXCHANGE)``
+swaps it with an existing ``OUTDIR`` and the old results are deleted afterwards, so at every
+instant ``OUTDIR`` holds the old complete results or the new ones, whenever the process is
+killed. A failure before the swap leaves the old results untouched. Siblings left by a killed
+run are cleaned up (or a moved-aside ``OUTDIR.old-*`` restored) by the next run, which says so in
+one line (:func:`pipeline.io.atomic.recover`). Inputs are only ever read.
 """
 
 from __future__ import annotations
@@ -51,9 +52,6 @@ import glob
 import json
 import logging
 import os
-import re
-import secrets
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,7 +62,7 @@ import nearrigid
 
 from ..errors import InputError
 from ..report import build_report
-from .writers import fsync_dir as _fsync_dir
+from .atomic import replace_dir, staging_dir
 from .writers import write_json, write_labels_txt, write_npy, write_npz, write_ply
 
 log = logging.getLogger(__name__)
@@ -264,38 +262,6 @@ def _write_all(folder: Path, anim, result, params, parts: bool) -> tuple[list[st
     return files, colors, vertex_part
 
 
-def _warn_leftovers(parent: Path, name: str) -> None:
-    pattern = re.compile(rf"{re.escape(name)}\.(tmp|old)-\d+-[0-9a-f]+")
-    try:
-        stale = [e.name for e in os.scandir(parent) if pattern.fullmatch(e.name)]
-    except OSError:
-        return
-    if stale:
-        log.warning("%s: %s left by an interrupted run (safe to delete once no run is writing %s)",
-                    parent, ", ".join(sorted(stale)), name)
-
-
-def swap_in(tmp: Path, target: Path) -> None:
-    """Rename ``tmp`` onto ``target``; an existing ``target`` is moved aside first, deleted last."""
-    if not target.exists():
-        os.rename(tmp, target)
-        return
-    if not any(os.scandir(target)):
-        os.rmdir(target)
-        os.rename(tmp, target)
-        return
-    old = target.parent / f"{target.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
-    os.rename(target, old)
-    try:
-        os.rename(tmp, target)
-    except BaseException:
-        os.rename(old, target)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
-    if old.exists():
-        log.warning("could not delete the previous results in %s", old)
-
-
 def write_results(outdir, anim, result, params, parts: bool = False, force: bool = False,
                   extra_report: dict | None = None, inputs=None) -> Path:
     """Write a segmentation's result folder atomically (see the module docstring for the files).
@@ -338,27 +304,17 @@ def write_results(outdir, anim, result, params, parts: bool = False, force: bool
     extra = dict(extra_report or {})
     extra_timings = dict(extra.pop("timings", {}) or {})
 
-    parent = target.parent
-    parent.mkdir(parents=True, exist_ok=True)
-    _warn_leftovers(parent, target.name)
-    tmp = parent / f"{target.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
     t0 = time.perf_counter()
-    os.mkdir(tmp)
-    try:
+    with staging_dir(target) as tmp:
         files, colors, vertex_part = _write_all(tmp, anim, result, params, parts)
         timings = {**extra_timings, **result.timings, "write": time.perf_counter() - t0}
         report = build_report(anim, result, params, timings, colors=colors, vertex_part=vertex_part)
         report.update(extra)
         report["outputs"] = {"dir": str(target), "files": ["report.json"] + files}
         write_json(tmp / "report.json", report)
-        _fsync_dir(tmp)
         # Checked again: the run may have taken minutes since the caller's first check.
         check_outdir(outdir, inputs, force)
-        swap_in(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    _fsync_dir(parent)
+        replace_dir(tmp, target)
     log.info("wrote %s (%d files) in %.2f s", target, len(files) + 1, time.perf_counter() - t0)
     return target
 

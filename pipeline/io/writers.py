@@ -1,21 +1,20 @@
 """Write results atomically: a reader never sees a half-written file.
 
-Every writer goes through :func:`atomic_open`: the data goes to a temporary file next to the
-target (same folder, so the same file system), is flushed and ``fsync``-ed, and only then
-``os.replace``-d onto the target name; on any error the temporary file is removed and the target
-is left as it was (absent, or its old complete content). Inputs are never modified. Missing
+Every writer goes through :func:`atomic_open` (:func:`pipeline.io.atomic.atomic_file`): the data
+goes to a locked temporary file ``NAME.tmp-PID-HEX`` next to the target (same folder, so the same
+file system), is flushed and ``fsync``-ed, and only then ``os.replace``-d onto the target name; on
+any error the temporary file is removed and the target is left as it was (absent, or its old
+complete content). Inputs are never modified. Missing
 parent folders are created. Output problems (disk full, no permission) raise ``OSError``.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import math
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -23,63 +22,13 @@ import numpy as np
 from nearrigid import _validate
 
 from ..errors import InputError
+from .atomic import atomic_file, fsync_dir
 from .readers import order_frames
 
 log = logging.getLogger(__name__)
 
-# mkstemp creates files 0600; published files get the usual mode (0666 minus the umask).
-_UMASK = os.umask(0)
-os.umask(_UMASK)
-
-
-def fsync_dir(folder: Path) -> None:
-    # Makes the rename itself durable; not possible on every platform / file system.
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-@contextlib.contextmanager
-def atomic_open(path, mode: str = "wb"):
-    """Open a temporary file that replaces ``path`` when the ``with`` block ends without error.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        The final file.
-    mode : {"wb", "w"}
-        Binary, or text (UTF-8, ``\\n`` line ends).
-
-    Yields
-    ------
-    file object
-        Write to it; do not close it.
-    """
-    if mode not in ("wb", "w"):
-        raise ValueError(f"mode: expected 'wb' or 'w', got {mode!r}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        kwargs = {} if mode == "wb" else {"encoding": "utf-8", "newline": "\n"}
-        with os.fdopen(fd, mode, **kwargs) as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    fsync_dir(path.parent)
+#: Every file writer below goes through this one (see :mod:`pipeline.io.atomic`).
+atomic_open = atomic_file
 
 
 def atomic_write_bytes(path, data: bytes) -> Path:
