@@ -93,3 +93,28 @@ def test_degenerate_face_borrows_nearest_good_gradient():
     adjacent = {tuple(p) for p in g.pairs.tolist()}
     for f in (3, 4):
         assert tuple(sorted((f, int(donor[f])))) in adjacent
+
+
+def test_eq4_takes_the_max_over_three_or_more_frames_hand_computed():
+    """Two triangles on a hinge; the second turns about the shared edge by 0.3, 0.9, 0.5 rad.
+
+    Each face's deformation gradient is its rotation (the first stays the identity), so
+    ``||M_1 - M_2||_F^2 = ||I - R_x(theta)||_F^2 = 4 (1 - cos theta)`` and the centroids are
+    ``2/3`` apart: ``D = max_t 4 (1 - cos theta_t) / (2/3) = 6 (1 - cos 0.9)`` (the middle frame,
+    neither the first nor the last).
+    """
+    V0 = np.array([[0.0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -1, 0]])
+    F = np.array([[0, 1, 2], [1, 0, 3]])
+    frames = [V0]
+    for theta in (0.3, 0.9, 0.5):
+        X = V0.copy()
+        X[3] = [0.5, -np.cos(theta), -np.sin(theta)]
+        frames.append(X)
+    frames = np.stack(frames)
+    g = dual_graph(V0, F)
+    np.testing.assert_allclose(g.geod, [2.0 / 3.0], rtol=1e-12)
+    D = deformation_distance(frames, F, g)
+    np.testing.assert_allclose(D, [6.0 * (1.0 - np.cos(0.9))], rtol=1e-9)
+    # Frame order does not matter (a max), and streaming the frames gives the same value.
+    np.testing.assert_allclose(deformation_distance(frames[[0, 3, 1, 2]], F, g), D, rtol=1e-12)
+    np.testing.assert_allclose(deformation_distance(iter(frames), F, g), D, rtol=1e-12)

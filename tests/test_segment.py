@@ -131,8 +131,10 @@ def test_messy_mesh_segments_every_component_without_nan(two_bone, chain):
     assert seg.labels.shape == (len(F),)
     g = dual_graph(X[0], F)
     _, comp = g.components()
-    for c in np.unique(comp):
-        assert len(np.unique(seg.labels[comp == c])) >= 1
+    # No part spans the two bodies, and each body is cut at its joints (two_bone: 2, chain: 4).
+    body = comp[np.arange(len(F))] == comp[0]
+    assert not np.intersect1d(seg.labels[body], seg.labels[~body]).size
+    assert len(np.unique(seg.labels[body])) >= 2 and len(np.unique(seg.labels[~body])) >= 3
     # The two real components keep their own parts: no label spans both.
     comp_of_label = [np.unique(comp[seg.labels == k]) for k in range(seg.n_parts)]
     assert all(len(c) == 1 for c in comp_of_label)
