@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from nearrigid.synthetic import articulated_animation
 from pipeline.cli import main
@@ -24,6 +25,26 @@ def test_transfer_command_onto_a_same_connectivity_target(tmp_path, capsys):
     # Frame 0 reproduces the target's own rest pose up to translation.
     d = produced.frames[0] - V_t
     np.testing.assert_allclose(d - d.mean(axis=0), 0.0, atol=1e-6 * np.ptp(V_t))
+
+
+@pytest.mark.parametrize("plain", [True, False])
+def test_transfer_onto_a_uniformly_scaled_copy_scales_every_frame(tmp_path, capsys, plain):
+    """Gradients of a target ``s * rest`` equal the source's, so every transferred frame is ``s``
+    times the source frame, up to a translation (uniform scaling commutes with the rotations)."""
+    anim = articulated_animation("chain", n_frames=5, target_faces=800)
+    src = tmp_path / "src.npz"
+    np.savez(src, frames=anim.frames, faces=anim.faces)
+    target = tmp_path / "target.obj"
+    write_obj(target, 2.0 * anim.frames[0] + np.array([5.0, 0, 0]), anim.faces)
+    out = tmp_path / "out"
+    args = ["transfer", str(src), "--target", str(target), "-o", str(out), "--quiet"] + (["--plain"] if plain else [])
+    assert main(args) == 0
+    produced = read_animation(out / "transferred.npz").frames
+    want = 2.0 * anim.frames
+    d = (produced - produced.mean(axis=1, keepdims=True)) - (want - want.mean(axis=1, keepdims=True))
+    np.testing.assert_allclose(d, 0.0, atol=1e-6 * np.ptp(want))
+    # The source really moves: a transfer that returned the rest pose would fail above.
+    assert np.abs(anim.frames[-1] - anim.frames[0]).max() > 0.1 * np.ptp(anim.frames[0])
 
 
 def test_transfer_command_reports_a_missing_target_in_one_line(tmp_path, capsys):

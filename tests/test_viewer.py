@@ -84,14 +84,29 @@ def test_no_display_is_one_clear_error(two_bone, monkeypatch):
     assert v.vis is None
 
 
-def test_key_help_lists_every_key():
-    for _, names, method, what in KEYS:
-        assert names in KEY_HELP and what in KEY_HELP
+#: GLFW key codes (glfw3.h): printable keys are their upper-case ASCII code.
+GLFW = {"space": 32, "right": 262, "left": 263, "esc": 256, **{c: ord(c.upper()) for c in "nphbfcq"}}
+
+
+def test_every_key_code_is_the_glfw_code_of_the_key_it_is_listed_as():
+    for codes, names, method, _ in KEYS:
+        assert sorted(codes) == sorted(GLFW[n] for n in names.split(" / ")), names
         assert callable(getattr(AnimationViewer, method))
     codes = [c for codes, *_ in KEYS for c in codes]
     assert len(codes) == len(set(codes))
-    for key in ("space", "n", "p", "b", "h", "f", "c"):
-        assert any(key in names.split(" / ") for _, names, _, _ in KEYS), key
+
+
+def test_key_help_text_as_the_user_reads_it():
+    lines = KEY_HELP.splitlines()
+    assert lines[0] == "keys:"
+    assert lines[1:] == ["  space      play / pause the animation",
+                         "  n / right  next frame",
+                         "  p / left   previous frame",
+                         "  b          part boundaries as lines on / off",
+                         "  h          deformation heat map (each face's largest D_ij) / part colours",
+                         "  f          feature faces on / off",
+                         "  c          coarse / original mesh",
+                         "  q / esc    close the window"]
 
 
 # ----------------------------------------------------------------------------- real window
