@@ -118,3 +118,15 @@ def test_eq4_takes_the_max_over_three_or_more_frames_hand_computed():
     # Frame order does not matter (a max), and streaming the frames gives the same value.
     np.testing.assert_allclose(deformation_distance(frames[[0, 3, 1, 2]], F, g), D, rtol=1e-12)
     np.testing.assert_allclose(deformation_distance(iter(frames), F, g), D, rtol=1e-12)
+
+
+def test_deformation_distance_reports_progress_frame_by_frame():
+    V, F = _strip()
+    frames = np.stack([V, V * 1.1, V * 1.2])
+    g = dual_graph(V, F)
+    calls = []
+    deformation_distance(frames, F, g, progress=lambda t, total: calls.append((t, total)))
+    assert calls == [(1, 3), (2, 3), (3, 3)]
+    calls.clear()
+    deformation_distance(iter(frames), F, g, progress=lambda t, total: calls.append((t, total)))
+    assert calls == [(1, None), (2, None), (3, None)]

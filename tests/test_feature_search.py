@@ -80,3 +80,19 @@ def test_pockets_become_features_once_stop_area_admits_them():
     feats = _search(V, F, graph, W, D, M, stop_area=0.9 * one_pocket)
     assert len(feats.faces) == 2 + pocket.sum() // 2
     assert pocket[feats.faces].sum() == pocket.sum() // 2
+
+
+def test_thickness_is_area_over_boundary_length():
+    import warnings
+
+    from nearrigid.features import _thickness
+
+    V, F, cx, cy = _grid(8, 8)
+    graph = dual_graph(V, F)
+    block = np.flatnonzero((cx >= 2) & (cx < 5) & (cy >= 1) & (cy < 4))  # 3 x 3 unit cells
+    np.testing.assert_allclose(_thickness(graph, block), 9.0 / 12.0, rtol=1e-12)
+    strip = np.flatnonzero(cx == 0)  # 1 x 8 on the border: only 8 inner edges bound it
+    np.testing.assert_allclose(_thickness(graph, strip), 8.0 / 8.0, rtol=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no division by a zero length: nothing bounds the whole mesh
+        assert _thickness(graph, np.arange(len(F))) == np.inf

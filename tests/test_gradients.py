@@ -103,3 +103,11 @@ def test_a_different_affine_map_per_face_is_recovered_on_each_face():
     Me = np.einsum("fab,fkb->fka", M[1], e)
     np.testing.assert_allclose(Me, np.einsum("fab,fkb->fka", A, e), atol=1e-9)
     np.testing.assert_allclose(M[2], S, atol=1e-9)
+
+
+def test_a_lone_reference_pose_has_identity_gradients():
+    # One frame is allowed: its gradients (relative to itself) are the identity.
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    F = np.array([[0, 1, 2], [0, 3, 1]])
+    M = deformation_gradients(V[None], F)
+    np.testing.assert_allclose(M, np.broadcast_to(np.eye(3), (1, 2, 3, 3)), atol=1e-12)
