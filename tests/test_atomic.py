@@ -107,3 +107,11 @@ def test_staging_dir_removes_its_folder_when_the_block_fails(tmp_path):
             (tmp / "half").write_text("x")
             raise RuntimeError
     assert list(tmp_path.iterdir()) == []
+
+
+def test_without_advisory_locks_the_pid_in_the_name_decides(tmp_path, monkeypatch):
+    monkeypatch.setattr(atomic, "_try_lock", lambda fd: None)  # as on Windows
+    dead = _folder(tmp_path / f"out.tmp-{_dead_pid()}-0d0d0d0d", "dead")
+    live = _folder(tmp_path / f"out.tmp-{os.getpid()}-0e0e0e0e", "ours")
+    atomic.recover(tmp_path / "out")
+    assert not dead.exists() and live.exists()

@@ -132,12 +132,12 @@ def fsync_dir(folder) -> None:
 # ------------------------------------------------------------------------------ locks
 
 
-def _try_lock(fd: int) -> bool:
-    """Exclusive non-blocking ``flock`` on ``fd``; True on success (always True without fcntl)."""
+def _try_lock(fd: int) -> bool | None:
+    """Exclusive non-blocking ``flock`` on ``fd``: True on success, False if held, None without fcntl."""
     try:
         import fcntl
     except ImportError:  # Windows: no advisory locks; the PID in the name is the only guard
-        return True
+        return None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
@@ -147,10 +147,14 @@ def _try_lock(fd: int) -> bool:
     return True
 
 
-def _open_locked(path) -> int | None:
-    """An fd of ``path`` (file or folder) holding its exclusive lock, or None if someone else holds it."""
+def _open_locked(path, pid: int) -> int | None:
+    """An fd of ``path`` (file or folder) holding its exclusive lock, or None if a live writer has it.
+
+    Without ``fcntl`` the writer counts as alive while a process with ``pid`` exists.
+    """
     fd = os.open(path, os.O_RDONLY)
-    if _try_lock(fd):
+    got = _try_lock(fd)
+    if got or (got is None and not _pid_alive(pid)):
         return fd
     os.close(fd)
     return None
@@ -211,7 +215,7 @@ def recover(dest) -> list[str]:
     for name, kind, pid in found:
         path = os.path.join(dest.parent, name)
         try:
-            fd = _open_locked(path)
+            fd = _open_locked(path, pid)
         except FileNotFoundError:  # another run cleaned it up meanwhile
             continue
         except OSError:  # cannot be opened (no permission): fall back on the PID in the name
