@@ -8,7 +8,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _validate
+from .constants import AREA_TIE_RTOL
 from .rotations import closest_rotation
+from .unit_frame import unit_frame
 
 
 @dataclass(frozen=True)
@@ -41,19 +43,23 @@ def vertex_labels(V, F, labels) -> np.ndarray:
     Returns
     -------
     (n,) int64
-        For every vertex the part whose incident faces have the largest total area; ties (and
-        vertices touched only by zero-area faces) go to the lowest part number. Unreferenced
-        vertices get ``-1``.
+        For every vertex the part whose incident faces have the largest total area; ties (sums
+        within ``AREA_TIE_RTOL`` of the largest face area, so that round-off does not decide,
+        and vertices touched only by zero-area faces) go to the lowest part number.
+        Unreferenced vertices get ``-1``.
 
     Notes
     -----
     Vertices on a boundary belong to several parts; a per-vertex rigid motion (the Kavan et al.
     2010 error, :func:`rigidity_error`) must pick one. Summed area, not the single largest face,
-    so that the choice does not depend on how the boundary is triangulated.
+    so that the choice does not depend on how the boundary is triangulated. Areas are measured
+    in the unit frame of ``V`` (:func:`nearrigid.unit_frame.unit_frame`): any finite units work,
+    and the same mesh in other units gets the same parts.
     """
     F = np.asarray(F, dtype=np.int64)
     lab = np.asarray(labels, dtype=np.int64)
-    tri = np.asarray(V, dtype=np.float64)[F]
+    V = np.asarray(V, dtype=np.float64)
+    tri = unit_frame(V).to_unit(V)[F]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     n = len(V)
     corner_v = F.ravel()
@@ -72,6 +78,9 @@ def vertex_labels(V, F, labels) -> np.ndarray:
         cv, cl, ca = cv[order], cl[order], ca[order]
         start = np.flatnonzero(np.r_[True, (cv[1:] != cv[:-1]) | (cl[1:] != cl[:-1])])
         pv, pl, pa = cv[start], cl[start], np.add.reduceat(ca, start)
+        top = area.max()
+        if top > 0:  # equal sums of a regular grid differ by round-off, which must not decide
+            pa = np.round(pa / (top * AREA_TIE_RTOL))
         # Per vertex: largest summed area first, then lowest part; first of each vertex wins.
         best = np.lexsort((pl, -pa, pv))
         pv, pl = pv[best], pl[best]
@@ -110,9 +119,22 @@ def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
     R : (K, T, 3, 3) float64
         Rotations (det +1) with ``x_t ~= R x_0 + t``.
     t : (K, T, 3) float64
+        In the units of ``frames``.
+
+    Notes
+    -----
+    Fitted in the unit frame of ``frames[0]`` (:func:`nearrigid.unit_frame.unit_frame`): the
+    cross-covariances are sums of products of coordinates, which overflow at 1e160 and
+    underflow at 1e-160.
     """
     X = np.asarray(frames, dtype=np.float64)
-    vp = np.asarray(vertex_part, dtype=np.int64)
+    frame = unit_frame(X[0])
+    R, t = _fit_rigid_motions(frame.to_unit(X), np.asarray(vertex_part, dtype=np.int64), n_parts)
+    return R, frame.translations_from_unit(R, t)
+
+
+def _fit_rigid_motions(X, vp, n_parts):
+    """:func:`fit_rigid_motions` in the coordinates given."""
     K = int(vp.max()) + 1 if n_parts is None else int(n_parts)
     T, n, _ = X.shape
     P = X[0]
@@ -175,6 +197,12 @@ def piecewise_rigid_error(frames, vertex_part, n_parts: int | None = None, *, mo
     R, trans = fit_rigid_motions(X, vp, K) if motions is None else motions
     if np.shape(R) != (K, T, 3, 3) or np.shape(trans) != (K, T, 3):
         raise _validate.InputError(f"motions: expected R {(K, T, 3, 3)} and t {(K, T, 3)}, got {np.shape(R)} and {np.shape(trans)}")
+    # Residuals in the unit frame of the reference: the same ratio to the diagonal, no overflow.
+    # Fitted motions take the same path as given ones (input units, then back), so passing
+    # fit_rigid_motions' result gives exactly the same error.
+    frame = unit_frame(X[0])
+    X = frame.to_unit(X)
+    trans = frame.translations_to_unit(R, trans)
     part = vp[use]
     # Vertices grouped by part: one (3, 3) motion per run instead of an (n, 3, 3) gather per
     # frame. Squared residuals are accumulated per vertex in frame order.
