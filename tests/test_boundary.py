@@ -42,3 +42,24 @@ def test_smoothing_straightens_the_cut_onto_the_joint_rings(shape, blend):
     assert dist_s <= 0.6 * edge
     # Unsmoothed: the clustering's ragged boundary is measurably longer.
     assert cut_r >= 1.1 * cut_s
+
+
+def _chain_cut(cap):
+    from nearrigid.boundary import _min_cut
+
+    n = len(cap) + 1
+    a = np.arange(n - 1)
+    return _min_cut(n, a, a + 1, np.asarray(cap, dtype=np.float64), 0, n - 1)
+
+
+def test_min_cut_of_a_chain_is_its_weakest_edge_at_any_capacity_scale():
+    # Capacities are rescaled to integers before scipy's maximum_flow: the largest one maps to
+    # MAXFLOW_CAPACITY_SCALE, whatever the units.
+    for s in (1e-6, 1.0, 1e6):
+        np.testing.assert_array_equal(_chain_cut(s * np.array([3.0, 2.0, 1.0])), [True, True, True, False])
+        np.testing.assert_array_equal(_chain_cut(s * np.array([1.0, 2.0, 3.0])), [True, False, False, False])
+
+
+def test_min_cut_keeps_capacities_that_round_to_zero_cheapest():
+    # 2.5e-5 of the largest rounds to 2 units, 1e-9 to 0, kept at 1 (not 0: an edge must stay an edge).
+    np.testing.assert_array_equal(_chain_cut([1.0, 2.5e-5, 1e-9]), [True, True, True, False])
