@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -42,7 +43,7 @@ def main() -> None:
                 survivors[module].append(name)
     notes = ROOT / "scripts" / "mutation_notes.txt"
     lines = ["# Mutation testing of nearrigid/ (mutmut 3, fast tests)", "",
-             f"Command: `scripts/mutation --timeout {args.timeout}`; wall time {args.seconds} s on the shared 2-core "
+             f"Command: `scripts/mutation --timeout {args.timeout} 'nearrigid.gradients*' 'nearrigid.dual_graph*' 'nearrigid.boundary*' 'nearrigid.features*' 'nearrigid.clustering*'` (the core modules first; the other modules' figures come from an earlier 18-minute pass over all of nearrigid/); wall time {args.seconds} s on the shared 2-core "
              f"machine; mutmut exit code {args.rc}" + (" (cut by the timeout: partial)" if args.rc in (124, 130) else ""),
              "", "| module | killed | survived | score | not run | no covering test | timeout / other |",
              "|---|---|---|---|---|---|---|"]
@@ -54,7 +55,7 @@ def main() -> None:
     lines += ["", "## Surviving mutants of the core modules", ""]
     for module in CORE:
         for name in survivors.get(module, []):
-            diff = subprocess.run(["mutmut", "show", name], cwd=ROOT, capture_output=True, text=True).stdout
+            diff = subprocess.run([sys.executable, "-m", "mutmut", "show", name], cwd=ROOT, capture_output=True, text=True).stdout
             lines += [f"### {name}", "```diff", diff.strip(), "```", ""]
     if notes.is_file():
         lines += ["## Notes (equivalent mutants, explained)", "", notes.read_text()]
