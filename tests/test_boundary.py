@@ -31,8 +31,9 @@ def test_smoothing_straightens_the_cut_onto_the_joint_rings(shape, blend):
     improve.
     """
     anim = articulated_animation(shape, n_frames=12, target_faces=3000, blend=blend, n_bones=4)
-    smooth = segment(anim.frames, anim.faces, SegmentParams(smooth=True))
-    rough = segment(anim.frames, anim.faces, SegmentParams(smooth=False))
+    # The paper's Sec. 3.4 itself: the refinement after it would move both boundaries.
+    smooth = segment(anim.frames, anim.faces, SegmentParams(smooth=True), method="paper")
+    rough = segment(anim.frames, anim.faces, SegmentParams(smooth=False), method="paper")
     assert smooth.labels.max() == rough.labels.max() == anim.face_parts.max()
     cut_s, joint, dist_s, edge = _boundary(anim, smooth.labels)
     cut_r, _, _, _ = _boundary(anim, rough.labels)
