@@ -48,6 +48,39 @@ SMALL_PART_FRACTION = 0.25
 #: ``sqrt(stop_area * area)``: a ring along a joint, not a near-rigid piece of a bending tail.
 BAND_THICKNESS = 0.5
 
+#: Weight of the refinement's boundary term (``nearrigid.refine``), dimensionless: a cut of length
+#: ``sqrt(area)`` costs as much as raising the squared rigidity error (per mille) by this much.
+REFINE_LAMBDA = 0.5
+
+#: Weight of the deformation factor in the refinement's boundary weight ``c_ij`` (Eq. 8 style).
+REFINE_ALPHA = 0.5
+
+#: How far a part may grow in one expansion sweep, as a fraction of ``sqrt(area)``.
+REFINE_REACH = 0.05
+
+#: Rounds of (rigid fits, expansion sweeps), and sweeps per round.
+REFINE_MAX_ITERATIONS = 4
+REFINE_MAX_SWEEPS = 2
+
+#: A move is kept if it lowers the energy by more than this relative amount (round-off guard).
+REFINE_RTOL = 1e-12
+
+#: Parts (largest data term first) whose split is tried at each split step.
+SPLIT_CANDIDATES = 4
+
+#: Fit / binary-cut rounds inside a part being split.
+SPLIT_ITERATIONS = 4
+
+#: Refinement rounds after each split or merge (a full refinement follows the last step).
+SPLIT_MERGE_STEP_ITERATIONS = 2
+
+#: Default part count: a split is made if it lowers the refinement energy by more than this, a
+#: merge if it raises it by less (the energy's data term is about the squared rigidity error).
+SPLIT_MERGE_PART_COST = 0.5
+
+#: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
+SPLIT_OVERSHOOT = 0.2
+
 #: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
 #: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ
 #: by round-off, which must not decide, or the same mesh in other units gets other rigid fits.

@@ -67,7 +67,7 @@ def _file_digest(path: Path) -> tuple[int, str]:
 def params_json(item: BatchItem) -> str:
     """Canonical JSON of everything besides the input bytes that decides an item's results."""
     fields = {"hash_version": HASH_VERSION, "nearrigid": nearrigid_version(),
-              "parameters": item.params.to_dict(), "parts": bool(item.parts),
+              "parameters": item.params.to_dict(), "part_meshes": bool(item.part_meshes),
               "reference": Path(item.reference).name if item.reference else None}
     if getattr(item, "export", None):  # absent otherwise: results without an export keep their hash
         fields["export"] = list(item.export)

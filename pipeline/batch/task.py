@@ -27,7 +27,7 @@ class ItemTask:
     inputs: tuple
     reference: str | None
     params: object
-    parts: bool
+    part_meshes: bool
     outdir: str
     batch: dict  # recorded in report.json: name, hashes, inputs
     command: tuple = ()
@@ -103,7 +103,7 @@ def run_item(task: ItemTask) -> dict:
 
             _, skin, fps = task.export
             also = export_into_results(anim, skin, fps)
-        write_results(task.outdir, anim, result, task.params, parts=task.parts, force=True, inputs=inputs,
+        write_results(task.outdir, anim, result, task.params, part_meshes=task.part_meshes, force=True, inputs=inputs,
                       extra_report={"timings": {"read": t_read}, "command": list(task.command),
                                     "batch": dict(task.batch)}, also=also)
         out.update(status="done", n_parts=int(result.n_parts), rigidity_error=float(result.rigidity.overall))
