@@ -2,25 +2,17 @@
 
 from __future__ import annotations
 
-import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-def _shared_data() -> Path:
-    """``$NEARRIGID_DATA``, else ``shared/data`` beside the clone or beside a folder above it
-    (worktrees under ``wt/``)."""
-    if os.environ.get("NEARRIGID_DATA"):
-        return Path(os.environ["NEARRIGID_DATA"])
-    root = Path(__file__).resolve().parents[1]
-    for up in root.parents:
-        if (up / "shared" / "data").is_dir():
-            return up / "shared" / "data"
-    return root.parent / "shared" / "data"
+# The benchmarks and the tests look for the shared animations the same way.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+from benchlib import default_data  # noqa: E402
 
-
-SHARED_DATA = _shared_data()
+SHARED_DATA = default_data()
 
 
 def random_rotation(rng) -> np.ndarray:
