@@ -30,6 +30,8 @@ class DemBonesModel:
 
     Attributes
     ----------
+    rest : (n, 3) float64
+        The rest pose the transforms apply to.
     weights : (n, B) float64
         Skinning weights of every vertex (rows sum to 1; one 1 per row when rigid).
     transforms : (T, B, 3, 4) float64
@@ -38,6 +40,7 @@ class DemBonesModel:
         Wall time of the solve alone.
     """
 
+    rest: np.ndarray
     weights: np.ndarray
     transforms: np.ndarray
     seconds: float
@@ -56,9 +59,12 @@ class DemBonesModel:
 
     def positions(self) -> np.ndarray:
         """(T, n, 3) float64: the skin's reconstruction of every frame (linear blend skinning)."""
-        X0 = np.asarray(self._rest)
-        per_bone = np.einsum("tbij,vj->tbvi", self.transforms[..., :3], X0) + self.transforms[:, :, None, :, 3]
-        return np.einsum("vb,tbvi->tvi", self.weights, per_bone)
+        T = self.transforms.shape[0]
+        out = np.zeros((T, len(self.rest), 3))
+        for b in np.flatnonzero(self.weights.any(axis=0)):  # per bone: O(T n) memory, not O(T B n)
+            A, shift = self.transforms[:, b, :, :3], self.transforms[:, b, :, 3]
+            out += self.weights[:, b, None] * (np.einsum("tij,vj->tvi", A, self.rest) + shift[:, None, :])
+        return out
 
 
 def _import():
@@ -99,9 +105,7 @@ def solve(frames, faces, bones: int, *, max_influences: int = 1, iterations: int
     seconds = time.perf_counter() - t0
     W = np.ascontiguousarray(np.asarray(result.weights, dtype=np.float64).T)  # (n, B)
     M = np.asarray(result.transforms, dtype=np.float64)[:, :, :3, :]           # (T, B, 3, 4)
-    model = DemBonesModel(weights=W, transforms=M, seconds=seconds)
-    object.__setattr__(model, "_rest", X[0].copy())
-    return model
+    return DemBonesModel(rest=X[0].copy(), weights=W, transforms=M, seconds=seconds)
 
 
 def lbs_error(frames, model: DemBonesModel) -> float:
