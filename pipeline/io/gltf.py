@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .writers import atomic_write_bytes
+from .atomic import atomic_file
 
 _MAGIC, _JSON, _BIN = 0x46546C67, 0x4E4F534A, 0x004E4942
 _FLOAT, _UBYTE, _USHORT, _UINT = 5126, 5121, 5123, 5125
@@ -213,8 +213,15 @@ def glb_bytes(rest, faces, joints, weights, parents, joint_positions, rotations,
 
 
 def write_glb(path, *args, **kwargs) -> Path:
-    """:func:`glb_bytes` written atomically to ``path``. Returns the path."""
-    return atomic_write_bytes(path, glb_bytes(*args, **kwargs))
+    """:func:`glb_bytes` written atomically to ``path``. Returns the path.
+
+    Through :func:`pipeline.io.atomic.atomic_file` with ``cleanup``: a ``NAME.tmp-*`` left beside
+    ``path`` by a killed export is removed first.
+    """
+    data = glb_bytes(*args, **kwargs)
+    with atomic_file(path, "wb", cleanup=True) as f:
+        f.write(data)
+    return Path(path)
 
 
 # ------------------------------------------------------------------------------------ reading
