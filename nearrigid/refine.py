@@ -23,11 +23,14 @@ from .clustering import merge_islands
 from .constants import REFINE_ALPHA, REFINE_LAMBDA, REFINE_MAX_ITERATIONS, REFINE_MAX_SWEEPS, REFINE_REACH, REFINE_RTOL
 from .dual_graph import DualGraph, dual_graph, robust_mean
 from .rigidity import fit_weighted_rigid_motions
+from .rotations import closest_rotation
 
 log = logging.getLogger(__name__)
 
 #: Values per block of frames in the expanded-square product and the fits (8 bytes each).
 _BLOCK_VALUES = 4_000_000
+#: Largest per-face moment table :class:`RigidEnergy` keeps (8 bytes each; a 3000-face coarse mesh of 50 frames needs 2M).
+_MOMENT_VALUES = 6_000_000
 
 
 @dataclass(frozen=True)
@@ -112,8 +115,75 @@ class RigidEnergy:
 
     def fit(self, labels, n_parts: int, residuals: bool = False):
         """Area-weighted Kabsch per part and frame: vertex ``v`` weighs ``sum a_f / 3`` over its faces in the part."""
+        if self.face_moments is not None:
+            out = self.fit_moments(self.part_moments(np.arange(len(labels)), labels, n_parts))
+            return out if residuals else out[:2]
         F = self.F
         return fit_weighted_rigid_motions(self.X, np.repeat(labels, 3), F.ravel(), np.repeat(self.area / 3.0, 3), n_parts, residuals=residuals)
+
+    @property
+    def face_moments(self):
+        """``(m, 5 + 13 T)`` weighted moments of every face's corners (:meth:`fit_moments` layout), or None on large meshes.
+
+        The split/merge search fits dozens of labellings, candidate splits and every adjacent
+        union of the same mesh: summing these rows per part replaces rebuilding the sparse
+        vertex products of :func:`fit_weighted_rigid_motions` each time (moments add, so a
+        union's are the sum of its parts'). Above ``_MOMENT_VALUES`` the table would cost more
+        memory than the fits save, and :meth:`fit` keeps the direct path.
+        """
+        if not hasattr(self, "_face_moments"):
+            X, T = self.X, self.T
+            m, n = len(self.F), X.shape[1]
+            self._face_moments = None
+            if m * (5 + 13 * T) <= _MOMENT_VALUES:
+                self._p_mean = X[0].mean(axis=0)
+                P = X[0] - self._p_mean
+                Q = np.swapaxes(X - self.centre[:, None, :], 0, 1)  # (n, T, 3)
+                V = np.concatenate([np.ones((n, 1)), P, np.einsum("va,va->v", P, P)[:, None], Q.reshape(n, -1),
+                                    np.einsum("vta,vta->vt", Q, Q), (P[:, None, :, None] * Q[:, :, None, :]).reshape(n, -1)], axis=1)
+                corner = sp.csr_matrix((np.repeat(self.area / 3.0, 3), (np.repeat(np.arange(m), 3), self.F.ravel())), shape=(m, n))
+                self._face_moments = np.asarray(corner @ V)
+                self.vertex_moments = V  # unit weights: the per-vertex (Kavan) fits of the rigidity error
+        return self._face_moments
+
+    def part_moments(self, faces_idx, part, n_parts: int) -> np.ndarray:
+        """``(n_parts, 5 + 13 T)``: :attr:`face_moments` of ``faces_idx`` summed by ``part`` (needs the table)."""
+        S = sp.csr_matrix((np.ones(len(faces_idx)), (part, faces_idx)), shape=(n_parts, len(self.F)))
+        return np.asarray(S @ self.face_moments)
+
+    def fit_moments(self, M):
+        """``(R, t, sq)`` of :func:`fit_weighted_rigid_motions` from summed moments ``M (K, 5 + 13 T)``.
+
+        Columns: weight, ``sum w p`` (3), ``sum w |p|^2``, ``sum w q_t`` (3 T), ``sum w |q_t|^2`` (T),
+        ``sum w p q_t^T`` (9 T, ``[t, a, b] = p_a q_b``), with ``p``, ``q_t`` the frame-centred
+        positions, so the same formulas (and centring) as the direct fit.
+        """
+        T, K = self.T, M.shape[0]
+        total = M[:, 0]
+        count = np.maximum(total, np.finfo(np.float64).tiny)
+        cP = M[:, 1:4] / count[:, None]
+        cQ = M[:, 5:5 + 3 * T].reshape(K, T, 3) / count[:, None, None]
+        H = M[:, 5 + 4 * T:].reshape(K, T, 3, 3) - total[:, None, None, None] * cP[:, None, :, None] * cQ[:, :, None, :]
+        R = closest_rotation(np.swapaxes(H, 2, 3))
+        trans = cQ + self.centre[None] - np.einsum("ktab,kb->kta", R, cP + self._p_mean)
+        sxx = M[:, 4] - total * np.einsum("ka,ka->k", cP, cP)
+        syy = M[:, 5 + 3 * T:5 + 4 * T] - total[:, None] * np.einsum("kta,kta->kt", cQ, cQ)
+        sq = (T * sxx + syy.sum(axis=1)) - 2.0 * np.einsum("ktab,ktba->k", R, H)
+        return R, trans, np.maximum(sq, 0.0)
+
+    def _residual_coefficients(self, R, t) -> np.ndarray:
+        """``(5 + 13 T, K)``: moments (:meth:`fit_moments` layout) times these are ``sum_t ||R_k p + tau_k - q_t||^2``."""
+        K, T = R.shape[0], self.T
+        c = self.centre
+        tau = t - c[None, :, :] + np.einsum("ktab,b->kta", R, c[0])  # translation in centred coordinates
+        C = np.empty((5 + 13 * T, K))
+        C[0] = np.einsum("kta,kta->k", tau, tau)
+        C[1:4] = 2.0 * np.einsum("ktba,ktb->ak", R, tau)
+        C[4] = T
+        C[5:5 + 3 * T] = -2.0 * tau.reshape(K, -1).T
+        C[5 + 3 * T:5 + 4 * T] = 1.0
+        C[5 + 4 * T:] = -2.0 * np.swapaxes(R, 2, 3).reshape(K, -1).T  # p_a q_b pairs with R[b, a]
+        return C
 
     def data_total(self, sq) -> float:
         """Data term from the fits' summed squared residuals (:meth:`fit` with ``residuals``)."""
@@ -151,6 +221,11 @@ class RigidEnergy:
 
     def face_costs(self, faces_idx, R, t) -> np.ndarray:
         """``(len(faces_idx), K)`` data cost ``(a_f / A) r_f(k) (1000 / d)^2 / 3`` of every listed face."""
+        if self.face_moments is not None:
+            # The expanded square of vertex_residuals is linear in the moments: with the table,
+            # every face's costs are one product with the parts' coefficients (no per-vertex rows).
+            C = self._residual_coefficients(R, t)
+            return (self.face_moments[faces_idx] @ C) * (self.scale / (self.total_area * self.T))
         tri = self.F[faces_idx]
         verts, inv = np.unique(tri.ravel(), return_inverse=True)
         e = self.vertex_residuals(verts, R, t)

@@ -6,13 +6,14 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from . import _validate
 from .clustering import merge_islands
 from .constants import REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_OVERSHOOT, SPLIT_ITERATIONS, SPLIT_MERGE_PART_COST, SPLIT_MERGE_STEP_ITERATIONS
 from .dual_graph import DualGraph, dual_graph
 from .refine import RigidEnergy, refine
-from .rigidity import fit_weighted_rigid_motions, rigidity_error
+from .rigidity import fit_weighted_rigid_motions, rigidity_error, vertex_labels
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +66,13 @@ def _merge_costs(en: RigidEnergy, labels, K):
     if len(pairs) == 0:
         return pairs, np.zeros(0)
     saved = np.bincount(inv, weights=en.pair_weight[cross], minlength=len(key))
+    if en.face_moments is not None:
+        # Moments add: a union's fit comes from its two parts' sums, no per-face work per pair.
+        M = en.part_moments(np.arange(len(labels)), labels, K)
+        sq_part = en.fit_moments(M)[2]
+        sq = en.fit_moments(M[pairs[:, 0]] + M[pairs[:, 1]])[2]
+        norm = en.scale / (en.total_area * en.T)
+        return pairs, (sq - sq_part[pairs[:, 0]] - sq_part[pairs[:, 1]]) * norm - saved
     # Faces of both parts of every pair, as membership entries (pair, face).
     order = np.argsort(labels, kind="stable")
     start = np.searchsorted(labels[order], np.arange(K + 1))
@@ -112,8 +120,16 @@ def _split(en: RigidEnergy, labels, k: int, data_k: float):
     side = merge_islands(sub, side)
     if side.max() != 1 or side.min() != 0:
         return None
+    moments = en.face_moments is not None
+
+    def fit2(side, residuals=False):
+        if moments:
+            out = en.fit_moments(en.part_moments(faces, side, 2))
+            return out if residuals else out[:2]
+        return fit_weighted_rigid_motions(en.X, np.repeat(side, 3), tri, np.repeat(area / 3.0, 3), 2, residuals=residuals)
+
     for _ in range(SPLIT_ITERATIONS):
-        R, t = fit_weighted_rigid_motions(en.X, np.repeat(side, 3), tri, np.repeat(area / 3.0, 3), 2)
+        R, t = fit2(side)
         cost = en.face_costs(faces, R, t)
         gc = maxflow.Graph[float](len(faces), len(a))
         ids = gc.add_nodes(len(faces))
@@ -129,7 +145,7 @@ def _split(en: RigidEnergy, labels, k: int, data_k: float):
         side = new
     if not _two_patches(sub, side):
         return None
-    _, _, sq = fit_weighted_rigid_motions(en.X, np.repeat(side, 3), tri, np.repeat(area / 3.0, 3), 2, residuals=True)
+    _, _, sq = fit2(side, residuals=True)
     halves = float(sq.sum()) * en.scale / (en.total_area * en.T)
     gain = data_k - halves - float(w[side[a] != side[b]].sum())
     return gain, faces, side
@@ -159,7 +175,23 @@ def _best_split(en, labels, K, cache: dict):
 
 
 def _error(en, labels) -> float:
-    return rigidity_error(en.X, en.F, _validate.compact_labels(labels)).overall
+    """:func:`nearrigid.rigidity_error` ``.overall`` of ``labels``, the same to round-off.
+
+    Every step of the search records it: from the vertex moments the per-part Kabsch residuals
+    are one sparse product and ``K T`` 3x3 fits, not the per-frame, per-part residual loop.
+    """
+    labels = _validate.compact_labels(labels)  # vertex ties go to the lowest part: number as rigidity_error does
+    V0 = en.X[0]
+    diag = float(np.linalg.norm(V0.max(axis=0) - V0.min(axis=0))) or 1.0
+    # Moments are sums of squares in the input's units; rigidity_error works in the unit frame,
+    # so far from unit scale (where those sums would over- or underflow) it is the safe path.
+    if en.face_moments is None or not 1e-50 < diag < 1e50:
+        return rigidity_error(en.X, en.F, labels).overall
+    vp = vertex_labels(V0, en.F, labels)
+    use = np.flatnonzero(vp >= 0)
+    S = sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(int(labels.max()) + 1, en.X.shape[1]))
+    sq = en.fit_moments(np.asarray(S @ en.vertex_moments))[2]
+    return 1000.0 * float(np.sqrt(sq.sum() / (3 * len(use) * en.T))) / diag
 
 
 def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: float | None = None,
