@@ -57,6 +57,11 @@ class SyntheticAnimation:
         ``K`` bone names, e.g. ``"torso"``, ``"leg_fl_upper"``.
     part_parents : tuple of int
         Parent bone of each bone, ``-1`` for the root; parents come before children.
+    part_joints : (K, 3) float64
+        Rest-pose pivot of each bone's joint with its parent (the root's: the pivot of the
+        global motion). The analytic joints the known parts turn about.
+    part_axes : (K, 3) float64
+        Unit rotation axis of each joint.
     """
 
     frames: np.ndarray
@@ -65,6 +70,8 @@ class SyntheticAnimation:
     vertex_parts: np.ndarray
     part_names: tuple
     part_parents: tuple
+    part_joints: np.ndarray
+    part_axes: np.ndarray
 
 
 class _Bone(NamedTuple):
@@ -459,6 +466,8 @@ def _build(bones, n_frames, resolution, blend, smoothing, angles, root_R, root_t
         vertex_parts=vparts,
         part_names=tuple(b.name for b in bones),
         part_parents=tuple(int(b.parent) for b in bones),
+        part_joints=np.array([b.joint for b in bones], dtype=np.float64),
+        part_axes=np.array([np.asarray(b.axis) / np.linalg.norm(b.axis) for b in bones], dtype=np.float64),
     )
 
 

@@ -61,7 +61,7 @@ outputs in OUTDIR (written into a temporary folder, renamed into place at the en
   rigid.npz                best rigid motion R, t of every part in every frame
   deformation.npz          D_ij heat map data and feature faces; coarse.npz: the coarse mesh
   parts/                   one mesh per part (--part-meshes)
-  animation.glb            skinned glTF, one joint per part (--export glb); export.json: its error and size
+  animation.glb            skinned glTF, one joint per part (--export glb); animation.export.json: its error and size
 """
 
 
@@ -77,7 +77,7 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
-    add_export_options(p, "also write OUTDIR/animation.glb (a skinned glTF: one joint per part) and OUTDIR/export.json")
+    add_export_options(p, "also write OUTDIR/animation.glb (a skinned glTF: one joint per part) and OUTDIR/animation.export.json")
     g = p.add_argument_group("coarse-to-fine")
     g.add_argument("--target-faces", type=positive_int, metavar="N",
                    help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")
@@ -183,10 +183,10 @@ def _run_segment(args: argparse.Namespace) -> int:
         if args.render:
             print(f"contact sheet: {out / 'sheet.png'}")
         if args.export:
-            from .export_job import REPORT_NAME
+            from .export_job import report_path
             from .export_job import summary_text as export_summary
 
-            print(export_summary(json.loads((out / REPORT_NAME).read_text(encoding="utf-8"))))
+            print(export_summary(json.loads(report_path(out / "animation.glb").read_text(encoding="utf-8"))))
     return 0
 
 
@@ -202,7 +202,7 @@ examples:
       the animation moved: say where it is (it must be the same animation)
 
 The animation is re-read from the input recorded in OUTDIR/report.json and must be unchanged.
-export.json is written beside the file: the error of the written animation (read back and
+FILE.export.json is written beside FILE.glb: the error of the written animation (read back and
 played: 1000 x RMS / bbox diagonal, as report.json), its size against the raw float32 vertex
 cache, the joints. Coordinates are written as they are; glTF reads them as +Y up.
 """

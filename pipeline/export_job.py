@@ -1,4 +1,4 @@
-"""``nearrigid export``: a segment result folder -> a skinned, animated glTF (``.glb``) + ``export.json``.
+"""``nearrigid export``: a segment result folder -> a skinned, animated glTF (``NAME.glb``) + ``NAME.export.json``.
 
 The result folder holds the parts (``labels.npy``) and their rigid motions (``rigid.npz``) but
 not the animation, which is re-read from the input ``report.json`` records and checked against
@@ -9,6 +9,7 @@ the content hash recorded there. The skeleton and the skin are fitted (:mod:`nea
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -22,8 +23,15 @@ log = logging.getLogger(__name__)
 
 SKINS = ("rigid", "smooth")
 DEFAULT_FPS = 30.0
-#: The report written beside the exported file.
-REPORT_NAME = "export.json"
+#: The report written beside the exported file ``NAME.glb`` is ``NAME`` + this suffix.
+REPORT_SUFFIX = ".export.json"
+
+
+def report_path(dest) -> Path:
+    """``NAME.export.json`` beside ``NAME.glb``: one report per exported file, so two exports
+    into one folder keep their own."""
+    dest = Path(dest)
+    return dest.with_name(dest.stem + REPORT_SUFFIX)
 
 
 def check_destination(dest) -> Path:
@@ -42,15 +50,19 @@ def check_destination(dest) -> Path:
     if not os.access(existing, os.W_OK | os.X_OK):
         raise InputError(dest, f"cannot be written: no permission to write in {existing}")
     if existing == parent:
-        import tempfile
+        from .io.atomic import sibling
 
         # What the atomic writer will do; some folders refuse new files whatever the mode bits say.
+        # The probe has the writer's temporary name, so one a kill leaves behind is removed by
+        # the next write of ``dest`` (pipeline.io.atomic.recover).
+        probe = sibling(dest, "tmp")
         try:
-            fd, probe = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".probe", dir=parent)
+            fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         except OSError as exc:
             raise InputError(dest, f"cannot be written in {parent} ({exc.strerror or exc})") from None
         os.close(fd)
-        os.unlink(probe)
+        with contextlib.suppress(FileNotFoundError):  # another run's recover may have taken it
+            os.unlink(probe)
     if dest.exists() and not os.access(dest, os.W_OK):
         raise InputError(dest, "exists and is not writable")
     return dest
@@ -111,7 +123,7 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
 def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS, inputs=None, reference=None,
                      iterations: int | None = None, progress=None, anim=None, results=None,
                      recorded_path=None) -> dict:
-    """Export a segment result folder as a skinned glTF and write ``export.json`` beside it.
+    """Export a segment result folder as a skinned glTF and write ``NAME.export.json`` beside it.
 
     Parameters
     ----------
@@ -136,7 +148,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     Returns
     -------
     dict
-        The content of ``export.json``.
+        The content of ``NAME.export.json`` (:func:`report_path`).
     """
     import nearrigid
     from nearrigid.constants import SKIN_ITERATIONS
@@ -144,6 +156,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     from nearrigid.rotations import continuous_quaternions, matrix_quaternions
     from nearrigid.skinning import rigid_skin, skinning_error, smooth_skin
 
+    from .io.atomic import recover
     from .io.gltf import read_glb, skin_motions, write_glb
     from .io.writers import write_json
 
@@ -232,7 +245,9 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
         "axes": "input coordinates written unchanged; glTF reads them as +Y up",
         "timings": timings,
     }
-    write_json(dest.parent / REPORT_NAME, report)
+    # Written straight into the user's folder: a killed export's temporary report goes first.
+    recover(report_path(dest))
+    write_json(report_path(dest), report)
     log.debug("export: %s", report)
     return report
 
@@ -247,18 +262,18 @@ def summary_text(report: dict) -> str:
         f"error of the written animation: {report['error']:.3f} (1000 x RMS / bbox diagonal){rig_text}",
         f"size: {report['file_bytes'] / 1e6:.2f} MB, raw float32 vertex cache {report['raw_cache_bytes'] / 1e6:.2f} MB "
         f"(ratio {report['compression_ratio']:.1f}:1)",
-        f"time: {report['timings']['total']:.2f} s; report: {Path(report['file']).parent / REPORT_NAME}",
+        f"time: {report['timings']['total']:.2f} s; report: {report_path(report['file'])}",
     ])
 
 
 def export_into_results(anim, skin: str, fps: float, progress=None):
-    """``write_results(also=...)`` hook: ``animation.glb`` and ``export.json`` in the new result folder."""
+    """``write_results(also=...)`` hook: ``animation.glb`` and ``animation.export.json`` in the new result folder."""
 
     def also(folder: Path, target: Path) -> list[str]:
         from .io.outputs import load_results
 
         export_animation(folder, folder / "animation.glb", skin=skin, fps=fps, progress=progress, anim=anim,
                          results=load_results(folder), recorded_path=target / "animation.glb")
-        return ["animation.glb", REPORT_NAME]
+        return ["animation.glb", report_path("animation.glb").name]
 
     return also

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 from pathlib import Path
 
@@ -13,6 +15,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 from benchlib import default_data  # noqa: E402
 
 SHARED_DATA = default_data()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under mutation testing (scripts/mutation) run a mutant's quickest tests first.
+
+    mutmut runs the tests that reach a mutant's function with ``-x``, in no particular order: the
+    first failure ends the run, so putting the quick unit tests before the end-to-end ones makes
+    a killed mutant cost its cheapest killing test. Outside a mutant's run the order is untouched.
+    """
+    if "__mutmut_" not in os.environ.get("MUTANT_UNDER_TEST", ""):
+        return
+    try:
+        durations = json.loads(Path("mutmut-stats.json").read_text(encoding="utf-8"))["duration_by_test"]
+    except (OSError, ValueError, KeyError):
+        return
+    items.sort(key=lambda item: durations.get(item.nodeid, 0.0))
 
 
 def random_rotation(rng) -> np.ndarray:

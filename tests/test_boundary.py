@@ -4,44 +4,55 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from nearrigid import dual_graph, segment
 from nearrigid.segment import SegmentParams
 from nearrigid.synthetic import articulated_animation
 
 
-def _boundary(anim, labels):
-    """Cut length, known joint length and the mean distance of cut edges to the known joints."""
+def _placement(anim, labels):
+    """Cut-edge midpoints (rest pose) against the analytic joint planes of a bar skeleton.
+
+    Returns the length-weighted mean and the largest distance of the cut edges to the nearest
+    joint plane, the mean over joints of the cut's (length-weighted) spread along the bone axis,
+    and the cut length, all in mean edge lengths. The bars lie along x, so the plane of joint
+    ``b`` is ``x = part_joints[b, 0]``.
+    """
     g = dual_graph(anim.frames[0], anim.faces)
     i, j = g.pairs.T
     cut = labels[i] != labels[j]
-    true = anim.face_parts[i] != anim.face_parts[j]
-    mid = 0.5 * (g.centroids[i] + g.centroids[j])
-    d = cKDTree(mid[true]).query(mid[cut])[0]
-    return g.edge_length[cut].sum(), g.edge_length[true].sum(), d.mean(), g.edge_length.mean()
+    x = anim.frames[0][g.edge_vertices[cut], 0].mean(axis=1)
+    w = g.edge_length[cut]
+    planes = anim.part_joints[1:, 0]
+    gap = np.abs(x[:, None] - planes[None, :])
+    nearest, d = gap.argmin(axis=1), gap.min(axis=1)
+    spread = []
+    for b in np.unique(nearest):
+        on = nearest == b
+        centre = np.average(x[on], weights=w[on])
+        spread.append(np.sqrt(np.average((x[on] - centre) ** 2, weights=w[on])))
+    edge = g.edge_length.mean()
+    return np.average(d, weights=w) / edge, d.max() / edge, np.mean(spread) / edge, w.sum() / edge
 
 
 @pytest.mark.parametrize("shape, blend", [("chain", 0.0), ("chain", 0.15), ("two_bone", 0.15)])
-def test_smoothing_straightens_the_cut_onto_the_joint_rings(shape, blend):
-    """Measured (12 frames, 3000 faces): cut length 4.07 smoothed vs 5.16-5.55 unsmoothed on the
-    chain (known joints 5.75), 1.50 vs 1.73-2.01 on two_bone (2.16). The smoothed cut lies 0.47
-    mean edge lengths from the known joints on average; the unsmoothed one 0.23-0.37: smoothing
-    trades a little placement for a straight boundary, so placement alone is not asserted to
-    improve.
+def test_smoothing_moves_the_cut_onto_the_analytic_joint_planes(shape, blend):
+    """Measured (12 frames, ~3000 faces, seed 0), in mean edge lengths: the smoothed cut lies
+    0.00-0.05 from the joint planes (largest 0.08) with no spread along the bone, one ring per
+    joint; the clustering's cut before smoothing 0.28-0.61 (largest 0.9-1.2), spread 0.2-0.4,
+    and 1.2-1.4 times as long. (The majority-vote face parts' own boundary is a staircase 0.45
+    edges off the plane: the generator's exact joint is the plane, not that staircase.)
     """
     anim = articulated_animation(shape, n_frames=12, target_faces=3000, blend=blend, n_bones=4)
     # The paper's Sec. 3.4 itself: the refinement after it would move both boundaries.
     smooth = segment(anim.frames, anim.faces, SegmentParams(smooth=True), method="paper")
     rough = segment(anim.frames, anim.faces, SegmentParams(smooth=False), method="paper")
     assert smooth.labels.max() == rough.labels.max() == anim.face_parts.max()
-    cut_s, joint, dist_s, edge = _boundary(anim, smooth.labels)
-    cut_r, _, _, _ = _boundary(anim, rough.labels)
-    # Smoothed: one straight ring per joint, much shorter than the known joints' staircase (face
-    # parts are the majority of voxel-surface vertex parts) and within half an edge of it.
-    assert cut_s <= 0.8 * joint
-    assert dist_s <= 0.6 * edge
-    # Unsmoothed: the clustering's ragged boundary is measurably longer.
+    mean_s, max_s, spread_s, cut_s = _placement(anim, smooth.labels)
+    mean_r, max_r, spread_r, cut_r = _placement(anim, rough.labels)
+    assert mean_s <= 0.15 and max_s <= 0.25 and spread_s <= 0.05
+    assert mean_r >= 0.25 and mean_r >= 3.0 * mean_s
+    assert spread_r >= 0.15 and max_r >= 0.7
     assert cut_r >= 1.1 * cut_s
 
 

@@ -12,6 +12,7 @@ results, old or new; the next (unkilled) run must succeed and leave no ``NAME.tm
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import signal
@@ -68,6 +69,7 @@ def _inject_everywhere(args, cwd, outdirs, snapshot, restore, check, expected_po
     for call, n in sorted(counts.items()):
         for k in range(1, n + 1):
             restore(snapshot)
+            before = {out.parent: set(os.listdir(out.parent)) for out in outdirs}
             proc = _run(args, cwd, [STRACE, "-f", "-qq", "-o", "/dev/null",
                                     "-e", f"trace={call}", "-e", f"inject={call}:signal=SIGKILL:when={k}"])
             assert proc.returncode in (-signal.SIGKILL, 128 + signal.SIGKILL), (call, k, proc.returncode, proc.stderr)
@@ -79,6 +81,8 @@ def _inject_everywhere(args, cwd, outdirs, snapshot, restore, check, expected_po
             assert check() == "new", (call, k)
             for out in outdirs:
                 assert _strays(out.parent, out.name) == [], (call, k)
+                # Nor any temporary of another naming: the folder holds what it held, and the result.
+                assert set(os.listdir(out.parent)) == before[out.parent] | {out.name}, (call, k)
             # Whatever the kill left behind was cleaned up and said in one line.
             if "siblings behind" in again.stderr:
                 assert len([ln for ln in again.stderr.splitlines() if "siblings behind" in ln]) <= len(outdirs)
@@ -182,3 +186,46 @@ def test_batch_over_a_previous_batch_killed_anywhere_keeps_complete_results(smal
     kills = _inject_everywhere([*base, "--force"], small, [root / "a", root / "batch-summary.json"], keep, restore,
                                check, expected_points=15)
     assert kills >= 15
+
+
+def test_render_killed_anywhere_keeps_a_complete_sheet(small):
+    from pipeline.qa.render import read_png
+
+    assert _run(["segment", "a.npz", "-o", "out", "-q"], small).returncode == 0
+    sheet = small / "sheet.png"
+    base = ["render", "out", "-o", sheet, "-q", "--tile", "48", "32"]
+    assert _run([*base, "--columns", "3"], small).returncode == 0  # old sheet: 3 columns
+    snapshot, restore = _snapshotter(small, ["sheet.png"])
+    keep = snapshot()
+
+    def check():
+        width = read_png(sheet).shape[1]  # a cut-off PNG does not read
+        return {3 * 48: "old", 2 * 48: "new"}.get(width, "neither")
+
+    kills = _inject_everywhere([*base, "--columns", "2"], small, [sheet], keep, restore, check, expected_points=1)
+    assert kills >= 1
+
+
+def test_export_killed_anywhere_keeps_a_complete_file_and_report(small):
+    """The ``.glb`` and its report are two files, each replaced in one step: after a kill each
+    is complete, old or new (a kill between the two renames pairs a new file with the old
+    report); the rerun leaves both new."""
+    from pipeline.io.gltf import read_glb
+
+    assert _run(["segment", "a.npz", "-o", "out", "-q"], small).returncode == 0
+    glb, report = small / "a.glb", small / "a.export.json"
+    base = ["export", "out", "-o", glb, "-q"]
+    assert _run([*base, "--fps", "10"], small).returncode == 0
+    snapshot, restore = _snapshotter(small, ["a.glb", "a.export.json"])
+    keep = snapshot()
+    state = {10.0: "old", 20.0: "new"}
+
+    def check():
+        # A cut-off .glb or JSON does not read; each must be one run's complete file.
+        of_file = state.get(round(1.0 / float(np.diff(read_glb(glb).times).mean()), 6), "neither")
+        of_report = state.get(json.loads(report.read_text())["fps"], "neither")
+        assert {of_file, of_report} <= {"old", "new"}, (of_file, of_report)
+        return "new" if of_file == of_report == "new" else "old"
+
+    kills = _inject_everywhere([*base, "--fps", "20"], small, [glb, report], keep, restore, check, expected_points=2)
+    assert kills >= 2

@@ -24,6 +24,7 @@ from pipeline.qa.render import (
     render_frame,
     render_sheet,
     sample_frames,
+    write_png,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -431,3 +432,27 @@ def test_tile_cameras_centre_every_frame_at_one_scale(quadruped):
         assert x <= cam.half_width * 0.97 and y <= cam.half_height * 0.97  # nothing cut off
         fills.append(max(x / cam.half_width, y / cam.half_height))
     assert max(fills) > 0.9  # the largest frame fills its tile: the 20-unit travel is not in the frame
+
+
+def test_png_round_trips_exactly_and_a_killed_writers_temporary_is_removed(tmp_path):
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(3)
+    # Random bytes make every Sub-filter difference wrap around 256 somewhere; a flat band checks
+    # the runs of zeros; odd sizes check the row stride.
+    img = rng.integers(0, 256, (37, 51, 3)).astype(np.uint8)
+    img[5:9] = [250, 3, 128]
+    path = tmp_path / "sheet.png"
+    write_png(path, img)
+    np.testing.assert_array_equal(read_png(path), img)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stray = tmp_path / f"sheet.png.tmp-{dead.pid}-0d0d0d0d"  # a run killed while writing
+    stray.write_bytes(b"\x89PNG half")
+    write_png(path, img[::-1])
+    np.testing.assert_array_equal(read_png(path), img[::-1])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sheet.png"]
+    with pytest.raises(InputError, match="sheet.png"):
+        write_png(path, img[..., :2])
+    np.testing.assert_array_equal(read_png(path), img[::-1])  # a refused write leaves the file as it was

@@ -179,16 +179,24 @@ def test_every_part_moves_rigidly_and_joints_really_bend(animations, shape):
     size = np.ptp(X[0], axis=0).max()
     K = len(a.part_names)
     Rs = np.empty((len(X), K, 3, 3))
+    ts = np.empty((len(X), K, 3))
     for k in range(K):
         idx = a.vertex_parts == k
         for t in range(len(X)):
-            Rs[t, k], _, res = kabsch(X[0, idx], X[t, idx])
+            Rs[t, k], ts[t, k], res = kabsch(X[0, idx], X[t, idx])
             assert res < 1e-10 * size, f"{a.part_names[k]} frame {t}: residual {res}"
+    assert a.part_joints.shape == a.part_axes.shape == (K, 3)
     for k, p in enumerate(a.part_parents):
         if p < 0:
             continue
         rel = max(rotation_angle_deg(Rs[t, k] @ Rs[t, p].T) for t in range(len(X)))
         assert 15.0 < rel < 70.0, f"{a.part_names[k]} vs {a.part_names[p]}: max relative rotation {rel:.1f} deg"
+        # The stated joint is the pivot: parent and child carry it to the same place, and the
+        # child turns relative to the parent about the stated axis.
+        j, axis = a.part_joints[k], a.part_axes[k]
+        np.testing.assert_allclose(Rs[:, k] @ j + ts[:, k], Rs[:, p] @ j + ts[:, p], atol=1e-9 * size)
+        np.testing.assert_allclose(np.einsum("tji,tjk,k->ti", Rs[:, p], Rs[:, k], axis), np.broadcast_to(axis, (len(X), 3)),
+                                   atol=1e-9)
     # The root moves too (global motion), rigidly with a real rotation.
     assert max(rotation_angle_deg(R) for R in Rs[:, 0]) > 10.0
 

@@ -26,7 +26,6 @@ Two renderers draw the same picture (``backend=``):
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
@@ -442,7 +441,7 @@ def render_sheet(
     rigidity_per_part : (K,) float64, optional
         Rigidity error of every part; adds a bar chart under the two rows.
     path : str or Path, optional
-        Where to write the PNG (atomically: a temporary file, then ``os.replace``).
+        Where to write the PNG (atomically, :func:`write_png`).
     n_columns : int
         Number of frames shown (fewer if the animation is shorter).
     size : (int, int)
@@ -609,23 +608,44 @@ def _fmt(x: float) -> str:
     return f"{x:.3G}".replace("E-0", "E-").replace("E+0", "E+")
 
 
+def encode_png(image) -> bytes:
+    """``(H, W, 3) uint8`` as the bytes of an 8-bit RGB PNG (every row "Sub" filtered, deflated)."""
+    import struct
+    import zlib
+
+    img = np.ascontiguousarray(image, dtype=np.uint8)
+    h, w, _ = img.shape
+    rows = img.reshape(h, 3 * w)
+    # Sub filter: each byte minus the same channel of the pixel to its left (mod 256); flat colour
+    # runs become zeros, which deflate well.
+    sub = rows.copy()
+    sub[:, 3:] -= rows[:, :-3]
+    raw = np.concatenate([np.ones((h, 1), dtype=np.uint8), sub], axis=1).tobytes()
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8 bits, truecolour, no interlace
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+
+
 def write_png(path, image) -> Path:
-    """Write ``(H, W, 3) uint8`` as PNG atomically (temporary file in the same folder, then rename)."""
-    import open3d as o3d
+    """Write ``(H, W, 3) uint8`` as PNG atomically.
+
+    Through :func:`pipeline.io.atomic.atomic_file` with ``cleanup``: the PNG is built under the
+    locked sibling ``NAME.tmp-PID-HEX`` and renamed onto ``path``; one a killed run left behind
+    is removed by the next write of ``path``.
+    """
+    from ..io.atomic import atomic_file
 
     path = Path(path)
-    img = np.ascontiguousarray(image, dtype=np.uint8)
+    img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3:
         raise InputError(f"{path}: expected an (H, W, 3) image, got shape {img.shape}")
     _check_png_path(path)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    try:
-        if not o3d.io.write_image(str(tmp), o3d.geometry.Image(img)):
-            raise OSError(f"{path}: could not write the PNG")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    data = encode_png(img)
+    with atomic_file(path, "wb", cleanup=True) as f:
+        f.write(data)
     return path
 
 
