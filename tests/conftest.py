@@ -17,15 +17,29 @@ from benchlib import default_data  # noqa: E402
 SHARED_DATA = default_data()
 
 
+#: Under mutation testing, test files that only exercise the rigid refinement on top of the
+#: paper's stages: a mutant of a paper module (gradients ... boundary) does not run them.
+REFINEMENT_TESTS = ("tests/test_refine.py", "tests/test_known_parts.py")
+PAPER_MODULES = ("gradients", "dual_graph", "boundary", "features", "clustering")
+
+
 def pytest_collection_modifyitems(config, items):
     """Under mutation testing (scripts/mutation) run a mutant's quickest tests first.
 
     mutmut runs the tests that reach a mutant's function with ``-x``, in no particular order: the
     first failure ends the run, so putting the quick unit tests before the end-to-end ones makes
-    a killed mutant cost its cheapest killing test. Outside a mutant's run the order is untouched.
+    a killed mutant cost its cheapest killing test. A surviving mutant runs them all, so those of
+    the paper's modules skip the refinement's end-to-end tests (a mutant only they would kill
+    counts as surviving: the score can only be understated). Outside a mutant's run nothing changes.
     """
-    if "__mutmut_" not in os.environ.get("MUTANT_UNDER_TEST", ""):
+    mutant = os.environ.get("MUTANT_UNDER_TEST", "")
+    if "__mutmut_" not in mutant:
         return
+    if mutant.split(".")[1] in PAPER_MODULES:
+        dropped = [item for item in items if item.nodeid.startswith(REFINEMENT_TESTS)]
+        if dropped:
+            config.hook.pytest_deselected(items=dropped)
+            items[:] = [item for item in items if not item.nodeid.startswith(REFINEMENT_TESTS)]
     try:
         durations = json.loads(Path("mutmut-stats.json").read_text(encoding="utf-8"))["duration_by_test"]
     except (OSError, ValueError, KeyError):

@@ -75,3 +75,35 @@ def test_min_cut_of_a_chain_is_its_weakest_edge_at_any_capacity_scale():
 def test_min_cut_keeps_capacities_that_round_to_zero_cheapest():
     # 2.5e-5 of the largest rounds to 2 units, 1e-9 to 0, kept at 1 (not 0: an edge must stay an edge).
     np.testing.assert_array_equal(_chain_cut([1.0, 2.5e-5, 1e-9]), [True, True, True, False])
+
+
+def test_refine_boundaries_moves_a_shifted_cut_back_onto_the_joint_plane():
+    """A two-bone bend cut 0.2 (2.7 mean edges) beside its joint: a band wider than the shift
+    puts the cut on the joint plane ``x = 0`` exactly; a narrower band cannot reach it, and
+    fixed faces between the cut and the joint hold it where it is."""
+    from nearrigid import refine_boundaries
+    from nearrigid.dual_graph import deformation_distance
+
+    anim = articulated_animation("two_bone", n_frames=8, target_faces=1500)
+    g = dual_graph(anim.frames[0], anim.faces)
+    x = g.centroids[:, 0]
+    assert anim.part_joints[1, 0] == 0.0
+    labels = (x > 0.2).astype(np.int64)
+    before = labels.copy()
+    mean, _, _, _ = _placement(anim, labels)
+    assert mean > 2.5
+    calls = []
+    new, graph, D = refine_boundaries(anim.frames, anim.faces, labels, 0.5, 0.4, progress=lambda t, T: calls.append((t, T)))
+    np.testing.assert_array_equal(labels, before)  # input untouched
+    mean, largest, spread, _ = _placement(anim, new)
+    assert mean < 1e-9 and largest < 1e-9 and spread < 1e-9
+    np.testing.assert_array_equal(new, (x > 0.0).astype(np.int64))
+    # The fine mesh's own dual graph and Eq. 4, one progress call per frame.
+    np.testing.assert_array_equal(graph.pairs, g.pairs)
+    np.testing.assert_allclose(D, deformation_distance(anim.frames, anim.faces, g), rtol=1e-12, atol=0)
+    assert calls == [(t, 8) for t in range(1, 9)]
+    narrow, _, _ = refine_boundaries(anim.frames, anim.faces, labels, 0.5, 0.1)
+    np.testing.assert_array_equal(narrow, labels)
+    held = np.flatnonzero((x > 0.0) & (x < 0.2))
+    pinned, _, _ = refine_boundaries(anim.frames, anim.faces, labels, 0.5, 0.4, fixed=held)
+    np.testing.assert_array_equal(pinned, labels)

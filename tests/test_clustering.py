@@ -1,0 +1,159 @@
+"""Sec. 3.3: Eq. 7 averages (exact and with landmarks), the clustering, the connectivity split,
+and the island and small-part merges, against distances and parts known by construction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.sparse.csgraph import dijkstra
+
+from nearrigid import adjusted_rand_index, dual_graph
+from nearrigid.clustering import _Landmarks, cluster_faces, merge_islands, merge_small_parts
+from nearrigid.dual_graph import combined_weights, deformation_distance
+from nearrigid.synthetic import articulated_animation
+
+
+@pytest.fixture(scope="module")
+def bar():
+    """A two-bone bar (about 400 faces) bent at x = 0, its dual graph and Eq. 5 weights."""
+    anim = articulated_animation("two_bone", n_frames=6, target_faces=400)
+    g = dual_graph(anim.frames[0], anim.faces)
+    D = deformation_distance(anim.frames, anim.faces, g)
+    W = g.matrix(combined_weights(g, D, 0.15))
+    return anim, g, W
+
+
+def _exact_averages(W, labels, K, area):
+    full = dijkstra(W, directed=False)
+    out = np.full((W.shape[0], K), np.inf)
+    for k in range(K):
+        on = labels == k
+        if on.any():
+            out[:, k] = full[:, on] @ area[on] / area[on].sum()
+    return out
+
+
+def test_exact_landmark_averages_are_the_area_weighted_mean_distance_to_each_partition(bar):
+    anim, g, W = bar
+    m = g.n_faces
+    labels = anim.face_parts
+    # Partition 2 is empty: no face is drawn to it.
+    expected = _exact_averages(W, labels, 3, g.face_area)
+    assert np.isinf(expected[:, 2]).all()
+    for n in (None, m, m + 7):
+        lm = _Landmarks(W, n, np.array([0]), np.zeros(m, dtype=np.int64))
+        np.testing.assert_array_equal(lm.faces, np.arange(m))
+        np.testing.assert_array_equal(lm.cell, np.arange(m))  # every face its own landmark
+        got = lm.averages(labels, 3, g.face_area)
+        np.testing.assert_allclose(got[:, :2], expected[:, :2], rtol=1e-5)  # float32 distance rows
+        assert np.isinf(got[:, 2]).all()
+
+
+def test_landmark_averages_are_within_the_cell_radius_of_the_exact_ones(bar):
+    anim, g, W = bar
+    m = g.n_faces
+    labels = anim.face_parts
+    lm = _Landmarks(W, 24, np.array([3, 5]), np.zeros(m, dtype=np.int64))
+    assert len(lm.faces) == 24 and {3, 5} <= set(lm.faces.tolist())
+    full = dijkstra(W, directed=False)
+    # The cell of a face is its nearest landmark.
+    np.testing.assert_array_equal(lm.cell, np.argmin(full[lm.faces], axis=0))
+    radius = full[lm.faces[lm.cell], np.arange(m)]
+    got = lm.averages(labels, 2, g.face_area)
+    expected = _exact_averages(W, labels, 2, g.face_area)
+    for k in range(2):
+        # Triangle inequality: replacing each member by its landmark moves the mean by at most
+        # the members' largest distance to their landmark.
+        bound = radius[labels == k].max()
+        assert np.abs(got[:, k] - expected[:, k]).max() <= bound * (1 + 1e-5)
+    assert np.abs(got - expected).max() > 0  # really an approximation
+
+
+def _ends(g):
+    x = g.centroids[:, 0]
+    return int(np.argmin(x)), int(np.argmax(x)), int(np.argmin(np.abs(x)))
+
+
+@pytest.mark.parametrize("n_landmarks", [None, 16])
+def test_two_features_split_the_bar_at_its_joint(bar, n_landmarks):
+    anim, g, W = bar
+    left, right, _ = _ends(g)
+    labels, info = cluster_faces(g, W, [left, right], [0, 1], n_landmarks=n_landmarks)
+    assert labels[left] == 0 and labels[right] == 1
+    assert adjusted_rand_index(labels, anim.face_parts) >= 0.9
+    assert info["splits"] == 0 and info["iterations"][0] >= 1 and len(info["iterations"]) == 1
+    assert info["landmarks"] == (g.n_faces if n_landmarks is None else n_landmarks)
+    _, piece = g.label_components(labels)
+    assert all(len(np.unique(piece[labels == k])) == 1 for k in (0, 1))  # one patch each
+
+
+def test_a_partition_whose_features_fall_apart_is_split_one_part_per_piece(bar):
+    anim, g, W = bar
+    left, right, middle = _ends(g)
+    # Both ends in partition 0, the middle in 1: Eq. 7 gives 0 two separate pieces.
+    labels, info = cluster_faces(g, W, [left, right, middle], [0, 0, 1], n_landmarks=None)
+    assert info["splits"] == 1 and len(info["iterations"]) == 2
+    assert len({labels[left], labels[right], labels[middle]}) == 3
+    n_pieces, _ = g.label_components(labels)
+    assert n_pieces == 3 == len(np.unique(labels))
+    x = g.centroids[:, 0]
+    # The middle part sits around the joint, the ends keep their sides.
+    assert np.all(x[labels == labels[left]] < 0) and np.all(x[labels == labels[right]] > 0)
+
+
+def test_min_area_hands_a_small_partition_to_a_neighbour(bar):
+    anim, g, W = bar
+    left, right, middle = _ends(g)
+    free, _ = cluster_faces(g, W, [left, right, middle], [0, 1, 2], n_landmarks=None)
+    areas = np.bincount(free, weights=g.face_area)
+    assert len(areas) == 3
+    small = int(np.argmin(areas))
+    merged, _ = cluster_faces(g, W, [left, right, middle], [0, 1, 2], n_landmarks=None, min_area=areas[small] * 1.01)
+    assert len(np.unique(merged)) == 2 and small not in merged.tolist()
+    np.testing.assert_array_equal(merged[free != small], free[free != small])
+
+
+def _patch(g, centre, radius):
+    return np.flatnonzero(np.linalg.norm(g.centroids - g.centroids[centre], axis=1) < radius)
+
+
+def test_merge_small_parts_joins_the_neighbour_sharing_most_boundary_smallest_first(bar):
+    anim, g, _ = bar
+    labels = anim.face_parts.copy()
+    left, right, middle = _ends(g)
+    x = g.centroids[:, 0]
+    inner = _patch(g, right, 0.15)  # inside part 1 only
+    labels[inner] = 2
+    # A ring around the bar across the joint: it touches both 0 and 1.
+    ring = np.flatnonzero((x > -0.12) & (x < 0.04))
+    labels[ring] = 3
+    before = labels.copy()
+    area = np.bincount(labels, weights=g.face_area)
+    out = merge_small_parts(g, labels, min_area=max(area[2], area[3]) * 1.01)
+    np.testing.assert_array_equal(labels, before)  # input untouched
+    assert np.all(out[inner] == 1)
+    # The ring joins the part it shares the longer boundary with.
+    i, j = g.pairs.T
+    shared = {k: g.edge_length[((before[i] == 3) & (before[j] == k)) | ((before[j] == 3) & (before[i] == k))].sum()
+              for k in (0, 1)}
+    assert np.all(out[ring] == max(shared, key=shared.get))
+    keep = (before != 2) & (before != 3)
+    np.testing.assert_array_equal(out[keep], before[keep])
+    # Nothing below the threshold: unchanged.
+    np.testing.assert_array_equal(merge_small_parts(g, anim.face_parts, min_area=1e-9), anim.face_parts)
+
+
+def test_merge_islands_keeps_the_feature_piece_and_hands_strays_to_their_neighbour(bar):
+    anim, g, _ = bar
+    left, right, _ = _ends(g)
+    labels = anim.face_parts.copy()
+    island = _patch(g, right, 0.15)
+    labels[island] = 0  # a stray piece of 0 inside 1
+    out = merge_islands(g, labels)
+    np.testing.assert_array_equal(out, anim.face_parts)  # the larger piece of 0 stays 0
+    # With the island's faces kept, it is 0's main piece: the other piece of 0 becomes a stray
+    # and joins its only neighbour, 1.
+    kept = merge_islands(g, labels, keep=island[:1])
+    assert np.all(kept[island] == 0) and np.all(np.delete(kept, island) == 1)
+    # Already one patch per label: nothing moves.
+    np.testing.assert_array_equal(merge_islands(g, anim.face_parts), anim.face_parts)
