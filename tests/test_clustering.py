@@ -157,3 +157,32 @@ def test_merge_islands_keeps_the_feature_piece_and_hands_strays_to_their_neighbo
     assert np.all(kept[island] == 0) and np.all(np.delete(kept, island) == 1)
     # Already one patch per label: nothing moves.
     np.testing.assert_array_equal(merge_islands(g, anim.face_parts), anim.face_parts)
+
+
+def test_merge_small_parts_takes_the_smallest_first(bar):
+    """A tiny part inside a small one: the tiny one joins the small one first, which then has
+    enough area to stay. (Largest first, the small part would join the bar and the tiny one
+    after it.)"""
+    anim, g, _ = bar
+    _, right, _ = _ends(g)
+    labels = anim.face_parts.copy()
+    outer, inner = _patch(g, right, 0.25), _patch(g, right, 0.08)
+    labels[outer] = 2
+    labels[inner] = 3
+    area = np.bincount(labels, weights=g.face_area)
+    assert 0 < area[3] < area[2]
+    out = merge_small_parts(g, labels, min_area=0.5 * (area[2] + area[2] + area[3]))
+    assert np.all(out[outer] == 2)
+    np.testing.assert_array_equal(np.delete(out, outer), np.delete(anim.face_parts, outer))
+
+
+def test_merge_small_parts_threshold_is_strict_and_one_face_parts_count(bar):
+    anim, g, _ = bar
+    _, right, _ = _ends(g)
+    labels = anim.face_parts.copy()
+    labels[right] = 2  # a part of a single face
+    area = np.bincount(labels, weights=g.face_area)
+    # Exactly min_area is large enough: kept.
+    np.testing.assert_array_equal(merge_small_parts(g, labels, min_area=area[2]), labels)
+    out = merge_small_parts(g, labels, min_area=np.nextafter(area[2], np.inf))
+    np.testing.assert_array_equal(out, anim.face_parts)

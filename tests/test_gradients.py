@@ -66,6 +66,30 @@ def test_degenerate_faces_stay_finite_and_are_flagged():
     assert np.all(np.isfinite(deformation_gradients(frames, F)))
 
 
+def test_degenerate_faces_measures_float32_vertices_in_float64():
+    """A sliver of double area 3.6e-9 (threshold 1e-8 of the mean, 5e-9) given as float32
+    vertices: in float32 arithmetic its area comes out 8.3e-9 and it would pass as a good face."""
+    V = np.array([[3.3574931621551514, -0.06169513240456581, -1.090278148651123],
+                  [2.4654810428619385, 0.17003639042377472, -1.4783697128295898],
+                  [2.984299659729004, -0.9236871004104614, -0.747208833694458],
+                  [3.0898895263671875, 0.007824324071407318, -1.2067055702209473],
+                  [2.1978774070739746, 0.23955585062503815, -1.594797134399414],
+                  [2.643883466720581, 0.12369008362293243, -1.4007513523101807]], dtype=np.float32)
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    assert degenerate_faces(V, F).tolist() == [False, True]
+    assert degenerate_faces(V.astype(np.float64), F).tolist() == [False, True]
+
+
+def test_a_fully_collapsed_mesh_is_all_degenerate():
+    V = np.ones((4, 3))
+    F = np.array([[0, 1, 2], [1, 2, 3], [0, 2, 3]])
+    flags = degenerate_faces(V, F)
+    np.testing.assert_array_equal(F[flags], F)  # a boolean mask: every face selected
+    Vinv, degenerate = reference_frames_inverse(V, F)
+    np.testing.assert_array_equal(F[degenerate], F)
+    assert np.all(np.isfinite(Vinv))
+
+
 def test_inputs_are_not_mutated():
     V, F = _mesh()
     frames = np.stack([V, V * 1.5])
