@@ -17,10 +17,29 @@ from benchlib import default_data  # noqa: E402
 SHARED_DATA = default_data()
 
 
-#: Under mutation testing, test files that only exercise the rigid refinement on top of the
-#: paper's stages: a mutant of a paper module (gradients ... boundary) does not run them.
-REFINEMENT_TESTS = ("tests/test_refine.py", "tests/test_known_parts.py")
+#: Under mutation testing (scripts/mutation), what a mutant of one of the paper's modules runs
+#: (of the tests that reach its function): the unit tests and the quick end-to-end checks of the
+#: known parts. The refinement's end-to-end tests and the slower whole-pipeline ones are left to
+#: the mutants of refine / split_merge. A mutant only a skipped test would kill counts as
+#: surviving: the score is understated, never inflated.
 PAPER_MODULES = ("gradients", "dual_graph", "boundary", "features", "clustering")
+PAPER_MUTANT_TESTS = (
+    "tests/test_gradients.py", "tests/test_dual_graph.py", "tests/test_clustering.py", "tests/test_feature_search.py",
+    "tests/test_large.py", "tests/test_pooling.py::test_identity", "tests/test_pooling.py::test_pooling",
+    "tests/test_pooling.py::test_coarse", "tests/test_boundary.py::test_min_cut",
+    "tests/test_segment.py::test_articulated_shapes_match_their_known_parts",
+    "tests/test_segment.py::test_two_bone_bend_is_cut_at_the_joint_within_one_ring",
+    "tests/test_segment.py::test_rigid_motion_of_the_whole_mesh_gives_one_part",
+    "tests/test_segment.py::test_bad_input", "tests/test_segment.py::test_parameters",
+)
+#: The Sec. 3.4 tests, for the boundary module's mutants only.
+BOUNDARY_MUTANT_TESTS = ("tests/test_boundary.py",)
+
+
+def _mutation_keeps(module: str, nodeid: str) -> bool:
+    if module not in PAPER_MODULES:
+        return True
+    return nodeid.startswith(PAPER_MUTANT_TESTS) or (module == "boundary" and nodeid.startswith(BOUNDARY_MUTANT_TESTS))
 
 
 def pytest_collection_modifyitems(config, items):
@@ -28,18 +47,18 @@ def pytest_collection_modifyitems(config, items):
 
     mutmut runs the tests that reach a mutant's function with ``-x``, in no particular order: the
     first failure ends the run, so putting the quick unit tests before the end-to-end ones makes
-    a killed mutant cost its cheapest killing test. A surviving mutant runs them all, so those of
-    the paper's modules skip the refinement's end-to-end tests (a mutant only they would kill
-    counts as surviving: the score can only be understated). Outside a mutant's run nothing changes.
+    a killed mutant cost its cheapest killing test. A surviving mutant runs them all, so a paper
+    module's mutant runs only :data:`PAPER_MUTANT_TESTS` of them. Outside a mutant's run nothing
+    changes.
     """
     mutant = os.environ.get("MUTANT_UNDER_TEST", "")
     if "__mutmut_" not in mutant:
         return
-    if mutant.split(".")[1] in PAPER_MODULES:
-        dropped = [item for item in items if item.nodeid.startswith(REFINEMENT_TESTS)]
-        if dropped:
-            config.hook.pytest_deselected(items=dropped)
-            items[:] = [item for item in items if not item.nodeid.startswith(REFINEMENT_TESTS)]
+    module = mutant.split(".")[1]
+    dropped = [item for item in items if not _mutation_keeps(module, item.nodeid)]
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+        items[:] = [item for item in items if _mutation_keeps(module, item.nodeid)]
     try:
         durations = json.loads(Path("mutmut-stats.json").read_text(encoding="utf-8"))["duration_by_test"]
     except (OSError, ValueError, KeyError):

@@ -186,3 +186,29 @@ def test_merge_small_parts_threshold_is_strict_and_one_face_parts_count(bar):
     np.testing.assert_array_equal(merge_small_parts(g, labels, min_area=area[2]), labels)
     out = merge_small_parts(g, labels, min_area=np.nextafter(area[2], np.inf))
     np.testing.assert_array_equal(out, anim.face_parts)
+
+
+def _chain_graph(edge_length, face_area):
+    """A DualGraph of faces in a row, 0 - 1 - 2 ..., with the given shared-edge lengths."""
+    from nearrigid.dual_graph import DualGraph
+
+    n = len(face_area)
+    pairs = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1)
+    return DualGraph(pairs=pairs, edge_vertices=pairs.copy(), edge_length=np.asarray(edge_length, dtype=float),
+                     geod=np.ones(n - 1), face_area=np.asarray(face_area, dtype=float), centroids=np.zeros((n, 3)))
+
+
+def test_merge_small_parts_across_a_zero_length_edge_and_by_length_not_count():
+    # Face 2, a small part of its own, touches part 0 only along an edge of length 0 (a
+    # degenerate sliver between them): still a neighbour, it joins 0.
+    g = _chain_graph([1.0, 0.0], [1.0, 1.0, 0.01])
+    np.testing.assert_array_equal(merge_small_parts(g, np.array([0, 0, 1]), min_area=0.5), [0, 0, 0])
+    # Part 1 (faces 1-3) shares one edge of length 0.5 with part 0 and three edges of 0.1 with
+    # part 2: the longer boundary decides, not the larger number of edges.
+    from nearrigid.dual_graph import DualGraph
+
+    pairs = np.array([[0, 1], [1, 4], [2, 5], [3, 6], [1, 2], [2, 3], [4, 5], [5, 6]])
+    g = DualGraph(pairs=pairs, edge_vertices=pairs.copy(), edge_length=np.array([0.5, 0.1, 0.1, 0.1, 1, 1, 1, 1.0]),
+                  geod=np.ones(8), face_area=np.array([5.0, 0.1, 0.1, 0.1, 5, 5, 5]), centroids=np.zeros((7, 3)))
+    labels = np.array([0, 1, 1, 1, 2, 2, 2])
+    np.testing.assert_array_equal(merge_small_parts(g, labels, min_area=1.0), [0, 0, 0, 0, 2, 2, 2])

@@ -80,6 +80,15 @@ def test_degenerate_faces_measures_float32_vertices_in_float64():
     assert degenerate_faces(V.astype(np.float64), F).tolist() == [False, True]
 
 
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 1e3])
+def test_degenerate_faces_are_the_same_at_any_scale(scale):
+    """The threshold is relative to the mean area: a sliver of 1e-9 of it is flagged whatever
+    the units, a face of 1e-7 of it never."""
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [3, 0, 0], [2.5, 1e-9, 0], [2.5, 1e-7, 0]])
+    F = np.array([[0, 1, 2], [3, 4, 5], [3, 4, 6]])
+    assert degenerate_faces(scale * V, F).tolist() == [False, True, False]
+
+
 def test_a_fully_collapsed_mesh_is_all_degenerate():
     V = np.ones((4, 3))
     F = np.array([[0, 1, 2], [1, 2, 3], [0, 2, 3]])

@@ -60,6 +60,51 @@ def test_expanded_square_equals_direct_residuals(quadruped):
     np.testing.assert_allclose(e, direct, rtol=1e-9, atol=1e-12 * direct.max())
 
 
+@pytest.mark.parametrize("block", [1, 5])
+def test_vertex_residuals_in_frame_blocks_equal_the_direct_sum(quadruped, monkeypatch, block):
+    """Frames are taken in blocks when the rows would be large: 12 frames in blocks of 1 and of
+    5 (5 + 5 + 2) give every vertex's residual, each frame counted once."""
+    import importlib
+
+    refine_module = importlib.import_module("nearrigid.refine")  # the package re-exports refine()
+
+    X, F = quadruped.frames, quadruped.faces
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    L = quadruped.face_parts
+    R, t = en.fit(L, int(L.max()) + 1)
+    t = t + 0.01 * np.random.default_rng(2).standard_normal(t.shape)
+    v = np.arange(0, X.shape[1], 5)
+    monkeypatch.setattr(refine_module, "_BLOCK_VALUES", 12 * len(v) * block)
+    e = en.vertex_residuals(v, R, t)
+    pred = np.einsum("ktab,vb->ktva", R, X[0, v]) + t[:, :, None, :]
+    direct = ((pred - X[None, :, v]) ** 2).sum(axis=-1).mean(axis=1).T
+    np.testing.assert_allclose(e, direct, rtol=1e-9, atol=1e-12 * direct.max())
+
+
+def test_energy_is_the_data_term_plus_the_weighted_cut_length(quadruped):
+    """With D = 0 (c_ij = 1) the boundary term is ``lambda`` times the cut length over
+    sqrt(area); with D = avg(D) on the cut edges it is cheaper by the Eq. 8 style factor."""
+    X, F = quadruped.frames, quadruped.faces
+    g = nearrigid.dual_graph(X[0], F)
+    L = quadruped.face_parts
+    cut = L[g.pairs[:, 0]] != L[g.pairs[:, 1]]
+    expected = 0.5 * g.edge_length[cut].sum() / np.sqrt(g.face_area.sum())
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges), lam=0.5)
+    _, _, sq = en.fit(L, int(L.max()) + 1, residuals=True)
+    data = en.data_total(sq)
+    assert data > 0
+    np.testing.assert_allclose(en.energy(L), data + expected, rtol=1e-9)
+    np.testing.assert_allclose(en.energy(L, n_parts=int(L.max()) + 3), data + expected, rtol=1e-9)  # empty parts cost nothing
+    # D_ij = avg(D) on every cut edge, 0 elsewhere: c = (1 - alpha) + alpha / 2 there.
+    D = np.where(cut, 1.0, 0.0)
+    half = RigidEnergy(X, F, g, D, lam=0.5, alpha=0.5)
+    from nearrigid.dual_graph import robust_mean
+
+    c = 0.5 + 0.5 * robust_mean(D) / (robust_mean(D) + 1.0)
+    np.testing.assert_allclose(half.energy(L), data + c * expected, rtol=1e-9)
+
+
 def test_weighted_fit_residuals_match_direct_sum(quadruped):
     X, F = quadruped.frames, quadruped.faces
     rng = np.random.default_rng(1)
