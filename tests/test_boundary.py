@@ -107,3 +107,18 @@ def test_refine_boundaries_moves_a_shifted_cut_back_onto_the_joint_plane():
     held = np.flatnonzero((x > 0.0) & (x < 0.2))
     pinned, _, _ = refine_boundaries(anim.frames, anim.faces, labels, 0.5, 0.4, fixed=held)
     np.testing.assert_array_equal(pinned, labels)
+
+
+def test_cut_capacities_follow_eq8_with_the_given_or_the_robust_scale():
+    from nearrigid import cut_capacities
+    from nearrigid.dual_graph import robust_mean
+
+    anim = articulated_animation("two_bone", n_frames=3, target_faces=400)
+    g = dual_graph(anim.frames[0], anim.faces)
+    D = np.random.default_rng(5).uniform(0.0, 3.0, g.n_edges)
+    edge = g.edge_length / g.edge_length.mean()
+    for scale in (None, 0.25):
+        s = robust_mean(D) if scale is None else scale
+        expected = 0.3 * s / (s + D) + 0.7 * edge
+        np.testing.assert_allclose(cut_capacities(g, D, 0.3, scale), expected, rtol=1e-12)
+    assert abs(robust_mean(D) - 1.0) > 0.1 and abs(robust_mean(D) - 0.25) > 0.1  # the two scales differ

@@ -212,3 +212,63 @@ def test_merge_small_parts_across_a_zero_length_edge_and_by_length_not_count():
                   geod=np.ones(8), face_area=np.array([5.0, 0.1, 0.1, 0.1, 5, 5, 5]), centroids=np.zeros((7, 3)))
     labels = np.array([0, 1, 1, 1, 2, 2, 2])
     np.testing.assert_array_equal(merge_small_parts(g, labels, min_area=1.0), [0, 0, 0, 0, 2, 2, 2])
+
+
+def test_a_small_part_on_its_own_component_stays():
+    # Faces 0-2 are one component (parts 0 and 1), face 3 a component of its own, part 2: too
+    # small, but there is nothing to join.
+    g = _chain_graph([1.0, 1.0], [1.0, 1.0, 1.0])
+    from nearrigid.dual_graph import DualGraph
+
+    g = DualGraph(pairs=g.pairs, edge_vertices=g.edge_vertices, edge_length=g.edge_length, geod=g.geod,
+                  face_area=np.array([1.0, 1.0, 1.0, 0.01]), centroids=np.zeros((4, 3)))
+    np.testing.assert_array_equal(merge_small_parts(g, np.array([0, 0, 1, 2]), min_area=0.5), [0, 0, 1, 2])
+
+
+def test_the_first_eq7_pass_is_the_nearest_feature_assignment(bar, monkeypatch):
+    """Sec. 3.3 starts from F_i = P_i: the first pass's average is over a partition's features,
+    never below the distance to the nearest of them, so the first pass gives every face the
+    partition of its nearest feature face."""
+    import importlib
+
+    clustering = importlib.import_module("nearrigid.clustering")
+    anim, g, W = bar
+    x = g.centroids[:, 0]
+    rng = np.random.default_rng(4)
+    features = np.concatenate([rng.choice(np.flatnonzero(x < -0.3), 3, replace=False),
+                               rng.choice(np.flatnonzero(x > 0.3), 3, replace=False)])
+    part = np.array([0, 0, 0, 1, 1, 1])
+    full = dijkstra(W, directed=False)
+    nearest = np.stack([full[:, features[part == k]].min(axis=1) for k in (0, 1)], axis=1)
+    monkeypatch.setattr(clustering, "MAX_CLUSTER_ITERATIONS", 1)  # stop after the first pass
+    # Also in the plain centroid-path metric with one feature at each end: a face in the
+    # middle is nearer to the mean of all faces than to either end, so an average over more
+    # than the features would show.
+    left, right, _ = _ends(g)
+    G = g.matrix(g.geod)
+    plain = dijkstra(G, directed=False, indices=[left, right]).T
+    for metric, feats, parts, dist in ((W, features, part, nearest), (G, np.array([left, right]), np.array([0, 1]), plain)):
+        for n_landmarks in (None, 12):
+            lm = _Landmarks(metric, n_landmarks, feats, np.zeros(g.n_faces, dtype=np.int64))
+            labels, iterations = clustering._assign(dist.astype(np.float32), lm, g.face_area, feats, parts, 2)
+            assert iterations == 1
+            np.testing.assert_array_equal(labels, np.argmin(dist, axis=1))
+
+
+def test_when_every_face_is_a_feature_eq7_settles_in_one_pass(bar):
+    anim, g, W = bar
+    labels, info = cluster_faces(g, W, np.arange(g.n_faces), anim.face_parts, n_landmarks=None)
+    np.testing.assert_array_equal(labels, anim.face_parts)
+    assert info["iterations"] == [1] and info["splits"] == 0
+
+
+def test_default_landmarks_and_progress(chain):
+    g = dual_graph(chain.frames[0], chain.faces)
+    W = g.matrix(combined_weights(g, deformation_distance(chain.frames, chain.faces, g), 0.15))
+    left, right, _ = _ends(g)
+    calls = []
+    labels, info = cluster_faces(g, W, [left, right], [0, 1], progress=lambda i, n: calls.append((i, n)))
+    assert g.n_faces > info["landmarks"] == 256  # the documented default
+    # One call per landmark sampled beyond the two feature faces.
+    assert calls == [(i, 256) for i in range(3, 257)]
+    assert labels[left] == 0 and labels[right] == 1
