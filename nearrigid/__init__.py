@@ -11,6 +11,7 @@ from .boundary import cut_capacities, refine_boundaries, smooth_boundaries
 from .clustering import cluster_faces, merge_islands
 from .dual_graph import DualGraph, combined_weights, deformation_distance, dual_graph, robust_mean
 from .features import Features, extract_features
+from .part_swap import PartSwap, part_swap
 from .pooling import PooledDeformation, pool_deformation
 from .refine import Refinement, RigidEnergy, refine
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
@@ -54,6 +55,7 @@ __all__ = [
     "Features",
     "InputError",
     "PartCount",
+    "PartSwap",
     "Refinement",
     "RigidEnergy",
     "RigidityError",
@@ -74,6 +76,7 @@ __all__ = [
     "fit_rigid_motions",
     "frame_gradients",
     "merge_islands",
+    "part_swap",
     "piecewise_rigid_error",
     "pool_deformation",
     "PooledDeformation",

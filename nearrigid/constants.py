@@ -81,6 +81,14 @@ SPLIT_MERGE_PART_COST = 0.5
 #: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
 SPLIT_OVERSHOOT = 0.2
 
+#: ``parts=K``: moves (split one part, merge two others, settle) the fixed-K search evaluates at
+#: most once the merges reach K, and the cheapest merges tried with each split
+#: (``nearrigid.part_swap``). Rigidity error of the pipeline's result, lion-poses / horse-gallop
+#: at K = 30, for 0 / 40 / 100 trials: 3.605 / 3.556 / 3.496 and 2.464 / 2.454 / 2.416 (K = 10
+#: and 20 unchanged within 0.01); each trial costs about 0.1 s on the 3000-face coarse mesh.
+PART_SWAP_TRIALS = 100
+PART_SWAP_MERGES = 2
+
 #: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
 #: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ
 #: by round-off, which must not decide, or the same mesh in other units gets other rigid fits.

@@ -12,6 +12,7 @@ from . import _validate
 from .clustering import merge_islands
 from .constants import REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_OVERSHOOT, SPLIT_ITERATIONS, SPLIT_MERGE_PART_COST, SPLIT_MERGE_STEP_ITERATIONS
 from .dual_graph import DualGraph, dual_graph
+from .part_swap import part_swap
 from .refine import RigidEnergy, refine
 from .rigidity import fit_weighted_rigid_motions, rigidity_error, vertex_labels
 
@@ -306,6 +307,12 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
             accept(s)
         while K > parts:
             accept(do_merge())
+        # At K, moves that split one part and merge two others reach what one-way steps cannot.
+        swapped = part_swap(en, L, lambda lab, k, cache: _best_split(en, lab, k, cache), lambda lab, k: _merge_costs(en, lab, k),
+                            lambda lab, changed: step_refine(lab, changed=changed), score=lambda lab: _error(en, lab))
+        if swapped.swaps:
+            L = swapped.labels
+            history.append((K, _error(en, L)))
     elif max_error is not None:
         while error_scale * history[-1][1] > max_error:
             s = do_split()

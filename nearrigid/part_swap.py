@@ -1,0 +1,135 @@
+"""Fixed-count local search on the refinement's energy: split one part and merge two others in one move."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from . import _validate
+from .constants import PART_SWAP_MERGES, PART_SWAP_TRIALS, REFINE_RTOL
+from .refine import RigidEnergy
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PartSwap:
+    """Result of :func:`part_swap`.
+
+    Attributes
+    ----------
+    labels : (m,) int64
+        ``0..K-1``, the same ``K`` as the input, every part as connected as ``settle`` leaves it.
+    energy : float
+        Refinement energy of ``labels`` (every part's best rigid motion fitted).
+    swaps : int
+        Accepted moves.
+    trials : int
+        Moves evaluated (each one a split, a merge and a settling refinement).
+    """
+
+    labels: np.ndarray
+    energy: float
+    swaps: int
+    trials: int
+
+
+def _merged(labels, a: int, b: int, last: int) -> np.ndarray:
+    """``b`` merged into ``a`` and part ``last`` renumbered ``b``: labels stay ``0..last-1``."""
+    out = labels.copy()
+    out[out == b] = a
+    out[out == last] = b
+    return out
+
+
+def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callable, settle: Callable, *,
+              score: Callable | None = None, max_trials: int = PART_SWAP_TRIALS, merges: int = PART_SWAP_MERGES) -> PartSwap:
+    """Lower the energy at a fixed part count by moves that split one part and merge two others.
+
+    Parameters
+    ----------
+    energy : RigidEnergy
+        The energy on the mesh the labels live on.
+    labels : (m,) int64
+        ``0..K-1`` connected parts (e.g. :func:`nearrigid.split_merge`'s before its final refinement).
+    split : callable
+        ``split(labels, K, cache) -> (gain, faces (s,) int64, side (s,) int64) or None``: the best
+        two-patch split of one part (``faces`` are that part's, ``side == 1`` the new patch);
+        ``cache`` maps a part's ``faces.tobytes()`` to its split, ``None`` meaning "do not split".
+    merge_costs : callable
+        ``merge_costs(labels, K) -> (pairs (P, 2) int64, cost (P,) float64)``: adjacent part pairs
+        and the energy change of merging each.
+    settle : callable
+        ``settle(labels, changed) -> labels``: a short refinement around the parts ``changed``.
+    score : callable, optional
+        ``score(labels) -> float``: a move is kept only if this does not rise either (e.g. the
+        rigidity error, :func:`nearrigid.rigidity_error`, which counts vertices where ``E``
+        integrates area).
+    max_trials : int
+        Moves evaluated at most (the search's cost bound).
+    merges : int
+        Cheapest merges tried with each split before that split is given up.
+
+    Returns
+    -------
+    PartSwap
+
+    Notes
+    -----
+    Greedy splits and merges (:func:`nearrigid.split_merge`) change ``K`` one step at a time and
+    stop at ``K``; at a fixed ``K`` the refinement (α-expansion, which moves boundaries locally)
+    cannot move a cut from one joint to a far one. A swap does: the part whose split lowers
+    ``E`` most (the refinement energy, :class:`nearrigid.RigidEnergy`) is split, then the
+    adjacent pair whose merge raises ``E`` least (other than the two new halves) is merged, the
+    parts around both settled by ``settle``, and the move kept only if ``E`` with refitted
+    motions falls (and ``score`` does not rise). A split for which none of the ``merges`` cheapest merges pays is skipped until
+    the next accepted move, and the next best split is tried. ``E`` never rises. The input is
+    not modified.
+    """
+    L = _validate.as_labels(labels, len(energy.F)).copy()
+    K = int(L.max()) + 1
+    E = energy.energy(L, K)
+    S = score(L) if score is not None else 0.0
+    cache: dict = {}
+    skipped: set = set()
+    swaps = trials = 0
+    while trials < max_trials and K >= 2:
+        view = dict(cache)
+        view.update(dict.fromkeys(skipped))
+        s = split(L, K, view)
+        cache.update({k: v for k, v in view.items() if k not in skipped})
+        if s is None:
+            break
+        _, faces, side = s
+        k = int(L[faces[0]])
+        cut = L.copy()
+        cut[faces[side == 1]] = K
+        pairs, cost = merge_costs(cut, K + 1)
+        halves = np.isin(pairs, (k, K)).all(axis=1)  # merging them back undoes the split
+        order = np.flatnonzero(~halves)[np.argsort(cost[~halves], kind="stable")]
+        accepted = False
+        for p in order[:merges]:
+            if trials >= max_trials:
+                break
+            a, b = (int(v) for v in pairs[p])
+            trial = settle(_merged(cut, a, b, K), [a, b, k])
+            trials += 1
+            if int(trial.max()) + 1 != K:
+                continue
+            value = energy.energy(trial, K)
+            if value >= E - REFINE_RTOL * max(abs(E), 1.0):
+                continue
+            s_trial = score(trial) if score is not None else 0.0
+            if s_trial <= S:
+                L, E, S, accepted = trial, value, s_trial, True
+                swaps += 1
+                break
+        if accepted:
+            skipped.clear()
+        else:
+            skipped.add(faces.tobytes())
+    log.debug("part swap: %d of %d moves kept, E %.6g", swaps, trials, E)
+    return PartSwap(labels=L, energy=float(E), swaps=swaps, trials=trials)

@@ -1,0 +1,79 @@
+"""The fixed-count local search (nearrigid.part_swap): split one part and merge two others in one move."""
+
+import numpy as np
+import pytest
+
+import nearrigid
+from nearrigid.part_swap import part_swap
+from nearrigid.refine import RigidEnergy, refine
+from nearrigid.split_merge import _best_split, _merge_costs
+
+
+@pytest.fixture(scope="module")
+def chain():
+    return nearrigid.articulated_animation("chain", n_bones=5, target_faces=2000, n_frames=8, seed=1)
+
+
+def _search(anim, labels, **options):
+    X, F = anim.frames, anim.faces
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    res = part_swap(en, labels, lambda lab, k, cache: _best_split(en, lab, k, cache), lambda lab, k: _merge_costs(en, lab, k),
+                    lambda lab, changed: refine(X, F, lab, graph=g, energy=en, max_iterations=2).labels, **options)
+    return res, en, g
+
+
+def _wrong_cuts(anim):
+    """Bones 0 and 1 one part, bone 4 cut across its middle: five connected parts, two cuts misplaced."""
+    truth = anim.face_parts
+    c = anim.frames[0][anim.faces].mean(axis=1)
+    labels = np.select([truth <= 1, truth == 2, truth == 3], [0, 1, 2], 3).astype(np.int64)
+    end = truth == 4
+    axis = int(np.argmax(np.ptp(c[end], axis=0)))
+    labels[end & (c[:, axis] > np.median(c[end, axis]))] = 4
+    return labels
+
+
+def test_a_cut_moves_to_a_far_joint_at_the_same_count(chain):
+    X, F, truth = chain.frames, chain.faces, chain.face_parts
+    start = _wrong_cuts(chain)
+    g = nearrigid.dual_graph(X[0], F)
+    assert g.label_components(start)[0] == 5
+    # Boundary moves alone keep the wrong cuts: a cut cannot travel from bone 4 to the 0-1 joint.
+    settled = refine(X, F, start, graph=g).labels
+    assert nearrigid.adjusted_rand_index(settled, truth) < 0.8
+    res, en, _ = _search(chain, settled)
+    assert res.swaps >= 1
+    assert res.labels.max() + 1 == 5
+    assert g.label_components(res.labels)[0] == 5
+    assert nearrigid.adjusted_rand_index(res.labels, truth) >= 0.95
+    np.testing.assert_allclose(res.energy, en.energy(res.labels), rtol=1e-12)
+    assert res.energy < en.energy(settled)
+
+
+def test_energy_never_rises_and_the_count_is_kept(chain):
+    X, F, truth = chain.frames, chain.faces, chain.face_parts
+    start = refine(X, F, _wrong_cuts(chain)).labels
+    before = start.copy()
+    res, en, g = _search(chain, start, max_trials=3, merges=1)
+    np.testing.assert_array_equal(start, before)  # the input is not modified
+    assert res.trials <= 3
+    assert res.energy <= en.energy(start)
+    assert np.array_equal(np.unique(res.labels), np.arange(5))
+
+
+def test_the_known_parts_are_left_as_they_are(chain):
+    X, F, truth = chain.frames, chain.faces, chain.face_parts
+    start = refine(X, F, truth).labels
+    res, en, _ = _search(chain, start)
+    assert res.swaps == 0
+    np.testing.assert_array_equal(res.labels, start)
+
+
+def test_exact_count_through_split_merge_is_connected(chain):
+    X, F, truth = chain.frames, chain.faces, chain.face_parts
+    g = nearrigid.dual_graph(X[0], F)
+    res = nearrigid.split_merge(X, F, _wrong_cuts(chain), parts=5, graph=g)
+    assert res.n_parts == 5
+    assert g.label_components(res.labels)[0] == 5
+    assert nearrigid.adjusted_rand_index(res.labels, truth) >= 0.95
