@@ -83,9 +83,10 @@ SPLIT_OVERSHOOT = 0.2
 
 #: ``parts=K``: moves (split one part, merge two others, settle) the fixed-K search evaluates at
 #: most once the merges reach K, and the cheapest merges tried with each split
-#: (``nearrigid.part_swap``). Rigidity error of the pipeline's result, lion-poses / horse-gallop
-#: at K = 30, for 0 / 40 / 100 trials: 3.605 / 3.556 / 3.496 and 2.464 / 2.454 / 2.416 (K = 10
-#: and 20 unchanged within 0.01); each trial costs about 0.1 s on the 3000-face coarse mesh.
+#: (``nearrigid.part_swap``). Rigidity error of the pipeline's result at K = 30 without / with
+#: the search (100 trials): lion-poses 3.605 / 3.499, horse-gallop 2.464 / 2.418 (K = 10 and 20
+#: no worse); 40 trials kept about half of that gain. A trial is about 0.07 s of CPU on a
+#: 3000-face coarse mesh (mostly the settling refinement).
 PART_SWAP_TRIALS = 100
 PART_SWAP_MERGES = 2
 

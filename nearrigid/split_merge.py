@@ -197,7 +197,7 @@ def _error(en, labels) -> float:
 
 def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: float | None = None,
                 part_cost: float = SPLIT_MERGE_PART_COST, D=None, graph: DualGraph | None = None,
-                energy: RigidEnergy | None = None, error_scale: float = 1.0, **refine_options) -> PartCount:
+                energy: RigidEnergy | None = None, error_scale: float = 1.0, score=None, **refine_options) -> PartCount:
     """Change the number of parts by splits and merges on the refinement energy, refining after each.
 
     Parameters
@@ -218,6 +218,10 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     error_scale : float
         ``max_error`` is compared with ``error_scale`` times the error here (a coarse mesh's
         error against the original's).
+    score : callable, optional
+        With ``parts``: ``score(labels) -> float``; a fixed-K swap (:func:`nearrigid.part_swap`)
+        is kept only if it lowers ``E`` and does not raise this (default: the rigidity error on
+        this mesh; a coarse mesh's caller can give the original mesh's).
     **refine_options
         Passed on to :func:`nearrigid.refine.refine` (``lam``, ``alpha``, ...).
 
@@ -237,7 +241,8 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     and alternates fits with a binary graph cut of the same energy; the part among the
     ``SPLIT_CANDIDATES`` with the largest data term whose split lowers ``E`` most is split. A
     merge's cost comes from the union's rigid fit (weighted moments, no per-vertex work). Every
-    step is followed by a short :func:`nearrigid.refine.refine`; the result by a full one.
+    step is followed by a short :func:`nearrigid.refine.refine`; with ``parts``, once K is
+    reached, :func:`nearrigid.part_swap` moves cuts at that K; the result gets a full refinement.
     """
     X, F = _validate.as_mesh_animation(frames, faces)
     L = _validate.as_labels(labels, len(F)).copy()
@@ -309,7 +314,8 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
             accept(do_merge())
         # At K, moves that split one part and merge two others reach what one-way steps cannot.
         swapped = part_swap(en, L, lambda lab, k, cache: _best_split(en, lab, k, cache), lambda lab, k: _merge_costs(en, lab, k),
-                            lambda lab, changed: step_refine(lab, changed=changed), score=lambda lab: _error(en, lab))
+                            lambda lab, changed: step_refine(lab, 1, changed=changed),
+                            score=score if score is not None else (lambda lab: _error(en, lab)))
         if swapped.swaps:
             L = swapped.labels
             history.append((K, _error(en, L)))

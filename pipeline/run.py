@@ -218,7 +218,7 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
     history = []
     if params.method == "refined":
         bar, t0 = stage("rigid refinement")
-        seg_labels, history = _refine_parts(X, F, Xs, Fs, seg, params, coarse_of_face)
+        seg_labels, history = _refine_parts(X, F, Xs, Fs, seg, params, coarse_of_face, pooled.fine_graph if pooled is not None else None)
         timings["rigid_refinement"] = time.perf_counter() - t0
 
     if coarse is not None:
@@ -295,11 +295,14 @@ def _boundary_band(graph, labels, width: float) -> np.ndarray:
     return np.isfinite(dijkstra(graph.matrix(graph.geod), directed=False, indices=seeds, min_only=True, limit=width))
 
 
-def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face):
+def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fine_graph=None):
     """The rigid-fit refinement and the part count on the mesh that was segmented.
 
     ``max_error`` is the report's figure on the original mesh; the search runs on the coarse one,
-    so the threshold is carried over by the ratio of the two errors of the starting parts.
+    so the threshold is carried over by the ratio of the two errors of the starting parts. With
+    ``parts``, a fixed-K swap on the coarse mesh is kept only if the original mesh's error of its
+    labels (carried over, made connected) does not rise: the coarse mesh's error alone let a
+    swap raise the original's (horse-gallop at K = 20: 3.27 -> 3.29).
     """
     graph = nearrigid.dual_graph(Xs[0], Fs)
     scale = 1.0
@@ -307,6 +310,11 @@ def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face):
         fine = nearrigid.rigidity_error(X, F, nearrigid._validate.compact_labels(seg.labels[coarse_of_face])).overall
         here = nearrigid.rigidity_error(Xs, Fs, seg.labels).overall
         scale = fine / here if here > 0 else 1.0
+    score = None
+    if params.parts is not None and coarse_of_face is not None and fine_graph is not None:
+        def score(labels):
+            fine = nearrigid._validate.compact_labels(nearrigid.merge_islands(fine_graph, labels[coarse_of_face]))
+            return nearrigid.rigidity_error(X, F, fine).overall
     result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D, graph=graph,
-                                   error_scale=scale)
+                                   error_scale=scale, score=score)
     return result.labels, result.history
