@@ -83,11 +83,12 @@ SPLIT_OVERSHOOT = 0.2
 
 #: ``parts=K``: moves (split one part, merge two others, settle) the fixed-K search evaluates at
 #: most once the merges reach K, and the cheapest merges tried with each split
-#: (``nearrigid.part_swap``). Rigidity error of the pipeline's result at K = 30 without / with
-#: the search (100 trials): lion-poses 3.605 / 3.499, horse-gallop 2.464 / 2.418 (K = 10 and 20
-#: no worse); 40 trials kept about half of that gain. A trial is about 0.07 s of CPU on a
-#: 3000-face coarse mesh (mostly the settling refinement).
-PART_SWAP_TRIALS = 100
+#: (``nearrigid.part_swap``). Rigidity error of the pipeline's result at K = 30 for 0 / 100 /
+#: 250 / 500 trials: lion-poses 3.605 / 3.499 / 3.399 / 3.399 (the search ends by itself before
+#: 500: no split is left whose swap pays), horse-gallop 2.464 / 2.418 / 2.418; K = 10 and 20 no
+#: worse. A trial is about 0.07 s of CPU on a 3000-face coarse mesh (mostly the settling
+#: refinement). Four merges per split instead of two: lion K = 30 3.519 at 100 trials.
+PART_SWAP_TRIALS = 250
 PART_SWAP_MERGES = 2
 
 #: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
