@@ -81,6 +81,16 @@ SPLIT_MERGE_PART_COST = 0.5
 #: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
 SPLIT_OVERSHOOT = 0.2
 
+#: ``parts=K``: moves (split one part, merge two others, settle) the fixed-K search evaluates at
+#: most once the merges reach K, and the cheapest merges tried with each split
+#: (``nearrigid.part_swap``). Rigidity error of the pipeline's result at K = 30 for 0 / 100 /
+#: 250 / 500 trials: lion-poses 3.605 / 3.499 / 3.399 / 3.399 (the search ends by itself before
+#: 500: no split is left whose swap pays), horse-gallop 2.464 / 2.418 / 2.418; K = 10 and 20 no
+#: worse. A trial is about 0.07 s of CPU on a 3000-face coarse mesh (mostly the settling
+#: refinement). Four merges per split instead of two: lion K = 30 3.519 at 100 trials.
+PART_SWAP_TRIALS = 250
+PART_SWAP_MERGES = 2
+
 #: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
 #: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ
 #: by round-off, which must not decide, or the same mesh in other units gets other rigid fits.
