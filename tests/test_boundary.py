@@ -122,3 +122,18 @@ def test_cut_capacities_follow_eq8_with_the_given_or_the_robust_scale():
         expected = 0.3 * s / (s + D) + 0.7 * edge
         np.testing.assert_allclose(cut_capacities(g, D, 0.3, scale), expected, rtol=1e-12)
     assert abs(robust_mean(D) - 1.0) > 0.1 and abs(robust_mean(D) - 0.25) > 0.1  # the two scales differ
+
+
+@pytest.mark.parametrize("small_label", [0, 1])
+def test_a_part_inside_the_band_is_left_alone(small_label):
+    """A part no wider than the band has no face outside it to tie to its side of the cut:
+    there is no cut to make, and the part keeps its faces (either label order)."""
+    from nearrigid import cut_capacities, smooth_boundaries
+
+    anim = articulated_animation("two_bone", n_frames=4, target_faces=600)
+    g = dual_graph(anim.frames[0], anim.faces)
+    end = g.centroids[:, 0] > 0.85
+    labels = np.where(end, small_label, 1 - small_label).astype(np.int64)
+    cap = cut_capacities(g, np.zeros(g.n_edges), 0.5)
+    out = smooth_boundaries(g, labels, cap, band_width=0.5)
+    np.testing.assert_array_equal(out, labels)
