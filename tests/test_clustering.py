@@ -47,6 +47,8 @@ def test_exact_landmark_averages_are_the_area_weighted_mean_distance_to_each_par
         got = lm.averages(labels, 3, g.face_area)
         np.testing.assert_allclose(got[:, :2], expected[:, :2], rtol=1e-5)  # float32 distance rows
         assert np.isinf(got[:, 2]).all()
+        # Weights in any area unit give the same averages.
+        np.testing.assert_allclose(lm.averages(labels, 3, g.face_area * 1e-4)[:, :2], got[:, :2], rtol=1e-5)
 
 
 def test_landmark_averages_are_within_the_cell_radius_of_the_exact_ones(bar):
