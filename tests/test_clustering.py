@@ -274,3 +274,13 @@ def test_default_landmarks_and_progress(chain):
     # One call per landmark sampled beyond the two feature faces.
     assert calls == [(i, 256) for i in range(3, 257)]
     assert labels[left] == 0 and labels[right] == 1
+
+
+def test_merge_islands_keeps_the_largest_piece_by_area_whatever_the_units():
+    # Faces in a row 0 - 1 - 2 - 3 - 4; label 0 in two pieces: face 0 (area 10) and faces 3-4
+    # (two faces, area 2). The larger area stays 0, not the larger face count.
+    g = _chain_graph([1.0] * 4, [10.0, 1.0, 1.0, 1.0, 1.0])
+    labels = np.array([0, 1, 1, 0, 0])
+    np.testing.assert_array_equal(merge_islands(g, labels), [0, 1, 1, 1, 1])
+    # A kept face wins over any area: faces 3-4 stay 0 when face 3 is kept.
+    np.testing.assert_array_equal(merge_islands(g, labels, keep=[3]), [1, 1, 1, 0, 0])
