@@ -282,5 +282,6 @@ def test_merge_islands_keeps_the_largest_piece_by_area_whatever_the_units():
     g = _chain_graph([1.0] * 4, [10.0, 1.0, 1.0, 1.0, 1.0])
     labels = np.array([0, 1, 1, 0, 0])
     np.testing.assert_array_equal(merge_islands(g, labels), [0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(merge_islands(g, 1 - labels), [1, 0, 0, 0, 0])  # for any label
     # A kept face wins over any area: faces 3-4 stay 0 when face 3 is kept.
     np.testing.assert_array_equal(merge_islands(g, labels, keep=[3]), [1, 1, 1, 0, 0])
