@@ -78,6 +78,10 @@ SPLIT_MERGE_STEP_ITERATIONS = 2
 #: merge if it raises it by less (the energy's data term is about the squared rigidity error).
 SPLIT_MERGE_PART_COST = 0.5
 
+#: The split/merge search updates part moments from the last fully summed ones when at most this
+#: fraction of the faces changed part (a sum over the changed faces' rows instead of all faces).
+UPDATE_MOMENTS_FRACTION = 0.25
+
 #: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
 SPLIT_OVERSHOOT = 0.2
 

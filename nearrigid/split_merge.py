@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -10,7 +11,8 @@ import scipy.sparse as sp
 
 from . import _validate
 from .clustering import merge_islands
-from .constants import REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_OVERSHOOT, SPLIT_ITERATIONS, SPLIT_MERGE_PART_COST, SPLIT_MERGE_STEP_ITERATIONS
+from .constants import (REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_ITERATIONS, SPLIT_MERGE_PART_COST, SPLIT_MERGE_STEP_ITERATIONS,
+                        SPLIT_OVERSHOOT, UPDATE_MOMENTS_FRACTION)
 from .dual_graph import DualGraph, dual_graph
 from .refine import RigidEnergy, refine
 from .rigidity import fit_weighted_rigid_motions, rigidity_error, vertex_labels
@@ -50,6 +52,89 @@ class PartCount:
         return int(self.labels.max()) + 1
 
 
+#: Labellings whose fits :class:`_SearchEnergy` remembers (the search returns to the last few).
+_REMEMBERED_FITS = 8
+#: Single parts' fits it remembers by their moments (about 5 kB each at 50 frames).
+_REMEMBERED_PARTS = 2048
+
+
+class _SearchEnergy(RigidEnergy):
+    """:class:`RigidEnergy` that remembers its fits: the search asks for the same ones again and again.
+
+    A step's refinement ends with a fit of its labels, which the merge costs, the split order and
+    the next step ask for again; successive labellings differ in a few boundary faces, so a new
+    labelling's part moments are the last fully summed ones plus the rows of the faces that
+    changed part (moments add), and most parts keep their moments exactly, so their rigid fits
+    (``K T`` polar decompositions, the search's largest single cost) are looked up by the moments
+    themselves. Results are the same fits to round-off.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._fits: OrderedDict = OrderedDict()
+        self._parts: OrderedDict = OrderedDict()
+        self._base = None
+
+    def fit_moments(self, M):
+        """:meth:`RigidEnergy.fit_moments`, each row's fit remembered by the row's bytes."""
+        M = np.ascontiguousarray(M)
+        if len(M) == 0:
+            return super().fit_moments(M)
+        keys = [row.tobytes() for row in M]
+        new = [i for i, key in enumerate(keys) if key not in self._parts]
+        if new:
+            R, t, sq = super().fit_moments(M[new])
+            for j, i in enumerate(new):
+                self._parts[keys[i]] = (R[j], t[j], sq[j])
+        out = [self._parts[key] for key in keys]
+        for key in keys:
+            self._parts.move_to_end(key)
+        while len(self._parts) > _REMEMBERED_PARTS:
+            self._parts.popitem(last=False)
+        return np.stack([o[0] for o in out]), np.stack([o[1] for o in out]), np.array([o[2] for o in out])
+
+    def moments(self, labels, n_parts: int) -> np.ndarray:
+        """``(n_parts, 5 + 13 T)`` part moments of ``labels`` (needs :attr:`face_moments`)."""
+        FM = self.face_moments
+        if self._base is not None:
+            base_labels, base = self._base
+            moved = np.flatnonzero(labels != base_labels)
+            if len(moved) <= UPDATE_MOMENTS_FRACTION * len(labels):
+                rows = max(n_parts, len(base))
+                sign = np.concatenate([np.ones(len(moved)), -np.ones(len(moved))])
+                S = sp.csr_matrix((sign, (np.concatenate([labels[moved], base_labels[moved]]), np.tile(np.arange(len(moved)), 2))),
+                                  shape=(rows, len(moved)))
+                M = np.zeros((rows, FM.shape[1]))
+                M[:len(base)] = base
+                M += S @ FM[moved]
+                return M[:n_parts]  # parts numbered past n_parts lost all their faces
+        M = self.part_moments(np.arange(len(labels)), labels, n_parts)
+        self._base = (labels.copy(), M)
+        return M
+
+    def fit(self, labels, n_parts: int, residuals: bool = False):
+        if self.face_moments is None:
+            return super().fit(labels, n_parts, residuals=residuals)
+        key = (n_parts, labels.tobytes())
+        out = self._fits.get(key)
+        if out is None:
+            M = self.moments(labels, n_parts)
+            out = (M,) + self.fit_moments(M)
+            for a in out:
+                a.flags.writeable = False  # shared by every caller that asks again
+            self._fits[key] = out
+            if len(self._fits) > _REMEMBERED_FITS:
+                self._fits.popitem(last=False)
+        else:
+            self._fits.move_to_end(key)
+        return out[1:] if residuals else out[1:3]
+
+    def fitted_moments(self, labels, n_parts: int) -> np.ndarray:
+        """The part moments behind :meth:`fit` of ``labels`` (fitting them if not yet done)."""
+        self.fit(labels, n_parts)
+        return self._fits[(n_parts, labels.tobytes())][0]
+
+
 def _part_data(en: RigidEnergy, labels, K):
     _, _, sq = en.fit(labels, K, residuals=True)
     return sq * en.scale / (en.total_area * en.T)
@@ -68,8 +153,11 @@ def _merge_costs(en: RigidEnergy, labels, K):
     saved = np.bincount(inv, weights=en.pair_weight[cross], minlength=len(key))
     if en.face_moments is not None:
         # Moments add: a union's fit comes from its two parts' sums, no per-face work per pair.
-        M = en.part_moments(np.arange(len(labels)), labels, K)
-        sq_part = en.fit_moments(M)[2]
+        if isinstance(en, _SearchEnergy):
+            M, sq_part = en.fitted_moments(labels, K), en.fit(labels, K, residuals=True)[2]
+        else:
+            M = en.part_moments(np.arange(len(labels)), labels, K)
+            sq_part = en.fit_moments(M)[2]
         sq = en.fit_moments(M[pairs[:, 0]] + M[pairs[:, 1]])[2]
         norm = en.scale / (en.total_area * en.T)
         return pairs, (sq - sq_part[pairs[:, 0]] - sq_part[pairs[:, 1]]) * norm - saved
@@ -156,13 +244,20 @@ def _two_patches(sub: DualGraph, side) -> bool:
     return n == 2
 
 
-def _best_split(en, labels, K, cache: dict):
-    """The best split among the parts with the largest data terms; ``cache`` keeps each part's by its faces."""
+def _best_split(en, labels, K, cache: dict, floor: float = -np.inf):
+    """The best split among the parts with the largest data terms; ``cache`` keeps each part's by its faces.
+
+    A split's gain is at most the part's data term (two fits leave residuals and a cut, both
+    ``>= 0``), so, in order of data, a part whose data term is at most the best gain found, or at
+    most ``floor`` (the gain a split must exceed to be made), is not tried: the answer is the same.
+    """
     data = _part_data(en, labels, K)
     order = np.argsort(-data)
     best = None
     for start in range(0, K, SPLIT_CANDIDATES):  # the next candidates only if none of these splits
         for k in order[start:start + SPLIT_CANDIDATES]:
+            if data[k] <= floor or (best is not None and data[k] <= best[0]):
+                break  # and so are all parts after it
             key = np.flatnonzero(labels == k).tobytes()
             if key not in cache:
                 cache[key] = _split(en, labels, int(k), float(data[k]))
@@ -236,13 +331,25 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     and alternates fits with a binary graph cut of the same energy; the part among the
     ``SPLIT_CANDIDATES`` with the largest data term whose split lowers ``E`` most is split. A
     merge's cost comes from the union's rigid fit (weighted moments, no per-vertex work). Every
-    step is followed by a short :func:`nearrigid.refine.refine`; the result by a full one.
+    step is followed by a short :func:`nearrigid.refine.refine`; the result by a full one. A part
+    is not tried for a split when its data term (a bound on any split's gain) cannot beat the
+    best split found or the part cost. The search runs on one BLAS thread (restored on return).
     """
+    from threadpoolctl import threadpool_limits
+
+    # Every product here is small (a coarse mesh's moment table times K columns): a second BLAS
+    # thread saves little on a quiet machine and, on a loaded one, its busy-wait after every call
+    # takes the CPU the search needs (measured: half the wall time on a shared 2-core machine).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _split_merge(frames, faces, labels, parts, max_error, part_cost, D, graph, energy, error_scale, refine_options)
+
+
+def _split_merge(frames, faces, labels, parts, max_error, part_cost, D, graph, energy, error_scale, refine_options) -> PartCount:
     X, F = _validate.as_mesh_animation(frames, faces)
     L = _validate.as_labels(labels, len(F)).copy()
     graph = dual_graph(X[0], F) if graph is None else graph
     D = np.zeros(graph.n_edges) if D is None else np.asarray(D, dtype=np.float64)
-    en = RigidEnergy(X, F, graph, D, **{k: v for k, v in refine_options.items() if k in ("lam", "alpha")}) if energy is None else energy
+    en = _SearchEnergy(X, F, graph, D, **{k: v for k, v in refine_options.items() if k in ("lam", "alpha")}) if energy is None else energy
     n_comp, _ = graph.components()
     if parts is not None:
         if parts < n_comp:
@@ -266,9 +373,9 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     history = [(K, _error(en, L))]
     split_cache: dict = {}
 
-    def do_split():
+    def do_split(floor=-np.inf):
         nonlocal L, K
-        s = _best_split(en, L, K, split_cache)
+        s = _best_split(en, L, K, split_cache, floor)
         if s is None:
             return None
         gain, fcs, side = s
@@ -328,7 +435,7 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
             if m is not None and m[0] < part_cost and K > n_comp:
                 accept(m)
                 continue
-            s = do_split()
+            s = do_split(part_cost)
             if s is not None and s[0] > part_cost:
                 accept(s)
                 continue
