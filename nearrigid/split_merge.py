@@ -54,8 +54,8 @@ class PartCount:
 
 #: Labellings whose fits :class:`_SearchEnergy` remembers (the search returns to the last few).
 _REMEMBERED_FITS = 8
-#: Single parts' fits it remembers by their moments (about 5 kB each at 50 frames).
-_REMEMBERED_PARTS = 2048
+#: Bytes of single parts' fits it remembers by their moments (about 10 kB each at 50 frames).
+_REMEMBERED_PART_BYTES = 16_000_000
 
 
 class _SearchEnergy(RigidEnergy):
@@ -73,6 +73,7 @@ class _SearchEnergy(RigidEnergy):
         super().__init__(*args, **kwargs)
         self._fits: OrderedDict = OrderedDict()
         self._parts: OrderedDict = OrderedDict()
+        self._max_parts = max(64, _REMEMBERED_PART_BYTES // (8 * (5 + 13 * self.T + 12 * self.T + 1)))
         self._base = None
 
     def fit_moments(self, M):
@@ -89,7 +90,7 @@ class _SearchEnergy(RigidEnergy):
         out = [self._parts[key] for key in keys]
         for key in keys:
             self._parts.move_to_end(key)
-        while len(self._parts) > _REMEMBERED_PARTS:
+        while len(self._parts) > self._max_parts:
             self._parts.popitem(last=False)
         return np.stack([o[0] for o in out]), np.stack([o[1] for o in out]), np.array([o[2] for o in out])
 
