@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -290,6 +291,25 @@ def _error(en, labels) -> float:
     return 1000.0 * float(np.sqrt(sq.sum() / (3 * len(use) * en.T))) / diag
 
 
+def _one_blas_thread(search):
+    """Run ``search`` with one BLAS thread, the caller's count restored on return.
+
+    Every product in the search is small (a coarse mesh's moment table times K columns): a second
+    BLAS thread saves little on a quiet machine and, on a loaded one, its busy-wait after every
+    call takes the CPU the search needs (half the search's wall time on a shared 2-core machine).
+    """
+
+    @functools.wraps(search)
+    def run(*args, **kwargs):
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            return search(*args, **kwargs)
+
+    return run
+
+
+@_one_blas_thread
 def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: float | None = None,
                 part_cost: float = SPLIT_MERGE_PART_COST, D=None, graph: DualGraph | None = None,
                 energy: RigidEnergy | None = None, error_scale: float = 1.0, **refine_options) -> PartCount:
@@ -336,16 +356,6 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     is not tried for a split when its data term (a bound on any split's gain) cannot beat the
     best split found or the part cost. The search runs on one BLAS thread (restored on return).
     """
-    from threadpoolctl import threadpool_limits
-
-    # Every product here is small (a coarse mesh's moment table times K columns): a second BLAS
-    # thread saves little on a quiet machine and, on a loaded one, its busy-wait after every call
-    # takes the CPU the search needs (measured: half the wall time on a shared 2-core machine).
-    with threadpool_limits(limits=1, user_api="blas"):
-        return _split_merge(frames, faces, labels, parts, max_error, part_cost, D, graph, energy, error_scale, refine_options)
-
-
-def _split_merge(frames, faces, labels, parts, max_error, part_cost, D, graph, energy, error_scale, refine_options) -> PartCount:
     X, F = _validate.as_mesh_animation(frames, faces)
     L = _validate.as_labels(labels, len(F)).copy()
     graph = dual_graph(X[0], F) if graph is None else graph
