@@ -71,16 +71,16 @@ SPLIT_CANDIDATES = 4
 #: Fit / binary-cut rounds inside a part being split.
 SPLIT_ITERATIONS = 4
 
+#: The split/merge search updates part moments from the last fully summed ones when at most this
+#: fraction of the faces changed part (a sum over the changed faces' rows instead of all faces).
+UPDATE_MOMENTS_FRACTION = 0.25
+
 #: Refinement rounds after each split or merge (a full refinement follows the last step).
 SPLIT_MERGE_STEP_ITERATIONS = 2
 
 #: Default part count: a split is made if it lowers the refinement energy by more than this, a
 #: merge if it raises it by less (the energy's data term is about the squared rigidity error).
 SPLIT_MERGE_PART_COST = 0.5
-
-#: The split/merge search updates part moments from the last fully summed ones when at most this
-#: fraction of the faces changed part (a sum over the changed faces' rows instead of all faces).
-UPDATE_MOMENTS_FRACTION = 0.25
 
 #: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
 SPLIT_OVERSHOOT = 0.2

@@ -352,9 +352,7 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     and alternates fits with a binary graph cut of the same energy; the part among the
     ``SPLIT_CANDIDATES`` with the largest data term whose split lowers ``E`` most is split. A
     merge's cost comes from the union's rigid fit (weighted moments, no per-vertex work). Every
-    step is followed by a short :func:`nearrigid.refine.refine`; the result by a full one. A part
-    is not tried for a split when its data term (a bound on any split's gain) cannot beat the
-    best split found or the part cost. The search runs on one BLAS thread (restored on return).
+    step is followed by a short :func:`nearrigid.refine.refine`; the result by a full one.
     """
     X, F = _validate.as_mesh_animation(frames, faces)
     L = _validate.as_labels(labels, len(F)).copy()
