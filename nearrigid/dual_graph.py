@@ -62,11 +62,9 @@ class DualGraph:
 
     def components(self, mask=None) -> tuple[int, np.ndarray]:
         """Connected components of the faces (optionally of the dual edges with ``mask`` True)."""
-        keep = np.ones(self.n_edges, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
-        A = self.matrix(1.0)
-        if mask is not None:
-            i, j = self.pairs[keep, 0], self.pairs[keep, 1]
-            A = sp.csr_matrix((np.ones(2 * len(i)), (np.concatenate([i, j]), np.concatenate([j, i]))), shape=A.shape)
+        pairs = self.pairs if mask is None else self.pairs[np.asarray(mask, dtype=bool)]
+        # One direction per edge is enough: directed=False joins both ways.
+        A = sp.csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(self.n_faces, self.n_faces))
         return connected_components(A, directed=False)
 
     def label_components(self, labels) -> tuple[int, np.ndarray]:
