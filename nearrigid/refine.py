@@ -31,6 +31,9 @@ log = logging.getLogger(__name__)
 _BLOCK_VALUES = 4_000_000
 #: Largest per-face moment table :class:`RigidEnergy` keeps (8 bytes each; a 3000-face coarse mesh of 50 frames needs 2M).
 _MOMENT_VALUES = 6_000_000
+#: Largest vertex-moment table of a fine band :func:`refine` builds (8 bytes each; the band of the
+#: 1.08M-face horse, 49 frames, needs about 110M); above it the fits and costs take the direct paths.
+_ACTIVE_VALUES = 200_000_000
 
 
 @dataclass(frozen=True)
@@ -112,6 +115,7 @@ class RigidEnergy:
         c = (1.0 - alpha) + alpha * deformation_weight(D, robust_mean(D))
         self.pair_weight = self.lam * graph.edge_length / np.sqrt(A) * c
         self.centre = frames.mean(axis=1)  # (T, 3): each frame centred, which leaves residuals unchanged
+        self._p_mean = frames[0].mean(axis=0)
 
     def fit(self, labels, n_parts: int, residuals: bool = False):
         """Area-weighted Kabsch per part and frame: vertex ``v`` weighs ``sum a_f / 3`` over its faces in the part."""
@@ -132,19 +136,70 @@ class RigidEnergy:
         memory than the fits save, and :meth:`fit` keeps the direct path.
         """
         if not hasattr(self, "_face_moments"):
-            X, T = self.X, self.T
-            m, n = len(self.F), X.shape[1]
+            m, n = len(self.F), self.X.shape[1]
             self._face_moments = None
-            if m * (5 + 13 * T) <= _MOMENT_VALUES:
-                self._p_mean = X[0].mean(axis=0)
-                P = X[0] - self._p_mean
-                Q = np.swapaxes(X - self.centre[:, None, :], 0, 1)  # (n, T, 3)
-                V = np.concatenate([np.ones((n, 1)), P, np.einsum("va,va->v", P, P)[:, None], Q.reshape(n, -1),
-                                    np.einsum("vta,vta->vt", Q, Q), (P[:, None, :, None] * Q[:, :, None, :]).reshape(n, -1)], axis=1)
-                corner = sp.csr_matrix((np.repeat(self.area / 3.0, 3), (np.repeat(np.arange(m), 3), self.F.ravel())), shape=(m, n))
-                self._face_moments = np.asarray(corner @ V)
+            if m * (5 + 13 * self.T) <= _MOMENT_VALUES:
+                V = self.vertex_rows(np.arange(n))
+                self._face_moments = np.asarray(self.corners(np.arange(m), n) @ V)
                 self.vertex_moments = V  # unit weights: the per-vertex (Kavan) fits of the rigidity error
         return self._face_moments
+
+    def corners(self, faces_idx, n_vertices: int, vertex_index=None) -> sp.csr_matrix:
+        """``(len(faces_idx), n_vertices)``: weight ``a_f / 3`` on each listed face's corners.
+
+        ``vertex_index`` (``(n,)``, optional) renumbers the mesh's vertices to columns.
+        """
+        tri = self.F[faces_idx].ravel()
+        cols = tri if vertex_index is None else vertex_index[tri]
+        rows = np.repeat(np.arange(len(faces_idx)), 3)
+        return sp.csr_matrix((np.repeat(self.area[faces_idx] / 3.0, 3), (rows, cols)), shape=(len(faces_idx), n_vertices))
+
+    def vertex_rows(self, vertices) -> np.ndarray:
+        """``(len(vertices), 5 + 13 T)``: moments of single vertices of unit weight (:meth:`fit_moments` layout)."""
+        X, T = self.X, self.T
+        vertices = np.asarray(vertices)
+        nv = len(vertices)
+        out = np.empty((nv, 5 + 13 * T))
+        # Whole rows in blocks of vertices: each block's writes are contiguous in the table.
+        block = max(1, _BLOCK_VALUES // (13 * T))
+        for v0 in range(0, nv, block):
+            v = vertices[v0:v0 + block]
+            rows = out[v0:v0 + block]
+            P = X[0, v] - self._p_mean
+            Q = np.swapaxes(X[:, v] - self.centre[:, None, :], 0, 1)  # (b, T, 3)
+            rows[:, 0] = 1.0
+            rows[:, 1:4] = P
+            rows[:, 4] = np.einsum("va,va->v", P, P)
+            rows[:, 5:5 + 3 * T] = Q.reshape(len(v), -1)
+            rows[:, 5 + 3 * T:5 + 4 * T] = np.einsum("vta,vta->vt", Q, Q)
+            rows[:, 5 + 4 * T:] = (P[:, None, :, None] * Q[:, :, None, :]).reshape(len(v), -1)
+        return out
+
+    def summed_moments(self, S) -> np.ndarray:
+        """``S @ vertex_rows(all vertices)`` for a sparse ``S (K, n)`` of vertex weights, without the ``(n, 5 + 13 T)`` rows.
+
+        One pass over the frames: what the fits of a large mesh's fixed faces need.
+        """
+        S = sp.csr_matrix(S)
+        S.sum_duplicates()
+        X, T = self.X, self.T
+        K, n = S.shape
+        P = X[0] - self._p_mean
+        M = np.empty((K, 5 + 13 * T))
+        M[:, 0] = np.asarray(S.sum(axis=1)).ravel()
+        M[:, 1:4] = S @ P
+        M[:, 4] = S @ np.einsum("va,va->v", P, P)
+        C = S.tocoo()
+        # W @ Q is sum_v w p q^T per part without an (n, 9) temporary: W[3k + a, v] = w P[v, a].
+        W = sp.csr_matrix(((C.data[:, None] * P[C.col]).ravel(), ((3 * C.row[:, None] + np.arange(3)).ravel(), np.repeat(C.col, 3))),
+                          shape=(3 * K, n))
+        Q = np.empty((n, 3))
+        for t in range(T):
+            np.subtract(X[t], self.centre[t], out=Q)
+            M[:, 5 + 3 * t:8 + 3 * t] = S @ Q
+            M[:, 5 + 3 * T + t] = S @ np.einsum("va,va->v", Q, Q)
+            M[:, 5 + 4 * T + 9 * t:14 + 4 * T + 9 * t] = (W @ Q).reshape(K, 9)
+        return M
 
     def part_moments(self, faces_idx, part, n_parts: int) -> np.ndarray:
         """``(n_parts, 5 + 13 T)``: :attr:`face_moments` of ``faces_idx`` summed by ``part`` (needs the table)."""
@@ -244,6 +299,57 @@ class RigidEnergy:
         return self.data_total(sq) + self.boundary_total(labels)
 
 
+class _ActiveMoments:
+    """Rigid fits and data costs of labellings that differ only on the active faces.
+
+    A fixed face's contribution to its part's moments never changes, so it is summed once
+    (:meth:`RigidEnergy.summed_moments`, one pass over the frames); every later fit adds the
+    active faces' rows, and the data costs are needed on the active faces only. On a band of a
+    large mesh that makes a round cost the band, not the mesh. The rows are the per-face table
+    when :class:`RigidEnergy` keeps one, else the active faces' vertices (``corner`` maps them
+    to faces).
+    """
+
+    def __init__(self, en: RigidEnergy, labels, active_faces, K: int, rows, corner):
+        self.en, self.K, self.active_faces, self.rows, self.corner = en, K, active_faces, rows, corner
+        fixed = np.ones(len(labels), dtype=bool)
+        fixed[active_faces] = False
+        fixed = np.flatnonzero(fixed)
+        if en.face_moments is not None:
+            self.base = en.part_moments(fixed, labels[fixed], K)
+        else:
+            S = sp.csr_matrix((np.ones(len(fixed)), (labels[fixed], np.arange(len(fixed)))), shape=(K, len(fixed)))
+            self.base = en.summed_moments(S @ en.corners(fixed, en.X.shape[1]))
+
+    @classmethod
+    def build(cls, en: RigidEnergy, labels, active_faces, K: int):
+        """The helper, or None if the active faces' vertex rows would exceed ``_ACTIVE_VALUES``."""
+        if en.face_moments is not None:
+            return cls(en, labels, active_faces, K, en.face_moments[active_faces], None)
+        verts = np.unique(en.F[active_faces])
+        if len(verts) * (5 + 13 * en.T) > _ACTIVE_VALUES:
+            return None
+        index = np.zeros(en.X.shape[1], dtype=np.int64)
+        index[verts] = np.arange(len(verts))
+        return cls(en, labels, active_faces, K, en.vertex_rows(verts), en.corners(active_faces, len(verts), index))
+
+    def fit(self, active_labels):
+        """``(R, t, sq)`` of :meth:`RigidEnergy.fit` for the labelling with ``active_labels`` on the active faces."""
+        n = len(self.active_faces)
+        S = sp.csr_matrix((np.ones(n), (active_labels, np.arange(n))), shape=(self.K, n))
+        if self.corner is not None:
+            S = S @ self.corner
+        return self.en.fit_moments(self.base + np.asarray(S @ self.rows))
+
+    def costs(self, R, t) -> np.ndarray:
+        """``(len(active_faces), K)``: :meth:`RigidEnergy.face_costs` of the active faces."""
+        en = self.en
+        e = self.rows @ en._residual_coefficients(R, t)
+        if self.corner is not None:
+            e = np.asarray(self.corner @ e)
+        return e * (en.scale / (en.total_area * en.T))
+
+
 class _NodeGraph:
     """The faces that may move, with every fixed same-label patch contracted to one node.
 
@@ -286,16 +392,31 @@ class _NodeGraph:
             centroids=np.zeros((N, 3)),
         )
         self.adjacency = self.graph.matrix(1.0)
+        # Node -> its dual edges, so that a move looks at the edges of the nodes it may switch only.
+        n_pairs = len(key)
+        self.incidence = sp.csr_matrix((np.ones(2 * n_pairs), (self.pairs.T.ravel(), np.tile(np.arange(n_pairs), 2))),
+                                       shape=(N, n_pairs))
 
 
-def _candidates(ng: _NodeGraph, labels, K: int, rings: int) -> sp.csr_matrix:
-    """``(N, K)`` boolean: the labels within ``rings`` dual rings of each node."""
-    M = sp.csr_matrix((np.ones(ng.n_nodes), (np.arange(ng.n_nodes), labels)), shape=(ng.n_nodes, K))
-    step = ng.adjacency + sp.identity(ng.n_nodes, format="csr")
-    for _ in range(rings):
-        M = step @ M
-        M.data[:] = 1.0
-    return M.tocsc()
+def _candidates(ng: _NodeGraph, labels, K: int, rings: int) -> list:
+    """Per label ``k < K``: the nodes (sorted) within ``rings`` dual rings of ``k``'s nodes.
+
+    One breadth-first search per label (unit-weight Dijkstra stopped at ``rings``): the work is
+    the nodes each label reaches, not ``rings`` products over the whole graph.
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(K + 1))
+    out = []
+    for k in range(K):
+        src = order[bounds[k]:bounds[k + 1]]
+        if src.size == 0:
+            out.append(src)
+            continue
+        d = dijkstra(ng.adjacency, directed=True, indices=src, min_only=True, limit=rings + 0.5)
+        out.append(np.flatnonzero(np.isfinite(d)))
+    return out
 
 
 def _expansion(ng: _NodeGraph, labels, cost, alpha: int, nodes):
@@ -310,8 +431,12 @@ def _expansion(ng: _NodeGraph, labels, cost, alpha: int, nodes):
     local = np.full(N, -1, dtype=np.int64)
     local[nodes] = np.arange(len(nodes))
     u = cost[nodes, alpha] - cost[nodes, labels[nodes]]
-    p, q = ng.pairs[:, 0], ng.pairs[:, 1]
-    w = ng.weight
+    # Only the edges at a movable node enter the move's energy.
+    touched = np.zeros(len(ng.pairs), dtype=bool)
+    touched[ng.incidence[nodes].indices] = True
+    edges = np.flatnonzero(touched)
+    p, q = ng.pairs[edges, 0], ng.pairs[edges, 1]
+    w = ng.weight[edges]
     lp, lq = local[p], local[q]
     both = (lp >= 0) & (lq >= 0)
     # One end movable: its switch changes the edge from [L_p != L_q] to [alpha != L_q].
@@ -347,10 +472,59 @@ def _connected(ng: _NodeGraph, labels, which) -> bool:
     return n_comp == len(np.unique(labels[idx]))
 
 
+def _merge_islands_of(ng: _NodeGraph, labels, which) -> np.ndarray:
+    """:func:`nearrigid.merge_islands` of the node graph where only the labels ``which`` can be in pieces.
+
+    The other labels are connected, so each of their neighbours of ``which``'s nodes is
+    contracted to one node per label: a piece joins the neighbour label with the longest shared
+    edge there as on the whole graph (the lengths to a label add up either way), at the cost
+    of the moved labels, not of the graph. Nodes keep their order, so ties break the same way.
+    """
+    sel = np.isin(labels, which)
+    idx = np.flatnonzero(sel)
+    p, q = ng.pairs[:, 0], ng.pairs[:, 1]
+    e = sel[p] | sel[q]
+    p, q, length = p[e], q[e], ng.graph.edge_length[e]
+    ring = np.unique(np.concatenate([p[~sel[p]], q[~sel[q]]]))
+    ring_label, ring_node = np.unique(labels[ring], return_inverse=True)
+    loc = np.full(ng.n_nodes, -1, dtype=np.int64)
+    loc[idx] = np.arange(len(idx))
+    loc[ring] = len(idx) + ring_node
+    n = len(idx) + len(ring_label)
+    a, b = loc[p], loc[q]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    key, inv = np.unique(lo * n + hi, return_inverse=True)
+    area = ng.graph.face_area
+    sub = DualGraph(
+        pairs=np.stack([key // n, key % n], axis=1),
+        edge_vertices=np.zeros((len(key), 2), dtype=np.int64),
+        edge_length=np.bincount(inv, weights=length, minlength=len(key)),
+        geod=np.ones(len(key)),
+        face_area=np.concatenate([area[idx], np.bincount(ring_node, weights=area[ring], minlength=len(ring_label))]),
+        centroids=np.zeros((n, 3)),
+    )
+    out = labels.copy()
+    out[idx] = merge_islands(sub, np.concatenate([labels[idx], ring_label]))[:len(idx)]
+    return out
+
+
 def _node_energy(ng: _NodeGraph, labels, cost) -> float:
     p, q = ng.pairs[:, 0], ng.pairs[:, 1]
     na = ng.n_active
     return float(cost[np.arange(na), labels[:na]].sum() + ng.weight[labels[p] != labels[q]].sum())
+
+
+def _energy_change(ng: _NodeGraph, old, new, cost) -> float:
+    """``_node_energy(new) - _node_energy(old)`` from the nodes that changed and their edges only."""
+    changed = np.flatnonzero(old != new)
+    act = changed[changed < ng.n_active]
+    d = cost[act, new[act]].sum() - cost[act, old[act]].sum()
+    touched = np.zeros(len(ng.pairs), dtype=bool)
+    touched[ng.incidence[changed].indices] = True
+    e = np.flatnonzero(touched)
+    p, q = ng.pairs[e, 0], ng.pairs[e, 1]
+    cut = (new[p] != new[q]).astype(np.float64) - (old[p] != old[q])
+    return float(d + ng.weight[e] @ cut)
 
 
 def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, keep_all: bool):
@@ -362,7 +536,7 @@ def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, k
         changed = False
         # Largest parts first: an order that does not depend on how the input numbers faces or parts.
         for alpha in np.argsort(-np.bincount(labels, weights=ng.graph.face_area, minlength=K), kind="stable").tolist():
-            col = cand.indices[cand.indptr[alpha]:cand.indptr[alpha + 1]]
+            col = cand[alpha]
             nodes = col[(col < ng.n_active) & (labels[col] != alpha)]
             if nodes.size == 0:
                 continue
@@ -371,13 +545,14 @@ def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, k
                 continue
             new = labels.copy()
             new[flip] = alpha
-            if not _connected(ng, new, np.union1d(labels[flip], alpha)):
-                new = merge_islands(ng.graph, new)
+            which = np.union1d(labels[flip], alpha)
+            if not _connected(ng, new, which):
+                new = _merge_islands_of(ng, new, which)
             if new.max() >= K or (keep_all and np.count_nonzero(np.bincount(new, minlength=K)) < K):
                 continue
-            value = _node_energy(ng, new, cost)
-            if value < current - REFINE_RTOL * max(abs(current), 1.0):
-                labels, current, changed = new, value, True
+            delta = _energy_change(ng, labels, new, cost)
+            if delta < -REFINE_RTOL * max(abs(current), 1.0):
+                labels, current, changed = new, current + delta, True
                 moves += 1
         if not changed:
             break
@@ -440,19 +615,31 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, lam
     step = float(np.median(graph.geod)) if graph.n_edges else 1.0
     rings = int(np.clip(np.ceil(reach * np.sqrt(en.total_area) / max(step, np.finfo(np.float64).tiny)), 1, 64))
     history, moves = [], 0
-    R, t, sq = en.fit(L, K, residuals=True)
+    # The fixed faces keep their labels, so the node graph and their share of the fits are built once.
+    ng = _NodeGraph(graph, L, act, en.pair_weight) if act.any() else None
+    am = _ActiveMoments.build(en, L, ng.active_faces, K) if ng is not None else None
+
+    def fit(labels):
+        return am.fit(labels[ng.active_faces]) if am is not None else en.fit(labels, K, residuals=True)
+
+    R, t, sq = fit(L)
     history.append(en.data_total(sq) + en.boundary_total(L))
+    node_label = ng.node_label.copy() if ng is not None else None
     for _ in range(max_iterations):
-        if not act.any():
+        if ng is None:
             break
-        ng = _NodeGraph(graph, L, act, en.pair_weight)
-        cost = en.face_costs(ng.active_faces, R, t)
-        new, m = _sweeps(ng, ng.node_label.copy(), cost, K, rings, max_sweeps, keep_all=True)
+        cost = am.costs(R, t) if am is not None else en.face_costs(ng.active_faces, R, t)
+        node_label, m = _sweeps(ng, node_label, cost, K, rings, max_sweeps, keep_all=True)
         moves += m
         if m == 0:
             break
-        L = new[ng.node]
-        R, t, sq = en.fit(L, K, residuals=True)
+        L = node_label[ng.node]
+        if np.any(node_label[ng.n_active:] != ng.node_label[ng.n_active:]):
+            # merge_islands handed a fixed patch to a neighbour: its share of the fits moved.
+            ng = _NodeGraph(graph, L, act, en.pair_weight)
+            am = _ActiveMoments.build(en, L, ng.active_faces, K)
+            node_label = ng.node_label.copy()
+        R, t, sq = fit(L)
         history.append(en.data_total(sq) + en.boundary_total(L))
     log.debug("refinement: %d moves, E %s", moves, " -> ".join(f"{e:.4g}" for e in history))
     return Refinement(labels=L, energy=np.asarray(history), R=R, t=t, moves=moves)
