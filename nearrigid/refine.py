@@ -531,6 +531,9 @@ def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, k
     """α-expansion sweeps over all labels; a move is kept if, made connected, it lowers the energy."""
     current = _node_energy(ng, labels, cost)
     moves = 0
+    # Islands are merged near the moved labels only when every other label is one patch.
+    n_pieces, _ = ng.graph.label_components(labels)
+    whole = n_pieces == np.count_nonzero(np.bincount(labels))
     for _ in range(max_sweeps):
         cand = _candidates(ng, labels, K, rings)
         changed = False
@@ -546,13 +549,17 @@ def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, k
             new = labels.copy()
             new[flip] = alpha
             which = np.union1d(labels[flip], alpha)
-            if not _connected(ng, new, which):
-                new = _merge_islands_of(ng, new, which)
+            merged = not _connected(ng, new, which)
+            if merged:
+                new = _merge_islands_of(ng, new, which) if whole else merge_islands(ng.graph, new)
             if new.max() >= K or (keep_all and np.count_nonzero(np.bincount(new, minlength=K)) < K):
                 continue
+            if np.any(new[ng.n_active:] != labels[ng.n_active:]):
+                continue  # made connected by handing a fixed patch to a neighbour: fixed faces keep their part
             delta = _energy_change(ng, labels, new, cost)
             if delta < -REFINE_RTOL * max(abs(current), 1.0):
                 labels, current, changed = new, current + delta, True
+                whole = whole or merged
                 moves += 1
         if not changed:
             break
@@ -634,11 +641,6 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, lam
         if m == 0:
             break
         L = node_label[ng.node]
-        if np.any(node_label[ng.n_active:] != ng.node_label[ng.n_active:]):
-            # merge_islands handed a fixed patch to a neighbour: its share of the fits moved.
-            ng = _NodeGraph(graph, L, act, en.pair_weight)
-            am = _ActiveMoments.build(en, L, ng.active_faces, K)
-            node_label = ng.node_label.copy()
         R, t, sq = fit(L)
         history.append(en.data_total(sq) + en.boundary_total(L))
     log.debug("refinement: %d moves, E %s", moves, " -> ".join(f"{e:.4g}" for e in history))

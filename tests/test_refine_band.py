@@ -1,0 +1,161 @@
+"""The refinement in a band of a large mesh: fixed faces' moments summed once, band-only work, same result."""
+
+import importlib
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import nearrigid
+from nearrigid._validate import compact_labels
+from nearrigid.clustering import merge_islands
+from nearrigid.refine import RigidEnergy, refine
+from nearrigid.rigidity import fit_weighted_rigid_motions
+from test_refine import _grown
+
+# The module, not the function nearrigid re-exports under the same name.
+refine_module = importlib.import_module("nearrigid.refine")
+
+
+@pytest.fixture(scope="module")
+def creature():
+    anim = nearrigid.articulated_animation(target_faces=2500, n_frames=12, seed=5)
+    g = nearrigid.dual_graph(anim.frames[0], anim.faces)
+    D = nearrigid.deformation_distance(anim.frames, anim.faces, g)
+    return anim, g, D
+
+
+def _band(graph, labels, rings):
+    """Faces within ``rings`` dual rings of a part boundary."""
+    cross = labels[graph.pairs[:, 0]] != labels[graph.pairs[:, 1]]
+    band = np.zeros(graph.n_faces, dtype=bool)
+    band[graph.pairs[cross].ravel()] = True
+    A = graph.matrix(1.0)
+    for _ in range(rings - 1):
+        band |= (A @ band.astype(np.float64)) > 0
+    return band
+
+
+def _node_graph(creature, labels, active):
+    anim, g, D = creature
+    return refine_module._NodeGraph(g, labels, active, RigidEnergy(anim.frames, anim.faces, g, D).pair_weight)
+
+
+def test_summed_moments_are_the_weighted_vertex_rows(creature):
+    anim, g, D = creature
+    en = RigidEnergy(anim.frames, anim.faces, g, D)
+    n = anim.frames.shape[1]
+    rng = np.random.default_rng(0)
+    S = sp.random(4, n, density=0.3, random_state=rng, format="csr")
+    expected = S @ en.vertex_rows(np.arange(n))
+    np.testing.assert_allclose(en.summed_moments(S), expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("table", [True, False])
+def test_band_fits_and_costs_equal_the_direct_ones(creature, monkeypatch, table):
+    anim, g, D = creature
+    if not table:
+        monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
+    X, F, truth = anim.frames, anim.faces, anim.face_parts
+    K = int(truth.max()) + 1
+    en = RigidEnergy(X, F, g, D)
+    assert (en.face_moments is not None) == table
+    active = np.flatnonzero(_band(g, truth, 3))
+    am = refine_module._ActiveMoments.build(en, truth, active, K)
+    # Any labelling that differs from the one the helper was built with on the band only.
+    moved = truth.copy()
+    rng = np.random.default_rng(1)
+    moved[active] = rng.integers(0, K, len(active))
+    R, t, sq = am.fit(moved[active])
+    # The reference: the weighted Kabsch fit of the whole labelling from scratch.
+    R0, t0, sq0 = fit_weighted_rigid_motions(X, np.repeat(moved, 3), F.ravel(), np.repeat(g.face_area / 3.0, 3), K, residuals=True)
+    np.testing.assert_allclose(R, R0, atol=1e-9)
+    np.testing.assert_allclose(t, t0, atol=1e-9)
+    np.testing.assert_allclose(sq, sq0, rtol=1e-7, atol=1e-12 * sq0.max())
+    # Costs of the band faces under perturbed motions (every term of the expanded square matters),
+    # against the per-vertex residuals evaluated directly.
+    t = t + 0.01 * rng.standard_normal(t.shape)
+    tri = F[active]
+    pred = np.einsum("ktab,fcb->kftca", R, X[0][tri]) + t[:, None, :, None, :]
+    resid = ((pred - np.swapaxes(X[:, tri], 0, 1)[None]) ** 2).sum(axis=-1).mean(axis=(2, 3))  # (K, f)
+    direct = (g.face_area[active] / en.total_area * en.scale)[:, None] * resid.T
+    np.testing.assert_allclose(am.costs(R, t), direct, rtol=1e-8, atol=1e-10 * direct.max())
+
+
+def test_band_refinement_is_the_same_on_every_path(creature, monkeypatch):
+    anim, g, D = creature
+    X, F, truth = anim.frames, anim.faces, anim.face_parts
+    start = _grown(g, truth, 3)
+    band = _band(g, start, 6)
+    assert 0.1 < band.mean() < 0.9
+    kw = dict(D=D, graph=g, active=band)
+    table = refine(X, F, start, **kw)
+    monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
+    rows = refine(X, F, start, **kw)  # band vertex rows and the fixed faces' summed moments
+    monkeypatch.setattr(refine_module, "_ACTIVE_VALUES", 0)
+    direct = refine(X, F, start, **kw)  # direct fits and per-vertex residuals every round
+    for r in (rows, direct):
+        np.testing.assert_array_equal(r.labels, table.labels)
+        np.testing.assert_allclose(r.energy, table.energy, rtol=1e-9)
+    assert table.moves > 0
+    np.testing.assert_array_equal(table.labels[~band], compact_labels(start)[~band])  # refine numbers parts by first face
+    assert np.all(np.diff(table.energy) <= 1e-9 * table.energy[0])
+    assert table.energy[-1] < 0.95 * table.energy[0]
+    n_pieces, _ = g.label_components(table.labels)
+    assert n_pieces == table.n_parts == int(start.max()) + 1
+    assert nearrigid.adjusted_rand_index(table.labels, truth) > nearrigid.adjusted_rand_index(start, truth)
+
+
+def test_candidates_are_the_labels_within_the_rings(creature):
+    anim, g, D = creature
+    labels = anim.face_parts
+    K = int(labels.max()) + 1
+    ng = _node_graph(creature, labels, _band(g, labels, 4))
+    lab = ng.node_label
+    for rings in (1, 3, 7):
+        reach = sp.csr_matrix((np.ones(ng.n_nodes), (np.arange(ng.n_nodes), lab)), shape=(ng.n_nodes, K))
+        step = ng.adjacency + sp.identity(ng.n_nodes, format="csr")
+        for _ in range(rings):
+            reach = step @ reach
+        reach = reach.toarray() > 0
+        got = refine_module._candidates(ng, lab, K, rings)
+        for k in range(K):
+            np.testing.assert_array_equal(got[k], np.flatnonzero(reach[:, k]))
+
+
+def test_local_island_merge_equals_the_whole_graph_one(creature):
+    anim, g, D = creature
+    labels = merge_islands(g, anim.face_parts)  # the generator's parts may come in pieces; the sweeps' never do
+    assert g.label_components(labels)[0] == int(labels.max()) + 1
+    K = int(labels.max()) + 1
+    ng = _node_graph(creature, labels, np.ones(g.n_faces, dtype=bool))
+    rng = np.random.default_rng(2)
+    checked = 0
+    for _ in range(20):
+        a, b = rng.choice(K, 2, replace=False)
+        # Scatter faces of part a into part b: b gets islands inside a, a may fall apart.
+        inside = np.flatnonzero(labels == a)
+        new = labels.copy()
+        new[rng.choice(inside, max(1, len(inside) // 6), replace=False)] = b
+        which = np.array(sorted((a, b)))
+        if refine_module._connected(ng, new, which):
+            continue
+        checked += 1
+        np.testing.assert_array_equal(refine_module._merge_islands_of(ng, new, which), merge_islands(ng.graph, new))
+    assert checked >= 10
+
+
+def test_energy_change_is_the_difference_of_energies(creature):
+    anim, g, D = creature
+    labels = anim.face_parts
+    K = int(labels.max()) + 1
+    ng = _node_graph(creature, labels, _band(g, labels, 3))
+    rng = np.random.default_rng(3)
+    cost = rng.uniform(0.0, 1.0, (ng.n_active, K))
+    old = ng.node_label
+    for _ in range(5):
+        new = old.copy()
+        pick = rng.choice(ng.n_nodes, 50, replace=False)
+        new[pick] = rng.integers(0, K, 50)
+        expected = refine_module._node_energy(ng, new, cost) - refine_module._node_energy(ng, old, cost)
+        np.testing.assert_allclose(refine_module._energy_change(ng, old, new, cost), expected, rtol=1e-9, atol=1e-12)
