@@ -392,10 +392,19 @@ class _NodeGraph:
             centroids=np.zeros((N, 3)),
         )
         self.adjacency = self.graph.matrix(1.0)
-        # Node -> its dual edges, so that a move looks at the edges of the nodes it may switch only.
-        n_pairs = len(key)
-        self.incidence = sp.csr_matrix((np.ones(2 * n_pairs), (self.pairs.T.ravel(), np.tile(np.arange(n_pairs), 2))),
-                                       shape=(N, n_pairs))
+        # Node -> its dual edges (CSR), so that a move looks at the edges of the nodes it may switch only.
+        ends = self.pairs.T.ravel()
+        self.edge_of = np.argsort(ends, kind="stable") % len(key)
+        self.edge_start = np.concatenate([[0], np.cumsum(np.bincount(ends, minlength=N))])
+
+    def edges_at(self, nodes) -> np.ndarray:
+        """Sorted ids of the dual edges with an end in ``nodes``."""
+        start = self.edge_start[nodes]
+        count = self.edge_start[np.asarray(nodes) + 1] - start
+        at = np.repeat(start - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+        touched = np.zeros(len(self.pairs), dtype=bool)
+        touched[self.edge_of[at]] = True
+        return np.flatnonzero(touched)
 
 
 def _candidates(ng: _NodeGraph, labels, K: int, rings: int) -> list:
@@ -432,9 +441,7 @@ def _expansion(ng: _NodeGraph, labels, cost, alpha: int, nodes):
     local[nodes] = np.arange(len(nodes))
     u = cost[nodes, alpha] - cost[nodes, labels[nodes]]
     # Only the edges at a movable node enter the move's energy.
-    touched = np.zeros(len(ng.pairs), dtype=bool)
-    touched[ng.incidence[nodes].indices] = True
-    edges = np.flatnonzero(touched)
+    edges = ng.edges_at(nodes)
     p, q = ng.pairs[edges, 0], ng.pairs[edges, 1]
     w = ng.weight[edges]
     lp, lq = local[p], local[q]
@@ -519,9 +526,7 @@ def _energy_change(ng: _NodeGraph, old, new, cost) -> float:
     changed = np.flatnonzero(old != new)
     act = changed[changed < ng.n_active]
     d = cost[act, new[act]].sum() - cost[act, old[act]].sum()
-    touched = np.zeros(len(ng.pairs), dtype=bool)
-    touched[ng.incidence[changed].indices] = True
-    e = np.flatnonzero(touched)
+    e = ng.edges_at(changed)
     p, q = ng.pairs[e, 0], ng.pairs[e, 1]
     cut = (new[p] != new[q]).astype(np.float64) - (old[p] != old[q])
     return float(d + ng.weight[e] @ cut)
