@@ -170,9 +170,9 @@ class RigidEnergy:
             rows[:, 0] = 1.0
             rows[:, 1:4] = P
             rows[:, 4] = np.einsum("va,va->v", P, P)
-            rows[:, 5:5 + 3 * T] = Q.reshape(len(v), -1)
+            rows[:, 5:5 + 3 * T].reshape(len(v), T, 3)[...] = Q
             rows[:, 5 + 3 * T:5 + 4 * T] = np.einsum("vta,vta->vt", Q, Q)
-            rows[:, 5 + 4 * T:] = (P[:, None, :, None] * Q[:, :, None, :]).reshape(len(v), -1)
+            np.multiply(P[:, None, :, None], Q[:, :, None, :], out=rows[:, 5 + 4 * T:].reshape(len(v), T, 3, 3))
         return out
 
     def summed_moments(self, S) -> np.ndarray:
