@@ -31,9 +31,9 @@ log = logging.getLogger(__name__)
 _BLOCK_VALUES = 4_000_000
 #: Largest per-face moment table :class:`RigidEnergy` keeps (8 bytes each; a 3000-face coarse mesh of 50 frames needs 2M).
 _MOMENT_VALUES = 6_000_000
-#: Largest vertex-moment table of a fine band :func:`refine` builds (8 bytes each; the band of the
-#: 1.08M-face horse, 49 frames, needs about 110M); above it the fits and costs take the direct paths.
-_ACTIVE_VALUES = 200_000_000
+#: Largest table of band vertex positions :func:`refine` builds (8 bytes each; the band of the
+#: 1.08M-face horse, 49 frames, needs about 33M); above it the fits and costs take the direct paths.
+_ACTIVE_VALUES = 100_000_000
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,13 @@ def _principal_diagonal(V) -> float:
     axes = np.linalg.eigh(P.T @ P)[1]
     Q = P @ axes
     return float(np.linalg.norm(Q.max(axis=0) - Q.min(axis=0))) or 1.0
+
+
+def _times_p(S, P) -> sp.csr_matrix:
+    """``W (3K, n)`` with ``W[3k + a, v] = S[k, v] P[v, a]``: ``W @ Q`` is ``sum_v S_kv p q^T`` per part, no ``(n, 9)`` temporary."""
+    C = sp.coo_matrix(S)
+    return sp.csr_matrix(((C.data[:, None] * P[C.col]).ravel(), ((3 * C.row[:, None] + np.arange(3)).ravel(), np.repeat(C.col, 3))),
+                         shape=(3 * S.shape[0], S.shape[1]))
 
 
 class RigidEnergy:
@@ -154,9 +161,13 @@ class RigidEnergy:
         rows = np.repeat(np.arange(len(faces_idx)), 3)
         return sp.csr_matrix((np.repeat(self.area[faces_idx] / 3.0, 3), (rows, cols)), shape=(len(faces_idx), n_vertices))
 
+    def centred(self, vertices):
+        """``P (v, 3)``, ``Q (v, T, 3)``: the vertices' reference and frame positions, each frame centred (see :meth:`fit_moments`)."""
+        return self.X[0, vertices] - self._p_mean, np.swapaxes(self.X[:, vertices] - self.centre[:, None, :], 0, 1)
+
     def vertex_rows(self, vertices) -> np.ndarray:
         """``(len(vertices), 5 + 13 T)``: moments of single vertices of unit weight (:meth:`fit_moments` layout)."""
-        X, T = self.X, self.T
+        T = self.T
         vertices = np.asarray(vertices)
         nv = len(vertices)
         out = np.empty((nv, 5 + 13 * T))
@@ -165,8 +176,7 @@ class RigidEnergy:
         for v0 in range(0, nv, block):
             v = vertices[v0:v0 + block]
             rows = out[v0:v0 + block]
-            P = X[0, v] - self._p_mean
-            Q = np.swapaxes(X[:, v] - self.centre[:, None, :], 0, 1)  # (b, T, 3)
+            P, Q = self.centred(v)
             rows[:, 0] = 1.0
             rows[:, 1:4] = P
             rows[:, 4] = np.einsum("va,va->v", P, P)
@@ -189,10 +199,7 @@ class RigidEnergy:
         M[:, 0] = np.asarray(S.sum(axis=1)).ravel()
         M[:, 1:4] = S @ P
         M[:, 4] = S @ np.einsum("va,va->v", P, P)
-        C = S.tocoo()
-        # W @ Q is sum_v w p q^T per part without an (n, 9) temporary: W[3k + a, v] = w P[v, a].
-        W = sp.csr_matrix(((C.data[:, None] * P[C.col]).ravel(), ((3 * C.row[:, None] + np.arange(3)).ravel(), np.repeat(C.col, 3))),
-                          shape=(3 * K, n))
+        W = _times_p(S, P)
         Q = np.empty((n, 3))
         for t in range(T):
             np.subtract(X[t], self.centre[t], out=Q)
@@ -304,48 +311,69 @@ class _ActiveMoments:
 
     A fixed face's contribution to its part's moments never changes, so it is summed once
     (:meth:`RigidEnergy.summed_moments`, one pass over the frames); every later fit adds the
-    active faces' rows, and the data costs are needed on the active faces only. On a band of a
-    large mesh that makes a round cost the band, not the mesh. The rows are the per-face table
-    when :class:`RigidEnergy` keeps one, else the active faces' vertices (``corner`` maps them
-    to faces).
+    active faces' share, and the data costs are needed on the active faces only. On a band of a
+    large mesh that makes a round cost the band, not the mesh. The active faces' share comes
+    from the per-face table when :class:`RigidEnergy` keeps one, else from their vertices'
+    centred positions (``corner`` maps vertices to faces): the ``p q_t^T`` moments are formed
+    inside the fits' and the costs' matrix products, a third of a moment table's memory.
     """
 
-    def __init__(self, en: RigidEnergy, labels, active_faces, K: int, rows, corner):
-        self.en, self.K, self.active_faces, self.rows, self.corner = en, K, active_faces, rows, corner
+    def __init__(self, en: RigidEnergy, labels, active_faces, K: int, verts=None):
+        self.en, self.K, self.active_faces = en, K, active_faces
         fixed = np.ones(len(labels), dtype=bool)
         fixed[active_faces] = False
         fixed = np.flatnonzero(fixed)
-        if en.face_moments is not None:
+        if verts is None:
+            self.rows, self.corner = en.face_moments[active_faces], None
             self.base = en.part_moments(fixed, labels[fixed], K)
-        else:
-            S = sp.csr_matrix((np.ones(len(fixed)), (labels[fixed], np.arange(len(fixed)))), shape=(K, len(fixed)))
-            self.base = en.summed_moments(S @ en.corners(fixed, en.X.shape[1]))
+            return
+        index = np.zeros(en.X.shape[1], dtype=np.int64)
+        index[verts] = np.arange(len(verts))
+        self.corner = en.corners(active_faces, len(verts), index)
+        T, nv = en.T, len(verts)
+        self.P = en.X[0, verts] - en._p_mean
+        self.Q = np.empty((nv, 3 * T))  # frame-major (t, b) columns, as in the moments
+        block = max(1, _BLOCK_VALUES // (3 * T))
+        for v0 in range(0, nv, block):
+            self.Q[v0:v0 + block] = en.centred(verts[v0:v0 + block])[1].reshape(-1, 3 * T)
+        self.PP = np.einsum("va,va->v", self.P, self.P)
+        self.QQ = np.einsum("vta,vta->vt", self.Q.reshape(nv, T, 3), self.Q.reshape(nv, T, 3))
+        S = sp.csr_matrix((np.ones(len(fixed)), (labels[fixed], np.arange(len(fixed)))), shape=(K, len(fixed)))
+        self.base = en.summed_moments(S @ en.corners(fixed, en.X.shape[1]))
 
     @classmethod
     def build(cls, en: RigidEnergy, labels, active_faces, K: int):
-        """The helper, or None if the active faces' vertex rows would exceed ``_ACTIVE_VALUES``."""
+        """The helper, or None if the active faces' vertex positions would exceed ``_ACTIVE_VALUES``."""
         if en.face_moments is not None:
-            return cls(en, labels, active_faces, K, en.face_moments[active_faces], None)
+            return cls(en, labels, active_faces, K)
         verts = np.unique(en.F[active_faces])
-        if len(verts) * (5 + 13 * en.T) > _ACTIVE_VALUES:
+        if len(verts) * (5 + 4 * en.T) > _ACTIVE_VALUES:
             return None
-        index = np.zeros(en.X.shape[1], dtype=np.int64)
-        index[verts] = np.arange(len(verts))
-        return cls(en, labels, active_faces, K, en.vertex_rows(verts), en.corners(active_faces, len(verts), index))
+        return cls(en, labels, active_faces, K, verts)
 
     def fit(self, active_labels):
         """``(R, t, sq)`` of :meth:`RigidEnergy.fit` for the labelling with ``active_labels`` on the active faces."""
-        n = len(self.active_faces)
-        S = sp.csr_matrix((np.ones(n), (active_labels, np.arange(n))), shape=(self.K, n))
-        if self.corner is not None:
-            S = S @ self.corner
-        return self.en.fit_moments(self.base + np.asarray(S @ self.rows))
+        n, K, T = len(self.active_faces), self.K, self.en.T
+        S = sp.csr_matrix((np.ones(n), (active_labels, np.arange(n))), shape=(K, n))
+        if self.corner is None:
+            return self.en.fit_moments(self.base + np.asarray(S @ self.rows))
+        S = S @ self.corner
+        pq = (_times_p(S, self.P) @ self.Q).reshape(K, 3, T, 3).transpose(0, 2, 1, 3).reshape(K, -1)
+        M = np.concatenate([np.asarray(S.sum(axis=1)), S @ self.P, (S @ self.PP)[:, None], S @ self.Q, S @ self.QQ, pq], axis=1)
+        return self.en.fit_moments(self.base + M)
 
     def costs(self, R, t) -> np.ndarray:
         """``(len(active_faces), K)``: :meth:`RigidEnergy.face_costs` of the active faces."""
-        en = self.en
-        e = self.rows @ en._residual_coefficients(R, t)
-        if self.corner is not None:
+        en, K, T = self.en, self.K, self.en.T
+        C = en._residual_coefficients(R, t)
+        if self.corner is None:
+            e = self.rows @ C
+        else:
+            # The q_t and p_a q_tb columns of all frames in one product: [C_q | C_pq for a = 0, 1, 2].
+            Cq = np.concatenate([C[5:5 + 3 * T], C[5 + 4 * T:].reshape(T, 3, 3, K).transpose(0, 2, 1, 3).reshape(3 * T, 3 * K)], axis=1)
+            Y = self.Q @ Cq
+            e = C[0] + self.P @ C[1:4] + self.PP[:, None] * C[4] + self.QQ @ C[5 + 3 * T:5 + 4 * T] + Y[:, :K]
+            e += np.einsum("va,vak->vk", self.P, Y[:, K:].reshape(-1, 3, K))
             e = np.asarray(self.corner @ e)
         return e * (en.scale / (en.total_area * en.T))
 
