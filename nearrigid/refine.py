@@ -333,7 +333,7 @@ class _ActiveMoments:
         T, nv = en.T, len(verts)
         self.P = en.X[0, verts] - en._p_mean
         self.Q = np.empty((nv, 3 * T))  # frame-major (t, b) columns, as in the moments
-        block = max(1, _BLOCK_VALUES // (3 * T))
+        block = max(1, _BLOCK_VALUES // (6 * T))
         for v0 in range(0, nv, block):
             self.Q[v0:v0 + block] = en.centred(verts[v0:v0 + block])[1].reshape(-1, 3 * T)
         self.PP = np.einsum("va,va->v", self.P, self.P)
@@ -371,9 +371,15 @@ class _ActiveMoments:
         else:
             # The q_t and p_a q_tb columns of all frames in one product: [C_q | C_pq for a = 0, 1, 2].
             Cq = np.concatenate([C[5:5 + 3 * T], C[5 + 4 * T:].reshape(T, 3, 3, K).transpose(0, 2, 1, 3).reshape(3 * T, 3 * K)], axis=1)
-            Y = self.Q @ Cq
-            e = C[0] + self.P @ C[1:4] + self.PP[:, None] * C[4] + self.QQ @ C[5 + 3 * T:5 + 4 * T] + Y[:, :K]
-            e += np.einsum("va,vak->vk", self.P, Y[:, K:].reshape(-1, 3, K))
+            P, nv = self.P, len(self.P)
+            e = np.empty((nv, K))
+            # In blocks of vertices: temporaries of a few MB, reused, instead of fresh ones of the band's size.
+            block = max(1, _BLOCK_VALUES // (8 * K))
+            for v0 in range(0, nv, block):
+                v = slice(v0, min(v0 + block, nv))
+                Y = self.Q[v] @ Cq
+                Y[:, :K] += C[0] + P[v] @ C[1:4] + self.PP[v, None] * C[4] + self.QQ[v] @ C[5 + 3 * T:5 + 4 * T]
+                e[v] = Y[:, :K] + np.einsum("va,vak->vk", P[v], Y[:, K:].reshape(-1, 3, K))
             e = np.asarray(self.corner @ e)
         return e * (en.scale / (en.total_area * en.T))
 
