@@ -1,0 +1,287 @@
+"""Sec. 3.3: Eq. 7 averages (exact and with landmarks), the clustering, the connectivity split,
+and the island and small-part merges, against distances and parts known by construction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.sparse.csgraph import dijkstra
+
+from nearrigid import adjusted_rand_index, dual_graph
+from nearrigid.clustering import _Landmarks, cluster_faces, merge_islands, merge_small_parts
+from nearrigid.dual_graph import combined_weights, deformation_distance
+from nearrigid.synthetic import articulated_animation
+
+
+@pytest.fixture(scope="module")
+def bar():
+    """A two-bone bar (about 400 faces) bent at x = 0, its dual graph and Eq. 5 weights."""
+    anim = articulated_animation("two_bone", n_frames=6, target_faces=400)
+    g = dual_graph(anim.frames[0], anim.faces)
+    D = deformation_distance(anim.frames, anim.faces, g)
+    W = g.matrix(combined_weights(g, D, 0.15))
+    return anim, g, W
+
+
+def _exact_averages(W, labels, K, area):
+    full = dijkstra(W, directed=False)
+    out = np.full((W.shape[0], K), np.inf)
+    for k in range(K):
+        on = labels == k
+        if on.any():
+            out[:, k] = full[:, on] @ area[on] / area[on].sum()
+    return out
+
+
+def test_exact_landmark_averages_are_the_area_weighted_mean_distance_to_each_partition(bar):
+    anim, g, W = bar
+    m = g.n_faces
+    labels = anim.face_parts
+    # Partition 2 is empty: no face is drawn to it.
+    expected = _exact_averages(W, labels, 3, g.face_area)
+    assert np.isinf(expected[:, 2]).all()
+    for n in (None, m, m + 7):
+        lm = _Landmarks(W, n, np.array([0]), np.zeros(m, dtype=np.int64))
+        np.testing.assert_array_equal(lm.faces, np.arange(m))
+        np.testing.assert_array_equal(lm.cell, np.arange(m))  # every face its own landmark
+        got = lm.averages(labels, 3, g.face_area)
+        np.testing.assert_allclose(got[:, :2], expected[:, :2], rtol=1e-5)  # float32 distance rows
+        assert np.isinf(got[:, 2]).all()
+        # Weights in any area unit give the same averages.
+        np.testing.assert_allclose(lm.averages(labels, 3, g.face_area * 1e-4)[:, :2], got[:, :2], rtol=1e-5)
+
+
+def test_landmark_averages_are_within_the_cell_radius_of_the_exact_ones(bar):
+    anim, g, W = bar
+    m = g.n_faces
+    labels = anim.face_parts
+    lm = _Landmarks(W, 24, np.array([3, 5]), np.zeros(m, dtype=np.int64))
+    assert len(lm.faces) == 24 and {3, 5} <= set(lm.faces.tolist())
+    full = dijkstra(W, directed=False)
+    # The cell of a face is its nearest landmark.
+    np.testing.assert_array_equal(lm.cell, np.argmin(full[lm.faces], axis=0))
+    radius = full[lm.faces[lm.cell], np.arange(m)]
+    got = lm.averages(labels, 2, g.face_area)
+    expected = _exact_averages(W, labels, 2, g.face_area)
+    for k in range(2):
+        # Triangle inequality: replacing each member by its landmark moves the mean by at most
+        # the members' largest distance to their landmark.
+        bound = radius[labels == k].max()
+        assert np.abs(got[:, k] - expected[:, k]).max() <= bound * (1 + 1e-5)
+    assert np.abs(got - expected).max() > 0  # really an approximation
+
+
+def _ends(g):
+    x = g.centroids[:, 0]
+    return int(np.argmin(x)), int(np.argmax(x)), int(np.argmin(np.abs(x)))
+
+
+@pytest.mark.parametrize("n_landmarks", [None, 16])
+def test_two_features_split_the_bar_at_its_joint(bar, n_landmarks):
+    anim, g, W = bar
+    left, right, _ = _ends(g)
+    labels, info = cluster_faces(g, W, [left, right], [0, 1], n_landmarks=n_landmarks)
+    assert labels[left] == 0 and labels[right] == 1
+    assert adjusted_rand_index(labels, anim.face_parts) >= 0.9
+    assert info["splits"] == 0 and info["iterations"][0] >= 1 and len(info["iterations"]) == 1
+    assert info["landmarks"] == (g.n_faces if n_landmarks is None else n_landmarks)
+    _, piece = g.label_components(labels)
+    assert all(len(np.unique(piece[labels == k])) == 1 for k in (0, 1))  # one patch each
+
+
+def test_a_partition_whose_features_fall_apart_is_split_one_part_per_piece(bar):
+    anim, g, W = bar
+    left, right, middle = _ends(g)
+    # Both ends in partition 0, the middle in 1: Eq. 7 gives 0 two separate pieces.
+    labels, info = cluster_faces(g, W, [left, right, middle], [0, 0, 1], n_landmarks=None)
+    assert info["splits"] == 1 and len(info["iterations"]) == 2
+    assert len({labels[left], labels[right], labels[middle]}) == 3
+    n_pieces, _ = g.label_components(labels)
+    assert n_pieces == 3 == len(np.unique(labels))
+    x = g.centroids[:, 0]
+    # The middle part sits around the joint, the ends keep their sides.
+    assert np.all(x[labels == labels[left]] < 0) and np.all(x[labels == labels[right]] > 0)
+
+
+def test_min_area_hands_a_small_partition_to_a_neighbour(bar):
+    anim, g, W = bar
+    left, right, middle = _ends(g)
+    free, _ = cluster_faces(g, W, [left, right, middle], [0, 1, 2], n_landmarks=None)
+    areas = np.bincount(free, weights=g.face_area)
+    assert len(areas) == 3
+    small = int(np.argmin(areas))
+    merged, _ = cluster_faces(g, W, [left, right, middle], [0, 1, 2], n_landmarks=None, min_area=areas[small] * 1.01)
+    assert len(np.unique(merged)) == 2 and small not in merged.tolist()
+    np.testing.assert_array_equal(merged[free != small], free[free != small])
+
+
+def _patch(g, centre, radius):
+    return np.flatnonzero(np.linalg.norm(g.centroids - g.centroids[centre], axis=1) < radius)
+
+
+def test_merge_small_parts_joins_the_neighbour_sharing_most_boundary_smallest_first(bar):
+    anim, g, _ = bar
+    labels = anim.face_parts.copy()
+    left, right, middle = _ends(g)
+    x = g.centroids[:, 0]
+    inner = _patch(g, right, 0.15)  # inside part 1 only
+    labels[inner] = 2
+    # A ring around the bar across the joint: it touches both 0 and 1.
+    ring = np.flatnonzero((x > -0.12) & (x < 0.04))
+    labels[ring] = 3
+    before = labels.copy()
+    area = np.bincount(labels, weights=g.face_area)
+    out = merge_small_parts(g, labels, min_area=max(area[2], area[3]) * 1.01)
+    np.testing.assert_array_equal(labels, before)  # input untouched
+    assert np.all(out[inner] == 1)
+    # The ring joins the part it shares the longer boundary with.
+    i, j = g.pairs.T
+    shared = {k: g.edge_length[((before[i] == 3) & (before[j] == k)) | ((before[j] == 3) & (before[i] == k))].sum()
+              for k in (0, 1)}
+    assert np.all(out[ring] == max(shared, key=shared.get))
+    keep = (before != 2) & (before != 3)
+    np.testing.assert_array_equal(out[keep], before[keep])
+    # Nothing below the threshold: unchanged.
+    np.testing.assert_array_equal(merge_small_parts(g, anim.face_parts, min_area=1e-9), anim.face_parts)
+
+
+def test_merge_islands_keeps_the_feature_piece_and_hands_strays_to_their_neighbour(bar):
+    anim, g, _ = bar
+    left, right, _ = _ends(g)
+    labels = anim.face_parts.copy()
+    island = _patch(g, right, 0.15)
+    labels[island] = 0  # a stray piece of 0 inside 1
+    out = merge_islands(g, labels)
+    np.testing.assert_array_equal(out, anim.face_parts)  # the larger piece of 0 stays 0
+    # With the island's faces kept, it is 0's main piece: the other piece of 0 becomes a stray
+    # and joins its only neighbour, 1.
+    kept = merge_islands(g, labels, keep=island[:1])
+    assert np.all(kept[island] == 0) and np.all(np.delete(kept, island) == 1)
+    # Already one patch per label: nothing moves.
+    np.testing.assert_array_equal(merge_islands(g, anim.face_parts), anim.face_parts)
+
+
+def test_merge_small_parts_takes_the_smallest_first(bar):
+    """A tiny part inside a small one: the tiny one joins the small one first, which then has
+    enough area to stay. (Largest first, the small part would join the bar and the tiny one
+    after it.)"""
+    anim, g, _ = bar
+    _, right, _ = _ends(g)
+    labels = anim.face_parts.copy()
+    outer, inner = _patch(g, right, 0.25), _patch(g, right, 0.08)
+    labels[outer] = 2
+    labels[inner] = 3
+    area = np.bincount(labels, weights=g.face_area)
+    assert 0 < area[3] < area[2]
+    out = merge_small_parts(g, labels, min_area=0.5 * (area[2] + area[2] + area[3]))
+    assert np.all(out[outer] == 2)
+    np.testing.assert_array_equal(np.delete(out, outer), np.delete(anim.face_parts, outer))
+
+
+def test_merge_small_parts_threshold_is_strict_and_one_face_parts_count(bar):
+    anim, g, _ = bar
+    _, right, _ = _ends(g)
+    labels = anim.face_parts.copy()
+    labels[right] = 2  # a part of a single face
+    area = np.bincount(labels, weights=g.face_area)
+    # Exactly min_area is large enough: kept.
+    np.testing.assert_array_equal(merge_small_parts(g, labels, min_area=area[2]), labels)
+    out = merge_small_parts(g, labels, min_area=np.nextafter(area[2], np.inf))
+    np.testing.assert_array_equal(out, anim.face_parts)
+
+
+def _chain_graph(edge_length, face_area):
+    """A DualGraph of faces in a row, 0 - 1 - 2 ..., with the given shared-edge lengths."""
+    from nearrigid.dual_graph import DualGraph
+
+    n = len(face_area)
+    pairs = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1)
+    return DualGraph(pairs=pairs, edge_vertices=pairs.copy(), edge_length=np.asarray(edge_length, dtype=float),
+                     geod=np.ones(n - 1), face_area=np.asarray(face_area, dtype=float), centroids=np.zeros((n, 3)))
+
+
+def test_merge_small_parts_across_a_zero_length_edge_and_by_length_not_count():
+    # Face 2, a small part of its own, touches part 0 only along an edge of length 0 (a
+    # degenerate sliver between them): still a neighbour, it joins 0.
+    g = _chain_graph([1.0, 0.0], [1.0, 1.0, 0.01])
+    np.testing.assert_array_equal(merge_small_parts(g, np.array([0, 0, 1]), min_area=0.5), [0, 0, 0])
+    # Part 1 (faces 1-3) shares one edge of length 0.5 with part 0 and three edges of 0.1 with
+    # part 2: the longer boundary decides, not the larger number of edges.
+    from nearrigid.dual_graph import DualGraph
+
+    pairs = np.array([[0, 1], [1, 4], [2, 5], [3, 6], [1, 2], [2, 3], [4, 5], [5, 6]])
+    g = DualGraph(pairs=pairs, edge_vertices=pairs.copy(), edge_length=np.array([0.5, 0.1, 0.1, 0.1, 1, 1, 1, 1.0]),
+                  geod=np.ones(8), face_area=np.array([5.0, 0.1, 0.1, 0.1, 5, 5, 5]), centroids=np.zeros((7, 3)))
+    labels = np.array([0, 1, 1, 1, 2, 2, 2])
+    np.testing.assert_array_equal(merge_small_parts(g, labels, min_area=1.0), [0, 0, 0, 0, 2, 2, 2])
+
+
+def test_a_small_part_on_its_own_component_stays():
+    # Faces 0-2 are one component (parts 0 and 1), face 3 a component of its own, part 2: too
+    # small, but there is nothing to join.
+    g = _chain_graph([1.0, 1.0], [1.0, 1.0, 1.0])
+    from nearrigid.dual_graph import DualGraph
+
+    g = DualGraph(pairs=g.pairs, edge_vertices=g.edge_vertices, edge_length=g.edge_length, geod=g.geod,
+                  face_area=np.array([1.0, 1.0, 1.0, 0.01]), centroids=np.zeros((4, 3)))
+    np.testing.assert_array_equal(merge_small_parts(g, np.array([0, 0, 1, 2]), min_area=0.5), [0, 0, 1, 2])
+
+
+def test_the_first_eq7_pass_is_the_nearest_feature_assignment(bar, monkeypatch):
+    """Sec. 3.3 starts from F_i = P_i: the first pass's average is over a partition's features,
+    never below the distance to the nearest of them, so the first pass gives every face the
+    partition of its nearest feature face."""
+    import importlib
+
+    clustering = importlib.import_module("nearrigid.clustering")
+    anim, g, W = bar
+    x = g.centroids[:, 0]
+    rng = np.random.default_rng(4)
+    features = np.concatenate([rng.choice(np.flatnonzero(x < -0.3), 3, replace=False),
+                               rng.choice(np.flatnonzero(x > 0.3), 3, replace=False)])
+    part = np.array([0, 0, 0, 1, 1, 1])
+    full = dijkstra(W, directed=False)
+    nearest = np.stack([full[:, features[part == k]].min(axis=1) for k in (0, 1)], axis=1)
+    monkeypatch.setattr(clustering, "MAX_CLUSTER_ITERATIONS", 1)  # stop after the first pass
+    # Also in the plain centroid-path metric with one feature at each end: a face in the
+    # middle is nearer to the mean of all faces than to either end, so an average over more
+    # than the features would show.
+    left, right, _ = _ends(g)
+    G = g.matrix(g.geod)
+    plain = dijkstra(G, directed=False, indices=[left, right]).T
+    for metric, feats, parts, dist in ((W, features, part, nearest), (G, np.array([left, right]), np.array([0, 1]), plain)):
+        for n_landmarks in (None, 12):
+            lm = _Landmarks(metric, n_landmarks, feats, np.zeros(g.n_faces, dtype=np.int64))
+            labels, iterations = clustering._assign(dist.astype(np.float32), lm, g.face_area, feats, parts, 2)
+            assert iterations == 1
+            np.testing.assert_array_equal(labels, np.argmin(dist, axis=1))
+
+
+def test_when_every_face_is_a_feature_eq7_settles_in_one_pass(bar):
+    anim, g, W = bar
+    labels, info = cluster_faces(g, W, np.arange(g.n_faces), anim.face_parts, n_landmarks=None)
+    np.testing.assert_array_equal(labels, anim.face_parts)
+    assert info["iterations"] == [1] and info["splits"] == 0
+
+
+def test_default_landmarks_and_progress(chain):
+    g = dual_graph(chain.frames[0], chain.faces)
+    W = g.matrix(combined_weights(g, deformation_distance(chain.frames, chain.faces, g), 0.15))
+    left, right, _ = _ends(g)
+    calls = []
+    labels, info = cluster_faces(g, W, [left, right], [0, 1], progress=lambda i, n: calls.append((i, n)))
+    assert g.n_faces > info["landmarks"] == 256  # the documented default
+    # One call per landmark sampled beyond the two feature faces.
+    assert calls == [(i, 256) for i in range(3, 257)]
+    assert labels[left] == 0 and labels[right] == 1
+
+
+def test_merge_islands_keeps_the_largest_piece_by_area_whatever_the_units():
+    # Faces in a row 0 - 1 - 2 - 3 - 4; label 0 in two pieces: face 0 (area 10) and faces 3-4
+    # (two faces, area 2). The larger area stays 0, not the larger face count.
+    g = _chain_graph([1.0] * 4, [10.0, 1.0, 1.0, 1.0, 1.0])
+    labels = np.array([0, 1, 1, 0, 0])
+    np.testing.assert_array_equal(merge_islands(g, labels), [0, 1, 1, 1, 1])
+    np.testing.assert_array_equal(merge_islands(g, 1 - labels), [1, 0, 0, 0, 0])  # for any label
+    # A kept face wins over any area: faces 3-4 stay 0 when face 3 is kept.
+    np.testing.assert_array_equal(merge_islands(g, labels, keep=[3]), [1, 1, 1, 0, 0])
