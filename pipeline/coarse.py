@@ -5,6 +5,15 @@ mesh. ``fast_simplification.simplify`` decimates ``frames[0]`` by quadric edge c
 records the collapses; ``fast_simplification.replay_simplification`` replays them on the
 reference pose, which fixes the coarse connectivity and the map from original to coarse vertices.
 
+One call can stop far short of the target: it runs at most 100 sweeps over the faces, and on a
+mesh whose original triangles were each split into many coplanar ones (the horse midpoint-
+subdivided three times, 1.08M faces) it ended at 31k faces for a 3,000 target, the last 40
+sweeps removing only a few thousand faces. A second call on its own output starts from fresh
+quadrics and goes on (31k -> 7k -> 3,000 faces there). ``simplify_animation`` repeats the call
+while it stops above the target and still collapses something (``MAX_PASSES`` at most), rewrites
+every pass's collapses in original vertex indices and replays the concatenated record, so the
+coarse mesh is still one replayed connectivity for every frame.
+
 Where the coarse vertices go in the other frames is a choice (``positions``):
 
 ``"embed"`` (default)
@@ -52,6 +61,10 @@ DEFAULT_AGG = 5.0
 
 POSITION_MODES = ("embed", "replay", "survivor")
 
+#: Calls of fast-simplification on its own output at most (module docstring). Three reach the
+#: 3,000-face target on the 1.08M-face midpoint-subdivided horse; one more is a margin.
+MAX_PASSES = 4
+
 
 class SimplificationError(RuntimeError):
     """Simplification produced something unusable (mixed connectivity, no faces, non-finite)."""
@@ -72,7 +85,8 @@ class CoarseAnimation:
         unreferenced in the input, or its coarse vertex was dropped with a degenerate face).
     collapses : (k, 2) int64
         ``collapses[i] = [i0, i1]``: at step ``i`` original vertex ``i1`` merged into ``i0``
-        (fast-simplification's record; empty when not simplified).
+        (fast-simplification's record, every pass's in original vertex indices; empty when not
+        simplified).
     simplified : bool
         False when the input already had at most ``target_faces`` faces and came back unchanged.
     positions : str
@@ -81,6 +95,8 @@ class CoarseAnimation:
         For ``positions="embed"``: the fine face each coarse vertex rides on.
     anchor_coords : (nc, 3) float64 or None
         For ``positions="embed"``: its affine coordinates ``(a, b, c)`` on that face.
+    passes : int
+        Calls of fast-simplification it took (0 when not simplified; see ``MAX_PASSES``).
     """
 
     frames: np.ndarray
@@ -91,6 +107,7 @@ class CoarseAnimation:
     positions: str = "embed"
     anchor_faces: np.ndarray | None = None
     anchor_coords: np.ndarray | None = None
+    passes: int = 0
 
 
 def simplify_animation(
@@ -159,32 +176,28 @@ def simplify_animation(
 
     import fast_simplification
 
-    # fast-simplification's bindings refuse read-only arrays: hand it private copies, which also
-    # keeps the caller's arrays out of reach of the C++ side.
-    simp_points, simp_faces, collapses = fast_simplification.simplify(
-        X[0].copy(), F.copy(), target_count=int(target_faces), agg=float(agg), return_collapses=True
-    )
-    collapses = np.ascontiguousarray(collapses, dtype=np.int64)
+    simp_points, simp_faces, collapses, passes = _decimate(X[0], F, int(target_faces), float(agg))
     # Replay gives the original -> coarse vertex map that simplify does not return.
     ref_points, coarse_faces, vertex_map = fast_simplification.replay_simplification(X[0].copy(), F.copy(), collapses.copy())
     coarse_faces = np.asarray(coarse_faces, dtype=np.int64)
     vertex_map = np.asarray(vertex_map, dtype=np.int64)
     nc = len(ref_points)
     # Replay works in float32; simplify's own float64 output is the same mesh, vertex for vertex,
-    # whenever the faces agree (checked on horse, lion, camel at 1k-5k faces), so prefer it.
+    # whenever the faces agree (checked on horse, lion, camel at 1k-5k faces), so prefer it. After
+    # several passes replay sums every pass's quadrics where the passes restarted them, so its
+    # positions differ; the last pass's are the ones fast-simplification checked for flips.
     diag = float(np.linalg.norm(np.ptp(X[0], axis=0)))
     ref = np.asarray(ref_points, dtype=np.float64)
-    if np.array_equal(np.asarray(simp_faces, dtype=np.int64), coarse_faces) and np.shape(simp_points) == ref.shape \
-            and np.abs(simp_points - ref).max() <= 1e-4 * diag:
+    if np.array_equal(simp_faces, coarse_faces) and np.shape(simp_points) == ref.shape \
+            and (passes > 1 or np.abs(simp_points - ref).max() <= 1e-4 * diag):
         ref = np.asarray(simp_points, dtype=np.float64)
     else:
         log.info("simplify and replay disagree on the coarse reference; using replay's float32 positions")
-    log.info("simplified %d -> %d faces (target %d, agg %g, %d collapses)", len(F), len(coarse_faces), target_faces, agg, len(collapses))
+    log.info("simplified %d -> %d faces (target %d, agg %g, %d collapses in %d passes)", len(F), len(coarse_faces), target_faces,
+             agg, len(collapses), passes)
     if len(coarse_faces) > 2 * target_faces:
-        # Seen on a 1M-face mesh of exactly planar facets (midpoint-subdivided horse): 32,450
-        # faces for a 3,000 target, and every later stage slowed by the larger coarse mesh.
-        log.warning("fast-simplification stopped at %d faces for a target of %d (flat or degenerate regions "
-                    "block further collapses); the segmentation will run on the larger mesh", len(coarse_faces), target_faces)
+        log.warning("fast-simplification stopped at %d faces for a target of %d after %d passes (flat or degenerate regions "
+                    "block further collapses); the segmentation will run on the larger mesh", len(coarse_faces), target_faces, passes)
 
     anchor_faces = anchor_coords = None
     if progress is not None and positions != "survivor":
@@ -246,7 +259,61 @@ def simplify_animation(
         positions=positions,
         anchor_faces=anchor_faces,
         anchor_coords=anchor_coords,
+        passes=passes,
     )
+
+
+def _decimate(V: np.ndarray, F: np.ndarray, target_faces: int, agg: float):
+    """fast-simplification of ``(V, F)``, called again on its own output while it stops above the target.
+
+    Returns the last pass's points ``(nc, 3)`` and faces ``(mc, 3) int64``, every pass's
+    collapses in ``V``'s vertex indices ``(k, 2) int64`` and the number of passes.
+    """
+    import fast_simplification
+
+    points, tri = V, F
+    ids = np.arange(len(V), dtype=np.int64)  # vertex of V behind each vertex of `points`
+    steps = []
+    for done in range(1, MAX_PASSES + 1):
+        # The bindings refuse read-only arrays: private copies, which also keep the caller's
+        # arrays out of reach of the C++ side.
+        out_points, out_tri, c = fast_simplification.simplify(points.copy(), tri.copy(), target_count=target_faces, agg=agg,
+                                                              return_collapses=True)
+        c = np.asarray(c, dtype=np.int64).reshape(-1, 2)
+        out_tri = np.asarray(out_tri, dtype=np.int64)
+        steps.append(ids[c])
+        if len(out_tri) <= target_faces or len(c) == 0 or done == MAX_PASSES:
+            break
+        keep = _output_vertices(tri, c, len(points), out_tri)
+        if keep is None or len(keep) != len(out_points):
+            log.info("fast-simplification's output does not match its collapse record; not simplified further")
+            break
+        log.info("fast-simplification stopped at %d faces for a target of %d: another pass", len(out_tri), target_faces)
+        points, tri, ids = np.asarray(out_points, dtype=np.float64), out_tri, ids[keep]
+    return np.asarray(out_points, dtype=np.float64), out_tri, np.ascontiguousarray(np.concatenate(steps)), done
+
+
+def _output_vertices(F: np.ndarray, collapses: np.ndarray, n: int, out_faces: np.ndarray) -> np.ndarray | None:
+    """Input vertex behind each vertex of one fast-simplification call's output, or None.
+
+    The call merges ``collapses[:, 1]`` into ``collapses[:, 0]``, deletes the faces that lose a
+    corner that way and keeps, in index order, the vertices the other faces use (a vertex that
+    never merged can still lose all its faces). None when ``out_faces`` is not that reading.
+    """
+    root = np.arange(n, dtype=np.int64)
+    root[collapses[:, 1]] = collapses[:, 0]
+    # A merged-into vertex is alive when it merges, so the record is a forest: follow it to the roots.
+    while True:
+        up = root[root]
+        if np.array_equal(up, root):
+            break
+        root = up
+    G = root[F]
+    G = G[(G[:, 0] != G[:, 1]) & (G[:, 1] != G[:, 2]) & (G[:, 2] != G[:, 0])]
+    used = np.unique(G)
+    if G.shape != out_faces.shape or not np.array_equal(np.searchsorted(used, G), out_faces):
+        return None
+    return used
 
 
 def _clean_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
