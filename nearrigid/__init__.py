@@ -13,6 +13,7 @@ from .dual_graph import DualGraph, combined_weights, deformation_distance, dual_
 from .features import Features, extract_features
 from .pooling import PooledDeformation, pool_deformation
 from .refine import Refinement, RigidEnergy, refine
+from .merge_errors import merge_errors
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
 from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
@@ -73,6 +74,7 @@ __all__ = [
     "extract_features",
     "fit_rigid_motions",
     "frame_gradients",
+    "merge_errors",
     "merge_islands",
     "piecewise_rigid_error",
     "pool_deformation",

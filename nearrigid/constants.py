@@ -81,6 +81,17 @@ SPLIT_MERGE_PART_COST = 0.5
 #: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
 SPLIT_OVERSHOOT = 0.2
 
+#: ``max_error=E`` (``segment --max-error``): at most this many parts, and at least
+#: ``MAX_ERROR_FACES_PER_PART`` coarse faces per part on average. A bound below what that many
+#: parts reach is refused, naming the lowest error found. Horse-gallop reaches 2.46 at 30 parts.
+MAX_ERROR_PARTS = 64
+MAX_ERROR_FACES_PER_PART = 16
+
+#: ``max_error=E`` on the original mesh: coarse searches with the measured original / coarse
+#: error ratio before the search goes on one part at a time (``pipeline.max_error``). One round
+#: was enough in every case measured (horse, lion, synthetic creatures).
+MAX_ERROR_ROUNDS = 3
+
 #: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
 #: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ
 #: by round-off, which must not decide, or the same mesh in other units gets other rigid fits.

@@ -196,7 +196,8 @@ def _error(en, labels) -> float:
 
 def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: float | None = None,
                 part_cost: float = SPLIT_MERGE_PART_COST, D=None, graph: DualGraph | None = None,
-                energy: RigidEnergy | None = None, error_scale: float = 1.0, **refine_options) -> PartCount:
+                energy: RigidEnergy | None = None, error_scale: float = 1.0, max_parts: int | None = None,
+                **refine_options) -> PartCount:
     """Change the number of parts by splits and merges on the refinement energy, refining after each.
 
     Parameters
@@ -217,6 +218,9 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     error_scale : float
         ``max_error`` is compared with ``error_scale`` times the error here (a coarse mesh's
         error against the original's).
+    max_parts : int, optional
+        With ``max_error``: split no further than this many parts (the error may then stay
+        above ``max_error``; the history shows it).
     **refine_options
         Passed on to :func:`nearrigid.refine.refine` (``lam``, ``alpha``, ...).
 
@@ -307,7 +311,7 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
         while K > parts:
             accept(do_merge())
     elif max_error is not None:
-        while error_scale * history[-1][1] > max_error:
+        while error_scale * history[-1][1] > max_error and (max_parts is None or K < max_parts):
             s = do_split()
             if s is None:
                 break

@@ -125,6 +125,7 @@ def _run_segment(args: argparse.Namespace) -> int:
 
     from .coarse import SimplificationError
     from .errors import InputError
+    from .max_error import UnreachableMaxError
     from .io.outputs import check_outdir, write_results
     from .progress import stage_progress
     from .io.readers import read_animation
@@ -153,6 +154,8 @@ def _run_segment(args: argparse.Namespace) -> int:
         raise
     except nearrigid.UnreachablePartCount as exc:
         raise InputError("--parts", str(exc)) from None
+    except UnreachableMaxError as exc:
+        raise InputError("--max-error", str(exc)) from None
     except nearrigid.InputError as exc:
         # Array-level messages do not know the file; run.py's sometimes already start with it.
         if str(exc).startswith(anim.source):

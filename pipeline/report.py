@@ -24,6 +24,11 @@ non-finite floats into ``null``). Keys, in order:
     input was segmented as it is.
 ``segmentation``
     Counts from :attr:`nearrigid.Segmentation.info` (features, partitions, iterations...).
+``part_count``
+    ``history`` (rigidity error against K along the split / merge search, on ``history_mesh``),
+    ``final``; with ``--max-error``, ``max_error``: :class:`pipeline.max_error.MaxErrorCheck`
+    (the bound, the error on the original mesh, the searches it took, the lowest error of one
+    merge fewer).
 ``timings``
     Seconds per stage: ``read``, ``simplify``, ``segment`` (and its ``segment.*`` sub-stages),
     ``propagate``, ``refine``, ``rigid_fits``, ``write``, ``total`` (the stages that ran).
@@ -180,11 +185,15 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
 def _part_count(result, K: int) -> dict:
     """Rigidity error against K along the refinement's split / merge search (the mesh it ran on)."""
     history = [{"parts": int(k), "rigidity_error": float(e)} for k, e in getattr(result, "part_history", []) or []]
-    return {
+    out = {
         "history": history,
         "history_mesh": "coarse" if result.coarse is not None else "original",
         "final": {"parts": K, "rigidity_error": float(result.rigidity.overall)},
     }
+    check = getattr(result, "max_error_check", None)
+    if check is not None:
+        out["max_error"] = check.to_dict()
+    return out
 
 
 def summary_text(report: dict, outdir=None) -> str:

@@ -112,6 +112,8 @@ class PipelineResult:
     part_history : list of (int, float)
         ``(K, rigidity error)`` along the part-count search (on the mesh it ran on); empty with
         ``method="paper"``.
+    max_error_check : pipeline.max_error.MaxErrorCheck or None
+        With ``max_error``: the error on the original mesh and the error of one merge fewer.
     """
 
     labels: np.ndarray
@@ -128,6 +130,7 @@ class PipelineResult:
     t: np.ndarray
     timings: dict
     part_history: list = field(default_factory=list)
+    max_error_check: object = None
 
     @property
     def n_parts(self) -> int:
@@ -216,9 +219,10 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
 
     seg_labels = seg.labels
     history = []
+    scale = 1.0
     if params.method == "refined":
         bar, t0 = stage("rigid refinement")
-        seg_labels, history = _refine_parts(X, F, Xs, Fs, seg, params, coarse_of_face)
+        seg_labels, history, scale = _refine_parts(X, F, Xs, Fs, seg, params, coarse_of_face)
         timings["rigid_refinement"] = time.perf_counter() - t0
 
     if coarse is not None:
@@ -227,11 +231,14 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
         is_feature[np.concatenate(seg.feature_faces)] = True
         fine_features = np.flatnonzero(is_feature[coarse_of_face])
         graph, D = pooled.fine_graph, pooled.fine_D
+        width = params.fine_band * coarse_graph.geod.mean()
+
+        def fine(coarse_labels):
+            return _fine_band(X, F, coarse_labels[coarse_of_face], graph, D, width)
+
         if params.method == "refined":
             bar, t0 = stage("refining boundaries")
-            labels = nearrigid.merge_islands(graph, labels)
-            band = _boundary_band(graph, labels, params.fine_band * coarse_graph.geod.mean())
-            labels = nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=FINE_ITERATIONS).labels
+            labels = _fine_band(X, F, labels, graph, D, width)
             timings["refine"] = time.perf_counter() - t0
         elif params.refine:
             bar, t0 = stage("refining boundaries")
@@ -245,15 +252,25 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
             # size rule as on the coarse mesh hands it to a neighbour.
             labels = merge_small_parts(graph, labels, SMALL_PART_FRACTION * params.segment.stop_area * graph.face_area.sum())
         pairs = graph.pairs
-        labels = nearrigid._validate.compact_labels(labels)
-        K = int(labels.max()) + 1
-        feature_faces = tuple(fine_features[labels[fine_features] == k] for k in range(K))
     else:
         labels, pairs, D = seg_labels, seg.pairs, seg.D
-        labels = nearrigid._validate.compact_labels(labels)
-        K = int(labels.max()) + 1
-        feats = np.concatenate(seg.feature_faces)
-        feature_faces = tuple(feats[labels[feats] == k] for k in range(K))
+        fine_features = np.concatenate(seg.feature_faces)
+
+        def fine(coarse_labels):
+            return coarse_labels
+
+    check = None
+    if params.max_error is not None:
+        from .max_error import hold_max_error
+
+        bar, t0 = stage("holding the error bound")
+        labels, seg_labels, history, check = hold_max_error(
+            X, F, Xs, Fs, nearrigid.dual_graph(Xs[0], Fs), seg.D, seg_labels, labels, fine, max_error=params.max_error,
+            scale=scale, history=history, pairs=pairs)
+        timings["max_error"] = time.perf_counter() - t0
+    labels = nearrigid._validate.compact_labels(labels)
+    K = int(labels.max()) + 1
+    feature_faces = tuple(fine_features[labels[fine_features] == k] for k in range(K))
 
     bar, t0 = stage("rigid fits")
     vertex_part = nearrigid.vertex_labels(X[0], F, labels)
@@ -277,6 +294,7 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
         t=trans,
         timings=timings,
         part_history=history,
+        max_error_check=check,
     )
 
 
@@ -295,18 +313,26 @@ def _boundary_band(graph, labels, width: float) -> np.ndarray:
     return np.isfinite(dijkstra(graph.matrix(graph.geod), directed=False, indices=seeds, min_only=True, limit=width))
 
 
+def _fine_band(X, F, labels, graph, D, width: float) -> np.ndarray:
+    """The refinement in a band of ``width`` around the propagated boundaries of the original mesh."""
+    labels = nearrigid.merge_islands(graph, labels)
+    band = _boundary_band(graph, labels, width)
+    return nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=FINE_ITERATIONS).labels
+
+
 def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face):
-    """The rigid-fit refinement and the part count on the mesh that was segmented.
+    """The rigid-fit refinement and the part count on the mesh that was segmented: labels, history, error scale.
 
     ``max_error`` is the report's figure on the original mesh; the search runs on the coarse one,
-    so the threshold is carried over by the ratio of the two errors of the starting parts.
+    so the threshold is carried over by the ratio of the two errors of the starting parts (and
+    :func:`pipeline.max_error.hold_max_error` checks it on the original mesh afterwards).
     """
     graph = nearrigid.dual_graph(Xs[0], Fs)
-    scale = 1.0
-    if params.max_error is not None and coarse_of_face is not None:
-        fine = nearrigid.rigidity_error(X, F, nearrigid._validate.compact_labels(seg.labels[coarse_of_face])).overall
-        here = nearrigid.rigidity_error(Xs, Fs, seg.labels).overall
-        scale = fine / here if here > 0 else 1.0
+    scale, cap = 1.0, None
+    if params.max_error is not None:
+        from .max_error import error_scale, max_parts
+
+        scale, cap = error_scale(X, F, Xs, Fs, seg.labels, coarse_of_face), max_parts(len(Fs))
     result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D, graph=graph,
-                                   error_scale=scale)
-    return result.labels, result.history
+                                   error_scale=scale, max_parts=cap)
+    return result.labels, result.history, scale

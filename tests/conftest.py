@@ -73,3 +73,14 @@ def lion(shared_data):
     from pipeline.io.readers import read_animation
 
     return read_animation(shared_data / "lion-poses")
+
+
+@pytest.fixture(scope="session")
+def creature(tmp_path_factory):
+    """A synthetic quadruped large enough to be simplified (coarse-to-fine path), with its known parts."""
+    import nearrigid
+
+    a = nearrigid.articulated_animation(target_faces=5000, n_frames=16, seed=5)
+    path = tmp_path_factory.mktemp("creature") / "creature.npz"
+    np.savez(path, frames=a.frames, faces=a.faces)
+    return path, a

@@ -12,15 +12,6 @@ from pipeline.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def creature(tmp_path_factory):
-    """A synthetic quadruped large enough to be simplified (coarse-to-fine path), with its known parts."""
-    a = nearrigid.articulated_animation(target_faces=5000, n_frames=16, seed=5)
-    path = tmp_path_factory.mktemp("creature") / "creature.npz"
-    np.savez(path, frames=a.frames, faces=a.faces)
-    return path, a
-
-
 def _run(capsys, *argv):
     code = main([str(x) for x in argv])
     out, err = capsys.readouterr()
