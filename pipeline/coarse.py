@@ -5,14 +5,16 @@ mesh. ``fast_simplification.simplify`` decimates ``frames[0]`` by quadric edge c
 records the collapses; ``fast_simplification.replay_simplification`` replays them on the
 reference pose, which fixes the coarse connectivity and the map from original to coarse vertices.
 
-One call can stop far short of the target: it runs at most 100 sweeps over the faces, and on a
-mesh whose original triangles were each split into many coplanar ones (the horse midpoint-
-subdivided three times, 1.08M faces) it ended at 31k faces for a 3,000 target, the last 40
-sweeps removing only a few thousand faces. A second call on its own output starts from fresh
-quadrics and goes on (31k -> 7k -> 3,000 faces there). ``simplify_animation`` repeats the call
-while it stops above the target and still collapses something (``MAX_PASSES`` at most), rewrites
-every pass's collapses in original vertex indices and replays the concatenated record, so the
-coarse mesh is still one replayed connectivity for every frame.
+One call can stop far short of the target: on a mesh whose original triangles were each split
+into many exactly coplanar ones (the horse midpoint-subdivided three times, 1.08M faces) it ends
+at 31k faces for a 3,000 target, its last 40 sweeps removing a few hundred faces each. The
+simplifier alone then gets a copy of the reference pose with every vertex moved in its tangent
+plane by up to ``STALL_JITTER`` of its longest edge (deterministic): exact coplanarity and
+collinearity gone, the same call reaches 3,000 faces there, fine vertices at most 0.43% of the
+diagonal from the coarse surface (0.21% for the original horse at 3,000 faces). Calling the
+simplifier again on its own stalled output reached the target too, but from quadrics of the
+stalled mesh's slivers: 18% of the diagonal. The collapses are replayed on the true poses, so the
+coarse mesh is still one connectivity for every frame.
 
 Where the coarse vertices go in the other frames is a choice (``positions``):
 
@@ -61,9 +63,12 @@ DEFAULT_AGG = 5.0
 
 POSITION_MODES = ("embed", "replay", "survivor")
 
-#: Calls of fast-simplification on its own output at most (module docstring). Three reach the
-#: 3,000-face target on the 1.08M-face midpoint-subdivided horse; one more is a margin.
-MAX_PASSES = 4
+#: When a call stops above the target it is repeated on a copy of the reference pose with every
+#: vertex moved in its tangent plane by up to this fraction of its longest edge (module
+#: docstring). Midpoint x3 horse at 3,000 faces, max / mean distance of fine vertices to the coarse
+#: surface in % of the diagonal: 0.001 -> 1.8 / 0.22 (3,010 faces), 0.005 -> 0.63 / 0.070,
+#: 0.01 -> 0.43 / 0.059, 0.03 -> 0.41 / 0.063, 0.1 -> stalls again at 12k faces.
+STALL_JITTER = 0.01
 
 
 class SimplificationError(RuntimeError):
@@ -85,8 +90,7 @@ class CoarseAnimation:
         unreferenced in the input, or its coarse vertex was dropped with a degenerate face).
     collapses : (k, 2) int64
         ``collapses[i] = [i0, i1]``: at step ``i`` original vertex ``i1`` merged into ``i0``
-        (fast-simplification's record, every pass's in original vertex indices; empty when not
-        simplified).
+        (fast-simplification's record; empty when not simplified).
     simplified : bool
         False when the input already had at most ``target_faces`` faces and came back unchanged.
     positions : str
@@ -95,8 +99,8 @@ class CoarseAnimation:
         For ``positions="embed"``: the fine face each coarse vertex rides on.
     anchor_coords : (nc, 3) float64 or None
         For ``positions="embed"``: its affine coordinates ``(a, b, c)`` on that face.
-    passes : int
-        Calls of fast-simplification it took (0 when not simplified; see ``MAX_PASSES``).
+    jittered : bool
+        The collapses came from the tangentially jittered reference pose (``STALL_JITTER``).
     """
 
     frames: np.ndarray
@@ -107,7 +111,7 @@ class CoarseAnimation:
     positions: str = "embed"
     anchor_faces: np.ndarray | None = None
     anchor_coords: np.ndarray | None = None
-    passes: int = 0
+    jittered: bool = False
 
 
 def simplify_animation(
@@ -176,7 +180,7 @@ def simplify_animation(
 
     import fast_simplification
 
-    simp_points, simp_faces, collapses, passes = _decimate(X[0], F, int(target_faces), float(agg))
+    simp_points, simp_faces, collapses, jittered = _decimate(X[0], F, int(target_faces), float(agg))
     # Replay gives the original -> coarse vertex map that simplify does not return.
     ref_points, coarse_faces, vertex_map = fast_simplification.replay_simplification(X[0].copy(), F.copy(), collapses.copy())
     coarse_faces = np.asarray(coarse_faces, dtype=np.int64)
@@ -184,20 +188,21 @@ def simplify_animation(
     nc = len(ref_points)
     # Replay works in float32; simplify's own float64 output is the same mesh, vertex for vertex,
     # whenever the faces agree (checked on horse, lion, camel at 1k-5k faces), so prefer it. After
-    # several passes replay sums every pass's quadrics where the passes restarted them, so its
-    # positions differ; the last pass's are the ones fast-simplification checked for flips.
+    # the jitter replay re-solves quadrics of the exactly flat patches, singular but for round-off
+    # (a vertex 8 diagonals off on the midpoint x3 horse): the simplifier's points, on the jittered
+    # surface, are the ones to keep.
     diag = float(np.linalg.norm(np.ptp(X[0], axis=0)))
     ref = np.asarray(ref_points, dtype=np.float64)
     if np.array_equal(simp_faces, coarse_faces) and np.shape(simp_points) == ref.shape \
-            and (passes > 1 or np.abs(simp_points - ref).max() <= 1e-4 * diag):
+            and (jittered or np.abs(simp_points - ref).max() <= 1e-4 * diag):
         ref = np.asarray(simp_points, dtype=np.float64)
     else:
         log.info("simplify and replay disagree on the coarse reference; using replay's float32 positions")
-    log.info("simplified %d -> %d faces (target %d, agg %g, %d collapses in %d passes)", len(F), len(coarse_faces), target_faces,
-             agg, len(collapses), passes)
+    log.info("simplified %d -> %d faces (target %d, agg %g, %d collapses%s)", len(F), len(coarse_faces), target_faces, agg,
+             len(collapses), ", jittered reference" if jittered else "")
     if len(coarse_faces) > 2 * target_faces:
-        log.warning("fast-simplification stopped at %d faces for a target of %d after %d passes (flat or degenerate regions "
-                    "block further collapses); the segmentation will run on the larger mesh", len(coarse_faces), target_faces, passes)
+        log.warning("fast-simplification stopped at %d faces for a target of %d (flat or degenerate regions "
+                    "block further collapses); the segmentation will run on the larger mesh", len(coarse_faces), target_faces)
 
     anchor_faces = anchor_coords = None
     if progress is not None and positions != "survivor":
@@ -259,61 +264,51 @@ def simplify_animation(
         positions=positions,
         anchor_faces=anchor_faces,
         anchor_coords=anchor_coords,
-        passes=passes,
+        jittered=jittered,
     )
 
 
 def _decimate(V: np.ndarray, F: np.ndarray, target_faces: int, agg: float):
-    """fast-simplification of ``(V, F)``, called again on its own output while it stops above the target.
+    """fast-simplification of ``(V, F)``, once more on a jittered copy of ``V`` if it stops above the target.
 
-    Returns the last pass's points ``(nc, 3)`` and faces ``(mc, 3) int64``, every pass's
-    collapses in ``V``'s vertex indices ``(k, 2) int64`` and the number of passes.
+    Returns the points ``(nc, 3)``, faces ``(mc, 3) int64`` and collapses ``(k, 2) int64`` of the
+    call with fewer faces, and whether that was the jittered one.
     """
+    first = _simplify(V, F, target_faces, agg)
+    if len(first[1]) <= target_faces:
+        return (*first, False)
+    log.info("fast-simplification stopped at %d faces for a target of %d: again on a tangentially jittered reference",
+             len(first[1]), target_faces)
+    second = _simplify(_tangential_jitter(V, F, STALL_JITTER), F, target_faces, agg)
+    return (*second, True) if len(second[1]) < len(first[1]) else (*first, False)
+
+
+def _simplify(V, F, target_faces: int, agg: float):
     import fast_simplification
 
-    points, tri = V, F
-    ids = np.arange(len(V), dtype=np.int64)  # vertex of V behind each vertex of `points`
-    steps = []
-    for done in range(1, MAX_PASSES + 1):
-        # The bindings refuse read-only arrays: private copies, which also keep the caller's
-        # arrays out of reach of the C++ side.
-        out_points, out_tri, c = fast_simplification.simplify(points.copy(), tri.copy(), target_count=target_faces, agg=agg,
-                                                              return_collapses=True)
-        c = np.asarray(c, dtype=np.int64).reshape(-1, 2)
-        out_tri = np.asarray(out_tri, dtype=np.int64)
-        steps.append(ids[c])
-        if len(out_tri) <= target_faces or len(c) == 0 or done == MAX_PASSES:
-            break
-        keep = _output_vertices(tri, c, len(points), out_tri)
-        if keep is None or len(keep) != len(out_points):
-            log.info("fast-simplification's output does not match its collapse record; not simplified further")
-            break
-        log.info("fast-simplification stopped at %d faces for a target of %d: another pass", len(out_tri), target_faces)
-        points, tri, ids = np.asarray(out_points, dtype=np.float64), out_tri, ids[keep]
-    return np.asarray(out_points, dtype=np.float64), out_tri, np.ascontiguousarray(np.concatenate(steps)), done
+    # The bindings refuse read-only arrays: private copies, which also keep the caller's arrays
+    # out of reach of the C++ side.
+    points, tri, collapses = fast_simplification.simplify(V.copy(), F.copy(), target_count=target_faces, agg=agg,
+                                                          return_collapses=True)
+    return (np.asarray(points, dtype=np.float64), np.asarray(tri, dtype=np.int64),
+            np.ascontiguousarray(np.asarray(collapses, dtype=np.int64).reshape(-1, 2)))
 
 
-def _output_vertices(F: np.ndarray, collapses: np.ndarray, n: int, out_faces: np.ndarray) -> np.ndarray | None:
-    """Input vertex behind each vertex of one fast-simplification call's output, or None.
+def _tangential_jitter(V: np.ndarray, F: np.ndarray, fraction: float) -> np.ndarray:
+    """``V`` with every vertex moved in its tangent plane by up to ``fraction`` of its longest edge (seeded)."""
+    import igl
 
-    The call merges ``collapses[:, 1]`` into ``collapses[:, 0]``, deletes the faces that lose a
-    corner that way and keeps, in index order, the vertices the other faces use (a vertex that
-    never merged can still lose all its faces). None when ``out_faces`` is not that reading.
-    """
-    root = np.arange(n, dtype=np.int64)
-    root[collapses[:, 1]] = collapses[:, 0]
-    # A merged-into vertex is alive when it merges, so the record is a forest: follow it to the roots.
-    while True:
-        up = root[root]
-        if np.array_equal(up, root):
-            break
-        root = up
-    G = root[F]
-    G = G[(G[:, 0] != G[:, 1]) & (G[:, 1] != G[:, 2]) & (G[:, 2] != G[:, 0])]
-    used = np.unique(G)
-    if G.shape != out_faces.shape or not np.array_equal(np.searchsorted(used, G), out_faces):
-        return None
-    return used
+    normals = np.nan_to_num(np.asarray(igl.per_vertex_normals(V, F), dtype=np.float64))
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    length = np.linalg.norm(V[edges[:, 0]] - V[edges[:, 1]], axis=1)
+    longest = np.zeros(len(V))
+    np.maximum.at(longest, edges[:, 0], length)
+    np.maximum.at(longest, edges[:, 1], length)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=V.shape)
+    d -= np.einsum("va,va->v", d, normals)[:, None] * normals
+    d /= np.maximum(np.linalg.norm(d, axis=1), np.finfo(np.float64).tiny)[:, None]
+    return V + (fraction * longest * rng.uniform(size=len(V)))[:, None] * d
 
 
 def _clean_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:

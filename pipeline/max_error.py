@@ -147,7 +147,7 @@ def hold_max_error(X, F, Xs, Fs, coarse_graph, coarse_D, coarse_labels, labels, 
     labels, err = measure(labels)
     best = (err, labels, coarse_labels)
     searches = 1
-    while err > E and searches <= MAX_ERROR_ROUNDS + cap:
+    while err > E and searches <= MAX_ERROR_ROUNDS + cap and int(coarse_labels.max()) + 1 < cap:
         K = int(coarse_labels.max()) + 1
         if searches <= MAX_ERROR_ROUNDS:
             here = nearrigid.rigidity_error(Xs, Fs, coarse_labels).overall
@@ -166,8 +166,6 @@ def hold_max_error(X, F, Xs, Fs, coarse_graph, coarse_D, coarse_labels, labels, 
                  int(labels.max()) + 1, err)
         if err < best[0]:
             best = (err, labels, coarse_labels)
-        if int(coarse_labels.max()) + 1 >= cap and err > E:
-            break
     if err > E:
         err, labels, _ = best
         nearest = _round_up(err)

@@ -68,7 +68,8 @@ def add_part_count_options(g) -> None:
     x = g.add_mutually_exclusive_group()
     x.add_argument("--parts", type=positive_int, metavar="K", help="exactly K connected parts (refined method)")
     x.add_argument("--max-error", type=non_negative_error, metavar="E",
-                   help="the fewest parts whose rigidity error (as in report.json) is at most E (refined method)")
+                   help="the fewest parts whose rigidity error (as in report.json, on your mesh) is at most E: no "
+                        "merge of two neighbouring parts stays within E; up to 64 parts (refined method)")
 
 
 def add_skin_options(p) -> None:

@@ -270,28 +270,33 @@ def test_bad_faces_raise():
         simplify_animation(X, F + 1000)
 
 
-def test_a_stalled_simplification_goes_on_to_the_target(horse):
-    """Coplanar children of every triangle stop one fast-simplification call short; more passes reach it."""
+@pytest.mark.slow
+def test_a_stalled_simplification_reaches_the_target_from_a_jittered_reference(horse):
+    """Midpoint x3 (64 coplanar children per triangle) stops one call at 31k faces; the jittered retry reaches 3,000."""
     from benchlib.ladder import apply_all_frames, subdivide_midpoint
 
+    from nearrigid.unit_frame import unit_frame
+
     X, F = horse
-    S, F1, _ = subdivide_midpoint(F, X.shape[1])
-    X1 = apply_all_frames(S, X[::12])
-    target = 50
-    _, one_call, _ = fast_simplification.simplify(X1[0].copy(), F1.copy(), target_count=target, agg=5.0, return_collapses=True)
-    assert len(one_call) > 1.5 * target  # the stall this guards against (104 faces measured)
-    c = simplify_animation(X1, F1, target)
-    assert c.passes >= 2 and len(c.faces) <= target
-    # one record of collapses in original vertex indices: replaying it on every frame gives one
-    # connectivity, and the coarse mesh is that connectivity (cleaned)
-    pts, ref_tri, vmap = fast_simplification.replay_simplification(X1[0].copy(), F1.copy(), c.collapses.copy())
-    for t in range(1, len(X1)):
-        _, tri, _ = fast_simplification.replay_simplification(X1[t].copy(), F1.copy(), c.collapses.copy())
-        np.testing.assert_array_equal(tri, ref_tri)
-    assert len(c.faces) <= len(ref_tri) and c.frames.shape[1] <= len(pts)
-    np.testing.assert_array_equal(c.vertex_map >= 0, vmap >= 0)
-    diag = _diag(X1[0])
-    for t in range(len(X1)):
-        d2, _, _ = igl.point_mesh_squared_distance(c.frames[t], X1[t], F1)
-        assert np.sqrt(d2.max()) < 0.05 * diag, f"frame {t}"
+    X = X[[0, 24]]
+    for _ in range(3):
+        S, F, _ = subdivide_midpoint(F, X.shape[1])
+        X = apply_all_frames(S, X)
+    X = unit_frame(X[0]).to_unit(X)  # as the pipeline hands it over
+    keep = X.copy()
+    c = simplify_animation(X, F, 3000)
+    np.testing.assert_array_equal(X, keep)  # the jitter is the simplifier's copy only
+    assert c.jittered and 2900 <= len(c.faces) <= 3000
+    # one connectivity: the collapses replayed on the other frame give the reference's
+    _, ref_tri, _ = fast_simplification.replay_simplification(X[0].copy(), F.copy(), c.collapses.copy())
+    _, tri, _ = fast_simplification.replay_simplification(X[1].copy(), F.copy(), c.collapses.copy())
+    np.testing.assert_array_equal(tri, ref_tri)
+    diag = _diag(X[0])
+    for t in range(2):
+        # fine vertices near the coarse surface (0.43% measured; the second pass on the stalled
+        # output instead: 18%) and coarse vertices on the fine surface
+        d2, _, _ = igl.point_mesh_squared_distance(X[t, ::7], c.frames[t], c.faces)
+        assert np.sqrt(d2.max()) < 0.01 * diag, f"frame {t}"
+        d2, _, _ = igl.point_mesh_squared_distance(c.frames[t], X[t], F)
+        assert np.sqrt(d2.max()) < 0.005 * diag, f"frame {t}"
     assert not degenerate_faces(c.frames[0], c.faces).any()
