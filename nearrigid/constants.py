@@ -88,8 +88,10 @@ MAX_ERROR_PARTS = 64
 MAX_ERROR_FACES_PER_PART = 16
 
 #: ``max_error=E`` on the original mesh: coarse searches with the measured original / coarse
-#: error ratio before the search goes on one part at a time (``pipeline.max_error``). One round
-#: was enough in every case measured (horse, lion, synthetic creatures).
+#: error ratio before the search goes on one part at a time (``pipeline.max_error``). The first
+#: search already held in every case measured (horse-gallop E = 2.5, 3, 4; lion-poses 3.5, 4.5, 6;
+#: the synthetic creature 1 - 8): it ends with more parts than needed, and merges on the original
+#: mesh do the rest. A ratio made too small on purpose (0.3) takes a second search.
 MAX_ERROR_ROUNDS = 3
 
 #: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
