@@ -12,6 +12,7 @@ from . import _validate
 from .clustering import merge_islands
 from .constants import REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_OVERSHOOT, SPLIT_ITERATIONS, SPLIT_MERGE_PART_COST, SPLIT_MERGE_STEP_ITERATIONS
 from .dual_graph import DualGraph, dual_graph
+from .part_swap import part_swap
 from .refine import RigidEnergy, refine
 from .rigidity import fit_weighted_rigid_motions, rigidity_error, vertex_labels
 
@@ -197,7 +198,7 @@ def _error(en, labels) -> float:
 def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: float | None = None,
                 part_cost: float = SPLIT_MERGE_PART_COST, D=None, graph: DualGraph | None = None,
                 energy: RigidEnergy | None = None, error_scale: float = 1.0, max_parts: int | None = None,
-                **refine_options) -> PartCount:
+                score=None, **refine_options) -> PartCount:
     """Change the number of parts by splits and merges on the refinement energy, refining after each.
 
     Parameters
@@ -221,6 +222,10 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     max_parts : int, optional
         With ``max_error``: split no further than this many parts (the error may then stay
         above ``max_error``; the history shows it).
+    score : callable, optional
+        With ``parts``: ``score(labels) -> float``; a fixed-K swap (:func:`nearrigid.part_swap`)
+        is kept only if it lowers ``E`` and does not raise this (default: the rigidity error on
+        this mesh; a coarse mesh's caller can give the original mesh's).
     **refine_options
         Passed on to :func:`nearrigid.refine.refine` (``lam``, ``alpha``, ...).
 
@@ -240,7 +245,8 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     and alternates fits with a binary graph cut of the same energy; the part among the
     ``SPLIT_CANDIDATES`` with the largest data term whose split lowers ``E`` most is split. A
     merge's cost comes from the union's rigid fit (weighted moments, no per-vertex work). Every
-    step is followed by a short :func:`nearrigid.refine.refine`; the result by a full one.
+    step is followed by a short :func:`nearrigid.refine.refine`; with ``parts``, once K is
+    reached, :func:`nearrigid.part_swap` moves cuts at that K; the result gets a full refinement.
     """
     X, F = _validate.as_mesh_animation(frames, faces)
     L = _validate.as_labels(labels, len(F)).copy()
@@ -310,6 +316,13 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
             accept(s)
         while K > parts:
             accept(do_merge())
+        # At K, moves that split one part and merge two others reach what one-way steps cannot.
+        swapped = part_swap(en, L, lambda lab, k, cache: _best_split(en, lab, k, cache), lambda lab, k: _merge_costs(en, lab, k),
+                            lambda lab, changed: step_refine(lab, 1, changed=changed),
+                            score=score if score is not None else (lambda lab: _error(en, lab)))
+        if swapped.swaps:
+            L = swapped.labels
+            history.append((K, _error(en, L)))
     elif max_error is not None:
         while error_scale * history[-1][1] > max_error and (max_parts is None or K < max_parts):
             s = do_split()

@@ -222,7 +222,8 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
     scale = 1.0
     if params.method == "refined":
         bar, t0 = stage("rigid refinement")
-        seg_labels, history, scale = _refine_parts(X, F, Xs, Fs, seg, params, coarse_of_face)
+        seg_labels, history, scale = _refine_parts(X, F, Xs, Fs, seg, params, coarse_of_face,
+                                                   pooled.fine_graph if pooled is not None else None)
         timings["rigid_refinement"] = time.perf_counter() - t0
 
     if coarse is not None:
@@ -320,12 +321,15 @@ def _fine_band(X, F, labels, graph, D, width: float) -> np.ndarray:
     return nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=FINE_ITERATIONS).labels
 
 
-def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face):
+def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fine_graph=None):
     """The rigid-fit refinement and the part count on the mesh that was segmented: labels, history, error scale.
 
     ``max_error`` is the report's figure on the original mesh; the search runs on the coarse one,
     so the threshold is carried over by the ratio of the two errors of the starting parts (and
-    :func:`pipeline.max_error.hold_max_error` checks it on the original mesh afterwards).
+    :func:`pipeline.max_error.hold_max_error` checks it on the original mesh afterwards). With
+    ``parts``, a fixed-K swap on the coarse mesh is kept only if the original mesh's error of its
+    labels (carried over, made connected) does not rise: the coarse mesh's error alone let a
+    swap raise the original's (horse-gallop at K = 20: 3.27 -> 3.29).
     """
     graph = nearrigid.dual_graph(Xs[0], Fs)
     scale, cap = 1.0, None
@@ -333,6 +337,11 @@ def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face):
         from .max_error import error_scale, max_parts
 
         scale, cap = error_scale(X, F, Xs, Fs, seg.labels, coarse_of_face), max_parts(len(Fs))
+    score = None
+    if params.parts is not None and coarse_of_face is not None and fine_graph is not None:
+        def score(labels):
+            fine = nearrigid._validate.compact_labels(nearrigid.merge_islands(fine_graph, labels[coarse_of_face]))
+            return nearrigid.rigidity_error(X, F, fine).overall
     result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D, graph=graph,
-                                   error_scale=scale, max_parts=cap)
+                                   error_scale=scale, max_parts=cap, score=score)
     return result.labels, result.history, scale
