@@ -71,6 +71,10 @@ SPLIT_CANDIDATES = 4
 #: Fit / binary-cut rounds inside a part being split.
 SPLIT_ITERATIONS = 4
 
+#: The split/merge search updates part moments from the last fully summed ones when at most this
+#: fraction of the faces changed part (a sum over the changed faces' rows instead of all faces).
+UPDATE_MOMENTS_FRACTION = 0.25
+
 #: Refinement rounds after each split or merge (a full refinement follows the last step).
 SPLIT_MERGE_STEP_ITERATIONS = 2
 
