@@ -14,6 +14,7 @@ from .features import Features, extract_features
 from .part_swap import PartSwap, part_swap
 from .pooling import PooledDeformation, pool_deformation
 from .refine import Refinement, RigidEnergy, refine
+from .merge_errors import merge_errors
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
 from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
@@ -75,6 +76,7 @@ __all__ = [
     "extract_features",
     "fit_rigid_motions",
     "frame_gradients",
+    "merge_errors",
     "merge_islands",
     "part_swap",
     "piecewise_rigid_error",

@@ -85,6 +85,19 @@ SPLIT_MERGE_PART_COST = 0.5
 #: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
 SPLIT_OVERSHOOT = 0.2
 
+#: ``max_error=E`` (``segment --max-error``): at most this many parts, and at least
+#: ``MAX_ERROR_FACES_PER_PART`` coarse faces per part on average. A bound below what that many
+#: parts reach is refused, naming the lowest error found. Horse-gallop reaches 2.46 at 30 parts.
+MAX_ERROR_PARTS = 64
+MAX_ERROR_FACES_PER_PART = 16
+
+#: ``max_error=E`` on the original mesh: coarse searches with the measured original / coarse
+#: error ratio before the search goes on one part at a time (``pipeline.max_error``). The first
+#: search already held in every case measured (horse-gallop E = 2.5, 3, 4; lion-poses 3.5, 4.5, 6;
+#: the synthetic creature 1 - 8): it ends with more parts than needed, and merges on the original
+#: mesh do the rest. A ratio made too small on purpose (0.3) takes a second search.
+MAX_ERROR_ROUNDS = 3
+
 #: ``parts=K``: moves (split one part, merge two others, settle) the fixed-K search evaluates at
 #: most once the merges reach K, and the cheapest merges tried with each split
 #: (``nearrigid.part_swap``). Rigidity error of the pipeline's result at K = 30 for 0 / 100 /

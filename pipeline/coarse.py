@@ -5,6 +5,17 @@ mesh. ``fast_simplification.simplify`` decimates ``frames[0]`` by quadric edge c
 records the collapses; ``fast_simplification.replay_simplification`` replays them on the
 reference pose, which fixes the coarse connectivity and the map from original to coarse vertices.
 
+One call can stop far short of the target: on a mesh whose original triangles were each split
+into many exactly coplanar ones (the horse midpoint-subdivided three times, 1.08M faces) it ends
+at 31k faces for a 3,000 target, its last 40 sweeps removing a few hundred faces each. The
+simplifier alone then gets a copy of the reference pose with every vertex moved in its tangent
+plane by up to ``STALL_JITTER`` of its longest edge (deterministic): exact coplanarity and
+collinearity gone, the same call reaches 3,000 faces there, fine vertices at most 0.43% of the
+diagonal from the coarse surface (0.21% for the original horse at 3,000 faces). Calling the
+simplifier again on its own stalled output reached the target too, but from quadrics of the
+stalled mesh's slivers: 18% of the diagonal. The collapses are replayed on the true poses, so the
+coarse mesh is still one connectivity for every frame.
+
 Where the coarse vertices go in the other frames is a choice (``positions``):
 
 ``"embed"`` (default)
@@ -52,6 +63,13 @@ DEFAULT_AGG = 5.0
 
 POSITION_MODES = ("embed", "replay", "survivor")
 
+#: When a call stops above the target it is repeated on a copy of the reference pose with every
+#: vertex moved in its tangent plane by up to this fraction of its longest edge (module
+#: docstring). Midpoint x3 horse at 3,000 faces, max / mean distance of fine vertices to the coarse
+#: surface in % of the diagonal: 0.001 -> 1.8 / 0.22 (3,010 faces), 0.005 -> 0.63 / 0.070,
+#: 0.01 -> 0.43 / 0.059, 0.03 -> 0.41 / 0.063, 0.1 -> stalls again at 12k faces.
+STALL_JITTER = 0.01
+
 
 class SimplificationError(RuntimeError):
     """Simplification produced something unusable (mixed connectivity, no faces, non-finite)."""
@@ -81,6 +99,8 @@ class CoarseAnimation:
         For ``positions="embed"``: the fine face each coarse vertex rides on.
     anchor_coords : (nc, 3) float64 or None
         For ``positions="embed"``: its affine coordinates ``(a, b, c)`` on that face.
+    jittered : bool
+        The collapses came from the tangentially jittered reference pose (``STALL_JITTER``).
     """
 
     frames: np.ndarray
@@ -91,6 +111,7 @@ class CoarseAnimation:
     positions: str = "embed"
     anchor_faces: np.ndarray | None = None
     anchor_coords: np.ndarray | None = None
+    jittered: bool = False
 
 
 def simplify_animation(
@@ -159,30 +180,27 @@ def simplify_animation(
 
     import fast_simplification
 
-    # fast-simplification's bindings refuse read-only arrays: hand it private copies, which also
-    # keeps the caller's arrays out of reach of the C++ side.
-    simp_points, simp_faces, collapses = fast_simplification.simplify(
-        X[0].copy(), F.copy(), target_count=int(target_faces), agg=float(agg), return_collapses=True
-    )
-    collapses = np.ascontiguousarray(collapses, dtype=np.int64)
+    simp_points, simp_faces, collapses, jittered = _decimate(X[0], F, int(target_faces), float(agg))
     # Replay gives the original -> coarse vertex map that simplify does not return.
     ref_points, coarse_faces, vertex_map = fast_simplification.replay_simplification(X[0].copy(), F.copy(), collapses.copy())
     coarse_faces = np.asarray(coarse_faces, dtype=np.int64)
     vertex_map = np.asarray(vertex_map, dtype=np.int64)
     nc = len(ref_points)
     # Replay works in float32; simplify's own float64 output is the same mesh, vertex for vertex,
-    # whenever the faces agree (checked on horse, lion, camel at 1k-5k faces), so prefer it.
+    # whenever the faces agree (checked on horse, lion, camel at 1k-5k faces), so prefer it. After
+    # the jitter replay re-solves quadrics of the exactly flat patches, singular but for round-off
+    # (a vertex 8 diagonals off on the midpoint x3 horse): the simplifier's points, on the jittered
+    # surface, are the ones to keep.
     diag = float(np.linalg.norm(np.ptp(X[0], axis=0)))
     ref = np.asarray(ref_points, dtype=np.float64)
-    if np.array_equal(np.asarray(simp_faces, dtype=np.int64), coarse_faces) and np.shape(simp_points) == ref.shape \
-            and np.abs(simp_points - ref).max() <= 1e-4 * diag:
+    if np.array_equal(simp_faces, coarse_faces) and np.shape(simp_points) == ref.shape \
+            and (jittered or np.abs(simp_points - ref).max() <= 1e-4 * diag):
         ref = np.asarray(simp_points, dtype=np.float64)
     else:
         log.info("simplify and replay disagree on the coarse reference; using replay's float32 positions")
-    log.info("simplified %d -> %d faces (target %d, agg %g, %d collapses)", len(F), len(coarse_faces), target_faces, agg, len(collapses))
+    log.info("simplified %d -> %d faces (target %d, agg %g, %d collapses%s)", len(F), len(coarse_faces), target_faces, agg,
+             len(collapses), ", jittered reference" if jittered else "")
     if len(coarse_faces) > 2 * target_faces:
-        # Seen on a 1M-face mesh of exactly planar facets (midpoint-subdivided horse): 32,450
-        # faces for a 3,000 target, and every later stage slowed by the larger coarse mesh.
         log.warning("fast-simplification stopped at %d faces for a target of %d (flat or degenerate regions "
                     "block further collapses); the segmentation will run on the larger mesh", len(coarse_faces), target_faces)
 
@@ -246,7 +264,51 @@ def simplify_animation(
         positions=positions,
         anchor_faces=anchor_faces,
         anchor_coords=anchor_coords,
+        jittered=jittered,
     )
+
+
+def _decimate(V: np.ndarray, F: np.ndarray, target_faces: int, agg: float):
+    """fast-simplification of ``(V, F)``, once more on a jittered copy of ``V`` if it stops above the target.
+
+    Returns the points ``(nc, 3)``, faces ``(mc, 3) int64`` and collapses ``(k, 2) int64`` of the
+    call with fewer faces, and whether that was the jittered one.
+    """
+    first = _simplify(V, F, target_faces, agg)
+    if len(first[1]) <= target_faces:
+        return (*first, False)
+    log.info("fast-simplification stopped at %d faces for a target of %d: again on a tangentially jittered reference",
+             len(first[1]), target_faces)
+    second = _simplify(_tangential_jitter(V, F, STALL_JITTER), F, target_faces, agg)
+    return (*second, True) if len(second[1]) < len(first[1]) else (*first, False)
+
+
+def _simplify(V, F, target_faces: int, agg: float):
+    import fast_simplification
+
+    # The bindings refuse read-only arrays: private copies, which also keep the caller's arrays
+    # out of reach of the C++ side.
+    points, tri, collapses = fast_simplification.simplify(V.copy(), F.copy(), target_count=target_faces, agg=agg,
+                                                          return_collapses=True)
+    return (np.asarray(points, dtype=np.float64), np.asarray(tri, dtype=np.int64),
+            np.ascontiguousarray(np.asarray(collapses, dtype=np.int64).reshape(-1, 2)))
+
+
+def _tangential_jitter(V: np.ndarray, F: np.ndarray, fraction: float) -> np.ndarray:
+    """``V`` with every vertex moved in its tangent plane by up to ``fraction`` of its longest edge (seeded)."""
+    import igl
+
+    normals = np.nan_to_num(np.asarray(igl.per_vertex_normals(V, F), dtype=np.float64))
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    length = np.linalg.norm(V[edges[:, 0]] - V[edges[:, 1]], axis=1)
+    longest = np.zeros(len(V))
+    np.maximum.at(longest, edges[:, 0], length)
+    np.maximum.at(longest, edges[:, 1], length)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=V.shape)
+    d -= np.einsum("va,va->v", d, normals)[:, None] * normals
+    d /= np.maximum(np.linalg.norm(d, axis=1), np.finfo(np.float64).tiny)[:, None]
+    return V + (fraction * longest * rng.uniform(size=len(V)))[:, None] * d
 
 
 def _clean_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
