@@ -131,3 +131,20 @@ def test_search_runs_on_one_blas_thread_and_restores_it(quadruped, monkeypatch):
     assert res.n_parts == int(quadruped.face_parts.max())
     assert seen and all(all(n == 1 for n in s) for s in seen)
     assert blas_threads() == before
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-60, 1e60])
+def test_search_error_is_the_reports_rigidity_error(quadruped, scale):
+    # The history the report plots comes from the search's moment shortcut (near unit scale) or
+    # from rigidity_error itself (where squared moments would leave float64): both must be the
+    # report's figure, for labels whose numbering has gaps, and with a first frame whose bounding
+    # box differs from the later ones' (the diagonal is the reference pose's).
+    X = quadruped.frames * scale
+    X = np.concatenate([X[:1], X[1:] * 1.25])  # later frames stretched: not piecewise rigid, and a larger box
+    F = quadruped.faces
+    g = nearrigid.dual_graph(X[0], F)
+    en = sm._SearchEnergy(X, F, g, np.zeros(g.n_edges))
+    labels = 2 * quadruped.face_parts  # parts 0, 2, 4, ...: compacted the way rigidity_error numbers them
+    want = nearrigid.rigidity_error(X, F, labels).overall
+    assert want > 1.0  # the stretch leaves a residual to get right
+    np.testing.assert_allclose(sm._error(en, labels), want, rtol=1e-9)
