@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _validate
-from .rigidity import fit_weighted_rigid_motions, vertex_labels
+from .rigidity import fit_weighted_rigid_motions, pair_members, vertex_labels
 from .unit_frame import unit_frame
 
 
@@ -60,18 +60,8 @@ def merge_errors(frames, faces, labels, pairs):
 
     if len(pairs) == 0:
         return np.zeros(0), float(error(sq.sum()))
-    # Membership entries (pair, vertex) of both parts of every pair, from the vertices sorted by part.
-    order = use[np.argsort(part, kind="stable")]
-    start = np.searchsorted(vp[order], np.arange(K + 1))
-    size = np.diff(start)
-    pair_of, vertex_of = [], []
-    for side in (0, 1):
-        k = pairs[:, side]
-        n = size[k]
-        offset = np.repeat(start[k] - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
-        pair_of.append(np.repeat(np.arange(len(pairs)), n))
-        vertex_of.append(order[offset + np.arange(n.sum())])
-    pair_of, vertex_of = np.concatenate(pair_of), np.concatenate(vertex_of)
+    pair_of, local = pair_members(part, pairs, K)
+    vertex_of = use[local]
     _, _, union = fit_weighted_rigid_motions(X, pair_of, vertex_of, np.ones(len(pair_of)), len(pairs), residuals=True)
     same = pairs[:, 0] == pairs[:, 1]
     change = np.where(same, 0.0, union - sq[pairs[:, 0]] - sq[pairs[:, 1]])

@@ -170,6 +170,27 @@ def fit_weighted_rigid_motions(frames, part, vertex, weight, n_parts: int, *, re
     return R, trans
 
 
+def pair_members(item_part, pairs, n_parts: int):
+    """Membership entries of both parts of every pair: ``(pair_of, item_of)``, each ``(N,)`` int64.
+
+    ``item_part (n_items,)`` is the part of every item (vertex or face), ``0..n_parts-1``;
+    ``pairs (P, 2)`` lists parts. Item ``item_of[e]`` belongs to pair ``pair_of[e]``: the union
+    of the two parts, ready for one :func:`fit_weighted_rigid_motions` call over all pairs.
+    """
+    item_part = np.asarray(item_part)
+    order = np.argsort(item_part, kind="stable")
+    start = np.searchsorted(item_part[order], np.arange(n_parts + 1))
+    size = np.diff(start)
+    pair_of, item_of = [], []
+    for side in (0, 1):
+        k = pairs[:, side]
+        n = size[k]
+        offset = np.repeat(start[k] - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
+        pair_of.append(np.repeat(np.arange(len(pairs)), n))
+        item_of.append(order[offset + np.arange(n.sum())])
+    return np.concatenate(pair_of), np.concatenate(item_of)
+
+
 def fit_rigid_motions(frames, vertex_part, n_parts: int | None = None):
     """Least-squares rigid motion (Kabsch) of every part from the reference pose to every frame.
 

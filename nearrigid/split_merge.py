@@ -17,7 +17,7 @@ from .constants import (REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_ITERATION
 from .dual_graph import DualGraph, dual_graph
 from .part_swap import part_swap
 from .refine import RigidEnergy, refine
-from .rigidity import fit_weighted_rigid_motions, rigidity_error, vertex_labels
+from .rigidity import fit_weighted_rigid_motions, pair_members, rigidity_error, vertex_labels
 
 log = logging.getLogger(__name__)
 
@@ -164,18 +164,7 @@ def _merge_costs(en: RigidEnergy, labels, K):
         sq = en.fit_moments(M[pairs[:, 0]] + M[pairs[:, 1]])[2]
         norm = en.scale / (en.total_area * en.T)
         return pairs, (sq - sq_part[pairs[:, 0]] - sq_part[pairs[:, 1]]) * norm - saved
-    # Faces of both parts of every pair, as membership entries (pair, face).
-    order = np.argsort(labels, kind="stable")
-    start = np.searchsorted(labels[order], np.arange(K + 1))
-    size = np.diff(start)
-    pair_of, face_of = [], []
-    for side in (0, 1):
-        lab = pairs[:, side]
-        n = size[lab]
-        offset = np.repeat(start[lab] - np.concatenate([[0], np.cumsum(n)[:-1]]), n)
-        pair_of.append(np.repeat(np.arange(len(pairs)), n))
-        face_of.append(order[offset + np.arange(n.sum())])
-    pair_of, face_of = np.concatenate(pair_of), np.concatenate(face_of)
+    pair_of, face_of = pair_members(labels, pairs, K)
     _, _, sq = fit_weighted_rigid_motions(en.X, np.repeat(pair_of, 3), en.F[face_of].ravel(), np.repeat(en.area[face_of] / 3.0, 3),
                                           len(pairs), residuals=True)
     data = _part_data(en, labels, K)
