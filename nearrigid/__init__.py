@@ -13,6 +13,7 @@ from .dual_graph import DualGraph, combined_weights, deformation_distance, dual_
 from .features import Features, extract_features
 from .part_swap import PartSwap, part_swap
 from .pooling import PooledDeformation, pool_deformation
+from .propagated_error import propagated_error
 from .refine import Refinement, RigidEnergy, refine
 from .merge_errors import merge_errors
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
@@ -81,6 +82,7 @@ __all__ = [
     "part_swap",
     "piecewise_rigid_error",
     "pool_deformation",
+    "propagated_error",
     "PooledDeformation",
     "reference_frames_inverse",
     "refine",

@@ -105,8 +105,12 @@ MAX_ERROR_ROUNDS = 3
 #: 500: no split is left whose swap pays), horse-gallop 2.464 / 2.418 / 2.418; K = 10 and 20 no
 #: worse. A trial is about 0.07 s of CPU on a 3000-face coarse mesh (mostly the settling
 #: refinement). Four merges per split instead of two: lion K = 30 3.519 at 100 trials.
+#: Since the swaps are scored by the original mesh's error alone and their data term counts its
+#: vertices (``split_merge``'s ``swap_weight``), lion-poses K = 30 after the fine band with 2 / 4 /
+#: 8 / 10 / 12 merges per split: 3.189 / 3.140 / 3.108 / 3.108 / 3.123; 500 trials change
+#: nothing at 4.
 PART_SWAP_TRIALS = 250
-PART_SWAP_MERGES = 2
+PART_SWAP_MERGES = 8
 
 #: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
 #: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ

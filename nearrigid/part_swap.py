@@ -65,9 +65,9 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
     settle : callable
         ``settle(labels, changed) -> labels``: a short refinement around the parts ``changed``.
     score : callable, optional
-        ``score(labels) -> float``: a move is kept only if this does not rise either (e.g. the
+        ``score(labels) -> float``: a move is kept if this falls, whatever ``E`` does (e.g. the
         rigidity error, :func:`nearrigid.rigidity_error`, which counts vertices where ``E``
-        integrates area).
+        integrates area); without it, if ``E`` falls.
     max_trials : int
         Moves evaluated at most (the search's cost bound).
     merges : int
@@ -76,6 +76,7 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
     Returns
     -------
     PartSwap
+        ``energy`` is ``E`` of the result, which rises where ``score`` chose so.
 
     Notes
     -----
@@ -84,15 +85,18 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
     cannot move a cut from one joint to a far one. A swap does: the part whose split lowers
     ``E`` most (the refinement energy, :class:`nearrigid.RigidEnergy`) is split, then the
     adjacent pair whose merge raises ``E`` least (other than the two new halves) is merged, the
-    parts around both settled by ``settle``, and the move kept only if ``E`` with refitted
-    motions falls (and ``score`` does not rise). A split for which none of the ``merges`` cheapest merges pays is skipped until
-    the next accepted move, and the next best split is tried. ``E`` never rises. The input is
-    not modified.
+    parts around both settled by ``settle``, and the move kept only if ``score`` falls (the
+    user asked for ``K`` parts: the ``K`` that move most rigidly by the figure reported), or,
+    without ``score``, if ``E`` with refitted motions falls. The graph cuts of the split and the
+    settling still minimise ``E``, so the cuts stay where ``E`` puts them. A split for which none
+    of the ``merges`` cheapest merges pays is skipped until the next accepted move, and the next
+    best split is tried. The kept figure (``score``, else ``E``) never rises, so the search ends.
+    The input is not modified.
     """
     L = _validate.as_labels(labels, len(energy.F)).copy()
     K = int(L.max()) + 1
     E = energy.energy(L, K)
-    S = score(L) if score is not None else 0.0
+    S = score(L) if score is not None else None
     cache: dict = {}
     skipped: set = set()
     swaps = trials = 0
@@ -119,14 +123,19 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
             trials += 1
             if int(trial.max()) + 1 != K:
                 continue
-            value = energy.energy(trial, K)
-            if value >= E - REFINE_RTOL * max(abs(E), 1.0):
-                continue
-            s_trial = score(trial) if score is not None else 0.0
-            if s_trial <= S:
-                L, E, S, accepted = trial, value, s_trial, True
-                swaps += 1
-                break
+            if score is not None:
+                # The asked K parts that move most rigidly: the score alone decides (E still made the move).
+                s_trial = score(trial)
+                if s_trial >= S - REFINE_RTOL * max(abs(S), 1.0):
+                    continue
+                L, E, S, accepted = trial, energy.energy(trial, K), s_trial, True
+            else:
+                value = energy.energy(trial, K)
+                if value >= E - REFINE_RTOL * max(abs(E), 1.0):
+                    continue
+                L, E, accepted = trial, value, True
+            swaps += 1
+            break
         if accepted:
             skipped.clear()
         else:

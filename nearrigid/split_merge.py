@@ -281,6 +281,19 @@ def _error(en, labels) -> float:
     return 1000.0 * float(np.sqrt(sq.sum() / (3 * len(use) * en.T))) / diag
 
 
+def _swap_energy(en: RigidEnergy, D, weight, refine_options) -> "_SearchEnergy":
+    """``en`` with every face's data weighed by ``weight`` (default its share of the vertices), scaled to the same total."""
+    import dataclasses
+
+    from .propagated_error import _vertex_shares
+
+    w = _vertex_shares(en.F, en.X.shape[1]) if weight is None else np.asarray(weight, dtype=np.float64)
+    if w.shape != (len(en.F),) or not np.all(np.isfinite(w)) or w.min() < 0 or w.sum() <= 0:
+        raise _validate.InputError(f"swap_weight: expected ({len(en.F)},) non-negative finite weights, not all zero")
+    graph = dataclasses.replace(en.graph, face_area=w * (en.total_area / w.sum()))
+    return _SearchEnergy(en.X, en.F, graph, D, **{k: v for k, v in refine_options.items() if k in ("lam", "alpha")})
+
+
 def _one_blas_thread(search):
     """Run ``search`` with one BLAS thread, the caller's count restored on return.
 
@@ -303,7 +316,7 @@ def _one_blas_thread(search):
 def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: float | None = None,
                 part_cost: float = SPLIT_MERGE_PART_COST, D=None, graph: DualGraph | None = None,
                 energy: RigidEnergy | None = None, error_scale: float = 1.0, max_parts: int | None = None,
-                score=None, **refine_options) -> PartCount:
+                score=None, swap_weight=None, **refine_options) -> PartCount:
     """Change the number of parts by splits and merges on the refinement energy, refining after each.
 
     Parameters
@@ -330,7 +343,12 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     score : callable, optional
         With ``parts``: ``score(labels) -> float``; a fixed-K swap (:func:`nearrigid.part_swap`)
         is kept only if it lowers ``E`` and does not raise this (default: the rigidity error on
-        this mesh; a coarse mesh's caller can give the original mesh's).
+        this mesh; a coarse mesh's caller can give the original mesh's,
+        :func:`nearrigid.propagated_error`).
+    swap_weight : (m,) float64, optional
+        With ``parts``: what each face weighs in the swaps' data term instead of its area
+        (default: its share of this mesh's vertices, which the rigidity error counts; a coarse
+        mesh's caller can give the original mesh's vertices per coarse face).
     **refine_options
         Passed on to :func:`nearrigid.refine.refine` (``lam``, ``alpha``, ...).
 
@@ -367,14 +385,14 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
 
     options = {k: v for k, v in refine_options.items() if k != "max_iterations"}
 
-    def step_refine(lab, iterations=SPLIT_MERGE_STEP_ITERATIONS, changed=None):
+    def step_refine(lab, iterations=SPLIT_MERGE_STEP_ITERATIONS, changed=None, energy=en):
         active = None
         if changed is not None:
             # Only the changed parts and their neighbours move after a step: the rest is settled.
             li, lj = lab[graph.pairs[:, 0]], lab[graph.pairs[:, 1]]
             touch = np.isin(li, changed) | np.isin(lj, changed)
             active = np.isin(lab, np.union1d(changed, np.concatenate([li[touch], lj[touch]])))
-        return refine(X, F, lab, D=D, graph=graph, energy=en, max_iterations=iterations, active=active, **options).labels
+        return refine(X, F, lab, D=D, graph=graph, energy=energy, max_iterations=iterations, active=active, **options).labels
 
     L = step_refine(L, refine_options.get("max_iterations", REFINE_MAX_ITERATIONS))
     K = int(L.max()) + 1
@@ -421,9 +439,11 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
             accept(s)
         while K > parts:
             accept(do_merge())
-        # At K, moves that split one part and merge two others reach what one-way steps cannot.
-        swapped = part_swap(en, L, lambda lab, k, cache: _best_split(en, lab, k, cache), lambda lab, k: _merge_costs(en, lab, k),
-                            lambda lab, changed: step_refine(lab, 1, changed=changed),
+        # At K, moves that split one part and merge two others reach what one-way steps cannot;
+        # their data term counts vertices as the error that scores them does.
+        ew = _swap_energy(en, D, swap_weight, refine_options)
+        swapped = part_swap(ew, L, lambda lab, k, cache: _best_split(ew, lab, k, cache), lambda lab, k: _merge_costs(ew, lab, k),
+                            lambda lab, changed: step_refine(lab, 1, changed=changed, energy=ew),
                             score=score if score is not None else (lambda lab: _error(en, lab)))
         if swapped.swaps:
             L = swapped.labels

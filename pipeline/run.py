@@ -239,7 +239,10 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
 
         if params.method == "refined":
             bar, t0 = stage("refining boundaries")
-            labels = _fine_band(X, F, labels, graph, D, width)
+            if params.parts is not None:
+                labels = _fine_band(X, F, labels, graph, D, PARTS_BAND_FACTOR * width, PARTS_FINE_ITERATIONS)
+            else:
+                labels = _fine_band(X, F, labels, graph, D, width)
             timings["refine"] = time.perf_counter() - t0
         elif params.refine:
             bar, t0 = stage("refining boundaries")
@@ -301,6 +304,12 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
 
 #: Refinement rounds on the original mesh's band (the coarse refinement already placed the parts).
 FINE_ITERATIONS = 2
+#: With ``parts``: the band this many times wider, and these rounds. At a count asked for, the
+#: boundaries are worth more work (lion-poses K = 30: 3.114 with the default band, 3.108 with 4
+#: rounds, 3.101 with 4 rounds in a band twice as wide; horse-gallop K = 10 / 20 / 30 and
+#: lion-poses K = 10 / 20 within 0.013 of the default band).
+PARTS_BAND_FACTOR = 2.0
+PARTS_FINE_ITERATIONS = 4
 
 
 def _boundary_band(graph, labels, width: float) -> np.ndarray:
@@ -314,11 +323,11 @@ def _boundary_band(graph, labels, width: float) -> np.ndarray:
     return np.isfinite(dijkstra(graph.matrix(graph.geod), directed=False, indices=seeds, min_only=True, limit=width))
 
 
-def _fine_band(X, F, labels, graph, D, width: float) -> np.ndarray:
+def _fine_band(X, F, labels, graph, D, width: float, iterations: int = FINE_ITERATIONS) -> np.ndarray:
     """The refinement in a band of ``width`` around the propagated boundaries of the original mesh."""
     labels = nearrigid.merge_islands(graph, labels)
     band = _boundary_band(graph, labels, width)
-    return nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=FINE_ITERATIONS).labels
+    return nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=iterations).labels
 
 
 def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fine_graph=None):
@@ -327,9 +336,10 @@ def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fin
     ``max_error`` is the report's figure on the original mesh; the search runs on the coarse one,
     so the threshold is carried over by the ratio of the two errors of the starting parts (and
     :func:`pipeline.max_error.hold_max_error` checks it on the original mesh afterwards). With
-    ``parts``, a fixed-K swap on the coarse mesh is kept only if the original mesh's error of its
-    labels (carried over, made connected) does not rise: the coarse mesh's error alone let a
-    swap raise the original's (horse-gallop at K = 20: 3.27 -> 3.29).
+    ``parts``, a fixed-K swap on the coarse mesh is kept if the original mesh's error of its
+    labels (carried over, made connected) falls, and the swaps' data term weighs every coarse
+    face by the original vertices it stands for (what that error counts): the coarse mesh's
+    error alone let a swap raise the original's (horse-gallop at K = 20: 3.27 -> 3.29).
     """
     graph = nearrigid.dual_graph(Xs[0], Fs)
     scale, cap = 1.0, None
@@ -337,11 +347,10 @@ def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fin
         from .max_error import error_scale, max_parts
 
         scale, cap = error_scale(X, F, Xs, Fs, seg.labels, coarse_of_face), max_parts(len(Fs))
-    score = None
+    score = weight = None
     if params.parts is not None and coarse_of_face is not None and fine_graph is not None:
-        def score(labels):
-            fine = nearrigid._validate.compact_labels(nearrigid.merge_islands(fine_graph, labels[coarse_of_face]))
-            return nearrigid.rigidity_error(X, F, fine).overall
+        score = nearrigid.propagated_error(X, F, fine_graph, coarse_of_face, len(Fs))
+        weight = score.face_weight
     result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D, graph=graph,
-                                   error_scale=scale, max_parts=cap, score=score)
+                                   error_scale=scale, max_parts=cap, score=score, swap_weight=weight)
     return result.labels, result.history, scale

@@ -77,3 +77,69 @@ def test_exact_count_through_split_merge_is_connected(chain):
     assert res.n_parts == 5
     assert g.label_components(res.labels)[0] == 5
     assert nearrigid.adjusted_rand_index(res.labels, truth) >= 0.95
+
+
+def _weighted_error(anim, weight):
+    """Data term of the refinement energy with every face weighing ``weight`` instead of its area: a score."""
+    import dataclasses
+
+    X, F = anim.frames, anim.faces
+    g = nearrigid.dual_graph(X[0], F)
+    ew = RigidEnergy(X, F, dataclasses.replace(g, face_area=weight * g.face_area.sum() / weight.sum()), np.zeros(g.n_edges))
+
+    def score(labels):
+        labels = nearrigid._validate.compact_labels(labels)
+        return ew.data_total(ew.fit(labels, int(labels.max()) + 1, residuals=True)[2])
+
+    return score
+
+
+def test_the_count_asked_for_follows_the_score_and_its_weights(chain):
+    """Four parts of five bones: which joint to leave uncut depends on what the error counts.
+
+    The area energy's cheapest merge joins bones 1 and 2. Weighing those two bones 30 times
+    (as a densely tessellated region weighs in an error over vertices), the parts that move most
+    rigidly join bones 3 and 4 instead. The search scored by that error, with that weight in the
+    swaps' data term, gets there from the area optimum; the energy alone stays where it started.
+    """
+    X, F, truth = chain.frames, chain.faces, chain.face_parts
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    pairs, cost = _merge_costs(en, truth, 5)
+    np.testing.assert_array_equal(pairs, [[0, 1], [1, 2], [2, 3], [3, 4]])
+    assert int(np.argmin(cost)) == 1  # bones 1 and 2: the area energy's cheapest merge
+
+    def joined(a, b):
+        return np.where(truth == b, a, truth) - (truth > b)
+
+    weight = np.where(np.isin(truth, [1, 2]), 30.0, 1.0)
+    score = _weighted_error(chain, weight)
+    known = [score(joined(a, b)) for a, b in pairs]
+    assert int(np.argmin(known)) == 3  # bones 3 and 4: what moves most rigidly by the weighted error
+    start = joined(1, 2)
+
+    def bone_parts(labels):
+        return [int(np.bincount(labels[truth == b]).argmax()) for b in range(5)]
+
+    plain = nearrigid.split_merge(X, F, start, parts=4, graph=g)
+    p = bone_parts(plain.labels)
+    assert p[1] == p[2] and len(set(p)) == 4
+
+    res = nearrigid.split_merge(X, F, start, parts=4, graph=g, score=score, swap_weight=weight)
+    assert res.n_parts == 4
+    assert g.label_components(res.labels)[0] == 4
+    p = bone_parts(res.labels)
+    assert p[3] == p[4] and len(set(p)) == 4
+    assert nearrigid.adjusted_rand_index(res.labels, joined(3, 4)) >= 0.9
+    # At least as rigid as the known parts by the score (the joint between bone 2 and the
+    # non-rigid union of 3 and 4 settles a few faces into bone 3, which lowers it further).
+    assert score(res.labels) <= known[3] * (1 + 1e-9)
+    assert score(res.labels) < 0.5 * score(plain.labels)
+
+
+def test_swap_weight_is_checked(chain):
+    X, F = chain.frames, chain.faces
+    with pytest.raises(nearrigid.InputError, match="swap_weight"):
+        nearrigid.split_merge(X, F, chain.face_parts, parts=5, swap_weight=np.zeros(len(F)))
+    with pytest.raises(nearrigid.InputError, match="swap_weight"):
+        nearrigid.split_merge(X, F, chain.face_parts, parts=5, swap_weight=np.ones(3))

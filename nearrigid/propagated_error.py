@@ -1,0 +1,106 @@
+"""The rigidity error on a fine mesh of labels given on a coarse one, fast enough to score every move of a search."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import _validate
+from .clustering import merge_islands
+from .dual_graph import DualGraph
+from .rigidity import rigidity_error, vertex_labels
+
+#: Largest per-vertex moment table kept (8 bytes each); above it every call makes one pass over the frames.
+_TABLE_VALUES = 20_000_000
+
+
+@dataclass(frozen=True, eq=False)
+class PropagatedError:
+    """Result of :func:`propagated_error`: call it with coarse labels.
+
+    Attributes
+    ----------
+    face_weight : (c,) float64
+        Vertices of the fine mesh each coarse face stands for (every fine vertex shared equally
+        by its faces, every fine face counted on its coarse face); they sum to the number of
+        referenced fine vertices, what :func:`nearrigid.rigidity_error` averages over.
+    """
+
+    face_weight: np.ndarray
+    _score: object
+
+    def __call__(self, coarse_labels) -> float:
+        """``(c,) int64`` coarse labels -> the rigidity error of their fine labels (per mille of the diagonal)."""
+        return self._score(coarse_labels)
+
+
+def _vertex_shares(F, n_vertices: int) -> np.ndarray:
+    """``(m,)``: every face's share of the vertices, ``sum_corners 1 / (faces at the corner)``."""
+    deg = np.bincount(F.ravel(), minlength=n_vertices).astype(np.float64)
+    return (1.0 / deg[F]).sum(axis=1)
+
+
+def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | None = None) -> PropagatedError:
+    """The rigidity error of coarse labels carried to the fine mesh, as a function of the coarse labels.
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+        The fine animation, ``frames[0]`` the reference pose.
+    faces : (m, 3) int64
+    graph : DualGraph
+        :func:`nearrigid.dual_graph` of the fine reference pose.
+    face_map : (m,) int64
+        Coarse face of every fine face (e.g. the nearest one), ``0..c-1``.
+    n_coarse : int, optional
+        ``c``, the coarse face count (default ``face_map.max() + 1``).
+
+    Returns
+    -------
+    PropagatedError
+        Called with ``coarse_labels (c,) int64``: :func:`nearrigid.rigidity_error` ``.overall``
+        of ``compact(merge_islands(graph, coarse_labels[face_map]))``, the same to round-off;
+        ``face_weight`` the fine vertices each coarse face stands for.
+
+    Notes
+    -----
+    The Kavan et al. 2010 error (per mille of the bounding-box diagonal; every vertex follows the
+    unweighted best rigid motion of the part holding most of its incident area, see
+    :func:`nearrigid.vertex_labels`). Kabsch fits need only sums over a part's vertices of
+    ``1, p, |p|^2, q_t, |q_t|^2, p q_t^T`` (frame-centred), so the per-vertex table of those
+    moments is built once and each call is one sparse product with it and ``K T`` 3x3 polar
+    decompositions, instead of the per-frame residual pass of :func:`rigidity_error` (several
+    times slower on horse-gallop's 17k faces and 49 frames). The inputs are not modified.
+    """
+    from .refine import RigidEnergy
+
+    X, F = _validate.as_mesh_animation(frames, faces)
+    face_map = np.asarray(face_map)
+    if face_map.shape != (len(F),) or not np.issubdtype(face_map.dtype, np.integer) or (len(F) and face_map.min() < 0):
+        raise _validate.InputError(f"face_map: expected shape ({len(F)},) non-negative integers, got {face_map.shape} {face_map.dtype}")
+    face_map = face_map.astype(np.int64, copy=False)
+    c = int(face_map.max()) + 1 if n_coarse is None else int(n_coarse)
+    n, T = X.shape[1], X.shape[0]
+    weight = np.bincount(face_map, weights=_vertex_shares(F, n), minlength=c)
+    V0 = X[0]
+    diag = float(np.linalg.norm(V0.max(axis=0) - V0.min(axis=0))) or 1.0
+    en = RigidEnergy(X, F, graph, np.zeros(graph.n_edges))
+    # Moments are sums of squares in the input's units: far from unit scale they over- or
+    # underflow, and the direct error is the safe path.
+    moments = 1e-50 < diag < 1e50
+    table = en.vertex_rows(np.arange(n)) if moments and n * (5 + 13 * T) <= _TABLE_VALUES else None
+
+    def score(coarse_labels) -> float:
+        labels = _validate.compact_labels(merge_islands(graph, np.asarray(coarse_labels, dtype=np.int64)[face_map]))
+        if not moments:
+            return rigidity_error(X, F, labels).overall
+        vp = vertex_labels(V0, F, labels)
+        use = np.flatnonzero(vp >= 0)
+        S = sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(int(labels.max()) + 1, n))
+        M = np.asarray(S @ table) if table is not None else en.summed_moments(S)
+        sq = en.fit_moments(M)[2]
+        return 1000.0 * float(np.sqrt(sq.sum() / (3 * len(use) * T))) / diag
+
+    return PropagatedError(face_weight=weight, _score=score)
