@@ -106,9 +106,9 @@ MAX_ERROR_ROUNDS = 3
 #: worse. A trial is about 0.07 s of CPU on a 3000-face coarse mesh (mostly the settling
 #: refinement). Four merges per split instead of two: lion K = 30 3.519 at 100 trials.
 #: Since the swaps are scored by the original mesh's error alone and their data term counts its
-#: vertices (``split_merge``'s ``swap_weight``), lion-poses K = 30 after the fine band with 2 / 4 /
-#: 8 / 10 / 12 merges per split: 3.189 / 3.140 / 3.108 / 3.108 / 3.123; 500 trials change
-#: nothing at 4.
+#: vertices (``split_merge``'s ``swap_weight``), lion-poses K = 30 with 8 / 10 / 12 merges per
+#: split: 3.108 / 3.108 / 3.123 (default band, 4 rounds); 4 / 8 merges: 3.140 / 3.114 (2 rounds),
+#: 500 trials instead of 250 at 4 merges: the same 3.140.
 PART_SWAP_TRIALS = 250
 PART_SWAP_MERGES = 8
 

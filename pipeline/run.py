@@ -307,7 +307,7 @@ FINE_ITERATIONS = 2
 #: With ``parts``: the band this many times wider, and these rounds. At a count asked for, the
 #: boundaries are worth more work (lion-poses K = 30: 3.114 with the default band, 3.108 with 4
 #: rounds, 3.101 with 4 rounds in a band twice as wide; horse-gallop K = 10 / 20 / 30 and
-#: lion-poses K = 10 / 20 within 0.013 of the default band).
+#: lion-poses K = 10 / 20 within 0.013 of the default width at 4 rounds).
 PARTS_BAND_FACTOR = 2.0
 PARTS_FINE_ITERATIONS = 4
 
