@@ -342,7 +342,7 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
         above ``max_error``; the history shows it).
     score : callable, optional
         With ``parts``: ``score(labels) -> float``; a fixed-K swap (:func:`nearrigid.part_swap`)
-        is kept only if it lowers ``E`` and does not raise this (default: the rigidity error on
+        is kept if it lowers this, whatever ``E`` does (default: the rigidity error on
         this mesh; a coarse mesh's caller can give the original mesh's,
         :func:`nearrigid.propagated_error`).
     swap_weight : (m,) float64, optional
