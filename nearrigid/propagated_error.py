@@ -12,8 +12,9 @@ from .clustering import merge_islands
 from .dual_graph import DualGraph
 from .rigidity import rigidity_error, vertex_labels
 
-#: Largest per-vertex moment table kept (8 bytes each); above it every call makes one pass over the frames.
-_TABLE_VALUES = 20_000_000
+#: Largest per-vertex moment table kept (8 bytes each, 400 MB: the 67k-face horse of 49 frames needs 22M);
+#: above it every call makes one pass over the frames.
+_TABLE_VALUES = 50_000_000
 
 
 @dataclass(frozen=True, eq=False)
