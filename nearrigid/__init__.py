@@ -17,7 +17,7 @@ from .propagated_error import propagated_error
 from .refine import Refinement, RigidEnergy, refine
 from .merge_errors import merge_errors
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
-from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, vertex_labels
+from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, unit_face_areas, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
 from .split_merge import PartCount, UnreachablePartCount, split_merge
 from .unit_frame import UnitFrame, unit_frame
@@ -94,6 +94,7 @@ __all__ = [
     "split_merge",
     "two_bone_bend",
     "UnitFrame",
+    "unit_face_areas",
     "unit_frame",
     "vertex_labels",
 ]

@@ -10,7 +10,8 @@ import scipy.sparse as sp
 from . import _validate
 from .clustering import merge_islands
 from .dual_graph import DualGraph
-from .rigidity import rigidity_error, vertex_labels
+from .constants import UPDATE_MOMENTS_FRACTION
+from .rigidity import rigidity_error, unit_face_areas, vertex_labels
 
 #: Largest per-vertex moment table kept (8 bytes each, 400 MB: the 67k-face horse of 49 frames needs 22M);
 #: above it every call makes one pass over the frames.
@@ -92,16 +93,38 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
     # underflow, and the direct error is the safe path.
     moments = 1e-50 < diag < 1e50
     table = en.vertex_rows(np.arange(n)) if moments and n * (5 + 13 * T) <= _TABLE_VALUES else None
+    area = unit_face_areas(V0, F)
+    base: list = []  # without the table: the last fully summed (vertex labels, part moments)
+
+    def part_moments(vp, K):
+        use = np.flatnonzero(vp >= 0)
+        if table is not None:
+            return np.asarray(sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n)) @ table)
+        if base:
+            # Successive calls differ near a few boundaries: the moments of the last full sum
+            # plus the rows of the vertices that changed part (moments add; no drift, always
+            # from that one sum).
+            vb, Mb = base
+            moved = np.flatnonzero(vp != vb)
+            if len(moved) <= UPDATE_MOMENTS_FRACTION * n:
+                rows = en.vertex_rows(moved)
+                M = np.zeros((max(K, len(Mb)), Mb.shape[1]))
+                M[:len(Mb)] = Mb
+                to, fro = vp[moved], vb[moved]
+                np.add.at(M, to[to >= 0], rows[to >= 0])
+                np.subtract.at(M, fro[fro >= 0], rows[fro >= 0])
+                return M[:K]
+        M = en.summed_moments(sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n)))
+        base[:] = [vp, M]
+        return M
 
     def score(coarse_labels) -> float:
         labels = _validate.compact_labels(merge_islands(graph, np.asarray(coarse_labels, dtype=np.int64)[face_map]))
         if not moments:
             return rigidity_error(X, F, labels).overall
-        vp = vertex_labels(V0, F, labels)
-        use = np.flatnonzero(vp >= 0)
-        S = sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(int(labels.max()) + 1, n))
-        M = np.asarray(S @ table) if table is not None else en.summed_moments(S)
-        sq = en.fit_moments(M)[2]
-        return 1000.0 * float(np.sqrt(sq.sum() / (3 * len(use) * T))) / diag
+        vp = vertex_labels(V0, F, labels, area=area)
+        use = np.count_nonzero(vp >= 0)
+        sq = en.fit_moments(part_moments(vp, int(labels.max()) + 1))[2]
+        return 1000.0 * float(np.sqrt(sq.sum() / (3 * use * T))) / diag
 
     return PropagatedError(face_weight=weight, _score=score)

@@ -32,7 +32,13 @@ class RigidityError:
     per_part: np.ndarray
 
 
-def vertex_labels(V, F, labels) -> np.ndarray:
+def unit_face_areas(V, F) -> np.ndarray:
+    """``(m,)`` face areas in the unit frame of ``V`` (:func:`nearrigid.unit_frame.unit_frame`): what :func:`vertex_labels` compares."""
+    tri = unit_frame(V).to_unit(np.asarray(V, dtype=np.float64))[np.asarray(F, dtype=np.int64)]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def vertex_labels(V, F, labels, *, area=None) -> np.ndarray:
     """Part of every vertex: the part holding most of its incident reference area.
 
     Parameters
@@ -42,6 +48,8 @@ def vertex_labels(V, F, labels) -> np.ndarray:
     F : (m, 3) int64
     labels : (m,) int64
         Part of every face.
+    area : (m,) float64, optional
+        :func:`unit_face_areas` of ``(V, F)`` if already computed (a caller labelling many times).
 
     Returns
     -------
@@ -62,8 +70,7 @@ def vertex_labels(V, F, labels) -> np.ndarray:
     F = np.asarray(F, dtype=np.int64)
     lab = np.asarray(labels, dtype=np.int64)
     V = np.asarray(V, dtype=np.float64)
-    tri = unit_frame(V).to_unit(V)[F]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = unit_face_areas(V, F) if area is None else np.asarray(area, dtype=np.float64)
     n = len(V)
     corner_v = F.ravel()
     corner_l = np.repeat(lab, 3)

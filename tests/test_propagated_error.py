@@ -38,7 +38,12 @@ def test_equals_the_rigidity_error_of_the_carried_labels(coarse_fine, monkeypatc
         monkeypatch.setattr(pe_module, "_TABLE_VALUES", 0)  # the one-pass-over-frames path
     X0, labels0 = X.copy(), labels.copy()
     score = nearrigid.propagated_error(X, F, g, face_map, c)
-    for lab in (labels, np.where(labels == 3, 5, labels), np.zeros(c, dtype=np.int64)):
+    one = np.flatnonzero(labels == 2)
+    split = labels.copy()
+    split[one[: len(one) // 2]] = labels.max() + 1  # a part more than the first call's
+    # Without the table, calls after the first update its sums by the vertices that changed
+    # part (a merge, a split, back), and a labelling far from it is summed afresh.
+    for lab in (labels, np.where(labels == 3, 5, labels), split, labels, np.zeros(c, dtype=np.int64), split):
         expected = _direct(X, F, g, face_map, lab)
         assert expected > 0.1
         np.testing.assert_allclose(score(lab), expected, rtol=1e-9)
