@@ -3,6 +3,11 @@
 The paper runs all-pairs shortest paths, ``O(m^2)`` memory, and names that as its main drawback.
 Everything here is single- or multi-source Dijkstra (scipy's C implementation), plus a landmark
 set whose distance rows stand in for the all-pairs matrix in the Eq. 7 averages.
+
+The weight matrices are symmetric (:meth:`DualGraph.matrix` stores both directions of every
+dual edge), so the searches run with ``directed=True``: the same distances, bit for bit (a
+Dijkstra distance is the least floating-point path sum whichever way edges are listed), without
+the transpose scipy builds on every ``directed=False`` call (~30 % of a search on the coarse mesh).
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ def multi_source_distance(W: sp.csr_matrix, sources, limit: float = np.inf) -> n
     sources = np.asarray(sources, dtype=np.int64)
     if sources.size == 0:
         return np.full(W.shape[0], np.inf)
-    return dijkstra(W, directed=False, indices=sources, min_only=True, limit=limit)
+    return dijkstra(W, directed=True, indices=sources, min_only=True, limit=limit)
 
 
 def distance_rows(W: sp.csr_matrix, sources) -> np.ndarray:
@@ -37,7 +42,7 @@ def distance_rows(W: sp.csr_matrix, sources) -> np.ndarray:
     sources = np.asarray(sources, dtype=np.int64)
     if sources.size == 0:
         return np.empty((0, W.shape[0]), dtype=np.float32)
-    return dijkstra(W, directed=False, indices=sources).astype(np.float32)
+    return dijkstra(W, directed=True, indices=sources).astype(np.float32)
 
 
 def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_component=None, progress=None):

@@ -592,9 +592,14 @@ def main(argv=None) -> int:
     shutdown then skips re-scanning every object scipy and the run created for cycles (about
     60 ms of each command). Shutdown is otherwise the normal one (``atexit``, flushing, module
     clean-up); only ``__del__`` of objects left in reference cycles may not run, which Python
-    does not promise at exit anyway.
+    does not promise at exit anyway. The process is ours then, so glibc's malloc thresholds are
+    also fixed at their adaptive ceilings first (:func:`pipeline.allocator.tune_allocator`:
+    freed temporaries reused instead of faulted in again).
     """
     if argv is None:
+        from .allocator import tune_allocator
+
+        tune_allocator()
         try:
             return _main(list(sys.argv[1:]))
         finally:

@@ -311,7 +311,8 @@ def _boundary_band(graph, labels, width: float) -> np.ndarray:
     seeds = np.unique(graph.pairs[cross])
     if seeds.size == 0:
         return np.zeros(graph.n_faces, dtype=bool)
-    return np.isfinite(dijkstra(graph.matrix(graph.geod), directed=False, indices=seeds, min_only=True, limit=width))
+    # The matrix holds both directions of every dual edge: directed=True, without scipy's transpose.
+    return np.isfinite(dijkstra(graph.matrix(graph.geod), directed=True, indices=seeds, min_only=True, limit=width))
 
 
 def _fine_band(X, F, labels, graph, D, width: float) -> np.ndarray:

@@ -70,6 +70,9 @@ def _init_worker(parent: int) -> None:
             pass
     if os.getppid() != parent:  # the parent died before prctl took effect
         os._exit(1)
+    from ..allocator import tune_allocator
+
+    tune_allocator()  # the worker process is ours, as the command line's is
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("nearrigid: %(message)s"))
     root = logging.getLogger()

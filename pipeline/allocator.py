@@ -1,0 +1,53 @@
+"""glibc's malloc thresholds fixed at their adaptive ceilings for a process that is ours (the CLI, a batch worker).
+
+A run allocates and frees thousands of temporaries of 0.1-30 MB (per-frame gradients, moment
+tables, cost blocks). glibc serves a request above ``M_MMAP_THRESHOLD`` (128 KiB at start) with
+a fresh ``mmap``, whose pages are faulted in and zeroed by the kernel on first touch and handed
+back on ``free``; the threshold only ratchets up to each freed block's size, one size at a time,
+and the heap's top is trimmed back to the system above ``M_TRIM_THRESHOLD``. So most large
+temporaries of a run cost page faults again and again. Setting the two to the ceilings the
+adaptive rule would reach anyway (32 MiB, twice that) from the start lets freed blocks be reused:
+horse-gallop from its OBJ folder takes 37k minor page faults instead of 63k (imports alone:
+11k) and about 0.1-0.3 s less system time. Blocks above 32 MiB (large meshes' arrays) are still
+mapped and unmapped as before, so peak memory changes by at most the trimmed heap's 64 MiB.
+
+Library code never calls this: the allocator belongs to whoever owns the process.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+log = logging.getLogger(__name__)
+
+#: glibc's ``mallopt`` parameter numbers (malloc.h).
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+#: ``DEFAULT_MMAP_THRESHOLD_MAX`` on 64-bit glibc: the most the adaptive rule raises the threshold to.
+MMAP_THRESHOLD = 32 << 20
+#: The adaptive rule keeps the trim threshold at twice the mmap threshold.
+TRIM_THRESHOLD = 2 * MMAP_THRESHOLD
+
+
+def tune_allocator() -> bool:
+    """Fix glibc's mmap and trim thresholds at their adaptive ceilings; True if applied.
+
+    Returns False (and changes nothing) where the C library is not glibc or has no ``mallopt``.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+        # gnu_get_libc_version exists in glibc only: musl's mallopt is a no-op stub.
+        libc.gnu_get_libc_version
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    ok = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
+    log.debug("malloc thresholds %s (mmap %d, trim %d)", "set" if ok else "refused", MMAP_THRESHOLD, TRIM_THRESHOLD)
+    return ok
