@@ -315,11 +315,30 @@ def _boundary_band(graph, labels, width: float) -> np.ndarray:
     return np.isfinite(dijkstra(graph.matrix(graph.geod), directed=True, indices=seeds, min_only=True, limit=width))
 
 
+#: Bands of at most this many faces are refined with one BLAS thread (see :func:`_fine_band`).
+ONE_BLAS_THREAD_BAND = 100_000
+
+
 def _fine_band(X, F, labels, graph, D, width: float) -> np.ndarray:
-    """The refinement in a band of ``width`` around the propagated boundaries of the original mesh."""
+    """The refinement in a band of ``width`` around the propagated boundaries of the original mesh.
+
+    A small band's products (its vertices' moments times a few dozen parts) take milliseconds,
+    less than a second BLAS thread's wake-up and busy wait after each: horse-gallop's band (a few
+    thousand faces) costs 0.12 s CPU with one thread against 0.19 s with two, and less wall time
+    on a shared machine. A large mesh's band keeps the threads (its products are what they are for).
+    """
     labels = nearrigid.merge_islands(graph, labels)
     band = _boundary_band(graph, labels, width)
-    return nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=FINE_ITERATIONS).labels
+
+    def run():
+        return nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=FINE_ITERATIONS).labels
+
+    if np.count_nonzero(band) > ONE_BLAS_THREAD_BAND:
+        return run()
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return run()
 
 
 def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fine_graph=None):
@@ -330,7 +349,8 @@ def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fin
     :func:`pipeline.max_error.hold_max_error` checks it on the original mesh afterwards). With
     ``parts``, a fixed-K swap on the coarse mesh is kept only if the original mesh's error of its
     labels (carried over, made connected) does not rise: the coarse mesh's error alone let a
-    swap raise the original's (horse-gallop at K = 20: 3.27 -> 3.29).
+    swap raise the original's (horse-gallop at K = 20: 3.27 -> 3.29). That error is
+    :class:`pipeline.fine_score.FineScore`, which refits only the parts a trial changed.
     """
     graph = nearrigid.dual_graph(Xs[0], Fs)
     scale, cap = 1.0, None
@@ -340,9 +360,9 @@ def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fin
         scale, cap = error_scale(X, F, Xs, Fs, seg.labels, coarse_of_face), max_parts(len(Fs))
     score = None
     if params.parts is not None and coarse_of_face is not None and fine_graph is not None:
-        def score(labels):
-            fine = nearrigid._validate.compact_labels(nearrigid.merge_islands(fine_graph, labels[coarse_of_face]))
-            return nearrigid.rigidity_error(X, F, fine).overall
+        from .fine_score import FineScore
+
+        score = FineScore(X, F, fine_graph, coarse_of_face)
     result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D, graph=graph,
                                    error_scale=scale, max_parts=cap, score=score)
     return result.labels, result.history, scale
