@@ -1,4 +1,4 @@
-"""`--parts K`'s score of a trial: the original mesh's rigidity error, refitting only the parts that changed."""
+"""`--parts K`'s score of a trial: the original mesh's rigidity error, from moments summed again only where parts changed."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from pipeline.units import unit_animation
 
 @pytest.fixture(scope="module")
 def horse(shared_data):
-    """horse-gallop in the pipeline's unit frame, a 1500-face coarse mesh and the paper's coarse parts."""
+    """horse-gallop in the pipeline's unit frame, a 1500-face coarse mesh, the paper's coarse parts and coarse centroids."""
     from pipeline.io.readers import read_animation
 
     unit, _ = unit_animation(read_animation(shared_data / "horse-gallop"))
@@ -23,7 +23,8 @@ def horse(shared_data):
     coarse = simplify_animation(X, F, 1500)
     cof = nearest_faces(X[0], F, coarse.frames[0], coarse.faces)
     labels = nearrigid.segment(coarse.frames, coarse.faces, method="paper").labels
-    return X, F, nearrigid.dual_graph(X[0], F), cof, labels
+    centroids = coarse.frames[0][coarse.faces].mean(axis=1)
+    return X, F, nearrigid.dual_graph(X[0], F), cof, labels, centroids
 
 
 def _reference(X, F, graph, cof, coarse_labels):
@@ -45,37 +46,45 @@ def _trials(labels, rng, n):
 
 
 def test_equals_the_reports_rigidity_error_of_the_carried_labels(horse):
-    X, F, graph, cof, labels = horse
+    X, F, graph, cof, labels, _ = horse
     score = FineScore(X, F, graph, cof)
     for lab in [labels] + _trials(labels, np.random.default_rng(1), 4):
         np.testing.assert_allclose(score(lab), _reference(X, F, graph, cof, lab), rtol=1e-9, atol=0)
 
 
-def test_only_parts_not_seen_before_are_fitted(horse):
-    X, F, graph, cof, labels = horse
+def test_moments_are_summed_again_only_for_vertices_that_changed_part(horse):
+    X, F, graph, cof, labels, coarse_centroids = horse
     score = FineScore(X, F, graph, cof)
     first = score(labels)
     n_used = int(np.count_nonzero(nearrigid.vertex_labels(X[0], F, score.fine_labels(labels)) >= 0))
-    assert score.fitted_vertices == n_used  # every part once
-    # The same partition under other part numbers: nothing new to fit, exactly the same value.
+    assert score.summed_vertices == n_used  # every vertex once
+    # The same partition under other part numbers: nothing to sum again, exactly the same value.
     K = int(labels.max()) + 1
     renumbered = np.random.default_rng(2).permutation(K)[labels]
     assert score(renumbered) == first
-    assert score.fitted_vertices == n_used
-    # Two parts merged: only the parts whose vertex set is new are fitted (the union, and any
-    # part a boundary vertex left or joined).
+    assert score.summed_vertices == n_used
+    # Two parts merged: the union's moments are the sum of theirs; at most the few vertices
+    # whose majority part changed are summed again.
     merged = np.where(labels == 0, 1, labels)
-
-    def vertex_sets(coarse_labels):
-        vp = nearrigid.vertex_labels(X[0], F, score.fine_labels(coarse_labels))
-        return {np.flatnonzero(vp == k).tobytes(): int(np.count_nonzero(vp == k)) for k in range(int(vp.max()) + 1)}
-
-    seen = vertex_sets(labels)
-    expected = sum(n for key, n in vertex_sets(merged).items() if key not in seen)
-    before = score.fitted_vertices
+    before = score.summed_vertices
     np.testing.assert_allclose(score(merged), _reference(X, F, graph, cof, merged), rtol=1e-9, atol=0)
-    fitted = score.fitted_vertices - before
-    assert 0 < fitted == expected < n_used / 2
+    assert score.summed_vertices - before < 0.01 * n_used
+    # The largest part cut in two across its longest axis: the smaller half is summed (into its
+    # new part and out of the part that carries the old one), at most the old part's vertices.
+    big = int(np.argmax(np.bincount(labels)))
+    inside = np.flatnonzero(labels == big)
+    c = coarse_centroids[inside]
+    axis = int(np.argmax(c.max(axis=0) - c.min(axis=0)))
+    split = labels.copy()
+    split[inside[c[:, axis] > np.median(c[:, axis])]] = K
+    fine = score.fine_labels(labels)
+    fine_big = int(np.bincount(fine[labels[cof] == big]).argmax())
+    n_big = int(np.count_nonzero(nearrigid.vertex_labels(X[0], F, fine) == fine_big))
+    before = score.summed_vertices
+    np.testing.assert_allclose(score(split), _reference(X, F, graph, cof, split), rtol=1e-9, atol=0)
+    summed = score.summed_vertices - before
+    assert 0 < summed <= n_big + 0.01 * n_used
+    assert summed < 0.5 * n_used
 
 
 def test_parts_k_labels_equal_those_of_the_uncached_score(shared_data, monkeypatch):
