@@ -209,11 +209,12 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
 
     bar, t0 = stage("segmenting")
     inner = (lambda name: progress(f"segmenting: {name}")) if progress is not None else None
-    if pooled is not None:
-        seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, gradients=pooled.coarse_gradients, deformation=pooled.coarse_D,
-                               method="paper")
-    else:
-        seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, method="paper")
+    with _blas_threads(len(Fs)):
+        if pooled is not None:
+            seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, gradients=pooled.coarse_gradients,
+                                    deformation=pooled.coarse_D, method="paper")
+        else:
+            seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, method="paper")
     timings["segment"] = time.perf_counter() - t0
     timings.update({f"segment.{k}": v for k, v in seg.timings.items()})
 
@@ -315,30 +316,36 @@ def _boundary_band(graph, labels, width: float) -> np.ndarray:
     return np.isfinite(dijkstra(graph.matrix(graph.geod), directed=True, indices=seeds, min_only=True, limit=width))
 
 
-#: Bands of at most this many faces are refined with one BLAS thread (see :func:`_fine_band`).
-ONE_BLAS_THREAD_BAND = 100_000
+#: Meshes (and bands) of at most this many faces are segmented (refined) with one BLAS thread:
+#: see :func:`_blas_threads`.
+ONE_BLAS_THREAD_FACES = 100_000
+
+
+def _blas_threads(n_faces: int):
+    """One BLAS thread for the work on ``n_faces`` faces if that is at most :data:`ONE_BLAS_THREAD_FACES`.
+
+    The products there (landmark rows, a band's vertex moments times a few dozen parts) take
+    milliseconds, less than a second BLAS thread's wake-up and busy wait after each; on a shared
+    machine that busy wait takes the CPU the work needs. Measured on horse-gallop: the paper's
+    segmentation of the 3,000-face coarse mesh 0.73 s CPU with one thread against 0.90 s with
+    two, the band on the original mesh (5.7k faces) 0.12 s against 0.19 s; the labels are the
+    same. (``split_merge`` limits itself the same way.) Larger meshes keep the threads.
+    """
+    import contextlib
+
+    if n_faces > ONE_BLAS_THREAD_FACES:
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def _fine_band(X, F, labels, graph, D, width: float) -> np.ndarray:
-    """The refinement in a band of ``width`` around the propagated boundaries of the original mesh.
-
-    A small band's products (its vertices' moments times a few dozen parts) take milliseconds,
-    less than a second BLAS thread's wake-up and busy wait after each: horse-gallop's band (a few
-    thousand faces) costs 0.12 s CPU with one thread against 0.19 s with two, and less wall time
-    on a shared machine. A large mesh's band keeps the threads (its products are what they are for).
-    """
+    """The refinement in a band of ``width`` around the propagated boundaries of the original mesh."""
     labels = nearrigid.merge_islands(graph, labels)
     band = _boundary_band(graph, labels, width)
-
-    def run():
+    with _blas_threads(int(np.count_nonzero(band))):
         return nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=FINE_ITERATIONS).labels
-
-    if np.count_nonzero(band) > ONE_BLAS_THREAD_BAND:
-        return run()
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1, user_api="blas"):
-        return run()
 
 
 def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fine_graph=None):
