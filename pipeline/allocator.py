@@ -7,9 +7,11 @@ back on ``free``; the threshold only ratchets up to each freed block's size, one
 and the heap's top is trimmed back to the system above ``M_TRIM_THRESHOLD``. So most large
 temporaries of a run cost page faults again and again. Setting the two to the ceilings the
 adaptive rule would reach anyway (32 MiB, twice that) from the start lets freed blocks be reused:
-horse-gallop from its OBJ folder takes 37k minor page faults instead of 63k (imports alone:
-11k) and about 0.1-0.3 s less system time. Blocks above 32 MiB (large meshes' arrays) are still
-mapped and unmapped as before, so peak memory changes by at most the trimmed heap's 64 MiB.
+horse-gallop from its OBJ folder took 37k minor page faults instead of 63k (imports alone: 11k)
+and 0.1-0.3 s less system time on the shared 2-core machine while the kernel had no transparent
+huge pages to spare; when it has (numpy asks for them above 4 MiB) both take ~42k and the gain
+is small. Blocks above 32 MiB (large meshes' arrays) are still mapped and unmapped as before:
+peak memory grows by at most the kept heap (horse-gallop 180 -> 204 MB, 1.08M faces unchanged).
 
 Library code never calls this: the allocator belongs to whoever owns the process.
 """
