@@ -16,6 +16,9 @@ from .rigidity import rigidity_error, unit_face_areas, vertex_labels
 #: Largest per-vertex moment table kept (8 bytes each, 400 MB: the 67k-face horse of 49 frames needs 22M);
 #: above it every call makes one pass over the frames.
 _TABLE_VALUES = 50_000_000
+#: Without the table: sums kept to update from, and updates chained before a full sum again.
+_RECENT_SUMS = 8
+_MAX_UPDATES = 32
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,29 +97,37 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
     moments = 1e-50 < diag < 1e50
     table = en.vertex_rows(np.arange(n)) if moments and n * (5 + 13 * T) <= _TABLE_VALUES else None
     area = unit_face_areas(V0, F)
-    base: list = []  # without the table: the last fully summed (vertex labels, part moments)
+    # Without the table: recently summed (vertex labels, part moments, updates since a full sum).
+    # A search scores trials made from its current labels, which it scored before, so one of the
+    # recent sums is usually a few boundaries away.
+    recent: list = []
 
     def part_moments(vp, K):
         use = np.flatnonzero(vp >= 0)
         if table is not None:
             return np.asarray(sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n)) @ table)
-        if base:
-            # Successive calls differ near a few boundaries: the moments of the last full sum
-            # plus the rows of the vertices that changed part (moments add; no drift, always
-            # from that one sum).
-            vb, Mb = base
-            moved = np.flatnonzero(vp != vb)
-            if len(moved) <= UPDATE_MOMENTS_FRACTION * n:
-                rows = en.vertex_rows(moved)
-                M = np.zeros((max(K, len(Mb)), Mb.shape[1]))
-                M[:len(Mb)] = Mb
+        M, depth = None, 0
+        if recent:
+            moved_by = [np.flatnonzero(vp != vb) for vb, _, _ in recent]
+            best = int(np.argmin([len(m) for m in moved_by]))
+            moved, (vb, Mb, depth) = moved_by[best], recent[best]
+            # Moments add: the nearest sum plus the vertices that changed part, in proportion to
+            # those vertices; a bounded chain of updates keeps the round-off at a few ulps.
+            if len(moved) <= UPDATE_MOMENTS_FRACTION * n and depth < _MAX_UPDATES:
+                K_all = max(K, len(Mb))
                 to, fro = vp[moved], vb[moved]
-                np.add.at(M, to[to >= 0], rows[to >= 0])
-                np.subtract.at(M, fro[fro >= 0], rows[fro >= 0])
-                return M[:K]
-        M = en.summed_moments(sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n)))
-        base[:] = [vp, M]
-        return M
+                col = np.arange(len(moved))
+                gain, loss = to >= 0, fro >= 0
+                change = sp.csr_matrix((np.r_[np.ones(gain.sum()), -np.ones(loss.sum())],
+                                        (np.r_[to[gain], fro[loss]], np.r_[col[gain], col[loss]])), shape=(K_all, len(moved)))
+                M = en.summed_moments(change, vertices=moved)
+                M[:len(Mb)] += Mb
+                depth += 1
+        if M is None:
+            M, depth = en.summed_moments(sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n))), 0
+        recent.append((vp, M, depth))
+        del recent[:-_RECENT_SUMS]
+        return M[:K]
 
     def score(coarse_labels) -> float:
         labels = _validate.compact_labels(merge_islands(graph, np.asarray(coarse_labels, dtype=np.int64)[face_map]))

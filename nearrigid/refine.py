@@ -185,14 +185,17 @@ class RigidEnergy:
             np.multiply(P[:, None, :, None], Q[:, :, None, :], out=rows[:, 5 + 4 * T:].reshape(len(v), T, 3, 3))
         return out
 
-    def summed_moments(self, S) -> np.ndarray:
-        """``S @ vertex_rows(all vertices)`` for a sparse ``S (K, n)`` of vertex weights, without the ``(n, 5 + 13 T)`` rows.
+    def summed_moments(self, S, vertices=None) -> np.ndarray:
+        """``S @ vertex_rows(vertices)`` for a sparse ``S (K, len(vertices))`` of vertex weights, without those rows.
 
-        One pass over the frames: what the fits of a large mesh's fixed faces need.
+        One pass over the frames: what the fits of a large mesh's fixed faces need. ``vertices``
+        (default: all, ``S (K, n)``) restricts the pass to a few of them, so a change of a few
+        vertices' parts costs in proportion to those vertices, and weights may be negative.
         """
         S = sp.csr_matrix(S)
         S.sum_duplicates()
-        X, T = self.X, self.T
+        T = self.T
+        X = self.X if vertices is None else self.X[:, np.asarray(vertices)]
         K, n = S.shape
         P = X[0] - self._p_mean
         M = np.empty((K, 5 + 13 * T))

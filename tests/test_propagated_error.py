@@ -51,6 +51,36 @@ def test_equals_the_rigidity_error_of_the_carried_labels(coarse_fine, monkeypatc
     np.testing.assert_array_equal(labels, labels0)
 
 
+@pytest.mark.parametrize("recent, updates", [(1, 1), (2, 3), (8, 32)])
+def test_updates_from_the_nearest_recent_sum_stay_exact(coarse_fine, monkeypatch, recent, updates):
+    X, F, g, face_map, c, labels = coarse_fine
+    monkeypatch.setattr(pe_module, "_TABLE_VALUES", 0)
+    monkeypatch.setattr(pe_module, "_RECENT_SUMS", recent)
+    monkeypatch.setattr(pe_module, "_MAX_UPDATES", updates)
+    score = nearrigid.propagated_error(X, F, g, face_map, c)
+    # A search's pattern: trials made from the current labels, some kept (the current labels move on).
+    rng = np.random.default_rng(1)
+    current = labels.copy()
+    for step in range(12):
+        trial = current.copy()
+        k = rng.integers(0, current.max() + 1)
+        trial[current == k] = (k + 1) % (current.max() + 1)
+        np.testing.assert_allclose(score(trial), _direct(X, F, g, face_map, trial), rtol=1e-9)
+        if step % 3 == 0:
+            current = trial
+
+
+def test_summed_moments_of_a_few_vertices_with_signed_weights(coarse_fine):
+    from nearrigid.refine import RigidEnergy
+    import scipy.sparse as sp
+
+    X, F, g, *_ = coarse_fine
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    vertices = np.array([5, 17, 3, 400, 41])
+    S = sp.csr_matrix(np.array([[1.0, -1.0, 0.0, 2.0, 0.0], [0.0, 1.0, -3.0, 0.0, 1.0]]))
+    np.testing.assert_allclose(en.summed_moments(S, vertices=vertices), S @ en.vertex_rows(vertices), rtol=1e-10, atol=1e-12)
+
+
 def test_face_weight_counts_the_fine_vertices(coarse_fine):
     X, F, g, face_map, c, _ = coarse_fine
     w = nearrigid.propagated_error(X, F, g, face_map, c).face_weight
