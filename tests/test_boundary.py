@@ -137,3 +137,61 @@ def test_a_part_inside_the_band_is_left_alone(small_label):
     cap = cut_capacities(g, np.zeros(g.n_edges), 0.5)
     out = smooth_boundaries(g, labels, cap, band_width=0.5)
     np.testing.assert_array_equal(out, labels)
+
+
+def _joint_strip():
+    """A 30 x 4 strip of unit quads (two triangles each) labelled 0 left of x = 12, 1 right of it,
+    with cheap dual edges (capacity 0.01, else 1) across the line x = 15: the minimum cut of a
+    band 5 wide moves the boundary onto x = 15."""
+    from test_feature_search import _grid
+
+    V, F, cx, cy = _grid(30, 4)
+    g = dual_graph(V, F)
+    labels = np.where(cx < 12, 0, 1).astype(np.int64)
+    x = V[g.edge_vertices, 0]
+    cap = np.where((x[:, 0] == 15) & (x[:, 1] == 15), 0.01, 1.0)
+    return V, F, cx, g, labels, cap
+
+
+@pytest.mark.parametrize("order", ["as built", "outward", "inward", "random"])
+def test_smoothing_does_not_depend_on_the_face_order(order):
+    """The same mesh with its faces renumbered (farthest from the boundary first, nearest first,
+    at random) is cut at the same place: the source and sink sides are found whichever end of a
+    dual edge they are."""
+    from nearrigid import smooth_boundaries
+    from nearrigid.dual_graph import DualGraph
+
+    V, F, cx, g, labels, cap = _joint_strip()
+    key = {"as built": np.arange(len(F)), "outward": -np.abs(g.centroids[:, 0] - 12.0),
+           "inward": np.abs(g.centroids[:, 0] - 12.0), "random": np.random.default_rng(0).permutation(len(F))}[order]
+    perm = np.argsort(key, kind="stable")  # new face k is old face perm[k]
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(F))
+    pairs = np.sort(inv[g.pairs], axis=1)
+    gp = DualGraph(pairs=pairs, edge_vertices=g.edge_vertices, edge_length=g.edge_length, geod=g.geod,
+                   face_area=g.face_area[perm], centroids=g.centroids[perm])
+    out = smooth_boundaries(gp, labels[perm], cap, band_width=5.0)[inv]
+    np.testing.assert_array_equal(out, np.where(cx < 15, 0, 1))
+
+
+@pytest.mark.parametrize("skip", ["part inside the band", "band all fixed"])
+def test_a_pair_that_cannot_be_cut_does_not_stop_the_others(skip):
+    """Pairs are cut one after the other: a first pair with nothing to cut (a small part at the
+    far end, no face of it outside the band; or every face of its band fixed) is skipped and the
+    next pair is still moved onto its cheapest cut."""
+    from nearrigid import smooth_boundaries
+
+    V, F, cx, g, labels, cap = _joint_strip()
+    labels = np.where(cx == 0, 0, labels + 1)  # pair (0, 1) comes first, then (1, 2)
+    fixed = np.flatnonzero(cx <= 6) if skip == "band all fixed" else None
+    out = smooth_boundaries(g, labels, cap, band_width=5.0, fixed=fixed)
+    np.testing.assert_array_equal(out, np.where(cx == 0, 0, np.where(cx < 15, 1, 2)))
+
+
+def test_an_empty_list_of_fixed_faces_fixes_nothing():
+    from nearrigid import smooth_boundaries
+
+    V, F, cx, g, labels, cap = _joint_strip()
+    for fixed in ([], np.array([], dtype=np.int64)):
+        np.testing.assert_array_equal(smooth_boundaries(g, labels, cap, 5.0, fixed=fixed),
+                                      smooth_boundaries(g, labels, cap, 5.0))

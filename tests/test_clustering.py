@@ -285,3 +285,41 @@ def test_merge_islands_keeps_the_largest_piece_by_area_whatever_the_units():
     np.testing.assert_array_equal(merge_islands(g, 1 - labels), [1, 0, 0, 0, 0])  # for any label
     # A kept face wins over any area: faces 3-4 stay 0 when face 3 is kept.
     np.testing.assert_array_equal(merge_islands(g, labels, keep=[3]), [1, 1, 1, 0, 0])
+
+
+def _graph(pairs, edge_length, face_area):
+    from nearrigid.dual_graph import DualGraph
+
+    pairs = np.asarray(pairs)
+    return DualGraph(pairs=pairs, edge_vertices=pairs.copy(), edge_length=np.asarray(edge_length, dtype=float),
+                     geod=np.ones(len(pairs)), face_area=np.asarray(face_area, dtype=float),
+                     centroids=np.zeros((len(face_area), 3)))
+
+
+def test_merge_islands_gives_a_component_whose_pieces_all_lost_a_fresh_label():
+    """Two mesh components: faces 0-3 (labels 0, 0, 1, 1) and 4-6, all label 0 but smaller than
+    0's piece on the first component, and 7-8 (label 1, smaller than 1's piece there). Both
+    second components lose their label's main piece: each keeps its largest piece under a fresh
+    label, in component order."""
+    g = _graph([[0, 1], [1, 2], [2, 3], [4, 5], [5, 6], [7, 8]], np.ones(6),
+               [3.0, 3.0, 3.0, 3.0, 1.0, 1.0, 1.0, 0.5, 0.5])
+    labels = np.array([0, 0, 1, 1, 0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(merge_islands(g, labels), [0, 0, 1, 1, 2, 2, 2, 3, 3])
+    # A component with two pieces of lost labels keeps its largest piece (by area), the other
+    # piece joins it.
+    labels = np.array([0, 0, 1, 1, 1, 0, 0, 1, 1])
+    area = [3.0, 3.0, 3.0, 3.0, 1.0, 2.0, 2.0, 0.5, 0.5]
+    g = _graph(g.pairs, np.ones(6), area)
+    np.testing.assert_array_equal(merge_islands(g, labels), [0, 0, 1, 1, 2, 2, 2, 3, 3])
+
+
+def test_a_stray_piece_joins_the_neighbour_with_the_longest_shared_boundary():
+    """Face 3 (label 0, a stray: 0's main piece is faces 0-1) touches label 1 along one edge of
+    length 0.5 and label 2 along two edges of 0.2: the longer boundary wins, not the count; an
+    edge of length 0 still makes a neighbour."""
+    pairs = [[0, 1], [1, 2], [2, 3], [3, 4], [3, 5], [4, 5], [5, 6]]
+    g = _graph(pairs, [1.0, 1.0, 0.5, 0.2, 0.2, 1.0, 1.0], [5.0, 5.0, 5.0, 0.1, 5.0, 5.0, 5.0])
+    labels = np.array([0, 0, 1, 0, 2, 2, 2])
+    np.testing.assert_array_equal(merge_islands(g, labels), [0, 0, 1, 1, 2, 2, 2])
+    g = _graph([[0, 1], [1, 2]], [1.0, 0.0], [5.0, 5.0, 0.1])
+    np.testing.assert_array_equal(merge_islands(g, np.array([0, 1, 0])), [0, 1, 1])

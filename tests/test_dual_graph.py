@@ -130,3 +130,75 @@ def test_deformation_distance_reports_progress_frame_by_frame():
     calls.clear()
     deformation_distance(iter(frames), F, g, progress=lambda t, total: calls.append((t, total)))
     assert calls == [(1, None), (2, None), (3, None)]
+
+
+def test_a_mesh_without_shared_edges_has_an_empty_dual_graph():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 0, 0], [6, 0, 0], [5, 1, 0.0]])
+    for F in (np.array([[0, 1, 2]]), np.array([[0, 1, 2], [3, 4, 5]])):
+        g = dual_graph(V, F)
+        assert g.pairs.shape == (0, 2) and g.edge_vertices.shape == (0, 2)
+        assert g.pairs.dtype == np.int64 and g.edge_vertices.dtype == np.int64
+        assert g.edge_length.shape == (0,) and g.geod.shape == (0,)
+        np.testing.assert_allclose(g.face_area, 0.5)
+        assert g.matrix(1.0).shape == (len(F), len(F)) and g.components()[0] == len(F)
+
+
+def test_the_dual_matrix_is_m_by_m_even_when_the_last_faces_have_no_neighbour():
+    V, F = _strip(3)
+    V = np.vstack([V, [[20, 0, 0], [21, 0, 0], [20, 1, 0.0]]])
+    F = np.vstack([F, [[len(V) - 3, len(V) - 2, len(V) - 1]]])  # an isolated last face
+    g = dual_graph(V, F)
+    Wm = g.matrix(np.arange(1.0, g.n_edges + 1))
+    assert Wm.shape == (len(F), len(F))
+    np.testing.assert_array_equal(Wm.toarray(), Wm.toarray().T)
+    np.testing.assert_array_equal(Wm[g.pairs[:, 0], g.pairs[:, 1]].A1, np.arange(1.0, g.n_edges + 1))
+
+
+def test_dual_graph_geometry_is_float64_from_float32_positions():
+    V, F = _strip(4)
+    V = (V * np.array([1.1, 0.7, 1.0]) + 1e3).astype(np.float32)  # far from the origin: float32 round-off shows
+    V[:, 2] = np.float32(1e3) + np.float32(0.3) * V[:, 0] - np.float32(300.0)
+    g = dual_graph(V, F)
+    ref = dual_graph(V.astype(np.float64), F)
+    for name in ("edge_length", "geod", "face_area", "centroids"):
+        got, want = getattr(g, name), getattr(ref, name)
+        assert got.dtype == np.float64
+        np.testing.assert_allclose(got, want, rtol=1e-12, err_msg=name)
+
+
+def test_robust_mean_hand_computed():
+    np.testing.assert_allclose(robust_mean([3.0]), 3.0)
+    np.testing.assert_allclose(robust_mean(np.full(200, 0.5)), 0.5)
+    assert robust_mean([]) == 1.0 and robust_mean(np.zeros(50)) == 1.0  # nothing to normalise by
+    # 99 ones and one 1000: the 99th percentile interpolates to 1 + 0.01 * 999 = 10.99.
+    np.testing.assert_allclose(robust_mean(np.r_[np.ones(99), 1000.0]), (99 + 10.99) / 100, rtol=1e-12)
+    # A 99th percentile that is noise next to the largest value clips nothing, at any scale.
+    for s in (1e-3, 1.0, 1e3):
+        v = s * np.r_[np.full(999, 1e-6), 1e6]
+        np.testing.assert_allclose(robust_mean(v), s * (999e-6 + 1e6) / 1000, rtol=1e-12)
+
+
+def test_combined_weights_follow_eq5_hand_computed():
+    V, F = _strip(3)
+    g = dual_graph(V, F)
+    D = np.linspace(0.0, 2.0, g.n_edges)
+    for delta in (0.0, 0.15, 1.0):
+        want = delta * g.geod / g.geod.mean() + (1 - delta) * D / robust_mean(D)
+        np.testing.assert_allclose(combined_weights(g, D, delta), np.maximum(want, 1e-12), rtol=1e-12)
+    # delta = 0 on a rigid edge would be a zero weight: floored for Dijkstra.
+    assert combined_weights(g, D, 0.0)[0] == 1e-12
+
+
+def test_a_degenerate_face_far_from_good_ones_borrows_from_the_nearest_good_face():
+    V, F = _strip(5)  # 10 faces in a row
+    g = dual_graph(V, F)
+    bad = np.zeros(len(F), bool)
+    bad[:4] = True  # faces 0-3: up to four dual edges from the nearest good face
+    donor = donor_faces(g, bad)
+    from scipy.sparse.csgraph import dijkstra
+
+    hops = dijkstra(g.matrix(1.0), directed=False, indices=np.flatnonzero(~bad), min_only=True)
+    for f in np.flatnonzero(bad):
+        assert not bad[donor[f]]
+        assert dijkstra(g.matrix(1.0), directed=False, indices=[f])[0, donor[f]] == hops[f]
+    np.testing.assert_array_equal(donor[~bad], np.flatnonzero(~bad))

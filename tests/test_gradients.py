@@ -87,6 +87,7 @@ def test_degenerate_faces_are_the_same_at_any_scale(scale):
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [3, 0, 0], [2.5, 1e-9, 0], [2.5, 1e-7, 0]])
     F = np.array([[0, 1, 2], [3, 4, 5], [3, 4, 6]])
     assert degenerate_faces(scale * V, F).tolist() == [False, True, False]
+    assert reference_frames_inverse(scale * V, F)[1].tolist() == [False, True, False]
 
 
 def test_a_fully_collapsed_mesh_is_all_degenerate():
@@ -144,3 +145,19 @@ def test_a_lone_reference_pose_has_identity_gradients():
     F = np.array([[0, 1, 2], [0, 3, 1]])
     M = deformation_gradients(V[None], F)
     np.testing.assert_allclose(M, np.broadcast_to(np.eye(3), (1, 2, 3, 3)), atol=1e-12)
+
+
+def test_frames_and_gradients_of_float32_positions_are_computed_in_float64():
+    """float32 input is promoted before any arithmetic: the same inverse frames and gradients,
+    to float64 round-off, as from the same values given as float64."""
+    from nearrigid import frame_gradients
+
+    V, F = _mesh()
+    V32 = (V + 100.0).astype(np.float32)  # far from the origin: float32 arithmetic would show
+    X32 = (V32 * np.float32(1.01) + np.float32(0.5)).astype(np.float32)
+    Vinv, deg = reference_frames_inverse(V32, F)
+    Vinv64, deg64 = reference_frames_inverse(V32.astype(np.float64), F)
+    assert Vinv.dtype == np.float64
+    np.testing.assert_allclose(Vinv, Vinv64, rtol=1e-12, atol=1e-12)
+    M = frame_gradients(Vinv64, X32, F)
+    np.testing.assert_allclose(M, frame_gradients(Vinv64, X32.astype(np.float64), F), rtol=1e-12, atol=1e-12)
