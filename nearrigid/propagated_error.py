@@ -16,6 +16,10 @@ from .rigidity import rigidity_error, unit_face_areas, vertex_labels
 #: Largest per-vertex moment table kept (8 bytes each, 400 MB: the 67k-face horse of 49 frames needs 22M);
 #: above it every call makes one pass over the frames.
 _TABLE_VALUES = 50_000_000
+#: Meshes of more vertices are scored on a fixed sample of this many (the 1.08M-face horse has
+#: 540k: one exact score there takes ~1 s, 250 per --parts search).
+_EXACT_VERTICES = 150_000
+_SAMPLE_VERTICES = 100_000
 #: Without the table: sums kept to update from, and updates chained before a full sum again.
 _RECENT_SUMS = 8
 _MAX_UPDATES = 32
@@ -67,7 +71,9 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
     PropagatedError
         Called with ``coarse_labels (c,) int64``: :func:`nearrigid.rigidity_error` ``.overall``
         of ``compact(merge_islands(graph, coarse_labels[face_map]))``, the same to round-off;
-        ``face_weight`` the fine vertices each coarse face stands for.
+        ``face_weight`` the fine vertices each coarse face stands for. On a mesh of more than
+        ``_EXACT_VERTICES`` vertices, the same error over a fixed, seeded sample of
+        ``_SAMPLE_VERTICES`` of them (islands not merged; the diagonal is the whole mesh's).
 
     Notes
     -----
@@ -97,12 +103,24 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
     moments = 1e-50 < diag < 1e50
     table = en.vertex_rows(np.arange(n)) if moments and n * (5 + 13 * T) <= _TABLE_VALUES else None
     area = unit_face_areas(V0, F)
+    # A mesh too large to score exactly at every move: a fixed sample of its vertices, each with
+    # its part from its own incident faces (no island merging). Every call uses the same sample,
+    # so the scores of two labellings differ by what differs between them, not by sampling.
+    sample = None
+    if moments and table is None and n > _EXACT_VERTICES:
+        referenced = np.flatnonzero(np.bincount(F.ravel(), minlength=n))
+        sample = np.sort(np.random.default_rng(0).choice(referenced, min(_SAMPLE_VERTICES, len(referenced)), replace=False))
+        in_sample = np.zeros(n, dtype=bool)
+        in_sample[sample] = True
+        near = np.flatnonzero(in_sample[F].any(axis=1))
+        F_near, map_near, area_near = F[near], face_map[near], area[near]
     # Without the table: recently summed (vertex labels, part moments, updates since a full sum).
     # A search scores trials made from its current labels, which it scored before, so one of the
     # recent sums is usually a few boundaries away.
     recent: list = []
 
     def part_moments(vp, K):
+        """Moments of the parts ``vp`` gives the vertices (of the sample, if any)."""
         use = np.flatnonzero(vp >= 0)
         if table is not None:
             return np.asarray(sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n)) @ table)
@@ -113,29 +131,36 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
             moved, (vb, Mb, depth) = moved_by[best], recent[best]
             # Moments add: the nearest sum plus the vertices that changed part, in proportion to
             # those vertices; a bounded chain of updates keeps the round-off at a few ulps.
-            if len(moved) <= UPDATE_MOMENTS_FRACTION * n and depth < _MAX_UPDATES:
+            if len(moved) <= UPDATE_MOMENTS_FRACTION * len(vp) and depth < _MAX_UPDATES:
                 K_all = max(K, len(Mb))
                 to, fro = vp[moved], vb[moved]
                 col = np.arange(len(moved))
                 gain, loss = to >= 0, fro >= 0
                 change = sp.csr_matrix((np.r_[np.ones(gain.sum()), -np.ones(loss.sum())],
                                         (np.r_[to[gain], fro[loss]], np.r_[col[gain], col[loss]])), shape=(K_all, len(moved)))
-                M = en.summed_moments(change, vertices=moved)
+                M = en.summed_moments(change, vertices=moved if sample is None else sample[moved])
                 M[:len(Mb)] += Mb
                 depth += 1
         if M is None:
-            M, depth = en.summed_moments(sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n))), 0
+            S = sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, len(vp)))
+            M, depth = en.summed_moments(S, vertices=sample), 0
         recent.append((vp, M, depth))
         del recent[:-_RECENT_SUMS]
         return M[:K]
 
     def score(coarse_labels) -> float:
-        labels = _validate.compact_labels(merge_islands(graph, np.asarray(coarse_labels, dtype=np.int64)[face_map]))
-        if not moments:
-            return rigidity_error(X, F, labels).overall
-        vp = vertex_labels(V0, F, labels, area=area)
+        coarse_labels = np.asarray(coarse_labels, dtype=np.int64)
+        if sample is not None:
+            vp = vertex_labels(V0, F_near, coarse_labels[map_near], area=area_near)[sample]
+            K = int(coarse_labels.max()) + 1
+        else:
+            labels = _validate.compact_labels(merge_islands(graph, coarse_labels[face_map]))
+            if not moments:
+                return rigidity_error(X, F, labels).overall
+            vp = vertex_labels(V0, F, labels, area=area)
+            K = int(labels.max()) + 1
         use = np.count_nonzero(vp >= 0)
-        sq = en.fit_moments(part_moments(vp, int(labels.max()) + 1))[2]
+        sq = en.fit_moments(part_moments(vp, K))[2]
         return 1000.0 * float(np.sqrt(sq.sum() / (3 * use * T))) / diag
 
     return PropagatedError(face_weight=weight, _score=score)

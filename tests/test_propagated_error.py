@@ -81,6 +81,24 @@ def test_summed_moments_of_a_few_vertices_with_signed_weights(coarse_fine):
     np.testing.assert_allclose(en.summed_moments(S, vertices=vertices), S @ en.vertex_rows(vertices), rtol=1e-10, atol=1e-12)
 
 
+def test_a_large_mesh_is_scored_on_a_fixed_sample_of_its_vertices(coarse_fine, monkeypatch):
+    X, F, g, face_map, c, labels = coarse_fine
+    monkeypatch.setattr(pe_module, "_TABLE_VALUES", 0)
+    monkeypatch.setattr(pe_module, "_EXACT_VERTICES", 100)
+    monkeypatch.setattr(pe_module, "_SAMPLE_VERTICES", X.shape[1] // 3)
+    score = nearrigid.propagated_error(X, F, g, face_map, c)
+    sample = np.sort(np.random.default_rng(0).choice(X.shape[1], X.shape[1] // 3, replace=False))
+    diag = np.linalg.norm(X[0].max(axis=0) - X[0].min(axis=0))
+    for lab in (labels, np.where(labels == 3, 5, labels), labels):
+        vp = nearrigid.vertex_labels(X[0], F, lab[face_map])[sample]
+        sub = X[:, sample]
+        sub_diag = np.linalg.norm(sub[0].max(axis=0) - sub[0].min(axis=0))
+        expected = nearrigid.piecewise_rigid_error(sub, vp).overall * sub_diag / diag
+        np.testing.assert_allclose(score(lab), expected, rtol=1e-9)
+        # An estimate of the whole mesh's error: a third of the vertices is within a few percent.
+        np.testing.assert_allclose(score(lab), _direct(X, F, g, face_map, lab), rtol=0.05)
+
+
 def test_face_weight_counts_the_fine_vertices(coarse_fine):
     X, F, g, face_map, c, _ = coarse_fine
     w = nearrigid.propagated_error(X, F, g, face_map, c).face_weight
