@@ -1,5 +1,7 @@
 """The global rigid-fit refinement (nearrigid.refine) and the part count (nearrigid.split_merge)."""
 
+import importlib
+
 import numpy as np
 import pytest
 
@@ -252,3 +254,98 @@ def test_segment_api_counts_and_methods(bend):
         nearrigid.segment(X, F, max_error=float("nan"))
     with pytest.raises(nearrigid.InputError, match="one of them"):
         nearrigid.segment(X, F, parts=2, max_error=1.0)
+
+
+def _grid(nx, ny):
+    """A flat ``nx`` x ``ny`` grid of unit squares, two triangles each (faces ``2 c``, ``2 c + 1`` of cell ``c``)."""
+    x, y = np.meshgrid(np.arange(nx + 1.0), np.arange(ny + 1.0), indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    v = (np.arange(nx)[:, None] * (ny + 1) + np.arange(ny)[None, :]).ravel()
+    F = np.stack([np.stack([v, v + ny + 1, v + ny + 2], axis=1), np.stack([v, v + ny + 2, v + 1], axis=1)], axis=1).reshape(-1, 3)
+    return V, F
+
+
+def test_expansion_is_the_best_move_by_brute_force():
+    # The alpha-expansion's min cut must give the lowest energy of all the moves it may make:
+    # every subset of the movable nodes switched to alpha (some nodes fixed, some already alpha).
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(3, 2)
+    g = nearrigid.dual_graph(V, F)
+    rng = np.random.default_rng(4)
+    checked = 0
+    for trial in range(12):
+        labels = rng.integers(0, 3, g.n_faces)
+        active = rng.random(g.n_faces) < 0.8
+        ng = refine_module._NodeGraph(g, labels, active, rng.uniform(0.1, 1.0, g.n_edges))
+        cost = rng.uniform(0.0, 2.0, (ng.n_active, 3))
+        lab = ng.node_label
+        for alpha in range(3):
+            nodes = np.flatnonzero((np.arange(ng.n_nodes) < ng.n_active) & (lab != alpha))
+            if nodes.size == 0:
+                continue
+            best = np.inf
+            for subset in range(2 ** nodes.size):
+                new = lab.copy()
+                new[nodes[(subset >> np.arange(nodes.size)) & 1 == 1]] = alpha
+                best = min(best, refine_module._node_energy(ng, new, cost))
+            got = lab.copy()
+            got[refine_module._expansion(ng, lab, cost, alpha, nodes)] = alpha
+            np.testing.assert_allclose(refine_module._node_energy(ng, got, cost), best, rtol=1e-12, atol=1e-12)
+            checked += 1
+    assert checked >= 30
+
+
+def test_a_move_that_cuts_a_part_in_two_is_made_connected():
+    # Part 1 (x > 5) is cheap for part 0 on a stripe across it: switching the stripe to 0 lowers
+    # the cost but leaves both parts in two pieces. The sweeps must not return parts in pieces.
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(10, 4)
+    g = nearrigid.dual_graph(V, F)
+    x = V[F].mean(axis=1)[:, 0]
+    labels = (x > 5).astype(np.int64)
+    stripe = (x > 6) & (x < 7)
+    cost = np.where(np.stack([x < 5, x > 5], axis=1), 0.0, 5.0)
+    cost[stripe, 0] = 0.0
+    cost[stripe, 1] = 5.0
+    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    before = refine_module._node_energy(ng, ng.node_label, cost)
+    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 2, 64, 3, keep_all=True)
+    n_pieces, _ = g.label_components(out[ng.node])
+    assert n_pieces == 2 and set(np.unique(out)) == {0, 1}
+    assert refine_module._node_energy(ng, out, cost) <= before
+    # Made connected, the stripe's move no longer pays (x in (5, 6) would switch to 0 at cost 5
+    # per face, or the stripe would go back): the start stays.
+    assert moves == 0
+    np.testing.assert_array_equal(out, ng.node_label)
+
+
+def test_a_part_grows_at_most_one_ring_per_sweep_at_the_smallest_reach(bend):
+    # reach = 0 still lets a part take the faces next to it (one ring), and no more in one sweep.
+    X, F = bend.frames, bend.faces
+    g = nearrigid.dual_graph(X[0], F)
+    start = nearrigid._validate.compact_labels(_misplaced(bend, 0.4))  # refine numbers parts by first face
+    r = refine(X, F, start, graph=g, reach=0.0, max_iterations=1, max_sweeps=1)
+    assert r.moves > 0
+    moved = np.flatnonzero(r.labels != start)
+    assert moved.size > 0
+    A = g.matrix(1.0)
+    for k in np.unique(r.labels[moved]):
+        near = (A @ (start == k).astype(np.float64)) > 0
+        assert np.all(near[moved[r.labels[moved] == k]])
+    far = refine(X, F, start, graph=g, reach=0.2, max_iterations=1, max_sweeps=1)
+    assert np.count_nonzero(far.labels != start) > moved.size  # more rings, farther in one sweep
+
+
+def test_a_mesh_without_dual_edges_keeps_its_parts_and_fits_them_exactly():
+    # Two separate triangles, each moving rigidly (translations): no boundary to move, zero energy.
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [3, 0, 0], [4, 0, 0], [3, 1, 0.0]])
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    shift = np.array([[[t, 0.0, 0.0]] for t in range(3)])
+    X = np.stack([V + shift[t] for t in range(3)])
+    X[:, 3:] += np.array([0.0, 0.5, 0.0]) * np.arange(3)[:, None, None]
+    r = refine(X, F, np.array([0, 1]))
+    np.testing.assert_array_equal(r.labels, [0, 1])
+    assert r.moves == 0
+    np.testing.assert_allclose(r.energy, [0.0], atol=1e-9)
+    np.testing.assert_allclose(r.R, np.broadcast_to(np.eye(3), (2, 3, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(r.t[1, :, :2], np.stack([np.arange(3.0), 0.5 * np.arange(3)], axis=1), atol=1e-12)

@@ -10,6 +10,7 @@ from nearrigid.constants import SPLIT_CANDIDATES
 from nearrigid.refine import RigidEnergy
 
 sm = importlib.import_module("nearrigid.split_merge")  # the module: the package re-exports the function under its name
+refine_module = importlib.import_module("nearrigid.refine")
 
 
 @pytest.fixture(scope="module")
@@ -148,3 +149,107 @@ def test_search_error_is_the_reports_rigidity_error(quadruped, scale):
     want = nearrigid.rigidity_error(X, F, labels).overall
     assert want > 1.0  # the stretch leaves a residual to get right
     np.testing.assert_allclose(sm._error(en, labels), want, rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def off_centre():
+    # Part 0 is bone 0 and the near quarter of bone 1: its area midpoint, where a split starts, is
+    # far from the joint (x = 0). Part 1 (x > 0.25, a bar 0.75 long) moves rigidly with bone 1.
+    anim = nearrigid.two_bone_bend(n_frames=8, target_faces=1500, angle_deg=80.0)
+    X, F = anim.frames, anim.faces
+    g = nearrigid.dual_graph(X[0], F)
+    labels = (X[0][F].mean(axis=1)[:, 0] > 0.25).astype(np.int64)
+    D = np.random.default_rng(1).gamma(1.0, 1.0, g.n_edges)
+    return anim, g, D, labels
+
+
+def _split_and_drop(anim, g, D, labels, k, table, monkeypatch):
+    """``_split`` of part ``k`` on the moment table or the direct fits, and E(labels) - E(labels with the split) from scratch."""
+    X, F = anim.frames, anim.faces
+    if not table:
+        monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
+    en = sm._SearchEnergy(X, F, g, D)
+    assert (en.face_moments is not None) == table
+    K = int(labels.max()) + 1
+    s = sm._split(en, labels, k, float(sm._part_data(en, labels, K)[k]))
+    assert s is not None
+    gain, faces, side = s
+    np.testing.assert_array_equal(faces, np.flatnonzero(labels == k))
+    split = labels.copy()
+    split[faces[side == 1]] = K
+    assert g.label_components(split)[0] == K + 1  # two connected patches
+    plain = RigidEnergy(X, F, g, D)
+    return gain, faces, side, plain.energy(labels) - plain.energy(split)
+
+
+@pytest.mark.parametrize("table", [True, False])
+def test_split_of_a_two_motion_part_lands_on_the_joint_and_gains_the_energy_drop(off_centre, monkeypatch, table):
+    anim, g, D, labels = off_centre
+    gain, faces, side, drop = _split_and_drop(anim, g, D, labels, 0, table, monkeypatch)
+    truth, area = anim.face_parts[faces], g.face_area[faces]
+    agree = max(area[side == truth].sum(), area[side != truth].sum()) / area.sum()
+    assert agree > 0.97  # the start's halves agree on 0.7: the fits and cuts moved the split to the joint
+    np.testing.assert_allclose(gain, drop, rtol=1e-9)
+    assert gain > 0.9 * sm._part_data(RigidEnergy(anim.frames, anim.faces, g, D), labels, 2)[0]  # two motions fit it
+
+
+@pytest.mark.parametrize("table", [True, False])
+def test_split_of_a_rigid_part_keeps_the_halves_across_its_long_axis(off_centre, monkeypatch, table):
+    # Nothing to gain from two motions: the cut collapses to one side, and the split offered (a
+    # count asked for must be reached) is the start's, halves by area across the bar's axis (x).
+    anim, g, D, labels = off_centre
+    gain, faces, side, drop = _split_and_drop(anim, g, D, labels, 1, table, monkeypatch)
+    x, area = anim.frames[0][anim.faces[faces]].mean(axis=1)[:, 0], g.face_area[faces]
+    lo, hi = (0, 1) if x[side == 0].mean() < x[side == 1].mean() else (1, 0)
+    assert x[side == lo].max() <= x[side == hi].min() + 1e-9
+    assert abs(area[side == 0].sum() - area[side == 1].sum()) <= 0.01 * area.sum()  # (islands of the cut merged)
+    np.testing.assert_allclose(gain, drop, rtol=1e-9, atol=1e-9)
+    cut = RigidEnergy(anim.frames, anim.faces, g, D).pair_weight
+    p = g.pairs
+    inside = (labels[p[:, 0]] == 1) & (labels[p[:, 1]] == 1)
+    loc = np.full(g.n_faces, -1)
+    loc[faces] = np.arange(len(faces))
+    crossing = inside & (side[loc[p[:, 0]]] != side[loc[p[:, 1]]])
+    np.testing.assert_allclose(gain, -cut[crossing].sum(), rtol=1e-6)  # the data term stays ~0: the gain is the cut
+
+
+def test_a_part_of_two_faces_splits_into_one_face_each(off_centre):
+    anim, g, D, labels = off_centre
+    X, F = anim.frames, anim.faces
+    en = sm._SearchEnergy(X, F, g, D)
+    i, j = g.pairs[np.flatnonzero(labels[g.pairs[:, 0]] == 0)[0]]
+    L = np.zeros(len(F), dtype=np.int64)
+    L[[i, j]] = 1
+    assert sm._split(en, L, 1, float(sm._part_data(en, L, 2)[1])) is not None
+    gain, faces, side = sm._split(en, L, 1, float(sm._part_data(en, L, 2)[1]))
+    np.testing.assert_array_equal(faces, sorted((i, j)))
+    assert sorted(side) == [0, 1]
+    L[i] = 0
+    assert sm._split(en, L, 1, float(sm._part_data(en, L, 2)[1])) is None  # one face: nothing to split
+
+
+
+@pytest.mark.parametrize("table", [True, False])
+@pytest.mark.parametrize("search", [True, False])
+def test_merge_costs_are_the_energy_change_of_each_merge_refitted_from_scratch(quadruped, monkeypatch, table, search):
+    X, F = quadruped.frames, quadruped.faces
+    g = nearrigid.dual_graph(X[0], F)
+    D = np.random.default_rng(3).gamma(1.0, 1.0, g.n_edges)
+    plain = RigidEnergy(X, F, g, D)  # built first: the reference keeps the moment table
+    if not table:
+        monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
+    en = (sm._SearchEnergy if search else RigidEnergy)(X, F, g, D)
+    assert (en.face_moments is not None) == table
+    L = quadruped.face_parts
+    K = int(L.max()) + 1
+    pairs, cost = sm._merge_costs(en, L, K)
+    li, lj = L[g.pairs[:, 0]], L[g.pairs[:, 1]]
+    cut = li != lj
+    expected = np.unique(np.stack([np.minimum(li, lj)[cut], np.maximum(li, lj)[cut]], axis=1), axis=0)
+    np.testing.assert_array_equal(pairs, expected)  # every adjacent pair once, in order
+    E = plain.energy(L)
+    drop = []
+    for a, b in pairs:
+        merged = np.where(L == b, a, L)
+        drop.append(plain.energy(merged, K) - E)
+    np.testing.assert_allclose(cost, drop, rtol=1e-8, atol=1e-9 * abs(E))
