@@ -349,3 +349,59 @@ def test_a_mesh_without_dual_edges_keeps_its_parts_and_fits_them_exactly():
     np.testing.assert_allclose(r.energy, [0.0], atol=1e-9)
     np.testing.assert_allclose(r.R, np.broadcast_to(np.eye(3), (2, 3, 3, 3)), atol=1e-12)
     np.testing.assert_allclose(r.t[1, :, :2], np.stack([np.arange(3.0), 0.5 * np.arange(3)], axis=1), atol=1e-12)
+
+
+@pytest.mark.parametrize("table", [True, False])
+def test_face_costs_under_their_own_parts_sum_to_the_data_term(quadruped, monkeypatch, table):
+    # sum_f (a_f / A) r_f(L_f) (1000 / d)^2 / 3 is the data term of the fits, on either cost path.
+    if not table:
+        monkeypatch.setattr(importlib.import_module("nearrigid.refine"), "_MOMENT_VALUES", 0)
+    X, F, L = quadruped.frames, quadruped.faces, quadruped.face_parts
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    assert (en.face_moments is not None) == table
+    K = int(L.max()) + 1
+    R, t, sq = en.fit(L, K, residuals=True)
+    cost = en.face_costs(np.arange(len(F)), R, t)
+    assert cost.shape == (len(F), K)
+    np.testing.assert_allclose(cost[np.arange(len(F)), L].sum(), en.data_total(sq), rtol=1e-9)
+    assert np.all(cost.min(axis=1) >= -1e-12)
+
+
+def test_the_reported_energies_are_those_of_the_weights_asked_for(bend):
+    X, F = bend.frames, bend.faces
+    g = nearrigid.dual_graph(X[0], F)
+    D = np.random.default_rng(6).gamma(1.0, 1.0, g.n_edges)
+    start = nearrigid._validate.compact_labels(_misplaced(bend, 0.4))
+    r = refine(X, F, start, graph=g, D=D, lam=2.0, alpha=0.3)
+    en = RigidEnergy(X, F, g, D, lam=2.0, alpha=0.3)
+    np.testing.assert_allclose(r.energy[0], en.energy(start), rtol=1e-9)
+    np.testing.assert_allclose(r.energy[-1], en.energy(r.labels), rtol=1e-9)
+    assert r.moves > 0 and r.energy[-1] < r.energy[0]
+
+
+def test_no_active_face_leaves_the_labels_and_reports_their_energy(bend):
+    X, F = bend.frames, bend.faces
+    g = nearrigid.dual_graph(X[0], F)
+    start = nearrigid._validate.compact_labels(_misplaced(bend, 0.4))
+    r = refine(X, F, start, graph=g, active=np.zeros(len(F), dtype=bool))
+    np.testing.assert_array_equal(r.labels, start)
+    assert r.moves == 0
+    np.testing.assert_allclose(r.energy, [RigidEnergy(X, F, g, np.zeros(g.n_edges)).energy(start)], rtol=1e-9)
+
+
+def test_no_part_is_lost_even_one_the_energy_would_absorb(bend):
+    # A small patch inside bone 1 moves exactly as bone 1 does: the energy is lower without its
+    # boundary, but the part count stays K.
+    X, F = bend.frames, bend.faces
+    g = nearrigid.dual_graph(X[0], F)
+    c = X[0][F].mean(axis=1)
+    start = nearrigid._validate.compact_labels(bend.face_parts)
+    patch = np.flatnonzero((start == start[np.argmax(c[:, 0])]) & (np.abs(c[:, 0] - 0.6) < 0.08) & (c[:, 1] > 0.15))
+    assert 3 <= len(patch) < 60
+    start = start.copy()
+    start[patch] = 2
+    assert g.label_components(start)[0] == 3
+    r = refine(X, F, start, graph=g)
+    assert r.n_parts == 3 and np.array_equal(np.unique(r.labels), [0, 1, 2])
+    assert g.label_components(r.labels)[0] == 3

@@ -159,3 +159,20 @@ def test_energy_change_is_the_difference_of_energies(creature):
         new[pick] = rng.integers(0, K, 50)
         expected = refine_module._node_energy(ng, new, cost) - refine_module._node_energy(ng, old, cost)
         np.testing.assert_allclose(refine_module._energy_change(ng, old, new, cost), expected, rtol=1e-9, atol=1e-12)
+
+
+def test_energy_change_of_a_fixed_patch_is_its_edges_only(creature):
+    # A fixed patch node has no data cost: relabelling it changes only the cut (as _node_energy counts it).
+    anim, g, D = creature
+    labels = anim.face_parts
+    K = int(labels.max()) + 1
+    ng = _node_graph(creature, labels, _band(g, labels, 3))
+    assert ng.n_nodes > ng.n_active
+    cost = np.random.default_rng(5).uniform(0.0, 1.0, (ng.n_active, K))
+    old = ng.node_label
+    for node in (ng.n_active, ng.n_nodes - 1):
+        new = old.copy()
+        new[node] = (old[node] + 1) % K
+        expected = refine_module._node_energy(ng, new, cost) - refine_module._node_energy(ng, old, cost)
+        assert expected != 0.0
+        np.testing.assert_allclose(refine_module._energy_change(ng, old, new, cost), expected, rtol=1e-9, atol=1e-12)

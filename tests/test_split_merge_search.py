@@ -253,3 +253,75 @@ def test_merge_costs_are_the_energy_change_of_each_merge_refitted_from_scratch(q
         merged = np.where(L == b, a, L)
         drop.append(plain.energy(merged, K) - E)
     np.testing.assert_allclose(cost, drop, rtol=1e-8, atol=1e-9 * abs(E))
+
+
+def test_with_fewer_parts_than_candidates_the_best_split_is_the_best_of_all(off_centre):
+    anim, g, D, labels = off_centre
+    en = sm._SearchEnergy(anim.frames, anim.faces, g, D)
+    data = sm._part_data(en, labels, 2)
+    splits = [sm._split(en, labels, k, float(data[k])) for k in (0, 1)]
+    best = max(splits, key=lambda s: s[0])
+    got = sm._best_split(en, labels, 2, {})
+    assert got is not None and got[0] == best[0] and best is splits[0]  # the two-motion part, not the rigid one
+    np.testing.assert_array_equal(got[2], best[2])
+
+
+def test_search_energy_keeps_the_boundary_weights_asked_for(quadruped):
+    X, F, L = quadruped.frames, quadruped.faces, quadruped.face_parts
+    g = nearrigid.dual_graph(X[0], F)
+    D = np.random.default_rng(4).gamma(1.0, 1.0, g.n_edges)
+    fast, plain = sm._SearchEnergy(X, F, g, D, lam=2.5, alpha=0.3), RigidEnergy(X, F, g, D, lam=2.5, alpha=0.3)
+    np.testing.assert_allclose(fast.pair_weight, plain.pair_weight, rtol=1e-12)
+    np.testing.assert_allclose(fast.energy(L), plain.energy(L), rtol=1e-9)
+    assert abs(plain.energy(L) - RigidEnergy(X, F, g, D).energy(L)) > 1e-3 * plain.energy(L)  # not the defaults'
+
+
+def test_moments_are_updated_when_the_last_part_keeps_its_faces(quadruped, energies):
+    # Only parts 0 and 1 exchange faces: the update's rows stop below the last part.
+    g, _, plain = energies
+    X, F, L = quadruped.frames, quadruped.faces, quadruped.face_parts
+    K = int(L.max()) + 1
+    en = sm._SearchEnergy(X, F, g, np.zeros(g.n_edges))
+    en.moments(L, K)
+    base = en._base[0]
+    p = g.pairs[(L[g.pairs[:, 0]] == 0) & (L[g.pairs[:, 1]] == 1)]
+    assert len(p) > 0
+    new = L.copy()
+    new[p[:, 1]] = 0
+    M = en.moments(new, K)
+    assert en._base[0] is base  # an update of the first sum
+    np.testing.assert_allclose(M, plain.part_moments(np.arange(len(F)), new, K), rtol=1e-10, atol=1e-13)
+
+
+@pytest.mark.parametrize("case", ["direct fits", "unused vertex"])
+def test_search_error_is_the_reports_rigidity_error_on_every_path(quadruped, monkeypatch, case):
+    # Without the moment table (a large mesh), and with a vertex no face uses at the end of the
+    # vertex list.
+    X, F = quadruped.frames, quadruped.faces
+    X = np.concatenate([X[:1], X[1:] * 1.25])
+    if case == "direct fits":
+        monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
+    if case == "unused vertex":
+        X = np.concatenate([X, X[:, :1] + 5.0], axis=1)
+    g = nearrigid.dual_graph(X[0], F)
+    en = sm._SearchEnergy(X, F, g, np.zeros(g.n_edges))
+    assert (en.face_moments is None) == (case == "direct fits")
+    labels = 2 * quadruped.face_parts
+    want = nearrigid.rigidity_error(X, F, labels).overall
+    assert want > 1.0
+    np.testing.assert_allclose(sm._error(en, labels), want, rtol=1e-9)
+
+
+def test_search_energy_answers_like_the_plain_one_without_residuals_and_for_no_parts(quadruped, energies):
+    g, fast, plain = energies
+    L = quadruped.face_parts
+    K = int(L.max()) + 1
+    got, want = fast.fit(L, K), plain.fit(L, K)
+    assert len(got) == len(want) == 2  # (R, t), as RigidEnergy.fit gives without residuals
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10)
+    empty = np.zeros((0, 5 + 13 * fast.T))
+    for a, b in zip(fast.fit_moments(empty), plain.fit_moments(empty)):
+        assert a.shape == b.shape and a.shape[0] == 0
+    pairs, cost = sm._merge_costs(fast, np.zeros(len(L), dtype=np.int64), 1)  # one part: nothing to merge
+    assert pairs.shape == (0, 2) and cost.shape == (0,)
