@@ -295,28 +295,76 @@ def test_expansion_is_the_best_move_by_brute_force():
     assert checked >= 30
 
 
-def test_a_move_that_cuts_a_part_in_two_is_made_connected():
+@pytest.mark.parametrize("pieces", [False, True])
+def test_a_move_that_cuts_a_part_in_two_is_made_connected(pieces):
     # Part 1 (x > 5) is cheap for part 0 on a stripe across it: switching the stripe to 0 lowers
     # the cost but leaves both parts in two pieces. The sweeps must not return parts in pieces.
+    # With ``pieces`` a third part is already in two pieces (inside part 0, where it is cheapest):
+    # the move is then made connected on the whole graph.
     refine_module = importlib.import_module("nearrigid.refine")
     V, F = _grid(10, 4)
     g = nearrigid.dual_graph(V, F)
-    x = V[F].mean(axis=1)[:, 0]
+    c = V[F].mean(axis=1)
+    x = c[:, 0]
     labels = (x > 5).astype(np.int64)
     stripe = (x > 6) & (x < 7)
-    cost = np.where(np.stack([x < 5, x > 5], axis=1), 0.0, 5.0)
+    cost = np.where(np.stack([x < 5, x > 5, np.zeros_like(x, dtype=bool)], axis=1), 0.0, 5.0)
     cost[stripe, 0] = 0.0
     cost[stripe, 1] = 5.0
+    K = 2
+    if pieces:
+        islands = ((x > 1) & (x < 2) | (x > 3) & (x < 4)) & (c[:, 1] > 1) & (c[:, 1] < 2)
+        labels[islands] = 2
+        cost[islands] = [5.0, 5.0, 0.0]
+        K = 3
+    else:
+        cost = cost[:, :2]
     ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
     before = refine_module._node_energy(ng, ng.node_label, cost)
-    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 2, 64, 3, keep_all=True)
-    n_pieces, _ = g.label_components(out[ng.node])
-    assert n_pieces == 2 and set(np.unique(out)) == {0, 1}
+    out, moves = refine_module._sweeps(ng, ng.node_label, cost, K, 64, 3, keep_all=True)
     assert refine_module._node_energy(ng, out, cost) <= before
     # Made connected, the stripe's move no longer pays (x in (5, 6) would switch to 0 at cost 5
-    # per face, or the stripe would go back): the start stays.
+    # per face, or the stripe would go back): the start stays, part 2's islands included.
     assert moves == 0
     np.testing.assert_array_equal(out, ng.node_label)
+    n_pieces, _ = g.label_components(out[ng.node])
+    assert n_pieces == K + pieces
+
+
+def test_single_faces_that_pay_to_switch_do_switch_one_move_each():
+    # One face of part 1 next to part 0 is cheaper in part 0, and one face of part 0 next to part
+    # 1 cheaper in part 1: two expansions, one face each.
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(6, 2)
+    g = nearrigid.dual_graph(V, F)
+    x = V[F].mean(axis=1)[:, 0]
+    labels = (x > 3).astype(np.int64)
+    cross = g.pairs[labels[g.pairs[:, 0]] != labels[g.pairs[:, 1]]]  # (part 0 face, part 1 face): 0 comes first
+    to0, to1 = cross[0, 1], cross[-1, 0]  # one at each end of the boundary, apart
+    assert not np.any((g.pairs == [min(to0, to1), max(to0, to1)]).all(axis=1))
+    cost = np.where(np.stack([x < 3, x > 3], axis=1), 0.0, 5.0)
+    cost[to0] = [0.0, 5.0]
+    cost[to1] = [5.0, 0.0]
+    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 2, 64, 3, keep_all=True)
+    want = labels.copy()
+    want[[to0, to1]] = [0, 1]
+    np.testing.assert_array_equal(out[ng.node], want)
+    assert moves == 2
+
+
+def test_candidates_of_a_one_face_part_and_of_an_empty_label():
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(4, 2)
+    g = nearrigid.dual_graph(V, F)
+    labels = np.zeros(g.n_faces, dtype=np.int64)
+    labels[5] = 2  # label 1 has no face
+    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.ones(g.n_edges))
+    cand = refine_module._candidates(ng, ng.node_label, 3, 1)
+    ring = np.sort(np.concatenate([[5], g.pairs[g.pairs[:, 0] == 5, 1], g.pairs[g.pairs[:, 1] == 5, 0]]))
+    np.testing.assert_array_equal(cand[2], ring)
+    assert len(cand[1]) == 0
+    np.testing.assert_array_equal(cand[0], np.arange(g.n_faces))
 
 
 def test_a_part_grows_at_most_one_ring_per_sweep_at_the_smallest_reach(bend):
@@ -334,6 +382,8 @@ def test_a_part_grows_at_most_one_ring_per_sweep_at_the_smallest_reach(bend):
         assert np.all(near[moved[r.labels[moved] == k]])
     far = refine(X, F, start, graph=g, reach=0.2, max_iterations=1, max_sweeps=1)
     assert np.count_nonzero(far.labels != start) > moved.size  # more rings, farther in one sweep
+    again = refine(X, F, start, graph=g, reach=0.0, max_iterations=1, max_sweeps=3)
+    assert np.count_nonzero(again.labels != start) > moved.size  # a ring per sweep, sweeps on the same fits
 
 
 def test_a_mesh_without_dual_edges_keeps_its_parts_and_fits_them_exactly():
