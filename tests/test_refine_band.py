@@ -176,3 +176,45 @@ def test_energy_change_of_a_fixed_patch_is_its_edges_only(creature):
         expected = refine_module._node_energy(ng, new, cost) - refine_module._node_energy(ng, old, cost)
         assert expected != 0.0
         np.testing.assert_allclose(refine_module._energy_change(ng, old, new, cost), expected, rtol=1e-9, atol=1e-12)
+
+
+def test_blocks_of_a_few_vertices_give_the_same_moments_fits_and_costs(creature, monkeypatch):
+    # The vertex loops work in blocks of _BLOCK_VALUES values: blocks of a handful of vertices
+    # (many blocks, a last partial one) must give what one block gives.
+    anim, g, D = creature
+    n = anim.frames.shape[1]
+    whole = RigidEnergy(anim.frames, anim.faces, g, D).vertex_rows(np.arange(n))
+    monkeypatch.setattr(refine_module, "_BLOCK_VALUES", 13 * anim.frames.shape[0] * 7 + 5)
+    rows = RigidEnergy(anim.frames, anim.faces, g, D).vertex_rows(np.arange(n))
+    np.testing.assert_allclose(rows, whole, rtol=1e-12, atol=1e-12 * np.abs(whole).max())
+    test_band_fits_and_costs_equal_the_direct_ones(creature, monkeypatch, table=False)
+
+
+def test_with_every_face_active_the_node_graph_is_the_dual_graph(creature):
+    anim, g, D = creature
+    labels = anim.face_parts
+    ng = _node_graph(creature, labels, np.ones(g.n_faces, dtype=bool))
+    assert ng.n_nodes == ng.n_active == g.n_faces
+    np.testing.assert_array_equal(ng.node, np.arange(g.n_faces))
+    np.testing.assert_array_equal(ng.pairs, g.pairs)
+    np.testing.assert_allclose(ng.graph.edge_length, g.edge_length, rtol=1e-12)
+    np.testing.assert_allclose(ng.graph.face_area, g.face_area, rtol=1e-12)
+    np.testing.assert_allclose(ng.weight, RigidEnergy(anim.frames, anim.faces, g, D).pair_weight, rtol=1e-12)
+    np.testing.assert_array_equal(ng.node_label, labels)
+
+
+def test_node_graph_contracts_each_fixed_same_label_patch_to_one_node(creature):
+    # A band around part 0 only: elsewhere fixed faces of different parts touch.
+    anim, g, D = creature
+    labels = anim.face_parts
+    p, q = g.pairs[:, 0], g.pairs[:, 1]
+    near0 = np.zeros(g.n_faces, dtype=bool)
+    near0[g.pairs[(labels[p] != labels[q]) & ((labels[p] == 0) | (labels[q] == 0))].ravel()] = True
+    ng = _node_graph(creature, labels, near0)
+    fixed = ~near0
+    np.testing.assert_array_equal(ng.node_label[ng.node], labels)
+    np.testing.assert_array_equal(ng.node[near0], np.arange(ng.n_active))
+    _, patch = g.components(fixed[p] & fixed[q] & (labels[p] == labels[q]))
+    pairs = np.unique(np.stack([ng.node[fixed], patch[fixed]], axis=1), axis=0)
+    assert len(pairs) == len(np.unique(ng.node[fixed])) == len(np.unique(patch[fixed]))  # one node per patch
+    assert np.all(ng.node[fixed] >= ng.n_active)
