@@ -455,3 +455,18 @@ def test_no_part_is_lost_even_one_the_energy_would_absorb(bend):
     r = refine(X, F, start, graph=g)
     assert r.n_parts == 3 and np.array_equal(np.unique(r.labels), [0, 1, 2])
     assert g.label_components(r.labels)[0] == 3
+
+
+def test_the_energy_scale_is_the_reference_poses_principal_diagonal(bend):
+    # A flat 10 x 4 grid, rotated and moved off the origin in every frame: its principal box is
+    # 10 x 4 x 0 whatever its placement, so (1000 / d)^2 / 3 with d = sqrt(116). Later frames are
+    # stretched (their boxes differ); only the reference pose counts.
+    from conftest import random_rotation
+
+    V, F = _grid(10, 4)
+    R = random_rotation(np.random.default_rng(8))
+    X = np.stack([(V * [1.0 + 0.5 * t, 1.0, 1.0]) @ R.T + [3.0, -7.0, 11.0] for t in range(3)])
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    np.testing.assert_allclose(en.scale, (1000.0 / np.sqrt(116.0)) ** 2 / 3.0, rtol=1e-9)
+    np.testing.assert_allclose(en.total_area, 40.0, rtol=1e-12)
