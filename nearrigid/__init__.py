@@ -13,10 +13,11 @@ from .dual_graph import DualGraph, combined_weights, deformation_distance, dual_
 from .features import Features, extract_features
 from .part_swap import PartSwap, part_swap
 from .pooling import PooledDeformation, pool_deformation
+from .propagated_error import propagated_error
 from .refine import Refinement, RigidEnergy, refine
 from .merge_errors import merge_errors
 from .gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
-from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, vertex_labels
+from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, unit_face_areas, vertex_labels
 from .segment import SegmentParams, Segmentation, segment
 from .split_merge import PartCount, UnreachablePartCount, split_merge
 from .unit_frame import UnitFrame, unit_frame
@@ -81,6 +82,7 @@ __all__ = [
     "part_swap",
     "piecewise_rigid_error",
     "pool_deformation",
+    "propagated_error",
     "PooledDeformation",
     "reference_frames_inverse",
     "refine",
@@ -92,6 +94,7 @@ __all__ = [
     "split_merge",
     "two_bone_bend",
     "UnitFrame",
+    "unit_face_areas",
     "unit_frame",
     "vertex_labels",
 ]
