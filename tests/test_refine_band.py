@@ -218,3 +218,15 @@ def test_node_graph_contracts_each_fixed_same_label_patch_to_one_node(creature):
     pairs = np.unique(np.stack([ng.node[fixed], patch[fixed]], axis=1), axis=0)
     assert len(pairs) == len(np.unique(ng.node[fixed])) == len(np.unique(patch[fixed]))  # one node per patch
     assert np.all(ng.node[fixed] >= ng.n_active)
+
+
+def test_summed_moments_of_a_few_vertices_with_signed_weights_are_their_rows(creature):
+    anim, g, D = creature
+    en = RigidEnergy(anim.frames, anim.faces, g, D)
+    n = anim.frames.shape[1]
+    rng = np.random.default_rng(9)
+    vertices = np.sort(rng.choice(n, 40, replace=False))
+    S = sp.random(3, len(vertices), density=0.5, random_state=rng, format="csr")
+    S.data -= 0.5  # a change of parts: weights of both signs
+    expected = S @ en.vertex_rows(vertices)
+    np.testing.assert_allclose(en.summed_moments(S, vertices), expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
