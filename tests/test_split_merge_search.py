@@ -325,3 +325,27 @@ def test_search_energy_answers_like_the_plain_one_without_residuals_and_for_no_p
         assert a.shape == b.shape and a.shape[0] == 0
     pairs, cost = sm._merge_costs(fast, np.zeros(len(L), dtype=np.int64), 1)  # one part: nothing to merge
     assert pairs.shape == (0, 2) and cost.shape == (0,)
+
+
+def test_swap_energy_weighs_faces_as_asked_and_keeps_the_rest(quadruped):
+    # The fixed-K swaps' energy: each face's data weighed by its share of the vertices (or the
+    # weights given), rescaled to the mesh's area; the boundary weights stay those asked for.
+    X, F = quadruped.frames, quadruped.faces
+    g = nearrigid.dual_graph(X[0], F)
+    D = np.random.default_rng(10).gamma(1.0, 1.0, g.n_edges)
+    opts = dict(lam=2.0, alpha=0.3, max_iterations=3)
+    en = sm._SearchEnergy(X, F, g, D, lam=2.0, alpha=0.3)
+    deg = np.bincount(F.ravel(), minlength=X.shape[1])
+    shares = (1.0 / deg[F]).sum(axis=1)  # every vertex split evenly among its faces
+    np.testing.assert_allclose(shares.sum(), X.shape[1], rtol=1e-12)
+    rng = np.random.default_rng(11)
+    given = rng.uniform(0.0, 1e-3, len(F))
+    given[:5] = 0.0  # zero weights are allowed; the total may be below 1
+    for weight, want in ((None, shares), (given, given)):
+        ew = sm._swap_energy(en, D, weight, opts)
+        np.testing.assert_allclose(ew.area, want * g.face_area.sum() / want.sum(), rtol=1e-12)
+        np.testing.assert_allclose(ew.pair_weight, en.pair_weight, rtol=1e-12)
+        assert ew.lam == 2.0
+    for bad in (-given, np.full(len(F), np.nan), given[:-1]):
+        with pytest.raises(nearrigid.InputError, match="swap_weight"):
+            sm._swap_energy(en, D, bad, opts)
