@@ -1,5 +1,7 @@
 """The global rigid-fit refinement (nearrigid.refine) and the part count (nearrigid.split_merge)."""
 
+import importlib
+
 import numpy as np
 import pytest
 
@@ -252,3 +254,219 @@ def test_segment_api_counts_and_methods(bend):
         nearrigid.segment(X, F, max_error=float("nan"))
     with pytest.raises(nearrigid.InputError, match="one of them"):
         nearrigid.segment(X, F, parts=2, max_error=1.0)
+
+
+def _grid(nx, ny):
+    """A flat ``nx`` x ``ny`` grid of unit squares, two triangles each (faces ``2 c``, ``2 c + 1`` of cell ``c``)."""
+    x, y = np.meshgrid(np.arange(nx + 1.0), np.arange(ny + 1.0), indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    v = (np.arange(nx)[:, None] * (ny + 1) + np.arange(ny)[None, :]).ravel()
+    F = np.stack([np.stack([v, v + ny + 1, v + ny + 2], axis=1), np.stack([v, v + ny + 2, v + 1], axis=1)], axis=1).reshape(-1, 3)
+    return V, F
+
+
+def test_expansion_is_the_best_move_by_brute_force():
+    # The alpha-expansion's min cut must give the lowest energy of all the moves it may make:
+    # every subset of the movable nodes switched to alpha (some nodes fixed, some already alpha).
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(3, 2)
+    g = nearrigid.dual_graph(V, F)
+    rng = np.random.default_rng(4)
+    checked = 0
+    for trial in range(12):
+        labels = rng.integers(0, 3, g.n_faces)
+        active = rng.random(g.n_faces) < 0.8
+        ng = refine_module._NodeGraph(g, labels, active, rng.uniform(0.1, 1.0, g.n_edges))
+        cost = rng.uniform(0.0, 2.0, (ng.n_active, 3))
+        lab = ng.node_label
+        for alpha in range(3):
+            nodes = np.flatnonzero((np.arange(ng.n_nodes) < ng.n_active) & (lab != alpha))
+            if nodes.size == 0:
+                continue
+            best = np.inf
+            for subset in range(2 ** nodes.size):
+                new = lab.copy()
+                new[nodes[(subset >> np.arange(nodes.size)) & 1 == 1]] = alpha
+                best = min(best, refine_module._node_energy(ng, new, cost))
+            got = lab.copy()
+            got[refine_module._expansion(ng, lab, cost, alpha, nodes)] = alpha
+            np.testing.assert_allclose(refine_module._node_energy(ng, got, cost), best, rtol=1e-12, atol=1e-12)
+            checked += 1
+    assert checked >= 30
+
+
+@pytest.mark.parametrize("pieces", [False, True])
+def test_a_move_that_cuts_a_part_in_two_is_made_connected(pieces):
+    # Part 1 (x > 5) is cheap for part 0 on a stripe across it: switching the stripe to 0 lowers
+    # the cost but leaves both parts in two pieces. The sweeps must not return parts in pieces.
+    # With ``pieces`` a third part is already in two pieces (inside part 0, where it is cheapest):
+    # the move is then made connected on the whole graph.
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(10, 4)
+    g = nearrigid.dual_graph(V, F)
+    c = V[F].mean(axis=1)
+    x = c[:, 0]
+    labels = (x > 5).astype(np.int64)
+    stripe = (x > 6) & (x < 7)
+    cost = np.where(np.stack([x < 5, x > 5, np.zeros_like(x, dtype=bool)], axis=1), 0.0, 5.0)
+    cost[stripe, 0] = 0.0
+    cost[stripe, 1] = 5.0
+    K = 2
+    if pieces:
+        islands = ((x > 1) & (x < 2) | (x > 3) & (x < 4)) & (c[:, 1] > 1) & (c[:, 1] < 2)
+        labels[islands] = 2
+        cost[islands] = [5.0, 5.0, 0.0]
+        K = 3
+    else:
+        cost = cost[:, :2]
+    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    before = refine_module._node_energy(ng, ng.node_label, cost)
+    out, moves = refine_module._sweeps(ng, ng.node_label, cost, K, 64, 3, keep_all=True)
+    assert refine_module._node_energy(ng, out, cost) <= before
+    # Made connected, the stripe's move no longer pays (x in (5, 6) would switch to 0 at cost 5
+    # per face, or the stripe would go back): the start stays, part 2's islands included.
+    assert moves == 0
+    np.testing.assert_array_equal(out, ng.node_label)
+    n_pieces, _ = g.label_components(out[ng.node])
+    assert n_pieces == K + pieces
+
+
+def test_single_faces_that_pay_to_switch_do_switch_one_move_each():
+    # One face of part 1 next to part 0 is cheaper in part 0, and one face of part 0 next to part
+    # 1 cheaper in part 1: two expansions, one face each.
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(6, 2)
+    g = nearrigid.dual_graph(V, F)
+    x = V[F].mean(axis=1)[:, 0]
+    labels = (x > 3).astype(np.int64)
+    cross = g.pairs[labels[g.pairs[:, 0]] != labels[g.pairs[:, 1]]]  # (part 0 face, part 1 face): 0 comes first
+    to0, to1 = cross[0, 1], cross[-1, 0]  # one at each end of the boundary, apart
+    assert not np.any((g.pairs == [min(to0, to1), max(to0, to1)]).all(axis=1))
+    cost = np.where(np.stack([x < 3, x > 3], axis=1), 0.0, 5.0)
+    cost[to0] = [0.0, 5.0]
+    cost[to1] = [5.0, 0.0]
+    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 2, 64, 3, keep_all=True)
+    want = labels.copy()
+    want[[to0, to1]] = [0, 1]
+    np.testing.assert_array_equal(out[ng.node], want)
+    assert moves == 2
+
+
+def test_candidates_of_a_one_face_part_and_of_an_empty_label():
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(4, 2)
+    g = nearrigid.dual_graph(V, F)
+    labels = np.zeros(g.n_faces, dtype=np.int64)
+    labels[5] = 2  # label 1 has no face
+    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.ones(g.n_edges))
+    cand = refine_module._candidates(ng, ng.node_label, 3, 1)
+    ring = np.sort(np.concatenate([[5], g.pairs[g.pairs[:, 0] == 5, 1], g.pairs[g.pairs[:, 1] == 5, 0]]))
+    np.testing.assert_array_equal(cand[2], ring)
+    assert len(cand[1]) == 0
+    np.testing.assert_array_equal(cand[0], np.arange(g.n_faces))
+
+
+def test_a_part_grows_at_most_one_ring_per_sweep_at_the_smallest_reach(bend):
+    # reach = 0 still lets a part take the faces next to it (one ring), and no more in one sweep.
+    X, F = bend.frames, bend.faces
+    g = nearrigid.dual_graph(X[0], F)
+    start = nearrigid._validate.compact_labels(_misplaced(bend, 0.4))  # refine numbers parts by first face
+    r = refine(X, F, start, graph=g, reach=0.0, max_iterations=1, max_sweeps=1)
+    assert r.moves > 0
+    moved = np.flatnonzero(r.labels != start)
+    assert moved.size > 0
+    A = g.matrix(1.0)
+    for k in np.unique(r.labels[moved]):
+        near = (A @ (start == k).astype(np.float64)) > 0
+        assert np.all(near[moved[r.labels[moved] == k]])
+    far = refine(X, F, start, graph=g, reach=0.2, max_iterations=1, max_sweeps=1)
+    assert np.count_nonzero(far.labels != start) > moved.size  # more rings, farther in one sweep
+    again = refine(X, F, start, graph=g, reach=0.0, max_iterations=1, max_sweeps=3)
+    assert np.count_nonzero(again.labels != start) > moved.size  # a ring per sweep, sweeps on the same fits
+
+
+def test_a_mesh_without_dual_edges_keeps_its_parts_and_fits_them_exactly():
+    # Two separate triangles, each moving rigidly (translations): no boundary to move, zero energy.
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [3, 0, 0], [4, 0, 0], [3, 1, 0.0]])
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    shift = np.array([[[t, 0.0, 0.0]] for t in range(3)])
+    X = np.stack([V + shift[t] for t in range(3)])
+    X[:, 3:] += np.array([0.0, 0.5, 0.0]) * np.arange(3)[:, None, None]
+    r = refine(X, F, np.array([0, 1]))
+    np.testing.assert_array_equal(r.labels, [0, 1])
+    assert r.moves == 0
+    np.testing.assert_allclose(r.energy, [0.0], atol=1e-9)
+    np.testing.assert_allclose(r.R, np.broadcast_to(np.eye(3), (2, 3, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(r.t[1, :, :2], np.stack([np.arange(3.0), 0.5 * np.arange(3)], axis=1), atol=1e-12)
+
+
+@pytest.mark.parametrize("table", [True, False])
+def test_face_costs_under_their_own_parts_sum_to_the_data_term(quadruped, monkeypatch, table):
+    # sum_f (a_f / A) r_f(L_f) (1000 / d)^2 / 3 is the data term of the fits, on either cost path.
+    if not table:
+        monkeypatch.setattr(importlib.import_module("nearrigid.refine"), "_MOMENT_VALUES", 0)
+    X, F, L = quadruped.frames, quadruped.faces, quadruped.face_parts
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    assert (en.face_moments is not None) == table
+    K = int(L.max()) + 1
+    R, t, sq = en.fit(L, K, residuals=True)
+    cost = en.face_costs(np.arange(len(F)), R, t)
+    assert cost.shape == (len(F), K)
+    np.testing.assert_allclose(cost[np.arange(len(F)), L].sum(), en.data_total(sq), rtol=1e-9)
+    assert np.all(cost.min(axis=1) >= -1e-12)
+
+
+def test_the_reported_energies_are_those_of_the_weights_asked_for(bend):
+    X, F = bend.frames, bend.faces
+    g = nearrigid.dual_graph(X[0], F)
+    D = np.random.default_rng(6).gamma(1.0, 1.0, g.n_edges)
+    start = nearrigid._validate.compact_labels(_misplaced(bend, 0.4))
+    r = refine(X, F, start, graph=g, D=D, lam=2.0, alpha=0.3)
+    en = RigidEnergy(X, F, g, D, lam=2.0, alpha=0.3)
+    np.testing.assert_allclose(r.energy[0], en.energy(start), rtol=1e-9)
+    np.testing.assert_allclose(r.energy[-1], en.energy(r.labels), rtol=1e-9)
+    assert r.moves > 0 and r.energy[-1] < r.energy[0]
+
+
+def test_no_active_face_leaves_the_labels_and_reports_their_energy(bend):
+    X, F = bend.frames, bend.faces
+    g = nearrigid.dual_graph(X[0], F)
+    start = nearrigid._validate.compact_labels(_misplaced(bend, 0.4))
+    r = refine(X, F, start, graph=g, active=np.zeros(len(F), dtype=bool))
+    np.testing.assert_array_equal(r.labels, start)
+    assert r.moves == 0
+    np.testing.assert_allclose(r.energy, [RigidEnergy(X, F, g, np.zeros(g.n_edges)).energy(start)], rtol=1e-9)
+
+
+def test_no_part_is_lost_even_one_the_energy_would_absorb(bend):
+    # A small patch inside bone 1 moves exactly as bone 1 does: the energy is lower without its
+    # boundary, but the part count stays K.
+    X, F = bend.frames, bend.faces
+    g = nearrigid.dual_graph(X[0], F)
+    c = X[0][F].mean(axis=1)
+    start = nearrigid._validate.compact_labels(bend.face_parts)
+    patch = np.flatnonzero((start == start[np.argmax(c[:, 0])]) & (np.abs(c[:, 0] - 0.6) < 0.08) & (c[:, 1] > 0.15))
+    assert 3 <= len(patch) < 60
+    start = start.copy()
+    start[patch] = 2
+    assert g.label_components(start)[0] == 3
+    r = refine(X, F, start, graph=g)
+    assert r.n_parts == 3 and np.array_equal(np.unique(r.labels), [0, 1, 2])
+    assert g.label_components(r.labels)[0] == 3
+
+
+def test_the_energy_scale_is_the_reference_poses_principal_diagonal(bend):
+    # A flat 10 x 4 grid, rotated and moved off the origin in every frame: its principal box is
+    # 10 x 4 x 0 whatever its placement, so (1000 / d)^2 / 3 with d = sqrt(116). Later frames are
+    # stretched (their boxes differ); only the reference pose counts.
+    from conftest import random_rotation
+
+    V, F = _grid(10, 4)
+    R = random_rotation(np.random.default_rng(8))
+    X = np.stack([(V * [1.0 + 0.5 * t, 1.0, 1.0]) @ R.T + [3.0, -7.0, 11.0] for t in range(3)])
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    np.testing.assert_allclose(en.scale, (1000.0 / np.sqrt(116.0)) ** 2 / 3.0, rtol=1e-9)
+    np.testing.assert_allclose(en.total_area, 40.0, rtol=1e-12)
