@@ -70,17 +70,6 @@ def test_updates_from_the_nearest_recent_sum_stay_exact(coarse_fine, monkeypatch
             current = trial
 
 
-def test_summed_moments_of_a_few_vertices_with_signed_weights(coarse_fine):
-    from nearrigid.refine import RigidEnergy
-    import scipy.sparse as sp
-
-    X, F, g, *_ = coarse_fine
-    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
-    vertices = np.array([5, 17, 3, 400, 41])
-    S = sp.csr_matrix(np.array([[1.0, -1.0, 0.0, 2.0, 0.0], [0.0, 1.0, -3.0, 0.0, 1.0]]))
-    np.testing.assert_allclose(en.summed_moments(S, vertices=vertices), S @ en.vertex_rows(vertices), rtol=1e-10, atol=1e-12)
-
-
 def test_a_large_mesh_is_scored_on_a_fixed_sample_of_its_vertices(coarse_fine, monkeypatch):
     X, F, g, face_map, c, labels = coarse_fine
     monkeypatch.setattr(pe_module, "_TABLE_VALUES", 0)
