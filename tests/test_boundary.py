@@ -195,3 +195,24 @@ def test_an_empty_list_of_fixed_faces_fixes_nothing():
     for fixed in ([], np.array([], dtype=np.int64)):
         np.testing.assert_array_equal(smooth_boundaries(g, labels, cap, 5.0, fixed=fixed),
                                       smooth_boundaries(g, labels, cap, 5.0))
+
+
+def test_a_band_of_a_single_free_face_is_still_cut():
+    """Every face fixed but one tooth of part 0 that pokes into part 1 (one dual edge to part 0,
+    two to part 1, unit capacities): its band is that one face, and the minimum cut (one edge
+    against two) hands it to part 1."""
+    from nearrigid import smooth_boundaries
+
+    V, F, cx, g, labels, _ = _joint_strip()
+    n0 = np.bincount(g.pairs.ravel(), minlength=len(F))
+    other = np.zeros(len(F), dtype=np.int64)  # neighbours in part 1
+    for col in (0, 1):
+        np.add.at(other, g.pairs[:, col], labels[g.pairs[:, 1 - col]] == 1)
+    # A face of part 1 on the boundary with three neighbours, one of them in part 0, becomes the tooth.
+    tooth = int(np.flatnonzero((labels == 1) & (n0 == 3) & (other == 2))[0])
+    labels = labels.copy()
+    labels[tooth] = 0
+    fixed = np.setdiff1d(np.arange(len(F)), [tooth])
+    out = smooth_boundaries(g, labels, np.ones(g.n_edges), band_width=5.0, fixed=fixed)
+    assert out[tooth] == 1
+    np.testing.assert_array_equal(np.delete(out, tooth), np.delete(labels, tooth))
