@@ -216,3 +216,18 @@ def test_a_band_of_a_single_free_face_is_still_cut():
     out = smooth_boundaries(g, labels, np.ones(g.n_edges), band_width=5.0, fixed=fixed)
     assert out[tooth] == 1
     np.testing.assert_array_equal(np.delete(out, tooth), np.delete(labels, tooth))
+
+
+def test_fixed_faces_keep_their_label_when_the_cut_leaves_them_apart():
+    """A fixed face of part 1 inside the band that the cheap cut (x = 15) hands to part 0: the cut
+    leaves it alone in part 0's side, a one-face piece of part 1 beside the large one. Fixed faces
+    keep their label (the feature faces anchor their parts), so the piece holding it is the one
+    that stays part 1."""
+    from nearrigid import smooth_boundaries
+
+    V, F, cx, g, labels, cap = _joint_strip()
+    y = g.centroids[:, 1]
+    anchor = int(np.flatnonzero((cx == 12) & (y > 2) & (y < 3))[0])  # off the strip's edge: no cheap corridor
+    out = smooth_boundaries(g, labels, cap, band_width=5.0, fixed=[anchor])
+    assert out[anchor] == 1
+    assert g.label_components(out)[0] == len(np.unique(out))  # every label one patch
