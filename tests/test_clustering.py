@@ -323,3 +323,17 @@ def test_a_stray_piece_joins_the_neighbour_with_the_longest_shared_boundary():
     np.testing.assert_array_equal(merge_islands(g, labels), [0, 0, 1, 1, 2, 2, 2])
     g = _graph([[0, 1], [1, 2]], [1.0, 0.0], [5.0, 5.0, 0.1])
     np.testing.assert_array_equal(merge_islands(g, np.array([0, 1, 0])), [0, 1, 1])
+
+
+def test_of_two_pieces_holding_kept_faces_the_larger_by_area_stays():
+    """A label in two pieces, each with a kept (feature) face: neither is a stray by the features,
+    so the label keeps the larger piece by area, as without kept faces."""
+    from test_feature_search import _grid
+
+    V, F, cx, cy = _grid(30, 4)
+    g = dual_graph(V, F)
+    labels = np.where((cx < 5) | (cx >= 20), 0, 1).astype(np.int64)  # label 0: 5 columns left, 10 right
+    keep = [int(np.flatnonzero(cx == 2)[0]), int(np.flatnonzero(cx == 25)[0])]
+    out = merge_islands(g, labels, keep=keep)
+    # The smaller piece holds the lower face numbers (faces run along x): numbering does not decide.
+    np.testing.assert_array_equal(out, np.where(cx >= 20, 0, 1))
