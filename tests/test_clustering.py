@@ -337,3 +337,34 @@ def test_of_two_pieces_holding_kept_faces_the_larger_by_area_stays():
     out = merge_islands(g, labels, keep=keep)
     # The smaller piece holds the lower face numbers (faces run along x): numbering does not decide.
     np.testing.assert_array_equal(out, np.where(cx >= 20, 0, 1))
+
+
+def test_every_mesh_component_gets_landmarks_and_its_own_parts(bar):
+    """Two copies of the bar far apart, a feature at each end of each: with landmark averages,
+    every component is split at its own joint (landmarks seeded in each component; faces another
+    component cannot reach stay out of its averages)."""
+    anim, _, _ = bar
+    n, m = anim.frames.shape[1], len(anim.faces)
+    frames = np.concatenate([anim.frames, anim.frames + np.array([0.0, 50.0, 0.0])], axis=1)
+    faces = np.concatenate([anim.faces, anim.faces + n])
+    g = dual_graph(frames[0], faces)
+    W = g.matrix(combined_weights(g, deformation_distance(frames, faces, g), 0.15))
+    x, y = g.centroids[:, 0], g.centroids[:, 1]
+    first = y < 25.0
+    ends = [int(np.flatnonzero(on)[np.argmin(x[on])]) for on in (first, ~first)]
+    ends += [int(np.flatnonzero(on)[np.argmax(x[on])]) for on in (first, ~first)]
+    labels, info = cluster_faces(g, W, ends, [0, 1, 2, 3], n_landmarks=16)
+    truth = np.concatenate([anim.face_parts, anim.face_parts + 2])
+    assert adjusted_rand_index(labels, truth) >= 0.9
+    assert len(np.unique(labels[:m])) == 2 and len(np.unique(labels[m:])) == 2
+    # Landmarks seeded in every component: each part's landmark averages stay within the cell
+    # radius of the exact ones, on both copies.
+    _, comp = g.components()
+    lm = _Landmarks(W, 16, np.array(ends), comp)
+    full = dijkstra(W, directed=False)
+    radius = full[lm.faces[lm.cell], np.arange(g.n_faces)]
+    got, expected = lm.averages(truth, 4, g.face_area), _exact_averages(W, truth, 4, g.face_area)
+    for k in range(4):
+        reach = np.isfinite(expected[:, k])
+        assert reach.sum() == m  # the faces of the part's own copy
+        assert np.abs(got[reach, k] - expected[reach, k]).max() <= radius[truth == k].max() * (1 + 1e-5)
