@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _validate
-from .rigidity import fit_weighted_rigid_motions, pair_members, vertex_labels
+from .rigidity import bbox_diagonal, fit_weighted_rigid_motions, pair_members, per_mille_rms, vertex_labels
 from .unit_frame import unit_frame
 
 
@@ -53,10 +53,10 @@ def merge_errors(frames, faces, labels, pairs):
     use = np.flatnonzero(vp >= 0)
     part = vp[use]
     _, _, sq = fit_weighted_rigid_motions(X, part, use, np.ones(len(use)), K, residuals=True)
-    diag = float(np.linalg.norm(X[0].max(axis=0) - X[0].min(axis=0))) or 1.0
+    diag = bbox_diagonal(X[0])
 
     def error(total):
-        return 1000.0 * np.sqrt(np.maximum(total, 0.0) / (3 * len(use) * T)) / diag
+        return per_mille_rms(np.maximum(total, 0.0), len(use), T, diag)
 
     if len(pairs) == 0:
         return np.zeros(0), float(error(sq.sum()))

@@ -11,7 +11,7 @@ from . import _validate
 from .clustering import merge_islands
 from .dual_graph import DualGraph
 from .constants import UPDATE_MOMENTS_FRACTION
-from .rigidity import rigidity_error, unit_face_areas, vertex_labels
+from .rigidity import bbox_diagonal, per_mille_rms, rigidity_error, unit_face_areas, vertex_labels, vertex_shares
 
 #: Largest per-vertex moment table kept (8 bytes each, 400 MB: the 67k-face horse of 49 frames needs 22M);
 #: above it every call makes one pass over the frames.
@@ -43,12 +43,6 @@ class PropagatedError:
     def __call__(self, coarse_labels) -> float:
         """``(c,) int64`` coarse labels -> the rigidity error of their fine labels (per mille of the diagonal)."""
         return self._score(coarse_labels)
-
-
-def _vertex_shares(F, n_vertices: int) -> np.ndarray:
-    """``(m,)``: every face's share of the vertices, ``sum_corners 1 / (faces at the corner)``."""
-    deg = np.bincount(F.ravel(), minlength=n_vertices).astype(np.float64)
-    return (1.0 / deg[F]).sum(axis=1)
 
 
 def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | None = None) -> PropagatedError:
@@ -94,9 +88,9 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
     face_map = face_map.astype(np.int64, copy=False)
     c = int(face_map.max()) + 1 if n_coarse is None else int(n_coarse)
     n, T = X.shape[1], X.shape[0]
-    weight = np.bincount(face_map, weights=_vertex_shares(F, n), minlength=c)
+    weight = np.bincount(face_map, weights=vertex_shares(F, n), minlength=c)
     V0 = X[0]
-    diag = float(np.linalg.norm(V0.max(axis=0) - V0.min(axis=0))) or 1.0
+    diag = bbox_diagonal(V0)
     en = RigidEnergy(X, F, graph, np.zeros(graph.n_edges))
     # Moments are sums of squares in the input's units: far from unit scale they over- or
     # underflow, and the direct error is the safe path.
@@ -161,6 +155,6 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
             K = int(labels.max()) + 1
         use = np.count_nonzero(vp >= 0)
         sq = en.fit_moments(part_moments(vp, K))[2]
-        return 1000.0 * float(np.sqrt(sq.sum() / (3 * use * T))) / diag
+        return float(per_mille_rms(sq.sum(), use, T, diag))
 
     return PropagatedError(face_weight=weight, _score=score)

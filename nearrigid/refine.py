@@ -22,7 +22,7 @@ from .boundary import deformation_weight
 from .clustering import merge_islands
 from .constants import REFINE_ALPHA, REFINE_LAMBDA, REFINE_MAX_ITERATIONS, REFINE_MAX_SWEEPS, REFINE_REACH, REFINE_RTOL
 from .dual_graph import DualGraph, dual_graph, robust_mean
-from .rigidity import fit_weighted_rigid_motions
+from .rigidity import bbox_diagonal, fit_weighted_rigid_motions
 from .rotations import closest_rotation
 
 log = logging.getLogger(__name__)
@@ -70,7 +70,7 @@ def _principal_diagonal(V) -> float:
     P = V - V.mean(axis=0)
     axes = np.linalg.eigh(P.T @ P)[1]
     Q = P @ axes
-    return float(np.linalg.norm(Q.max(axis=0) - Q.min(axis=0))) or 1.0
+    return bbox_diagonal(Q)
 
 
 def _times_p(S, P) -> sp.csr_matrix:

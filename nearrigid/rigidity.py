@@ -32,6 +32,26 @@ class RigidityError:
     per_part: np.ndarray
 
 
+def bbox_diagonal(V) -> float:
+    """Length of the bounding-box diagonal of ``V (n, 3)`` (1.0 for a point): the error's unit."""
+    V = np.asarray(V, dtype=np.float64)
+    return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) or 1.0
+
+
+def per_mille_rms(sq, n_vertices, n_frames: int, diag: float):
+    """``1000 x RMS / diag`` of summed squared residuals ``sq`` over ``n_vertices`` x ``n_frames`` points.
+
+    The Kavan et al. 2010 form every rigidity and skinning error reports (scalars or arrays).
+    """
+    return 1000.0 * np.sqrt(sq / (3 * n_vertices * n_frames)) / diag
+
+
+def vertex_shares(F, n_vertices: int) -> np.ndarray:
+    """``(m,)``: every face's share of the vertices, ``sum_corners 1 / (faces at the corner)``."""
+    deg = np.bincount(F.ravel(), minlength=n_vertices).astype(np.float64)
+    return (1.0 / deg[F]).sum(axis=1)
+
+
 def unit_face_areas(V, F) -> np.ndarray:
     """``(m,)`` face areas in the unit frame of ``V`` (:func:`nearrigid.unit_frame.unit_frame`): what :func:`vertex_labels` compares."""
     tri = unit_frame(V).to_unit(np.asarray(V, dtype=np.float64))[np.asarray(F, dtype=np.int64)]
@@ -298,11 +318,11 @@ def piecewise_rigid_error(frames, vertex_part, n_parts: int | None = None, *, mo
             sq_sorted[a:b] += ((Q[a:b] - pred) ** 2).sum(axis=1)
     sq = np.empty(len(use))
     sq[np.searchsorted(use, order)] = sq_sorted
-    diag = float(np.linalg.norm(X[0].max(axis=0) - X[0].min(axis=0))) or 1.0
-    overall = 1000.0 * np.sqrt(sq.sum() / (3 * len(use) * T)) / diag
+    diag = bbox_diagonal(X[0])
+    overall = per_mille_rms(sq.sum(), len(use), T, diag)
     per_sq = np.bincount(part, weights=sq, minlength=K)
     per_n = np.maximum(np.bincount(part, minlength=K), 1)
-    per_part = 1000.0 * np.sqrt(per_sq / (3 * per_n * T)) / diag
+    per_part = per_mille_rms(per_sq, per_n, T, diag)
     return RigidityError(overall=float(overall), per_part=per_part)
 
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from . import _validate
 from .constants import SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_ITERATIONS, SKIN_MIN_WEIGHT, SKIN_RIDGE
-from .rigidity import fit_weighted_rigid_motion
+from .rigidity import bbox_diagonal, fit_weighted_rigid_motion, per_mille_rms
 from .unit_frame import unit_frame
 
 log = logging.getLogger(__name__)
@@ -94,8 +94,7 @@ def skinning_error(frames, joints, weights, R, t, rest=None, used=None) -> float
         sl = slice(lo, lo + step)
         pred = _skinned_frames(P1[sl], J[sl], W[sl], M)
         sq += float(((X[:, idx[sl]].transpose(1, 0, 2) - pred) ** 2).sum())
-    diag = float(np.linalg.norm(X[0].max(axis=0) - X[0].min(axis=0))) or 1.0
-    return 1000.0 * np.sqrt(sq / (3 * max(len(idx), 1) * T)) / diag
+    return per_mille_rms(sq, max(len(idx), 1), T, bbox_diagonal(X[0]))
 
 
 # ------------------------------------------------------------------------------------ smooth

@@ -17,7 +17,7 @@ from .constants import (REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_ITERATION
 from .dual_graph import DualGraph, dual_graph
 from .part_swap import part_swap
 from .refine import RigidEnergy, refine
-from .rigidity import fit_weighted_rigid_motions, pair_members, rigidity_error, vertex_labels
+from .rigidity import bbox_diagonal, fit_weighted_rigid_motions, pair_members, per_mille_rms, rigidity_error, vertex_labels, vertex_shares
 
 log = logging.getLogger(__name__)
 
@@ -269,7 +269,7 @@ def _error(en, labels) -> float:
     """
     labels = _validate.compact_labels(labels)  # vertex ties go to the lowest part: number as rigidity_error does
     V0 = en.X[0]
-    diag = float(np.linalg.norm(V0.max(axis=0) - V0.min(axis=0))) or 1.0
+    diag = bbox_diagonal(V0)
     # Moments are sums of squares in the input's units; rigidity_error works in the unit frame,
     # so far from unit scale (where those sums would over- or underflow) it is the safe path.
     if en.face_moments is None or not 1e-50 < diag < 1e50:
@@ -278,16 +278,14 @@ def _error(en, labels) -> float:
     use = np.flatnonzero(vp >= 0)
     S = sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(int(labels.max()) + 1, en.X.shape[1]))
     sq = en.fit_moments(np.asarray(S @ en.vertex_moments))[2]
-    return 1000.0 * float(np.sqrt(sq.sum() / (3 * len(use) * en.T))) / diag
+    return float(per_mille_rms(sq.sum(), len(use), en.T, diag))
 
 
 def _swap_energy(en: RigidEnergy, D, weight, refine_options) -> "_SearchEnergy":
     """``en`` with every face's data weighed by ``weight`` (default its share of the vertices), scaled to the same total."""
     import dataclasses
 
-    from .propagated_error import _vertex_shares
-
-    w = _vertex_shares(en.F, en.X.shape[1]) if weight is None else np.asarray(weight, dtype=np.float64)
+    w = vertex_shares(en.F, en.X.shape[1]) if weight is None else np.asarray(weight, dtype=np.float64)
     if w.shape != (len(en.F),) or not np.all(np.isfinite(w)) or w.min() < 0 or w.sum() <= 0:
         raise _validate.InputError(f"swap_weight: expected ({len(en.F)},) non-negative finite weights, not all zero")
     graph = dataclasses.replace(en.graph, face_area=w * (en.total_area / w.sum()))

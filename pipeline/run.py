@@ -240,10 +240,9 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
 
         if params.method == "refined":
             bar, t0 = stage("refining boundaries")
-            if params.parts is not None:
-                labels = _fine_band(X, F, labels, graph, D, PARTS_BAND_FACTOR * width, PARTS_FINE_ITERATIONS)
-            else:
-                labels = _fine_band(X, F, labels, graph, D, width)
+            wide = params.parts is not None
+            labels = _fine_band(X, F, labels, graph, D, PARTS_BAND_FACTOR * width if wide else width,
+                                PARTS_FINE_ITERATIONS if wide else FINE_ITERATIONS)
             timings["refine"] = time.perf_counter() - t0
         elif params.refine:
             bar, t0 = stage("refining boundaries")
