@@ -81,6 +81,8 @@ def dual_graph(V, F) -> DualGraph:
     V : (n, 3) float64
         Reference-pose positions.
     F : (m, 3) int64
+        Any integer type; the edge keys are computed in int64 (int32 would wrap past 65536
+        vertices).
 
     Returns
     -------
@@ -230,7 +232,10 @@ def face_gradients(frames, F, graph: DualGraph):
 
 
 def finish_deformation_distance(D_numerator, graph: DualGraph) -> np.ndarray:
-    """Eq. 4 from the accumulated ``max_t ||M_i - M_j||_F^2``: zero out round-off, divide by Geod."""
+    """Eq. 4 from the accumulated ``max_t ||M_i - M_j||_F^2``: zero out round-off, divide by Geod.
+
+    Numerators strictly below ``GRADIENT_NOISE`` are round-off and become 0; one equal to it is kept.
+    """
     return np.where(D_numerator < GRADIENT_NOISE, 0.0, D_numerator) / graph.geod
 
 
@@ -245,8 +250,8 @@ def robust_mean(values) -> float:
 
     ``D_ij`` is heavy-tailed on real and simplified meshes (sliver faces spanning a joint stretch
     by factors of 50 or more; on the coarse horse the top 1% of the edges carry half of the plain
-    mean). We winsorize at the 99th percentile. When that percentile is numerical noise (below
-    1e-9 of the largest value: all deformation sits in fewer than 1% of the edges, as at sharp
+    mean). We winsorize at the 99th percentile. When that percentile is numerical noise (at or
+    below 1e-9 of the largest value: all deformation sits in fewer than 1% of the edges, as at sharp
     rigid-skinned joints) nothing is clipped.
     """
     v = np.asarray(values, dtype=np.float64)

@@ -28,7 +28,7 @@ def _sumner_frames(V: np.ndarray, F: np.ndarray):
 
 
 def degenerate_faces(V, F) -> np.ndarray:
-    """Faces whose area is below ``DEGENERATE_AREA_RTOL`` times the mean face area.
+    """Faces whose area is at or below ``DEGENERATE_AREA_RTOL`` times the mean face area.
 
     Parameters
     ----------

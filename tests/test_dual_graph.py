@@ -202,3 +202,49 @@ def test_a_degenerate_face_far_from_good_ones_borrows_from_the_nearest_good_face
         assert not bad[donor[f]]
         assert dijkstra(g.matrix(1.0), directed=False, indices=[f])[0, donor[f]] == hops[f]
     np.testing.assert_array_equal(donor[~bad], np.flatnonzero(~bad))
+
+
+def test_int32_faces_past_65536_vertices_give_the_int64_dual_graph():
+    """Edge keys ``a * n + b`` need 64 bits once ``n > 65536``: with ``n = 65538`` the edges
+    (0, 65531) and (65534, 65535) have keys 65531 and 2**32 + 65531, equal modulo 2**32. Two
+    faces holding them share no edge, whatever the faces' integer type."""
+    n = 65538
+    V = np.zeros((n, 3))
+    V[[0, 1, 65531]] = [[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]
+    V[[2, 65534, 65535]] = [[5.0, 0, 0], [6, 0, 0], [5, 1, 0]]
+    F = np.array([[0, 65531, 1], [65534, 65535, 2]])
+    for dtype in (np.int64, np.int32):
+        graph = dual_graph(V, F.astype(dtype))
+        assert graph.pairs.shape == (0, 2) and graph.edge_vertices.shape == (0, 2), dtype
+    # and a shared edge past the int32 range is still found
+    F2 = np.array([[0, 65531, 1], [65531, 0, 65535]], dtype=np.int32)
+    graph = dual_graph(V, F2)
+    np.testing.assert_array_equal(graph.pairs, [[0, 1]])
+    np.testing.assert_array_equal(graph.edge_vertices, [[0, 65531]])
+
+
+def test_a_gradient_difference_exactly_at_the_noise_floor_is_kept():
+    """Eq. 4's numerators strictly below ``GRADIENT_NOISE`` are round-off and become 0; one equal
+    to it is a (tiny) deformation and is divided by Geod like any other."""
+    from nearrigid.constants import GRADIENT_NOISE
+    from nearrigid.dual_graph import finish_deformation_distance
+
+    V, F = _strip(2)
+    graph = dual_graph(V, F)
+    assert len(graph.pairs) == 3
+    below = np.nextafter(GRADIENT_NOISE, 0.0)
+    D = finish_deformation_distance(np.array([GRADIENT_NOISE, below, 2.0]), graph)
+    np.testing.assert_array_equal(D, np.array([GRADIENT_NOISE, 0.0, 2.0]) / graph.geod)
+
+
+def test_a_99th_percentile_exactly_at_the_noise_bound_clips_nothing():
+    """The percentile at or below 1e-9 x the largest value is noise: the plain mean is taken. One
+    ulp above, the values are winsorised at it."""
+    top = 1.0
+    c = 1e-9 * top
+    v = np.r_[np.full(995, c), np.full(5, top)]
+    assert np.percentile(v, 99.0) == c
+    np.testing.assert_allclose(robust_mean(v), (995 * c + 5 * top) / 1000, rtol=1e-12)
+    above = np.nextafter(c, 1.0)
+    v2 = np.r_[np.full(995, above), np.full(5, top)]
+    np.testing.assert_allclose(robust_mean(v2), above, rtol=1e-12)

@@ -161,3 +161,30 @@ def test_frames_and_gradients_of_float32_positions_are_computed_in_float64():
     np.testing.assert_allclose(Vinv, Vinv64, rtol=1e-12, atol=1e-12)
     M = frame_gradients(Vinv64, X32, F)
     np.testing.assert_allclose(M, frame_gradients(Vinv64, X32.astype(np.float64), F), rtol=1e-12, atol=1e-12)
+
+
+def _sliver_at_the_threshold(step: int):
+    """A unit right triangle and a sliver of legs 1 and ``t``, ``t`` moved ``step`` ulps from
+    ``DEGENERATE_AREA_RTOL`` x the mean doubled area; the sliver's doubled area is ``t`` to the last
+    bit (axis-aligned legs: the cross product is ``(0, 0, t)`` and ``sqrt(t**2) == t``)."""
+    from nearrigid.constants import DEGENERATE_AREA_RTOL
+
+    t = 1e-8
+    for _ in range(10):  # fixed point of t = RTOL * mean(1, t); the sliver barely moves the mean
+        t = DEGENERATE_AREA_RTOL * np.mean([1.0, t])
+    threshold = DEGENERATE_AREA_RTOL * np.mean([1.0, t])
+    assert t == threshold
+    for _ in range(abs(step)):
+        t = np.nextafter(t, np.inf if step > 0 else 0.0)
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [3, 0, 0], [2, t, 0]])
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    return V, F
+
+
+@pytest.mark.parametrize("step, flagged", [(0, True), (-1, True), (1, False)])
+def test_a_face_exactly_at_the_area_threshold_is_degenerate(step, flagged):
+    """The documented convention: a doubled area at or below ``DEGENERATE_AREA_RTOL`` x the mean
+    is degenerate, one ulp above it is not (the threshold itself moves by far less than an ulp)."""
+    V, F = _sliver_at_the_threshold(step)
+    assert degenerate_faces(V, F).tolist() == [False, flagged]
+    assert reference_frames_inverse(V, F)[1].tolist() == [False, flagged]
