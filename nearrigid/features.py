@@ -147,8 +147,9 @@ def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma, core_radius
 
     The paper calls an influence region "a near-rigid cluster"; the harmonic field alone spreads
     over whole bending areas (a spine, a tail) that no single rigid motion describes. We keep the
-    faces whose rotation stays, in every frame, within ``gamma`` (squared Frobenius distance) of
-    the projected mean rotation of the region's faces within ``core_radius`` of ``p`` — a
+    faces whose rotation stays, in every frame, at or within ``gamma`` (squared Frobenius
+    distance) of the projected mean rotation of the region's faces at or within ``core_radius`` of
+    ``p`` — a
     physical radius, so the test means the same on coarse and fine tessellations, and a mean, so
     one noisy face cannot decide it. ``rot`` is ``(m, T * 9)``: each face's rotations, row-major.
     """
@@ -239,8 +240,9 @@ def extract_features(
       features; regions thinner than ``BAND_THICKNESS * sqrt(stop_area * area)`` (joint rings)
       are rejected;
     - the average gradient of a partition is the projected mean over all of its regions' faces;
-      a mesh component with no feature face after the loop gets one (its face farthest from A),
-      so every component is segmented.
+      a mesh component with no feature face after the loop gets one (its face farthest from A;
+      on a tie, as on a component A does not reach, its lowest-numbered one), so every component
+      is segmented.
     """
     F = np.asarray(F, dtype=np.int64)
     m = len(F)

@@ -532,3 +532,58 @@ def test_a_region_keeps_the_faces_turning_with_the_mean_of_the_core_around_p_not
     expected = np.flatnonzero(cx <= 3) if core_radius == 0.5 else [p]
     np.testing.assert_array_equal(np.sort(keep), expected)
     assert keep[0] == p
+
+
+def test_a_component_a_does_not_reach_gets_its_lowest_numbered_face_in_any_face_order():
+    """Every face of a component without A is equally far from A: the tie goes to its lowest
+    face number, however the components' faces are interleaved in the face list."""
+    V, F, cx, A, patches = _three_strips()
+    Vs, Fs, _, _ = _grid(4, 1)  # far below stop_area: no region of its own in the search
+    F = np.vstack([F, Fs + len(V)])
+    V = np.vstack([V, Vs + [0.0, 20.0, 0.0]])
+    A = np.concatenate([A, np.zeros(len(Fs), dtype=bool)])
+    strip = np.arange(len(F)) >= len(F) - len(Fs)
+    perm = np.random.default_rng(3).permutation(len(F))  # new face k is old face perm[k]
+    F, A, strip = F[perm], A[perm], strip[perm]
+    graph = dual_graph(V, F)
+    M = _motion(len(F), [(np.flatnonzero(np.isin(perm, patches[1])), 90.0)])
+    feats = _features(V, F, graph, A, M, stop_area=0.05, extend_into_A=False)
+    on_strip = [f for f in feats.faces if strip[f]]
+    assert on_strip == [np.flatnonzero(strip)[0]]
+
+
+def _two_faces_three_apart(q_turn):
+    """Faces p = 0 (still) and q = 1 (turned by the exact matrix ``q_turn``) sharing an edge, their
+    centroids (2, 0, 0) and (5, 0, 0) exactly 3 apart; one frame."""
+    V = np.array([[0.0, 0, 0], [3, 3, 0], [3, -3, 0], [9, 0, 0]])
+    F = np.array([[0, 1, 2], [1, 2, 3]])
+    graph = dual_graph(V, F)
+    np.testing.assert_array_equal(graph.centroids[:, 0], [2.0, 5.0])
+    rot = np.stack([np.eye(3), q_turn]).reshape(2, 9)
+    return graph, rot
+
+
+_QUARTER_TURN = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("core_radius, kept", [(3.0, [0, 1]), (np.nextafter(3.0, 0.0), [0])])
+def test_a_face_exactly_core_radius_from_p_is_in_the_core(core_radius, kept):
+    """_moving_with's core is the faces at or within ``core_radius`` of p. With q in it the
+    reference rotation turns half-way to q and q (about 27 degrees off) stays within gamma = 2;
+    with p alone q is a quarter turn away (distance 4) and is dropped."""
+    from nearrigid.features import _moving_with
+
+    graph, rot = _two_faces_three_apart(_QUARTER_TURN)
+    keep = _moving_with(graph, graph.matrix(1.0), np.arange(2), 0, rot, 2.0, core_radius)
+    np.testing.assert_array_equal(np.sort(keep), kept)
+
+
+@pytest.mark.parametrize("gamma, kept", [(4.0, [0, 1]), (np.nextafter(4.0, 0.0), [0])])
+def test_a_face_exactly_gamma_from_the_reference_rotation_is_kept(gamma, kept):
+    """_moving_with keeps the faces at or within gamma: q, a quarter turn from p's rotation (the
+    core is p alone), is at squared Frobenius distance 6 - 2 tr(R) = 4 to the last bit."""
+    from nearrigid.features import _moving_with
+
+    graph, rot = _two_faces_three_apart(_QUARTER_TURN)
+    keep = _moving_with(graph, graph.matrix(1.0), np.arange(2), 0, rot, gamma, 1.0)
+    np.testing.assert_array_equal(np.sort(keep), kept)
