@@ -223,7 +223,7 @@ def extract_features(
     Step 2 picks the face of B farthest (Eq. 5 shortest path) from A; one multi-source Dijkstra
     per iteration. Step 3 averages the region's gradients per frame, area-weighted, and takes the
     closest rotation (Moakher's projected mean). Regions merge into the existing partition with the
-    nearest average rotation when within ``gamma``. Choices where the paper is vague or fails on
+    nearest average rotation when at or within ``gamma``. Choices where the paper is vague or fails on
     real data, each measured on horse-gallop, the lion and the synthetic shapes:
 
     - an influence region is the harmonic region (1 on ``p``, 0 on A, keep > 0.01) cut down to

@@ -587,3 +587,65 @@ def test_a_face_exactly_gamma_from_the_reference_rotation_is_kept(gamma, kept):
     graph, rot = _two_faces_three_apart(_QUARTER_TURN)
     keep = _moving_with(graph, graph.matrix(1.0), np.arange(2), 0, rot, gamma, 1.0)
     np.testing.assert_array_equal(np.sort(keep), kept)
+
+
+@pytest.mark.parametrize("up", [False, True])
+def test_a_face_whose_harmonic_value_equals_the_threshold_is_left_out(monkeypatch, up):
+    """The region is the faces whose mean value *exceeds* HARMONIC_KEEP: a face whose three
+    vertices hold 0.01 (mean 0.01 to the last bit) is out, one ulp more and it is in. The solver
+    is replaced by a field chosen per vertex (1 up to x = 5, ``c`` on x = 6 and 7, 0 beyond)."""
+    import igl
+
+    from nearrigid.constants import HARMONIC_KEEP
+
+    c = np.nextafter(HARMONIC_KEEP, 1.0) if up else HARMONIC_KEEP
+    assert (np.array([[c, c, c]]).mean(axis=1)[0] > HARMONIC_KEEP) == up
+    V, F, cx, cy = _grid(20, 3)
+    in_A = cx == 19
+    p = int(np.flatnonzero((cx == 3) & (cy == 1))[0])
+
+    def chosen(Vs, Fs, b, bc, k):
+        x = Vs[:, 0]
+        return np.where(x <= 5, 1.0, np.where(x <= 7, c, 0.0))[:, None]
+
+    monkeypatch.setattr(igl, "harmonic", chosen)
+    region = _region(V, F, np.arange(len(F)), p, in_A)
+    expected = np.flatnonzero(cx <= (6 if up else 5))
+    np.testing.assert_array_equal(region, expected)
+
+
+def test_a_region_exactly_stop_area_and_exactly_band_thick_is_a_part():
+    """The stop test and the band test are strict: a region of exactly ``stop_area`` of the total
+    area is not small, one exactly ``BAND_THICKNESS * sqrt(stop_area * area)`` thick is not a band.
+    Two rigid 14 x 4 patches around a deformable 4 x 4 wall (total area 128, stop_area 1/8:
+    the radius is 4 and the band bound 2 exactly); the second pass finds the wall, area 16 over a
+    boundary of length 8: thickness 2. One ulp more of stop_area and it is both."""
+    from nearrigid.constants import BAND_THICKNESS
+
+    V, F, cx, cy = _grid(32, 4)
+    wall = (cx >= 14) & (cx < 18)
+    graph = dual_graph(V, F)
+    M = _motion(len(F), [])
+    stop_area = 0.125
+    assert BAND_THICKNESS * np.sqrt(stop_area * graph.face_area.sum()) == 2.0
+    feats = _features(V, F, graph, wall, M, stop_area=stop_area)
+    assert len(feats.faces) == 3 and wall[feats.faces[2]]
+    np.testing.assert_array_equal(feats.region_area, [56.0, 56.0, 16.0])
+    above = _features(V, F, graph, wall, M, stop_area=np.nextafter(stop_area, 1.0))
+    assert len(above.faces) == 2 and not wall[above.faces].any()
+
+
+@pytest.mark.parametrize("below", [False, True])
+def test_a_region_exactly_gamma_from_a_partition_joins_it(below):
+    """Step 4 merges at or within gamma: the middle patch turns by an exact quarter turn in frames
+    1 and 2 (distance ``||I - R||_F^2 = 4`` to the still patches' partition, to the last bit) and
+    joins it at gamma = 4; one ulp below 4 it starts a partition of its own."""
+    V, F, cx, A, patches = _three_strips()
+    M = _motion(len(F), [])
+    M[1:, patches[1]] = _QUARTER_TURN
+    graph = dual_graph(V, F)
+    gamma = np.nextafter(4.0, 0.0) if below else 4.0
+    feats = _features(V, F, graph, A, M, stop_area=0.05, gamma=gamma, extend_into_A=False)
+    assert len(feats.faces) == 3
+    part = {next(k for k, pf in enumerate(patches) if f in pf): q for f, q in zip(feats.faces, feats.part)}
+    assert part[0] == part[2] and (part[1] != part[0]) == below
