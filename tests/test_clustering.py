@@ -312,6 +312,10 @@ def test_merge_islands_gives_a_component_whose_pieces_all_lost_a_fresh_label():
     g = _graph(g.pairs, np.ones(6), area)
     np.testing.assert_array_equal(merge_islands(g, labels), [0, 0, 1, 1, 2, 2, 2, 3, 3])
 
+    # The component of face 0 (numbered first) can be the one that lost its label too.
+    g = _graph([[0, 1], [1, 2], [3, 4], [4, 5]], np.ones(4), [1.0, 1.0, 1.0, 3.0, 3.0, 3.0])
+    np.testing.assert_array_equal(merge_islands(g, np.zeros(6, dtype=np.int64)), [1, 1, 1, 0, 0, 0])
+
 
 def test_a_stray_piece_joins_the_neighbour_with_the_longest_shared_boundary():
     """Face 3 (label 0, a stray: 0's main piece is faces 0-1) touches label 1 along one edge of
@@ -368,3 +372,69 @@ def test_every_mesh_component_gets_landmarks_and_its_own_parts(bar):
         reach = np.isfinite(expected[:, k])
         assert reach.sum() == m  # the faces of the part's own copy
         assert np.abs(got[reach, k] - expected[reach, k]).max() <= radius[truth == k].max() * (1 + 1e-5)
+
+
+def test_a_component_without_a_feature_face_leaves_the_others_alone(bar, caplog):
+    """A second copy of the bar, far away and without a feature face, with only as many landmarks
+    asked for as there are features: it still gets a landmark of its own, so its faces (at an
+    infinite distance from every feature) cannot pull the bar's partition averages. The bar is
+    split exactly as on its own, Eq. 7 settles in as many passes, the copy is one part of its own."""
+    anim, g, W = bar
+    n, m = anim.frames.shape[1], len(anim.faces)
+    left, right, _ = _ends(g)
+    alone, alone_info = cluster_faces(g, W, [left, right], [0, 1], n_landmarks=2)
+    frames = np.concatenate([anim.frames, anim.frames + np.array([0.0, 50.0, 0.0])], axis=1)
+    faces = np.concatenate([anim.faces, anim.faces + n])
+    g2 = dual_graph(frames[0], faces)
+    W2 = g2.matrix(combined_weights(g2, deformation_distance(frames, faces, g2), 0.15))
+    with caplog.at_level("WARNING", logger="nearrigid.clustering"):
+        labels, info = cluster_faces(g2, W2, [left, right], [0, 1], n_landmarks=2)
+    assert not caplog.records
+    np.testing.assert_array_equal(labels[:m], alone)
+    np.testing.assert_array_equal(labels[m:], np.full(m, 2))
+    assert info["iterations"] == alone_info["iterations"] and info["landmarks"] == 3
+
+
+@pytest.mark.parametrize("features, feature_part, rounds", [
+    ([235, 269, 56, 186, 112, 133], [0, 1, 0, 1, 1, 0], 2),
+    ([49, 69, 278, 56, 45, 287, 177, 118], [0, 1, 2, 2, 0, 2, 2, 0], 3),
+])
+def test_splits_over_several_rounds_count_every_new_part(features, feature_part, rounds):
+    """Scattered features on a 12 x 12 grid (geodesic weights): partitions fall apart in one round
+    and again after the re-run of Eq. 7 ("rounds" split rounds). Each split adds one partition
+    per extra piece, so the parts are numbered 0 .. K0 + splits - 1, each one connected patch
+    holding features of a single initial partition."""
+    from test_feature_search import _grid
+
+    V, F, _, _ = _grid(12, 12)
+    g = dual_graph(V, F)
+    labels, info = cluster_faces(g, g.matrix(g.geod), features, feature_part, n_landmarks=None)
+    assert len(info["iterations"]) == rounds + 1
+    _assert_connected_parts_each_with_features_of_one_partition(g, labels, features, feature_part,
+                                                                 max(feature_part) + 1 + info["splits"])
+
+
+def _assert_connected_parts_each_with_features_of_one_partition(g, labels, features, feature_part, k):
+    np.testing.assert_array_equal(np.unique(labels), np.arange(k))
+    n_pieces, _ = g.label_components(labels)
+    assert n_pieces == k
+    for lab in range(k):
+        assert len({p for f, p in zip(features, feature_part) if labels[f] == lab}) == 1, lab
+
+
+@pytest.mark.parametrize("features, feature_part", [
+    ([30, 117, 84, 73, 26, 96, 129, 232], [0, 0, 1, 0, 1, 0, 0, 2]),
+    ([179, 250, 20, 143, 125], [0, 0, 0, 1, 0]),
+    ([192, 151, 170, 164, 157], [1, 2, 0, 0, 2]),
+])
+def test_a_partition_keeps_the_piece_holding_its_features_even_when_another_is_larger(features, feature_part):
+    """Scattered features on a 12 x 12 grid where Eq. 7 leaves a partition in pieces, the one
+    holding its features not the largest: that piece keeps the label, the others join
+    neighbours, so no part is left without features and none holds two partitions' features."""
+    from test_feature_search import _grid
+
+    V, F, _, _ = _grid(12, 12)
+    g = dual_graph(V, F)
+    labels, info = cluster_faces(g, g.matrix(g.geod), features, feature_part, n_landmarks=None)
+    _assert_connected_parts_each_with_features_of_one_partition(g, labels, features, feature_part,
+                                                                 max(feature_part) + 1 + info["splits"])
