@@ -231,3 +231,54 @@ def test_fixed_faces_keep_their_label_when_the_cut_leaves_them_apart():
     out = smooth_boundaries(g, labels, cap, band_width=5.0, fixed=[anchor])
     assert out[anchor] == 1
     assert g.label_components(out)[0] == len(np.unique(out))  # every label one patch
+
+
+def _cell(cx, cy, x, y, upper):
+    """Face index of the lower (a, b, c) or upper (a, c, d) triangle of grid cell (x, y)."""
+    return int(np.flatnonzero((cx == x) & (cy == y))[1 if upper else 0])
+
+
+@pytest.mark.parametrize("gone", ["the boundary of the pair", "every face of the pair near it"])
+def test_a_pair_an_earlier_cut_took_away_does_not_stop_the_others(gone):
+    """Pairs are cut one after the other on the updated labels, so the cut of pair (0, 1) can take
+    away what pair (0, 2) or (1, 2) had: here part 2 is one triangle next to the faces pair
+    (0, 1) hands to part 1. The pairs after it are still cut: on a second mesh component parts
+    3 and 4 (a jagged boundary, cheap dual edges across x = 4) end on x = 4 as on their own.
+
+    - "the boundary of the pair": 0 is x < 3, 1 the rest, 2 the lower triangle of cell (2, 0);
+      cheap edges across x = 2 move column 2 into part 1, so part 2 no longer touches part 0;
+    - "every face of the pair near it": 0 is cells (2, 1) and (3, 1), its one fixed face the
+      lower triangle of (2, 1) with cheap edges all round, 2 the lower triangle of (1, 1): 0
+      keeps only its fixed face, which does not touch 2, and 2 has no edge of its own."""
+    from test_feature_search import _grid
+
+    from nearrigid import smooth_boundaries
+
+    VA, FA, cx, cy = _grid(8, 3)
+    VB, FB, bx, by = _grid(6, 2)
+    labels_b = np.where((bx < 3) | ((bx == 3) & (by == 0)), 3, 4)
+    V = np.vstack([VA, VB + [0.0, 100.0, 0.0]])
+    F = np.vstack([FA, FB + len(VA)])
+    g = dual_graph(V, F)
+    mA = len(FA)
+    i, j = g.pairs.T
+    x = V[g.edge_vertices, 0]
+    cap = np.where((i >= mA) & (x[:, 0] == 4) & (x[:, 1] == 4), 1e-3, 1.0)
+    if gone == "the boundary of the pair":
+        labels_a = np.where(cx < 3, 0, 1)
+        two, fixed = _cell(cx, cy, 2, 0, False), None
+        cap[(i < mA) & (x[:, 0] == 2) & (x[:, 1] == 2)] = 1e-3
+        expected_zero = np.flatnonzero(cx < 2)
+    else:
+        labels_a = np.ones(mA, dtype=np.int64)
+        labels_a[np.isin(cx, [2, 3]) & (cy == 1)] = 0
+        two, fixed = _cell(cx, cy, 1, 1, False), [_cell(cx, cy, 2, 1, False)]
+        cap[(i == fixed[0]) | (j == fixed[0])] = 1e-3
+        expected_zero = fixed
+    labels_a[two] = 2
+    out = smooth_boundaries(g, np.concatenate([labels_a, labels_b]), cap, 1.0, fixed=fixed)
+    np.testing.assert_array_equal(np.flatnonzero(out[:mA] == 0), expected_zero)
+    assert np.flatnonzero(out[:mA] == 2).tolist() == [two]
+    touching = out[np.concatenate([i[j == two], j[i == two]])]
+    assert 0 not in touching
+    np.testing.assert_array_equal(out[mA:], np.where(bx < 4, 3, 4))
