@@ -55,7 +55,8 @@ REFINE_LAMBDA = 0.5
 #: Weight of the deformation factor in the refinement's boundary weight ``c_ij`` (Eq. 8 style).
 REFINE_ALPHA = 0.5
 
-#: How far a part may grow in one expansion sweep, as a fraction of ``sqrt(area)``.
+#: How far a part may grow in one expansion sweep, as a fraction of ``sqrt(area)`` (``refine``
+#: turns it into dual-graph rings: at least 1, at most 64).
 REFINE_REACH = 0.05
 
 #: Rounds of (rigid fits, expansion sweeps), and sweeps per round.

@@ -470,3 +470,30 @@ def test_the_energy_scale_is_the_reference_poses_principal_diagonal(bend):
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
     np.testing.assert_allclose(en.scale, (1000.0 / np.sqrt(116.0)) ** 2 / 3.0, rtol=1e-9)
     np.testing.assert_allclose(en.total_area, 40.0, rtol=1e-12)
+
+
+def test_a_part_grows_at_most_64_rings_per_sweep_however_large_the_reach():
+    """A strip of 200 triangles (a path in the dual graph), still up to x = 90 and turning beyond:
+    part 0 starts on x < 10 and a half cell, so it should grow to x = 90. With a reach of the
+    whole strip one sweep moves it 63 triangles (to the last short cut edge within the 64-ring
+    cap; 65 rings would reach the next one), and the full refinement gets there."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from test_feature_search import _grid
+
+    V, F, cx, _ = _grid(100, 1)
+    X = np.repeat(V[None], 3, axis=0)
+    turning = V[:, 0] > 90
+    for t, a in enumerate(np.deg2rad([0.0, 20.0, 40.0])):
+        d = V[turning] - [90.0, 0.5, 0.0]
+        X[t, turning] = d @ np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]]) + [90.0, 0.5, 0.0]
+    start = (cx >= 10).astype(np.int64)
+    start[len(F) // 2 + 10] = 0  # the upper triangle of cell 10: the start's cut is a diagonal
+    g = nearrigid.dual_graph(V, F)
+    hops = dijkstra(g.matrix(1.0), indices=np.flatnonzero(start == 0), min_only=True)
+    one = refine(X, F, start, graph=g, reach=100.0, max_iterations=1, max_sweeps=1)
+    moved = np.flatnonzero(one.labels != start)
+    assert np.all(one.labels[moved] == 0)
+    assert moved.size == 63 and hops[moved].max() == 63
+    full = refine(X, F, start, graph=g, reach=100.0)
+    np.testing.assert_array_equal(full.labels, (cx >= 90).astype(np.int64))
