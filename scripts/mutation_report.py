@@ -154,8 +154,11 @@ def sample(modules, n: int, seed: int) -> dict:
     return out
 
 
-def pending(modules, chosen=None) -> list:
-    """The mutants scripts/mutation runs: no verdict yet, surviving, or without tests."""
+def pending(modules, chosen=None, retest=()) -> list:
+    """The mutants scripts/mutation runs: no verdict yet, surviving, without tests, or named by a
+    ``retest`` pattern (fnmatch; whatever their verdict, e.g. a timeout a new test now kills)."""
+    from fnmatch import fnmatchcase
+
     names = []
     for module, meta in _metas().items():
         if modules and module not in modules:
@@ -163,7 +166,7 @@ def pending(modules, chosen=None) -> list:
         codes = _load(meta).get("exit_code_by_key", {})
         for key in (chosen[module] if chosen is not None else codes):
             code = codes.get(key)
-            if code is None or code in SURVIVED or code in NO_TESTS:
+            if code is None or code in SURVIVED or code in NO_TESTS or any(fnmatchcase(key, p) for p in retest):
                 names.append(key)
     return names
 
@@ -314,6 +317,7 @@ def main() -> None:
     ap.add_argument("--sample-size", type=int, default=0, help="draw this many mutants per module")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sample-file", help="JSON of the sampled mutants (written with --pending)")
+    ap.add_argument("--retest", action="append", default=[], help="with --pending: also these mutants (fnmatch)")
     ap.add_argument("modules", nargs="*")
     args = ap.parse_args()
     if args.generate:
@@ -329,7 +333,7 @@ def main() -> None:
         if args.sample_size:
             chosen = sample(args.modules, args.sample_size, args.seed)
             Path(args.sample_file).write_text(json.dumps(chosen))
-        print("\n".join(pending(args.modules, chosen)))
+        print("\n".join(pending(args.modules, chosen, args.retest)))
     else:
         report(args)
 

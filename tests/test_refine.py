@@ -497,3 +497,33 @@ def test_a_part_grows_at_most_64_rings_per_sweep_however_large_the_reach():
     assert moved.size == 63 and hops[moved].max() == 63
     full = refine(X, F, start, graph=g, reach=100.0)
     np.testing.assert_array_equal(full.labels, (cx >= 90).astype(np.int64))
+
+
+def _turning(P, x0, degrees):
+    """Frames of ``P`` with the points past ``x = x0`` turning about z by ``degrees`` (one per frame)."""
+    out = np.repeat(P[None], len(degrees), axis=0)
+    on = P[:, 0] > x0
+    for t, a in enumerate(np.deg2rad(degrees)):
+        R = np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        out[t, on] = (P[on] - [x0, 0.0, 0.0]) @ R + [x0, 0.0, 0.0]
+    return out
+
+
+def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move():
+    """Three mesh components, parts taken largest first: part 0 alone on a still 10 x 10 grid (no
+    face it could take), parts 1 and 2 on a 20 x 2 grid already cut at its joint (nothing to
+    gain), and the smallest, parts 3 and 4 on a 10 x 1 strip turning past x = 5 but cut at x = 2.
+    The sweep still reaches parts 3 and 4: their cut moves onto x = 5, the others keep theirs."""
+    from test_feature_search import _grid
+
+    degrees = [0.0, 20.0, 40.0]
+    VA, FA, _, _ = _grid(10, 10)
+    VB, FB, bx, _ = _grid(20, 2)
+    VC, FC, cx, _ = _grid(10, 1)
+    X = np.concatenate([np.repeat(VA[None], 3, axis=0), _turning(VB, 10.0, degrees) + [0.0, 50.0, 0.0],
+                        _turning(VC, 5.0, degrees) + [0.0, 100.0, 0.0]], axis=1)
+    F = np.vstack([FA, FB + len(VA), FC + len(VA) + len(VB)])
+    start = np.concatenate([np.zeros(len(FA), dtype=np.int64), np.where(bx < 10, 1, 2), np.where(cx < 2, 3, 4)])
+    r = refine(X, F, start)
+    expected = np.concatenate([start[:len(FA) + len(FB)], np.where(cx < 5, 3, 4)])
+    np.testing.assert_array_equal(r.labels, expected)
