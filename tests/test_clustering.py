@@ -402,8 +402,8 @@ def test_a_component_without_a_feature_face_leaves_the_others_alone(bar, caplog)
 def test_splits_over_several_rounds_count_every_new_part(features, feature_part, rounds):
     """Scattered features on a 12 x 12 grid (geodesic weights): partitions fall apart in one round
     and again after the re-run of Eq. 7 ("rounds" split rounds). Each split adds one partition
-    per extra piece, so the parts are numbered 0 .. K0 + splits - 1, each one connected patch
-    holding features of a single initial partition."""
+    per extra piece, so there are K0 + splits parts, each one connected patch holding features of
+    a single initial partition."""
     from test_feature_search import _grid
 
     V, F, _, _ = _grid(12, 12)
@@ -415,10 +415,13 @@ def test_splits_over_several_rounds_count_every_new_part(features, feature_part,
 
 
 def _assert_connected_parts_each_with_features_of_one_partition(g, labels, features, feature_part, k):
-    np.testing.assert_array_equal(np.unique(labels), np.arange(k))
+    """``k`` parts (labels are not renumbered: their values may have gaps), each one connected
+    patch holding features of one initial partition only."""
+    parts = np.unique(labels)
+    assert len(parts) == k
     n_pieces, _ = g.label_components(labels)
     assert n_pieces == k
-    for lab in range(k):
+    for lab in parts:
         assert len({p for f, p in zip(features, feature_part) if labels[f] == lab}) == 1, lab
 
 
