@@ -1,4 +1,4 @@
-"""glibc's malloc thresholds fixed at their adaptive ceilings for a process that is ours (the CLI, a batch worker).
+"""Memory policy of a process that is ours (the CLI, a batch worker): glibc's malloc thresholds at their ceilings, no huge pages for numpy.
 
 A run allocates and frees thousands of temporaries of 0.1-30 MB (per-frame gradients, moment
 tables, cost blocks). glibc serves a request above ``M_MMAP_THRESHOLD`` (128 KiB at start) with
@@ -12,6 +12,13 @@ and 0.1-0.3 s less system time on the shared 2-core machine while the kernel had
 huge pages to spare; when it has (numpy asks for them above 4 MiB) both take ~42k and the gain
 is small. Blocks above 32 MiB (large meshes' arrays) are still mapped and unmapped as before:
 peak memory grows by at most the kept heap (horse-gallop 180 -> 204 MB, 1.08M faces unchanged).
+
+numpy's transparent huge pages are switched off too (:func:`numpy_hugepages_off`): numpy asks
+the kernel for 2 MiB pages (``madvise(MADV_HUGEPAGE)``) on every array above 4 MiB, and on this
+project's VMs a fresh huge page is what the kernel (and the host below it) is slowest to hand out.
+Measured on the 1.08M-face horse (49 frames, the shared 2-core VM, alternating runs): 40.5 and
+43.6 s end to end with numpy's huge pages off against 67.1 and 72.1 s with them on, system time
+4-8 s against 31-33 s; reading the 635 MB ``.npz`` alone 1.0 s every time against 0.8-4.8 s.
 
 Library code never calls this: the allocator belongs to whoever owns the process.
 """
@@ -35,10 +42,12 @@ TRIM_THRESHOLD = 2 * MMAP_THRESHOLD
 def tune_allocator() -> bool:
     """Fix glibc's mmap and trim thresholds at their adaptive ceilings; True if applied.
 
-    Returns False (and changes nothing) where the C library is not glibc or has no ``mallopt``.
+    On Linux numpy's huge pages are switched off first (:func:`numpy_hugepages_off`). Returns
+    False (and changes no threshold) where the C library is not glibc or has no ``mallopt``.
     """
     if not sys.platform.startswith("linux"):
         return False
+    numpy_hugepages_off()
     import ctypes
 
     try:
@@ -53,3 +62,14 @@ def tune_allocator() -> bool:
     ok = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     log.debug("malloc thresholds %s (mmap %d, trim %d)", "set" if ok else "refused", MMAP_THRESHOLD, TRIM_THRESHOLD)
     return ok
+
+
+def numpy_hugepages_off() -> bool:
+    """Stop numpy asking for transparent huge pages for its arrays; True if numpy had been asking.
+
+    The same switch as ``NUMPY_MADVISE_HUGEPAGE=0`` in the environment, which numpy reads only
+    when it is imported (here it usually already is).
+    """
+    from numpy._core import multiarray
+
+    return bool(multiarray._set_madvise_hugepage(False))

@@ -44,3 +44,31 @@ def test_tune_allocator_is_applied_on_this_platform():
     # CI and the bench run on Linux with glibc, where it must take effect.
     assert sys.platform.startswith("linux")
     assert tune_allocator() is True
+
+
+def test_tune_allocator_switches_numpy_huge_pages_off():
+    probe = (
+        "from numpy._core import multiarray\n"
+        "from pipeline.allocator import tune_allocator\n"
+        "multiarray._set_madvise_hugepage(True)\n"
+        "tune_allocator()\n"
+        "print(multiarray._set_madvise_hugepage(True))\n"  # the state tune_allocator left
+    )
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_the_command_line_process_runs_without_numpy_huge_pages(tmp_path):
+    # The CLI's main() applies the policy before any command runs (here: a command that fails fast).
+    probe = (
+        "import sys\n"
+        "from numpy._core import multiarray\n"
+        "from pipeline import cli\n"
+        "multiarray._set_madvise_hugepage(True)\n"
+        f"sys.argv = ['nearrigid', 'info', {str(tmp_path / 'missing.obj')!r}]\n"
+        "code = cli.main()\n"
+        "print(code, multiarray._set_madvise_hugepage(True))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True)
+    code, state = out.stdout.split()
+    assert code == "2" and state == "False", out.stdout + out.stderr
