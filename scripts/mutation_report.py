@@ -244,20 +244,21 @@ def report(args) -> None:
     lines = ["# Mutation testing of the core modules of nearrigid/ (mutmut 3, fast tests)", "",
              f"Last command: `{command}`; wall time {args.seconds} s on a shared 2-core machine; mutmut exit "
              f"code {args.rc}" + (" (cut by the timeout: partial)" if args.rc in (124, 130) else "") + ".", "",
-             "Score: killed / (killed + survived); *excl. equivalent*: the same without the survivors shown "
-             "equivalent (scripts/mutation_verdicts.tsv, reasons in the notes below). Timeouts (the mutant's "
-             "tests ran past mutmut's CPU limit: an endless loop, or a slow equivalent) are counted apart, "
-             "never as killed.", "",
+             "Score (mutmut's raw verdicts): killed / (killed + survived). Timeouts (the mutant's tests ran past "
+             "mutmut's CPU limit: an endless loop, or on this shared machine a slow survivor) are never counted "
+             "as killed: *timeouts as survivors* counts them as surviving, killed / (killed + survived + "
+             "timeout). *excl. equivalent*: the raw score without the survivors shown equivalent "
+             "(scripts/mutation_verdicts.tsv; the review of the timeouts is in the notes below).", "",
              "| module | mutants | killed | survived | equivalent | reviewed, not killed | unreviewed | timeout "
-             "| not run | no test | score | excl. equivalent |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| not run | no test | score | timeouts as survivors | excl. equivalent |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for module, r in sorted(rows.items()):
         k, s, e = r["killed"], r["survived"], r["equivalent"]
         other = sum(v for key, v in r.items() if key.startswith("exit "))
         total = sum(v for key, v in r.items() if key not in ("equivalent", "not killed", "unreviewed"))
         lines.append(f"| {module} | {total} | {k} | {s} | {e} | {r['not killed']} | {r['unreviewed']} | "
                      f"{r['timeout'] + other} | {r['not run']} | {r['no tests']} | {_pct(k, k + s)} | "
-                     f"{_pct(k, k + s - e)} |")
+                     f"{_pct(k, k + s + r['timeout'] + other)} | {_pct(k, k + s - e)} |")
     if chosen is not None:
         lines += ["", f"## Sample: {args.sample_size} mutants per module, seed {args.seed}", "",
                   "Estimates of the full pass's scores from a seeded random sample, with 95 % Wilson "

@@ -509,11 +509,14 @@ def _turning(P, x0, degrees):
     return out
 
 
-def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move():
+@pytest.mark.parametrize("corner_part", [False, True])
+def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move(corner_part):
     """Three mesh components, parts taken largest first: part 0 alone on a still 10 x 10 grid (no
-    face it could take), parts 1 and 2 on a 20 x 2 grid already cut at its joint (nothing to
-    gain), and the smallest, parts 3 and 4 on a 10 x 1 strip turning past x = 5 but cut at x = 2.
-    The sweep still reaches parts 3 and 4: their cut moves onto x = 5, the others keep theirs."""
+    face it could take; or, with ``corner_part``, a part 5 on one corner cell that part 0 would
+    swallow whole, a move refused since no part may be lost), parts 1 and 2 on a 20 x 2 grid
+    already cut at its joint (nothing to gain), and the smallest, parts 3 and 4 on a 10 x 1 strip
+    turning past x = 5 but cut at x = 2. The sweep still reaches parts 3 and 4: their cut moves
+    onto x = 5, the others keep theirs."""
     from test_feature_search import _grid
 
     degrees = [0.0, 20.0, 40.0]
@@ -524,6 +527,10 @@ def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move():
                         _turning(VC, 5.0, degrees) + [0.0, 100.0, 0.0]], axis=1)
     F = np.vstack([FA, FB + len(VA), FC + len(VA) + len(VB)])
     start = np.concatenate([np.zeros(len(FA), dtype=np.int64), np.where(bx < 10, 1, 2), np.where(cx < 2, 3, 4)])
+    if corner_part:
+        start[[0, len(FA) // 2]] = 5  # both triangles of cell (0, 0)
+    start = nearrigid._validate.compact_labels(start)  # refine numbers parts by first face
+    left, right = start[len(FA) + len(FB) + np.flatnonzero(cx == 0)[0]], start[-1]
     r = refine(X, F, start)
-    expected = np.concatenate([start[:len(FA) + len(FB)], np.where(cx < 5, 3, 4)])
+    expected = np.concatenate([start[:len(FA) + len(FB)], np.where(cx < 5, left, right)])
     np.testing.assert_array_equal(r.labels, expected)
