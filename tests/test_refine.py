@@ -534,3 +534,22 @@ def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move(corner_part):
     r = refine(X, F, start)
     expected = np.concatenate([start[:len(FA) + len(FB)], np.where(cx < 5, left, right)])
     np.testing.assert_array_equal(r.labels, expected)
+
+
+def test_a_part_on_two_mesh_components_keeps_the_part_count():
+    """Part 1 covers a 10 x 2 grid's right side (turning past x = 5, cut at x = 3) and a still
+    2 x 2 grid of its own. A move that needs the islands merged would hand that second grid a
+    fresh label (an orphaned component): refused, so the result keeps exactly the two parts,
+    the small grid in part 1, and the energy never rises."""
+    from test_feature_search import _grid
+
+    degrees = [0.0, 20.0, 40.0]
+    VX, FX, cx, _ = _grid(10, 2)
+    VY, FY, _, _ = _grid(2, 2)
+    X = np.concatenate([_turning(VX, 5.0, degrees), np.repeat(VY[None], 3, axis=0) + [0.0, 50.0, 0.0]], axis=1)
+    F = np.vstack([FX, FY + len(VX)])
+    start = np.concatenate([np.where(cx < 3, 0, 1), np.ones(len(FY), dtype=np.int64)])
+    r = refine(X, F, start)
+    np.testing.assert_array_equal(np.unique(r.labels), [0, 1])
+    assert np.all(r.labels[len(FX):] == 1)
+    assert np.all(np.diff(r.energy) <= 0)
