@@ -553,3 +553,128 @@ def test_a_part_on_two_mesh_components_keeps_the_part_count():
     np.testing.assert_array_equal(np.unique(r.labels), [0, 1])
     assert np.all(r.labels[len(FX):] == 1)
     assert np.all(np.diff(r.energy) <= 0)
+
+
+def _cells(V, F, nx, ny):
+    """Cell ``(i, j)`` of every face of a :func:`_grid` (``i`` along x), from the face numbering."""
+    cell = np.arange(len(F)) // 2
+    return cell // ny, cell % ny
+
+
+def test_one_sweep_expands_the_parts_largest_area_first():
+    """Three parts on a 7 x 2 grid with columns of widths 3, 3 | 1 | 0.5 x 4: part 0 (area 12,
+    8 faces), part 2 (the middle column, area 2, 4 faces) and part 1 (area 4, 16 faces). The top
+    cell of the middle column costs nothing under parts 0 and 1 and is dear under its own part:
+    whichever of 0 and 1 expands first takes it, and the other then has nothing to gain. Taken
+    largest area first, part 0 gets it (part 1 first if the order were by face count, or smallest
+    first). With no boundary term the two outcomes have exactly the same energy: the order
+    decides, and it is the documented one."""
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(7, 2)
+    xs = np.array([0.0, 3.0, 6.0, 7.0, 7.5, 8.0, 8.5, 9.0])
+    V[:, 0] = xs[V[:, 0].astype(np.int64)]
+    g = nearrigid.dual_graph(V, F)
+    i, j = _cells(V, F, 7, 2)
+    labels = np.where(i < 2, 0, np.where(i == 2, 2, 1))
+    area = np.bincount(labels, weights=g.face_area)
+    np.testing.assert_allclose(area, [12.0, 4.0, 2.0], rtol=1e-12)
+    assert np.bincount(labels).tolist() == [8, 16, 4]
+    top = (i == 2) & (j == 1)
+    cost = np.where(labels[:, None] == np.arange(3), 0.0, 5.0)
+    cost[top] = [0.0, 0.0, 5.0]
+    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.zeros(g.n_edges))
+    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
+    want = np.where(top, 0, labels)
+    np.testing.assert_array_equal(out[ng.node], want)
+    assert moves == 1
+
+
+def test_a_move_that_would_hand_a_fixed_patch_to_a_neighbour_is_refused_and_the_sweep_goes_on():
+    """A 19 x 1 strip (a path of faces): part 0 on cells 0-6, its cell 6 fixed (outside the band),
+    part 1 on cells 7-11, parts 2 and 3 on cells 12-14 and 15-18. Cell 5, between part 0's fixed
+    cell and the rest of it, is cheap for part 1: part 1's expansion takes it, and made connected
+    the move leaves cell 5 in part 0 and hands the fixed cell 6 to part 1 (its boundary with part
+    1 weighs most, so the energy would fall). Fixed faces keep their part: the move is refused,
+    and the sweep goes on to part 3, which takes the misplaced cell 15 of part 2."""
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(19, 1)
+    g = nearrigid.dual_graph(V, F)
+    i, _ = _cells(V, F, 19, 1)
+    labels = np.select([i < 7, i < 12, i < 15], [0, 1, 3], 2)
+    active = i != 6
+    cost_of = np.where(labels[:, None] == np.arange(4), 0.0, 5.0)
+    cost_of[i == 5] = [5.0, 0.0, 5.0, 5.0]
+    cost_of[i == 15] = [5.0, 5.0, 5.0, 0.0]
+    weight = np.full(g.n_edges, 0.01)
+    li, lj = i[g.pairs[:, 0]], i[g.pairs[:, 1]]
+    weight[(np.minimum(li, lj) == 6) & (np.maximum(li, lj) == 7)] = 1.0
+    ng = refine_module._NodeGraph(g, labels, active, weight)
+    assert ng.n_active == len(F) - 2 and ng.n_nodes == ng.n_active + 1  # the fixed cell is one node
+    cost = cost_of[ng.active_faces]
+    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 4, 64, 3, keep_all=True)
+    want = np.where(i == 15, 3, labels)
+    np.testing.assert_array_equal(out[ng.node], want)
+    assert moves == 1
+
+
+def test_a_part_in_pieces_is_made_connected_with_the_first_move_that_needs_its_islands_merged():
+    """A 10 x 5 grid: part 0 on x < 5, part 1 on x > 5, and part 2 two islands inside part 0 (two
+    cells and one cell). Part 0 gains on a hook of part 1 next to it (cells of column 5 below the
+    top, and of column 6 in the top two rows); the top cell of column 5, cut off from part 1 by it,
+    costs a little more in part 0, so the expansion leaves it and the move must be made connected.
+    Part 2 is in pieces, so the islands are merged on the whole mesh: the corner cell joins part
+    0, and so does part 2's smaller island (it costs a little more there too, still a gain)."""
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(10, 5)
+    g = nearrigid.dual_graph(V, F)
+    i, j = _cells(V, F, 10, 5)
+    labels = (i >= 5).astype(np.int64)
+    big = (i >= 1) & (i <= 2) & (j == 1)
+    small = (i == 1) & (j == 3)
+    labels[big | small] = 2
+    hook = ((i == 5) & (j < 4)) | ((i == 6) & (j >= 3))
+    corner = (i == 5) & (j == 4)
+    cost = np.where(labels[:, None] == np.arange(3), 0.0, 5.0)
+    cost[hook] = [0.0, 5.0, 5.0]
+    cost[corner] = [1.0, 0.0, 5.0]
+    cost[big | small] = [0.5, 5.0, 0.0]
+    assert g.label_components(labels)[0] == 4
+    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    before = refine_module._node_energy(ng, ng.node_label, cost)
+    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
+    want = labels.copy()
+    want[hook | corner | small] = 0
+    np.testing.assert_array_equal(out[ng.node], want)
+    assert moves == 1
+    assert g.label_components(out[ng.node])[0] == 3
+    assert refine_module._node_energy(ng, out, cost) < before
+
+
+@pytest.mark.parametrize("scale", [1e6, 0.0])
+def test_a_move_is_taken_only_if_it_gains_more_than_the_relative_round_off_guard(scale):
+    """``REFINE_RTOL * max(|E|, 1)``: one face of part 1 is cheaper in part 0 by ``gain``. At
+    ``|E|`` about 1e6 (one face of part 0 costing that much anywhere) the guard is 1e-6: a gain of
+    1e-9 is not taken, 2e-6 is. At ``|E| < 1`` the guard is 1e-12 itself: 1.5e-12 is taken,
+    0.5e-12 is not."""
+    from nearrigid.constants import REFINE_RTOL
+
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(4, 1)
+    g = nearrigid.dual_graph(V, F)
+    i, _ = _cells(V, F, 4, 1)
+    labels = (i >= 2).astype(np.int64)
+    cross = g.pairs[labels[g.pairs[:, 0]] != labels[g.pairs[:, 1]]]
+    assert len(cross) == 1
+    f = cross[0, 1] if labels[cross[0, 1]] == 1 else cross[0, 0]
+    guard = REFINE_RTOL * max(scale, 1.0)
+    for gain, taken in ((0.5 * guard if scale == 0 else 1e-3 * guard, False), (1.5 * guard if scale == 0 else 2.0 * guard, True)):
+        cost = np.where(labels[:, None] == np.arange(2), 0.0, 5.0)
+        cost[f] = [0.25 - gain, 0.25]
+        cost[0] = [scale, 2.0 * scale + 5.0]
+        ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.zeros(g.n_edges))
+        out, moves = refine_module._sweeps(ng, ng.node_label, cost, 2, 64, 3, keep_all=True)
+        want = labels.copy()
+        if taken:
+            want[f] = 0
+        np.testing.assert_array_equal(out[ng.node], want, err_msg=f"gain {gain:.3g} at |E| {scale:.3g}")
+        assert moves == int(taken)
