@@ -349,3 +349,87 @@ def test_swap_energy_weighs_faces_as_asked_and_keeps_the_rest(quadruped):
     for bad in (-given, np.full(len(F), np.nan), given[:-1]):
         with pytest.raises(nearrigid.InputError, match="swap_weight"):
             sm._swap_energy(en, D, bad, opts)
+
+
+def _tee():
+    """A T of one flat part: a bar 20 x 1 of large triangles (area 0.5) and, from its middle, a
+    stem 0.1 x 3 of 1500 tiny ones (area 2e-4): 95 % of the faces hold 1.5 % of the area."""
+    xs = np.concatenate([np.arange(0.0, 10.0), [9.95], 9.95 + 0.02 * np.arange(1, 6), np.arange(11.0, 21.0)])
+    ys = np.concatenate([[0.0], 1.0 + 0.02 * np.arange(151)])
+    nx, ny = len(xs) - 1, len(ys) - 1
+    x, y = np.meshgrid(xs, ys, indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    ci, cj = (c.ravel() for c in np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"))
+    keep = (cj == 0) | ((xs[ci] > 9.9) & (xs[ci + 1] < 10.1))
+    v = ci[keep] * (ny + 1) + cj[keep]
+    F = np.stack([np.stack([v, v + ny + 1, v + ny + 2], 1), np.stack([v, v + ny + 2, v + 1], 1)], 1).reshape(-1, 3)
+    used, F = np.unique(F, return_inverse=True)
+    return V[used], F.reshape(-1, 3)
+
+
+def test_split_start_is_across_the_area_weighted_long_axis_whatever_the_face_sizes():
+    """The T moves rigidly: nothing to gain from two motions, so the split offered is the start's,
+    halves by area across the axis of the part's area-weighted spread, the bar's (x). Weighing
+    faces by count (or by the inverse of their area) would make it the stem's axis (y)."""
+    V, F = _tee()
+    a = np.deg2rad([0.0, 10.0, 25.0, 40.0])
+    X = np.stack([V @ np.array([[np.cos(t), np.sin(t), 0], [-np.sin(t), np.cos(t), 0], [0, 0, 1]]) + [t, 2 * t, 0] for t in a])
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    L = np.zeros(len(F), dtype=np.int64)
+    assert np.count_nonzero(g.face_area < 1e-3) > 0.9 * len(F)
+    s = sm._split(en, L, 0, float(sm._part_data(en, L, 1)[0]))
+    assert s is not None
+    _, faces, side = s
+    np.testing.assert_array_equal(faces, np.arange(len(F)))
+    x, area = V[F].mean(axis=1)[:, 0], g.face_area
+    lo, hi = (0, 1) if x[side == 0].mean() < x[side == 1].mean() else (1, 0)
+    assert x[side == lo].max() < 10.0 < x[side == hi].min()
+    np.testing.assert_allclose(area[side == 0].sum(), 0.5 * area.sum(), rtol=1e-9)
+
+
+def _bent(V, x0, degrees):
+    """Frames of ``V`` with the points past ``x = x0`` turning about z by ``degrees`` per frame."""
+    out = []
+    for a in np.deg2rad(degrees):
+        R = np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        P = V.copy()
+        on = P[:, 0] > x0
+        P[on] = (P[on] - [x0, 0.0, 0.0]) @ R + [x0, 0.0, 0.0]
+        out.append(P)
+    return np.stack(out)
+
+
+def test_when_no_part_of_the_first_candidates_can_split_the_best_of_the_next_ones_is_taken():
+    """Eight parts, each a mesh component: four single triangles stretched to half again their
+    width (the largest data terms, none can be split), then a 10 x 1 strip stretched uniformly
+    (data 0.76, its best split gains 0.50), strips bent at their middle by 6.5, 3 and 2 degrees
+    a frame (data 0.70, 0.14, 0.06; the first split gains 0.62). The split is the best of all:
+    the bent strip's, not that of the first part after the unsplittable ones."""
+    T = 4
+    tri = np.array([[0.0, 0, 0], [4.0, 0, 0], [0.0, 4.0, 0]])
+    x, y = np.meshgrid(np.arange(11.0), np.arange(2.0), indexing="ij")
+    VS = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    v = np.arange(10) * 2
+    FS = np.stack([np.stack([v, v + 2, v + 3], 1), np.stack([v, v + 3, v + 1], 1)], 1).reshape(-1, 3)
+    pieces = [(np.stack([tri * [1 + 0.5 * t, 1, 1] for t in range(T)]) + [0.0, 10.0 * k, 0], np.array([[0, 1, 2]])) for k in range(4)]
+    pieces.append((np.stack([VS * [1 + 0.035 * t, 1, 1] for t in range(T)]) + [20.0, 0, 0], FS))
+    for k, deg in enumerate([6.5, 3.0, 2.0]):
+        pieces.append((_bent(VS, 5.0, deg * np.arange(T)) + [20.0, 10.0 * (k + 1), 0], FS))
+    start = np.cumsum([0] + [p[0].shape[1] for p in pieces])
+    X = np.concatenate([p[0] for p in pieces], axis=1)
+    F = np.vstack([p[1] + s for p, s in zip(pieces, start)])
+    L = np.repeat(np.arange(8), [len(p[1]) for p in pieces])
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    data = sm._part_data(en, L, 8)
+    order = np.argsort(-data)
+    assert set(order[:SPLIT_CANDIDATES].tolist()) == {0, 1, 2, 3}
+    splits = [sm._split(en, L, k, float(data[k])) for k in range(8)]
+    assert all(s is None for s in splits[:4]) and all(s is not None for s in splits[4:])
+    assert order[SPLIT_CANDIDATES] == 4 and splits[5][0] > splits[4][0]  # not the first one tried
+    got = sm._best_split(en, L, 8, {})
+    assert got is not None
+    np.testing.assert_array_equal(got[1], np.flatnonzero(L == 5))
+    assert got[0] == splits[5][0]
+    np.testing.assert_array_equal(got[2], splits[5][2])
