@@ -63,14 +63,28 @@ class DualGraph:
     def components(self, mask=None) -> tuple[int, np.ndarray]:
         """Connected components of the faces (optionally of the dual edges with ``mask`` True)."""
         pairs = self.pairs if mask is None else self.pairs[np.asarray(mask, dtype=bool)]
-        # One direction per edge is enough: directed=False joins both ways.
-        A = sp.csr_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(self.n_faces, self.n_faces))
-        return connected_components(A, directed=False)
+        return graph_components(self.n_faces, pairs[:, 0], pairs[:, 1])
 
     def label_components(self, labels) -> tuple[int, np.ndarray]:
         """Components of faces joined only across dual edges whose two faces share a label."""
         labels = np.asarray(labels)
         return self.components(labels[self.pairs[:, 0]] == labels[self.pairs[:, 1]])
+
+
+def graph_components(n: int, i, j) -> tuple[int, np.ndarray]:
+    """``scipy.sparse.csgraph.connected_components(directed=False)`` of ``n`` nodes joined by the edges ``(i[e], j[e])``.
+
+    The same count and labels (components numbered in the order of their lowest node), without
+    the COO conversion and index-type checks of building the matrix from ``(data, (i, j))``: the
+    searches ask for the components of small graphs thousands of times, where that overhead was
+    most of the work. One direction per edge is enough (``directed=False`` joins both ways).
+    """
+    i = np.asarray(i)
+    order = np.argsort(i, kind="stable")
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    np.cumsum(np.bincount(i, minlength=n), out=indptr[1:])
+    A = sp.csr_matrix((np.ones(len(order)), np.asarray(j, dtype=np.int32)[order], indptr), shape=(n, n))
+    return connected_components(A, directed=False)
 
 
 def dual_graph(V, F) -> DualGraph:

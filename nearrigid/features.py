@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import breadth_first_order, connected_components
+from scipy.sparse.csgraph import breadth_first_order
 
 from .constants import BAND_THICKNESS, HARMONIC_KEEP, MAX_REGION_TRIES, RIGID_SLACK, STOP_PATIENCE
-from .dual_graph import DualGraph
+from .dual_graph import DualGraph, graph_components
 from .paths import multi_source_distance
 from .rotations import closest_rotation
 
@@ -99,11 +99,17 @@ def influence_region(V, F, component_faces, p: int, in_A, usable) -> np.ndarray:
 
 
 def _free_components(adjacency: sp.csr_matrix, blocked) -> np.ndarray:
-    """Connected patch of every unblocked face (edge adjacency), ``-1`` on blocked faces."""
-    free = np.flatnonzero(~blocked)
-    label = np.full(len(blocked), -1, dtype=np.int64)
-    if free.size:
-        _, label[free] = connected_components(adjacency[free][:, free], directed=False)
+    """Connected patch of every unblocked face (edge adjacency), ``-1`` on blocked faces.
+
+    Patches are told apart, not ordered: their numbers are those of the components of the
+    adjacency's edges between unblocked faces (a blocked face alone in its own).
+    """
+    free = ~np.asarray(blocked, dtype=bool)
+    C = adjacency.tocoo()
+    e = free[C.row] & free[C.col]
+    _, label = graph_components(len(free), C.row[e], C.col[e])
+    label = label.astype(np.int64)
+    label[~free] = -1
     return label
 
 
@@ -164,9 +170,28 @@ def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma, core_radius
     if p not in keep:
         keep = np.append(keep, p)
     keep = np.sort(keep)
-    sub = adjacency[keep][:, keep]
     local = int(np.searchsorted(keep, p))
-    return keep[breadth_first_order(sub, local, directed=False, return_predecessors=False)]
+    return keep[breadth_first_order(_sub_adjacency(adjacency, keep), local, directed=True, return_predecessors=False)]
+
+
+def _sub_adjacency(adjacency: sp.csr_matrix, keep) -> sp.csr_matrix:
+    """``adjacency[keep][:, keep]`` for sorted unique ``keep``, from ``keep``'s rows only.
+
+    The same matrix (entries in the same order), without scipy's two fancy-indexing passes. The
+    adjacency is symmetric, so a directed breadth-first search on it visits the nodes in the
+    order of an undirected one, without the transpose scipy builds for that.
+    """
+    k = len(keep)
+    start = adjacency.indptr[keep]
+    count = adjacency.indptr[keep + 1] - start
+    at = np.repeat(start - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+    loc = np.full(adjacency.shape[0], -1, dtype=np.int64)
+    loc[keep] = np.arange(k)
+    cols = loc[adjacency.indices[at]]
+    ok = cols >= 0
+    indptr = np.zeros(k + 1, dtype=np.int32)
+    np.cumsum(np.bincount(np.repeat(np.arange(k), count)[ok], minlength=k), out=indptr[1:])
+    return sp.csr_matrix((adjacency.data[at[ok]], cols[ok].astype(np.int32), indptr), shape=(k, k))
 
 
 def extract_features(

@@ -21,7 +21,7 @@ from . import _validate
 from .boundary import deformation_weight
 from .clustering import merge_islands
 from .constants import REFINE_ALPHA, REFINE_LAMBDA, REFINE_MAX_ITERATIONS, REFINE_MAX_SWEEPS, REFINE_REACH, REFINE_RTOL
-from .dual_graph import DualGraph, dual_graph, robust_mean
+from .dual_graph import DualGraph, dual_graph, graph_components, robust_mean
 from .rigidity import bbox_diagonal, fit_weighted_rigid_motions
 from .rotations import closest_rotation
 
@@ -503,16 +503,13 @@ def _expansion(ng: _NodeGraph, labels, cost, alpha: int, nodes):
 
 def _connected(ng: _NodeGraph, labels, which) -> bool:
     """True if each of the labels ``which`` is one connected patch of the node graph."""
-    from scipy.sparse.csgraph import connected_components
-
     sel = np.isin(labels, which)
     idx = np.flatnonzero(sel)
     loc = np.full(ng.n_nodes, -1, dtype=np.int64)
     loc[idx] = np.arange(len(idx))
     p, q = ng.pairs[:, 0], ng.pairs[:, 1]
     e = sel[p] & sel[q] & (labels[p] == labels[q])
-    A = sp.csr_matrix((np.ones(int(e.sum())), (loc[p[e]], loc[q[e]])), shape=(len(idx), len(idx)))
-    n_comp, _ = connected_components(A, directed=False)
+    n_comp, _ = graph_components(len(idx), loc[p[e]], loc[q[e]])
     return n_comp == len(np.unique(labels[idx]))
 
 

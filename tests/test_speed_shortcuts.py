@@ -1,0 +1,70 @@
+"""The shortcuts the default run takes instead of scipy's general paths give scipy's answers exactly."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+from nearrigid import dual_graph
+from nearrigid.dual_graph import graph_components
+from nearrigid.features import _free_components, _sub_adjacency
+from nearrigid.synthetic import articulated_animation
+
+
+@pytest.fixture(scope="module")
+def creature_graph():
+    a = articulated_animation("quadruped", n_frames=3, target_faces=1500, seed=2)
+    return dual_graph(a.frames[0], a.faces)
+
+
+def test_graph_components_equal_scipys_count_and_numbering():
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        n = int(rng.integers(1, 40))
+        e = int(rng.integers(0, 60))
+        # Unsorted ends, repeated edges, self-loops and isolated nodes.
+        i, j = rng.integers(0, n, e), rng.integers(0, n, e)
+        want = connected_components(sp.csr_matrix((np.ones(e), (i, j)), shape=(n, n)), directed=False)
+        got = graph_components(n, i, j)
+        assert got[0] == want[0]
+        np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_dual_graph_components_of_labels_equal_scipys(creature_graph):
+    g = creature_graph
+    labels = np.random.default_rng(0).integers(0, 4, g.n_faces)
+    p = g.pairs[labels[g.pairs[:, 0]] == labels[g.pairs[:, 1]]]
+    want = connected_components(sp.csr_matrix((np.ones(len(p)), (p[:, 0], p[:, 1])), shape=(g.n_faces,) * 2), directed=False)
+    got = g.label_components(labels)
+    assert got[0] == want[0] > 4
+    np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_sub_adjacency_is_the_sliced_matrix_and_its_search_order(creature_graph):
+    A = creature_graph.matrix(1.0)
+    rng = np.random.default_rng(3)
+    for size in (1, 7, 200, A.shape[0] // 2, A.shape[0]):
+        keep = np.unique(rng.choice(A.shape[0], size, replace=False))
+        want, got = A[keep][:, keep], _sub_adjacency(A, keep)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got.indptr, want.indptr)
+        np.testing.assert_array_equal(got.indices, want.indices)
+        np.testing.assert_array_equal(got.data, want.data)
+        start = int(rng.integers(len(keep)))
+        np.testing.assert_array_equal(breadth_first_order(got, start, directed=True, return_predecessors=False),
+                                      breadth_first_order(want, start, directed=False, return_predecessors=False))
+
+
+def test_free_components_are_the_patches_of_the_unblocked_faces(creature_graph):
+    A = creature_graph.matrix(1.0)
+    rng = np.random.default_rng(5)
+    for frac in (0.0, 0.3, 0.7, 1.0):
+        blocked = rng.random(A.shape[0]) < frac
+        free = np.flatnonzero(~blocked)
+        got = _free_components(A, blocked)
+        np.testing.assert_array_equal(got < 0, blocked)
+        if free.size:
+            _, want = connected_components(A[free][:, free], directed=False)
+            # The same partition of the free faces (numbers may differ): a bijection of patch ids.
+            pairs = np.unique(np.stack([want, got[free]], axis=1), axis=0)
+            assert len(pairs) == len(np.unique(want)) == len(np.unique(got[free]))
