@@ -192,14 +192,12 @@ def merge_islands(graph: DualGraph, labels, keep=None) -> np.ndarray:
     labels = np.asarray(labels, dtype=np.int64).copy()
     area = graph.face_area
     i, j = graph.pairs[:, 0], graph.pairs[:, 1]
-    _, comp = graph.components()
+    comp = None  # the mesh's components, found only if some label is in pieces
     keep = np.asarray([] if keep is None else keep, dtype=np.int64)
     while True:
         n_piece, piece = graph.label_components(labels)
         piece_label = np.zeros(n_piece, dtype=np.int64)
         piece_label[piece] = labels
-        piece_comp = np.zeros(n_piece, dtype=np.int64)
-        piece_comp[piece] = comp
         score = np.bincount(piece, weights=area, minlength=n_piece)
         score = score / max(score.max(), np.finfo(np.float64).tiny)
         score[np.unique(piece[keep])] += 2.0
@@ -208,6 +206,10 @@ def merge_islands(graph: DualGraph, labels, keep=None) -> np.ndarray:
         main[order[np.r_[True, piece_label[order][1:] != piece_label[order][:-1]]]] = True
         if main.all():
             return labels
+        if comp is None:
+            _, comp = graph.components()
+        piece_comp = np.zeros(n_piece, dtype=np.int64)
+        piece_comp[piece] = comp
         # A mesh component with no main piece keeps its best piece under a fresh label.
         orphan = np.setdiff1d(np.unique(piece_comp), piece_comp[main])
         if orphan.size:

@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import breadth_first_order
+from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from .constants import BAND_THICKNESS, HARMONIC_KEEP, MAX_REGION_TRIES, RIGID_SLACK, STOP_PATIENCE
-from .dual_graph import DualGraph, graph_components
+from .dual_graph import DualGraph
 from .paths import multi_source_distance
 from .rotations import closest_rotation
 
@@ -73,10 +73,13 @@ def influence_region(V, F, component_faces, p: int, in_A, usable) -> np.ndarray:
         # No deformable face bounds this component: the field is 1 everywhere on it.
         return free
     solve_faces = comp[usable[comp]]
-    verts, Fs = np.unique(F[solve_faces], return_inverse=True)
-    Fs = Fs.reshape(-1, 3).astype(np.int64)
+    # np.unique(F[solve_faces], return_inverse=True) by marking: the same sorted vertices and local faces.
+    mark = np.zeros(len(V), dtype=bool)
+    mark[F[solve_faces]] = True
+    verts = np.flatnonzero(mark)
     local = np.full(len(V), -1, dtype=np.int64)
     local[verts] = np.arange(len(verts))
+    Fs = local[F[solve_faces]]
     one = np.unique(local[F[p]])
     zero = np.setdiff1d(np.unique(local[F[zero_faces]]), one)
     one, zero = one[one >= 0], zero[zero >= 0]
@@ -99,17 +102,11 @@ def influence_region(V, F, component_faces, p: int, in_A, usable) -> np.ndarray:
 
 
 def _free_components(adjacency: sp.csr_matrix, blocked) -> np.ndarray:
-    """Connected patch of every unblocked face (edge adjacency), ``-1`` on blocked faces.
-
-    Patches are told apart, not ordered: their numbers are those of the components of the
-    adjacency's edges between unblocked faces (a blocked face alone in its own).
-    """
-    free = ~np.asarray(blocked, dtype=bool)
-    C = adjacency.tocoo()
-    e = free[C.row] & free[C.col]
-    _, label = graph_components(len(free), C.row[e], C.col[e])
-    label = label.astype(np.int64)
-    label[~free] = -1
+    """Connected patch of every unblocked face (edge adjacency), ``-1`` on blocked faces."""
+    free = np.flatnonzero(~blocked)
+    label = np.full(len(blocked), -1, dtype=np.int64)
+    if free.size:
+        _, label[free] = connected_components(_sub_adjacency(adjacency, free), directed=False)
     return label
 
 

@@ -80,6 +80,22 @@ def _times_p(S, P) -> sp.csr_matrix:
                          shape=(3 * S.shape[0], S.shape[1]))
 
 
+def _one_hot(rows, cols, shape) -> sp.csc_matrix:
+    """``shape`` matrix with a 1 at ``(rows[c], cols[c])``, ``cols`` strictly increasing: the part indicator of a labelling.
+
+    Built as CSC, one entry per listed column, without the COO conversion of ``(data, (rows, cols))``.
+    Its product with a dense ``X`` reads ``X``'s rows in order and adds them to their row of the
+    result in increasing column order, the order of the canonical CSR product: the same sums, bit
+    for bit (every weight is 1), at less cost on the moment tables (a few part rows stay in cache).
+    """
+    cols = np.asarray(cols)
+    index = np.int32 if max(shape) < np.iinfo(np.int32).max else np.int64  # scipy's own choice, without its checks
+    indptr = np.zeros(shape[1] + 1, dtype=index)
+    indptr[cols + 1] = 1
+    np.cumsum(indptr, out=indptr)
+    return sp.csc_matrix((np.ones(len(cols)), np.asarray(rows, dtype=index), indptr), shape=shape)
+
+
 class RigidEnergy:
     """The energy's fixed ingredients on one mesh: areas, scales, boundary weights, fits and costs.
 
@@ -212,9 +228,8 @@ class RigidEnergy:
         return M
 
     def part_moments(self, faces_idx, part, n_parts: int) -> np.ndarray:
-        """``(n_parts, 5 + 13 T)``: :attr:`face_moments` of ``faces_idx`` summed by ``part`` (needs the table)."""
-        S = sp.csr_matrix((np.ones(len(faces_idx)), (part, faces_idx)), shape=(n_parts, len(self.F)))
-        return np.asarray(S @ self.face_moments)
+        """``(n_parts, 5 + 13 T)``: :attr:`face_moments` of ``faces_idx`` (increasing) summed by ``part`` (needs the table)."""
+        return np.asarray(_one_hot(part, faces_idx, (n_parts, len(self.F))) @ self.face_moments)
 
     def fit_moments(self, M):
         """``(R, t, sq)`` of :func:`fit_weighted_rigid_motions` from summed moments ``M (K, 5 + 13 T)``.
@@ -357,9 +372,9 @@ class _ActiveMoments:
     def fit(self, active_labels):
         """``(R, t, sq)`` of :meth:`RigidEnergy.fit` for the labelling with ``active_labels`` on the active faces."""
         n, K, T = len(self.active_faces), self.K, self.en.T
-        S = sp.csr_matrix((np.ones(n), (active_labels, np.arange(n))), shape=(K, n))
         if self.corner is None:
-            return self.en.fit_moments(self.base + np.asarray(S @ self.rows))
+            return self.en.fit_moments(self.base + np.asarray(_one_hot(active_labels, np.arange(n), (K, n)) @ self.rows))
+        S = sp.csr_matrix((np.ones(n), (active_labels, np.arange(n))), shape=(K, n))
         S = S @ self.corner
         pq = (_times_p(S, self.P) @ self.Q).reshape(K, 3, T, 3).transpose(0, 2, 1, 3).reshape(K, -1)
         M = np.concatenate([np.asarray(S.sum(axis=1)), S @ self.P, (S @ self.PP)[:, None], S @ self.Q, S @ self.QQ, pq], axis=1)

@@ -594,9 +594,14 @@ def main(argv=None) -> int:
     clean-up); only ``__del__`` of objects left in reference cycles may not run, which Python
     does not promise at exit anyway. The process is ours then, so glibc's malloc thresholds are
     also fixed at their adaptive ceilings first (:func:`pipeline.allocator.tune_allocator`:
-    freed temporaries reused instead of faulted in again).
+    freed temporaries reused instead of faulted in again), and before that, before numpy is
+    imported, OpenBLAS's idle threads are told to sleep instead of spinning
+    (:func:`pipeline.blas_wait.blas_threads_sleep`).
     """
     if argv is None:
+        from .blas_wait import blas_threads_sleep
+
+        blas_threads_sleep()
         from .allocator import tune_allocator
 
         tune_allocator()

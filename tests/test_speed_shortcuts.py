@@ -61,10 +61,20 @@ def test_free_components_are_the_patches_of_the_unblocked_faces(creature_graph):
     for frac in (0.0, 0.3, 0.7, 1.0):
         blocked = rng.random(A.shape[0]) < frac
         free = np.flatnonzero(~blocked)
-        got = _free_components(A, blocked)
-        np.testing.assert_array_equal(got < 0, blocked)
+        want = np.full(A.shape[0], -1, dtype=np.int64)
         if free.size:
-            _, want = connected_components(A[free][:, free], directed=False)
-            # The same partition of the free faces (numbers may differ): a bijection of patch ids.
-            pairs = np.unique(np.stack([want, got[free]], axis=1), axis=0)
-            assert len(pairs) == len(np.unique(want)) == len(np.unique(got[free]))
+            _, want[free] = connected_components(A[free][:, free], directed=False)
+        np.testing.assert_array_equal(_free_components(A, blocked), want)
+
+
+def test_one_hot_products_equal_the_csr_products_bit_for_bit():
+    from nearrigid.refine import _one_hot
+
+    rng = np.random.default_rng(11)
+    for n, K in ((1, 1), (50, 3), (3000, 25)):
+        X = rng.standard_normal((n + 7, 9)) * 10.0 ** rng.integers(-8, 8, (n + 7, 1))
+        cols = np.sort(rng.choice(n + 7, n, replace=False))
+        rows = rng.integers(0, K, n)
+        want = sp.csr_matrix((np.ones(n), (rows, cols)), shape=(K, n + 7)) @ X
+        got = _one_hot(rows, cols, (K, n + 7)) @ X
+        assert np.array_equal(got, want)
