@@ -459,24 +459,26 @@ class _NodeGraph:
         return np.flatnonzero(touched)
 
 
-def _candidates(ng: _NodeGraph, labels, K: int, rings: int) -> list:
+def _candidates(ng: _NodeGraph, labels, K: int, rings: int, stale=None, previous=None) -> list:
     """Per label ``k < K``: the nodes (sorted) within ``rings`` dual rings of ``k``'s nodes.
 
     One breadth-first search per label (unit-weight Dijkstra stopped at ``rings``): the work is
-    the nodes each label reaches, not ``rings`` products over the whole graph.
+    the nodes each label reaches, not ``rings`` products over the whole graph. With ``previous``
+    (this function's answer for an earlier labelling) only the labels marked in ``stale (K,)
+    bool``, those whose nodes changed since, are searched again: the others' answers stand.
     """
     from scipy.sparse.csgraph import dijkstra
 
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(K + 1))
-    out = []
-    for k in range(K):
+    out = [None] * K if previous is None else list(previous)
+    for k in range(K) if previous is None else np.flatnonzero(stale).tolist():
         src = order[bounds[k]:bounds[k + 1]]
         if src.size == 0:
-            out.append(src)
+            out[k] = src
             continue
         d = dijkstra(ng.adjacency, directed=True, indices=src, min_only=True, limit=rings + 0.5)
-        out.append(np.flatnonzero(np.isfinite(d)))
+        out[k] = np.flatnonzero(np.isfinite(d))
     return out
 
 
@@ -588,8 +590,10 @@ def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, k
     # Islands are merged near the moved labels only when every other label is one patch.
     n_pieces, _ = ng.graph.label_components(labels)
     whole = n_pieces == np.count_nonzero(np.bincount(labels))
+    cand, stale = None, None
     for _ in range(max_sweeps):
-        cand = _candidates(ng, labels, K, rings)
+        cand = _candidates(ng, labels, K, rings, stale, cand)
+        stale = np.zeros(K, dtype=bool)  # labels whose nodes change in this sweep
         changed = False
         # Largest parts first: an order that does not depend on how the input numbers faces or parts.
         for alpha in np.argsort(-np.bincount(labels, weights=ng.graph.face_area, minlength=K), kind="stable").tolist():
@@ -612,6 +616,8 @@ def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, k
                 continue  # made connected by handing a fixed patch to a neighbour: fixed faces keep their part
             delta = _energy_change(ng, labels, new, cost)
             if delta < -REFINE_RTOL * max(abs(current), 1.0):
+                moved = labels != new
+                stale[labels[moved]] = stale[new[moved]] = True
                 labels, current, changed = new, current + delta, True
                 whole = whole or merged
                 moves += 1

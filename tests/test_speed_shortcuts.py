@@ -78,3 +78,28 @@ def test_one_hot_products_equal_the_csr_products_bit_for_bit():
         want = sp.csr_matrix((np.ones(n), (rows, cols)), shape=(K, n + 7)) @ X
         got = _one_hot(rows, cols, (K, n + 7)) @ X
         assert np.array_equal(got, want)
+
+
+def test_candidates_searched_again_for_the_changed_labels_only_equal_a_fresh_search():
+    from nearrigid.refine import _candidates, _NodeGraph
+
+    a = articulated_animation("quadruped", n_frames=3, target_faces=1500, seed=2)
+    g = dual_graph(a.frames[0], a.faces)
+    labels = a.face_parts.astype(np.int64)
+    K = int(labels.max()) + 1
+    ng = _NodeGraph(g, labels, np.ones(len(labels), dtype=bool), np.ones(g.n_edges))
+    before = _candidates(ng, labels, K, 3)
+    # A move: a patch of label 0 next to label 1 goes to label 1.
+    new = labels.copy()
+    i, j = g.pairs[:, 0], g.pairs[:, 1]
+    edge = np.flatnonzero((labels[i] == 0) & (labels[j] == 1))[0]
+    new[g.pairs[edge, 0]] = 1
+    stale = np.zeros(K, dtype=bool)
+    stale[[0, 1]] = True
+    got = _candidates(ng, new, K, 3, stale, before)
+    want = _candidates(ng, new, K, 3)
+    assert any(not np.array_equal(b, w) for b, w in zip(before, want))  # the move changed some answers
+    for k in range(K):
+        np.testing.assert_array_equal(got[k], want[k])
+    # Labels not marked stale keep the earlier answer (here still right: their nodes did not change).
+    assert all(got[k] is before[k] for k in range(2, K))
