@@ -150,8 +150,9 @@ def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma, core_radius
 
     The paper calls an influence region "a near-rigid cluster"; the harmonic field alone spreads
     over whole bending areas (a spine, a tail) that no single rigid motion describes. We keep the
-    faces whose rotation stays, in every frame, within ``gamma`` (squared Frobenius distance) of
-    the projected mean rotation of the region's faces within ``core_radius`` of ``p`` — a
+    faces whose rotation stays, in every frame, at or within ``gamma`` (squared Frobenius
+    distance) of the projected mean rotation of the region's faces at or within ``core_radius`` of
+    ``p`` — a
     physical radius, so the test means the same on coarse and fine tessellations, and a mean, so
     one noisy face cannot decide it. ``rot`` is ``(m, T * 9)``: each face's rotations, row-major.
     """
@@ -244,7 +245,7 @@ def extract_features(
     Step 2 picks the face of B farthest (Eq. 5 shortest path) from A; one multi-source Dijkstra
     per iteration. Step 3 averages the region's gradients per frame, area-weighted, and takes the
     closest rotation (Moakher's projected mean). Regions merge into the existing partition with the
-    nearest average rotation when within ``gamma``. Choices where the paper is vague or fails on
+    nearest average rotation when at or within ``gamma``. Choices where the paper is vague or fails on
     real data, each measured on horse-gallop, the lion and the synthetic shapes:
 
     - an influence region is the harmonic region (1 on ``p``, 0 on A, keep > 0.01) cut down to
@@ -261,8 +262,9 @@ def extract_features(
       features; regions thinner than ``BAND_THICKNESS * sqrt(stop_area * area)`` (joint rings)
       are rejected;
     - the average gradient of a partition is the projected mean over all of its regions' faces;
-      a mesh component with no feature face after the loop gets one (its face farthest from A),
-      so every component is segmented.
+      a mesh component with no feature face after the loop gets one (its face farthest from A;
+      on a tie, as on a component A does not reach, its lowest-numbered one), so every component
+      is segmented.
     """
     F = np.asarray(F, dtype=np.int64)
     m = len(F)

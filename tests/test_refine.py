@@ -470,3 +470,86 @@ def test_the_energy_scale_is_the_reference_poses_principal_diagonal(bend):
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
     np.testing.assert_allclose(en.scale, (1000.0 / np.sqrt(116.0)) ** 2 / 3.0, rtol=1e-9)
     np.testing.assert_allclose(en.total_area, 40.0, rtol=1e-12)
+
+
+def test_a_part_grows_at_most_64_rings_per_sweep_however_large_the_reach():
+    """A strip of 200 triangles (a path in the dual graph), still up to x = 90 and turning beyond:
+    part 0 starts on x < 10 and a half cell, so it should grow to x = 90. With a reach of the
+    whole strip one sweep moves it 63 triangles (to the last short cut edge within the 64-ring
+    cap; 65 rings would reach the next one), and the full refinement gets there."""
+    from scipy.sparse.csgraph import dijkstra
+
+    from test_feature_search import _grid
+
+    V, F, cx, _ = _grid(100, 1)
+    X = np.repeat(V[None], 3, axis=0)
+    turning = V[:, 0] > 90
+    for t, a in enumerate(np.deg2rad([0.0, 20.0, 40.0])):
+        d = V[turning] - [90.0, 0.5, 0.0]
+        X[t, turning] = d @ np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]]) + [90.0, 0.5, 0.0]
+    start = (cx >= 10).astype(np.int64)
+    start[len(F) // 2 + 10] = 0  # the upper triangle of cell 10: the start's cut is a diagonal
+    g = nearrigid.dual_graph(V, F)
+    hops = dijkstra(g.matrix(1.0), indices=np.flatnonzero(start == 0), min_only=True)
+    one = refine(X, F, start, graph=g, reach=100.0, max_iterations=1, max_sweeps=1)
+    moved = np.flatnonzero(one.labels != start)
+    assert np.all(one.labels[moved] == 0)
+    assert moved.size == 63 and hops[moved].max() == 63
+    full = refine(X, F, start, graph=g, reach=100.0)
+    np.testing.assert_array_equal(full.labels, (cx >= 90).astype(np.int64))
+
+
+def _turning(P, x0, degrees):
+    """Frames of ``P`` with the points past ``x = x0`` turning about z by ``degrees`` (one per frame)."""
+    out = np.repeat(P[None], len(degrees), axis=0)
+    on = P[:, 0] > x0
+    for t, a in enumerate(np.deg2rad(degrees)):
+        R = np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        out[t, on] = (P[on] - [x0, 0.0, 0.0]) @ R + [x0, 0.0, 0.0]
+    return out
+
+
+@pytest.mark.parametrize("corner_part", [False, True])
+def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move(corner_part):
+    """Three mesh components, parts taken largest first: part 0 alone on a still 10 x 10 grid (no
+    face it could take; or, with ``corner_part``, a part 5 on one corner cell that part 0 would
+    swallow whole, a move refused since no part may be lost), parts 1 and 2 on a 20 x 2 grid
+    already cut at its joint (nothing to gain), and the smallest, parts 3 and 4 on a 10 x 1 strip
+    turning past x = 5 but cut at x = 2. The sweep still reaches parts 3 and 4: their cut moves
+    onto x = 5, the others keep theirs."""
+    from test_feature_search import _grid
+
+    degrees = [0.0, 20.0, 40.0]
+    VA, FA, _, _ = _grid(10, 10)
+    VB, FB, bx, _ = _grid(20, 2)
+    VC, FC, cx, _ = _grid(10, 1)
+    X = np.concatenate([np.repeat(VA[None], 3, axis=0), _turning(VB, 10.0, degrees) + [0.0, 50.0, 0.0],
+                        _turning(VC, 5.0, degrees) + [0.0, 100.0, 0.0]], axis=1)
+    F = np.vstack([FA, FB + len(VA), FC + len(VA) + len(VB)])
+    start = np.concatenate([np.zeros(len(FA), dtype=np.int64), np.where(bx < 10, 1, 2), np.where(cx < 2, 3, 4)])
+    if corner_part:
+        start[[0, len(FA) // 2]] = 5  # both triangles of cell (0, 0)
+    start = nearrigid._validate.compact_labels(start)  # refine numbers parts by first face
+    left, right = start[len(FA) + len(FB) + np.flatnonzero(cx == 0)[0]], start[-1]
+    r = refine(X, F, start)
+    expected = np.concatenate([start[:len(FA) + len(FB)], np.where(cx < 5, left, right)])
+    np.testing.assert_array_equal(r.labels, expected)
+
+
+def test_a_part_on_two_mesh_components_keeps_the_part_count():
+    """Part 1 covers a 10 x 2 grid's right side (turning past x = 5, cut at x = 3) and a still
+    2 x 2 grid of its own. A move that needs the islands merged would hand that second grid a
+    fresh label (an orphaned component): refused, so the result keeps exactly the two parts,
+    the small grid in part 1, and the energy never rises."""
+    from test_feature_search import _grid
+
+    degrees = [0.0, 20.0, 40.0]
+    VX, FX, cx, _ = _grid(10, 2)
+    VY, FY, _, _ = _grid(2, 2)
+    X = np.concatenate([_turning(VX, 5.0, degrees), np.repeat(VY[None], 3, axis=0) + [0.0, 50.0, 0.0]], axis=1)
+    F = np.vstack([FX, FY + len(VX)])
+    start = np.concatenate([np.where(cx < 3, 0, 1), np.ones(len(FY), dtype=np.int64)])
+    r = refine(X, F, start)
+    np.testing.assert_array_equal(np.unique(r.labels), [0, 1])
+    assert np.all(r.labels[len(FX):] == 1)
+    assert np.all(np.diff(r.energy) <= 0)
