@@ -73,10 +73,13 @@ def influence_region(V, F, component_faces, p: int, in_A, usable) -> np.ndarray:
         # No deformable face bounds this component: the field is 1 everywhere on it.
         return free
     solve_faces = comp[usable[comp]]
-    verts, Fs = np.unique(F[solve_faces], return_inverse=True)
-    Fs = Fs.reshape(-1, 3).astype(np.int64)
+    # np.unique(F[solve_faces], return_inverse=True) by marking: the same sorted vertices and local faces.
+    mark = np.zeros(len(V), dtype=bool)
+    mark[F[solve_faces]] = True
+    verts = np.flatnonzero(mark)
     local = np.full(len(V), -1, dtype=np.int64)
     local[verts] = np.arange(len(verts))
+    Fs = local[F[solve_faces]]
     one = np.unique(local[F[p]])
     zero = np.setdiff1d(np.unique(local[F[zero_faces]]), one)
     one, zero = one[one >= 0], zero[zero >= 0]
@@ -103,7 +106,7 @@ def _free_components(adjacency: sp.csr_matrix, blocked) -> np.ndarray:
     free = np.flatnonzero(~blocked)
     label = np.full(len(blocked), -1, dtype=np.int64)
     if free.size:
-        _, label[free] = connected_components(adjacency[free][:, free], directed=False)
+        _, label[free] = connected_components(_sub_adjacency(adjacency, free), directed=False)
     return label
 
 
@@ -165,9 +168,28 @@ def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma, core_radius
     if p not in keep:
         keep = np.append(keep, p)
     keep = np.sort(keep)
-    sub = adjacency[keep][:, keep]
     local = int(np.searchsorted(keep, p))
-    return keep[breadth_first_order(sub, local, directed=False, return_predecessors=False)]
+    return keep[breadth_first_order(_sub_adjacency(adjacency, keep), local, directed=True, return_predecessors=False)]
+
+
+def _sub_adjacency(adjacency: sp.csr_matrix, keep) -> sp.csr_matrix:
+    """``adjacency[keep][:, keep]`` for sorted unique ``keep``, from ``keep``'s rows only.
+
+    The same matrix (entries in the same order), without scipy's two fancy-indexing passes. The
+    adjacency is symmetric, so a directed breadth-first search on it visits the nodes in the
+    order of an undirected one, without the transpose scipy builds for that.
+    """
+    k = len(keep)
+    start = adjacency.indptr[keep]
+    count = adjacency.indptr[keep + 1] - start
+    at = np.repeat(start - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+    loc = np.full(adjacency.shape[0], -1, dtype=np.int64)
+    loc[keep] = np.arange(k)
+    cols = loc[adjacency.indices[at]]
+    ok = cols >= 0
+    indptr = np.zeros(k + 1, dtype=np.int32)
+    np.cumsum(np.bincount(np.repeat(np.arange(k), count)[ok], minlength=k), out=indptr[1:])
+    return sp.csr_matrix((adjacency.data[at[ok]], cols[ok].astype(np.int32), indptr), shape=(k, k))
 
 
 def extract_features(
