@@ -21,7 +21,7 @@ from . import _validate
 from .boundary import deformation_weight
 from .clustering import merge_islands
 from .constants import REFINE_ALPHA, REFINE_LAMBDA, REFINE_MAX_ITERATIONS, REFINE_MAX_SWEEPS, REFINE_REACH, REFINE_RTOL
-from .dual_graph import DualGraph, dual_graph, robust_mean
+from .dual_graph import DualGraph, dual_graph, graph_components, robust_mean
 from .rigidity import bbox_diagonal, fit_weighted_rigid_motions
 from .rotations import closest_rotation
 
@@ -78,6 +78,22 @@ def _times_p(S, P) -> sp.csr_matrix:
     C = sp.coo_matrix(S)
     return sp.csr_matrix(((C.data[:, None] * P[C.col]).ravel(), ((3 * C.row[:, None] + np.arange(3)).ravel(), np.repeat(C.col, 3))),
                          shape=(3 * S.shape[0], S.shape[1]))
+
+
+def _one_hot(rows, cols, shape) -> sp.csc_matrix:
+    """``shape`` matrix with a 1 at ``(rows[c], cols[c])``, ``cols`` strictly increasing: the part indicator of a labelling.
+
+    Built as CSC, one entry per listed column, without the COO conversion of ``(data, (rows, cols))``.
+    Its product with a dense ``X`` reads ``X``'s rows in order and adds them to their row of the
+    result in increasing column order, the order of the canonical CSR product: the same sums, bit
+    for bit (every weight is 1), at less cost on the moment tables (a few part rows stay in cache).
+    """
+    cols = np.asarray(cols)
+    index = np.int32 if max(shape) < np.iinfo(np.int32).max else np.int64  # scipy's own choice, without its checks
+    indptr = np.zeros(shape[1] + 1, dtype=index)
+    indptr[cols + 1] = 1
+    np.cumsum(indptr, out=indptr)
+    return sp.csc_matrix((np.ones(len(cols)), np.asarray(rows, dtype=index), indptr), shape=shape)
 
 
 class RigidEnergy:
@@ -212,9 +228,8 @@ class RigidEnergy:
         return M
 
     def part_moments(self, faces_idx, part, n_parts: int) -> np.ndarray:
-        """``(n_parts, 5 + 13 T)``: :attr:`face_moments` of ``faces_idx`` summed by ``part`` (needs the table)."""
-        S = sp.csr_matrix((np.ones(len(faces_idx)), (part, faces_idx)), shape=(n_parts, len(self.F)))
-        return np.asarray(S @ self.face_moments)
+        """``(n_parts, 5 + 13 T)``: :attr:`face_moments` of ``faces_idx`` (increasing) summed by ``part`` (needs the table)."""
+        return np.asarray(_one_hot(part, faces_idx, (n_parts, len(self.F))) @ self.face_moments)
 
     def fit_moments(self, M):
         """``(R, t, sq)`` of :func:`fit_weighted_rigid_motions` from summed moments ``M (K, 5 + 13 T)``.
@@ -357,9 +372,9 @@ class _ActiveMoments:
     def fit(self, active_labels):
         """``(R, t, sq)`` of :meth:`RigidEnergy.fit` for the labelling with ``active_labels`` on the active faces."""
         n, K, T = len(self.active_faces), self.K, self.en.T
-        S = sp.csr_matrix((np.ones(n), (active_labels, np.arange(n))), shape=(K, n))
         if self.corner is None:
-            return self.en.fit_moments(self.base + np.asarray(S @ self.rows))
+            return self.en.fit_moments(self.base + np.asarray(_one_hot(active_labels, np.arange(n), (K, n)) @ self.rows))
+        S = sp.csr_matrix((np.ones(n), (active_labels, np.arange(n))), shape=(K, n))
         S = S @ self.corner
         pq = (_times_p(S, self.P) @ self.Q).reshape(K, 3, T, 3).transpose(0, 2, 1, 3).reshape(K, -1)
         M = np.concatenate([np.asarray(S.sum(axis=1)), S @ self.P, (S @ self.PP)[:, None], S @ self.Q, S @ self.QQ, pq], axis=1)
@@ -444,24 +459,26 @@ class _NodeGraph:
         return np.flatnonzero(touched)
 
 
-def _candidates(ng: _NodeGraph, labels, K: int, rings: int) -> list:
+def _candidates(ng: _NodeGraph, labels, K: int, rings: int, stale=None, previous=None) -> list:
     """Per label ``k < K``: the nodes (sorted) within ``rings`` dual rings of ``k``'s nodes.
 
     One breadth-first search per label (unit-weight Dijkstra stopped at ``rings``): the work is
-    the nodes each label reaches, not ``rings`` products over the whole graph.
+    the nodes each label reaches, not ``rings`` products over the whole graph. With ``previous``
+    (this function's answer for an earlier labelling) only the labels marked in ``stale (K,)
+    bool``, those whose nodes changed since, are searched again: the others' answers stand.
     """
     from scipy.sparse.csgraph import dijkstra
 
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(K + 1))
-    out = []
-    for k in range(K):
+    out = [None] * K if previous is None else list(previous)
+    for k in range(K) if previous is None else np.flatnonzero(stale).tolist():
         src = order[bounds[k]:bounds[k + 1]]
         if src.size == 0:
-            out.append(src)
+            out[k] = src
             continue
         d = dijkstra(ng.adjacency, directed=True, indices=src, min_only=True, limit=rings + 0.5)
-        out.append(np.flatnonzero(np.isfinite(d)))
+        out[k] = np.flatnonzero(np.isfinite(d))
     return out
 
 
@@ -503,16 +520,13 @@ def _expansion(ng: _NodeGraph, labels, cost, alpha: int, nodes):
 
 def _connected(ng: _NodeGraph, labels, which) -> bool:
     """True if each of the labels ``which`` is one connected patch of the node graph."""
-    from scipy.sparse.csgraph import connected_components
-
     sel = np.isin(labels, which)
     idx = np.flatnonzero(sel)
     loc = np.full(ng.n_nodes, -1, dtype=np.int64)
     loc[idx] = np.arange(len(idx))
     p, q = ng.pairs[:, 0], ng.pairs[:, 1]
     e = sel[p] & sel[q] & (labels[p] == labels[q])
-    A = sp.csr_matrix((np.ones(int(e.sum())), (loc[p[e]], loc[q[e]])), shape=(len(idx), len(idx)))
-    n_comp, _ = connected_components(A, directed=False)
+    n_comp, _ = graph_components(len(idx), loc[p[e]], loc[q[e]])
     return n_comp == len(np.unique(labels[idx]))
 
 
@@ -576,8 +590,10 @@ def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, k
     # Islands are merged near the moved labels only when every other label is one patch.
     n_pieces, _ = ng.graph.label_components(labels)
     whole = n_pieces == np.count_nonzero(np.bincount(labels))
+    cand, stale = None, None
     for _ in range(max_sweeps):
-        cand = _candidates(ng, labels, K, rings)
+        cand = _candidates(ng, labels, K, rings, stale, cand)
+        stale = np.zeros(K, dtype=bool)  # labels whose nodes change in this sweep
         changed = False
         # Largest parts first: an order that does not depend on how the input numbers faces or parts.
         for alpha in np.argsort(-np.bincount(labels, weights=ng.graph.face_area, minlength=K), kind="stable").tolist():
@@ -600,6 +616,8 @@ def _sweeps(ng: _NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, k
                 continue  # made connected by handing a fixed patch to a neighbour: fixed faces keep their part
             delta = _energy_change(ng, labels, new, cost)
             if delta < -REFINE_RTOL * max(abs(current), 1.0):
+                moved = labels != new
+                stale[labels[moved]] = stale[new[moved]] = True
                 labels, current, changed = new, current + delta, True
                 whole = whole or merged
                 moves += 1
