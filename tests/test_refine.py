@@ -555,8 +555,8 @@ def test_a_part_on_two_mesh_components_keeps_the_part_count():
     assert np.all(np.diff(r.energy) <= 0)
 
 
-def _cells(V, F, nx, ny):
-    """Cell ``(i, j)`` of every face of a :func:`_grid` (``i`` along x), from the face numbering."""
+def _cells(F, ny):
+    """Cell ``(i, j)`` of every face of a :func:`_grid` with ``ny`` rows (``i`` along x), from the face numbering."""
     cell = np.arange(len(F)) // 2
     return cell // ny, cell % ny
 
@@ -574,7 +574,7 @@ def test_one_sweep_expands_the_parts_largest_area_first():
     xs = np.array([0.0, 3.0, 6.0, 7.0, 7.5, 8.0, 8.5, 9.0])
     V[:, 0] = xs[V[:, 0].astype(np.int64)]
     g = nearrigid.dual_graph(V, F)
-    i, j = _cells(V, F, 7, 2)
+    i, j = _cells(F, 2)
     labels = np.where(i < 2, 0, np.where(i == 2, 2, 1))
     area = np.bincount(labels, weights=g.face_area)
     np.testing.assert_allclose(area, [12.0, 4.0, 2.0], rtol=1e-12)
@@ -599,7 +599,7 @@ def test_a_move_that_would_hand_a_fixed_patch_to_a_neighbour_is_refused_and_the_
     refine_module = importlib.import_module("nearrigid.refine")
     V, F = _grid(19, 1)
     g = nearrigid.dual_graph(V, F)
-    i, _ = _cells(V, F, 19, 1)
+    i, _ = _cells(F, 1)
     labels = np.select([i < 7, i < 12, i < 15], [0, 1, 3], 2)
     active = i != 6
     cost_of = np.where(labels[:, None] == np.arange(4), 0.0, 5.0)
@@ -627,7 +627,7 @@ def test_a_part_in_pieces_is_made_connected_with_the_first_move_that_needs_its_i
     refine_module = importlib.import_module("nearrigid.refine")
     V, F = _grid(10, 5)
     g = nearrigid.dual_graph(V, F)
-    i, j = _cells(V, F, 10, 5)
+    i, j = _cells(F, 5)
     labels = (i >= 5).astype(np.int64)
     big = (i >= 1) & (i <= 2) & (j == 1)
     small = (i == 1) & (j == 3)
@@ -661,13 +661,14 @@ def test_a_move_is_taken_only_if_it_gains_more_than_the_relative_round_off_guard
     refine_module = importlib.import_module("nearrigid.refine")
     V, F = _grid(4, 1)
     g = nearrigid.dual_graph(V, F)
-    i, _ = _cells(V, F, 4, 1)
+    i, _ = _cells(F, 1)
     labels = (i >= 2).astype(np.int64)
     cross = g.pairs[labels[g.pairs[:, 0]] != labels[g.pairs[:, 1]]]
     assert len(cross) == 1
     f = cross[0, 1] if labels[cross[0, 1]] == 1 else cross[0, 0]
     guard = REFINE_RTOL * max(scale, 1.0)
-    for gain, taken in ((0.5 * guard if scale == 0 else 1e-3 * guard, False), (1.5 * guard if scale == 0 else 2.0 * guard, True)):
+    below, above = (1e-3, 2.0) if scale > 1 else (0.5, 1.5)
+    for gain, taken in ((below * guard, False), (above * guard, True)):
         cost = np.where(labels[:, None] == np.arange(2), 0.0, 5.0)
         cost[f] = [0.25 - gain, 0.25]
         cost[0] = [scale, 2.0 * scale + 5.0]
@@ -678,3 +679,26 @@ def test_a_move_is_taken_only_if_it_gains_more_than_the_relative_round_off_guard
             want[f] = 0
         np.testing.assert_array_equal(out[ng.node], want, err_msg=f"gain {gain:.3g} at |E| {scale:.3g}")
         assert moves == int(taken)
+
+
+def test_a_move_that_keeps_its_parts_connected_leaves_a_part_in_pieces_alone():
+    """The grid of the test above: part 2 two islands inside part 0, and one cell of part 1 next
+    to part 0 cheaper in part 0. Taking it leaves parts 0 and 1 connected, so nothing is merged:
+    the move is made as it is, and part 2 keeps both islands (merging them would even gain)."""
+    refine_module = importlib.import_module("nearrigid.refine")
+    V, F = _grid(10, 5)
+    g = nearrigid.dual_graph(V, F)
+    i, j = _cells(F, 5)
+    labels = (i >= 5).astype(np.int64)
+    big = (i >= 1) & (i <= 2) & (j == 1)
+    small = (i == 1) & (j == 3)
+    labels[big | small] = 2
+    cell = (i == 5) & (j == 2)
+    cost = np.where(labels[:, None] == np.arange(3), 0.0, 5.0)
+    cost[cell] = [0.0, 5.0, 5.0]
+    cost[big | small] = [0.5, 5.0, 0.0]
+    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
+    np.testing.assert_array_equal(out[ng.node], np.where(cell, 0, labels))
+    assert moves == 1
+    assert g.label_components(out[ng.node])[0] == 4

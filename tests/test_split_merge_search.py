@@ -388,34 +388,21 @@ def test_split_start_is_across_the_area_weighted_long_axis_whatever_the_face_siz
     np.testing.assert_allclose(area[side == 0].sum(), 0.5 * area.sum(), rtol=1e-9)
 
 
-def _bent(V, x0, degrees):
-    """Frames of ``V`` with the points past ``x = x0`` turning about z by ``degrees`` per frame."""
-    out = []
-    for a in np.deg2rad(degrees):
-        R = np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]])
-        P = V.copy()
-        on = P[:, 0] > x0
-        P[on] = (P[on] - [x0, 0.0, 0.0]) @ R + [x0, 0.0, 0.0]
-        out.append(P)
-    return np.stack(out)
-
-
 def test_when_no_part_of_the_first_candidates_can_split_the_best_of_the_next_ones_is_taken():
     """Eight parts, each a mesh component: four single triangles stretched to half again their
     width (the largest data terms, none can be split), then a 10 x 1 strip stretched uniformly
     (data 0.76, its best split gains 0.50), strips bent at their middle by 6.5, 3 and 2 degrees
     a frame (data 0.70, 0.14, 0.06; the first split gains 0.62). The split is the best of all:
     the bent strip's, not that of the first part after the unsplittable ones."""
+    from test_refine import _grid, _turning
+
     T = 4
     tri = np.array([[0.0, 0, 0], [4.0, 0, 0], [0.0, 4.0, 0]])
-    x, y = np.meshgrid(np.arange(11.0), np.arange(2.0), indexing="ij")
-    VS = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
-    v = np.arange(10) * 2
-    FS = np.stack([np.stack([v, v + 2, v + 3], 1), np.stack([v, v + 3, v + 1], 1)], 1).reshape(-1, 3)
+    VS, FS = _grid(10, 1)
     pieces = [(np.stack([tri * [1 + 0.5 * t, 1, 1] for t in range(T)]) + [0.0, 10.0 * k, 0], np.array([[0, 1, 2]])) for k in range(4)]
     pieces.append((np.stack([VS * [1 + 0.035 * t, 1, 1] for t in range(T)]) + [20.0, 0, 0], FS))
     for k, deg in enumerate([6.5, 3.0, 2.0]):
-        pieces.append((_bent(VS, 5.0, deg * np.arange(T)) + [20.0, 10.0 * (k + 1), 0], FS))
+        pieces.append((_turning(VS, 5.0, deg * np.arange(T)) + [20.0, 10.0 * (k + 1), 0], FS))
     start = np.cumsum([0] + [p[0].shape[1] for p in pieces])
     X = np.concatenate([p[0] for p in pieces], axis=1)
     F = np.vstack([p[1] + s for p, s in zip(pieces, start)])
