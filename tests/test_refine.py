@@ -617,6 +617,18 @@ def test_a_move_that_would_hand_a_fixed_patch_to_a_neighbour_is_refused_and_the_
     assert moves == 1
 
 
+def _part_in_pieces():
+    """A 10 x 5 grid: part 0 on x < 5, part 1 on x > 5, part 2 two islands inside part 0 (cells
+    (1, 1) and (2, 1), and cell (1, 3)): ``(graph, i, j, labels, big island, small island)``."""
+    V, F = _grid(10, 5)
+    i, j = _cells(F, 5)
+    labels = (i >= 5).astype(np.int64)
+    big = (i >= 1) & (i <= 2) & (j == 1)
+    small = (i == 1) & (j == 3)
+    labels[big | small] = 2
+    return nearrigid.dual_graph(V, F), i, j, labels, big, small
+
+
 def test_a_part_in_pieces_is_made_connected_with_the_first_move_that_needs_its_islands_merged():
     """A 10 x 5 grid: part 0 on x < 5, part 1 on x > 5, and part 2 two islands inside part 0 (two
     cells and one cell). Part 0 gains on a hook of part 1 next to it (cells of column 5 below the
@@ -625,13 +637,7 @@ def test_a_part_in_pieces_is_made_connected_with_the_first_move_that_needs_its_i
     Part 2 is in pieces, so the islands are merged on the whole mesh: the corner cell joins part
     0, and so does part 2's smaller island (it costs a little more there too, still a gain)."""
     refine_module = importlib.import_module("nearrigid.refine")
-    V, F = _grid(10, 5)
-    g = nearrigid.dual_graph(V, F)
-    i, j = _cells(F, 5)
-    labels = (i >= 5).astype(np.int64)
-    big = (i >= 1) & (i <= 2) & (j == 1)
-    small = (i == 1) & (j == 3)
-    labels[big | small] = 2
+    g, i, j, labels, big, small = _part_in_pieces()
     hook = ((i == 5) & (j < 4)) | ((i == 6) & (j >= 3))
     corner = (i == 5) & (j == 4)
     cost = np.where(labels[:, None] == np.arange(3), 0.0, 5.0)
@@ -686,13 +692,7 @@ def test_a_move_that_keeps_its_parts_connected_leaves_a_part_in_pieces_alone():
     to part 0 cheaper in part 0. Taking it leaves parts 0 and 1 connected, so nothing is merged:
     the move is made as it is, and part 2 keeps both islands (merging them would even gain)."""
     refine_module = importlib.import_module("nearrigid.refine")
-    V, F = _grid(10, 5)
-    g = nearrigid.dual_graph(V, F)
-    i, j = _cells(F, 5)
-    labels = (i >= 5).astype(np.int64)
-    big = (i >= 1) & (i <= 2) & (j == 1)
-    small = (i == 1) & (j == 3)
-    labels[big | small] = 2
+    g, i, j, labels, big, small = _part_in_pieces()
     cell = (i == 5) & (j == 2)
     cost = np.where(labels[:, None] == np.arange(3), 0.0, 5.0)
     cost[cell] = [0.0, 5.0, 5.0]
