@@ -68,8 +68,11 @@ def numpy_hugepages_off() -> bool:
     """Stop numpy asking for transparent huge pages for its arrays; True if numpy had been asking.
 
     The same switch as ``NUMPY_MADVISE_HUGEPAGE=0`` in the environment, which numpy reads only
-    when it is imported (here it usually already is).
+    when it is imported (here it usually already is). The switch is private to numpy (in
+    ``numpy._core`` from numpy 2, ``numpy.core`` before): where a numpy has neither, nothing changes.
     """
-    from numpy._core import multiarray
+    import numpy as np
 
-    return bool(multiarray._set_madvise_hugepage(False))
+    core = getattr(np, "_core", None) or getattr(np, "core", None)
+    switch = getattr(getattr(core, "multiarray", None), "_set_madvise_hugepage", None)
+    return bool(switch(False)) if switch is not None else False
