@@ -128,7 +128,7 @@ AREA_TIE_RTOL = 1e-9
 SEAM_FACE_WEIGHT = 0.3
 
 #: Face -> vertex -> face averaging rounds that blend the Sec. 5 per-part rotations across part
-#: boundaries (``nearrigid.smooth_rotations``). One round blends the seam faces and their
+#: boundaries (``nearrigid.transfer.smooth_rotations``). One round blends the seam faces and their
 #: neighbours; with exact part rotations (seam weight 0) on the bent jointed tube: 0.66 %
 #: against 0.71 % unblended, 0.67 % with 2 rounds, 0.72 % with 3.
 ROTATION_BLEND_STEPS = 1

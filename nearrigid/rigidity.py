@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from . import _validate
+from . import validate as _validate
 from .constants import AREA_TIE_RTOL
 from .rotations import closest_rotation
 from .unit_frame import unit_frame
@@ -341,7 +341,7 @@ def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> 
     motions : tuple of (K, T, 3, 3) and (K, T, 3) float64, optional
         :func:`fit_rigid_motions` ``(R, t)`` for ``vertex_part`` if already computed.
         With either of these, ``labels`` must already be ``0..K-1`` numbered in order of first
-        appearance (as :func:`nearrigid._validate.compact_labels` leaves them), so that their
+        appearance (as :func:`nearrigid.validate.compact_labels` leaves them), so that their
         part numbers are the ones used here.
 
     Returns

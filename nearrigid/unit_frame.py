@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _validate
+from . import validate as _validate
 
 #: A box whose centre is within this many ulps of the origin and whose half-extent is within this
 #: many ulps of 1 is already in unit coordinates: mapping it again would only add round-off.

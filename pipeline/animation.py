@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from nearrigid import _validate
+from nearrigid import validate as _validate
 
 
 @dataclass(eq=False)
@@ -27,7 +27,7 @@ class Animation:
 
     Notes
     -----
-    Construction validates and converts through :mod:`nearrigid._validate` (so a bad array
+    Construction validates and converts through :mod:`nearrigid.validate` (so a bad array
     raises :class:`nearrigid.InputError`); a single frame (``T = 1``) is allowed here so a lone
     mesh can be inspected, the algorithm itself asks for at least two. Vertex and face order are
     exactly the input's: labels and outputs line up with the user's files.

@@ -50,8 +50,8 @@ from typing import Callable
 
 import numpy as np
 
-from nearrigid import _validate
-from nearrigid.gradients import degenerate_faces
+from nearrigid import validate as _validate
+from nearrigid.paper.gradients import degenerate_faces
 
 log = logging.getLogger(__name__)
 

@@ -2,8 +2,8 @@
 
 The result folder holds the parts (``labels.npy``) and their rigid motions (``rigid.npz``) but
 not the animation, which is re-read from the input ``report.json`` records and checked against
-the content hash recorded there. The skeleton and the skin are fitted (:mod:`nearrigid.part_skeleton`,
-:mod:`nearrigid.skinning`), the file is written atomically, then read back and played
+the content hash recorded there. The skeleton and the skin are fitted (:mod:`nearrigid.rig.skeleton`,
+:mod:`nearrigid.rig.skinning`), the file is written atomically, then read back and played
 (:func:`pipeline.io.gltf.skin_motions`) to measure the error of what was written.
 """
 
@@ -152,9 +152,9 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     """
     import nearrigid
     from nearrigid.constants import SKIN_ITERATIONS
-    from nearrigid.part_skeleton import joint_poses, part_skeleton
-    from nearrigid.rotations import continuous_quaternions, matrix_quaternions
-    from nearrigid.skinning import rigid_skin, skinning_error, smooth_skin
+    from nearrigid.rig.rig import part_rig
+    from nearrigid.rig.skeleton import part_skeleton
+    from nearrigid.rig.skinning import rigid_skin, skinning_error, smooth_skin
 
     from .io.atomic import recover
     from .io.gltf import read_glb, skin_motions, write_glb
@@ -194,8 +194,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
             joints = fit.joints.copy()
             joints[vp < 0, 0] = skeleton.root
             fit = type(fit)(joints=joints, weights=fit.weights, R=fit.R, t=fit.t)
-    rot, trans = joint_poses(skeleton, fit.R, fit.t)
-    quats = continuous_quaternions(matrix_quaternions(rot), axis=1)
+    rig = part_rig(skeleton, fit)
     timings["fit"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -206,8 +205,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
         version = md.version("nearrigid")
     except md.PackageNotFoundError:
         version = "unknown"
-    write_glb(dest, X[0], F, fit.joints, fit.weights, skeleton.parents, skeleton.joints, quats, trans, fps,
-              generator=f"nearrigid {version}")
+    write_glb(dest, X[0], F, rig, fps, generator=f"nearrigid {version}")
     timings["write"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()

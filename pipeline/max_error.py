@@ -6,7 +6,7 @@ moves the boundaries again. :func:`hold_max_error` measures the report's figure 
 stage and, while it exceeds ``E``, searches the coarse mesh again from its last parts with the
 measured original / coarse error ratio (``MAX_ERROR_ROUNDS`` rounds), then one more part at a
 time. Once within ``E`` it merges, on the original mesh, any two adjacent parts whose union
-stays within ``E`` (:func:`nearrigid.merge_errors.merge_errors`), so that the result is
+stays within ``E`` (:func:`nearrigid.refinement.merge_errors.merge_errors`), so that the result is
 guaranteed: error at most ``E``, and no merge of two adjacent parts stays within ``E``.
 """
 
@@ -20,7 +20,7 @@ from typing import Callable
 import numpy as np
 
 import nearrigid
-from nearrigid._validate import compact_labels
+from nearrigid.validate import compact_labels
 from nearrigid.constants import MAX_ERROR_FACES_PER_PART, MAX_ERROR_PARTS, MAX_ERROR_ROUNDS
 
 log = logging.getLogger(__name__)
@@ -202,7 +202,7 @@ def _merge_within(X, F, labels, err, E, pairs):
 
     Notes
     -----
-    All pairs are estimated once (:func:`nearrigid.merge_errors.merge_errors`); a merge changes
+    All pairs are estimated once (:func:`nearrigid.refinement.merge_errors.merge_errors`); a merge changes
     the summed squared residual by the same amount whatever else was merged, so after merging
     ``(a, b)`` only the pairs with ``a`` or ``b`` are fitted again, the others shifted by the new
     total. The result is measured exactly at the end, and merges are undone while it exceeds

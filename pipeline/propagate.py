@@ -2,7 +2,7 @@
 
 The segmentation runs on the simplified mesh (``pipeline.coarse``); every fine face then takes the
 label of the coarse face closest to it in the reference pose, and the fine boundary refinement
-(``nearrigid.boundary``) redraws the cuts on the fine mesh.
+(``nearrigid.paper.boundary``) redraws the cuts on the fine mesh.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import logging
 
 import numpy as np
 
-from nearrigid import _validate
+from nearrigid import validate as _validate
 
 log = logging.getLogger(__name__)
 

@@ -15,7 +15,7 @@ import numpy as np
 
 import nearrigid
 from nearrigid import SegmentParams
-from nearrigid.clustering import merge_small_parts
+from nearrigid.paper.clustering import merge_small_parts
 from nearrigid.constants import SMALL_PART_FRACTION
 
 from .animation import Animation
@@ -44,7 +44,7 @@ class PipelineParams:
         The paper's parameters for the coarse segmentation.
     method : {"refined", "paper"}
         ``"refined"``: the paper's segmentation, then the global rigid-fit refinement and part
-        count (:func:`nearrigid.refine.refine`, :func:`nearrigid.split_merge.split_merge`) on
+        count (:func:`nearrigid.refinement.refine.refine`, :func:`nearrigid.refinement.split_merge.split_merge`) on
         the coarse mesh and in a band around the boundaries on the original one; ``"paper"``:
         the paper's steps only.
     parts : int or None
@@ -272,7 +272,7 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
             X, F, Xs, Fs, nearrigid.dual_graph(Xs[0], Fs), seg.D, seg_labels, labels, fine, max_error=params.max_error,
             scale=scale, history=history, pairs=pairs)
         timings["max_error"] = time.perf_counter() - t0
-    labels = nearrigid._validate.compact_labels(labels)
+    labels = nearrigid.validate.compact_labels(labels)
     K = int(labels.max()) + 1
     feature_faces = tuple(fine_features[labels[fine_features] == k] for k in range(K))
 

@@ -2,7 +2,7 @@
 
 Reads the source animation and the target mesh, finds the triangle correspondence (identity for
 the same connectivity, Sumner's marker-driven one otherwise, cached on disk), segments the source
-into near-rigid parts unless ``plain``, runs :func:`nearrigid.transfer.transfer` (Lee et al.
+into near-rigid parts unless ``plain``, runs :func:`nearrigid.transfer.transfer.transfer` (Lee et al.
 2006, Sec. 5, Eq. 9) and writes the result folder as a whole: built in ``OUTDIR.tmp-*`` beside it
 and swapped into place in one step by :func:`pipeline.io.atomic.replace_dir` (an earlier result
 is replaced only with ``force``), so a failure, a kill at any instant or a rerun never leaves a
@@ -31,8 +31,8 @@ from typing import Callable
 import numpy as np
 
 import nearrigid
-from nearrigid import correspondence as corr
-from nearrigid import transfer as tr
+from nearrigid.transfer import correspondence as corr
+from nearrigid.transfer import transfer as tr
 from nearrigid.unit_frame import unit_frame
 
 from .errors import InputError
@@ -85,7 +85,7 @@ def read_markers(path) -> np.ndarray:
 
 def cached_marker_correspondence(source_V, source_F, target_V, target_F, markers, cache_dir=None,
                                  markers_path=None) -> tuple[np.ndarray, dict]:
-    """:func:`nearrigid.correspondence.marker_correspondence`, cached in a file keyed by the inputs.
+    """:func:`nearrigid.transfer.correspondence.marker_correspondence`, cached in a file keyed by the inputs.
 
     Parameters
     ----------
@@ -173,9 +173,9 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     source_labels : (m_s,) int, optional
         A source segmentation to use instead of running :func:`pipeline.run.segment_animation`.
     segment_params : dict, optional
-        Overrides for :class:`nearrigid.segment.SegmentParams`.
+        Overrides for :class:`nearrigid.paper.segment.SegmentParams`.
     weights, translation : str
-        See :func:`nearrigid.transfer.transfer`.
+        See :func:`nearrigid.transfer.transfer.transfer`.
     fmt : {"obj", "npz"}, optional
         Output format; default ``"npz"`` for an ``.npz`` source, ``"obj"`` otherwise.
     cache_dir : path or False, optional
@@ -187,7 +187,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         Replace an existing ``outdir`` holding earlier results.
     correction : {"smooth", "parts"}
         The Sec. 5 rotations blended across part boundaries, or one rotation per part (Eq. 9 as
-        written); see :func:`nearrigid.transfer.transfer`. Ignored with ``plain``.
+        written); see :func:`nearrigid.transfer.transfer.transfer`. Ignored with ``plain``.
 
     Returns
     -------
@@ -241,7 +241,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
                 raise InputError(correspondence_mesh, f"must have the target's connectivity ({len(Vt)} vertices / "
                                                       f"{len(Ft)} faces), got {len(Vc)} / {len(Fc)}")
         try:
-            mk = nearrigid._validate.as_markers(mk, anim.n_vertices, len(Vt))
+            mk = nearrigid.validate.as_markers(mk, anim.n_vertices, len(Vt))
         except nearrigid.InputError as exc:
             raise InputError(markers, str(exc).removeprefix("markers: ")) from None
         C, info = cached_marker_correspondence(Vs, Fs, Vc, Ft, mk, cache_dir=cache_dir, markers_path=markers)
@@ -259,7 +259,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
             raise InputError(target_mesh_path, str(exc).removeprefix("target_F: ")) from None
         t0 = time.perf_counter()
         if source_labels is not None:
-            labels_s = nearrigid._validate.as_labels(source_labels, anim.n_faces, "source_labels")
+            labels_s = nearrigid.validate.as_labels(source_labels, anim.n_faces, "source_labels")
             seg_info = {"given": True, "parts": int(labels_s.max()) + 1}
         else:
             if anim.n_frames < 2:
@@ -306,7 +306,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
             write_npy(tmp / "labels.npy", labels_t)
             write_labels_txt(tmp / "labels.txt", labels_t)
             write_npy(tmp / "source_labels.npy", labels_s)
-            from nearrigid.dual_graph import dual_graph
+            from nearrigid.paper.dual_graph import dual_graph
 
             colors = part_colors(labels_t, dual_graph(Vtu, Ft).pairs)
             write_ply(tmp / "parts.ply", Vt, Ft, face_colors=colors[labels_t])

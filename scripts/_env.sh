@@ -34,4 +34,7 @@ fi
 # would otherwise recompile them on every start, ~50 ms of a 2 s command. Up to date: ~30 ms.
 "$VENV/bin/python" -m compileall -q "$ROOT/nearrigid" "$ROOT/pipeline" >/dev/null || true
 export PATH="$VENV/bin:$PATH"
+# This checkout's own sources first, whichever checkout the venv was installed from (a git worktree
+# that shares the venv would otherwise run the other checkout's code).
+export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
 export PYTHONNOUSERSITE=1

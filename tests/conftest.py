@@ -24,7 +24,7 @@ SHARED_DATA = default_data()
 #: surviving: the score is understated, never inflated.
 PAPER_MODULES = ("gradients", "dual_graph", "boundary", "features", "clustering")
 PAPER_MUTANT_TESTS = (
-    "tests/test_gradients.py", "tests/test_dual_graph.py", "tests/test_clustering.py", "tests/test_feature_search.py",
+    "tests/test_gradients.py", "tests/test_dual_graph.py", "tests/test_clustering.py", "tests/test_features.py",
     "tests/test_large.py", "tests/test_pooling.py::test_identity", "tests/test_pooling.py::test_pooling",
     "tests/test_pooling.py::test_coarse", "tests/test_boundary.py::test_min_cut",
     "tests/test_segment.py::test_articulated_shapes_match_their_known_parts",
@@ -100,21 +100,21 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session")
 def two_bone():
-    from nearrigid.synthetic import two_bone_bend
+    from nearrigid.testing.synthetic import two_bone_bend
 
     return two_bone_bend(n_frames=10)
 
 
 @pytest.fixture(scope="session")
 def quadruped():
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
 
     return articulated_animation("quadruped", n_frames=16)
 
 
 @pytest.fixture(scope="session")
 def chain():
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
 
     return articulated_animation("chain", n_frames=12)
 

@@ -40,7 +40,7 @@ def run(capsys, *argv):
 
 def make_tree(root: Path) -> Path:
     """Five good animations (npz and OBJ folders, one nested), a corrupt npz and a mismatched folder."""
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
 
     root.mkdir(parents=True)
     for seed, shape in enumerate(("quadruped", "chain", "two_bone")):
@@ -216,7 +216,7 @@ def test_rerun_skips_done_items_and_a_changed_input_recomputes_only_it(first_run
 
     # Touching without changing the bytes is not a change (content hash); new bytes are.
     os.utime(work / "two_bone.npz", ns=(1, 1))
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
 
     s = articulated_animation("chain", n_frames=6, target_faces=1000, seed=11)
     write_animation(work / "chain.npz", s.frames, s.faces, fmt="npz")

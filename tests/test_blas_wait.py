@@ -31,7 +31,7 @@ print("numpy-after", "numpy" in sys.modules, "exit", code)
 def _probe(tmp_path, env_value=None):
     import numpy as np
 
-    from nearrigid.synthetic import two_bone_bend
+    from nearrigid.testing.synthetic import two_bone_bend
 
     a = two_bone_bend(n_frames=3, target_faces=200)
     path = tmp_path / "bend.npz"

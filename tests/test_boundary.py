@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from nearrigid import dual_graph, segment
-from nearrigid.segment import SegmentParams
-from nearrigid.synthetic import articulated_animation
+from nearrigid.paper.segment import SegmentParams
+from nearrigid.testing.synthetic import articulated_animation
 
 
 def _placement(anim, labels):
@@ -57,7 +57,7 @@ def test_smoothing_moves_the_cut_onto_the_analytic_joint_planes(shape, blend):
 
 
 def _chain_cut(cap):
-    from nearrigid.boundary import _min_cut
+    from nearrigid.paper.boundary import _min_cut
 
     n = len(cap) + 1
     a = np.arange(n - 1)
@@ -82,7 +82,7 @@ def test_refine_boundaries_moves_a_shifted_cut_back_onto_the_joint_plane():
     puts the cut on the joint plane ``x = 0`` exactly; a narrower band cannot reach it, and
     fixed faces between the cut and the joint hold it where it is."""
     from nearrigid import refine_boundaries
-    from nearrigid.dual_graph import deformation_distance
+    from nearrigid.paper.dual_graph import deformation_distance
 
     anim = articulated_animation("two_bone", n_frames=8, target_faces=1500)
     g = dual_graph(anim.frames[0], anim.faces)
@@ -111,7 +111,7 @@ def test_refine_boundaries_moves_a_shifted_cut_back_onto_the_joint_plane():
 
 def test_cut_capacities_follow_eq8_with_the_given_or_the_robust_scale():
     from nearrigid import cut_capacities
-    from nearrigid.dual_graph import robust_mean
+    from nearrigid.paper.dual_graph import robust_mean
 
     anim = articulated_animation("two_bone", n_frames=3, target_faces=400)
     g = dual_graph(anim.frames[0], anim.faces)
@@ -143,7 +143,7 @@ def _joint_strip():
     """A 30 x 4 strip of unit quads (two triangles each) labelled 0 left of x = 12, 1 right of it,
     with cheap dual edges (capacity 0.01, else 1) across the line x = 15: the minimum cut of a
     band 5 wide moves the boundary onto x = 15."""
-    from test_feature_search import _grid
+    from test_features import _grid
 
     V, F, cx, cy = _grid(30, 4)
     g = dual_graph(V, F)
@@ -159,7 +159,7 @@ def test_smoothing_does_not_depend_on_the_face_order(order):
     at random) is cut at the same place: the source and sink sides are found whichever end of a
     dual edge they are."""
     from nearrigid import smooth_boundaries
-    from nearrigid.dual_graph import DualGraph
+    from nearrigid.paper.dual_graph import DualGraph
 
     V, F, cx, g, labels, cap = _joint_strip()
     key = {"as built": np.arange(len(F)), "outward": -np.abs(g.centroids[:, 0] - 12.0),
@@ -250,7 +250,7 @@ def test_a_pair_an_earlier_cut_took_away_does_not_stop_the_others(gone):
     - "every face of the pair near it": 0 is cells (2, 1) and (3, 1), its one fixed face the
       lower triangle of (2, 1) with cheap edges all round, 2 the lower triangle of (1, 1): 0
       keeps only its fixed face, which does not touch 2, and 2 has no edge of its own."""
-    from test_feature_search import _grid
+    from test_features import _grid
 
     from nearrigid import smooth_boundaries
 

@@ -51,7 +51,7 @@ def run(capsys, *argv):
 
 @pytest.fixture(scope="module")
 def synthetic():
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
 
     return articulated_animation("quadruped", n_frames=8)  # 980 vertices, 1956 faces
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from nearrigid.synthetic import articulated_animation
+from nearrigid.testing.synthetic import articulated_animation
 from pipeline.cli import main
 from pipeline.qa.render import read_png
 

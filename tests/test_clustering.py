@@ -8,9 +8,9 @@ import pytest
 from scipy.sparse.csgraph import dijkstra
 
 from nearrigid import adjusted_rand_index, dual_graph
-from nearrigid.clustering import _Landmarks, cluster_faces, merge_islands, merge_small_parts
-from nearrigid.dual_graph import combined_weights, deformation_distance
-from nearrigid.synthetic import articulated_animation
+from nearrigid.paper.clustering import _Landmarks, cluster_faces, merge_islands, merge_small_parts
+from nearrigid.paper.dual_graph import combined_weights, deformation_distance
+from nearrigid.testing.synthetic import articulated_animation
 
 
 @pytest.fixture(scope="module")
@@ -192,7 +192,7 @@ def test_merge_small_parts_threshold_is_strict_and_one_face_parts_count(bar):
 
 def _chain_graph(edge_length, face_area):
     """A DualGraph of faces in a row, 0 - 1 - 2 ..., with the given shared-edge lengths."""
-    from nearrigid.dual_graph import DualGraph
+    from nearrigid.paper.dual_graph import DualGraph
 
     n = len(face_area)
     pairs = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1)
@@ -207,7 +207,7 @@ def test_merge_small_parts_across_a_zero_length_edge_and_by_length_not_count():
     np.testing.assert_array_equal(merge_small_parts(g, np.array([0, 0, 1]), min_area=0.5), [0, 0, 0])
     # Part 1 (faces 1-3) shares one edge of length 0.5 with part 0 and three edges of 0.1 with
     # part 2: the longer boundary decides, not the larger number of edges.
-    from nearrigid.dual_graph import DualGraph
+    from nearrigid.paper.dual_graph import DualGraph
 
     pairs = np.array([[0, 1], [1, 4], [2, 5], [3, 6], [1, 2], [2, 3], [4, 5], [5, 6]])
     g = DualGraph(pairs=pairs, edge_vertices=pairs.copy(), edge_length=np.array([0.5, 0.1, 0.1, 0.1, 1, 1, 1, 1.0]),
@@ -220,7 +220,7 @@ def test_a_small_part_on_its_own_component_stays():
     # Faces 0-2 are one component (parts 0 and 1), face 3 a component of its own, part 2: too
     # small, but there is nothing to join.
     g = _chain_graph([1.0, 1.0], [1.0, 1.0, 1.0])
-    from nearrigid.dual_graph import DualGraph
+    from nearrigid.paper.dual_graph import DualGraph
 
     g = DualGraph(pairs=g.pairs, edge_vertices=g.edge_vertices, edge_length=g.edge_length, geod=g.geod,
                   face_area=np.array([1.0, 1.0, 1.0, 0.01]), centroids=np.zeros((4, 3)))
@@ -233,7 +233,7 @@ def test_the_first_eq7_pass_is_the_nearest_feature_assignment(bar, monkeypatch):
     partition of its nearest feature face."""
     import importlib
 
-    clustering = importlib.import_module("nearrigid.clustering")
+    clustering = importlib.import_module("nearrigid.paper.clustering")
     anim, g, W = bar
     x = g.centroids[:, 0]
     rng = np.random.default_rng(4)
@@ -288,7 +288,7 @@ def test_merge_islands_keeps_the_largest_piece_by_area_whatever_the_units():
 
 
 def _graph(pairs, edge_length, face_area):
-    from nearrigid.dual_graph import DualGraph
+    from nearrigid.paper.dual_graph import DualGraph
 
     pairs = np.asarray(pairs)
     return DualGraph(pairs=pairs, edge_vertices=pairs.copy(), edge_length=np.asarray(edge_length, dtype=float),
@@ -332,7 +332,7 @@ def test_a_stray_piece_joins_the_neighbour_with_the_longest_shared_boundary():
 def test_of_two_pieces_holding_kept_faces_the_larger_by_area_stays():
     """A label in two pieces, each with a kept (feature) face: neither is a stray by the features,
     so the label keeps the larger piece by area, as without kept faces."""
-    from test_feature_search import _grid
+    from test_features import _grid
 
     V, F, cx, cy = _grid(30, 4)
     g = dual_graph(V, F)
@@ -387,7 +387,7 @@ def test_a_component_without_a_feature_face_leaves_the_others_alone(bar, caplog)
     faces = np.concatenate([anim.faces, anim.faces + n])
     g2 = dual_graph(frames[0], faces)
     W2 = g2.matrix(combined_weights(g2, deformation_distance(frames, faces, g2), 0.15))
-    with caplog.at_level("WARNING", logger="nearrigid.clustering"):
+    with caplog.at_level("WARNING", logger="nearrigid.paper.clustering"):
         labels, info = cluster_faces(g2, W2, [left, right], [0, 1], n_landmarks=2)
     assert not caplog.records
     np.testing.assert_array_equal(labels[:m], alone)
@@ -404,7 +404,7 @@ def test_splits_over_several_rounds_count_every_new_part(features, feature_part,
     and again after the re-run of Eq. 7 ("rounds" split rounds). Each split adds one partition
     per extra piece, so there are K0 + splits parts, each one connected patch holding features of
     a single initial partition."""
-    from test_feature_search import _grid
+    from test_features import _grid
 
     V, F, _, _ = _grid(12, 12)
     g = dual_graph(V, F)
@@ -434,7 +434,7 @@ def test_a_partition_keeps_the_piece_holding_its_features_even_when_another_is_l
     """Scattered features on a 12 x 12 grid where Eq. 7 leaves a partition in pieces, the one
     holding its features not the largest: that piece keeps the label, the others join
     neighbours, so no part is left without features and none holds two partitions' features."""
-    from test_feature_search import _grid
+    from test_features import _grid
 
     V, F, _, _ = _grid(12, 12)
     g = dual_graph(V, F)

@@ -10,8 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conftest import SHARED_DATA, read_plain_obj
-from nearrigid._validate import InputError
-from nearrigid.gradients import degenerate_faces
+from nearrigid.validate import InputError
+from nearrigid.paper.gradients import degenerate_faces
 from pipeline.coarse import SimplificationError, simplify_animation
 
 DATA = SHARED_DATA

@@ -1,7 +1,7 @@
 import numpy as np
 
 from nearrigid import combined_weights, deformation_distance, dual_graph, robust_mean
-from nearrigid.dual_graph import donor_faces
+from nearrigid.paper.dual_graph import donor_faces
 
 
 def _strip(n=6):
@@ -227,7 +227,7 @@ def test_a_gradient_difference_exactly_at_the_noise_floor_is_kept():
     """Eq. 4's numerators strictly below ``GRADIENT_NOISE`` are round-off and become 0; one equal
     to it is a (tiny) deformation and is divided by Geod like any other."""
     from nearrigid.constants import GRADIENT_NOISE
-    from nearrigid.dual_graph import finish_deformation_distance
+    from nearrigid.paper.dual_graph import finish_deformation_distance
 
     V, F = _strip(2)
     graph = dual_graph(V, F)

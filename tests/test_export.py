@@ -34,7 +34,7 @@ def one_error_line(err: str) -> str:
 @pytest.fixture(scope="module")
 def segmented(tmp_path_factory):
     """A quadruped animation (.npz) and its segment result folder."""
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
 
     anim = articulated_animation("quadruped", n_frames=8, blend=0.1)
     base = tmp_path_factory.mktemp("export")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nearrigid.synthetic import articulated_animation
+from nearrigid.testing.synthetic import articulated_animation
 from pipeline.io.outputs import load_results
 from pipeline.io.readers import read_animation
 from pipeline.io.writers import write_obj

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import nearrigid
-from nearrigid.part_skeleton import joint_poses, part_skeleton
-from nearrigid.rotations import continuous_quaternions, matrix_quaternions
-from nearrigid.skinning import rigid_skin, skinning_error, smooth_skin
+from nearrigid.rig.rig import part_rig
+from nearrigid.rig.skeleton import Skeleton, part_skeleton
+from nearrigid.rig.skinning import Skin, rigid_skin, skinning_error, smooth_skin
 from pipeline.errors import InputError
 from pipeline.io.gltf import read_glb, skin_motions, write_glb
 from test_skinning import piecewise_rigid
@@ -44,9 +44,7 @@ def export_arrays(X, F, labels, vp, skin: str, path: Path, fps: float = 30.0):
     sk = part_skeleton(X[0], F, labels)
     R, t = nearrigid.fit_rigid_motions(X, vp)
     fit = rigid_skin(vp, R, t) if skin == "rigid" else smooth_skin(X, vp, sk.adjacency, R, t, iterations=3)
-    rot, trans = joint_poses(sk, fit.R, fit.t)
-    q = continuous_quaternions(matrix_quaternions(rot), axis=1)
-    write_glb(path, X[0], F, fit.joints, fit.weights, sk.parents, sk.joints, q, trans, fps)
+    write_glb(path, X[0], F, part_rig(sk, fit), fps)
     return sk, fit
 
 
@@ -86,12 +84,10 @@ def test_validator_catches_a_broken_file(quadruped, tmp_path):
     X, F, labels, vp = piecewise_rigid(quadruped, n_frames=3)
     sk = part_skeleton(X[0], F, labels)
     R, t = nearrigid.fit_rigid_motions(X, vp)
-    rot, trans = joint_poses(sk, R, t)
-    q = matrix_quaternions(rot)
     bad = tmp_path / "bad.glb"
     from pipeline.io import gltf
 
-    data = bytearray(gltf.glb_bytes(X[0], F, vp[:, None], np.ones((len(vp), 1)), sk.parents, sk.joints, q, trans, 30))
+    data = bytearray(gltf.glb_bytes(X[0], F, part_rig(sk, rigid_skin(vp, R, t)), 30))
     doc_len = int.from_bytes(data[12:16], "little")
     doc = json.loads(data[20:20 + doc_len])
     view = doc["bufferViews"][doc["accessors"][2]["bufferView"]]  # WEIGHTS_0
@@ -113,11 +109,11 @@ def test_more_than_256_joints_and_65536_vertices_use_wider_indices(tmp_path):
     K, T = 300, 2
     parents = np.concatenate([[-1], np.zeros(K - 1, dtype=np.int64)])
     joints_at = rng.normal(size=(K, 3))
-    q = np.zeros((K, T, 4))
-    q[..., 3] = 1
-    trans = np.repeat((joints_at - np.where(parents[:, None] >= 0, joints_at[0], 0))[:, None], T, axis=1)
     J = (np.arange(n) % K)[:, None]
-    path = write_glb(tmp_path / "wide.glb", V, F, J, np.ones((n, 1)), parents, joints_at, q, trans, 30)
+    skeleton = Skeleton(parents=parents, joints=joints_at, order=np.arange(K), root=0,
+                        adjacency=np.zeros((K, K), dtype=bool))
+    still = Skin(joints=J, weights=np.ones((n, 1)), R=np.broadcast_to(np.eye(3), (K, T, 3, 3)), t=np.zeros((K, T, 3)))
+    path = write_glb(tmp_path / "wide.glb", V, F, part_rig(skeleton, still), 30)
     glb = read_glb(path)
     np.testing.assert_array_equal(glb.faces, F)
     np.testing.assert_array_equal(glb.joints[:, 0], J[:, 0])

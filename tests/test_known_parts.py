@@ -7,8 +7,8 @@ from pathlib import Path
 import igl
 import numpy as np
 
-from nearrigid.compare import adjusted_rand_index
-from nearrigid.synthetic import articulated_animation
+from nearrigid.testing.compare import adjusted_rand_index
+from nearrigid.testing.synthetic import articulated_animation
 from pipeline.animation import Animation
 from pipeline.io.readers import read_animation
 from pipeline.run import PipelineParams, segment_animation

@@ -17,16 +17,16 @@ import pytest
 import scipy.sparse as sp
 
 import nearrigid
-from nearrigid import _validate
+from nearrigid import validate as _validate
 from nearrigid.constants import GEOD_FLOOR_RTOL
-from nearrigid.gradients import reference_frames_inverse
+from nearrigid.paper.gradients import reference_frames_inverse
 from nearrigid.unit_frame import unit_frame
 from pipeline.animation import Animation
 from pipeline.errors import InputError
 from pipeline.io.readers import read_animation, read_mesh
 from pipeline.io.writers import write_animation
 
-DG = sys.modules["nearrigid.dual_graph"]  # the module (the package exports a function of that name)
+DG = sys.modules["nearrigid.paper.dual_graph"]  # the module (the package exports a function of that name)
 DEFAULT = Path(__file__).resolve().parents[1] / "data" / "default.npz"
 
 

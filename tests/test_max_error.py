@@ -7,7 +7,7 @@ import pytest
 
 import nearrigid
 from conftest import SHARED_DATA
-from nearrigid.merge_errors import merge_errors
+from nearrigid.refinement.merge_errors import merge_errors
 from pipeline.animation import Animation
 from pipeline.cli import main
 from pipeline.max_error import _round_up, hold_max_error
@@ -100,7 +100,7 @@ def test_round_up_keeps_three_digits_and_never_rounds_down():
 
 def test_merge_errors_match_the_merged_labellings(creature):
     a = creature[1]
-    X, F, labels = a.frames, a.faces, nearrigid._validate.compact_labels(a.face_parts)
+    X, F, labels = a.frames, a.faces, nearrigid.validate.compact_labels(a.face_parts)
     _, adjacent = _adjacent_parts(X[0], F, labels)
     got, current = merge_errors(X, F, labels, adjacent)
     want = [nearrigid.rigidity_error(X, F, np.where(labels == b, a_, labels)).overall for a_, b in adjacent]

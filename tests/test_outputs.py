@@ -24,7 +24,7 @@ from pipeline.run import PipelineParams, segment_animation
 @pytest.fixture(scope="module")
 def segmented():
     """A quadruped (1956 faces, 8 frames) segmented coarse-to-fine at 1000 faces."""
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
 
     s = articulated_animation("quadruped", n_frames=8)
     anim = Animation(s.frames, s.faces, source="quadruped")
@@ -198,7 +198,7 @@ def test_part_meshes_map_back_to_the_input(segmented, written):
 
 
 def test_uncoarsened_result_has_no_coarse_file(tmp_path):
-    from nearrigid.synthetic import two_bone_bend
+    from nearrigid.testing.synthetic import two_bone_bend
 
     s = two_bone_bend(n_frames=4)
     anim = Animation(s.frames, s.faces)

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 import nearrigid
-from nearrigid.part_swap import part_swap
-from nearrigid.refine import RigidEnergy, refine
-from nearrigid.split_merge import _best_split, _merge_costs
+from nearrigid.refinement.part_swap import part_swap
+from nearrigid.refinement.refine import RigidEnergy, refine
+from nearrigid.refinement.split_merge import _best_split, _merge_costs
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +88,7 @@ def _weighted_error(anim, weight):
     ew = RigidEnergy(X, F, dataclasses.replace(g, face_area=weight * g.face_area.sum() / weight.sum()), np.zeros(g.n_edges))
 
     def score(labels):
-        labels = nearrigid._validate.compact_labels(labels)
+        labels = nearrigid.validate.compact_labels(labels)
         return ew.data_total(ew.fit(labels, int(labels.max()) + 1, residuals=True)[2])
 
     return score

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import SHARED_DATA, read_plain_obj
-from nearrigid._validate import InputError
+from nearrigid.validate import InputError
 from pipeline.coarse import simplify_animation
 from pipeline.propagate import nearest_faces, propagate_labels
 

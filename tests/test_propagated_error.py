@@ -7,7 +7,7 @@ import pytest
 
 import nearrigid
 
-pe_module = importlib.import_module("nearrigid.propagated_error")  # the package's name is the function
+pe_module = importlib.import_module("nearrigid.refinement.propagated_error")  # the package's name is the function
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +27,7 @@ def coarse_fine():
 
 
 def _direct(X, F, g, face_map, labels):
-    fine = nearrigid._validate.compact_labels(nearrigid.merge_islands(g, labels[face_map]))
+    fine = nearrigid.validate.compact_labels(nearrigid.merge_islands(g, labels[face_map]))
     return nearrigid.rigidity_error(X, F, fine).overall
 
 

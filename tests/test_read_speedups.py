@@ -2,7 +2,7 @@
 
 The forked read must give exactly the serial read's arrays and exactly its error for a bad file;
 a worker that dies must neither hang the read nor change its result. ``import nearrigid`` must
-not load ``nearrigid.synthetic`` (scipy.ndimage) and ``nearrigid segment`` must not load
+not load ``nearrigid.testing.synthetic`` (scipy.ndimage) and ``nearrigid segment`` must not load
 ``pipeline.batch``, while every name stays reachable.
 """
 
@@ -335,9 +335,9 @@ def test_a_worker_exception_other_than_input_error_is_raised_as_serially(tmp_pat
 
 def test_lazy_names_of_nearrigid_resolve():
     from nearrigid import articulated_animation as a  # noqa: F401  (the spelling tests use)
-    from nearrigid.compare import adjusted_rand_index
-    from nearrigid.synthetic import SyntheticAnimation, articulated_animation, two_bone_bend
-    from nearrigid.transfer import DeformationTransfer
+    from nearrigid.testing.compare import adjusted_rand_index
+    from nearrigid.testing.synthetic import SyntheticAnimation, articulated_animation, two_bone_bend
+    from nearrigid.transfer.transfer import DeformationTransfer
 
     assert a is articulated_animation
     assert nearrigid.articulated_animation is articulated_animation
@@ -345,7 +345,7 @@ def test_lazy_names_of_nearrigid_resolve():
     assert nearrigid.two_bone_bend is two_bone_bend
     assert nearrigid.DeformationTransfer is DeformationTransfer
     assert nearrigid.adjusted_rand_index is adjusted_rand_index
-    assert nearrigid.transfer is sys.modules["nearrigid.transfer"]
+    assert nearrigid.transfer is sys.modules["nearrigid.transfer"]  # the subpackage, never a function
     for name in nearrigid.__all__:
         assert getattr(nearrigid, name) is not None, name
     assert set(nearrigid.__all__) <= set(dir(nearrigid))
@@ -372,8 +372,8 @@ def _modules_after(code: str) -> set:
 
 def test_start_up_does_not_import_what_segment_never_uses():
     loaded = _modules_after("import nearrigid, pipeline.run, pipeline.io.outputs, pipeline.io.readers")
-    assert "nearrigid.segment" in loaded and "pipeline.io.readers" in loaded
-    for unused in ("nearrigid.synthetic", "scipy.ndimage", "nearrigid.transfer", "pipeline.batch"):
+    assert "nearrigid.paper.segment" in loaded and "pipeline.io.readers" in loaded
+    for unused in ("nearrigid.testing.synthetic", "scipy.ndimage", "nearrigid.transfer.transfer", "pipeline.batch"):
         assert unused not in loaded, unused
     parsed = _modules_after("from pipeline.cli import build_parser, _command_in\n"
                             "argv = ['segment', 'in', '-o', 'out']\n"
@@ -401,7 +401,7 @@ def test_every_command_and_its_options_still_in_help():
 def test_report_reuses_the_written_vertex_parts(tmp_path):
     import json
 
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
     from pipeline.animation import Animation
     from pipeline.io.outputs import write_results
     from pipeline.report import build_report

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import nearrigid
-from nearrigid.refine import RigidEnergy, refine
+from nearrigid.refinement.refine import RigidEnergy, refine
 from nearrigid.rigidity import fit_weighted_rigid_motions
-from nearrigid.split_merge import UnreachablePartCount, split_merge
+from nearrigid.refinement.split_merge import UnreachablePartCount, split_merge
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_vertex_residuals_in_frame_blocks_equal_the_direct_sum(quadruped, monkey
     5 (5 + 5 + 2) give every vertex's residual, each frame counted once."""
     import importlib
 
-    refine_module = importlib.import_module("nearrigid.refine")  # the package re-exports refine()
+    refine_module = importlib.import_module("nearrigid.refinement.refine")  # the package re-exports refine()
 
     X, F = quadruped.frames, quadruped.faces
     g = nearrigid.dual_graph(X[0], F)
@@ -101,7 +101,7 @@ def test_energy_is_the_data_term_plus_the_weighted_cut_length(quadruped):
     # D_ij = avg(D) on every cut edge, 0 elsewhere: c = (1 - alpha) + alpha / 2 there.
     D = np.where(cut, 1.0, 0.0)
     half = RigidEnergy(X, F, g, D, lam=0.5, alpha=0.5)
-    from nearrigid.dual_graph import robust_mean
+    from nearrigid.paper.dual_graph import robust_mean
 
     c = 0.5 + 0.5 * robust_mean(D) / (robust_mean(D) + 1.0)
     np.testing.assert_allclose(half.energy(L), data + c * expected, rtol=1e-9)
@@ -268,7 +268,7 @@ def _grid(nx, ny):
 def test_expansion_is_the_best_move_by_brute_force():
     # The alpha-expansion's min cut must give the lowest energy of all the moves it may make:
     # every subset of the movable nodes switched to alpha (some nodes fixed, some already alpha).
-    refine_module = importlib.import_module("nearrigid.refine")
+    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(3, 2)
     g = nearrigid.dual_graph(V, F)
     rng = np.random.default_rng(4)
@@ -301,7 +301,7 @@ def test_a_move_that_cuts_a_part_in_two_is_made_connected(pieces):
     # the cost but leaves both parts in two pieces. The sweeps must not return parts in pieces.
     # With ``pieces`` a third part is already in two pieces (inside part 0, where it is cheapest):
     # the move is then made connected on the whole graph.
-    refine_module = importlib.import_module("nearrigid.refine")
+    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(10, 4)
     g = nearrigid.dual_graph(V, F)
     c = V[F].mean(axis=1)
@@ -334,7 +334,7 @@ def test_a_move_that_cuts_a_part_in_two_is_made_connected(pieces):
 def test_single_faces_that_pay_to_switch_do_switch_one_move_each():
     # One face of part 1 next to part 0 is cheaper in part 0, and one face of part 0 next to part
     # 1 cheaper in part 1: two expansions, one face each.
-    refine_module = importlib.import_module("nearrigid.refine")
+    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(6, 2)
     g = nearrigid.dual_graph(V, F)
     x = V[F].mean(axis=1)[:, 0]
@@ -354,7 +354,7 @@ def test_single_faces_that_pay_to_switch_do_switch_one_move_each():
 
 
 def test_candidates_of_a_one_face_part_and_of_an_empty_label():
-    refine_module = importlib.import_module("nearrigid.refine")
+    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(4, 2)
     g = nearrigid.dual_graph(V, F)
     labels = np.zeros(g.n_faces, dtype=np.int64)
@@ -371,7 +371,7 @@ def test_a_part_grows_at_most_one_ring_per_sweep_at_the_smallest_reach(bend):
     # reach = 0 still lets a part take the faces next to it (one ring), and no more in one sweep.
     X, F = bend.frames, bend.faces
     g = nearrigid.dual_graph(X[0], F)
-    start = nearrigid._validate.compact_labels(_misplaced(bend, 0.4))  # refine numbers parts by first face
+    start = nearrigid.validate.compact_labels(_misplaced(bend, 0.4))  # refine numbers parts by first face
     r = refine(X, F, start, graph=g, reach=0.0, max_iterations=1, max_sweeps=1)
     assert r.moves > 0
     moved = np.flatnonzero(r.labels != start)
@@ -405,7 +405,7 @@ def test_a_mesh_without_dual_edges_keeps_its_parts_and_fits_them_exactly():
 def test_face_costs_under_their_own_parts_sum_to_the_data_term(quadruped, monkeypatch, table):
     # sum_f (a_f / A) r_f(L_f) (1000 / d)^2 / 3 is the data term of the fits, on either cost path.
     if not table:
-        monkeypatch.setattr(importlib.import_module("nearrigid.refine"), "_MOMENT_VALUES", 0)
+        monkeypatch.setattr(importlib.import_module("nearrigid.refinement.refine"), "_MOMENT_VALUES", 0)
     X, F, L = quadruped.frames, quadruped.faces, quadruped.face_parts
     g = nearrigid.dual_graph(X[0], F)
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
@@ -422,7 +422,7 @@ def test_the_reported_energies_are_those_of_the_weights_asked_for(bend):
     X, F = bend.frames, bend.faces
     g = nearrigid.dual_graph(X[0], F)
     D = np.random.default_rng(6).gamma(1.0, 1.0, g.n_edges)
-    start = nearrigid._validate.compact_labels(_misplaced(bend, 0.4))
+    start = nearrigid.validate.compact_labels(_misplaced(bend, 0.4))
     r = refine(X, F, start, graph=g, D=D, lam=2.0, alpha=0.3)
     en = RigidEnergy(X, F, g, D, lam=2.0, alpha=0.3)
     np.testing.assert_allclose(r.energy[0], en.energy(start), rtol=1e-9)
@@ -433,7 +433,7 @@ def test_the_reported_energies_are_those_of_the_weights_asked_for(bend):
 def test_no_active_face_leaves_the_labels_and_reports_their_energy(bend):
     X, F = bend.frames, bend.faces
     g = nearrigid.dual_graph(X[0], F)
-    start = nearrigid._validate.compact_labels(_misplaced(bend, 0.4))
+    start = nearrigid.validate.compact_labels(_misplaced(bend, 0.4))
     r = refine(X, F, start, graph=g, active=np.zeros(len(F), dtype=bool))
     np.testing.assert_array_equal(r.labels, start)
     assert r.moves == 0
@@ -446,7 +446,7 @@ def test_no_part_is_lost_even_one_the_energy_would_absorb(bend):
     X, F = bend.frames, bend.faces
     g = nearrigid.dual_graph(X[0], F)
     c = X[0][F].mean(axis=1)
-    start = nearrigid._validate.compact_labels(bend.face_parts)
+    start = nearrigid.validate.compact_labels(bend.face_parts)
     patch = np.flatnonzero((start == start[np.argmax(c[:, 0])]) & (np.abs(c[:, 0] - 0.6) < 0.08) & (c[:, 1] > 0.15))
     assert 3 <= len(patch) < 60
     start = start.copy()
@@ -479,7 +479,7 @@ def test_a_part_grows_at_most_64_rings_per_sweep_however_large_the_reach():
     cap; 65 rings would reach the next one), and the full refinement gets there."""
     from scipy.sparse.csgraph import dijkstra
 
-    from test_feature_search import _grid
+    from test_features import _grid
 
     V, F, cx, _ = _grid(100, 1)
     X = np.repeat(V[None], 3, axis=0)
@@ -517,7 +517,7 @@ def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move(corner_part):
     already cut at its joint (nothing to gain), and the smallest, parts 3 and 4 on a 10 x 1 strip
     turning past x = 5 but cut at x = 2. The sweep still reaches parts 3 and 4: their cut moves
     onto x = 5, the others keep theirs."""
-    from test_feature_search import _grid
+    from test_features import _grid
 
     degrees = [0.0, 20.0, 40.0]
     VA, FA, _, _ = _grid(10, 10)
@@ -529,7 +529,7 @@ def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move(corner_part):
     start = np.concatenate([np.zeros(len(FA), dtype=np.int64), np.where(bx < 10, 1, 2), np.where(cx < 2, 3, 4)])
     if corner_part:
         start[[0, len(FA) // 2]] = 5  # both triangles of cell (0, 0)
-    start = nearrigid._validate.compact_labels(start)  # refine numbers parts by first face
+    start = nearrigid.validate.compact_labels(start)  # refine numbers parts by first face
     left, right = start[len(FA) + len(FB) + np.flatnonzero(cx == 0)[0]], start[-1]
     r = refine(X, F, start)
     expected = np.concatenate([start[:len(FA) + len(FB)], np.where(cx < 5, left, right)])
@@ -541,7 +541,7 @@ def test_a_part_on_two_mesh_components_keeps_the_part_count():
     2 x 2 grid of its own. A move that needs the islands merged would hand that second grid a
     fresh label (an orphaned component): refused, so the result keeps exactly the two parts,
     the small grid in part 1, and the energy never rises."""
-    from test_feature_search import _grid
+    from test_features import _grid
 
     degrees = [0.0, 20.0, 40.0]
     VX, FX, cx, _ = _grid(10, 2)
@@ -569,7 +569,7 @@ def test_one_sweep_expands_the_parts_largest_area_first():
     largest area first, part 0 gets it (part 1 first if the order were by face count, or smallest
     first). With no boundary term the two outcomes have exactly the same energy: the order
     decides, and it is the documented one."""
-    refine_module = importlib.import_module("nearrigid.refine")
+    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(7, 2)
     xs = np.array([0.0, 3.0, 6.0, 7.0, 7.5, 8.0, 8.5, 9.0])
     V[:, 0] = xs[V[:, 0].astype(np.int64)]
@@ -596,7 +596,7 @@ def test_a_move_that_would_hand_a_fixed_patch_to_a_neighbour_is_refused_and_the_
     the move leaves cell 5 in part 0 and hands the fixed cell 6 to part 1 (its boundary with part
     1 weighs most, so the energy would fall). Fixed faces keep their part: the move is refused,
     and the sweep goes on to part 3, which takes the misplaced cell 15 of part 2."""
-    refine_module = importlib.import_module("nearrigid.refine")
+    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(19, 1)
     g = nearrigid.dual_graph(V, F)
     i, _ = _cells(F, 1)
@@ -636,7 +636,7 @@ def test_a_part_in_pieces_is_made_connected_with_the_first_move_that_needs_its_i
     costs a little more in part 0, so the expansion leaves it and the move must be made connected.
     Part 2 is in pieces, so the islands are merged on the whole mesh: the corner cell joins part
     0, and so does part 2's smaller island (it costs a little more there too, still a gain)."""
-    refine_module = importlib.import_module("nearrigid.refine")
+    refine_module = importlib.import_module("nearrigid.refinement.refine")
     g, i, j, labels, big, small = _part_in_pieces()
     hook = ((i == 5) & (j < 4)) | ((i == 6) & (j >= 3))
     corner = (i == 5) & (j == 4)
@@ -664,7 +664,7 @@ def test_a_move_is_taken_only_if_it_gains_more_than_the_relative_round_off_guard
     0.5e-12 is not."""
     from nearrigid.constants import REFINE_RTOL
 
-    refine_module = importlib.import_module("nearrigid.refine")
+    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(4, 1)
     g = nearrigid.dual_graph(V, F)
     i, _ = _cells(F, 1)
@@ -691,7 +691,7 @@ def test_a_move_that_keeps_its_parts_connected_leaves_a_part_in_pieces_alone():
     """The grid of the test above: part 2 two islands inside part 0, and one cell of part 1 next
     to part 0 cheaper in part 0. Taking it leaves parts 0 and 1 connected, so nothing is merged:
     the move is made as it is, and part 2 keeps both islands (merging them would even gain)."""
-    refine_module = importlib.import_module("nearrigid.refine")
+    refine_module = importlib.import_module("nearrigid.refinement.refine")
     g, i, j, labels, big, small = _part_in_pieces()
     cell = (i == 5) & (j == 2)
     cost = np.where(labels[:, None] == np.arange(3), 0.0, 5.0)

@@ -7,14 +7,14 @@ import pytest
 import scipy.sparse as sp
 
 import nearrigid
-from nearrigid._validate import compact_labels
-from nearrigid.clustering import merge_islands
-from nearrigid.refine import RigidEnergy, refine
+from nearrigid.validate import compact_labels
+from nearrigid.paper.clustering import merge_islands
+from nearrigid.refinement.refine import RigidEnergy, refine
 from nearrigid.rigidity import fit_weighted_rigid_motions
 from test_refine import _grown
 
 # The module, not the function nearrigid re-exports under the same name.
-refine_module = importlib.import_module("nearrigid.refine")
+refine_module = importlib.import_module("nearrigid.refinement.refine")
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nearrigid._validate import InputError
-from nearrigid.dual_graph import deformation_distance, dual_graph
+from nearrigid.validate import InputError
+from nearrigid.paper.dual_graph import deformation_distance, dual_graph
 from pipeline.qa.palette import HEAT_STOPS, PALETTE, _srgb_to_lab, heat_colors, part_adjacency, part_colors
 from pipeline.qa.camera import Camera, frame_camera, tile_cameras, view_axes
 from pipeline.qa.render import (
@@ -340,11 +340,11 @@ def test_sheet_rejects_bad_arrays(two_bone, tmp_path):
 def walker(z_up: bool, n_frames: int = 12):
     """A figure 2 high and 0.3 wide, bending at its middle while walking a circle of radius 3.
 
-    ``nearrigid.synthetic.two_bone_bend`` (a bar along x bending about z) stood on its end, then
+    ``nearrigid.testing.synthetic.two_bone_bend`` (a bar along x bending about z) stood on its end, then
     each frame turned to face along the circle and moved onto it; ``z_up`` turns the whole scene
     so that +z is up instead of +y. Returns frames, faces, part labels.
     """
-    from nearrigid.synthetic import two_bone_bend
+    from nearrigid.testing.synthetic import two_bone_bend
 
     bar = two_bone_bend(n_frames=n_frames, angle_deg=45.0)
     X = bar.frames * [1.0, 0.75, 0.75]  # 2 long, 0.3 wide

@@ -82,7 +82,7 @@ def test_per_vertex_parts_of_a_rigid_skin_are_measured_the_same_way():
 def test_the_face_measure_is_the_vertex_measure_of_the_majority_parts():
     syn = nearrigid.articulated_animation("quadruped", n_frames=8, target_faces=3000, blend=0.3, seed=2)
     X, F = syn.frames, syn.faces
-    labels = nearrigid._validate.compact_labels(syn.face_parts)  # the numbering rigidity_error uses
+    labels = nearrigid.validate.compact_labels(syn.face_parts)  # the numbering rigidity_error uses
     vp = nearrigid.vertex_labels(X[0], F, labels)
     a = nearrigid.rigidity_error(X, F, labels)
     b = nearrigid.piecewise_rigid_error(X, vp, int(labels.max()) + 1)

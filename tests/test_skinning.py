@@ -1,4 +1,4 @@
-"""Part skeleton, rigid and smooth skins (nearrigid.part_skeleton, nearrigid.skinning)."""
+"""Part skeleton, rigid and smooth skins (nearrigid.rig.skeleton, nearrigid.rig.skinning)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import pytest
 from conftest import random_rotation
 
 import nearrigid
-from nearrigid.part_skeleton import joint_poses, part_skeleton
+from nearrigid.rig.skeleton import joint_poses, part_skeleton
 from nearrigid.rotations import continuous_quaternions, matrix_quaternions, quaternion_matrices
-from nearrigid.skinning import _constrained_ls, rigid_skin, skinning_error, smooth_skin
+from nearrigid.rig.skinning import _constrained_ls, rigid_skin, skinning_error, smooth_skin
 
 
 def piecewise_rigid(anim, n_frames=6, seed=1):

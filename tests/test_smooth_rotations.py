@@ -1,4 +1,4 @@
-"""Per-face rotations blended across part boundaries (nearrigid.smooth_rotations)."""
+"""Per-face rotations blended across part boundaries (nearrigid.transfer.smooth_rotations)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from nearrigid import InputError
-from nearrigid.smooth_rotations import smooth_rotations
+from nearrigid.transfer.smooth_rotations import smooth_rotations
 
 
 def rotation_z(theta):

@@ -6,9 +6,9 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from nearrigid import dual_graph
-from nearrigid.dual_graph import graph_components
-from nearrigid.features import _free_components, _sub_adjacency
-from nearrigid.synthetic import articulated_animation
+from nearrigid.paper.dual_graph import graph_components
+from nearrigid.paper.features import _free_components, _sub_adjacency
+from nearrigid.testing.synthetic import articulated_animation
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ def test_free_components_are_the_patches_of_the_unblocked_faces(creature_graph):
 
 
 def test_one_hot_products_equal_the_csr_products_bit_for_bit():
-    from nearrigid.refine import _one_hot
+    from nearrigid.refinement.refine import _one_hot
 
     rng = np.random.default_rng(11)
     for n, K in ((1, 1), (50, 3), (3000, 25)):
@@ -81,7 +81,7 @@ def test_one_hot_products_equal_the_csr_products_bit_for_bit():
 
 
 def test_candidates_searched_again_for_the_changed_labels_only_equal_a_fresh_search():
-    from nearrigid.refine import _candidates, _NodeGraph
+    from nearrigid.refinement.refine import _candidates, _NodeGraph
 
     a = articulated_animation("quadruped", n_frames=3, target_faces=1500, seed=2)
     g = dual_graph(a.frames[0], a.faces)

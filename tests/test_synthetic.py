@@ -5,8 +5,8 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from nearrigid.gradients import deformation_gradients, degenerate_faces
-from nearrigid.synthetic import (
+from nearrigid.paper.gradients import deformation_gradients, degenerate_faces
+from nearrigid.testing.synthetic import (
     SHAPES,
     SyntheticAnimation,
     articulated_animation,

@@ -1,6 +1,6 @@
-"""Deformation transfer and the variant-pose correction (nearrigid.transfer, nearrigid.correspondence).
+"""Deformation transfer and the variant-pose correction (nearrigid.transfer, nearrigid.transfer.correspondence).
 
-Ground truth comes from a test-local articulated tube chain rather than ``nearrigid.synthetic``:
+Ground truth comes from a test-local articulated tube chain rather than ``nearrigid.testing.synthetic``:
 the check needs a target with *the same connectivity* but different bone lengths and radii, posed
 by forward kinematics about known joints, which the voxel shapes there cannot give (their
 connectivity changes with the proportions and their joints are private).
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from nearrigid import InputError
-from nearrigid.correspondence import identity_correspondence, marker_correspondence, read_markers_text
-from nearrigid.transfer import DeformationTransfer, carry_labels, part_rotations, rigid_motions, transfer
+from nearrigid.transfer.correspondence import identity_correspondence, marker_correspondence, read_markers_text
+from nearrigid.transfer.transfer import DeformationTransfer, carry_labels, part_rotations, rigid_motions, transfer
 
 AXES = ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 SRC_LENGTHS, SRC_RADII = (1.0, 0.8, 0.7, 0.5), (0.2, 0.15, 0.12, 0.1)
@@ -141,7 +141,7 @@ def test_correction_order_is_S_then_P(scene):
     P, lt = part_rotations(src[0], F, scene["target_rest"], F, None, scene["labels"])
     corrected = DeformationTransfer(scene["target_rest"], F, corrections=P[lt])
     solver = DeformationTransfer(scene["target_rest"], F)
-    from nearrigid.gradients import frame_gradients, reference_frames_inverse
+    from nearrigid.paper.gradients import frame_gradients, reference_frames_inverse
 
     Vinv, _ = reference_frames_inverse(src[0], F)
     t = int(np.argmax(np.abs(scene["angles"]).sum(1)))
@@ -201,7 +201,7 @@ def test_rigid_motions_recovers_motion(scene):
 def test_solver_is_factored_once_and_batches(scene):
     src, F = scene["src"], scene["F"]
     solver = DeformationTransfer(scene["target_rest"], F)
-    from nearrigid.gradients import deformation_gradients
+    from nearrigid.paper.gradients import deformation_gradients
 
     S = deformation_gradients(src, F)
     batch = solver.solve(S)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from nearrigid.synthetic import articulated_animation
+from nearrigid.testing.synthetic import articulated_animation
 from pipeline.cli import main
 from pipeline.io.readers import read_animation, read_mesh
 from pipeline.io.writers import write_obj

@@ -14,8 +14,8 @@ import pytest
 
 from conftest import SHARED_DATA
 
-from nearrigid.segment import segment
-from nearrigid.transfer import transfer
+from nearrigid.paper.segment import segment
+from nearrigid.transfer.transfer import transfer
 from pipeline.io.readers import read_animation, read_mesh
 from pipeline.transfer_job import cached_marker_correspondence, read_markers, transfer_animation
 

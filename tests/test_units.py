@@ -23,7 +23,7 @@ REL = 1e-9
 
 @pytest.fixture(scope="module")
 def small():
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
 
     return articulated_animation("quadruped", n_frames=8)  # 1956 faces, 13 parts
 
@@ -86,7 +86,7 @@ def test_core_segment_is_scale_free(small):
 
 
 def test_rigid_fits_and_error_are_scale_free(small):
-    labels = nearrigid._validate.compact_labels(small.face_parts)
+    labels = nearrigid.validate.compact_labels(small.face_parts)
     vp = nearrigid.vertex_labels(small.frames[0], small.faces, labels)
     R0, t0 = nearrigid.fit_rigid_motions(small.frames, vp)
     err0 = nearrigid.rigidity_error(small.frames, small.faces, labels)
@@ -209,7 +209,7 @@ def test_transfer_at_1e6_and_1e200_is_the_unit_transfer_scaled(small, tmp_path):
 
 
 def test_marker_correspondence_at_1e200_is_the_unit_one(small):
-    from nearrigid.correspondence import marker_correspondence
+    from nearrigid.transfer.correspondence import marker_correspondence
 
     V, F, target = small.frames[0], small.faces, small.frames[3]
     rng = np.random.default_rng(0)

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nearrigid._validate import InputError
-from nearrigid.dual_graph import dual_graph
+from nearrigid.validate import InputError
+from nearrigid.paper.dual_graph import dual_graph
 from pipeline.qa.palette import heat_colors, part_colors
 from pipeline.qa.viewer import KEY_HELP, KEYS, AnimationViewer, MeshView, NoDisplayError
 
@@ -141,7 +141,7 @@ DRIVER = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from nearrigid.synthetic import articulated_animation
+    from nearrigid.testing.synthetic import articulated_animation
     from pipeline.qa.viewer import AnimationViewer
 
     d = np.load("data/default.npz")

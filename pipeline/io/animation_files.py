@@ -74,8 +74,8 @@ def _read_npz(path: Path) -> Animation:
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
         raise InputError(path, f"not a readable .npz archive ({exc})") from None
     try:
-        X = nearrigid._validate.as_frames(frames, name="'frames'", min_frames=1)
-        F = nearrigid._validate.as_faces(faces, X.shape[1], name="'faces'")
+        X = nearrigid.validate.as_frames(frames, name="'frames'", min_frames=1)
+        F = nearrigid.validate.as_faces(faces, X.shape[1], name="'faces'")
     except nearrigid.InputError as exc:
         raise InputError(path, str(exc)) from None
     if names is not None:

@@ -109,8 +109,7 @@ def _num(v):
     return int(v) if np.issubdtype(type(v), np.integer) else float(v)
 
 
-def glb_bytes(rest, faces, joints, weights, parents, joint_positions, rotations, translations, fps: float,
-              names=None, generator: str = "nearrigid") -> bytes:
+def glb_bytes(rest, faces, rig, fps: float, generator: str = "nearrigid") -> bytes:
     """Pack a skinned animation into GLB bytes.
 
     Parameters
@@ -118,22 +117,10 @@ def glb_bytes(rest, faces, joints, weights, parents, joint_positions, rotations,
     rest : (n, 3) float64
         Bind-pose vertices (written as float32).
     faces : (m, 3) int64
-    joints : (n, J) int64, J <= 4
-        Influencing joints per vertex (padded to 4 with joint 0, weight 0).
-    weights : (n, J) float64
-        Rows summing to 1.
-    parents : (K,) int64
-        ``-1`` for the root; parents need not precede children.
-    joint_positions : (K, 3) float64
-        Joints in the bind pose (unrotated there), world coordinates.
-    rotations : (K, T, 4) float64
-        Local rotation keys ``(x, y, z, w)`` relative to the parent.
-    translations : (K, T, 3) float64
-        Local translation keys in the parent's frame.
+    rig : nearrigid.rig.rig.Rig
+        Joints, bind pose, keys and skin (at most 4 influences per vertex).
     fps : float
         Keys at ``t / fps`` seconds.
-    names : sequence of str, optional
-        Joint names, default ``part_00``, ``part_01``, ...
     generator : str
 
     Returns
@@ -142,11 +129,12 @@ def glb_bytes(rest, faces, joints, weights, parents, joint_positions, rotations,
     """
     rest = np.asarray(rest, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
-    parents = np.asarray(parents, dtype=np.int64)
+    parents = np.asarray(rig.parents, dtype=np.int64)
+    rotations, translations = rig.rotations, rig.translations
+    joints, weights = rig.skin_joints, rig.skin_weights
     K, T = rotations.shape[:2]
     n = len(rest)
-    width = max(2, len(str(K - 1)))
-    names = [f"part_{k:0{width}d}" for k in range(K)] if names is None else [str(s) for s in names]
+    names = list(rig.names)
 
     J4 = np.zeros((n, 4), dtype=np.int64)
     W4 = np.zeros((n, 4), dtype=np.float32)
@@ -164,19 +152,23 @@ def glb_bytes(rest, faces, joints, weights, parents, joint_positions, rotations,
     wgt = pk.add(W4, "VEC4", _FLOAT, _ARRAY_BUFFER)
     idx_type = _USHORT if n <= 65535 else _UINT
     idx = pk.add(faces.reshape(-1), "SCALAR", idx_type, _ELEMENT_ARRAY_BUFFER, bounds=True)
-    ibm = np.tile(np.eye(4), (K, 1, 1))
-    ibm[:, :3, 3] = -np.asarray(joint_positions, dtype=np.float64)
+    ibm = np.linalg.inv(np.asarray(rig.bind, dtype=np.float64))
     ibm_acc = pk.add(np.ascontiguousarray(ibm.transpose(0, 2, 1)).reshape(K, 16), "MAT4", _FLOAT)
     times = pk.add(np.arange(T, dtype=np.float64) / float(fps), "SCALAR", _FLOAT, bounds=True)
 
-    jp = np.asarray(joint_positions, dtype=np.float64)
-    rest_t = jp - np.where(parents[:, None] >= 0, jp[np.maximum(parents, 0)], 0.0)
+    from nearrigid.rotations import matrix_quaternions
+
+    local_bind = rig.local_bind()
+    rest_t = local_bind[:, :3, 3]
+    rest_q = matrix_quaternions(local_bind[:, :3, :3])
     children = [[] for _ in range(K)]
     for k in np.flatnonzero(parents >= 0):  # joints (tens)
         children[int(parents[k])].append(int(k))
     nodes = []
     for k in range(K):
         node = {"name": names[k], "translation": [float(v) for v in rest_t[k].astype(np.float32)]}
+        if not np.allclose(rest_q[k], [0, 0, 0, 1], rtol=0, atol=1e-12):
+            node["rotation"] = [float(v) for v in rest_q[k].astype(np.float32)]
         if children[k]:
             node["children"] = children[k]
         nodes.append(node)

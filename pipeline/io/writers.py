@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nearrigid import _validate
+from nearrigid import validate as _validate
 
 from ..errors import InputError
 from .atomic import atomic_file, fsync_dir

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nearrigid._validate import InputError
+from nearrigid.validate import InputError
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from nearrigid._validate import InputError
+from nearrigid.validate import InputError
 
 # Twenty colours picked once by farthest-point sampling in CIE Lab over an sRGB grid, starting away
 # from white, greys and black, with a distance that is the minimum over brightness scalings 0.55..1
@@ -67,7 +67,7 @@ def part_adjacency(labels, pairs) -> np.ndarray:
     labels : (m,) int64
         Part of every face, ``0..K-1``.
     pairs : (E, 2) int64
-        Adjacent face pairs (``nearrigid.dual_graph.dual_graph(V, F).pairs``).
+        Adjacent face pairs (``nearrigid.paper.dual_graph.dual_graph(V, F).pairs``).
     """
     labels = np.asarray(labels, dtype=np.int64)
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)

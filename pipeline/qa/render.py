@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nearrigid._validate import InputError, as_faces, as_frames
-from nearrigid.dual_graph import DualGraph, deformation_distance, dual_graph
+from nearrigid.validate import InputError, as_faces, as_frames
+from nearrigid.paper.dual_graph import DualGraph, deformation_distance, dual_graph
 from nearrigid.unit_frame import unit_frame
 
 from .camera import Camera, frame_camera, tile_cameras

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nearrigid._validate import InputError, as_faces, as_frames
-from nearrigid.dual_graph import dual_graph
+from nearrigid.validate import InputError, as_faces, as_frames
+from nearrigid.paper.dual_graph import dual_graph
 from nearrigid.unit_frame import unit_frame
 
 from .camera import frame_camera, view_axes

@@ -9,7 +9,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, dijkstra, maximum_flow
 
 from .clustering import merge_islands
-from .constants import MAXFLOW_CAPACITY_SCALE
+from ..constants import MAXFLOW_CAPACITY_SCALE
 from .dual_graph import DualGraph, robust_mean
 
 log = logging.getLogger(__name__)

@@ -10,14 +10,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from . import _validate
-from .clustering import merge_islands
-from .constants import (REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_ITERATIONS, SPLIT_MERGE_PART_COST, SPLIT_MERGE_STEP_ITERATIONS,
+from .. import validate as _validate
+from ..paper.clustering import merge_islands
+from ..constants import (REFINE_MAX_ITERATIONS, SPLIT_CANDIDATES, SPLIT_ITERATIONS, SPLIT_MERGE_PART_COST, SPLIT_MERGE_STEP_ITERATIONS,
                         SPLIT_OVERSHOOT, UPDATE_MOMENTS_FRACTION)
-from .dual_graph import DualGraph, dual_graph
+from ..paper.dual_graph import DualGraph, dual_graph
 from .part_swap import part_swap
 from .refine import RigidEnergy, refine
-from .rigidity import bbox_diagonal, fit_weighted_rigid_motions, pair_members, per_mille_rms, rigidity_error, vertex_labels, vertex_shares
+from ..rigidity import bbox_diagonal, fit_weighted_rigid_motions, pair_members, per_mille_rms, rigidity_error, vertex_labels, vertex_shares
 
 log = logging.getLogger(__name__)
 
@@ -331,7 +331,7 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
         Without ``parts`` or ``max_error``: a split is made if it lowers the energy by more than
         this, a merge if it raises it by less (both dimensionless, tessellation independent).
     D, graph, energy
-        As in :func:`nearrigid.refine.refine`.
+        As in :func:`nearrigid.refinement.refine.refine`.
     error_scale : float
         ``max_error`` is compared with ``error_scale`` times the error here (a coarse mesh's
         error against the original's).
@@ -348,7 +348,7 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
         (default: its share of this mesh's vertices, which the rigidity error counts; a coarse
         mesh's caller can give the original mesh's vertices per coarse face).
     **refine_options
-        Passed on to :func:`nearrigid.refine.refine` (``lam``, ``alpha``, ...).
+        Passed on to :func:`nearrigid.refinement.refine.refine` (``lam``, ``alpha``, ...).
 
     Returns
     -------
@@ -366,7 +366,7 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     and alternates fits with a binary graph cut of the same energy; the part among the
     ``SPLIT_CANDIDATES`` with the largest data term whose split lowers ``E`` most is split. A
     merge's cost comes from the union's rigid fit (weighted moments, no per-vertex work). Every
-    step is followed by a short :func:`nearrigid.refine.refine`; with ``parts``, once K is
+    step is followed by a short :func:`nearrigid.refinement.refine.refine`; with ``parts``, once K is
     reached, :func:`nearrigid.part_swap` moves cuts at that K; the result gets a full refinement.
     """
     X, F = _validate.as_mesh_animation(frames, faces)

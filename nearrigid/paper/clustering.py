@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import scipy.sparse as sp
 
-from .constants import MAX_CLUSTER_ITERATIONS, MAX_SPLIT_ROUNDS
+from ..constants import MAX_CLUSTER_ITERATIONS, MAX_SPLIT_ROUNDS
 from .dual_graph import DualGraph
 from .paths import distance_rows, farthest_point_landmarks
 

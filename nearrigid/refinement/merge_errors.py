@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _validate
-from .rigidity import bbox_diagonal, fit_weighted_rigid_motions, pair_members, per_mille_rms, vertex_labels
-from .unit_frame import unit_frame
+from .. import validate as _validate
+from ..rigidity import bbox_diagonal, fit_weighted_rigid_motions, pair_members, per_mille_rms, vertex_labels
+from ..unit_frame import unit_frame
 
 
 def merge_errors(frames, faces, labels, pairs):

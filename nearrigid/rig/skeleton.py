@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from . import _validate
+from .. import validate as _validate
 
 
 @dataclass(frozen=True, eq=False)

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import _validate
+from .. import validate as _validate
 from .boundary import cut_capacities, smooth_boundaries
 from .clustering import cluster_faces
 from .dual_graph import (
@@ -19,9 +19,9 @@ from .dual_graph import (
     finish_deformation_distance,
     robust_mean,
 )
-from .constants import SMALL_PART_FRACTION
+from ..constants import SMALL_PART_FRACTION
 from .features import extract_features
-from .unit_frame import unit_frame
+from ..unit_frame import unit_frame
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +37,7 @@ class SegmentParams:
     epsilon : float
         Sec. 3.2 step 1: a face is deformable (set A) if one of its dual edges has
         ``D_ij / avg(D) > epsilon`` (paper: 0.3-0.8 on its own normalisation). ``avg(D)`` is the
-        robust mean of :func:`nearrigid.dual_graph.robust_mean`, so the value means the same on
+        robust mean of :func:`nearrigid.paper.dual_graph.robust_mean`, so the value means the same on
         any mesh scale and tessellation.
     gamma : float
         Sec. 3.2 step 3: an influence region joins an existing partition when
@@ -47,7 +47,7 @@ class SegmentParams:
         moderately moving limbs).
     alpha : float
         Eq. 8 weight of the deformation term in the min-cut capacities (see
-        :func:`nearrigid.boundary.cut_capacities`).
+        :func:`nearrigid.paper.boundary.cut_capacities`).
     stop_area : float
         Sec. 3.2 stops when an influence region covers less than this fraction of the mesh area.
     band_width : float
@@ -165,13 +165,13 @@ def segment(
     gradients : (T, m, 3, 3) float64, optional
         Per-face deformation gradients to use instead of computing Eq. 1-3 on ``faces`` (the
         pipeline passes gradients pooled from the original mesh, see
-        :func:`nearrigid.pooling.pool_deformation`).
+        :func:`nearrigid.paper.pooling.pool_deformation`).
     deformation : (E,) float64, optional
-        ``D_ij`` per dual edge of ``faces`` (in :func:`nearrigid.dual_graph.dual_graph` order) to
+        ``D_ij`` per dual edge of ``faces`` (in :func:`nearrigid.paper.dual_graph.dual_graph` order) to
         use instead of Eq. 4 on ``faces``.
     method : {"refined", "paper"}
         ``"refined"`` (default): the paper's parts, then the global rigid-fit refinement and
-        part count (:func:`nearrigid.split_merge.split_merge`); ``"paper"``: Sec. 2-3 only.
+        part count (:func:`nearrigid.refinement.split_merge.split_merge`); ``"paper"``: Sec. 2-3 only.
     parts : int, optional
         Exactly this many connected parts (``"refined"``).
     max_error : float, optional
@@ -277,7 +277,7 @@ def segment(
     paper_labels = labels
     history = []
     if method == "refined":
-        from .split_merge import split_merge
+        from ..refinement.split_merge import split_merge
 
         t0 = stage("rigid refinement")
         counted = split_merge(X, F, labels, parts=parts, max_error=max_error, D=D, graph=graph)

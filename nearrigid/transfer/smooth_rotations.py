@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from . import _validate
-from .constants import ROTATION_BLEND_STEPS
-from .rotations import closest_rotation
+from .. import validate as _validate
+from ..constants import ROTATION_BLEND_STEPS
+from ..rotations import closest_rotation
 
 __all__ = ["smooth_rotations"]
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _validate
-from .constants import DEGENERATE_AREA_RTOL
+from .. import validate as _validate
+from ..constants import DEGENERATE_AREA_RTOL
 
 
 def _sumner_frames(V: np.ndarray, F: np.ndarray):

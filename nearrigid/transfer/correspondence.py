@@ -2,7 +2,7 @@
 
 Arrays in, arrays out; caching belongs to the caller (``pipeline.transfer_job``). A correspondence
 is an ``(k, 2)`` int64 array of (source_face, target_face) pairs in which every target face
-appears at least once; :func:`nearrigid.transfer.transfer` sums the transfer objective over it.
+appears at least once; :func:`nearrigid.transfer.transfer.transfer` sums the transfer objective over it.
 """
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import logging
 
 import numpy as np
 
-from . import _validate
-from .unit_frame import unit_frame
+from .. import validate as _validate
+from ..unit_frame import unit_frame
 
 log = logging.getLogger(__name__)
 

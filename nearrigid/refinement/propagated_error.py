@@ -7,11 +7,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from . import _validate
-from .clustering import merge_islands
-from .dual_graph import DualGraph
-from .constants import UPDATE_MOMENTS_FRACTION
-from .rigidity import bbox_diagonal, per_mille_rms, rigidity_error, unit_face_areas, vertex_labels, vertex_shares
+from .. import validate as _validate
+from ..paper.clustering import merge_islands
+from ..paper.dual_graph import DualGraph
+from ..constants import UPDATE_MOMENTS_FRACTION
+from ..rigidity import bbox_diagonal, per_mille_rms, rigidity_error, unit_face_areas, vertex_labels, vertex_shares
 
 #: Largest per-vertex moment table kept (8 bytes each, 400 MB: the 67k-face horse of 49 frames needs 22M);
 #: above it every call makes one pass over the frames.

@@ -7,10 +7,10 @@ import pytest
 
 import nearrigid
 from nearrigid.constants import SPLIT_CANDIDATES
-from nearrigid.refine import RigidEnergy
+from nearrigid.refinement.refine import RigidEnergy
 
-sm = importlib.import_module("nearrigid.split_merge")  # the module: the package re-exports the function under its name
-refine_module = importlib.import_module("nearrigid.refine")
+sm = importlib.import_module("nearrigid.refinement.split_merge")  # the module: the package re-exports the function under its name
+refine_module = importlib.import_module("nearrigid.refinement.refine")
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +92,7 @@ def test_pruned_split_search_finds_the_exhaustive_best(quadruped, energies, grou
     _, en, _ = energies
     # group 1: the true parts (the best split is not the largest part's); group 2: pairs of parts
     # merged, so one split gains more than any other part's data term and the rest are skipped.
-    L = nearrigid._validate.compact_labels(quadruped.face_parts // group)
+    L = nearrigid.validate.compact_labels(quadruped.face_parts // group)
     K = int(L.max()) + 1
     data = sm._part_data(en, L, K)
     order = np.argsort(-data)[:SPLIT_CANDIDATES]

@@ -76,9 +76,9 @@ def _blocks(n: int, size: int):
 class _FrameGradients:
     """Deformation gradients of one frame into a reused ``(m, 3, 3)`` buffer, block by block.
 
-    Block-wise :func:`nearrigid.gradients.frame_gradients` gives bit-for-bit the values of one
+    Block-wise :func:`nearrigid.paper.gradients.frame_gradients` gives bit-for-bit the values of one
     call on all faces (every face is computed on its own); degenerate faces then take their
-    donor's gradient, as :func:`nearrigid.dual_graph.face_gradients` does.
+    donor's gradient, as :func:`nearrigid.paper.dual_graph.face_gradients` does.
     """
 
     def __init__(self, X0, F, graph: DualGraph, chunk: int):
@@ -101,7 +101,7 @@ class _FrameGradients:
 class _MaxDifference:
     """``D = max(D, ||M_i - M_j||_F^2)`` over dual edges, block by block into reused buffers.
 
-    The same arithmetic as :func:`nearrigid.dual_graph.accumulate_max_difference` (one
+    The same arithmetic as :func:`nearrigid.paper.dual_graph.accumulate_max_difference` (one
     subtraction and one ``einsum`` over the 9 entries per edge), so the result is bit-for-bit equal.
     """
 
@@ -143,7 +143,7 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
     progress : callable, optional
         ``progress(t, T)`` per frame.
     fine_graph : DualGraph, optional
-        :func:`nearrigid.dual_graph.dual_graph` of ``(frames[0], faces)`` if already built.
+        :func:`nearrigid.paper.dual_graph.dual_graph` of ``(frames[0], faces)`` if already built.
     chunk : int, optional
         Faces and dual edges per block (memory and cache behaviour only; results do not depend
         on it).
@@ -155,7 +155,7 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
     Notes
     -----
     ``fine_D`` is Eq. 4 (Lee, Wang & Chen 2006) on the original mesh, equal bit for bit to
-    :func:`nearrigid.dual_graph.deformation_distance`. Peak memory beyond the frames: one frame
+    :func:`nearrigid.paper.dual_graph.deformation_distance`. Peak memory beyond the frames: one frame
     of gradients ``(m, 3, 3)``, ``D (E,)``, the graph, and ``(T, m_c, 3, 3)`` pooled gradients.
     """
     F = np.asarray(faces, dtype=np.int64)

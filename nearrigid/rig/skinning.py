@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _validate
-from .constants import SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_ITERATIONS, SKIN_MIN_WEIGHT, SKIN_RIDGE
-from .rigidity import bbox_diagonal, fit_weighted_rigid_motion, per_mille_rms
-from .unit_frame import unit_frame
+from .. import validate as _validate
+from ..constants import SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_ITERATIONS, SKIN_MIN_WEIGHT, SKIN_RIDGE
+from ..rigidity import bbox_diagonal, fit_weighted_rigid_motion, per_mille_rms
+from ..unit_frame import unit_frame
 
 log = logging.getLogger(__name__)
 
@@ -302,7 +302,7 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     vertex_part : (n,) int64
         Part of every vertex; ``-1`` (in no face) follows part 0 rigidly and is not fitted.
     adjacency : (K, K) bool
-        Adjacent parts (:attr:`nearrigid.part_skeleton.Skeleton.adjacency`).
+        Adjacent parts (:attr:`nearrigid.rig.skeleton.Skeleton.adjacency`).
     R : (K, T, 3, 3) float64
         Initial joint motions, e.g. :func:`nearrigid.fit_rigid_motions`.
     t : (K, T, 3) float64

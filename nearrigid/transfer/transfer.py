@@ -20,11 +20,11 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-from . import _validate
-from .constants import SEAM_FACE_WEIGHT
-from .dual_graph import dual_graph
-from .gradients import degenerate_faces, frame_gradients, reference_frames_inverse
-from .rotations import closest_rotation
+from .. import validate as _validate
+from ..constants import SEAM_FACE_WEIGHT
+from ..paper.dual_graph import dual_graph
+from ..paper.gradients import degenerate_faces, frame_gradients, reference_frames_inverse
+from ..rotations import closest_rotation
 from .smooth_rotations import smooth_rotations
 
 log = logging.getLogger(__name__)
@@ -259,7 +259,7 @@ class DeformationTransfer:
     Sumner's Eq. 7 minimises ``sum_j ||S_sj - T_tj||_F^2`` over the target's vertices and one free
     fourth vertex per face. Minimising over the free fourth vertex removes the normal column exactly
     (Botsch et al. 2006), leaving ``T_t = [x2-x1, x3-x1] E_t^+`` with ``E_t^+`` the first two rows
-    of the reference frame inverse from :func:`nearrigid.gradients.reference_frames_inverse`. The
+    of the reference frame inverse from :func:`nearrigid.paper.gradients.reference_frames_inverse`. The
     system ``G^T W G x = G^T W s`` is then a cotangent-Laplacian-like matrix in ``n_t`` unknowns,
     shared by the three coordinates.
 
@@ -423,7 +423,7 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
         Target reference pose.
     target_F : (m_t, 3) int64
     correspondence : (k, 2) int64, optional
-        (source_face, target_face) pairs (:mod:`nearrigid.correspondence`); ``None`` is the
+        (source_face, target_face) pairs (:mod:`nearrigid.transfer.correspondence`); ``None`` is the
         identity for meshes with the same connectivity.
     source_labels : (m_s,) int64, optional
         A segmentation of the source into near-rigid parts. When given, the variant-pose mode of
@@ -432,7 +432,7 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
     correction : {"smooth", "parts"}
         With ``source_labels``: ``"parts"`` turns every face of a part by the part's ``P`` (Eq. 9
         as written); ``"smooth"`` blends those rotations across the part boundaries first
-        (:func:`nearrigid.smooth_rotations.smooth_rotations`), so no boundary is a seam.
+        (:func:`nearrigid.transfer.smooth_rotations.smooth_rotations`), so no boundary is a seam.
     weights : {"uniform", "area"}
         See :class:`DeformationTransfer`.
     translation : {"rigid", "fixed"}

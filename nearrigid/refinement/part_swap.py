@@ -8,8 +8,8 @@ from typing import Callable
 
 import numpy as np
 
-from . import _validate
-from .constants import PART_SWAP_MERGES, PART_SWAP_TRIALS, REFINE_RTOL
+from .. import validate as _validate
+from ..constants import PART_SWAP_MERGES, PART_SWAP_TRIALS, REFINE_RTOL
 from .refine import RigidEnergy
 
 log = logging.getLogger(__name__)

@@ -17,13 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from . import _validate
-from .boundary import deformation_weight
-from .clustering import merge_islands
-from .constants import REFINE_ALPHA, REFINE_LAMBDA, REFINE_MAX_ITERATIONS, REFINE_MAX_SWEEPS, REFINE_REACH, REFINE_RTOL
-from .dual_graph import DualGraph, dual_graph, graph_components, robust_mean
-from .rigidity import bbox_diagonal, fit_weighted_rigid_motions
-from .rotations import closest_rotation
+from .. import validate as _validate
+from ..paper.boundary import deformation_weight
+from ..paper.clustering import merge_islands
+from ..constants import REFINE_ALPHA, REFINE_LAMBDA, REFINE_MAX_ITERATIONS, REFINE_MAX_SWEEPS, REFINE_REACH, REFINE_RTOL
+from ..paper.dual_graph import DualGraph, dual_graph, graph_components, robust_mean
+from ..rigidity import bbox_diagonal, fit_weighted_rigid_motions
+from ..rotations import closest_rotation
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from . import gradients
-from .constants import GEOD_FLOOR_RTOL, GRADIENT_NOISE
+from ..constants import GEOD_FLOOR_RTOL, GRADIENT_NOISE
 
 
 @dataclass(frozen=True)

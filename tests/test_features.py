@@ -15,8 +15,8 @@ import pytest
 import scipy.sparse as sp
 
 from nearrigid.constants import STOP_PATIENCE
-from nearrigid.dual_graph import dual_graph
-from nearrigid.features import extract_features
+from nearrigid.paper.dual_graph import dual_graph
+from nearrigid.paper.features import extract_features
 
 
 def _grid(nx: int, ny: int):
@@ -86,7 +86,7 @@ def test_pockets_become_features_once_stop_area_admits_them():
 def test_thickness_is_area_over_boundary_length():
     import warnings
 
-    from nearrigid.features import _thickness
+    from nearrigid.paper.features import _thickness
 
     V, F, cx, cy = _grid(8, 8)
     graph = dual_graph(V, F)
@@ -125,7 +125,7 @@ def _reference_region(V, F, values, free, p):
 
 
 def _region(V, F, comp, p, in_A, usable=None):
-    from nearrigid.features import influence_region
+    from nearrigid.paper.features import influence_region
 
     usable = np.ones(len(F), dtype=bool) if usable is None else usable
     region = influence_region(V, F, comp, p, in_A, usable)
@@ -137,7 +137,7 @@ def test_influence_region_is_the_harmonic_field_above_the_threshold_walled_in_by
     V, F, cx, cy = _grid(20, 3)
     in_A = cx == 10  # a deformable wall across the strip
     p = int(np.flatnonzero((cx == 3) & (cy == 1))[0])
-    with caplog.at_level("WARNING", logger="nearrigid.features"):
+    with caplog.at_level("WARNING", logger="nearrigid.paper.features"):
         region = _region(V, F, np.arange(len(F)), p, in_A)
     assert not caplog.records  # a clean mesh: the field is finite, nothing to report
     free = np.flatnonzero(~in_A)
@@ -216,7 +216,7 @@ def test_non_finite_harmonic_values_count_as_zero_and_are_reported(monkeypatch, 
         return h
 
     monkeypatch.setattr(igl, "harmonic", failing)
-    with caplog.at_level("WARNING", logger="nearrigid.features"):
+    with caplog.at_level("WARNING", logger="nearrigid.paper.features"):
         region = _region(V, F, np.arange(len(F)), p, in_A)
     assert any("not finite" in r.getMessage() for r in caplog.records)
     clean[lost] = 0.0
@@ -241,7 +241,7 @@ def test_a_degenerate_face_inside_the_mesh_is_left_out_of_the_solve(caplog):
     usable = np.ones(len(F), dtype=bool)
     usable[-1] = False
     p = int(np.flatnonzero((cx == 3) & (cy == 1))[0])
-    with caplog.at_level("WARNING", logger="nearrigid.features"):
+    with caplog.at_level("WARNING", logger="nearrigid.paper.features"):
         region = _region(V, F, np.arange(len(F)), p, in_A, usable)
     assert not caplog.records
     solve = np.flatnonzero(usable)
@@ -435,7 +435,7 @@ def test_the_search_gives_up_after_stop_patience_small_regions_in_a_row(n_noisy,
 
 
 def test_deformable_faces_are_those_of_dual_edges_strictly_over_epsilon():
-    from nearrigid.features import deformable_faces
+    from nearrigid.paper.features import deformable_faces
 
     V, F, cx, cy = _grid(4, 1)
     graph = dual_graph(V, F)
@@ -446,7 +446,7 @@ def test_deformable_faces_are_those_of_dual_edges_strictly_over_epsilon():
 
 
 def test_large_free_faces_measure_each_patch_by_area():
-    from nearrigid.features import _large_free_faces
+    from nearrigid.paper.features import _large_free_faces
 
     patch = np.array([0, 0, 0, 0, 1, 1, -1, 2])
     area = np.array([0.5, 0.5, 0.5, 0.5, 2.0, 1.0, 9.0, 3.0])  # patch areas 2, 3, 3 (7 faces blocked)
@@ -455,7 +455,7 @@ def test_large_free_faces_measure_each_patch_by_area():
 
 
 def test_free_patch_is_the_patch_of_p_and_its_blocked_ring():
-    from nearrigid.features import _free_components, _free_patch
+    from nearrigid.paper.features import _free_components, _free_patch
 
     V, F, cx, cy = _grid(12, 3)
     graph = dual_graph(V, F)
@@ -517,7 +517,7 @@ def test_a_region_keeps_the_faces_turning_with_the_mean_of_the_core_around_p_not
     """_moving_with: the reference rotation is the mean over the faces within ``core_radius`` of
     ``p`` (a noisy ``p`` alone does not set it); faces within gamma of it are kept, connected to
     ``p``, and ``p`` itself always."""
-    from nearrigid.features import _moving_with
+    from nearrigid.paper.features import _moving_with
 
     V, F, cx, cy = _grid(12, 1)  # triangle k and 12 + k make cell k
     graph = dual_graph(V, F)
@@ -571,7 +571,7 @@ def test_a_face_exactly_core_radius_from_p_is_in_the_core(core_radius, kept):
     """_moving_with's core is the faces at or within ``core_radius`` of p. With q in it the
     reference rotation turns half-way to q and q (about 27 degrees off) stays within gamma = 2;
     with p alone q is a quarter turn away (distance 4) and is dropped."""
-    from nearrigid.features import _moving_with
+    from nearrigid.paper.features import _moving_with
 
     graph, rot = _two_faces_three_apart(_QUARTER_TURN)
     keep = _moving_with(graph, graph.matrix(1.0), np.arange(2), 0, rot, 2.0, core_radius)
@@ -582,7 +582,7 @@ def test_a_face_exactly_core_radius_from_p_is_in_the_core(core_radius, kept):
 def test_a_face_exactly_gamma_from_the_reference_rotation_is_kept(gamma, kept):
     """_moving_with keeps the faces at or within gamma: q, a quarter turn from p's rotation (the
     core is p alone), is at squared Frobenius distance 6 - 2 tr(R) = 4 to the last bit."""
-    from nearrigid.features import _moving_with
+    from nearrigid.paper.features import _moving_with
 
     graph, rot = _two_faces_three_apart(_QUARTER_TURN)
     keep = _moving_with(graph, graph.matrix(1.0), np.arange(2), 0, rot, gamma, 1.0)

@@ -9,10 +9,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
-from .constants import BAND_THICKNESS, HARMONIC_KEEP, MAX_REGION_TRIES, RIGID_SLACK, STOP_PATIENCE
+from ..constants import BAND_THICKNESS, HARMONIC_KEEP, MAX_REGION_TRIES, RIGID_SLACK, STOP_PATIENCE
 from .dual_graph import DualGraph
 from .paths import multi_source_distance
-from .rotations import closest_rotation
+from ..rotations import closest_rotation
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,1 @@
+"""Rigs from parts: skeleton (joints, hierarchy) and skinning (rigid, smooth)."""

@@ -1,0 +1,1 @@
+"""Test fixtures: synthetic articulated animations with known parts, label comparison."""

@@ -1,0 +1,1 @@
+"""Deformation transfer between characters (Sumner-Popovic, the paper's Sec. 5)."""
