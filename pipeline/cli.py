@@ -61,7 +61,8 @@ outputs in OUTDIR (written into a temporary folder, renamed into place at the en
   rigid.npz                best rigid motion R, t of every part in every frame
   deformation.npz          D_ij heat map data and feature faces; coarse.npz: the coarse mesh
   parts/                   one mesh per part (--part-meshes)
-  animation.glb            skinned glTF, one joint per part (--export glb); animation.export.json: its error and size
+  animation.glb            skinned glTF, one joint per part (--export glb; or animation.usd / .fbx: --export usd / fbx);
+                           animation.export.json: its error and size
 """
 
 
@@ -77,7 +78,8 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
-    add_export_options(p, "also write OUTDIR/animation.glb (a skinned glTF: one joint per part) and OUTDIR/animation.export.json")
+    add_export_options(p, "also write OUTDIR/animation.glb|.usd|.fbx (a skinned glTF, UsdSkel or FBX (through Blender): "
+                          "one joint per part) and OUTDIR/animation.export.json")
     g = p.add_argument_group("coarse-to-fine")
     g.add_argument("--target-faces", type=positive_int, metavar="N",
                    help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")
@@ -137,9 +139,9 @@ def _run_segment(args: argparse.Namespace) -> int:
     # Refuse a bad OUTDIR (or --fps) before minutes of work, not after.
     check_outdir(args.output, inputs, args.force)
     if args.export:
-        from .export_job import check_fps
+        from .export_job import check_export
 
-        check_fps(args.fps)
+        check_export(args.export, args.fps)
     progress = stage_progress(quiet=args.quiet)
 
     t0 = time.perf_counter()
@@ -167,7 +169,7 @@ def _run_segment(args: argparse.Namespace) -> int:
     if args.export:
         from .export_job import export_into_results
 
-        also = export_into_results(anim, args.skin, args.fps, progress=progress)
+        also = export_into_results(anim, args.skin, args.fps, progress=progress, fmt=args.export)
     out = write_results(args.output, anim, result, params, part_meshes=args.part_meshes, force=args.force,
                         extra_report={"timings": {"read": t_read}, "command": [PROG, *args.argv]}, inputs=inputs,
                         also=also)
@@ -186,10 +188,10 @@ def _run_segment(args: argparse.Namespace) -> int:
         if args.render:
             print(f"contact sheet: {out / 'sheet.png'}")
         if args.export:
-            from .export_job import report_path
+            from .export_job import export_name, report_path
             from .export_job import summary_text as export_summary
 
-            print(export_summary(json.loads(report_path(out / "animation.glb").read_text(encoding="utf-8"))))
+            print(export_summary(json.loads(report_path(out / export_name(args.export)).read_text(encoding="utf-8"))))
     return 0
 
 
@@ -203,17 +205,24 @@ examples:
       up to 4 joints per vertex, weights and joint motions fitted to the animation (SSDR)
   nearrigid export out/horse -o horse.glb --input ../data/horse-gallop
       the animation moved: say where it is (it must be the same animation)
+  nearrigid export out/horse -o out/horse.usd
+      UsdSkel (SkelRoot, Skeleton, SkelAnimation, bound mesh with a part primvar and subsets)
+  nearrigid export out/horse -o out/horse.fbx
+      FBX written by Blender's exporter (armature + mesh, one key per frame)
 
 The animation is re-read from the input recorded in OUTDIR/report.json and must be unchanged.
-FILE.export.json is written beside FILE.glb: the error of the written animation (read back and
-played: 1000 x RMS / bbox diagonal, as report.json), its size against the raw float32 vertex
-cache, the joints. Coordinates are written as they are; glTF reads them as +Y up.
+NAME.export.json is written beside NAME.glb|.usd|.fbx: the error of the written animation (the
+file played back: glTF by our reader, USD by UsdSkel.BakeSkinning, FBX by Blender's importer;
+1000 x RMS / bbox diagonal, as report.json), its size against the raw float32 vertex cache, the
+joints. Coordinates are written as they are, +Y up (glTF's and the USD stage's upAxis).
 """
 
 
 def _setup_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("outdir", metavar="OUTDIR", help="a result folder written by `nearrigid segment`")
-    p.add_argument("-o", "--output", required=True, metavar="FILE.glb", help="the glTF binary to write (atomically)")
+    p.add_argument("-o", "--output", required=True, metavar="FILE", help="the file to write (atomically), by its suffix: "
+                   ".glb (glTF binary), .usd / .usdc / .usda (UsdSkel; needs nearrigid[usd]), .fbx (written by "
+                   "Blender: needs bpy, NEARRIGID_BLENDER_PYTHON)")
     add_skin_options(p)
     p.add_argument("--input", nargs="+", metavar="INPUT", help="the animation (default: the input recorded in OUTDIR's report)")
     p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of --input")

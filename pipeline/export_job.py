@@ -25,6 +25,8 @@ SKINS = ("rigid", "smooth")
 DEFAULT_FPS = 30.0
 #: The report written beside the exported file ``NAME.glb`` is ``NAME`` + this suffix.
 REPORT_SUFFIX = ".export.json"
+#: Export formats by suffix; ``pipeline.export_formats.WRITERS[format]`` writes and measures each.
+FORMATS = {".glb": "glb", ".usd": "usd", ".usda": "usd", ".usdc": "usd", ".fbx": "fbx"}
 
 
 def report_path(dest) -> Path:
@@ -38,9 +40,9 @@ def check_destination(dest) -> Path:
     """Refuse a destination that cannot be written, before any work; return it as a Path."""
     dest = Path(dest)
     if dest.is_dir():
-        raise InputError(dest, "is a folder; give a file name ending in .glb")
-    if dest.suffix.lower() != ".glb":
-        raise InputError(dest, "expected a .glb file name")
+        raise InputError(dest, f"is a folder; give a file name ending in {', '.join(FORMATS)}")
+    if dest.suffix.lower() not in FORMATS:
+        raise InputError(dest, f"expected a file name ending in {', '.join(FORMATS)}")
     parent = dest.parent
     existing = parent
     while not existing.exists():
@@ -65,6 +67,9 @@ def check_destination(dest) -> Path:
             os.unlink(probe)
     if dest.exists() and not os.access(dest, os.W_OK):
         raise InputError(dest, "exists and is not writable")
+    from .export_formats import check
+
+    check(FORMATS[dest.suffix.lower()], dest)
     return dest
 
 
@@ -154,10 +159,10 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     from nearrigid.constants import SKIN_ITERATIONS
     from nearrigid.rig.rig import part_rig
     from nearrigid.rig.skeleton import part_skeleton
-    from nearrigid.rig.skinning import rigid_skin, skinning_error, smooth_skin
+    from nearrigid.rig.skinning import rigid_skin, smooth_skin
 
+    from .export_formats import WRITERS
     from .io.atomic import recover
-    from .io.gltf import read_glb, skin_motions, write_glb
     from .io.writers import write_json
 
     if skin not in SKINS:
@@ -205,17 +210,12 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
         version = md.version("nearrigid")
     except md.PackageNotFoundError:
         version = "unknown"
-    write_glb(dest, X[0], F, rig, fps, generator=f"nearrigid {version}")
-    timings["write"] = time.perf_counter() - t2
-
-    t3 = time.perf_counter()
-    stage("measuring the written file")
-    glb = read_glb(dest)
-    R_w, t_w = skin_motions(glb)
-    used = vp >= 0
-    error = skinning_error(X, glb.joints, glb.weights.astype(np.float64), R_w, t_w,
-                           rest=glb.positions.astype(np.float64), used=used)
-    timings["measure"] = time.perf_counter() - t3
+    fmt = FORMATS[dest.suffix.lower()]
+    meta = {"meters_per_unit": float((results.report.get("input") or {}).get("meters_per_unit") or 1.0)}
+    # Writes the file, then plays the written file back (its own reader / player per format).
+    played = WRITERS[fmt](dest, X, F, labels, rig, fps, f"nearrigid {version}", vp >= 0, meta)
+    timings["write"] = played["seconds_write"]
+    timings["measure"] = time.perf_counter() - t2 - played["seconds_write"]
     timings["total"] = time.perf_counter() - t0
 
     size = dest.stat().st_size
@@ -230,17 +230,19 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
         "skin": skin,
         "fps": fps,
         "frames": int(anim.n_frames),
-        "keyframes": int(len(glb.times)),
+        "format": fmt,
+        "keyframes": played["keyframes"],
         "joints": K,
         "root": f"part_{skeleton.root:0{width}d}",
         "parents": [None if p < 0 else f"part_{p:0{width}d}" for p in skeleton.parents],
-        "max_influences": int((glb.weights > 0).sum(axis=1).max()),
-        "error": float(error),
+        "max_influences": played["max_influences"],
+        "error": played["error"],
+        "measured_by": played["measured_by"],
         "rigidity_error": results.report.get("rigidity_error"),
         "file_bytes": int(size),
         "raw_cache_bytes": raw,
         "compression_ratio": float(raw / size),
-        "axes": "input coordinates written unchanged; glTF reads them as +Y up",
+        "axes": played["axes"],
         "timings": timings,
     }
     # Written straight into the user's folder: a killed export's temporary report goes first.
@@ -264,14 +266,30 @@ def summary_text(report: dict) -> str:
     ])
 
 
-def export_into_results(anim, skin: str, fps: float, progress=None):
-    """``write_results(also=...)`` hook: ``animation.glb`` and ``animation.export.json`` in the new result folder."""
+def export_name(fmt: str = "glb") -> str:
+    """The file ``segment`` / ``batch --export FMT`` write in the result folder: ``animation.FMT``."""
+    return f"animation.{fmt}"
+
+
+def check_export(fmt: str, fps) -> None:
+    """``--export FMT --fps F`` refused before any work: the rate, and the format's optional dependency."""
+    from .export_formats import check
+
+    check_fps(fps)
+    if f".{fmt}" not in FORMATS:
+        raise InputError("--export", f"expected one of {', '.join(sorted(set(FORMATS.values())))}, got {fmt!r}")
+    check(fmt, Path(export_name(fmt)))
+
+
+def export_into_results(anim, skin: str, fps: float, progress=None, fmt: str = "glb"):
+    """``write_results(also=...)`` hook: ``animation.FMT`` and ``animation.export.json`` in the new result folder."""
+    name = export_name(fmt)
 
     def also(folder: Path, target: Path) -> list[str]:
         from .io.outputs import load_results
 
-        export_animation(folder, folder / "animation.glb", skin=skin, fps=fps, progress=progress, anim=anim,
-                         results=load_results(folder), recorded_path=target / "animation.glb")
-        return ["animation.glb", report_path("animation.glb").name]
+        export_animation(folder, folder / name, skin=skin, fps=fps, progress=progress, anim=anim,
+                         results=load_results(folder), recorded_path=target / name)
+        return [name, report_path(name).name]
 
     return also

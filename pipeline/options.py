@@ -81,7 +81,7 @@ def add_skin_options(p) -> None:
 
 
 def add_export_options(p: argparse.ArgumentParser, what: str) -> None:
-    """``--export glb`` with ``--skin`` / ``--fps``, for ``segment`` and ``batch``."""
-    g = p.add_argument_group("rigged export (glTF)")
-    g.add_argument("--export", choices=("glb",), help=what)
+    """``--export glb|usd|fbx`` with ``--skin`` / ``--fps``, for ``segment`` and ``batch``."""
+    g = p.add_argument_group("rigged export (glTF, USD, FBX)")
+    g.add_argument("--export", choices=("glb", "usd", "fbx"), help=what)
     add_skin_options(g)

@@ -234,7 +234,7 @@ def setup(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="recompute every item, even those that are up to date")
     p.add_argument("--dry-run", action="store_true", help="list the items and what would be done, compute nothing")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply for every item")
-    add_export_options(p, "also write OUTROOT/<name>/animation.glb and animation.export.json for every item (as segment --export)")
+    add_export_options(p, "also write OUTROOT/<name>/animation.glb|.usd|.fbx and animation.export.json for every item (as segment --export)")
     g = p.add_argument_group("parameters for every item (as in `nearrigid segment`)")
     g.add_argument("--target-faces", type=positive_int, metavar="N", help=f"coarse face count (default {d['target_faces']})")
     g.add_argument("--no-simplify", action="store_true", help="segment the original meshes directly (slow)")
@@ -269,9 +269,9 @@ def run(args: argparse.Namespace) -> int:
     if args.scheduler and args.jobs is not None:
         log.warning("--jobs is ignored with --scheduler (the cluster's workers run the items)")
     if args.export:
-        from ..export_job import check_fps
+        from ..export_job import check_export
 
-        check_fps(args.fps)
+        check_export(args.export, args.fps)
     items = collect_items(args.input, manifest=args.manifest, overrides=_overrides(args), outroot=args.output)
     if not items:
         raise InputError(args.manifest or "batch", "no items to run")

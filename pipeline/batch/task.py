@@ -31,7 +31,7 @@ class ItemTask:
     outdir: str
     batch: dict  # recorded in report.json: name, hashes, inputs
     command: tuple = ()
-    export: tuple | None = None  # ("glb", skin, fps)
+    export: tuple | None = None  # (format, skin, fps): format glb, usd or fbx
 
 
 def _worker_info() -> dict:
@@ -101,8 +101,8 @@ def run_item(task: ItemTask) -> dict:
         if task.export:
             from ..export_job import export_into_results
 
-            _, skin, fps = task.export
-            also = export_into_results(anim, skin, fps)
+            fmt, skin, fps = task.export
+            also = export_into_results(anim, skin, fps, fmt=fmt)
         write_results(task.outdir, anim, result, task.params, part_meshes=task.part_meshes, force=True, inputs=inputs,
                       extra_report={"timings": {"read": t_read}, "command": list(task.command),
                                     "batch": dict(task.batch)}, also=also)

@@ -380,3 +380,20 @@ def atomic_file(dest, mode: str = "wb", cleanup: bool = False):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_path(dest):
+    """A path ``NAME.tmp-PID-HEX/FILE`` to write ``dest`` at, renamed onto ``dest`` when the block succeeds.
+
+    For writers that need a file name with ``dest``'s extension (USD, Alembic, Blender's FBX
+    exporter) instead of an open file. A killed run's folder is removed by :func:`recover`.
+    """
+    dest = Path(dest)
+    with staging_dir(dest) as tmp:
+        path = tmp / dest.name
+        yield path
+        if not path.is_file():
+            raise FileNotFoundError(f"the writer did not write {path}")
+        replace_file(path, dest)
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -1,8 +1,10 @@
-"""Blender (``bpy``, Blender as a Python module) imports a .glb and plays its action, headless.
+"""Blender (``bpy``, Blender as a Python module) imports a file and plays it, headless.
 
-``python -m pipeline.qa.blender_play FILE.glb OUT.npz FPS`` writes ``rest (n, 3)`` (the imported mesh's
-vertices), ``frames (T, n, 3)`` (the evaluated, skinned mesh in world coordinates at every frame
-of the action) and ``keyframes (c,)`` (keyframe points of every animation curve). The export
+``python -m pipeline.qa.blender_play FILE OUT.npz FPS`` imports FILE with Blender's own importer
+by its suffix (.glb / .gltf, .fbx, .usd / .usda / .usdc, .abc) and writes ``rest (n, 3)`` (the
+imported mesh's vertices), ``frames (T, n, 3)`` (the evaluated mesh in world coordinates at every
+frame of the action, or of the scene's frame range for a point cache) and ``keyframes (c,)``
+(keyframe points of every animation curve; empty for a point cache). The export
 tests and ``scripts/bench_export`` run it in a separate process, so Blender's own start-up and
 any crash stay out of theirs; nothing in ``pipeline`` imports it.
 """
@@ -10,6 +12,8 @@ any crash stay out of theirs; nothing in ``pipeline`` imports it.
 import sys
 
 import numpy as np
+
+from pipeline.io.fbx import blender_python  # noqa: F401  (the interpreter; kept importable from here)
 
 
 def fcurves(action):
@@ -22,21 +26,45 @@ def fcurves(action):
         yield from action.fcurves
 
 
+def import_file(path):
+    """Blender's importer for ``path``'s suffix; returns the animated mesh object."""
+    import bpy
+
+    suffix = path.lower().rsplit(".", 1)[-1]
+    if suffix in ("glb", "gltf"):
+        bpy.ops.import_scene.gltf(filepath=path)
+    elif suffix == "fbx":
+        bpy.ops.import_scene.fbx(filepath=path)
+    elif suffix in ("usd", "usda", "usdc"):
+        bpy.ops.wm.usd_import(filepath=path, import_skeletons=True, set_frame_range=True)
+    elif suffix == "abc":
+        bpy.ops.wm.alembic_import(filepath=path, set_frame_range=True)
+    else:
+        raise ValueError(f"no Blender importer for {path}")
+    kinds = ("ARMATURE", "MESH_SEQUENCE_CACHE")
+    return next(o for o in bpy.data.objects if o.type == "MESH" and any(m.type in kinds for m in o.modifiers))
+
+
 def main(path, out, fps):
     import bpy
 
+    from pipeline.io.fbx import set_fps
+
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
-    scene.render.fps = int(round(fps))
-    scene.render.fps_base = scene.render.fps / fps
-    bpy.ops.import_scene.gltf(filepath=path)
-    mesh = next(o for o in bpy.data.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers))
-    action = next(iter(bpy.data.actions))
-    keys = np.array([len(fc.keyframe_points) for fc in fcurves(action)])
-    first, last = (int(round(f)) for f in action.frame_range)
+    set_fps(scene, fps)
+    mesh = import_file(path)
+    action = next(iter(bpy.data.actions), None)
+    if action is not None:
+        keys = np.array([len(fc.keyframe_points) for fc in fcurves(action)])
+        first, last = (int(round(f)) for f in action.frame_range)
+    else:
+        keys, first, last = np.zeros(0, dtype=np.int64), scene.frame_start, scene.frame_end
     n = len(mesh.data.vertices)
     rest = np.empty(n * 3)
     mesh.data.vertices.foreach_get("co", rest)
+    W0 = np.array(mesh.matrix_world)  # the rest mesh in world coordinates, as the frames
+    rest = rest.reshape(-1, 3) @ W0[:3, :3].T + W0[:3, 3]
     frames = []
     for f in range(first, last + 1):
         scene.frame_set(f)
@@ -49,16 +77,7 @@ def main(path, out, fps):
         co = co.reshape(-1, 3) @ W[:3, :3].T + W[:3, 3]
         ev.to_mesh_clear()
         frames.append(co)
-    np.savez(out, rest=rest.reshape(-1, 3), frames=np.array(frames), keyframes=keys, first=first, last=last)
-
-
-def blender_python():
-    """The interpreter that has ``bpy``: ``$NEARRIGID_BLENDER_PYTHON``, else ``.venv/blender`` (scripts/_client_tools.sh)."""
-    import os
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[2]
-    return Path(os.environ.get("NEARRIGID_BLENDER_PYTHON") or root / ".venv" / "blender" / "bin" / "python")
+    np.savez(out, rest=rest, frames=np.array(frames), keyframes=keys, first=first, last=last)
 
 
 def blender_playback(path, fps: float, workdir, timeout: float = 600) -> dict:
