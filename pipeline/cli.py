@@ -311,11 +311,16 @@ def _setup_transfer(p: argparse.ArgumentParser) -> None:
     p.add_argument("--correspondence-mesh", metavar="FILE", help="the target in a pose like the source reference, used only for the correspondence")
     p.add_argument("--format", choices=("obj", "npz"), help="output format (default: the source's family)")
     p.add_argument("--no-cache", action="store_true", help="recompute the marker correspondence instead of using the cache")
+    p.add_argument("--cache", metavar="FILE", help="also write the transferred animation as a point cache for a DCC: "
+                   ".abc (Alembic, needs nearrigid[alembic]) or .usd / .usdc / .usda (needs nearrigid[usd]), one "
+                   "sample per frame")
+    p.add_argument("--fps", type=finite_float, default=30.0, help="samples per second of --cache (default 30)")
 
 
 def _run_transfer(args: argparse.Namespace) -> int:
     from .progress import stage_progress
     from .io.readers import stderr_progress
+    from .export_job import check_fps
     from .transfer_job import transfer_animation
 
     progress = stage_progress(quiet=args.quiet)
@@ -324,6 +329,7 @@ def _run_transfer(args: argparse.Namespace) -> int:
         progress=None if args.quiet else stderr_progress("transferring"), reference=args.reference,
         correspondence_mesh=args.correspondence_mesh, fmt=args.format, cache_dir=False if args.no_cache else None,
         read_progress=progress("reading frames"), force=args.force, correction=args.correction,
+        point_cache=args.cache, fps=check_fps(args.fps),
     )
     if not args.quiet:
         timings = report.get("timings", {}) if isinstance(report, dict) else {}

@@ -144,7 +144,7 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
                        correspondence_mesh=None, source_labels=None, segment_params: dict | None = None,
                        weights: str = "area", translation: str = "rigid", fmt: str | None = None,
                        cache_dir=None, read_progress: Callable[[int, int], None] | None = None,
-                       force: bool = False, correction: str = "smooth") -> dict:
+                       force: bool = False, correction: str = "smooth", point_cache=None, fps: float = 30.0) -> dict:
     """Transfer ``source_input``'s animation onto ``target_mesh_path`` and write ``outdir``.
 
     Parameters
@@ -188,6 +188,10 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     correction : {"smooth", "parts"}
         The Sec. 5 rotations blended across part boundaries, or one rotation per part (Eq. 9 as
         written); see :func:`nearrigid.transfer.transfer.transfer`. Ignored with ``plain``.
+    point_cache : path, optional
+        Also write the transferred frames as a point cache (``.abc`` / ``.usd*``,
+        :func:`pipeline.io.point_cache.write_point_cache`) at ``fps`` samples per second.
+    fps : float
 
     Returns
     -------
@@ -214,6 +218,10 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     sources = [source_input] if isinstance(source_input, (str, os.PathLike)) else list(source_input)
     inputs = [*sources, target_mesh_path] + [p for p in (markers, correspondence_mesh, reference) if p is not None]
     final = check_outdir(outdir, inputs, force)  # refused before any work is done
+    if point_cache is not None:  # --cache F.abc|.usdc: the same frames as a point cache
+        from .io.point_cache import check_cache_destination
+
+        point_cache = check_cache_destination(point_cache)
 
     t0 = time.perf_counter()
     anim = read_animation(source_input, reference=reference, progress=read_progress)
@@ -299,6 +307,10 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         frames_name = "frames" if fmt == "obj" else "transferred.npz"
         written = write_animation(tmp / frames_name, frames, Ft, anim.frame_names, fmt=fmt)
         files = {"frames": str(outdir / frames_name), "n_frame_files": len(written)}
+        if point_cache is not None:
+            from .io.point_cache import write_point_cache
+
+            files["point_cache"] = str(write_point_cache(point_cache, frames, Ft, fps, name="transferred"))
         rotations = None
         if labels_s is not None:
             P, labels_t = used["P"], used["target_labels"]
