@@ -259,7 +259,8 @@ def summary_text(report: dict) -> str:
     return "\n".join([
         f"wrote {report['file']}: {report['joints']} joints (root {report['root']}), {report['skin']} skin, "
         f"{report['keyframes']} keyframes at {report['fps']:g} fps",
-        f"error of the written animation: {report['error']:.3f} (1000 x RMS / bbox diagonal){rig_text}",
+        f"error of the written animation: {report['error']:.3f} (1000 x RMS / bbox diagonal){rig_text}"
+        + (f", played by {report['measured_by']}" if report.get("measured_by") else ""),
         f"size: {report['file_bytes'] / 1e6:.2f} MB, raw float32 vertex cache {report['raw_cache_bytes'] / 1e6:.2f} MB "
         f"(ratio {report['compression_ratio']:.1f}:1)",
         f"time: {report['timings']['total']:.2f} s; report: {report_path(report['file'])}",

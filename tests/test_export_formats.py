@@ -209,12 +209,16 @@ def test_blender_plays_the_fbx_and_the_usd_as_reported(segmented, tmp_path, caps
         assert (err <= 1.02 * rigidity) if skin == "rigid" else (err < 0.8 * rigidity)
 
 
-def test_blender_plays_a_usd_rig_with_rotated_binds(rotated, tmp_path):
+def test_blender_plays_a_usd_and_an_fbx_rig_with_rotated_binds(rotated, tmp_path):
+    from pipeline.io.fbx import write_fbx
+
     anim, rig, vp, path = rotated
-    played = blender_playback(path, 25, tmp_path)
-    assert played["frames"].shape == anim.frames.shape
-    err = aligned_error(played["rest"], played["frames"], anim.frames)
-    assert err < 1e-3, err  # exact parts: what Blender's USD importer plays is the animation
+    fbx = write_fbx(tmp_path / "rotated.fbx", anim.frames[0], anim.faces, rig, 25.0)
+    for played in (blender_playback(path, 25, tmp_path), blender_playback(fbx, 25, tmp_path)):
+        assert played["frames"].shape == anim.frames.shape
+        assert set(played["keyframes"].tolist()) == {len(anim.frames)}
+        err = aligned_error(played["rest"], played["frames"], anim.frames)
+        assert err < 1e-3, err  # exact parts: what Blender's importers play is the animation
 
 
 def test_segment_and_batch_export_usd_and_fbx(segmented, tmp_path, capsys):
