@@ -155,3 +155,9 @@ SKIN_CANDIDATES = 6
 #: candidates: the error falls 5.64 (rigid) -> 2.04 after 3, 1.76 after 6, 1.66 after 8; each
 #: costs ~0.25 s there.
 SKIN_ITERATIONS = 8
+
+#: A clip whose median edge length differs from the bind pose's by more than this fraction is in
+#: other units and is scaled to the first clip's (pipeline/io/clips.py). Within one unit the
+#: median edge ratio of a pose to the reference stays within 1.3e-3 (lion poses; horse gallop
+#: 2e-5); horse-poses against horse-gallop (Sumner's units against the rescaled gallop): 1.677.
+CLIP_SCALE_TOLERANCE = 0.01

@@ -9,6 +9,43 @@ import numpy as np
 from nearrigid import validate as _validate
 
 
+@dataclass(frozen=True)
+class ClipSource:
+    """One clip of an animation made of several (:mod:`pipeline.io.clips`): frames ``start .. stop - 1``.
+
+    Attributes
+    ----------
+    name : str
+        Unique among the animation's clips (the folder or file stem).
+    source : str
+        As given, for messages.
+    inputs : tuple of str
+        Absolute paths (or a glob pattern) that :func:`pipeline.io.readers.read_animation` reads again.
+    reference : str or None
+        Absolute path of the clip's reference-pose file when one was given.
+    start, stop : int
+    content_sha256 : str
+        :meth:`Animation.digest` of the clip as read (before ``scale``).
+    scale : float
+        Factor the clip's coordinates were multiplied by to be in the first clip's units.
+    """
+
+    name: str
+    source: str
+    inputs: tuple
+    reference: str | None
+    start: int
+    stop: int
+    content_sha256: str
+    scale: float = 1.0
+
+    def to_dict(self) -> dict:
+        """The clip's entry in ``report.json`` (``clips``)."""
+        return {"name": self.name, "source": self.source, "inputs": list(self.inputs), "reference": self.reference,
+                "start": int(self.start), "stop": int(self.stop), "frames": int(self.stop - self.start),
+                "content_sha256": self.content_sha256, "scale": float(self.scale)}
+
+
 @dataclass(eq=False)
 class Animation:
     """An animated triangle mesh: ``T`` poses of ``n`` vertices sharing ``m`` faces.
@@ -24,6 +61,9 @@ class Animation:
         ``"0000", "0001", ...``.
     source : str
         Where the animation came from (folder, file or pattern), for messages and reports.
+    clips : tuple of ClipSource
+        The clips it was put together from (:func:`pipeline.io.clips.read_clips`), in frame
+        order; empty when it was read as one animation.
 
     Notes
     -----
@@ -37,6 +77,7 @@ class Animation:
     faces: np.ndarray
     frame_names: list[str] = field(default_factory=list)
     source: str = ""
+    clips: tuple = ()
 
     def __post_init__(self):
         self.frames = _validate.as_frames(self.frames, name="frames", min_frames=1)
@@ -49,6 +90,7 @@ class Animation:
                 f"frame_names: expected {self.frames.shape[0]} names (one per frame), got {len(names)}")
         self.frame_names = names
         self.source = str(self.source)
+        self.clips = tuple(self.clips)
 
     @property
     def n_frames(self) -> int:

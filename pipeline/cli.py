@@ -51,6 +51,11 @@ examples:
       a glob (quoted) and an explicit reference pose
   nearrigid segment anim.pc2 mesh.obj -o out/pc2
       a point cache with the mesh giving its connectivity
+  nearrigid segment ../shared/data/horse-gallop ../shared/data/horse-poses -o out/horse2 --export glb
+      two clips of one character: one segmentation over all their frames, one rig, one glTF
+      animation per clip (named after it); the first clip's reference pose is the bind pose
+  nearrigid segment --frames run/f0001.obj run/f0002.obj run/f0003.obj --reference run/rest.obj -o out/run
+      the frame files of one clip, listed one by one
   nearrigid segment ../shared/data/horse-gallop -o out/fine --no-simplify --gamma 0.2
       segment the original mesh directly (slow) with a looser merge threshold
 
@@ -67,13 +72,15 @@ outputs in OUTDIR (written into a temporary folder, renamed into place at the en
 
 def _setup_segment(p: argparse.ArgumentParser) -> None:
     d = HELP_DEFAULTS
-    p.add_argument("input", nargs="+", metavar="INPUT",
-                   help="a folder of per-frame meshes (.obj .ply .off .stl), a glob, a list of mesh files, "
-                        "one .npz, or a .pc2 with its mesh")
+    p.add_argument("input", nargs="*", metavar="INPUT",
+                   help="one clip per INPUT: a folder of per-frame meshes (.obj .ply .off .stl), a quoted glob, "
+                        "an .npz, or a .pc2 followed by its mesh; several clips of one character (one "
+                        "connectivity) give one segmentation, the first clip's reference pose is the bind pose")
+    p.add_argument("--frames", nargs="+", metavar="FILE", help="the frame files of one clip (instead of INPUT)")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="result folder (must not exist or be empty, "
                    "unless --force)")
-    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of a folder or file list "
-                   "(default: picked by name, see the examples)")
+    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of the (first) clip's folder or "
+                   "file list (default: picked by name, see the examples)")
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
@@ -128,12 +135,12 @@ def _run_segment(args: argparse.Namespace) -> int:
     from .max_error import UnreachableMaxError
     from .io.outputs import check_outdir, write_results
     from .progress import stage_progress
-    from .io.readers import read_animation
+    from .io.clips import read_segment_input
     from .report import summary_text
     from .run import segment_animation
 
     params = pipeline_params(args)
-    inputs = list(args.input) + ([args.reference] if args.reference else [])
+    inputs = list(args.input) + list(args.frames or ()) + ([args.reference] if args.reference else [])
     # Refuse a bad OUTDIR (or --fps) before minutes of work, not after.
     check_outdir(args.output, inputs, args.force)
     if args.export:
@@ -143,7 +150,7 @@ def _run_segment(args: argparse.Namespace) -> int:
     progress = stage_progress(quiet=args.quiet)
 
     t0 = time.perf_counter()
-    anim = read_animation(_inputs(args), reference=args.reference, progress=progress("reading frames"))
+    anim = read_segment_input(args.input, args.frames, reference=args.reference, stage=progress)
     t_read = time.perf_counter() - t0
     log.info("%s: %d frames, %d vertices, %d faces", anim.source, anim.n_frames, anim.n_vertices, anim.n_faces)
     try:
@@ -204,7 +211,9 @@ examples:
   nearrigid export out/horse -o horse.glb --input ../data/horse-gallop
       the animation moved: say where it is (it must be the same animation)
 
-The animation is re-read from the input recorded in OUTDIR/report.json and must be unchanged.
+The animation is re-read from the input recorded in OUTDIR/report.json and must be unchanged;
+a result made from several clips is exported with one glTF animation per clip, named after it,
+all sharing one skeleton and skin (FILE.export.json gives the error of each).
 FILE.export.json is written beside FILE.glb: the error of the written animation (read back and
 played: 1000 x RMS / bbox diagonal, as report.json), its size against the raw float32 vertex
 cache, the joints. Coordinates are written as they are; glTF reads them as +Y up.
@@ -215,8 +224,9 @@ def _setup_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("outdir", metavar="OUTDIR", help="a result folder written by `nearrigid segment`")
     p.add_argument("-o", "--output", required=True, metavar="FILE.glb", help="the glTF binary to write (atomically)")
     add_skin_options(p)
-    p.add_argument("--input", nargs="+", metavar="INPUT", help="the animation (default: the input recorded in OUTDIR's report)")
-    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of --input")
+    p.add_argument("--input", nargs="+", metavar="INPUT", help="the animation, one INPUT per clip as `segment` takes "
+                   "them (default: the clips recorded in OUTDIR's report)")
+    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of --input('s first clip)")
 
 
 def _run_export(args: argparse.Namespace) -> int:

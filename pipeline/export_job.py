@@ -13,6 +13,7 @@ import contextlib
 import logging
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -76,6 +77,16 @@ def check_fps(fps) -> float:
     return fps
 
 
+def _read_input(outdir, inputs, reference, progress):
+    from .io.readers import read_animation
+
+    bar = progress("reading the input animation") if progress is not None else None
+    try:
+        return read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=bar)
+    except InputError as exc:
+        raise InputError(exc.path, f"{exc.problem} (the input of {outdir}; pass --input if it moved)") from None
+
+
 def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     """The result folder and its animation, checked to be the one the result was made from.
 
@@ -87,7 +98,6 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     anim : pipeline.animation.Animation
     """
     from .io.outputs import load_results
-    from .io.readers import read_animation
 
     outdir = Path(outdir)
     if not (outdir / "report.json").is_file() and outdir.is_dir():
@@ -96,23 +106,24 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     if res.report.get("tool") != "nearrigid segment":
         raise InputError(outdir / "report.json", f"not written by `nearrigid segment` (tool: {res.report.get('tool')!r})")
     recorded = res.report.get("input") or {}
-    if inputs is None:
-        source = recorded.get("source")
-        if not source:
-            raise InputError(outdir / "report.json", "names no input animation; pass it with --input")
-        inputs = [source]
-    inputs = [str(p) for p in inputs]
-    bar = progress("reading the input animation") if progress is not None else None
-    try:
-        anim = read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=bar)
-    except InputError as exc:
-        raise InputError(exc.path, f"{exc.problem} (the input of {outdir}; pass --input if it moved)") from None
+    clips = res.report.get("clips")
+    if clips:  # every clip read again and checked against its own content hash
+        from .io.clips import reread_clips
+
+        anim = reread_clips(clips, outdir, inputs, reference, stage=progress)
+    else:
+        if inputs is None:
+            source = recorded.get("source")
+            if not source:
+                raise InputError(outdir / "report.json", "names no input animation; pass it with --input")
+            inputs = [source]
+        anim = _read_input(outdir, [str(p) for p in inputs], reference, progress)
     what = f"differs from the animation {outdir} was made from"
     if anim.n_vertices != len(res.reference) or anim.n_faces != len(res.labels) or anim.n_frames != res.R.shape[1]:
         raise InputError(anim.source, f"{what}: {anim.n_frames} frames / {anim.n_vertices} vertices / "
                                       f"{anim.n_faces} faces, the result has {res.R.shape[1]} / "
                                       f"{len(res.reference)} / {len(res.labels)}")
-    digest = recorded.get("content_sha256")
+    digest = None if clips else recorded.get("content_sha256")
     if digest is not None and digest != anim.digest():
         raise InputError(anim.source, f"{what} (its content hash changed: edited, or another reference pose)")
     if digest is None and not np.array_equal(anim.faces, res.faces):
@@ -154,10 +165,11 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     from nearrigid.constants import SKIN_ITERATIONS
     from nearrigid.rig.rig import part_rig
     from nearrigid.rig.skeleton import part_skeleton
-    from nearrigid.rig.skinning import rigid_skin, skinning_error, smooth_skin
+    from nearrigid.rig.skinning import rigid_skin, smooth_skin
 
     from .io.atomic import recover
-    from .io.gltf import read_glb, skin_motions, write_glb
+    from .io.clips import rig_clips
+    from .io.gltf import write_glb
     from .io.writers import write_json
 
     if skin not in SKINS:
@@ -195,6 +207,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
             joints[vp < 0, 0] = skeleton.root
             fit = type(fit)(joints=joints, weights=fit.weights, R=fit.R, t=fit.t)
     rig = part_rig(skeleton, fit)
+    rig = replace(rig, clips=rig_clips(anim))
     timings["fit"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -210,11 +223,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
 
     t3 = time.perf_counter()
     stage("measuring the written file")
-    glb = read_glb(dest)
-    R_w, t_w = skin_motions(glb)
-    used = vp >= 0
-    error = skinning_error(X, glb.joints, glb.weights.astype(np.float64), R_w, t_w,
-                           rest=glb.positions.astype(np.float64), used=used)
+    glb, error, per_clip = measure_clips(dest, X, rig.all_clips(), used=vp >= 0)
     timings["measure"] = time.perf_counter() - t3
     timings["total"] = time.perf_counter() - t0
 
@@ -230,7 +239,8 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
         "skin": skin,
         "fps": fps,
         "frames": int(anim.n_frames),
-        "keyframes": int(len(glb.times)),
+        "keyframes": int(sum(c["keyframes"] for c in per_clip)),
+        "clips": per_clip,
         "joints": K,
         "root": f"part_{skeleton.root:0{width}d}",
         "parents": [None if p < 0 else f"part_{p:0{width}d}" for p in skeleton.parents],
@@ -250,6 +260,36 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     return report
 
 
+def measure_clips(dest, X, clips, used=None):
+    """Play every clip (glTF animation) of the written file against its frames of ``X (T, n, 3)``.
+
+    Returns
+    -------
+    glb : pipeline.io.gltf.GlbAnimation
+        The first animation, as read back.
+    error : float
+        ``1000 * RMS / bbox diagonal`` over all frames (the reference pose's diagonal).
+    per_clip : list of dict
+        ``name``, ``frames``, ``keyframes``, ``error`` (the same measure over the clip's frames).
+    """
+    from nearrigid.rig.skinning import skinning_error
+    from nearrigid.rigidity import bbox_diagonal
+
+    from .io.gltf import read_glb, skin_motions
+
+    d0, sq, out, first = bbox_diagonal(X[0]), 0.0, [], None
+    for i, clip in enumerate(clips):
+        glb = read_glb(dest, animation=i)
+        first = glb if first is None else first
+        Xc = X[clip.start:clip.stop]
+        R_w, t_w = skin_motions(glb)
+        e = skinning_error(Xc, glb.joints, glb.weights.astype(np.float64), R_w, t_w,
+                           rest=glb.positions.astype(np.float64), used=used) * bbox_diagonal(Xc[0]) / d0
+        sq += e * e * len(Xc)
+        out.append({"name": clip.name, "frames": int(len(Xc)), "keyframes": int(len(glb.times)), "error": float(e)})
+    return first, float(np.sqrt(sq / len(X))), out
+
+
 def summary_text(report: dict) -> str:
     """Lines the command prints after an export."""
     rig = report.get("rigidity_error")
@@ -258,6 +298,8 @@ def summary_text(report: dict) -> str:
         f"wrote {report['file']}: {report['joints']} joints (root {report['root']}), {report['skin']} skin, "
         f"{report['keyframes']} keyframes at {report['fps']:g} fps",
         f"error of the written animation: {report['error']:.3f} (1000 x RMS / bbox diagonal){rig_text}",
+        *([f"  clip {c['name']}: {c['keyframes']} keyframes, error {c['error']:.3f}" for c in report["clips"]]
+          if len(report.get("clips") or ()) > 1 else []),
         f"size: {report['file_bytes'] / 1e6:.2f} MB, raw float32 vertex cache {report['raw_cache_bytes'] / 1e6:.2f} MB "
         f"(ratio {report['compression_ratio']:.1f}:1)",
         f"time: {report['timings']['total']:.2f} s; report: {report_path(report['file'])}",

@@ -9,6 +9,11 @@ non-finite floats into ``null``). Keys, in order:
     ``source`` (as given), ``frame_names``, ``content_sha256``
     (:meth:`pipeline.animation.Animation.digest`: the frames and faces as read), and
     :func:`pipeline.info.mesh_info` of the input.
+``clips``
+    The clips the input was put together from (:mod:`pipeline.io.clips`), in frame order:
+    ``name``, ``source``, ``inputs`` / ``reference`` (absolute, what ``export`` reads again),
+    ``start``, ``stop``, ``frames``, ``content_sha256`` of the clip as read, ``scale`` (the factor
+    taking it into the first clip's units). Absent for an input read as one animation (batch).
 ``parameters``
     Every parameter that decided the result, :meth:`pipeline.run.PipelineParams.to_dict`.
 ``n_parts``, ``rigidity_error``
@@ -165,6 +170,7 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "input": {"source": anim.source, "frame_names": list(anim.frame_names), "content_sha256": anim.digest(),
                   **mesh_info(anim)},
+        **({"clips": [c.to_dict() for c in anim.clips]} if anim.clips else {}),
         "parameters": params.to_dict(),
         "n_parts": K,
         "rigidity_error": float(result.rigidity.overall),

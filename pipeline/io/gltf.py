@@ -1,8 +1,9 @@
 """Skinned, animated glTF 2.0 binary files (``.glb``): our own numpy packer and its reader.
 
 One mesh (the reference pose, the input's vertex and face order), one skin whose joints are the
-parts' skeleton (``part_00``, ``part_01``, ...), one animation with a keyframe per input frame
-(local rotation quaternion and translation of every joint, ``LINEAR``). Coordinates are written
+parts' skeleton (``part_00``, ``part_01``, ...), one animation per clip of the rig (named after
+it, times from 0) with a keyframe per input frame (local rotation quaternion and translation of
+every joint, ``LINEAR``). Coordinates are written
 as they are: glTF calls +Y up, so an input modelled Z-up lies on its back in a glTF viewer
 (Blender's importer turns +Y up into its +Z up). The frame rate is the key times' spacing
 (``t / fps`` seconds) and ``scenes[0].extras.fps``.
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 import json
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,8 @@ class GlbAnimation:
     interpolation : set of str
     fps : float or None
         ``scenes[0].extras.fps``.
+    animation_names : list of str
+        Every animation (clip) in the file; the keys above are of the one read.
     """
 
     positions: np.ndarray
@@ -71,6 +74,7 @@ class GlbAnimation:
     translations: np.ndarray
     interpolation: set
     fps: float | None
+    animation_names: list = field(default_factory=list)
 
 
 class _Packer:
@@ -107,6 +111,19 @@ def _num(v):
     # A float32 value printed as the float64 holding it exactly: the validator compares bounds
     # with the stored data bit for bit.
     return int(v) if np.issubdtype(type(v), np.integer) else float(v)
+
+
+def _clip_animation(pk: _Packer, clip, rotations, translations, fps: float) -> dict:
+    """One glTF animation: the clip's keys, two channels per joint, times from 0."""
+    sl = slice(clip.start, clip.stop)
+    times = pk.add(np.arange(clip.stop - clip.start, dtype=np.float64) / float(fps), "SCALAR", _FLOAT, bounds=True)
+    samplers, channels = [], []
+    for k in range(len(rotations)):  # two channels per joint
+        for path, keys, kind in (("rotation", rotations[k, sl], "VEC4"), ("translation", translations[k, sl], "VEC3")):
+            out = pk.add(np.asarray(keys, dtype=np.float64), kind, _FLOAT)
+            samplers.append({"input": times, "output": out, "interpolation": "LINEAR"})
+            channels.append({"sampler": len(samplers) - 1, "target": {"node": k, "path": path}})
+    return {"name": clip.name, "samplers": samplers, "channels": channels}
 
 
 def glb_bytes(rest, faces, rig, fps: float, generator: str = "nearrigid") -> bytes:
@@ -154,7 +171,6 @@ def glb_bytes(rest, faces, rig, fps: float, generator: str = "nearrigid") -> byt
     idx = pk.add(faces.reshape(-1), "SCALAR", idx_type, _ELEMENT_ARRAY_BUFFER, bounds=True)
     ibm = np.linalg.inv(np.asarray(rig.bind, dtype=np.float64))
     ibm_acc = pk.add(np.ascontiguousarray(ibm.transpose(0, 2, 1)).reshape(K, 16), "MAT4", _FLOAT)
-    times = pk.add(np.arange(T, dtype=np.float64) / float(fps), "SCALAR", _FLOAT, bounds=True)
 
     from nearrigid.rotations import matrix_quaternions
 
@@ -175,12 +191,7 @@ def glb_bytes(rest, faces, rig, fps: float, generator: str = "nearrigid") -> byt
     nodes.append({"name": "mesh", "mesh": 0, "skin": 0})
     roots = [int(k) for k in np.flatnonzero(parents < 0)]
 
-    samplers, channels = [], []
-    for k in range(K):  # two channels per joint
-        for path, keys, kind in (("rotation", rotations[k], "VEC4"), ("translation", translations[k], "VEC3")):
-            out = pk.add(np.asarray(keys, dtype=np.float64), kind, _FLOAT)
-            samplers.append({"input": times, "output": out, "interpolation": "LINEAR"})
-            channels.append({"sampler": len(samplers) - 1, "target": {"node": k, "path": path}})
+    animations = [_clip_animation(pk, clip, rotations, translations, fps) for clip in rig.all_clips()]
 
     gltf = {
         "asset": {"version": "2.0", "generator": generator},
@@ -191,7 +202,7 @@ def glb_bytes(rest, faces, rig, fps: float, generator: str = "nearrigid") -> byt
             "attributes": {"POSITION": pos, "JOINTS_0": jnt, "WEIGHTS_0": wgt}, "indices": idx, "mode": 4}]}],
         "skins": [{"name": "parts", "joints": list(range(K)), "inverseBindMatrices": ibm_acc,
                    "skeleton": roots[0]}],
-        "animations": [{"name": "animation", "samplers": samplers, "channels": channels}],
+        "animations": animations,
         "accessors": pk.accessors,
         "bufferViews": pk.views,
         "buffers": [{"byteLength": pk.size}],
@@ -266,8 +277,21 @@ def _trs(rotation, translation, scale=None) -> np.ndarray:
     return out
 
 
-def read_glb(path) -> GlbAnimation:
-    """Read a skinned, animated GLB (see the module docstring).
+def _animation_index(doc: dict, animation, path) -> int:
+    names = [a.get("name", "") for a in doc.get("animations", [])]
+    if isinstance(animation, str):
+        if animation not in names:
+            raise InputError(path, f"no animation named {animation!r} (it has {', '.join(map(repr, names)) or 'none'})")
+        return names.index(animation)
+    if not -len(names) <= int(animation) < len(names):
+        raise InputError(path, f"no animation {animation} (it has {len(names)})")
+    return int(animation) % len(names)
+
+
+def read_glb(path, animation: int | str = 0) -> GlbAnimation:
+    """Read a skinned, animated GLB (see the module docstring): its mesh, skin and one animation.
+
+    ``animation`` picks the animation (clip) by index or by name; ``animation_names`` lists them.
 
     Raises
     ------
@@ -276,6 +300,7 @@ def read_glb(path) -> GlbAnimation:
     """
     path = Path(path)
     doc, binary = _chunks(path.read_bytes(), path)
+    which = _animation_index(doc, animation, path)
     try:
         node_mesh = next(nd for nd in doc["nodes"] if "mesh" in nd and "skin" in nd)
         prim = doc["meshes"][node_mesh["mesh"]]["primitives"][0]
@@ -298,7 +323,7 @@ def read_glb(path) -> GlbAnimation:
         rest_sc = np.array([doc["nodes"][j].get("scale", [1, 1, 1]) for j in joint_nodes], dtype=np.float64)
         rest_local = _trs(rest_rot, rest_tr, rest_sc)
         inverse_bind = _accessor(doc, binary, skin["inverseBindMatrices"]).reshape(K, 4, 4).transpose(0, 2, 1)
-        anim = doc["animations"][0]
+        anim = doc["animations"][which]
         times = None
         rot = np.repeat(rest_rot[:, None], 1, axis=1)
         tr = np.repeat(rest_tr[:, None], 1, axis=1)
@@ -329,7 +354,8 @@ def read_glb(path) -> GlbAnimation:
     return GlbAnimation(positions=positions, faces=faces, joints=joints, weights=weights,
                         joint_names=[doc["nodes"][j].get("name", "") for j in joint_nodes], parents=parents,
                         rest_local=rest_local, inverse_bind=inverse_bind, times=times, rotations=rot,
-                        translations=tr, interpolation=interp, fps=fps)
+                        translations=tr, interpolation=interp, fps=fps,
+                        animation_names=[a.get("name", "") for a in doc.get("animations", [])])
 
 
 def skin_motions(glb: GlbAnimation):

@@ -1,6 +1,7 @@
 """Blender (``bpy``, Blender as a Python module) imports a .glb and plays its action, headless.
 
-``python -m pipeline.qa.blender_play FILE.glb OUT.npz FPS`` writes ``rest (n, 3)`` (the imported mesh's
+``python -m pipeline.qa.blender_play FILE.glb OUT.npz FPS [ANIMATION]`` (an index or a name; default
+the first) writes ``rest (n, 3)`` (the imported mesh's
 vertices), ``frames (T, n, 3)`` (the evaluated, skinned mesh in world coordinates at every frame
 of the action) and ``keyframes (c,)`` (keyframe points of every animation curve). The export
 tests and ``scripts/bench_export`` run it in a separate process, so Blender's own start-up and
@@ -22,7 +23,38 @@ def fcurves(action):
         yield from action.fcurves
 
 
-def main(path, out, fps):
+def animation_name(path, animation) -> str:
+    """The name of the glTF animation ``animation`` (an index or a name) in the GLB at ``path``."""
+    import json
+    import struct
+
+    with open(path, "rb") as f:
+        data = f.read()
+    size, _ = struct.unpack_from("<II", data, 12)
+    names = [a.get("name", "") for a in json.loads(data[20:20 + size]).get("animations", [])]
+    if isinstance(animation, str) and not animation.lstrip("-").isdigit():
+        if animation not in names:
+            raise SystemExit(f"{path}: no animation {animation!r} (it has {names})")
+        return animation
+    return names[int(animation)]
+
+
+def play_action(name):
+    """Make the glTF animation ``name`` the armature's action, the other clips' NLA tracks muted."""
+    import bpy
+
+    action = bpy.data.actions[name]
+    for obj in bpy.data.objects:
+        ad = obj.animation_data
+        if obj.type != "ARMATURE" or ad is None:
+            continue
+        for track in ad.nla_tracks:
+            track.mute = True
+        ad.action = action
+    return action
+
+
+def main(path, out, fps, animation="0"):
     import bpy
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -31,7 +63,7 @@ def main(path, out, fps):
     scene.render.fps_base = scene.render.fps / fps
     bpy.ops.import_scene.gltf(filepath=path)
     mesh = next(o for o in bpy.data.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers))
-    action = next(iter(bpy.data.actions))
+    action = play_action(animation_name(path, animation))
     keys = np.array([len(fc.keyframe_points) for fc in fcurves(action)])
     first, last = (int(round(f)) for f in action.frame_range)
     n = len(mesh.data.vertices)
@@ -61,8 +93,10 @@ def blender_python():
     return Path(os.environ.get("NEARRIGID_BLENDER_PYTHON") or root / ".venv" / "blender" / "bin" / "python")
 
 
-def blender_playback(path, fps: float, workdir, timeout: float = 600) -> dict:
+def blender_playback(path, fps: float, workdir, timeout: float = 600, animation: int | str = 0) -> dict:
     """Play ``path`` in Blender in a child process; ``{"rest", "frames", "keyframes"}`` arrays.
+
+    ``animation``: the glTF animation (clip) to play, by index or name (default the first).
 
     The child is :func:`blender_python` (bpy pins numpy < 2, so it lives in a venv of its own)
     running this module; it imports nothing of ours beyond it.
@@ -79,7 +113,8 @@ def blender_playback(path, fps: float, workdir, timeout: float = 600) -> dict:
     os.close(fd)
     root = Path(__file__).resolve().parents[2]
     try:
-        proc = subprocess.run([str(python), "-m", "pipeline.qa.blender_play", str(path), out, str(float(fps))],
+        proc = subprocess.run([str(python), "-m", "pipeline.qa.blender_play", str(Path(path).resolve()), out, str(float(fps)),
+                               str(animation)],
                               capture_output=True, text=True, timeout=timeout, cwd=root)
         if proc.returncode != 0:
             raise RuntimeError(f"Blender could not play {path}: {proc.stderr.strip()[-2000:]}")
@@ -89,13 +124,15 @@ def blender_playback(path, fps: float, workdir, timeout: float = 600) -> dict:
         os.unlink(out)
 
 
-def aligned_error(rest, frames, X, used=None, first: int = 0) -> float:
+def aligned_error(rest, frames, X, used=None, first: int = 0, reference=None) -> float:
     """The export's ``1000 * RMS / bbox diagonal`` of Blender's frames against the input ``X (T, n, 3)``.
 
     Blender turns glTF's +Y up into its +Z up and may order vertices its own way: one rigid map
     (Kabsch) takes its rest mesh onto ``X[0]``, then each input vertex is paired with the nearest
     mapped rest vertex. Raises ValueError when the pairing is not one to one. ``first = 1``
     leaves the reference frame out of the sum (the convention of Dem Bones' figures).
+    ``reference (n, 3)``: the bind pose when ``X`` is one clip of several (the rest mesh is
+    mapped onto it and its diagonal is the scale); default ``X[0]``.
     """
     from scipy.spatial import cKDTree
 
@@ -103,12 +140,13 @@ def aligned_error(rest, frames, X, used=None, first: int = 0) -> float:
 
     X = np.asarray(X, dtype=np.float64)
     rest = np.asarray(rest, dtype=np.float64)
-    if rest.shape != X[0].shape or len(frames) != len(X):
+    P = X[0] if reference is None else np.asarray(reference, dtype=np.float64)
+    if rest.shape != P.shape or len(frames) != len(X):
         raise ValueError(f"Blender played {len(frames)} frames of {len(rest)} vertices, expected {X.shape[:2]}")
-    R, t = fit_rigid_motions(np.stack([rest, X[0]]), np.zeros(len(rest), dtype=np.int64), 1)
+    R, t = fit_rigid_motions(np.stack([rest, P]), np.zeros(len(rest), dtype=np.int64), 1)
     A, b = R[0, 1], t[0, 1]
-    diag = float(np.linalg.norm(X[0].max(0) - X[0].min(0)))
-    dist, order = cKDTree(rest @ A.T + b).query(X[0])
+    diag = float(np.linalg.norm(P.max(0) - P.min(0)))
+    dist, order = cKDTree(rest @ A.T + b).query(P)
     if dist.max() > 1e-5 * diag or len(np.unique(order)) != len(order):
         raise ValueError("Blender's vertices do not pair one to one with the input's")
     use = np.ones(len(rest), dtype=bool) if used is None else np.asarray(used, dtype=bool)
@@ -126,4 +164,4 @@ def rest_alignment(rest, reference) -> np.ndarray:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], float(sys.argv[3]))
+    main(sys.argv[1], sys.argv[2], float(sys.argv[3]), *sys.argv[4:5])
