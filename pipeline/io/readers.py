@@ -139,6 +139,9 @@ def expand_inputs(inputs) -> tuple[list[Path], str, Path | None]:
     for item in items:
         p = Path(item)
         if p.is_dir():
+            if folder is not None:  # two folders are two clips (pipeline.io.clips), never one list
+                raise InputError(p, f"a second folder after {folder}: a folder is one animation; "
+                                    f"give several clips to `segment` as one INPUT each")
             files += _folder_meshes(p)
             folder = p
         elif p.exists():

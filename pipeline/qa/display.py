@@ -70,15 +70,21 @@ def load_for_display(outdir, inputs=None, reference=None, labels_path=None) -> S
     from ..io.outputs import load_results
 
     res = load_results(outdir)
-    if inputs is None:
-        source = res.report.get("input", {}).get("source")
-        if not source:
-            raise InputError(outdir, "report.json names no input; pass the animation with --input")
-        inputs = [source]
-    try:
-        anim = read_animation(inputs[0] if len(inputs) == 1 else list(inputs), reference=reference)
-    except InputError as exc:
-        raise InputError(exc.path, f"{exc.problem} (the animation of {outdir}; pass --input if it moved)") from None
+    if res.report.get("clips"):  # several clips (or one recorded as a clip): read and checked one by one
+        from ..io.clips import reread_clips
+
+        anim = reread_clips(res.report["clips"], outdir, inputs, reference)
+        inputs = [anim.source]
+    else:
+        if inputs is None:
+            source = res.report.get("input", {}).get("source")
+            if not source:
+                raise InputError(outdir, "report.json names no input; pass the animation with --input")
+            inputs = [source]
+        try:
+            anim = read_animation(inputs[0] if len(inputs) == 1 else list(inputs), reference=reference)
+        except InputError as exc:
+            raise InputError(exc.path, f"{exc.problem} (the animation of {outdir}; pass --input if it moved)") from None
     if anim.n_faces != len(res.labels) or anim.n_vertices != len(res.reference):
         raise InputError(
             inputs[0], f"has {anim.n_vertices} vertices / {anim.n_faces} faces but {outdir} was made from "
