@@ -117,15 +117,21 @@ class Animation:
 
         Independent of the file format and of where the files are, so a moved input still
         matches and an edited one does not (``report.json`` records it; ``nearrigid export``
-        checks it). About 1 s per GB of frames.
+        checks it). About 1 s per GB of frames; remembered while ``frames`` and ``faces`` are
+        the same arrays (a clip's hash taken on reading is not computed again for the report).
         """
         import hashlib
+
+        cached = self.__dict__.get("_digest")
+        if cached is not None and cached[0] is self.frames and cached[1] is self.faces:
+            return cached[2]
 
         h = hashlib.sha256(b"nearrigid-animation\0")
         h.update(np.array(self.frames.shape + self.faces.shape, dtype="<i8").tobytes())
         h.update(memoryview(np.ascontiguousarray(self.frames, dtype="<f8")).cast("B"))
         h.update(memoryview(np.ascontiguousarray(self.faces, dtype="<i8")).cast("B"))
-        return h.hexdigest()
+        self.__dict__["_digest"] = (self.frames, self.faces, h.hexdigest())
+        return self.__dict__["_digest"][2]
 
     def __repr__(self) -> str:
         return (f"Animation(T={self.n_frames}, vertices={self.n_vertices}, faces={self.n_faces}, "

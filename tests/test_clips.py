@@ -271,3 +271,22 @@ def test_horse_gallop_and_poses_give_one_skin_with_two_animations_blender_plays(
         err = aligned_error(played["rest"], played["frames"], X, vp >= 0, reference=gallop.frames[0])
         assert err == pytest.approx(clip["error"], rel=0.01), (clip, err)
         assert err < json.loads((out / "report.json").read_text())["rigidity_error"]
+
+
+def test_a_point_cache_with_its_mesh_is_one_clip(quadruped, folders, tmp_path, capsys):
+    import struct
+
+    X, F = quadruped.frames, quadruped.faces
+    a, _ = folders
+    mesh = write_animation(tmp_path / "m", X[SPLIT:SPLIT + 1], F, names=["run_mesh"])[0]
+    samples = X[SPLIT + 1:].astype("<f4")
+    pc2 = tmp_path / "run.pc2"
+    pc2.write_bytes(struct.pack("<12siiffi", b"POINTCACHE2\0", 1, X.shape[1], 0.0, 1.0, len(samples)) + samples.tobytes())
+    out = tmp_path / "out"
+    code, _, err = run(capsys, "segment", a, pc2, mesh, "-o", out, "-q", "--export", "glb")
+    assert code == 0, err
+    clips = json.loads((out / "report.json").read_text())["clips"]
+    assert [(c["name"], c["frames"], c["inputs"]) for c in clips] == [("walk", SPLIT, [str(a)]),
+                                                                     ("run", 10 - SPLIT, [str(pc2), str(mesh)])]
+    assert run(capsys, "export", out, "-o", tmp_path / "again.glb", "-q")[0] == 0
+    assert [len(read_glb(tmp_path / "again.glb", animation=i).times) for i in (0, 1)] == [SPLIT, 10 - SPLIT]
