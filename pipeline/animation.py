@@ -9,6 +9,43 @@ import numpy as np
 from nearrigid import validate as _validate
 
 
+@dataclass(frozen=True)
+class ClipSource:
+    """One clip of an animation made of several (:mod:`pipeline.io.clips`): frames ``start .. stop - 1``.
+
+    Attributes
+    ----------
+    name : str
+        Unique among the animation's clips (the folder or file stem).
+    source : str
+        As given, for messages.
+    inputs : tuple of str
+        Absolute paths (or a glob pattern) that :func:`pipeline.io.readers.read_animation` reads again.
+    reference : str or None
+        Absolute path of the clip's reference-pose file when one was given.
+    start, stop : int
+    content_sha256 : str
+        :meth:`Animation.digest` of the clip as read (before ``scale``).
+    scale : float
+        Factor the clip's coordinates were multiplied by to be in the first clip's units.
+    """
+
+    name: str
+    source: str
+    inputs: tuple
+    reference: str | None
+    start: int
+    stop: int
+    content_sha256: str
+    scale: float = 1.0
+
+    def to_dict(self) -> dict:
+        """The clip's entry in ``report.json`` (``clips``)."""
+        return {"name": self.name, "source": self.source, "inputs": list(self.inputs), "reference": self.reference,
+                "start": int(self.start), "stop": int(self.stop), "frames": int(self.stop - self.start),
+                "content_sha256": self.content_sha256, "scale": float(self.scale)}
+
+
 @dataclass(eq=False)
 class Animation:
     """An animated triangle mesh: ``T`` poses of ``n`` vertices sharing ``m`` faces.
@@ -24,6 +61,9 @@ class Animation:
         ``"0000", "0001", ...``.
     source : str
         Where the animation came from (folder, file or pattern), for messages and reports.
+    clips : tuple of ClipSource
+        The clips it was put together from (:func:`pipeline.io.clips.read_clips`), in frame
+        order; empty when it was read as one animation.
 
     Notes
     -----
@@ -37,6 +77,7 @@ class Animation:
     faces: np.ndarray
     frame_names: list[str] = field(default_factory=list)
     source: str = ""
+    clips: tuple = ()
 
     def __post_init__(self):
         self.frames = _validate.as_frames(self.frames, name="frames", min_frames=1)
@@ -49,6 +90,7 @@ class Animation:
                 f"frame_names: expected {self.frames.shape[0]} names (one per frame), got {len(names)}")
         self.frame_names = names
         self.source = str(self.source)
+        self.clips = tuple(self.clips)
 
     @property
     def n_frames(self) -> int:
@@ -75,15 +117,21 @@ class Animation:
 
         Independent of the file format and of where the files are, so a moved input still
         matches and an edited one does not (``report.json`` records it; ``nearrigid export``
-        checks it). About 1 s per GB of frames.
+        checks it). About 1 s per GB of frames; remembered while ``frames`` and ``faces`` are
+        the same arrays (a clip's hash taken on reading is not computed again for the report).
         """
         import hashlib
+
+        cached = self.__dict__.get("_digest")
+        if cached is not None and cached[0] is self.frames and cached[1] is self.faces:
+            return cached[2]
 
         h = hashlib.sha256(b"nearrigid-animation\0")
         h.update(np.array(self.frames.shape + self.faces.shape, dtype="<i8").tobytes())
         h.update(memoryview(np.ascontiguousarray(self.frames, dtype="<f8")).cast("B"))
         h.update(memoryview(np.ascontiguousarray(self.faces, dtype="<i8")).cast("B"))
-        return h.hexdigest()
+        self.__dict__["_digest"] = (self.frames, self.faces, h.hexdigest())
+        return self.__dict__["_digest"][2]
 
     def __repr__(self) -> str:
         return (f"Animation(T={self.n_frames}, vertices={self.n_vertices}, faces={self.n_faces}, "

@@ -13,6 +13,7 @@ import contextlib
 import logging
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +82,16 @@ def check_fps(fps) -> float:
     return fps
 
 
+def _read_input(outdir, inputs, reference, progress):
+    from .io.readers import read_animation
+
+    bar = progress("reading the input animation") if progress is not None else None
+    try:
+        return read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=bar)
+    except InputError as exc:
+        raise InputError(exc.path, f"{exc.problem} (the input of {outdir}; pass --input if it moved)") from None
+
+
 def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     """The result folder and its animation, checked to be the one the result was made from.
 
@@ -92,7 +103,6 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     anim : pipeline.animation.Animation
     """
     from .io.outputs import load_results
-    from .io.readers import read_animation
 
     outdir = Path(outdir)
     if not (outdir / "report.json").is_file() and outdir.is_dir():
@@ -101,23 +111,24 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     if res.report.get("tool") != "nearrigid segment":
         raise InputError(outdir / "report.json", f"not written by `nearrigid segment` (tool: {res.report.get('tool')!r})")
     recorded = res.report.get("input") or {}
-    if inputs is None:
-        source = recorded.get("source")
-        if not source:
-            raise InputError(outdir / "report.json", "names no input animation; pass it with --input")
-        inputs = [source]
-    inputs = [str(p) for p in inputs]
-    bar = progress("reading the input animation") if progress is not None else None
-    try:
-        anim = read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=bar)
-    except InputError as exc:
-        raise InputError(exc.path, f"{exc.problem} (the input of {outdir}; pass --input if it moved)") from None
+    clips = res.report.get("clips")
+    if clips:  # every clip read again and checked against its own content hash
+        from .io.clips import reread_clips
+
+        anim = reread_clips(clips, outdir, inputs, reference, stage=progress)
+    else:
+        if inputs is None:
+            source = recorded.get("source")
+            if not source:
+                raise InputError(outdir / "report.json", "names no input animation; pass it with --input")
+            inputs = [source]
+        anim = _read_input(outdir, [str(p) for p in inputs], reference, progress)
     what = f"differs from the animation {outdir} was made from"
     if anim.n_vertices != len(res.reference) or anim.n_faces != len(res.labels) or anim.n_frames != res.R.shape[1]:
         raise InputError(anim.source, f"{what}: {anim.n_frames} frames / {anim.n_vertices} vertices / "
                                       f"{anim.n_faces} faces, the result has {res.R.shape[1]} / "
                                       f"{len(res.reference)} / {len(res.labels)}")
-    digest = recorded.get("content_sha256")
+    digest = None if clips else recorded.get("content_sha256")
     if digest is not None and digest != anim.digest():
         raise InputError(anim.source, f"{what} (its content hash changed: edited, or another reference pose)")
     if digest is None and not np.array_equal(anim.faces, res.faces):
@@ -163,6 +174,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
 
     from .export_formats import WRITERS
     from .io.atomic import recover
+    from .io.clips import rig_clips
     from .io.writers import write_json
 
     if skin not in SKINS:
@@ -200,6 +212,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
             joints[vp < 0, 0] = skeleton.root
             fit = type(fit)(joints=joints, weights=fit.weights, R=fit.R, t=fit.t)
     rig = part_rig(skeleton, fit)
+    rig = replace(rig, clips=rig_clips(anim))
     timings["fit"] = time.perf_counter() - t1
 
     t2 = time.perf_counter()
@@ -211,6 +224,9 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     except md.PackageNotFoundError:
         version = "unknown"
     fmt = FORMATS[dest.suffix.lower()]
+    if fmt == "fbx" and len(rig.all_clips()) > 1:
+        raise InputError(dest, f"FBX carries one clip here and this result has {len(rig.all_clips())}; "
+                               f"export .glb or .usd (one animation per clip)")
     meta = {"meters_per_unit": float((results.report.get("input") or {}).get("meters_per_unit") or 1.0)}
     # Writes the file, then plays the written file back (its own reader / player per format).
     played = WRITERS[fmt](dest, X, F, labels, rig, fps, f"nearrigid {version}", vp >= 0, meta)
@@ -232,6 +248,7 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
         "frames": int(anim.n_frames),
         "format": fmt,
         "keyframes": played["keyframes"],
+        "clips": played["clips"],
         "joints": K,
         "root": f"part_{skeleton.root:0{width}d}",
         "parents": [None if p < 0 else f"part_{p:0{width}d}" for p in skeleton.parents],
@@ -261,6 +278,8 @@ def summary_text(report: dict) -> str:
         f"{report['keyframes']} keyframes at {report['fps']:g} fps",
         f"error of the written animation: {report['error']:.3f} (1000 x RMS / bbox diagonal){rig_text}"
         + (f", played by {report['measured_by']}" if report.get("measured_by") else ""),
+        *([f"  clip {c['name']}: {c['keyframes']} keyframes, error {c['error']:.3f}" for c in report["clips"]]
+          if len(report.get("clips") or ()) > 1 else []),
         f"size: {report['file_bytes'] / 1e6:.2f} MB, raw float32 vertex cache {report['raw_cache_bytes'] / 1e6:.2f} MB "
         f"(ratio {report['compression_ratio']:.1f}:1)",
         f"time: {report['timings']['total']:.2f} s; report: {report_path(report['file'])}",

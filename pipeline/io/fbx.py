@@ -52,13 +52,16 @@ def write_fbx(path, rest, faces, rig, fps: float, generator: str = "nearrigid") 
     Parameters are those of :func:`pipeline.io.gltf.glb_bytes`.
     """
     from .atomic import atomic_path
+    from dataclasses import replace
+
     from .gltf import glb_bytes
 
     path = Path(path)
     require_blender(path)
     with atomic_path(path) as tmp:
         glb = tmp.with_name(tmp.stem + ".glb")
-        glb.write_bytes(glb_bytes(rest, faces, rig, fps, generator=generator))
+        # One FBX take over every frame: the clips of a several-clip rig are not separate takes here.
+        glb.write_bytes(glb_bytes(rest, faces, replace(rig, clips=()), fps, generator=generator))
         run_blender("pipeline.io.fbx", [glb, tmp, float(fps)])
         glb.unlink()
     return path
