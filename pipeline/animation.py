@@ -24,6 +24,10 @@ class Animation:
         ``"0000", "0001", ...``.
     source : str
         Where the animation came from (folder, file or pattern), for messages and reports.
+    metadata : dict
+        What the file said about itself, JSON-ready, for the report: for an Alembic or USD
+        cache the mesh read, times or time codes, fps, up axis and metres per unit
+        (:mod:`pipeline.io.cache_reader`); empty for the other formats.
 
     Notes
     -----
@@ -37,6 +41,7 @@ class Animation:
     faces: np.ndarray
     frame_names: list[str] = field(default_factory=list)
     source: str = ""
+    metadata: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.frames = _validate.as_frames(self.frames, name="frames", min_frames=1)
@@ -49,6 +54,7 @@ class Animation:
                 f"frame_names: expected {self.frames.shape[0]} names (one per frame), got {len(names)}")
         self.frame_names = names
         self.source = str(self.source)
+        self.metadata = dict(self.metadata)
 
     @property
     def n_frames(self) -> int:

@@ -69,11 +69,13 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
     d = HELP_DEFAULTS
     p.add_argument("input", nargs="+", metavar="INPUT",
                    help="a folder of per-frame meshes (.obj .ply .off .stl), a glob, a list of mesh files, "
-                        "one .npz, or a .pc2 with its mesh")
+                        "one .npz, a .pc2 with its mesh, or one .abc / .usd / .usda / .usdc / .usdz cache")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="result folder (must not exist or be empty, "
                    "unless --force)")
     p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of a folder or file list "
                    "(default: picked by name, see the examples)")
+    p.add_argument("--mesh", metavar="PATH", help="the mesh to read inside an .abc or .usd file (default: its "
+                   "only mesh, else its only animated one)")
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
@@ -143,7 +145,7 @@ def _run_segment(args: argparse.Namespace) -> int:
     progress = stage_progress(quiet=args.quiet)
 
     t0 = time.perf_counter()
-    anim = read_animation(_inputs(args), reference=args.reference, progress=progress("reading frames"))
+    anim = read_animation(_inputs(args), reference=args.reference, progress=progress("reading frames"), mesh=args.mesh)
     t_read = time.perf_counter() - t0
     log.info("%s: %d frames, %d vertices, %d faces", anim.source, anim.n_frames, anim.n_vertices, anim.n_faces)
     try:
@@ -246,6 +248,8 @@ examples:
 def _setup_info(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", nargs="+", metavar="INPUT", help="anything `nearrigid segment` reads, or a single mesh")
     p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of a folder or file list")
+    p.add_argument("--mesh", metavar="PATH", help="the mesh to read inside an .abc or .usd file (default: its "
+                   "only mesh, else its only animated one)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
 
 
@@ -255,12 +259,12 @@ def _run_info(args: argparse.Namespace) -> int:
     from .io.readers import read_animation
 
     progress = stage_progress(quiet=args.quiet)
-    anim = read_animation(_inputs(args), reference=args.reference, progress=progress("reading frames"))
+    anim = read_animation(_inputs(args), reference=args.reference, progress=progress("reading frames"), mesh=args.mesh)
     info = mesh_info(anim)
     if args.json:
         import json
 
-        print(json.dumps({"source": anim.source, **info}, indent=2))
+        print(json.dumps({"source": anim.source, **info, **({"cache": anim.metadata} if anim.metadata else {})}, indent=2))
     else:
         print(format_mesh_info(info, name=anim.source))
     return 0

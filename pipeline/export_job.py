@@ -87,6 +87,7 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     anim : pipeline.animation.Animation
     """
     from .io.outputs import load_results
+    from .io.cache_reader import CACHE_EXTENSIONS
     from .io.readers import read_animation
 
     outdir = Path(outdir)
@@ -104,7 +105,9 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     inputs = [str(p) for p in inputs]
     bar = progress("reading the input animation") if progress is not None else None
     try:
-        anim = read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=bar)
+        # A cache's mesh is the one the result was made from (its path inside the file).
+        mesh = (recorded.get("cache") or {}).get("mesh") if Path(inputs[0]).suffix.lower() in CACHE_EXTENSIONS else None
+        anim = read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=bar, mesh=mesh)
     except InputError as exc:
         raise InputError(exc.path, f"{exc.problem} (the input of {outdir}; pass --input if it moved)") from None
     what = f"differs from the animation {outdir} was made from"

@@ -8,7 +8,9 @@ non-finite floats into ``null``). Keys, in order:
 ``input``
     ``source`` (as given), ``frame_names``, ``content_sha256``
     (:meth:`pipeline.animation.Animation.digest`: the frames and faces as read), and
-    :func:`pipeline.info.mesh_info` of the input.
+    :func:`pipeline.info.mesh_info` of the input; for an Alembic or USD input also ``cache``
+    (:attr:`pipeline.animation.Animation.metadata`: the mesh read, times or time codes, fps, up
+    axis, metres per unit).
 ``parameters``
     Every parameter that decided the result, :meth:`pipeline.run.PipelineParams.to_dict`.
 ``n_parts``, ``rigidity_error``
@@ -164,7 +166,7 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
         "tool": "nearrigid segment",
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "input": {"source": anim.source, "frame_names": list(anim.frame_names), "content_sha256": anim.digest(),
-                  **mesh_info(anim)},
+                  **mesh_info(anim), **({"cache": dict(anim.metadata)} if anim.metadata else {})},
         "parameters": params.to_dict(),
         "n_parts": K,
         "rigidity_error": float(result.rigidity.overall),

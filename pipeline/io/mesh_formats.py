@@ -32,6 +32,7 @@ from .text_scan import (
     _parse,
     _read_bytes,
     _select_lines,
+    non_triangle_problem,
     _token_starts,
 )
 
@@ -129,12 +130,7 @@ def _parse_obj_with_tail(path: Path, data: bytes):
     wrong = counts != 3
     if wrong.any():
         k = int(np.argmax(wrong))
-        c = int(counts[k])
-        if c > 3:
-            problem = f"face with {c} vertices; only triangles are supported (triangulate the mesh first)"
-        else:
-            problem = f"face with {c} vertices, expected 3 (file cut off or corrupted?)"
-        raise InputError(path, f"line {int(flines[k]) + 1}: {problem}")
+        raise InputError(path, f"line {int(flines[k]) + 1}: face with {non_triangle_problem(int(counts[k]))}")
     F = idx.reshape(-1, 3)
     if (F == 0).any():
         k = int(np.argmax((F == 0).any(axis=1)))

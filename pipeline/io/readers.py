@@ -33,6 +33,10 @@ Formats
     ``read_animation(["anim.pc2", "mesh.obj"])`` (or ``read_animation("anim.pc2",
     reference="mesh.obj")``). The mesh's own positions are frame 0, the reference pose; the
     cache's samples follow as frames 1..S.
+``.abc``, ``.usd``, ``.usda``, ``.usdc``, ``.usdz``
+    One animated polygon mesh of an Alembic or USD cache (``mesh=`` picks one of several), in
+    world space, every sample in order: :mod:`pipeline.io.cache_reader` (needs the ``alembic``
+    or ``usd`` extra).
 
 Every problem with a file raises :class:`pipeline.errors.InputError` naming the file (and the
 line for text formats) and saying what was expected and what was found.
@@ -57,6 +61,7 @@ import numpy as np
 
 from . import mesh_formats
 from ..animation import Animation
+from .cache_reader import CACHE_EXTENSIONS, read_cache
 from .animation_files import _read_npz, _read_pc2_animation, read_pc2  # noqa: F401 - read_pc2 is public here
 from ..errors import InputError
 from .mesh_formats import ANIMATION_EXTENSIONS, MESH_EXTENSIONS, _read_mesh_file
@@ -145,7 +150,7 @@ def expand_inputs(inputs) -> tuple[list[Path], str, Path | None]:
             files.append(p)
         elif _GLOB_CHARS.search(str(item)):
             hits = [Path(h) for h in glob.glob(str(item)) if Path(h).is_file()]
-            known = [h for h in hits if h.suffix.lower() in MESH_EXTENSIONS + ANIMATION_EXTENSIONS]
+            known = [h for h in hits if h.suffix.lower() in MESH_EXTENSIONS + ANIMATION_EXTENSIONS + CACHE_EXTENSIONS]
             if not known:
                 raise InputError(item, "no mesh files match this pattern"
                                        + (f" ({len(hits)} other files do)" if hits else ""))
@@ -217,7 +222,7 @@ def _frame_names(files: Sequence[Path]) -> list[str]:
 
 
 def read_animation(inputs, reference=None, progress: Progress | None = None,
-                   workers: int | None = None) -> Animation:
+                   workers: int | None = None, mesh: str | None = None) -> Animation:
     """Read an animation: per-frame meshes (folder, glob or list), an ``.npz``, or ``.pc2`` + mesh.
 
     Parameters
@@ -241,6 +246,9 @@ def read_animation(inputs, reference=None, progress: Progress | None = None,
         alone and not itself a pool's worker; else ``1``. The result is the same either way,
         bit for bit, and so is the error for a bad file (forked, ``frames`` is an anonymous
         shared mapping the readers wrote into; no other process maps it afterwards).
+    mesh : str, optional
+        For an ``.abc`` or ``.usd*`` cache: the path of the mesh to read inside it (default: the
+        only mesh, else the only animated one); see :func:`pipeline.io.cache_reader.read_cache`.
 
     Returns
     -------
@@ -257,10 +265,18 @@ def read_animation(inputs, reference=None, progress: Progress | None = None,
     files, source, folder = expand_inputs(inputs)
     ref_path = resolve_reference(reference, folder) if reference is not None else None
     exts = [f.suffix.lower() for f in files]
+    known = MESH_EXTENSIONS + ANIMATION_EXTENSIONS + CACHE_EXTENSIONS
     for f, e in zip(files, exts):
-        if e not in MESH_EXTENSIONS + ANIMATION_EXTENSIONS:
-            raise InputError(f, f"unknown extension {f.suffix!r}; expected one of "
-                                f"{', '.join(MESH_EXTENSIONS + ANIMATION_EXTENSIONS)}")
+        if e not in known:
+            raise InputError(f, f"unknown extension {f.suffix!r}; expected one of {', '.join(known)}")
+    caches = [f for f, e in zip(files, exts) if e in CACHE_EXTENSIONS]
+    if caches:
+        if len(files) != 1 or ref_path is not None:
+            raise InputError(caches[0], "an Alembic or USD cache holds a whole animation (its first sample "
+                                        "is the reference); give it alone, without a reference")
+        return read_cache(files[0], mesh=mesh, progress=progress)
+    if mesh is not None:
+        raise InputError(files[0], f"--mesh {mesh} picks a mesh inside an .abc or .usd file; this input is none")
     if ".npz" in exts:
         if len(files) != 1 or ref_path is not None:
             raise InputError(files[exts.index(".npz")], "an .npz holds a whole animation (frame 0 is the "

@@ -226,3 +226,14 @@ def _nonblank_lines(buf: np.ndarray):
     counts = _count_per_line(np.flatnonzero(_token_starts(buf)), starts)
     return starts, ends, np.flatnonzero(counts > 0)
 
+
+
+def non_triangle_problem(c: int) -> str:
+    """What is wrong with a face of ``c`` corners, after "face ... has": the readers take triangles only.
+
+    More than 3: the mesh needs triangulating (we never triangulate it ourselves, so labels line
+    up with the file's faces); fewer: the file is cut off or corrupted.
+    """
+    if c > 3:
+        return f"{c} vertices; only triangles are supported (triangulate the mesh first)"
+    return f"{c} vertices, expected 3 (file cut off or corrupted?)"

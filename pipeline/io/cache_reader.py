@@ -1,0 +1,212 @@
+"""Read an animated mesh from an Alembic (``.abc``) or USD (``.usd/.usda/.usdc/.usdz``) cache.
+
+:func:`read_cache` checks that the library is installed (the ``alembic`` / ``usd`` extras), then
+runs :mod:`pipeline.io.cache_child` in a child process that opens the file with it and streams
+the chosen mesh sample by sample (world space, every sample in order, the file's vertex order);
+frames land straight in one ``(T, n, 3)`` float64 array, so memory is O(V T) and no Python loop
+runs over vertices. Only triangles are read, refused otherwise as the OBJ reader refuses them
+(:func:`pipeline.io.text_scan.non_triangle_problem`); a clockwise file (Alembic; USD
+``leftHanded``) has each triangle turned round to our counter-clockwise order.
+
+Everything that goes wrong is one :class:`pipeline.errors.InputError` naming the file: a wrong
+header, an archive the library rejects (its C++ messages stay in the child's captured stderr), no
+mesh or several and no ``mesh=``, a topology change (naming the sample), and a crash of the
+library itself (the child's exit status).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..animation import Animation
+from ..errors import InputError
+from .text_scan import non_triangle_problem
+
+log = logging.getLogger(__name__)
+
+#: Suffixes read here, and the library and extra each needs.
+CACHE_EXTENSIONS = (".abc", ".usd", ".usda", ".usdc", ".usdz")
+_LIBRARY = {"abc": ("alembic3d", "alembic"), "usd": ("pxr", "usd")}
+_LEN = struct.Struct("<Q")
+
+
+def _kind(path: Path) -> str:
+    return "abc" if path.suffix.lower() == ".abc" else "usd"
+
+
+def _require_library(path: Path, kind: str) -> None:
+    module, extra = _LIBRARY[kind]
+    try:
+        __import__(module)
+    except ImportError:
+        raise InputError(path, f"reading {path.suffix.lower()} needs the {extra} extra: "
+                               f"pip install 'nearrigid[{extra}]'") from None
+
+
+def _read_exact(stream, buf: memoryview) -> int:
+    got = 0
+    while got < buf.nbytes:
+        n = stream.readinto(buf[got:])
+        if not n:
+            break
+        got += n
+    return got
+
+
+def _record(stream, expect: bytes, into: np.ndarray | None = None):
+    """The next record: its JSON (``H``) or filled ``into``; an ``E`` raises; a short read returns None."""
+    head = bytearray(1 + _LEN.size)
+    if _read_exact(stream, memoryview(head)) < len(head):
+        return None
+    tag, size = bytes(head[:1]), _LEN.unpack(head[1:])[0]
+    if tag in (b"H", b"E"):
+        payload = bytearray(size)
+        if _read_exact(stream, memoryview(payload)) < size:
+            return None
+        obj = json.loads(payload)
+        if tag == b"E":
+            raise _ChildProblem(obj["problem"])
+        return obj if tag == expect else None
+    if tag != expect or into is None or size != into.nbytes:
+        return None
+    return into if _read_exact(stream, memoryview(into).cast("B")) == size else None
+
+
+class _ChildProblem(Exception):
+    pass
+
+
+def _child_env() -> dict:
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env["OPENBLAS_NUM_THREADS"] = env["OMP_NUM_THREADS"] = "1"  # the child's matrix products are small
+    return env
+
+
+def _crash_problem(proc, err) -> str:
+    err.seek(0)
+    lines = [ln.strip() for ln in err.read().decode(errors="replace").splitlines() if ln.strip()]
+    code = proc.returncode
+    how = f"crashed (signal {-code})" if code < 0 else f"stopped (exit status {code})"
+    last = f"; its last message: {lines[-1][:200]}" if lines else ""
+    return f"the reader {how} before the end of the file; is it cut off or corrupted?{last}"
+
+
+def _receive(path: Path, proc, progress):
+    """Header, faces and frames from the child's stdout; raises InputError on any problem."""
+    out = proc.stdout
+    head = _record(out, b"H")
+    if head is None:
+        return None
+    counts = _record(out, b"C", np.empty(head["counts"], dtype="<i4"))
+    indices = _record(out, b"I", np.empty(head["indices"], dtype="<i4"))
+    if counts is None or indices is None:
+        return None
+    T, n = len(head["times"]), int(head["n"])
+    frames = np.empty((T, n, 3), dtype=np.float64)
+    for t in range(T):
+        if _record(out, b"P", frames[t]) is None:
+            return None
+        if progress is not None:
+            progress(t + 1, T)
+    return head, counts, indices, frames
+
+
+def _stream(path: Path, kind: str, mesh: str | None, progress):
+    cmd = [sys.executable, "-m", "pipeline.io.cache_child", kind, str(path), mesh or ""]
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL,
+                                env=_child_env())
+        got = problem = None
+        try:
+            got = _receive(path, proc, progress)
+        except _ChildProblem as exc:
+            problem = str(exc)
+        finally:
+            proc.stdout.close()
+            if got is None:  # a problem, a crash, or our own interruption: the child's work is over
+                proc.kill()
+            proc.wait()
+        if problem is not None:
+            raise InputError(path, problem)
+        if got is None:
+            raise InputError(path, _crash_problem(proc, err))
+    return got
+
+
+def _triangles(path: Path, counts: np.ndarray, indices: np.ndarray, clockwise: bool) -> np.ndarray:
+    """``(m, 3)`` int64 faces from polygon counts and corners; counter-clockwise."""
+    wrong = counts != 3
+    if wrong.any():
+        k = int(np.argmax(wrong))
+        raise InputError(path, f"polygon {k} has {non_triangle_problem(int(counts[k]))}")
+    if indices.size != counts.size * 3:
+        raise InputError(path, f"{counts.size} triangles need {3 * counts.size} corner indices, the file has "
+                               f"{indices.size} (file cut off or corrupted?)")
+    F = indices.reshape(-1, 3).astype(np.int64)
+    # Reversing a clockwise polygon's corners is the file's own order read backwards: a, b, c -> c, b, a.
+    return np.ascontiguousarray(F[:, ::-1] if clockwise else F)
+
+
+def read_cache(path, mesh: str | None = None, progress=None) -> Animation:
+    """Read one animated polygon mesh of an Alembic or USD file as an :class:`Animation`.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        An ``.abc`` (Ogawa) or ``.usd/.usda/.usdc/.usdz`` file.
+    mesh : str, optional
+        The mesh's path inside the file (``/root/horse/horse``); default: the only mesh, else
+        the only animated one.
+    progress : callable ``progress(i, n)``, optional
+        Called after each sample arrives.
+
+    Returns
+    -------
+    Animation
+        ``frames (T, n, 3)``: every sample in world space, in time order (``frames[0]`` is the
+        first sample, the reference pose); ``faces (m, 3)`` counter-clockwise, in the file's
+        order; ``frame_names`` the frame numbers (time codes for USD); ``metadata``: format,
+        mesh, times or time codes, fps, up axis, metres per unit (see
+        :mod:`pipeline.io.alembic_cache`, :mod:`pipeline.io.usd_cache`).
+
+    Raises
+    ------
+    InputError
+        Naming the file: see the module notes.
+    """
+    path = Path(path)
+    kind = _kind(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    if path.stat().st_size == 0:
+        raise InputError(path, "empty file")
+    _require_library(path, kind)
+    t0 = time.perf_counter()
+    head, counts, indices, frames = _stream(path, kind, mesh, progress)
+    meta = head["meta"]
+    F = _triangles(path, counts, indices, meta.get("winding") == "clockwise")
+    stamps = meta.get("frames") or meta.get("time_codes") or []
+    names = [f"{x:g}" for x in stamps] if None not in stamps else []
+    if len(names) != frames.shape[0] or len(set(names)) != len(names):
+        names = [f"{t:04d}" for t in range(frames.shape[0])]
+    try:
+        anim = Animation(frames, F, names, str(path), metadata=meta)
+    except InputError:
+        raise
+    except ValueError as exc:  # nearrigid.InputError: NaN points, an index out of range ...
+        raise InputError(path, f"{meta.get('mesh')}: {exc}") from None
+    log.info("read %d samples of %d points (%s) from %s in %.2f s", anim.n_frames, anim.n_vertices,
+             meta.get("mesh"), path, time.perf_counter() - t0)
+    return anim
