@@ -108,5 +108,8 @@ def stream(kind: str, path: str, mesh: str | None, out) -> None:
 
 
 if __name__ == "__main__":
-    stream(sys.argv[1], sys.argv[2], sys.argv[3] if len(sys.argv) > 3 and sys.argv[3] else None,
-           sys.stdout.buffer)
+    # The readers raise pipeline.io.cache_child.CacheProblem: run that module's stream, not __main__'s.
+    from pipeline.io.cache_child import stream as _stream
+
+    _stream(sys.argv[1], sys.argv[2], sys.argv[3] if len(sys.argv) > 3 and sys.argv[3] else None,
+            sys.stdout.buffer)

@@ -123,8 +123,12 @@ def _receive(path: Path, proc, progress):
     return head, counts, indices, frames
 
 
+def _child_command(kind: str, path: Path, mesh: str | None) -> list[str]:
+    return [sys.executable, "-m", "pipeline.io.cache_child", kind, str(path), mesh or ""]
+
+
 def _stream(path: Path, kind: str, mesh: str | None, progress):
-    cmd = [sys.executable, "-m", "pipeline.io.cache_child", kind, str(path), mesh or ""]
+    cmd = _child_command(kind, path, mesh)
     with tempfile.TemporaryFile() as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL,
                                 env=_child_env())
