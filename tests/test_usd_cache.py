@@ -1,0 +1,193 @@
+"""USD stages written here with pxr: transforms per time code, leftHanded, polygons, several meshes, stage metadata."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import pytest
+
+from nearrigid.testing.compare import adjusted_rand_index
+from pipeline.cli import main
+from pipeline.errors import InputError
+from pipeline.io.cache_reader import read_cache
+from pipeline.io.readers import read_animation
+
+SQUARE = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+CCW = np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def _stage(path, up="Y", meters=1.0, tcps=24.0, fps=24.0):
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if up == "Z" else UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, meters)
+    stage.SetTimeCodesPerSecond(tcps)
+    stage.SetFramesPerSecond(fps)
+    return stage
+
+
+def _mesh(stage, prim_path, frames, counts, indices, codes=None, left=False):
+    """A Mesh prim; ``frames (S, n, 3)`` at time codes ``codes`` (default 1..S), or one unsampled pose."""
+    from pxr import UsdGeom, Vt
+
+    mesh = UsdGeom.Mesh.Define(stage, prim_path)
+    points = mesh.CreatePointsAttr()
+    if codes is None and len(frames) == 1:
+        points.Set(Vt.Vec3fArray.FromNumpy(np.asarray(frames[0], dtype=np.float32)))
+    else:
+        for code, X in zip(codes if codes is not None else range(1, len(frames) + 1), frames):
+            points.Set(Vt.Vec3fArray.FromNumpy(np.asarray(X, dtype=np.float32)), float(code))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray(list(map(int, counts))))
+    if isinstance(indices, list):  # one per time code: a topology change
+        attr = mesh.CreateFaceVertexIndicesAttr()
+        for code, idx in enumerate(indices, start=1):
+            attr.Set(Vt.IntArray(np.asarray(idx).ravel().tolist()), float(code))
+    else:
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(np.asarray(indices).ravel().tolist()))
+    if left:
+        mesh.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    return mesh
+
+
+def square_frames(T: int) -> np.ndarray:
+    return np.stack([SQUARE + [0.0, 0.0, 0.25 * t] for t in range(T)])
+
+
+def test_transforms_are_applied_per_time_code(tmp_path):
+    from pxr import Gf, UsdGeom
+
+    path, T = tmp_path / "chain.usda", 4
+    stage = _stage(path)
+    root = UsdGeom.Xform.Define(stage, "/root")
+    arm = UsdGeom.Xform.Define(stage, "/root/arm")
+    move, turn = root.AddTranslateOp(), arm.AddRotateZOp()
+    for t in range(T):
+        move.Set(Gf.Vec3d(float(t), 2.0, 0.0), float(t + 1))
+        turn.Set(30.0 * t, float(t + 1))
+    X = square_frames(T)
+    mesh = _mesh(stage, "/root/arm/square", X, [3, 3], CCW)
+    mesh.AddScaleOp().Set(Gf.Vec3f(2.0, 2.0, 2.0))
+    stage.GetRootLayer().Save()
+    anim = read_cache(path)
+    want = []
+    for t in range(T):  # column vectors: root translation . arm rotation . mesh scale . p
+        a = np.radians(30.0 * t)
+        R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        want.append((2.0 * X[t]) @ R.T + [t, 2.0, 0.0])
+    np.testing.assert_allclose(anim.frames, np.stack(want), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(anim.faces, CCW)
+    assert anim.metadata["time_codes"] == [1.0, 2.0, 3.0, 4.0] and anim.frame_names == ["1", "2", "3", "4"]
+
+
+def test_unsampled_points_under_animated_transforms_take_their_time_codes(tmp_path):
+    from pxr import Gf, UsdGeom
+
+    path = tmp_path / "rigid.usda"
+    stage = _stage(path)
+    op = UsdGeom.Xform.Define(stage, "/root").AddTranslateOp()
+    for code in (10.0, 12.0, 14.0):
+        op.Set(Gf.Vec3d(0.0, code, 0.0), code)
+    _mesh(stage, "/root/square", SQUARE[None], [3, 3], CCW)
+    stage.GetRootLayer().Save()
+    anim = read_cache(path)
+    np.testing.assert_allclose(anim.frames, np.stack([SQUARE + [0.0, c, 0.0] for c in (10, 12, 14)]), atol=1e-6)
+
+
+def test_left_handed_orientation_is_turned_round(tmp_path):
+    path = tmp_path / "left.usda"
+    stage = _stage(path)
+    _mesh(stage, "/square", square_frames(2), [3, 3], CCW[:, ::-1], left=True)
+    stage.GetRootLayer().Save()
+    anim = read_cache(path)
+    np.testing.assert_array_equal(anim.faces, CCW)
+    assert anim.metadata["winding"] == "clockwise"
+
+
+@pytest.mark.parametrize("counts, corners", [([4], [0, 1, 2, 3]), ([3, 5], [0, 1, 2, 0, 1, 2, 3, 4])])
+def test_polygons_are_refused_as_the_obj_reader_refuses_them(tmp_path, counts, corners):
+    path = tmp_path / "poly.usdc"
+    stage = _stage(path)
+    pts = np.vstack([SQUARE, [[0.5, 1.5, 0.0]]])
+    _mesh(stage, "/poly", np.stack([pts, pts + 1]), counts, np.array(corners))
+    stage.GetRootLayer().Save()
+    with pytest.raises(InputError) as err:
+        read_cache(path)
+    k = int(np.argmax(np.array(counts) != 3))
+    assert str(err.value) == (f"{path}: polygon {k} has {counts[k]} vertices; only triangles are supported "
+                              f"(triangulate the mesh first)")
+
+
+def _three_meshes(path):
+    stage = _stage(path)
+    _mesh(stage, "/a/walk", square_frames(3), [3, 3], CCW)
+    _mesh(stage, "/b/run", square_frames(3) * 2, [3, 3], CCW)
+    _mesh(stage, "/ground", (SQUARE * 9)[None], [3, 3], CCW)
+    stage.GetRootLayer().Save()
+
+
+def test_several_meshes_need_mesh(tmp_path, capsys):
+    path = tmp_path / "three.usda"
+    _three_meshes(path)
+    with pytest.raises(InputError) as err:
+        read_cache(path)
+    assert str(err.value) == f"{path}: 2 animated meshes: /a/walk, /b/run; pick one with --mesh PATH"
+    np.testing.assert_allclose(read_cache(path, mesh="/b/run").frames, square_frames(3) * 2, atol=1e-6)
+    assert read_cache(path, mesh="/ground").n_frames == 1
+    assert main(["info", str(path), "--mesh", "/b/run", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert (info["frames"], info["cache"]["mesh"]) == (3, "/b/run")
+
+
+def test_topology_change_names_the_sample(tmp_path):
+    path = tmp_path / "topo.usda"
+    stage = _stage(path)
+    _mesh(stage, "/square", square_frames(3), [3, 3], [CCW, CCW, np.array([[0, 1, 3], [1, 2, 3]])])
+    stage.GetRootLayer().Save()
+    with pytest.raises(InputError, match=r"/square: sample 2 \(time code 3\.0\): the faces differ from sample 0's"):
+        read_cache(path)
+
+
+@pytest.fixture(scope="module")
+def quadruped():
+    from nearrigid.testing.synthetic import articulated_animation
+
+    return articulated_animation("quadruped", n_frames=8)
+
+
+def test_segment_records_time_codes_fps_up_axis_and_units(quadruped, tmp_path):
+    """The CLI on a .usdc: the npz's labels, and the stage's metadata in report.json."""
+    from pipeline.io.writers import write_animation
+
+    path = tmp_path / "quad.usdc"
+    stage = _stage(path, up="Z", meters=0.01, tcps=48.0, fps=24.0)
+    codes = [101.0 + 2 * t for t in range(len(quadruped.frames))]
+    _mesh(stage, "/rig/body", quadruped.frames, np.full(len(quadruped.faces), 3), quadruped.faces, codes=codes)
+    stage.GetRootLayer().Save()
+    npz = write_animation(tmp_path / "quad.npz", quadruped.frames, quadruped.faces, fmt="npz")[0]
+    assert main(["segment", str(path), "-o", str(tmp_path / "usd"), "-q"]) == 0
+    assert main(["segment", str(npz), "-o", str(tmp_path / "npz"), "-q"]) == 0
+    report = json.loads((tmp_path / "usd" / "report.json").read_text())
+    cache = report["input"]["cache"]
+    assert (cache["format"], cache["mesh"], cache["up_axis"], cache["meters_per_unit"]) == ("usd", "/rig/body", "Z", 0.01)
+    assert (cache["time_codes_per_second"], cache["fps"], cache["time_codes"]) == (48.0, 24.0, codes)
+    assert report["input"]["frame_names"] == [f"{c:g}" for c in codes]
+    a = np.load(tmp_path / "usd" / "labels.npy")
+    b = np.load(tmp_path / "npz" / "labels.npy")
+    assert adjusted_rand_index(a, b) >= 0.99
+
+
+def test_missing_usd_extra_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
+    path = tmp_path / "x.usda"
+    stage = _stage(path)
+    _mesh(stage, "/square", square_frames(2), [3, 3], CCW)
+    stage.GetRootLayer().Save()
+    monkeypatch.setitem(sys.modules, "pxr", None)  # `import pxr` now raises ImportError
+    with pytest.raises(InputError) as err:
+        read_animation(path)
+    assert str(err.value) == f"{path}: reading .usda needs the usd extra: pip install 'nearrigid[usd]'"
+    assert main(["segment", str(path), "-o", str(tmp_path / "out"), "-q"]) == 2
+    assert capsys.readouterr().err.splitlines() == [f"nearrigid: error: {err.value}"]
+    assert not (tmp_path / "out").exists()
