@@ -151,22 +151,22 @@ def test_topology_change_names_the_sample(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def quadruped():
+def quadruped8():
     from nearrigid.testing.synthetic import articulated_animation
 
     return articulated_animation("quadruped", n_frames=8)
 
 
-def test_segment_records_time_codes_fps_up_axis_and_units(quadruped, tmp_path):
+def test_segment_records_time_codes_fps_up_axis_and_units(quadruped8, tmp_path):
     """The CLI on a .usdc: the npz's labels, and the stage's metadata in report.json."""
     from pipeline.io.writers import write_animation
 
     path = tmp_path / "quad.usdc"
     stage = _stage(path, up="Z", meters=0.01, tcps=48.0, fps=24.0)
-    codes = [101.0 + 2 * t for t in range(len(quadruped.frames))]
-    _mesh(stage, "/rig/body", quadruped.frames, np.full(len(quadruped.faces), 3), quadruped.faces, codes=codes)
+    codes = [101.0 + 2 * t for t in range(len(quadruped8.frames))]
+    _mesh(stage, "/rig/body", quadruped8.frames, np.full(len(quadruped8.faces), 3), quadruped8.faces, codes=codes)
     stage.GetRootLayer().Save()
-    npz = write_animation(tmp_path / "quad.npz", quadruped.frames, quadruped.faces, fmt="npz")[0]
+    npz = write_animation(tmp_path / "quad.npz", quadruped8.frames, quadruped8.faces, fmt="npz")[0]
     assert main(["segment", str(path), "-o", str(tmp_path / "usd"), "-q"]) == 0
     assert main(["segment", str(npz), "-o", str(tmp_path / "npz"), "-q"]) == 0
     report = json.loads((tmp_path / "usd" / "report.json").read_text())
