@@ -267,6 +267,10 @@ def _run_info(args: argparse.Namespace) -> int:
         print(json.dumps({"source": anim.source, **info, **({"cache": anim.metadata} if anim.metadata else {})}, indent=2))
     else:
         print(format_mesh_info(info, name=anim.source))
+        if anim.metadata:
+            from .io.cache_reader import cache_summary
+
+            print(cache_summary(anim.metadata))
     return 0
 
 

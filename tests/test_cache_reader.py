@@ -19,6 +19,7 @@ from pipeline.io.cache_reader import read_cache
 from pipeline.qa.blender_play import blender_python
 
 HERE = Path(__file__).resolve().parent
+BLENDER_CACHES = HERE.parent / "scripts" / "benchlib" / "blender_caches.py"
 #: Every 4th frame of horse-gallop: 13 frames, enough to segment the horse, quick to export.
 STEP = 4
 
@@ -32,7 +33,7 @@ def blender_horse(shared_data, tmp_path_factory):
     base = tmp_path_factory.mktemp("blender_horse")
     npz = base / "horse.npz"
     np.savez(npz, frames=horse.frames[::STEP], faces=horse.faces)
-    proc = subprocess.run([str(blender_python()), str(HERE / "blender_caches.py"), str(npz), str(base)],
+    proc = subprocess.run([str(blender_python()), str(BLENDER_CACHES), str(npz), str(base)],
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return {"npz": npz, "abc": base / "anim.abc", "usdc": base / "anim.usdc",

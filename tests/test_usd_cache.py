@@ -191,3 +191,24 @@ def test_missing_usd_extra_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
     assert main(["segment", str(path), "-o", str(tmp_path / "out"), "-q"]) == 2
     assert capsys.readouterr().err.splitlines() == [f"nearrigid: error: {err.value}"]
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("ext", ["usd", "usdc", "usdz"])
+def test_every_usd_container_reads_the_same(tmp_path, ext, capsys):
+    from pxr import Sdf, UsdUtils
+
+    src = tmp_path / "src.usda"
+    stage = _stage(src, up="Z", meters=0.1)
+    _mesh(stage, "/square", square_frames(3), [3, 3], CCW)
+    stage.GetRootLayer().Save()
+    dest = tmp_path / f"anim.{ext}"
+    if ext == "usdz":
+        assert UsdUtils.CreateNewUsdzPackage(str(src), str(dest))
+    else:
+        Sdf.Layer.FindOrOpen(str(src)).Export(str(dest))  # .usd: crate, USD's default
+    anim = read_cache(dest)
+    np.testing.assert_allclose(anim.frames, square_frames(3), rtol=0, atol=1e-7)
+    assert (anim.metadata["up_axis"], anim.metadata["meters_per_unit"]) == ("Z", 0.1)
+    assert main(["info", str(dest)]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == ("usd mesh /square: 3 samples (1..3), 24 fps, Z up, "
+                                                        "0.1 m per unit")

@@ -24,48 +24,9 @@ import sys
 
 import numpy as np
 
+from .cache_common import CacheProblem
+
 _LEN = struct.Struct("<Q")
-
-
-class CacheProblem(Exception):
-    """The file (or the mesh asked for) cannot be read as an animation; the message says why."""
-
-
-def choose_mesh(candidates: list[tuple[str, bool]], requested: str | None) -> str:
-    """The mesh to read: ``requested``, else the one animated candidate, else the only one.
-
-    Parameters
-    ----------
-    candidates : list of (path, animated)
-        Every polygon mesh in the file, by its path inside the file.
-    requested : str or None
-        ``--mesh``: a path from ``candidates``.
-    """
-    paths = [p for p, _ in candidates]
-    listing = ", ".join(paths[:8]) + (f" ... ({len(paths)} meshes)" if len(paths) > 8 else "")
-    if not paths:
-        raise CacheProblem("no polygon mesh in this file")
-    if requested is not None:
-        if requested not in paths:
-            raise CacheProblem(f"no mesh {requested!r} here; its meshes are: {listing}")
-        return requested
-    if len(paths) == 1:
-        return paths[0]
-    animated = [p for p, moving in candidates if moving]
-    if len(animated) == 1:
-        return animated[0]
-    which = "animated meshes" if animated else "meshes, none animated"
-    shown = ", ".join(animated[:8]) if animated else listing
-    raise CacheProblem(f"{len(animated) or len(paths)} {which}: {shown}; pick one with --mesh PATH")
-
-
-def world_points(P, M) -> np.ndarray:
-    """``(n, 3)`` float64 points ``P`` moved by the row-vector 4x4 matrix ``M`` (Imath's and Gf's convention)."""
-    M = np.asarray(M, dtype=np.float64)
-    X = np.asarray(P, dtype=np.float64)
-    if not np.array_equal(M, np.eye(4)):
-        X = X @ M[:3, :3] + M[3, :3]
-    return np.ascontiguousarray(X)
 
 
 def _send(out, tag: bytes, payload) -> None:
@@ -100,6 +61,10 @@ def stream(kind: str, path: str, mesh: str | None, out) -> None:
             _send(out, b"P", np.ascontiguousarray(P, dtype="<f8"))
     except CacheProblem as exc:
         _send_json(out, b"E", {"problem": str(exc)})
+    except ImportError as exc:  # found by the parent but broken here
+        extra = "alembic" if kind == "abc" else "usd"
+        _send_json(out, b"E", {"problem": f"cannot import the {extra} extra's library ({exc}); "
+                                          f"pip install 'nearrigid[{extra}]'"})
     except Exception as exc:  # noqa: BLE001 - whatever the C++ library raised: the file is bad
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[-1].strip()
         name = "Alembic" if kind == "abc" else "USD"
@@ -108,8 +73,4 @@ def stream(kind: str, path: str, mesh: str | None, out) -> None:
 
 
 if __name__ == "__main__":
-    # The readers raise pipeline.io.cache_child.CacheProblem: run that module's stream, not __main__'s.
-    from pipeline.io.cache_child import stream as _stream
-
-    _stream(sys.argv[1], sys.argv[2], sys.argv[3] if len(sys.argv) > 3 and sys.argv[3] else None,
-            sys.stdout.buffer)
+    stream(sys.argv[1], sys.argv[2], sys.argv[3] if len(sys.argv) > 3 and sys.argv[3] else None, sys.stdout.buffer)

@@ -16,6 +16,7 @@ library itself (the child's exit status).
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import os
@@ -45,12 +46,18 @@ def _kind(path: Path) -> str:
 
 
 def _require_library(path: Path, kind: str) -> None:
+    """Raise InputError when ``import`` of the kind's library would fail; nothing is imported here.
+
+    Found, not imported: alembic3d alone adds about 50 MB to this process, and only the child
+    needs it. A ``None`` in ``sys.modules`` (how ``import`` is told to fail) counts as missing.
+    """
     module, extra = _LIBRARY[kind]
     try:
-        __import__(module)
-    except ImportError:
-        raise InputError(path, f"reading {path.suffix.lower()} needs the {extra} extra: "
-                               f"pip install 'nearrigid[{extra}]'") from None
+        found = sys.modules[module] is not None if module in sys.modules else importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        found = False
+    if not found:
+        raise InputError(path, f"reading {path.suffix.lower()} needs the {extra} extra: pip install 'nearrigid[{extra}]'")
 
 
 def _read_exact(stream, buf: memoryview) -> int:
@@ -161,6 +168,15 @@ def _triangles(path: Path, counts: np.ndarray, indices: np.ndarray, clockwise: b
     F = indices.reshape(-1, 3).astype(np.int64)
     # Reversing a clockwise polygon's corners is the file's own order read backwards: a, b, c -> c, b, a.
     return np.ascontiguousarray(F[:, ::-1] if clockwise else F)
+
+
+def cache_summary(meta: dict) -> str:
+    """One line about a cache's mesh for ``nearrigid info``: format, mesh, samples, fps, up axis, units."""
+    stamps = meta.get("time_codes") or meta.get("frames") or meta.get("times") or []
+    span = f"{stamps[0]:g}..{stamps[-1]:g}" if stamps and None not in stamps else "one pose"
+    fps = f"{meta['fps']:g} fps" if meta.get("fps") else "no frame rate"
+    unit = f", {meta['meters_per_unit']:g} m per unit" if meta.get("meters_per_unit") else ""
+    return f"{meta.get('format')} mesh {meta.get('mesh')}: {len(stamps) or 1} samples ({span}), {fps}, {meta.get('up_axis')} up{unit}"
 
 
 def read_cache(path, mesh: str | None = None, progress=None) -> Animation:

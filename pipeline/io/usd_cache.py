@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cache_child import CacheProblem, choose_mesh, world_points
+from .cache_common import CacheProblem, choose_mesh, world_points
 
 _CRATE = b"PXR-USDC"
 _ASCII = b"#usda "

@@ -1,12 +1,13 @@
-"""Blender (``bpy``) writes an animation as .abc and .usdc with its own exporters, for the cache-reading tests.
+"""Blender (``bpy``) writes an animation as .abc and .usdc with its own exporters, for the cache-reading tests and ``scripts/bench --formats abc,usdc``.
 
-``python tests/blender_caches.py FRAMES.npz OUTDIR`` (run by Blender's Python, ``.venv/blender``)
+``python scripts/benchlib/blender_caches.py FRAMES.npz OUTDIR`` (run by Blender's Python, ``.venv/blender``)
 builds one mesh from ``frames[0]`` and ``faces`` (``Mesh.from_pydata``, so vertex order is the
 input's), gives it one shape key per frame keyed on at its frame only (scene frame ``1 + t`` shows
 ``frames[t]``), and writes ``OUTDIR/anim.abc`` (``wm.alembic_export``) and
 ``OUTDIR/anim.usdc`` (``wm.usd_export``, animation on, shape keys off) of scene frames
-``1..T``. Blender's Alembic exporter turns its Z up into Alembic's Y up (a rotation in the
-object's transform); the USD exporter keeps Z up and says so in the stage's ``upAxis``.
+``1..T``. Blender's Alembic exporter writes its Z-up points in Alembic's Y up (``x, y, z ->
+x, z, -y``, in the points themselves; the transform stays the identity); the USD exporter keeps
+Z up and says so in the stage's ``upAxis``.
 Imports nothing of ours: bpy pins numpy < 2.
 """
 
