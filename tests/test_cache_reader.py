@@ -203,7 +203,7 @@ def test_mesh_with_an_input_that_is_not_a_cache_is_refused(tmp_path, capsys):
     assert "--mesh /a picks a mesh inside an .abc or .usd file" in _cli_fails(capsys, npz, "--mesh", "/a")
 
 
-@pytest.mark.parametrize("how", ["segfault", "abort", "exit_silently"])
+@pytest.mark.parametrize("how", ["segfault", "abort", "exit_silently", "hang"])
 def test_a_crashing_library_is_one_line(tmp_path, capsys, monkeypatch, how):
     """A corrupt file that crashes the C++ library kills only the reading child: one line, exit 2."""
     from test_usd_cache import CCW, _mesh, _stage, square_frames
@@ -214,9 +214,13 @@ def test_a_crashing_library_is_one_line(tmp_path, capsys, monkeypatch, how):
     stage.GetRootLayer().Save()
     body = {"segfault": "import ctypes; ctypes.string_at(0)",
             "abort": "import os, sys; sys.stderr.write('libfoo: assertion failed\\n'); sys.stderr.flush(); os.abort()",
-            "exit_silently": "import os; os._exit(0)"}[how]
+            "exit_silently": "import os; os._exit(0)", "hang": "import time; time.sleep(600)"}[how]
     monkeypatch.setattr(cache_reader, "_child_command", lambda kind, p, mesh: [sys.executable, "-c", body])
+    monkeypatch.setattr(cache_reader, "STALL_SECONDS", 2.0)
     line = _cli_fails(capsys, path)
+    if how == "hang":
+        assert line.endswith("the reader sent nothing for 2 s and was stopped; is the file damaged?")
+        return
     assert "the reader " in line and "is it cut off or corrupted?" in line
     if how == "segfault":
         assert "crashed (signal 11)" in line

@@ -20,6 +20,7 @@ import importlib.util
 import json
 import logging
 import os
+import select
 import struct
 import subprocess
 import sys
@@ -39,6 +40,9 @@ log = logging.getLogger(__name__)
 CACHE_EXTENSIONS = (".abc", ".usd", ".usda", ".usdc", ".usdz")
 _LIBRARY = {"abc": ("alembic3d", "alembic"), "usd": ("pxr", "usd")}
 _LEN = struct.Struct("<Q")
+#: Seconds the reading child may send nothing before it is taken to hang on a damaged file and is
+#: stopped (opening a stage or reading one sample of a million points takes a few seconds at most).
+STALL_SECONDS = 300.0
 
 
 def _kind(path: Path) -> str:
@@ -61,8 +65,11 @@ def _require_library(path: Path, kind: str) -> None:
 
 
 def _read_exact(stream, buf: memoryview) -> int:
+    """Fill ``buf`` from the child's unbuffered pipe; bytes read (fewer at EOF). Raises _Stalled."""
     got = 0
     while got < buf.nbytes:
+        if not select.select([stream], [], [], STALL_SECONDS)[0]:
+            raise _Stalled()
         n = stream.readinto(buf[got:])
         if not n:
             break
@@ -90,6 +97,10 @@ def _record(stream, expect: bytes, into: np.ndarray | None = None):
 
 
 class _ChildProblem(Exception):
+    pass
+
+
+class _Stalled(Exception):
     pass
 
 
@@ -138,12 +149,14 @@ def _stream(path: Path, kind: str, mesh: str | None, progress):
     cmd = _child_command(kind, path, mesh)
     with tempfile.TemporaryFile() as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL,
-                                env=_child_env())
+                                env=_child_env(), bufsize=0)
         got = problem = None
         try:
             got = _receive(path, proc, progress)
         except _ChildProblem as exc:
             problem = str(exc)
+        except _Stalled:
+            problem = f"the reader sent nothing for {STALL_SECONDS:g} s and was stopped; is the file damaged?"
         finally:
             proc.stdout.close()
             if got is None:  # a problem, a crash, or our own interruption: the child's work is over
