@@ -158,16 +158,18 @@ def quadruped8():
 
 
 def test_segment_records_time_codes_fps_up_axis_and_units(quadruped8, tmp_path):
-    """The CLI on a .usdc: the npz's labels, and the stage's metadata in report.json."""
+    """The CLI on a .usdc with two animated meshes: --mesh, the npz's labels, the stage's metadata in report.json."""
     from pipeline.io.writers import write_animation
 
     path = tmp_path / "quad.usdc"
     stage = _stage(path, up="Z", meters=0.01, tcps=48.0, fps=24.0)
     codes = [101.0 + 2 * t for t in range(len(quadruped8.frames))]
-    _mesh(stage, "/rig/body", quadruped8.frames, np.full(len(quadruped8.faces), 3), quadruped8.faces, codes=codes)
+    counts = np.full(len(quadruped8.faces), 3)
+    _mesh(stage, "/rig/body", quadruped8.frames, counts, quadruped8.faces, codes=codes)
+    _mesh(stage, "/rig/copy", quadruped8.frames + 5.0, counts, quadruped8.faces, codes=codes)
     stage.GetRootLayer().Save()
     npz = write_animation(tmp_path / "quad.npz", quadruped8.frames, quadruped8.faces, fmt="npz")[0]
-    assert main(["segment", str(path), "-o", str(tmp_path / "usd"), "-q"]) == 0
+    assert main(["segment", str(path), "-o", str(tmp_path / "usd"), "-q", "--mesh", "/rig/body"]) == 0
     assert main(["segment", str(npz), "-o", str(tmp_path / "npz"), "-q"]) == 0
     report = json.loads((tmp_path / "usd" / "report.json").read_text())
     cache = report["input"]["cache"]
@@ -177,6 +179,9 @@ def test_segment_records_time_codes_fps_up_axis_and_units(quadruped8, tmp_path):
     a = np.load(tmp_path / "usd" / "labels.npy")
     b = np.load(tmp_path / "npz" / "labels.npy")
     assert adjusted_rand_index(a, b) >= 0.99
+    # `export` re-reads the input: the mesh recorded in the report, no --mesh needed.
+    assert main(["export", str(tmp_path / "usd"), "-o", str(tmp_path / "quad.glb"), "-q"]) == 0
+    assert (tmp_path / "quad.glb").stat().st_size > 0
 
 
 def test_missing_usd_extra_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
