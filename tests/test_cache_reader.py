@@ -162,6 +162,9 @@ def test_text_that_is_not_usd_is_one_line(tmp_path, capsys):
     abc = tmp_path / "notes.abc"
     abc.write_text("hello\n")
     assert "not an Alembic (Ogawa) archive" in _cli_fails(capsys, abc)
+    hdf5 = tmp_path / "old.abc"
+    hdf5.write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(100))
+    assert "an HDF5 Alembic archive; only Ogawa archives are read" in _cli_fails(capsys, hdf5)
 
 
 def test_no_mesh_is_one_line(tmp_path, capsys):

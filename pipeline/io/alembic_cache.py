@@ -24,6 +24,7 @@ import numpy as np
 from .cache_common import CacheProblem, choose_mesh, world_points
 
 _MAGIC_OGAWA = b"Ogawa"
+_MAGIC_HDF5 = b"\x89HDF\r\n\x1a\n"
 
 
 def _walk(obj):
@@ -136,6 +137,9 @@ def open_alembic_mesh(path: str, mesh: str | None) -> AlembicMesh:
 
     with open(path, "rb") as f:
         head = f.read(16)
+    if head.startswith(_MAGIC_HDF5):
+        raise CacheProblem("an HDF5 Alembic archive; only Ogawa archives are read (re-export it as Ogawa, "
+                           "every current DCC's default)")
     if not head.startswith(_MAGIC_OGAWA):
         raise CacheProblem("not an Alembic (Ogawa) archive: the file does not start with 'Ogawa'")
     archive = Abc.IArchive(path)
