@@ -64,6 +64,10 @@ class Animation:
     clips : tuple of ClipSource
         The clips it was put together from (:func:`pipeline.io.clips.read_clips`), in frame
         order; empty when it was read as one animation.
+    metadata : dict
+        What the file said about itself, JSON-ready, for the report: for an Alembic or USD
+        cache the mesh read, times or time codes, fps, up axis and metres per unit
+        (:mod:`pipeline.io.cache_reader`); empty for the other formats.
 
     Notes
     -----
@@ -78,6 +82,7 @@ class Animation:
     frame_names: list[str] = field(default_factory=list)
     source: str = ""
     clips: tuple = ()
+    metadata: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.frames = _validate.as_frames(self.frames, name="frames", min_frames=1)
@@ -91,6 +96,7 @@ class Animation:
         self.frame_names = names
         self.source = str(self.source)
         self.clips = tuple(self.clips)
+        self.metadata = dict(self.metadata)
 
     @property
     def n_frames(self) -> int:

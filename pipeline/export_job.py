@@ -82,12 +82,14 @@ def check_fps(fps) -> float:
     return fps
 
 
-def _read_input(outdir, inputs, reference, progress):
+def _read_input(outdir, inputs, reference, progress, mesh=None):
+    from .io.cache_reader import CACHE_EXTENSIONS
     from .io.readers import read_animation
 
     bar = progress("reading the input animation") if progress is not None else None
+    mesh = mesh if Path(inputs[0]).suffix.lower() in CACHE_EXTENSIONS else None
     try:
-        return read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=bar)
+        return read_animation(inputs[0] if len(inputs) == 1 else inputs, reference=reference, progress=bar, mesh=mesh)
     except InputError as exc:
         raise InputError(exc.path, f"{exc.problem} (the input of {outdir}; pass --input if it moved)") from None
 
@@ -112,17 +114,18 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
         raise InputError(outdir / "report.json", f"not written by `nearrigid segment` (tool: {res.report.get('tool')!r})")
     recorded = res.report.get("input") or {}
     clips = res.report.get("clips")
+    mesh = (recorded.get("cache") or {}).get("mesh")  # a cache's mesh: the one the result was made from
     if clips:  # every clip read again and checked against its own content hash
         from .io.clips import reread_clips
 
-        anim = reread_clips(clips, outdir, inputs, reference, stage=progress)
+        anim = reread_clips(clips, outdir, inputs, reference, stage=progress, mesh=mesh)
     else:
         if inputs is None:
             source = recorded.get("source")
             if not source:
                 raise InputError(outdir / "report.json", "names no input animation; pass it with --input")
             inputs = [source]
-        anim = _read_input(outdir, [str(p) for p in inputs], reference, progress)
+        anim = _read_input(outdir, [str(p) for p in inputs], reference, progress, mesh)
     what = f"differs from the animation {outdir} was made from"
     if anim.n_vertices != len(res.reference) or anim.n_faces != len(res.labels) or anim.n_frames != res.R.shape[1]:
         raise InputError(anim.source, f"{what}: {anim.n_frames} frames / {anim.n_vertices} vertices / "

@@ -14,6 +14,9 @@ non-finite floats into ``null``). Keys, in order:
     ``name``, ``source``, ``inputs`` / ``reference`` (absolute, what ``export`` reads again),
     ``start``, ``stop``, ``frames``, ``content_sha256`` of the clip as read, ``scale`` (the factor
     taking it into the first clip's units). Absent for an input read as one animation (batch).
+    For an Alembic or USD input also ``cache`` under ``input``
+    (:attr:`pipeline.animation.Animation.metadata`: the mesh read, times or time codes, fps, up
+    axis, metres per unit).
 ``parameters``
     Every parameter that decided the result, :meth:`pipeline.run.PipelineParams.to_dict`.
 ``n_parts``, ``rigidity_error``
@@ -169,7 +172,7 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
         "tool": "nearrigid segment",
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "input": {"source": anim.source, "frame_names": list(anim.frame_names), "content_sha256": anim.digest(),
-                  **mesh_info(anim)},
+                  **mesh_info(anim), **({"cache": dict(anim.metadata)} if anim.metadata else {})},
         **({"clips": [c.to_dict() for c in anim.clips]} if anim.clips else {}),
         "parameters": params.to_dict(),
         "n_parts": K,

@@ -163,11 +163,11 @@ Stage = Callable[[str], Callable[[int, int], None] | None]
 
 
 def read_clips(specs: Sequence[Sequence[str]], reference=None, stage: Stage | None = None,
-               workers: int | None = None) -> list[Animation]:
+               workers: int | None = None, mesh: str | None = None) -> list[Animation]:
     """Read every clip of :func:`clip_inputs`, checking that they share the first one's connectivity.
 
     ``reference`` is the first clip's reference pose (the bind pose); ``stage(label)`` gives a
-    progress bar per clip. Every clip's ``clips`` holds its own :class:`ClipSource` (``start``
+    progress bar per clip; ``mesh`` picks the mesh inside an Alembic or USD clip. Every clip's ``clips`` holds its own :class:`ClipSource` (``start``
     0), which :func:`concatenate` moves.
     """
     from .readers import read_animation
@@ -177,7 +177,8 @@ def read_clips(specs: Sequence[Sequence[str]], reference=None, stage: Stage | No
     for i, (spec, name) in enumerate(zip(specs, names)):
         ref = reference if i == 0 else None
         bar = stage(f"reading {name}" if len(specs) > 1 else "reading frames") if stage is not None else None
-        anim = read_animation(spec[0] if len(spec) == 1 else list(spec), reference=ref, progress=bar, workers=workers)
+        anim = read_animation(spec[0] if len(spec) == 1 else list(spec), reference=ref, progress=bar, workers=workers,
+                              mesh=mesh)
         if anims:
             check_connectivity(anims[0], names[0], anim, name)
         anim.clips = (ClipSource(name=name, source=anim.source, inputs=_abs_inputs(spec),
@@ -223,12 +224,14 @@ def concatenate(anims: Sequence[Animation], scales: Sequence[float] | None = Non
     return Animation(frames, faces, names, " + ".join(a.source for a in anims), clips=tuple(clips))
 
 
-def read_segment_input(inputs, frames=None, reference=None, stage: Stage | None = None) -> Animation:
+def read_segment_input(inputs, frames=None, reference=None, stage: Stage | None = None,
+                       mesh: str | None = None) -> Animation:
     """``segment``'s input: the clips of :func:`clip_inputs` read and put together (:func:`concatenate`)."""
-    return concatenate(read_clips(clip_inputs(inputs, frames), reference=reference, stage=stage))
+    return concatenate(read_clips(clip_inputs(inputs, frames), reference=reference, stage=stage, mesh=mesh))
 
 
-def reread_clips(records: Sequence[dict], outdir, inputs=None, reference=None, stage: Stage | None = None) -> Animation:
+def reread_clips(records: Sequence[dict], outdir, inputs=None, reference=None, stage: Stage | None = None,
+                 mesh: str | None = None) -> Animation:
     """The animation a result folder was made from, read again from ``report.json``'s ``clips``.
 
     Parameters
@@ -261,7 +264,8 @@ def reread_clips(records: Sequence[dict], outdir, inputs=None, reference=None, s
     for spec, ref, rec, name in zip(specs, refs, records, names):
         bar = stage(f"reading {name}") if stage is not None else None
         try:
-            anim = read_animation(spec[0] if len(spec) == 1 else list(spec), reference=ref, progress=bar)
+            anim = read_animation(spec[0] if len(spec) == 1 else list(spec), reference=ref, progress=bar,
+                                  mesh=mesh)
         except InputError as exc:
             raise InputError(exc.path, f"{exc.problem} (clip {name} of {outdir}; pass --input if it moved)") from None
         if anim.digest() != rec.get("content_sha256"):
