@@ -155,3 +155,14 @@ SKIN_CANDIDATES = 6
 #: candidates: the error falls 5.64 (rigid) -> 2.04 after 3, 1.76 after 6, 1.66 after 8; each
 #: costs ~0.25 s there.
 SKIN_ITERATIONS = 8
+
+#: Passes over all parts of the joint least-squares pose fit of a transfer through a posed source
+#: (``nearrigid.transfer.posing``). Horse poses with pose k left out, horse-k as the target:
+#: 3 passes give 0.526 % mean / 0.817 % worst frame, 10 give 0.517 / 0.811, 30 no better.
+POSE_SWEEPS = 10
+
+#: Source frames (spread evenly over the animation) tried as the seed of the pose fit of a
+#: transfer through a posed source: the one whose parts fit the target best, part by part, is
+#: posed. Horse poses with pose k left out: seeded 0.487 % mean / 0.906 % worst frame, from the
+#: reference 0.563 / 1.235.
+POSE_SEED_FRAMES = 16
