@@ -2,15 +2,15 @@
 
 Reads the source animation and the target mesh, finds the triangle correspondence (identity for
 the same connectivity, Sumner's marker-driven one otherwise, cached on disk), segments the source
-into near-rigid parts unless ``plain``, runs :func:`nearrigid.transfer.transfer.transfer` (Lee et al.
-2006, Sec. 5, Eq. 9) and writes the result folder as a whole: built in ``OUTDIR.tmp-*`` beside it
+into near-rigid parts unless ``plain``, runs :func:`nearrigid.transfer.transfer.transfer` (through
+the source posed onto the target, or Lee et al. 2006, Sec. 5, Eq. 9) and writes the result folder as a whole: built in ``OUTDIR.tmp-*`` beside it
 and swapped into place in one step by :func:`pipeline.io.atomic.replace_dir` (an earlier result
 is replaced only with ``force``), so a failure, a kill at any instant or a rerun never leaves a
 mix of old and new frames, nor no folder at all:
 
-``OUTDIR/frames/<name>.obj`` (or ``OUTDIR/transferred.npz`` for an ``.npz`` source)
-    The target in every source frame, in the target file's vertex and face order, named after the
-    source frames (frame 0 first: the source's reference pose).
+``OUTDIR/frames/<target>_from_<source frame>.obj`` (or ``OUTDIR/transferred.npz`` for an ``.npz`` source)
+    The target in every source frame, in the target file's vertex and face order, named after
+    what they are, e.g. ``camel-05_from_horse-03`` (frame 0 first: the source's reference pose).
 ``OUTDIR/labels.npy``, ``OUTDIR/labels.txt``, ``OUTDIR/parts.ply``
     Part of every target face (the source's part numbers, carried through the correspondence) and
     the target reference coloured by part. ``OUTDIR/source_labels.npy``: the source segmentation.
@@ -185,9 +185,10 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         While reading the source frames.
     force : bool
         Replace an existing ``outdir`` holding earlier results.
-    correction : {"smooth", "parts"}
+    correction : {"smooth", "parts", "posed"}
         The Sec. 5 rotations blended across part boundaries, or one rotation per part (Eq. 9 as
-        written); see :func:`nearrigid.transfer.transfer.transfer`. Ignored with ``plain``.
+        written), or the source's reference posed onto the target through its smooth skin; see
+        :func:`nearrigid.transfer.transfer.transfer`. Ignored with ``plain``.
 
     Returns
     -------
@@ -204,9 +205,6 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     pipeline.io.outputs.OutputDirError
         ``outdir`` refused, before any work is done (nothing is written).
     """
-    from .qa.palette import part_colors
-    from .io.writers import write_animation, write_json, write_labels_txt, write_npy, write_ply
-
     t_start = time.perf_counter()
     timings: dict = {}
     outdir = Path(outdir)
@@ -214,15 +212,56 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
     sources = [source_input] if isinstance(source_input, (str, os.PathLike)) else list(source_input)
     inputs = [*sources, target_mesh_path] + [p for p in (markers, correspondence_mesh, reference) if p is not None]
     final = check_outdir(outdir, inputs, force)  # refused before any work is done
+    if fmt is None:
+        fmt = "npz" if len(sources) == 1 and str(sources[0]).lower().endswith(".npz") else "obj"
+    if fmt not in ("obj", "npz"):
+        raise InputError(outdir, f"unknown output format {fmt!r}; expected 'obj' or 'npz'")
 
     t0 = time.perf_counter()
     anim = read_animation(source_input, reference=reference, progress=read_progress)
     Vt, Ft = read_mesh(target_mesh_path)
     timings["read"] = time.perf_counter() - t0
-    Vs, Fs = anim.frames[0], anim.faces
-
     t0 = time.perf_counter()
-    corr_info: dict
+    C, corr_info = _correspondence(anim, Vt, Ft, target_mesh_path, markers, correspondence_mesh, cache_dir)
+    timings["correspondence"] = time.perf_counter() - t0
+    labels_s = seg_info = None
+    if not plain:
+        t0 = time.perf_counter()
+        labels_s, seg_info = _source_parts(anim, Vt, Ft, target_mesh_path, correction, source_labels, segment_params)
+        timings["segmentation"] = time.perf_counter() - t0
+
+    # Transfer in the source reference's unit frame (one frame for source and target, so the
+    # rigid translations keep meaning), written back in the input's units.
+    frame = unit_frame(anim.frames[0])
+    Xu, Vtu = to_unit(anim.frames, frame, anim.source), to_unit(Vt, frame, target_mesh_path)
+    t_info: dict = {}
+    used: dict = {}
+    frames = frame.from_unit(tr.transfer(Xu, anim.faces, Vtu, Ft, C, source_labels=labels_s, correction=correction,
+                                         weights=weights, translation=translation, progress=progress,
+                                         timings=t_info, correction_out=used))
+    timings["transfer"] = t_info
+    timings["transfer_per_frame"] = t_info["solve"] / anim.n_frames
+    names = output_frame_names(target_mesh_path, anim.frame_names)
+    mode = {"plain": plain, "correction": correction, "weights": weights, "translation": translation, "fmt": fmt}
+    report = _write_result(final, outdir, inputs, force, frames, names, Vt, Vtu, Ft, labels_s, used, timings, fmt,
+                           lambda files: _report(anim, target_mesh_path, mode, Vt, Ft, corr_info, seg_info, used,
+                                                 names, files, timings), t_start)
+    log.info("transferred %d frames onto %s in %.2f s", anim.n_frames, target_mesh_path, timings["total"])
+    return report
+
+
+def output_frame_names(target_mesh_path, source_frame_names) -> list[str]:
+    """``<target>_from_<source frame>`` for every source frame: what each output frame is.
+
+    E.g. ``camel-05_from_horse-03`` for the target ``camel-05.obj`` in the source's ``horse-03``.
+    """
+    stem = Path(target_mesh_path).stem
+    return [f"{stem}_from_{name}" for name in source_frame_names]
+
+
+def _correspondence(anim, Vt, Ft, target_mesh_path, markers, correspondence_mesh, cache_dir):
+    """Identity for the same connectivity, else the cached marker correspondence; and its report entry."""
+    Fs = anim.faces
     if markers is None:
         if correspondence_mesh is not None:
             raise InputError(correspondence_mesh, "a correspondence mesh is only used with markers")
@@ -231,78 +270,62 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
                                                f"{len(Ft)} faces vs {anim.n_vertices} / {anim.n_faces}); give "
                                                f"--markers FILE with source/target vertex pairs")
         C = corr.identity_correspondence(len(Ft))
-        corr_info = {"kind": "identity", "cached": False, "cache_file": None}
-    else:
-        mk = read_markers(markers)
-        Vc = Vt
-        if correspondence_mesh is not None:
-            Vc, Fc = read_mesh(correspondence_mesh)
-            if Fc.shape != Ft.shape or not np.array_equal(Fc, Ft):
-                raise InputError(correspondence_mesh, f"must have the target's connectivity ({len(Vt)} vertices / "
-                                                      f"{len(Ft)} faces), got {len(Vc)} / {len(Fc)}")
-        try:
-            mk = nearrigid.validate.as_markers(mk, anim.n_vertices, len(Vt))
-        except nearrigid.InputError as exc:
-            raise InputError(markers, str(exc).removeprefix("markers: ")) from None
-        C, info = cached_marker_correspondence(Vs, Fs, Vc, Ft, mk, cache_dir=cache_dir, markers_path=markers)
-        corr_info = {"kind": "markers", "markers": str(markers), "n_markers": int(len(mk)),
-                     "correspondence_mesh": None if correspondence_mesh is None else str(correspondence_mesh), **info}
-    corr_info["pairs"] = int(len(C))
-    timings["correspondence"] = time.perf_counter() - t0
+        return C, {"kind": "identity", "cached": False, "cache_file": None, "pairs": int(len(C))}
+    mk = read_markers(markers)
+    Vc = Vt
+    if correspondence_mesh is not None:
+        Vc, Fc = read_mesh(correspondence_mesh)
+        if Fc.shape != Ft.shape or not np.array_equal(Fc, Ft):
+            raise InputError(correspondence_mesh, f"must have the target's connectivity ({len(Vt)} vertices / "
+                                                  f"{len(Ft)} faces), got {len(Vc)} / {len(Fc)}")
+    try:
+        mk = nearrigid.validate.as_markers(mk, anim.n_vertices, len(Vt))
+    except nearrigid.InputError as exc:
+        raise InputError(markers, str(exc).removeprefix("markers: ")) from None
+    C, info = cached_marker_correspondence(anim.frames[0], Fs, Vc, Ft, mk, cache_dir=cache_dir, markers_path=markers)
+    return C, {"kind": "markers", "markers": str(markers), "n_markers": int(len(mk)), "pairs": int(len(C)),
+               "correspondence_mesh": None if correspondence_mesh is None else str(correspondence_mesh), **info}
 
-    labels_s = None
-    seg_info = None
-    if not plain:
+
+def _source_parts(anim, Vt, Ft, target_mesh_path, correction, source_labels, segment_params):
+    """The source's parts (given, or :func:`pipeline.run.segment_animation`) and their report entry."""
+    if correction != "posed":
         try:  # before the segmentation: a refused target costs nothing
             tr.require_one_piece(len(Vt), Ft)
         except nearrigid.InputError as exc:
             raise InputError(target_mesh_path, str(exc).removeprefix("target_F: ")) from None
-        t0 = time.perf_counter()
-        if source_labels is not None:
-            labels_s = nearrigid.validate.as_labels(source_labels, anim.n_faces, "source_labels")
-            seg_info = {"given": True, "parts": int(labels_s.max()) + 1}
-        else:
-            if anim.n_frames < 2:
-                raise InputError(anim.source, "the segmentation needs the reference pose and at least one more "
-                                              "frame; got 1 frame (use --plain for a plain transfer)")
-            from nearrigid import SegmentParams
+    if source_labels is not None:
+        labels_s = nearrigid.validate.as_labels(source_labels, anim.n_faces, "source_labels")
+        return labels_s, {"given": True, "parts": int(labels_s.max()) + 1}
+    if anim.n_frames < 2:
+        raise InputError(anim.source, "the segmentation needs the reference pose and at least one more "
+                                      "frame; got 1 frame (use --plain for a plain transfer)")
+    from nearrigid import SegmentParams
 
-            from .run import PipelineParams, segment_animation
+    from .run import PipelineParams, segment_animation
 
-            # The same coarse-to-fine segmentation as `nearrigid segment`, so large sources stay fast.
-            params = PipelineParams(segment=SegmentParams(**(segment_params or {})))
-            result = segment_animation(anim, params)
-            labels_s = result.labels
-            seg_info = {"given": False, "parts": result.n_parts, "params": params.to_dict(), "timings": result.timings}
-        timings["segmentation"] = time.perf_counter() - t0
+    # The same coarse-to-fine segmentation as `nearrigid segment`, so large sources stay fast.
+    params = PipelineParams(segment=SegmentParams(**(segment_params or {})))
+    result = segment_animation(anim, params)
+    return result.labels, {"given": False, "parts": result.n_parts, "params": params.to_dict(), "timings": result.timings}
 
-    # Transfer in the source reference's unit frame (one frame for source and target, so the
-    # rigid translations keep meaning), written back in the input's units.
-    frame = unit_frame(Vs)
-    Xu, Vtu = to_unit(anim.frames, frame, anim.source), to_unit(Vt, frame, target_mesh_path)
-    t_info: dict = {}
-    used: dict = {}
-    frames = frame.from_unit(tr.transfer(Xu, Fs, Vtu, Ft, C, source_labels=labels_s, correction=correction,
-                                         weights=weights, translation=translation, progress=progress,
-                                         timings=t_info, correction_out=used))
-    timings["transfer"] = t_info
-    timings["transfer_per_frame"] = t_info["solve"] / anim.n_frames
+
+def _write_result(final, outdir, inputs, force, frames, names, Vt, Vtu, Ft, labels_s, used, timings, fmt,
+                  make_report, t_start) -> dict:
+    """Write frames, labels and the report into a fresh folder beside OUTDIR, swapped into place at the end.
+
+    A failure or a rerun never leaves a mix of old and new frames.
+    """
+    from .qa.palette import part_colors
+    from .io.writers import write_animation, write_json, write_labels_txt, write_npy, write_ply
 
     t0 = time.perf_counter()
-    if fmt is None:
-        fmt = "npz" if len(sources) == 1 and str(sources[0]).lower().endswith(".npz") else "obj"
-    if fmt not in ("obj", "npz"):
-        raise InputError(outdir, f"unknown output format {fmt!r}; expected 'obj' or 'npz'")
-    # Everything goes into a fresh folder beside OUTDIR, swapped into place at the end: a failure
-    # or a rerun never leaves a mix of old and new frames.
     with staging_dir(final) as tmp:
         frames_name = "frames" if fmt == "obj" else "transferred.npz"
-        written = write_animation(tmp / frames_name, frames, Ft, anim.frame_names, fmt=fmt)
-        files = {"frames": str(outdir / frames_name), "n_frame_files": len(written)}
-        rotations = None
+        written = write_animation(tmp / frames_name, frames, Ft, names, fmt=fmt)
+        files = {"frames": str(Path(outdir) / frames_name), "n_frame_files": len(written)}
         if labels_s is not None:
-            P, labels_t = used["P"], used["target_labels"]
-            rotations = [round(float(a), 3) for a in _angle_deg(P)]
+            labels_t = used["target_labels"]
             write_npy(tmp / "labels.npy", labels_t)
             write_labels_txt(tmp / "labels.txt", labels_t)
             write_npy(tmp / "source_labels.npy", labels_s)
@@ -313,38 +336,42 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
             files.update(labels="labels.npy", labels_txt="labels.txt", source_labels="source_labels.npy", parts="parts.ply")
         timings["write"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
-        report = _report(anim, target_mesh_path, plain, correction, Vt, Ft, corr_info, seg_info, rotations,
-                         weights, translation, fmt, files, timings)
+        report = make_report(files)
         write_json(tmp / "report.json", report)
         check_outdir(outdir, inputs, force)  # again: the run may have taken minutes
         replace_dir(tmp, final)
-
-    log.info("transferred %d frames onto %s in %.2f s", anim.n_frames, target_mesh_path, timings["total"])
     return report
 
 
-def _report(anim, target_mesh_path, plain, correction, Vt, Ft, corr_info, seg_info, rotations, weights, translation,
-            fmt, files, timings) -> dict:
+def _report(anim, target_mesh_path, mode, Vt, Ft, corr_info, seg_info, used, names, files, timings) -> dict:
     """The ``report.json`` of a transfer."""
+    plain, correction, translation = mode["plain"], mode["correction"], mode["translation"]
+    rotations = None if plain else [round(float(a), 3) for a in _angle_deg(used["P"])]
+    posed = None
+    if not plain and correction == "posed":
+        posed = {"seed_frame": anim.frame_names[used["seed_frame"]], "residual": float(used["pose_residual"])}
     return {
         "command": "transfer",
         "source": anim.source,
         "target": str(target_mesh_path),
-        "mode": "plain" if plain else "variant-pose (Lee et al. 2006, Sec. 5)",
+        "mode": "plain" if plain else ("through the source posed onto the target" if correction == "posed"
+                                       else "variant-pose (Lee et al. 2006, Sec. 5)"),
         "correction": None if plain else correction,
         "frames": anim.n_frames,
-        "frame_names": anim.frame_names,
+        "frame_names": names,
+        "source_frame_names": anim.frame_names,
         "source_mesh": {"vertices": anim.n_vertices, "faces": anim.n_faces},
         "target_mesh": {"vertices": int(len(Vt)), "faces": int(len(Ft))},
         "correspondence": corr_info,
         "segmentation": seg_info,
         "part_rotation_degrees": rotations,
-        "weights": weights,
+        "posed_source": posed,
+        "weights": mode["weights"],
         "translation": translation,
         "translation_note": ("each connected component's vertex centroid follows the source's best rigid motion"
                              if translation == "rigid" else "each connected component's vertex centroid stays "
                                                             "where it is in the target reference"),
-        "format": fmt,
+        "format": mode["fmt"],
         "files": files,
         "timings": timings,
     }

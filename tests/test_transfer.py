@@ -337,8 +337,8 @@ def test_transfer_job_writes_frames_labels_and_report(files, scene):
     report = transfer_animation(files / "src", files / "target.obj", files / "out", source_labels=scene["labels"],
                                 progress=lambda i, n: calls.append((i, n)))
     assert calls[-1] == (len(scene["src"]), len(scene["src"]))
-    back = read_animation(files / "out" / "frames", reference="rest.obj")
-    assert back.frame_names[0] == "rest" and back.n_frames == len(scene["src"])
+    back = read_animation(files / "out" / "frames", reference="target_from_rest.obj")
+    assert back.frame_names[0] == "target_from_rest" and back.n_frames == len(scene["src"])
     err = shape_error(back.frames, scene["truth"], scene["diag"])
     assert err.mean() < 1.5, err  # the corrected transfer, through files
     np.testing.assert_array_equal(np.load(files / "out" / "labels.npy"), scene["labels"])

@@ -84,7 +84,7 @@ def test_transfer_output_folder_is_replaced_whole_and_only_with_force(tmp_path, 
     assert {p.name: p.stat().st_mtime_ns for p in (out / "frames").iterdir()} == before
 
     assert main(["transfer", str(short), "--target", str(target), "-o", str(out), "--plain", "--quiet", "--force"]) == 0
-    assert sorted(p.name for p in (out / "frames").iterdir()) == ["0001.obj", "rest.obj"]
+    assert sorted(p.name for p in (out / "frames").iterdir()) == ["target_from_0001.obj", "target_from_rest.obj"]  # the target in each source frame
     assert not (out / "labels.npy").exists()  # --plain writes no labels; none are left over
     assert read_animation(out / "frames").n_frames == 2
     assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name or ".old-" in p.name]

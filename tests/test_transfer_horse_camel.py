@@ -118,8 +118,8 @@ def test_transfer_job_end_to_end(tmp_path, horse, camel, cache, correspondence, 
                                 markers=MARKERS, correspondence_mesh=DATA / "camel-poses" / "camel-reference.obj",
                                 source_labels=horse_labels, cache_dir=cache)
     assert report["correspondence"]["cached"]  # same meshes and markers as the fixture
-    back = read_animation(out / "frames", reference="horse-reference.obj")
-    assert back.frame_names == horse.frame_names
+    back = read_animation(out / "frames", reference=f"camel-{POSED_TARGET:02d}_from_horse-reference.obj")
+    assert back.frame_names == [f"camel-{POSED_TARGET:02d}_from_{name}" for name in horse.frame_names]
     np.testing.assert_array_equal(back.faces, camel.faces)
     expected = transfer(horse.frames, horse.faces, camel.frames[POSED_TARGET], camel.faces, correspondence,
                         source_labels=horse_labels)
