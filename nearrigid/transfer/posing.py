@@ -158,7 +158,7 @@ def pose_source(source_frames, source_F, target_V, target_F, correspondence, sou
         (source_face, target_face) pairs; corresponding face centroids are the fitted points,
         weighted by the target face's area.
     source_labels : (m_s,) int64
-        The source's parts ``0..K-1``: the bones of the skin.
+        The source's parts ``0..K-1``, each used: the bones of the skin (part ``j`` is ``R[j]``).
     sweeps : int
         Passes of the joint solve over all parts.
     seed : bool
@@ -188,7 +188,7 @@ def pose_source(source_frames, source_F, target_V, target_F, correspondence, sou
     Fs = _validate.as_faces(source_F, X.shape[1], "source_F")
     Vt = _validate.as_vertices(target_V, "target_V")
     Ft = _validate.as_faces(target_F, len(Vt), "target_F")
-    labels = _validate.as_labels(source_labels, len(Fs), "source_labels")
+    labels = _validate.as_part_labels(source_labels, len(Fs), "source_labels")
     C = _as_correspondence(correspondence, len(Fs), len(Ft))
     K = int(labels.max()) + 1
     A = _centroid_operator(Fs, C[:, 0], X.shape[1])

@@ -211,6 +211,7 @@ def _sec5_corrections(X0, Fs, Vt, Ft, C, labels, correction, correction_out):
 
 def _posed_reference(X, Fs, Vt, Ft, C, labels, correction_out):
     """The source's reference posed onto the target (:func:`nearrigid.transfer.posing.pose_source`)."""
+    labels = _validate.as_labels(labels, len(Fs), "source_labels")  # parts 0..K-1, as the Sec. 5 rotations number them
     pose = pose_source(X, Fs, Vt, Ft, C, labels, seed=True)
     if correction_out is not None:
         correction_out.update(P=np.swapaxes(pose.R, 1, 2), target_labels=carry_labels(C, labels, len(Ft)),
