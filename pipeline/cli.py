@@ -279,10 +279,15 @@ examples:
       --correspondence-mesh ../shared/data/camel-poses/camel-reference.obj -o out/camel05
       a target whose rest pose differs (camel-05): the Sec. 5 correction (--correction smooth, the
       default, or parts); the correspondence is found on the camel's reference
+  nearrigid transfer walk/ --target walk-pose.obj --correction posed -o out/walk
+      the same character in another pose: the source's reference is posed onto the target through
+      its own skin and the deformations are taken from there (near exact; across characters of
+      other proportions, e.g. horse -> camel, the Sec. 5 correction measures better)
   nearrigid transfer anim.npz --target other.obj --plain -o out/plain
       plain Sumner-Popovic transfer between meshes with the same connectivity
 
-outputs in OUTDIR: frames/*.obj (or transferred.npz for an .npz source; the target's vertex order),
+outputs in OUTDIR: frames/<target>_from_<source frame>.obj (or transferred.npz for an .npz source; the
+target's vertex order),
 labels.npy / labels.txt (parts on the target), source_labels.npy, parts.ply, report.json (timings).
 """
 

@@ -145,3 +145,18 @@ def test_transfer_refuses_bad_markers_in_one_line_and_writes_nothing(tmp_path, c
         lines = [line for line in err.splitlines() if line.strip()]
         assert code == 2 and len(lines) == 1 and name in lines[0] and message in lines[0], err
         assert not out.exists() and not list(tmp_path.glob(f"out-{name}*"))
+
+
+def test_transfer_command_posed_onto_the_character_in_a_left_out_pose(tmp_path, capsys):
+    """``--correction posed``: the chain in a pose its source animation does not hold comes back
+    in every source frame (the truth is the source itself)."""
+    anim = articulated_animation("chain", n_frames=6, target_faces=800)
+    src = tmp_path / "src.npz"
+    np.savez(src, frames=anim.frames[:5], faces=anim.faces)
+    target = tmp_path / "chain-05.obj"
+    write_obj(target, anim.frames[5], anim.faces)
+    out = tmp_path / "out"
+    assert main(["transfer", str(src), "--target", str(target), "-o", str(out), "--quiet", "--correction", "posed"]) == 0
+    produced = read_animation(out / "transferred.npz")
+    assert produced.frame_names[0].startswith("chain-05_from_")
+    np.testing.assert_allclose(produced.frames, anim.frames[:5], atol=1e-3 * np.ptp(anim.frames[0]))
