@@ -166,3 +166,10 @@ POSE_SWEEPS = 10
 #: posed. Horse poses with pose k left out: seeded 0.487 % mean / 0.906 % worst frame, from the
 #: reference 0.563 / 1.235.
 POSE_SEED_FRAMES = 16
+
+#: ``correction="auto"`` of a transfer goes through the posed source when the posed source's
+#: corresponding face centroids land within this fraction of the target's bounding-box diagonal
+#: (RMS), else uses the Sec. 5 ``smooth`` correction. Measured: horse-poses with pose k left out
+#: onto horse-k 0.18-0.44 %; horse -> the ten camel poses 2.9-3.2 % (other proportions, for which
+#: the posed source measures worse than Sec. 5).
+POSE_AUTO_RESIDUAL = 0.01

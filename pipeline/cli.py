@@ -300,11 +300,12 @@ def _setup_transfer(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--markers", metavar="FILE", help="marker pairs (N, then `src, tgt` 0-based per line) for a target with other connectivity")
     p.add_argument("--plain", action="store_true", help="plain deformation transfer, no segmentation or Sec. 5 correction")
-    p.add_argument("--correction", choices=("smooth", "parts", "posed"), default="smooth",
+    p.add_argument("--correction", choices=("smooth", "parts", "posed", "auto"), default="smooth",
                    help="rest-pose correction: Sec. 5 per-part rotations blended across part boundaries (smooth, "
                         "default) or one rotation per part (parts, the paper's Eq. 9 as written), or the source's "
                         "reference posed onto the target through its smooth skin (posed: best for the same "
-                        "character in another pose)")
+                        "character in another pose), or posed when the posed source lands on the target and "
+                        "smooth otherwise (auto)")
     p.add_argument("--reference", metavar="FILE", help="the source's reference-pose mesh")
     p.add_argument("--correspondence-mesh", metavar="FILE", help="the target in a pose like the source reference, used only for the correspondence")
     p.add_argument("--format", choices=("obj", "npz"), help="output format (default: the source's family)")

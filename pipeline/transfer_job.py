@@ -185,9 +185,10 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
         While reading the source frames.
     force : bool
         Replace an existing ``outdir`` holding earlier results.
-    correction : {"smooth", "parts", "posed"}
+    correction : {"smooth", "parts", "posed", "auto"}
         The Sec. 5 rotations blended across part boundaries, or one rotation per part (Eq. 9 as
-        written), or the source's reference posed onto the target through its smooth skin; see
+        written), or the source's reference posed onto the target through its smooth skin, or
+        ``posed`` when the posed source lands on the target and ``smooth`` otherwise; see
         :func:`nearrigid.transfer.transfer.transfer`. Ignored with ``plain``.
 
     Returns
@@ -347,16 +348,18 @@ def _report(anim, target_mesh_path, mode, Vt, Ft, corr_info, seg_info, used, nam
     """The ``report.json`` of a transfer."""
     plain, correction, translation = mode["plain"], mode["correction"], mode["translation"]
     rotations = None if plain else [round(float(a), 3) for a in _angle_deg(used["P"])]
+    used_correction = None if plain else used["correction"]
     posed = None
-    if not plain and correction == "posed":
+    if used_correction == "posed":
         posed = {"seed_frame": anim.frame_names[used["seed_frame"]], "residual": float(used["pose_residual"])}
     return {
         "command": "transfer",
         "source": anim.source,
         "target": str(target_mesh_path),
-        "mode": "plain" if plain else ("through the source posed onto the target" if correction == "posed"
+        "mode": "plain" if plain else ("through the source posed onto the target" if used_correction == "posed"
                                        else "variant-pose (Lee et al. 2006, Sec. 5)"),
         "correction": None if plain else correction,
+        "correction_used": used_correction,
         "frames": anim.n_frames,
         "frame_names": names,
         "source_frame_names": anim.frame_names,

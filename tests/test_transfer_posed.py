@@ -135,3 +135,17 @@ def test_horse_pose_left_out_is_transferred_near_exactly():
     # Measured (22 parts): posed 0.561 % mean, 0.657 % worst frame; Sec. 5 smooth 2.310 / 2.776.
     assert posed.mean() < 0.7 and posed.max() < 1.2, posed
     assert posed.mean() < 0.35 * smooth.mean(), (posed, smooth)
+
+
+def test_auto_goes_through_the_posed_source_only_for_the_same_character(case):
+    F, labels, source, target = case["F"], case["labels"], case["source"], case["target"]
+    out: dict = {}
+    auto = transfer(source, F, target, F, None, labels, correction="auto", correction_out=out)
+    assert out["correction"] == "posed"
+    np.testing.assert_allclose(auto, transfer(source, F, target, F, None, labels, correction="posed"), atol=1e-12)
+    # Other proportions (a thicker body): the posed source cannot land on it, so Sec. 5.
+    other = target * np.array([1.0, 1.6, 1.6])
+    out = {}
+    auto = transfer(source, F, other, F, None, labels, correction="auto", correction_out=out)
+    assert out["correction"] == "smooth" and "posed_V" not in out
+    np.testing.assert_allclose(auto, transfer(source, F, other, F, None, labels, correction="smooth"), atol=1e-12)

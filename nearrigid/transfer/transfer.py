@@ -21,9 +21,10 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 
 from .. import validate as _validate
-from ..constants import SEAM_FACE_WEIGHT
+from ..constants import POSE_AUTO_RESIDUAL, SEAM_FACE_WEIGHT
 from ..paper.dual_graph import dual_graph
 from ..paper.gradients import frame_gradients, reference_frames_inverse
+from ..rigidity import bbox_diagonal
 from ..rotations import closest_rotation
 from .deformation_transfer import DeformationTransfer, _as_correspondence, _face_normals_areas
 from .posing import pose_source
@@ -194,7 +195,7 @@ def part_rotations(source_V, source_F, target_V, target_F, correspondence, sourc
 
 
 #: ``correction`` values of :func:`transfer` (with ``source_labels``).
-CORRECTIONS = ("posed", "smooth", "parts")
+CORRECTIONS = ("posed", "smooth", "parts", "auto")
 
 
 def _sec5_corrections(X0, Fs, Vt, Ft, C, labels, correction, correction_out):
@@ -209,10 +210,18 @@ def _sec5_corrections(X0, Fs, Vt, Ft, C, labels, correction, correction_out):
     return corrections
 
 
-def _posed_reference(X, Fs, Vt, Ft, C, labels, correction_out):
-    """The source's reference posed onto the target (:func:`nearrigid.transfer.posing.pose_source`)."""
+def _posed_reference(X, Fs, Vt, Ft, C, labels, correction_out, auto: bool = False):
+    """The source's reference posed onto the target (:func:`nearrigid.transfer.posing.pose_source`).
+
+    With ``auto``, ``None`` when the posed source stays farther than ``POSE_AUTO_RESIDUAL`` of
+    the target's diagonal from it: a character of other proportions, not this one in another pose.
+    """
     labels = _validate.as_labels(labels, len(Fs), "source_labels")  # parts 0..K-1, as the Sec. 5 rotations number them
     pose = pose_source(X, Fs, Vt, Ft, C, labels, seed=True)
+    if auto and pose.residual > POSE_AUTO_RESIDUAL * bbox_diagonal(Vt):
+        log.info("transfer: the posed source stays %.3g %% of the diagonal from the target; using the Sec. 5 "
+                 "correction (smooth)", 100.0 * pose.residual / bbox_diagonal(Vt))
+        return None
     if correction_out is not None:
         correction_out.update(P=np.swapaxes(pose.R, 1, 2), target_labels=carry_labels(C, labels, len(Ft)),
                               posed_V=pose.V, pose_residual=pose.residual, seed_frame=pose.seed_frame)
@@ -240,13 +249,15 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
     source_labels : (m_s,) int64, optional
         A segmentation of the source into near-rigid parts. When given, the target may be in
         another pose than the source's reference (see ``correction``).
-    correction : {"posed", "smooth", "parts"}
+    correction : {"posed", "smooth", "parts", "auto"}
         With ``source_labels``: ``"posed"`` poses the source's reference onto the target through
         the source's smooth skin (:func:`nearrigid.transfer.posing.pose_source`) and transfers
         the source's deformations relative to that posed reference; ``"parts"`` turns every face
         of a part by the part's Sec. 5 rotation ``P`` (:func:`part_rotations`, Eq. 9 as written);
         ``"smooth"`` blends those rotations across the part boundaries first
-        (:func:`nearrigid.transfer.smooth_rotations.smooth_rotations`).
+        (:func:`nearrigid.transfer.smooth_rotations.smooth_rotations`); ``"auto"`` is ``"posed"``
+        when the posed source lands within ``POSE_AUTO_RESIDUAL`` of the target's diagonal (the
+        source's character in another pose), else ``"smooth"`` (a character of other proportions).
     weights : {"uniform", "area"}
         See :class:`DeformationTransfer`.
     translation : {"rigid", "fixed"}
@@ -265,8 +276,9 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
     correction_out : dict, optional
         With ``source_labels``, filled with ``P`` ``(K, 3, 3)`` (per part, the rotation taking the
         target's orientation to the source reference's: Sec. 5's rotations, or the transposed
-        pose rotations) and ``target_labels`` ``(m_t,)`` (:func:`carry_labels`); with ``"posed"``
-        also ``posed_V``, ``pose_residual`` and ``seed_frame`` (:class:`nearrigid.transfer.posing.SourcePose`).
+        pose rotations), ``target_labels`` ``(m_t,)`` (:func:`carry_labels`) and ``correction``
+        (the one used: ``"auto"`` resolved); through the posed source also ``posed_V``,
+        ``pose_residual`` and ``seed_frame`` (:class:`nearrigid.transfer.posing.SourcePose`).
 
     Returns
     -------
@@ -299,11 +311,16 @@ def transfer(source_frames, source_faces, target_V, target_F, correspondence=Non
         raise _validate.InputError(f"correction: expected one of {', '.join(CORRECTIONS)}, got {correction!r}")
     C = _as_correspondence(correspondence, len(Fs), len(Ft))
     clock = time.perf_counter()
-    reference, corrections = X[0], None
-    if source_labels is not None and correction == "posed":
-        reference = _posed_reference(X, Fs, Vt, Ft, C, source_labels, correction_out)
-    elif source_labels is not None:
-        corrections = _sec5_corrections(X[0], Fs, Vt, Ft, C, source_labels, correction, correction_out)
+    reference, corrections, used = X[0], None, None
+    if source_labels is not None and correction in ("posed", "auto"):
+        posed = _posed_reference(X, Fs, Vt, Ft, C, source_labels, correction_out, auto=correction == "auto")
+        reference, used = (X[0], "smooth") if posed is None else (posed, "posed")
+    if source_labels is not None and correction not in ("posed", "auto"):
+        used = correction
+    if used in ("smooth", "parts"):
+        corrections = _sec5_corrections(X[0], Fs, Vt, Ft, C, source_labels, used, correction_out)
+    if correction_out is not None and used is not None:
+        correction_out["correction"] = used
     Vinv, src_degenerate = reference_frames_inverse(reference, Fs)
     pair_w = None
     if src_degenerate.any():
