@@ -157,14 +157,15 @@ SKIN_CANDIDATES = 6
 SKIN_ITERATIONS = 8
 
 #: Passes over all parts of the joint least-squares pose fit of a transfer through a posed source
-#: (``nearrigid.transfer.posing``). Horse poses with pose k left out, horse-k as the target:
-#: 3 passes give 0.526 % mean / 0.817 % worst frame, 10 give 0.517 / 0.811, 30 no better.
+#: (``nearrigid.transfer.posing``). Horse poses with pose k left out, horse-k as the target, from
+#: the reference with vertex weights: 3 passes give 0.526 % mean / 0.817 % worst frame, 10 give
+#: 0.517 / 0.811, 30 no better.
 POSE_SWEEPS = 10
 
 #: Source frames (spread evenly over the animation) tried as the seed of the pose fit of a
 #: transfer through a posed source: the one whose parts fit the target best, part by part, is
-#: posed. Horse poses with pose k left out: seeded 0.487 % mean / 0.906 % worst frame, from the
-#: reference 0.563 / 1.235.
+#: posed. Horse poses with pose k left out (8 skin iterations): seeded 0.487 % mean / 0.906 %
+#: worst frame, from the reference 0.563 / 1.235.
 POSE_SEED_FRAMES = 16
 
 #: ``correction="auto"`` of a transfer goes through the posed source when the posed source's
@@ -173,3 +174,8 @@ POSE_SEED_FRAMES = 16
 #: onto horse-k 0.18-0.44 %; horse -> the ten camel poses 2.9-3.2 % (other proportions, for which
 #: the posed source measures worse than Sec. 5).
 POSE_AUTO_RESIDUAL = 0.01
+
+#: SSDR alternations of the smooth skin a transfer poses its source with (``SKIN_ITERATIONS`` for
+#: export). Horse poses with pose k left out (k = 1, 5, 9): 3 give 0.659 / 0.543 / 0.295 % mean,
+#: 8 give 0.680 / 0.561 / 0.293, at under half the time.
+POSE_SKIN_ITERATIONS = 3

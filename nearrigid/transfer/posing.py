@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .. import validate as _validate
-from ..constants import POSE_SEED_FRAMES, POSE_SWEEPS, SKIN_MIN_WEIGHT
+from ..constants import POSE_SEED_FRAMES, POSE_SKIN_ITERATIONS, POSE_SWEEPS, SKIN_MIN_WEIGHT
 from .deformation_transfer import _as_correspondence
 from ..rigidity import fit_rigid_motions, fit_weighted_rigid_motion, fit_weighted_rigid_motions, vertex_labels
 
@@ -66,7 +66,7 @@ def _source_skin(frames, F, labels, K):
     R, t = fit_rigid_motions(frames, vp, K)
     if len(frames) < 2:  # nothing to fit weights to: one part per vertex
         return np.maximum(vp, 0)[:, None], np.ones((len(vp), 1))
-    skin = smooth_skin(frames, vp, part_skeleton(frames[0], F, labels).adjacency, R, t)
+    skin = smooth_skin(frames, vp, part_skeleton(frames[0], F, labels).adjacency, R, t, iterations=POSE_SKIN_ITERATIONS)
     return skin.joints, skin.weights
 
 
