@@ -161,3 +161,27 @@ SKIN_ITERATIONS = 8
 #: median edge ratio of a pose to the reference stays within 1.3e-3 (lion poses; horse gallop
 #: 2e-5); horse-poses against horse-gallop (Sumner's units against the rescaled gallop): 1.677.
 CLIP_SCALE_TOLERANCE = 0.01
+
+#: Passes over all parts of the joint least-squares pose fit of a transfer through a posed source
+#: (``nearrigid.transfer.posing``). Horse poses with pose k left out, horse-k as the target, from
+#: the reference with vertex weights: 3 passes give 0.526 % mean / 0.817 % worst frame, 10 give
+#: 0.517 / 0.811, 30 no better.
+POSE_SWEEPS = 10
+
+#: Source frames (spread evenly over the animation) tried as the seed of the pose fit of a
+#: transfer through a posed source: the one whose parts fit the target best, part by part, is
+#: posed. Horse poses with pose k left out (8 skin iterations): seeded 0.487 % mean / 0.906 %
+#: worst frame, from the reference 0.563 / 1.235.
+POSE_SEED_FRAMES = 16
+
+#: ``correction="auto"`` of a transfer goes through the posed source when the posed source's
+#: corresponding face centroids land within this fraction of the target's bounding-box diagonal
+#: (RMS), else uses the Sec. 5 ``smooth`` correction. Measured: horse-poses with pose k left out
+#: onto horse-k 0.18-0.44 %; horse -> the ten camel poses 2.9-3.2 % (other proportions, for which
+#: the posed source measures worse than Sec. 5).
+POSE_AUTO_RESIDUAL = 0.01
+
+#: SSDR alternations of the smooth skin a transfer poses its source with (``SKIN_ITERATIONS`` for
+#: export). Horse poses with pose k left out (k = 1, 5, 9): 3 give 0.659 / 0.543 / 0.295 % mean,
+#: 8 give 0.680 / 0.561 / 0.293, at under half the time.
+POSE_SKIN_ITERATIONS = 3

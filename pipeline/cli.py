@@ -306,10 +306,15 @@ examples:
       --correspondence-mesh ../shared/data/camel-poses/camel-reference.obj -o out/camel05
       a target whose rest pose differs (camel-05): the Sec. 5 correction (--correction smooth, the
       default, or parts); the correspondence is found on the camel's reference
+  nearrigid transfer walk/ --target walk-pose.obj --correction posed -o out/walk
+      the same character in another pose: the source's reference is posed onto the target through
+      its own skin and the deformations are taken from there (near exact; across characters of
+      other proportions, e.g. horse -> camel, the Sec. 5 correction measures better)
   nearrigid transfer anim.npz --target other.obj --plain -o out/plain
       plain Sumner-Popovic transfer between meshes with the same connectivity
 
-outputs in OUTDIR: frames/*.obj (or transferred.npz for an .npz source; the target's vertex order),
+outputs in OUTDIR: frames/<target>_from_<source frame>.obj (or transferred.npz for an .npz source; the
+target's vertex order),
 labels.npy / labels.txt (parts on the target), source_labels.npy, parts.ply, report.json (timings).
 """
 
@@ -322,9 +327,12 @@ def _setup_transfer(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--markers", metavar="FILE", help="marker pairs (N, then `src, tgt` 0-based per line) for a target with other connectivity")
     p.add_argument("--plain", action="store_true", help="plain deformation transfer, no segmentation or Sec. 5 correction")
-    p.add_argument("--correction", choices=("smooth", "parts"), default="smooth",
-                   help="Sec. 5 rest-pose correction: per-part rotations blended across part boundaries (smooth, "
-                        "default) or one rotation per part (parts, the paper's Eq. 9 as written)")
+    p.add_argument("--correction", choices=("smooth", "parts", "posed", "auto"), default="smooth",
+                   help="rest-pose correction: Sec. 5 per-part rotations blended across part boundaries (smooth, "
+                        "default) or one rotation per part (parts, the paper's Eq. 9 as written), or the source's "
+                        "reference posed onto the target through its smooth skin (posed: best for the same "
+                        "character in another pose), or posed when the posed source lands on the target and "
+                        "smooth otherwise (auto)")
     p.add_argument("--reference", metavar="FILE", help="the source's reference-pose mesh")
     p.add_argument("--correspondence-mesh", metavar="FILE", help="the target in a pose like the source reference, used only for the correspondence")
     p.add_argument("--format", choices=("obj", "npz"), help="output format (default: the source's family)")
