@@ -196,6 +196,32 @@ def _part_count(result, K: int) -> dict:
     return out
 
 
+#: A part covering at least this fraction of the surface whose rigidity error is at most the
+#: median part's gets a note: it stays whole because it moves rigidly in this clip (an elephant's
+#: trunk that barely moves), not because the method missed it.
+LARGE_PART_AREA = 0.2
+
+
+def rigid_large_parts(area_fraction, errors) -> list[str]:
+    """Note lines for large parts that move rigidly, e.g. ``"part 3: 35 % of the area, ..."``.
+
+    Parameters
+    ----------
+    area_fraction : (K,) float64
+        Each part's share of the surface area.
+    errors : (K,) float64
+        Each part's rigidity error.
+    """
+    a = np.asarray(area_fraction, dtype=np.float64)
+    e = np.asarray(errors, dtype=np.float64)
+    ok = np.isfinite(a) & np.isfinite(e)
+    if len(a) < 2 or not ok.any():
+        return []
+    median = float(np.median(e[ok]))
+    return [f"part {k}: {100 * a[k]:.0f} % of the area, moves rigidly in this clip \u2014 not split"
+            for k in np.flatnonzero(ok & (a >= LARGE_PART_AREA) & (e <= median)).tolist()]
+
+
 def summary_text(report: dict, outdir=None) -> str:
     """The few lines ``nearrigid segment`` prints: K, faces, rigidity error, stage times, files.
 
@@ -227,6 +253,8 @@ def summary_text(report: dict, outdir=None) -> str:
             f"part sizes {faces[0]}..{faces[-1]} faces (median {int(np.median(faces))})"
             + (f", worst part error {max(errs):.3f}" if errs else "")
         )
+        lines += rigid_large_parts([np.nan if p.get("area_fraction") is None else p["area_fraction"] for p in parts],
+                                   [np.nan if p.get("rigidity_error") is None else p["rigidity_error"] for p in parts])
     t = report.get("timings", {})
     # Top-level stages in the order they ran (the dict's order), reading first and writing last.
     stages = [k for k in t if "." not in k and k != "total"]

@@ -2,7 +2,7 @@ import numpy as np
 
 from nearrigid.testing.synthetic import articulated_animation
 from pipeline.cli import main
-from pipeline.qa.render import read_png
+from pipeline.qa.image_io import read_png
 
 
 def _npz(tmp_path):

@@ -189,7 +189,7 @@ def test_batch_over_a_previous_batch_killed_anywhere_keeps_complete_results(smal
 
 
 def test_render_killed_anywhere_keeps_a_complete_sheet(small):
-    from pipeline.qa.render import read_png
+    from pipeline.qa.image_io import read_png
 
     assert _run(["segment", "a.npz", "-o", "out", "-q"], small).returncode == 0
     sheet = small / "sheet.png"

@@ -15,17 +15,11 @@ from nearrigid.validate import InputError
 from nearrigid.paper.dual_graph import deformation_distance, dual_graph
 from pipeline.qa.palette import HEAT_STOPS, PALETTE, _srgb_to_lab, heat_colors, part_adjacency, part_colors
 from pipeline.qa.camera import Camera, frame_camera, tile_cameras, view_axes
-from pipeline.qa.render import (
-    HEADER,
-    face_heat,
-    face_max,
-    rasterize,
-    read_png,
-    render_frame,
-    render_sheet,
-    sample_frames,
-    write_png,
-)
+from pipeline.qa.heat import face_heat, face_max
+from pipeline.qa.image_io import read_png, write_png
+from pipeline.qa.raster import rasterize, render_frame
+from pipeline.qa.charts import bar_chart
+from pipeline.qa.render import HEADER, HEAT_BACKGROUND, render_sheet, sample_frames
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -41,8 +35,11 @@ def tiles(sheet, size, row):
     return np.stack([strip[:, c * w : (c + 1) * w] for c in range(sheet.shape[1] // w)])
 
 
-def background(img):
-    return np.all(img == 255, axis=-1)
+def background(img, color=(255, 255, 255)):
+    return np.all(img == color, axis=-1)
+
+
+HEAT_BG = tuple(int(round(c * 255)) for c in HEAT_BACKGROUND)
 
 
 def match_colors(pixels, colors, tol=0.025):
@@ -71,8 +68,8 @@ def check_sheet(sheet, size, labels, colors, rigidity):
     top, bottom = tiles(sheet, size, 0), tiles(sheet, size, 1)
     # The camera frames the whole motion: something in every tile, never the whole tile, and
     # nothing cut off at a tile border.
-    for tile in np.concatenate([top, bottom]):
-        bg = background(tile)
+    for tile, bg_color in [(t, (255, 255, 255)) for t in top] + [(t, HEAT_BG) for t in bottom]:
+        bg = background(tile, bg_color)
         assert 0.3 < bg.mean() < 0.98, bg.mean()
         assert bg[0].all() and bg[-1].all() and bg[:, 0].all() and bg[:, -1].all()
     seen, idx = visible_parts(top, colors)
@@ -80,25 +77,30 @@ def check_sheet(sheet, size, labels, colors, rigidity):
     assert seen.sum() >= K - 2, (seen.sum(), K)
     fg_top = ~background(top)
     dark = np.all(top[fg_top] < 60, axis=-1)  # boundary lines, if drawn
-    assert (idx[~dark] >= 0).mean() > 0.97  # the rest of the mesh is part colours
+    assert (idx[~dark] >= 0).mean() > 0.9  # the rest of the mesh is part colours (and the part numbers)
     # The heat row shows other colours: almost no pixel there is a part colour...
-    idx_heat = match_colors(bottom[~background(bottom)], colors)
+    fg_bottom = ~background(bottom, HEAT_BG)
+    idx_heat = match_colors(bottom[fg_bottom], colors)
     assert (idx_heat >= 0).mean() < 0.25, (idx_heat >= 0).mean()
     # ...and it is white-to-blue: blue never weaker than red where the mesh is.
-    heat_px = bottom[~background(bottom)].astype(int)
+    heat_px = bottom[fg_bottom].astype(int)
     assert np.mean(heat_px[:, 2] >= heat_px[:, 0] - 3) > 0.97
     # Same silhouettes in both rows (same camera and poses; boundary lines may poke out a
     # pixel at the outline), different colours.
-    assert (fg_top != ~background(bottom)).mean() < 0.003
+    # (the first tile's skeleton joints may too)
+    assert (fg_top[1:] != fg_bottom[1:]).mean() < 0.01
     assert np.abs(top.astype(int) - bottom.astype(int))[fg_top].mean() > 30
     if rigidity is not None:
-        chart = sheet[2 * (HEADER + size[1]) :]
-        assert chart.shape[0] == max(120, size[1] // 2)
-        # Every bar is drawn in its part's colour, the tallest at the worst part.
+        # The sheet ends with the bar chart (no history given).
+        chart = bar_chart(rigidity, colors, sheet.shape[1], max(160, size[1] // 2))
+        np.testing.assert_array_equal(sheet[-len(chart):], chart)
+        # Every bar is drawn in its part's colour, the tallest at the worst part (parts whose colour
+        # another part shares are left out: their bars cannot be told apart by colour).
         rgb = (colors * 255).astype(np.uint8)
         heights = np.array([np.all(chart == rgb[k], axis=-1).sum(axis=0).max() for k in range(K)])
         assert heights.argmax() == int(np.argmax(rigidity))
-        nonzero = rigidity > 0.02 * rigidity.max()
+        unique = np.array([np.all(colors == colors[k], axis=1).sum() == 1 for k in range(K)])
+        nonzero = (rigidity > 0.02 * rigidity.max()) & unique
         assert (heights[nonzero] > 0).all()
         order = np.argsort(rigidity[nonzero])
         assert np.all(np.diff(heights[nonzero][order]) >= -1)  # bar heights grow with the error
@@ -107,20 +109,35 @@ def check_sheet(sheet, size, labels, colors, rigidity):
 # ----------------------------------------------------------------------------- palette
 
 
+def _rgb_gaps(colors, adj):
+    return np.linalg.norm((colors[adj[:, 0]] - colors[adj[:, 1]]) * 255, axis=1)
+
+
 def test_part_colors_all_distinct_and_neighbours_far_apart(quadruped):
     F, L = quadruped.faces, quadruped.face_parts
     pairs = dual_graph(quadruped.frames[0], F).pairs
-    colors = part_colors(L, pairs)
     K = int(L.max()) + 1
-    assert colors.shape == (K, 3) and np.all((colors >= 0) & (colors <= 1))
-    # K <= 20: every part its own palette colour, the K best-separated ones.
-    assert len(np.unique(colors, axis=0)) == K
-    assert {tuple(c) for c in colors} == {tuple(c) for c in PALETTE[:K]}
     adj = part_adjacency(L, pairs)
     assert len(adj) >= K - 1  # a connected skeleton
+    # Up to len(PALETTE) parts: every part its own palette colour, the K best-separated ones.
+    few = np.minimum(L, len(PALETTE) - 1)
+    colors = part_colors(few, pairs)
+    k = len(PALETTE)
+    assert len(np.unique(colors, axis=0)) == k and {tuple(c) for c in colors} == {tuple(c) for c in PALETTE}
+    # More parts: neighbours at least 80 apart in RGB, a repeated colour at least 3 parts apart.
+    colors = part_colors(L, pairs)
+    assert colors.shape == (K, 3) and np.all((colors >= 0) & (colors <= 1))
+    assert _rgb_gaps(colors, adj).min() >= 80
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    hops = shortest_path(coo_matrix((np.ones(len(adj)), (adj[:, 0], adj[:, 1])), shape=(K, K)), unweighted=True,
+                         directed=False)
+    same = np.all(colors[:, None] == colors[None], axis=2) & ~np.eye(K, dtype=bool)
+    assert K > len(PALETTE) and same.any() and hops[same].min() >= 3, hops[same].min()
+    np.testing.assert_array_equal(part_colors(L, pairs), colors)  # fixed, not random
     lab = _srgb_to_lab(colors)
     assert np.linalg.norm(lab[adj[:, 0]] - lab[adj[:, 1]], axis=1).min() > 15
-    np.testing.assert_array_equal(part_colors(L, pairs), colors)  # fixed, not random
 
 
 def test_part_colors_more_parts_than_palette():
@@ -237,7 +254,7 @@ def test_rasterize_coverage_and_depth_order():
     img2 = rasterize(V2, F, colors, _square_camera(), size=(100, 100))
     assert np.all(img2 == [255, 0, 0], axis=-1).sum() == 50 * 50
     # Tiny chunks give the same image (chunking over triangles is exact).
-    import pipeline.qa.render as R
+    import pipeline.qa.raster as R
 
     old = R._RASTER_CHUNK
     try:
@@ -285,7 +302,7 @@ def test_sheet_of_the_bundled_default(tmp_path):
     size = (240, 180)
     path = tmp_path / "sheet.png"
     sheet = render_sheet(X, F, L, None, rigidity, path, n_columns=4, size=size)
-    assert sheet.shape == (2 * (HEADER + 180) + 120, 4 * 240, 3)
+    assert sheet.shape[1] == 4 * 240 and sheet.shape[0] > 2 * (HEADER + 180) + 160
     np.testing.assert_array_equal(read_png(path), sheet)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sheet.png"]  # no temp file left
     colors = part_colors(L, dual_graph(X[0], F).pairs)
@@ -311,7 +328,7 @@ def test_sheet_of_horse_gallop(shared_data, tmp_path):
     assert 8 <= K <= 12
     size = (260, 200)
     sheet = render_sheet(X, F, L, None, None, tmp_path / "horse.png", n_columns=3, size=size, boundaries=True)
-    assert sheet.shape == (2 * (HEADER + 200), 3 * 260, 3)
+    assert sheet.shape[1] == 3 * 260 and sheet.shape[0] > 2 * (HEADER + 200)
     colors = part_colors(L, dual_graph(X[0], F).pairs)
     # Boundary lines are dark: they cover a little of the part row and match no part colour.
     top = tiles(sheet, size, 0)
@@ -361,9 +378,9 @@ def walker(z_up: bool, n_frames: int = 12):
     return X, bar.faces, bar.face_parts
 
 
-def silhouette(tile):
+def silhouette(tile, color=(255, 255, 255)):
     """Height and width in pixels of the non-background region of a tile."""
-    fg = ~background(tile)
+    fg = ~background(tile, color)
     rows, cols = np.flatnonzero(fg.any(axis=1)), np.flatnonzero(fg.any(axis=0))
     return int(np.ptp(rows)) + 1, int(np.ptp(cols)) + 1
 
@@ -374,13 +391,13 @@ def test_a_walker_is_drawn_from_the_side_at_one_scale(z_up, tmp_path):
     assert np.ptp(X[0], axis=0)[2 if z_up else 1] == pytest.approx(2.0, abs=0.1)
     size = (160, 160)
     sheet = render_sheet(X, F, L, None, None, tmp_path / "walker.png", n_columns=6, size=size)
-    for row in (0, 1):
+    for row, color in ((0, (255, 255, 255)), (1, HEAT_BG)):
         for tile in tiles(sheet, size, row):
-            h, w = silhouette(tile)
+            h, w = silhouette(tile, color)
             assert h > 1.4 * w, (h, w)  # standing, seen from the side (from above it is a blob)
             # Framed on the figure, not on the 6-unit circle it walks: it fills the tile's height.
             assert h > 0.75 * size[1], h
-            bg = background(tile)
+            bg = background(tile, color)
             assert bg[0].all() and bg[-1].all() and bg[:, 0].all() and bg[:, -1].all()  # nothing cut off
 
 

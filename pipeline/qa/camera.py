@@ -46,13 +46,90 @@ _AXIS_DEGREES = 30.0
 _AZIMUTH, _ELEVATION = 25.0, 15.0
 
 
-def view_axes(frames) -> tuple[np.ndarray, np.ndarray]:
-    """The default ``up`` and ``view_dir`` of a sheet: the reference pose seen from its side.
+#: A figure travels (and faces its travel) when its centroid moves this fraction of its size.
+_TRAVEL = 0.5
+#: Feet: the lowest ``_SOLE`` of the height, against the band up to ``_ANKLE`` above it; the
+#: toes point forward when the soles' centre sits this fraction of the size ahead of the ankles'.
+_SOLE, _ANKLE, _FEET_SHIFT = 0.04, 0.12, 0.01
+#: Head: a figure longer than tall (a quadruped) faces the end its top ``_HEAD`` of height
+#: leans to, when that is this fraction of its length off its centre.
+_HEAD, _HEAD_SHIFT = 0.1, 0.08
+#: Views ``--view`` names besides an explicit ``X,Y,Z`` direction.
+VIEWS = ("auto", "front", "side", "back", "top")
+
+
+def _up_axis(X, extent, size) -> int:
+    """The vertical axis: from the plane or line the centroid travels in, else the pose's shape."""
+    path = X.mean(axis=1)
+    if len(path) >= 2:
+        P = path - path.mean(axis=0)
+        _, _, axes = np.linalg.svd(P, full_matrices=False)
+        axes = np.vstack([axes, np.cross(axes[0], axes[1]) if len(axes) > 1 else np.zeros(3)])[:3]
+        spread = np.ptp(P @ axes.T, axis=0)
+        cos_max = np.cos(np.radians(_AXIS_DEGREES))
+        if len(spread) > 1 and spread[1] >= _PLANE_EXTENT * size:
+            k = int(np.argmax(np.abs(axes[2])))
+            if k in (1, 2) and abs(axes[2, k]) >= cos_max:
+                return k
+        elif spread[0] >= _LINE_EXTENT * size:
+            k = int(np.argmax(np.abs(axes[0])))
+            if k in (1, 2) and abs(axes[0, k]) >= cos_max:
+                return 3 - k  # travelling along y: z is up, and the other way round
+    return 2 if extent[1] <= min(extent[0], extent[2]) else 1
+
+
+def facing(frames, up) -> np.ndarray | None:
+    """The horizontal direction a figure faces, ``(3,)`` unit, or None when nothing tells.
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+    up : (3,) float64
+        Unit vertical.
+
+    Notes
+    -----
+    In this order: the way its centroid travels from the first to the last frame (a walk); for a
+    figure longer than tall, the end its top leans to (a quadruped's head); else the way its
+    soles stick out beyond its ankles (a biped's toes).
+    """
+    X = np.asarray(frames, dtype=np.float64)
+    up = np.asarray(up, dtype=np.float64)
+    flat = lambda v: v - np.outer(v @ up, up) if np.ndim(v) == 2 else v - (v @ up) * up  # noqa: E731
+    V = X[0]
+    size = float(np.ptp(V, axis=0).max()) or 1.0
+    travel = flat(X[-1].mean(axis=0) - X[0].mean(axis=0))
+    if np.linalg.norm(travel) >= _TRAVEL * size:
+        return travel / np.linalg.norm(travel)
+    h = V @ up
+    height = float(np.ptp(h)) or 1.0
+    H = flat(V)
+    long_axis = np.linalg.svd(H - H.mean(axis=0), full_matrices=False)[2][0]
+    length = float(np.ptp(H @ long_axis))
+    if length > height:
+        lean = (H[h >= h.max() - _HEAD * height].mean(axis=0) - H.mean(axis=0)) @ long_axis
+        return np.sign(lean) * long_axis if abs(lean) >= _HEAD_SHIFT * length else None
+    sole = h <= h.min() + _SOLE * height
+    ankle = (h > h.min() + _SOLE * height) & (h <= h.min() + _ANKLE * height)
+    if not sole.any() or not ankle.any():
+        return None
+    toes = H[sole].mean(axis=0) - H[ankle].mean(axis=0)
+    return toes / np.linalg.norm(toes) if np.linalg.norm(toes) >= _FEET_SHIFT * size else None
+
+
+def view_axes(frames, view="auto") -> tuple[np.ndarray, np.ndarray]:
+    """The ``up`` and ``view_dir`` of a sheet: the figure from its front or side, never from behind.
 
     Parameters
     ----------
     frames : (T, n, 3) float64
         ``frames[0]`` is the reference pose.
+    view : {"auto", "front", "side", "back", "top"} or (3,) float64
+        ``auto``: along the horizontal axis the reference pose is thinnest across (a horse from
+        its side, a person from the front), on the side it faces (:func:`facing`), turned 25
+        degrees about ``up`` towards its front and raised 15 degrees. ``front`` / ``side`` /
+        ``back``: from that side, turned and raised the same way; ``top``: from above. A vector:
+        the direction from the scene to the camera.
 
     Returns
     -------
@@ -62,9 +139,7 @@ def view_axes(frames) -> tuple[np.ndarray, np.ndarray]:
         travels along ``y`` or ``z``; else ``+y``, or ``+z`` when the reference pose is thinnest
         along ``y`` (ties included).
     view_dir : (3,) float64
-        Direction from the scene to the camera: the horizontal axis along which the reference
-        pose is thinnest (a horse or a person is seen from the side), turned 25 degrees about
-        ``up`` and raised 15 degrees.
+        Direction from the scene to the camera.
 
     Notes
     -----
@@ -77,42 +152,62 @@ def view_axes(frames) -> tuple[np.ndarray, np.ndarray]:
     size = float(extent.max()) or 1.0
     # Equal extents (a square cross-section) must tie exactly, not by round-off.
     extent = np.round(extent / size, 6)
-    up_axis = None
-    path = X.mean(axis=1)
-    if len(path) >= 2:
-        P = path - path.mean(axis=0)
-        _, _, axes = np.linalg.svd(P, full_matrices=False)
-        axes = np.vstack([axes, np.cross(axes[0], axes[1]) if len(axes) > 1 else np.zeros(3)])[:3]
-        spread = np.ptp(P @ axes.T, axis=0)
-        cos_max = np.cos(np.radians(_AXIS_DEGREES))
-        if len(spread) > 1 and spread[1] >= _PLANE_EXTENT * size:
-            k = int(np.argmax(np.abs(axes[2])))
-            if k in (1, 2) and abs(axes[2, k]) >= cos_max:
-                up_axis = k
-        elif spread[0] >= _LINE_EXTENT * size:
-            k = int(np.argmax(np.abs(axes[0])))
-            if k in (1, 2) and abs(axes[0, k]) >= cos_max:
-                up_axis = 3 - k  # travelling along y: z is up, and the other way round
-    if up_axis is None:
-        up_axis = 2 if extent[1] <= min(extent[0], extent[2]) else 1
+    up_axis = _up_axis(X, extent, size)
     up = np.eye(3)[up_axis]
+    if not isinstance(view, str):
+        d = np.asarray(view, dtype=np.float64).reshape(3)
+        if not np.linalg.norm(d) > 0:
+            raise InputError(f"view: expected a non-zero direction, got {tuple(d)}")
+        return up, d / np.linalg.norm(d)
+    if view not in VIEWS:
+        raise InputError(f"view: expected one of {', '.join(VIEWS)} or X,Y,Z, got {view!r}")
     others = [k for k in range(3) if k != up_axis]
-    base = np.eye(3)[min(others, key=lambda k: (extent[k], k))]
-    side = np.cross(up, base)
+    thin = np.eye(3)[min(others, key=lambda k: (extent[k], k))]
+    front = facing(X, up)
+    known = front is not None
+    if not known:  # nothing tells: the long horizontal axis, + side
+        front = np.cross(up, thin)
+    side = np.cross(up, front)
+    if view == "top":
+        return up, up
+    if view == "auto":
+        base = thin * (np.sign(thin @ front) or 1.0) if abs(thin @ front) > 0.7 else thin
+    else:
+        base = {"front": front, "back": -front, "side": thin if abs(thin @ side) > 0.7 else side}[view]
+    turn = np.cross(up, base)
+    turn = turn * (np.sign(turn @ front) or 1.0) if known else turn
+    if view == "back":
+        turn = -turn
     az, el = np.radians(_AZIMUTH), np.radians(_ELEVATION)
-    view_dir = np.cos(el) * (np.cos(az) * base + np.sin(az) * side) + np.sin(el) * up
-    return up, view_dir
+    return up, np.cos(el) * (np.cos(az) * base + np.sin(az) * turn) + np.sin(el) * up
+
+
+def parse_view(text: str):
+    """``--view``'s value: a name of :data:`VIEWS` or ``X,Y,Z`` as a ``(3,)`` float64."""
+    if text in VIEWS:
+        return text
+    try:
+        d = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        d = np.zeros(0)
+    if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.linalg.norm(d) > 0:
+        raise InputError(f"--view: expected one of {', '.join(VIEWS)} or a direction X,Y,Z, got {text!r}")
+    return d
 
 
 def _orientation(frames, view_dir, up):
-    """Unit ``forward``, ``right`` and screen-up vectors; defaults from :func:`view_axes`."""
-    if view_dir is None or up is None:
-        auto_up, auto_dir = view_axes(frames)
+    """Unit ``forward``, ``right`` and screen-up vectors; defaults from :func:`view_axes`.
+
+    ``view_dir`` may be a name of :data:`VIEWS`; from straight above, screen-up is the front.
+    """
+    auto = up is None
+    if isinstance(view_dir, str) or view_dir is None or up is None:
+        auto_up, auto_dir = view_axes(frames, "auto" if view_dir is None else view_dir)
         up = auto_up if up is None else up
-        if view_dir is None:
+        if view_dir is None or isinstance(view_dir, str):
             view_dir = auto_dir
-            if abs(auto_dir @ (np.asarray(up, dtype=np.float64) / np.linalg.norm(up))) > 0.99:
-                view_dir = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
+    if auto and abs(np.asarray(view_dir, dtype=np.float64) @ up) > 0.99 * np.linalg.norm(view_dir):
+        up = np.cross(view_dir, np.eye(3)[int(np.argmin(np.abs(view_dir)))])  # from above: any screen-up
     up = np.asarray(up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     f = np.asarray(view_dir, dtype=np.float64)

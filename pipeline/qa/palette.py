@@ -13,22 +13,25 @@ import numpy as np
 
 from nearrigid.validate import InputError
 
-# Twenty colours picked once by farthest-point sampling in CIE Lab over an sRGB grid, starting away
-# from white, greys and black, with a distance that is the minimum over brightness scalings 0.55..1
-# of either colour: shading only scales a face colour, so colours must differ in more than
-# brightness. The worst pair is still about 20 Lab units apart when both are shaded; the order is
+# Twelve colours picked by farthest-point sampling in CIE Lab over an sRGB grid, starting away from
+# white, greys and black, with a distance that is the minimum over brightness scalings 0.55..1 of
+# either colour (shading only scales a face colour, so colours must differ in more than
+# brightness), then thinned so that every pair is at least 100 apart in RGB (0..255): twenty
+# colours had pairs only 48 apart (two blues), which a reader takes for one colour. The order is
 # the sampling order, so the first K colours are as far apart as the palette allows.
-#: ``(20, 3)`` float64 in [0, 1]: the base part palette.
+#: ``(12, 3)`` float64 in [0, 1]: the base part palette.
 PALETTE = np.array(
     [
         [0.000, 0.000, 1.000], [0.000, 1.000, 0.000], [1.000, 0.000, 0.000], [1.000, 0.118, 0.706],
         [1.000, 0.824, 0.000], [0.000, 0.471, 0.941], [0.000, 1.000, 0.765], [1.000, 0.471, 0.529],
-        [0.882, 1.000, 0.588], [0.941, 0.647, 1.000], [1.000, 0.529, 0.176], [0.000, 0.765, 1.000],
-        [0.824, 0.176, 1.000], [0.765, 1.000, 0.059], [1.000, 0.765, 0.529], [0.471, 1.000, 1.000],
-        [0.235, 0.529, 0.235], [1.000, 0.000, 0.412], [0.059, 0.294, 0.941], [0.588, 0.647, 0.882],
+        [0.882, 1.000, 0.588], [0.941, 0.647, 1.000], [0.471, 1.000, 1.000], [0.235, 0.529, 0.235],
     ],
     dtype=np.float64,
 )
+
+#: Neighbouring parts' colours are at least this far apart in RGB (0..255) whenever the palette
+#: allows it (every pair of :data:`PALETTE` is 100 or more apart).
+MIN_NEIGHBOUR_RGB = 80.0
 
 #: White to dark blue control points of the heat map (value 0, 1/3, 2/3, 1).
 HEAT_STOPS = np.array(
@@ -80,7 +83,7 @@ def part_adjacency(labels, pairs) -> np.ndarray:
 
 
 def part_colors(labels, pairs) -> np.ndarray:
-    """A fixed, distinguishable colour per part; touching parts never share a colour.
+    """A fixed, distinguishable colour per part: touching parts never share one, repeats sit far apart.
 
     Parameters
     ----------
@@ -95,14 +98,13 @@ def part_colors(labels, pairs) -> np.ndarray:
 
     Notes
     -----
-    Greedy graph colouring, largest degree first (Welsh-Powell order). Each part takes, among the
-    palette colours no neighbour uses, the least used so far and among those the one farthest in
-    CIE Lab from its neighbours' colours;
-    while ``K <= len(PALETTE)`` the candidates are the first ``K`` palette colours not yet taken by
-    any part, so all parts differ and the set used is the best-separated one.
-    Beyond that, colours are reused only between parts that do not touch, and the palette grows
-    with darker / paler shades when a part's neighbours use them all. Deterministic: the same
-    labels and adjacency always give the same colours.
+    Greedy graph colouring, largest degree first (Welsh-Powell order). While ``K <= len(PALETTE)``
+    every part gets its own colour from the first ``K``. Beyond that a part takes, among the
+    colours no neighbour uses (and at least :data:`MIN_NEIGHBOUR_RGB` from its neighbours'), the
+    one whose other parts are the most part-adjacency hops away, so a repeated colour is far
+    apart on the figure (head and rump, not head and neck); ties go to the colour farthest in
+    CIE Lab from the neighbours' colours, then to palette order. When a part's neighbours use
+    every colour, darker / paler shades are added. Deterministic.
     """
     labels = np.asarray(labels)
     if labels.ndim != 1 or len(labels) == 0:
@@ -111,44 +113,66 @@ def part_colors(labels, pairs) -> np.ndarray:
         raise InputError(f"labels: expected non-negative integer part labels, got dtype {labels.dtype}, min {labels.min()}")
     K = int(labels.max()) + 1
     adj = part_adjacency(labels, pairs)
-    neighbours = [[] for _ in range(K)]
-    # Loop over part pairs (a few dozen), never over faces.
-    for a, b in adj.tolist():
-        neighbours[a].append(b)
-        neighbours[b].append(a)
-    degree = np.array([len(nb) for nb in neighbours])
-    order = np.lexsort((np.arange(K), -degree))
-
+    hops = _part_hops(adj, K)
+    neighbours = [np.flatnonzero(hops[k] == 1) for k in range(K)]
+    order = np.lexsort((np.arange(K), -np.array([len(nb) for nb in neighbours])))
     palette = _extended_palette(K)
-    lab = _srgb_to_lab(palette)
-    used = np.zeros(len(palette), dtype=np.int64)
     choice = np.full(K, -1, dtype=np.int64)
-    all_distinct = K <= len(PALETTE)
     for part in order.tolist():
-        taken = {int(choice[nb]) for nb in neighbours[part] if choice[nb] >= 0}
-        # While every part can have its own colour, draw from the first K (the best-separated).
-        allowed = np.array(
-            [c not in taken and not (all_distinct and (used[c] or c >= K)) for c in range(len(palette))]
-        )
-        if not allowed.any():
+        taken = choice[neighbours[part]]
+        taken = taken[taken >= 0]
+        cand = _candidates(palette, taken, K)
+        if not len(cand):
             palette = _extended_palette(len(palette) + len(PALETTE))
-            lab = _srgb_to_lab(palette)
-            used = np.concatenate([used, np.zeros(len(palette) - len(used), dtype=np.int64)])
-            allowed = np.concatenate([allowed, np.ones(len(palette) - len(allowed), dtype=bool)])
-        cand = np.flatnonzero(allowed)
-        if (cand < len(PALETTE)).any():
-            cand = cand[cand < len(PALETTE)]  # shades only when every base colour is taken nearby
-        if taken:
-            t = np.array(sorted(taken))
-            dist = np.linalg.norm(lab[cand, None, :] - lab[None, t, :], axis=2).min(axis=1)
-        else:
-            dist = np.zeros(len(cand))
-        # Least used first (beyond 20 parts every palette colour gets its share instead of the
-        # four most extreme ones), then farthest from the neighbours, then palette order.
-        best = cand[np.lexsort((cand, -np.round(dist, 6), used[cand]))[0]]
-        choice[part] = best
-        used[best] += 1
+            cand = _candidates(palette, taken, K)
+        choice[part] = _best_colour(palette, cand, taken, hops[part], choice)
     return palette[choice].copy()
+
+
+def _part_hops(adj, K: int) -> np.ndarray:
+    """``(K, K)`` part-adjacency hops (``K + 1`` between unconnected pieces); K is tens, not faces."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import shortest_path
+
+    A = sp.coo_matrix((np.ones(len(adj)), (adj[:, 0], adj[:, 1])), shape=(K, K)) if len(adj) else sp.coo_matrix((K, K))
+    hops = shortest_path(A.tocsr(), unweighted=True, directed=False)
+    return np.where(np.isfinite(hops), hops, K + 1)
+
+
+def _candidates(palette, taken, K: int) -> np.ndarray:
+    """Colours no neighbour uses; those at least :data:`MIN_NEIGHBOUR_RGB` from theirs if any are."""
+    n = min(K, len(PALETTE)) if K <= len(PALETTE) else len(palette)
+    cand = np.setdiff1d(np.arange(n), taken)
+    if len(cand) and len(taken):
+        far = np.linalg.norm((palette[cand, None] - palette[None, taken]) * 255, axis=2).min(axis=1) >= MIN_NEIGHBOUR_RGB
+        if far.any():
+            cand = cand[far]
+    base = cand[cand < len(PALETTE)]
+    return base if len(base) else cand  # shades only when every base colour is taken nearby
+
+
+def _best_colour(palette, cand, taken, hops_row, choice) -> int:
+    """The candidate whose users are the most hops away, then farthest in Lab from ``taken``."""
+    users = choice[None, :] == cand[:, None]  # (c, K)
+    spread = np.where(users, hops_row[None, :], np.inf).min(axis=1)
+    if len(taken):
+        lab = _srgb_to_lab(palette)
+        dist = np.linalg.norm(lab[cand, None, :] - lab[None, taken, :], axis=2).min(axis=1)
+    else:
+        dist = np.zeros(len(cand))
+    return int(cand[np.lexsort((cand, -np.round(dist, 6), -spread))[0]])
+
+
+def heat_scale(values, lo_percentile: float = 5.0, hi_percentile: float = 99.0, decades: float = 3.0):
+    """The ``(lo, hi)`` values :func:`heat_colors` maps to white and to darkest blue (None if all 0 / NaN)."""
+    v = np.asarray(values, dtype=np.float64)
+    x = np.maximum(v[np.isfinite(v)], 0.0)
+    if not len(x):
+        return None
+    hi = float(np.percentile(x, hi_percentile))
+    if hi <= 0:
+        return None
+    return max(float(np.percentile(x, lo_percentile)), hi * 10.0 ** (-decades)), hi
 
 
 def heat_colors(values, lo_percentile: float = 5.0, hi_percentile: float = 99.0, decades: float = 3.0) -> np.ndarray:
@@ -174,19 +198,24 @@ def heat_colors(values, lo_percentile: float = 5.0, hi_percentile: float = 99.0,
         raise InputError(f"values: expected shape (m,), got {v.shape}")
     if not 0 <= lo_percentile < hi_percentile <= 100:
         raise InputError(f"percentiles: expected 0 <= lo < hi <= 100, got {lo_percentile}, {hi_percentile}")
+    return heat_map(v, heat_scale(v, lo_percentile, hi_percentile, decades))
+
+
+def heat_map(values, scale) -> np.ndarray:
+    """``(m, 3)`` heat colours of ``values`` on a fixed ``scale = (lo, hi)`` (None: all white).
+
+    ``lo`` and below is white, ``hi`` and above darkest blue, log-linear between; NaN is
+    :data:`HEAT_NAN_COLOR`, ``+inf`` darkest blue.
+    """
+    v = np.asarray(values, dtype=np.float64)
     finite = np.isfinite(v)
     out = np.tile(HEAT_NAN_COLOR, (len(v), 1))
     out[np.isposinf(v)] = HEAT_STOPS[-1]
-    if not finite.any():
-        return out
-    x = np.maximum(v[finite], 0.0)
-    hi = np.percentile(x, hi_percentile)
-    if hi <= 0:
+    if scale is None:
         out[finite] = HEAT_STOPS[0]
         return out
-    floor = hi * 10.0 ** (-decades)
-    lo = max(np.percentile(x, lo_percentile), floor)
-    logx = np.log10(np.maximum(x, floor))
+    lo, hi = scale
+    logx = np.log10(np.maximum(np.maximum(v[finite], 0.0), lo))
     lo_log, hi_log = np.log10(lo), np.log10(hi)
     if hi_log - lo_log < 1e-12:
         # Constant above the floor: only the values above it light up.

@@ -24,7 +24,9 @@ from nearrigid.unit_frame import unit_frame
 
 from .camera import frame_camera, view_axes
 from .palette import heat_colors, part_colors
-from .render import BACKGROUND, boundary_edges, check_labels, face_heat, flat_shade
+from .heat import face_heat
+from .raster import BACKGROUND, flat_shade
+from .render import boundary_edges, check_labels
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,69 @@
+"""The per-face deformation a heat map shows: each face's largest ``D_ij`` to a neighbour (Fig. 2a)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nearrigid.validate import InputError, as_faces, as_frames
+from nearrigid.paper.dual_graph import DualGraph, deformation_distance, dual_graph
+from nearrigid.unit_frame import unit_frame
+
+
+def face_max(pairs, values, n_faces: int) -> np.ndarray:
+    """Largest value over each face's dual edges.
+
+    Parameters
+    ----------
+    pairs : (E, 2) int64
+        Adjacent faces.
+    values : (E,) float64
+        One value per pair, e.g. ``D_ij``.
+    n_faces : int
+
+    Returns
+    -------
+    (n_faces,) float64
+        0 for faces with no neighbour.
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape != (len(pairs),):
+        raise InputError(f"values: expected shape ({len(pairs)},), got {values.shape}")
+    out = np.zeros(n_faces)
+    np.maximum.at(out, pairs[:, 0], values)
+    np.maximum.at(out, pairs[:, 1], values)
+    return out
+
+
+def face_heat(frames, faces, graph: DualGraph | None = None) -> np.ndarray:
+    """Each face's largest deformation distance to a neighbour (the paper's Fig. 2a).
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+        ``frames[0]`` is the reference pose.
+    faces : (m, 3) int64
+    graph : DualGraph, optional
+        ``dual_graph(frames[0], faces)``, built if not given.
+
+    Returns
+    -------
+    (m,) float64
+        ``max_j D_ij`` (Eq. 4) over the neighbours ``j`` of face ``i``, in inverse units of the
+        graph's lengths (of ``frames`` when the graph is built here); zeros for a single frame.
+
+    Notes
+    -----
+    The gradients are computed in the unit frame of ``frames[0]`` (their cross products
+    overflow at 1e154 units); ``D_ij``'s length is ``graph.geod``.
+    """
+    X = as_frames(frames, min_frames=1)
+    F = as_faces(faces, X.shape[1])
+    frame = unit_frame(X[0])
+    X = frame.to_unit(X)
+    length = 1.0
+    if graph is None:
+        graph, length = dual_graph(X[0], F), frame.scale
+    if len(X) < 2:
+        return np.zeros(len(F))
+    return face_max(graph.pairs, deformation_distance(X, F, graph), len(F)) / length
