@@ -177,7 +177,7 @@ def _run_segment(args: argparse.Namespace) -> int:
         progress("rendering sheet.png")
         heat = result.face_deformation if result.D.any() else None
         render_sheet(anim.frames, anim.faces, result.labels, heat, result.rigidity.per_part, path=out / "sheet.png",
-                     part_history=result.part_history or None)
+                     part_history=result.part_history or None, final_error=result.rigidity.overall)
     if not args.quiet:
         import json
 
@@ -353,9 +353,16 @@ examples:
       out/horse/report.json
   nearrigid render out/horse -o sheet.png --input ../shared/data/horse-gallop --columns 8
       the input moved: say where it is; eight frames
+  nearrigid render out/horse -o front.png --view front
+      from the figure's front (default: its front or side, never from behind)
+  nearrigid render out/horse-to-camel -o transfer.png
+      a transfer result: source and target side by side
   nearrigid segment ../shared/data/horse-gallop -o out/horse --render
       the same sheet written as out/horse/sheet.png right after segmenting
 """
+
+VIEW_HELP = ("camera: front, side, back, top or a direction X,Y,Z from the figure to the camera "
+             "(default: its front or side, chosen from its shape and motion)")
 
 
 def _setup_render(p: argparse.ArgumentParser) -> None:
@@ -367,15 +374,18 @@ def _setup_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tile", type=positive_int, nargs=2, default=(320, 240), metavar=("W", "H"), help="tile size in pixels (default 320 240)")
     p.add_argument("--backend", choices=("numpy", "open3d"), default="numpy",
                    help="rasteriser: the built-in numpy z-buffer (default; fast and predictable) or Open3D's OffscreenRenderer")
+    p.add_argument("--view", default="auto", metavar="VIEW", help=VIEW_HELP)
 
 
 def _run_render(args: argparse.Namespace) -> int:
-    from .qa.display import load_for_display
+    from .qa.camera import parse_view
+    from .qa.display import load_for_display, sheet_arguments
     from .qa.render import render_sheet
 
-    shown = load_for_display(args.outdir, args.input, args.reference)
-    render_sheet(shown.frames, shown.faces, shown.labels, shown.face_heat, shown.rigidity_per_part, path=args.output,
-                 n_columns=args.columns, size=tuple(args.tile), backend=args.backend, part_history=shown.part_history)
+    view = parse_view(args.view)
+    shown = load_for_display(args.outdir, args.input, args.reference, view=view)
+    render_sheet(shown.frames, shown.faces, shown.labels, path=args.output, n_columns=args.columns,
+                 size=tuple(args.tile), backend=args.backend, **sheet_arguments(shown, view))
     if not args.quiet:
         print(f"wrote {args.output}")
     return 0
@@ -399,22 +409,27 @@ def _setup_view(p: argparse.ArgumentParser) -> None:
     p.add_argument("--labels", metavar="NPY", help="labels (.npy or .txt, one per face) for an animation INPUT")
     p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of the input")
     p.add_argument("--fps", type=float, default=12.0, help="playback frames per second (default 12)")
+    p.add_argument("--view", default="auto", metavar="VIEW", help=VIEW_HELP)
+    p.add_argument("--screenshot", metavar="PNG", help="render one frame (--frame) to PNG and exit")
+    p.add_argument("--frame", type=int, default=0, help="the frame --screenshot shows, numbered as on the sheet (default 0)")
 
 
 def _run_view(args: argparse.Namespace) -> int:
     from .errors import InputError
-    from .qa.display import load_for_display
+    from .qa.camera import parse_view
+    from .qa.display import load_for_display, viewer_arguments
     from .qa.viewer import NoDisplayError, view
 
+    direction = parse_view(args.view)
     if args.labels:
         shown = load_for_display(None, args.source, args.reference, labels_path=args.labels)
     else:
         if len(args.source) != 1:
             raise InputError(" ".join(args.source), "expected one result folder (or an animation with --labels)")
-        shown = load_for_display(args.source[0], None, args.reference)
+        shown = load_for_display(args.source[0], None, args.reference, view=direction)
     try:
-        view(shown.frames, shown.faces, shown.labels, face_heat=shown.face_heat, feature_faces=shown.feature_faces,
-             coarse=shown.coarse, fps=args.fps)
+        view(shown.frames, shown.faces, shown.labels, fps=args.fps, screenshot=args.screenshot, frame=args.frame,
+             **viewer_arguments(shown, direction))
     except NoDisplayError as exc:
         raise InputError("view", str(exc)) from None
     return 0

@@ -473,3 +473,81 @@ def test_png_round_trips_exactly_and_a_killed_writers_temporary_is_removed(tmp_p
     with pytest.raises(InputError, match="sheet.png"):
         write_png(path, img[..., :2])
     np.testing.assert_array_equal(read_png(path), img[::-1])  # a refused write leaves the file as it was
+
+
+# ----------------------------------------------------------------------------- numbers, legend, notes
+
+
+def test_every_visible_part_is_numbered_where_it_shows():
+    from pipeline.qa.camera import tile_cameras
+    from pipeline.qa.raster import face_buffer
+    from pipeline.qa.render import MIN_LABEL_PIXELS, label_positions
+
+    d = np.load(REPO / "data" / "default.npz")
+    X, F, L = d["frames"].astype(np.float64), d["faces"].astype(np.int64), d["face_parts"].astype(np.int64)
+    K = int(L.max()) + 1
+    size = (320, 240)
+    sheet = render_sheet(X, F, L, None, None, None, n_columns=3, size=size, skeleton=False)
+    from nearrigid.unit_frame import unit_frame
+
+    U = unit_frame(X[0]).to_unit(X)
+    chosen = sample_frames(len(X), 3)
+    cams = tile_cameras(U, chosen.tolist(), aspect=size[0] / size[1])
+    for c, (t, cam) in enumerate(zip(chosen.tolist(), cams)):
+        owner = face_buffer(U[t], F, cam, size).owner
+        part_px = np.where(owner >= 0, L[np.maximum(owner, 0)], -1)
+        visible = np.flatnonzero(np.bincount(part_px[part_px >= 0], minlength=K) >= MIN_LABEL_PIXELS)
+        pos = label_positions(owner, L)
+        assert sorted(pos[:, 0].tolist()) == visible.tolist()  # every visible part, once
+        tile = tiles(sheet, size, 0)[c]
+        for k, x, y in pos:
+            assert part_px[y, x] == k  # the number sits on its own part...
+            # ...and is drawn there: black ink (and its white halo) in a box around the position.
+            box = tile[max(0, y - 8):y + 9, max(0, x - 10):x + 11]
+            assert np.all(box < 40, axis=-1).sum() >= 6, (c, k)
+
+
+def test_sheet_colours_of_touching_parts_stay_80_apart_and_notes_name_large_rigid_parts():
+    from nearrigid.testing.biped import walking_biped
+
+    from pipeline.qa.legend import notes
+    from pipeline.report import rigid_large_parts
+
+    anim = walking_biped(n_frames=8, target_faces=2500)
+    X, F, L = anim.frames, anim.faces, anim.face_parts
+    pairs = dual_graph(X[0], F).pairs
+    adj = part_adjacency(L, pairs)
+    colors = part_colors(L, pairs)
+    assert np.linalg.norm((colors[adj[:, 0]] - colors[adj[:, 1]]) * 255, axis=1).min() >= 80
+    # The legend's swatches are those colours, exactly.
+    K = int(L.max()) + 1
+    rigidity = np.full(K, 0.5)
+    rigidity[0] = 0.1  # the torso: large and rigid
+    sheet = render_sheet(X, F, L, None, rigidity, None, n_columns=2, size=(200, 200))
+    rgb = np.round(colors * 255).astype(np.uint8)
+    below = sheet[2 * (HEADER + 200):]
+    for k in range(K):
+        assert np.all(below == rgb[k], axis=-1).sum() >= 14 * 22, k
+    lines = rigid_large_parts(np.bincount(L, minlength=K) / len(L), rigidity)
+    assert lines == [f"part 0: {100 * np.mean(L == 0):.0f} % of the area, moves rigidly in this clip \u2014 not split"] or \
+        lines[0].startswith("part 0: ")
+    strip = notes(lines, sheet.shape[1])
+    # The note strip is in the sheet.
+    found = any(np.array_equal(sheet[y:y + len(strip)], strip) for y in range(sheet.shape[0] - len(strip) + 1))
+    assert found
+
+
+def test_history_chart_spans_its_values_and_ends_at_the_original_meshs_error():
+    from pipeline.qa.charts import history_chart
+
+    hist = [(5, 4.9), (9, 4.1), (14, 3.7), (24, 3.56)]
+    img = history_chart(hist, 900, 240, final=(24, 2.795))
+    red = np.all(img == [170, 20, 20], axis=-1)  # the end marker
+    ys, xs = np.nonzero(red)
+    dots = np.all(img == [60, 90, 160], axis=-1)
+    dy = np.nonzero(dots)[0]
+    # The y axis is not 0-based: the error range fills most of the plot's height.
+    assert dy.min() < 70 and ys.max() > 150 and ys.mean() > dy.max()
+    assert abs(xs.mean() - np.nonzero(dots)[1].max()) < 8  # at K = 24, the search's last K
+    with_zero = history_chart([(5, 4.9), (24, 3.56)], 900, 240)
+    assert not np.array_equal(with_zero, img)

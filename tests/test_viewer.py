@@ -60,6 +60,22 @@ def test_state_without_a_window(two_bone, quadruped):
         v.capture()
 
 
+def test_frames_are_numbered_as_on_the_sheet_and_colours_stay_across_meshes(two_bone):
+    X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
+    # The coarse mesh here: the same mesh with its two parts' numbers swapped.
+    v = AnimationViewer(X, F, L, coarse=(X, F, 1 - L))
+    assert v.status().startswith(f"frame 0/{len(X)}  original")
+    v.step(-1)
+    assert v.status().startswith(f"frame {len(X) - 1}/{len(X)}")  # the sheet's last column says frame T-1
+    v.toggle_heat()
+    assert "heat" in v.status()
+    colors = v.meshes[0].colors
+    v.toggle_heat()
+    v.toggle_coarse()
+    # Part k is the same colour on both meshes (the coarse one's own colouring would differ).
+    np.testing.assert_array_equal(v.face_colors(), colors[1 - L])
+
+
 def test_bad_inputs(two_bone):
     X, F, L = two_bone.frames, two_bone.faces, two_bone.face_parts
     with pytest.raises(InputError, match="coarse"):
@@ -85,7 +101,8 @@ def test_no_display_is_one_clear_error(two_bone, monkeypatch):
 
 
 #: GLFW key codes (glfw3.h): printable keys are their upper-case ASCII code.
-GLFW = {"space": 32, "right": 262, "left": 263, "esc": 256, **{c: ord(c.upper()) for c in "nphbfcq"}}
+# GLFW key codes (glfw3.h); "?" is shift + GLFW_KEY_SLASH (47) on a US layout.
+GLFW = {"space": 32, "right": 262, "left": 263, "esc": 256, "?": 47, **{c: ord(c.upper()) for c in "nphbfcqs"}}
 
 
 def test_every_key_code_is_the_glfw_code_of_the_key_it_is_listed_as():
@@ -105,7 +122,9 @@ def test_key_help_text_as_the_user_reads_it():
                          "  b          part boundaries as lines on / off",
                          "  h          deformation heat map (each face's largest D_ij) / part colours",
                          "  f          feature faces on / off",
-                         "  c          coarse / original mesh",
+                         "  c          coarse / original mesh (same part colours)",
+                         "  s          save the window as nearrigid-frame-NNNN.png here",
+                         "  ?          this key list on / off",
                          "  q / esc    close the window"]
 
 
@@ -221,3 +240,39 @@ def test_viewer_draws_in_the_unit_frame_at_any_scale(two_bone):
         np.testing.assert_allclose(v.unit.to_unit(v.vertices()), base.unit.to_unit(base.vertices()), rtol=0, atol=1e-12)
         assert v._marker_radius == pytest.approx(base._marker_radius, rel=1e-12)
         np.testing.assert_allclose(v.mesh.heat_rgb, base.mesh.heat_rgb, rtol=0, atol=1e-9)
+
+
+def test_view_screenshot_writes_the_frame_with_its_status_line_under_xvfb(xvfb_display, tmp_path):
+    from nearrigid.testing.synthetic import articulated_animation
+
+    from pipeline.qa.image_io import read_png
+
+    anim = articulated_animation("quadruped", n_frames=6, target_faces=1500)
+    np.savez(tmp_path / "anim.npz", frames=anim.frames, faces=anim.faces)
+    assert subprocess.run([sys.executable, "-m", "pipeline.cli", "segment", str(tmp_path / "anim.npz"), "-o",
+                           str(tmp_path / "out"), "--quiet"], cwd=REPO, timeout=300).returncode == 0
+    runtime = tmp_path / "xdg"
+    runtime.mkdir(mode=0o700)
+    env = dict(os.environ, DISPLAY=xvfb_display, XDG_RUNTIME_DIR=str(runtime))
+    shots = {}
+    for frame in (0, 3):
+        shot = tmp_path / f"shot{frame}.png"
+        res = subprocess.run([sys.executable, "-m", "pipeline.cli", "view", str(tmp_path / "out"), "--screenshot",
+                              str(shot), "--frame", str(frame)], cwd=REPO, env=env, capture_output=True, text=True,
+                             timeout=120)
+        assert res.returncode == 0, res.stderr[-3000:]
+        shots[frame] = read_png(shot)
+    img = shots[0]
+    assert img.shape == (768, 1024, 3)
+    fg = ~np.all(img > 250, axis=-1)
+    assert 0.03 < fg.mean() < 0.9
+    # The status line: dark letters in the top-left corner, and they change with the frame.
+    corner = lambda im: np.all(im[:40, :400] < 60, axis=-1)  # noqa: E731
+    assert corner(img).sum() > 150
+    assert (corner(img) != corner(shots[3])).sum() > 10
+    # A frame out of range is one line, exit 2.
+    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "view", str(tmp_path / "out"), "--screenshot",
+                          str(tmp_path / "x.png"), "--frame", "6"], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 2 and "Traceback" not in res.stderr and "--frame" in res.stderr
+    assert not (tmp_path / "x.png").exists()

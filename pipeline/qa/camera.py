@@ -54,6 +54,8 @@ _SOLE, _ANKLE, _FEET_SHIFT = 0.04, 0.12, 0.01
 #: Head: a figure longer than tall (a quadruped) faces the end its top ``_HEAD`` of height
 #: leans to, when that is this fraction of its length off its centre.
 _HEAD, _HEAD_SHIFT = 0.1, 0.08
+#: A reference pose this many times longer along z than along x and y stands on z.
+_TALL = 1.6
 #: Views ``--view`` names besides an explicit ``X,Y,Z`` direction.
 VIEWS = ("auto", "front", "side", "back", "top")
 
@@ -75,6 +77,8 @@ def _up_axis(X, extent, size) -> int:
             k = int(np.argmax(np.abs(axes[0])))
             if k in (1, 2) and abs(axes[0, k]) >= cos_max:
                 return 3 - k  # travelling along y: z is up, and the other way round
+    if extent[2] >= _TALL * max(extent[0], extent[1]):
+        return 2  # much taller along z than across: a standing figure, z up
     return 2 if extent[1] <= min(extent[0], extent[2]) else 1
 
 
@@ -136,8 +140,9 @@ def view_axes(frames, view="auto") -> tuple[np.ndarray, np.ndarray]:
     up : (3,) float64
         ``+y`` or ``+z``: the normal of the plane the centroid travels in, when it spans one (a
         character walking a circle); else the axis the centroid does not travel along, when it
-        travels along ``y`` or ``z``; else ``+y``, or ``+z`` when the reference pose is thinnest
-        along ``y`` (ties included).
+        travels along ``y`` or ``z``; else ``+z`` when the reference pose is 1.6 times longer
+        along ``z`` than across (a standing figure) or thinnest along ``y`` (ties included), else
+        ``+y``.
     view_dir : (3,) float64
         Direction from the scene to the camera.
 

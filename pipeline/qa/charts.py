@@ -17,6 +17,8 @@ _AXIS = (110, 110, 110)
 _GRID = (225, 225, 225)
 _TITLE = 15
 _TICK = 12
+#: Dots of the search steps in the error-against-K chart.
+STEP_COLOR = (60, 90, 160)
 
 
 @dataclass(frozen=True)
@@ -159,7 +161,7 @@ def history_chart(history, width: int, height: int, final=None, title: str = "Ri
     px, py = ax.px(ks), ax.py(np.nan_to_num(errs, nan=ax.ylo))
     if len(h) > 1:
         shapes.append(("line", (list(zip(px.tolist(), py.tolist())),), {"fill": (170, 170, 170), "width": 1}))
-    shapes += [("ellipse", ([x - 2.5, y - 2.5, x + 2.5, y + 2.5],), {"fill": (90, 90, 90)}) for x, y in zip(px, py)]
+    shapes += [("ellipse", ([x - 2.5, y - 2.5, x + 2.5, y + 2.5],), {"fill": STEP_COLOR}) for x, y in zip(px, py)]
     end = final if final is not None else (ks[-1], errs[-1])
     x, y = float(ax.px(end[0])), float(ax.py(end[1]))
     shapes.append(("polygon", ([(x, y - 6), (x + 6, y), (x, y + 6), (x - 6, y)],), {"fill": (170, 20, 20)}))
@@ -167,7 +169,7 @@ def history_chart(history, width: int, height: int, final=None, title: str = "Ri
     label = f"K={int(end[0])}: {fmt(end[1])} {where}"
     right = x + 10 + text_width(label, _TICK) < ax.x1
     texts.append(Text(label, (x + 10 if right else x - 10, y), _TICK, color=(150, 20, 20), anchor="lm" if right else "rm"))
-    texts.append(Text("grey dots: search steps" + (" (coarse mesh)" if final is not None else ""),
+    texts.append(Text("blue dots: search steps" + (" (coarse mesh)" if final is not None else ""),
                       (ax.x1, 8), _TICK, color=(90, 90, 90), anchor="ra"))
     draw_texts(img, texts, shapes)
     return img

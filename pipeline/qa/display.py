@@ -30,6 +30,12 @@ class Shown:
     feature_faces: np.ndarray | None
     coarse: tuple | None
     part_history: list | None = None
+    #: report.json's ``rigidity_error`` (on the original mesh), the error-against-K chart's end.
+    final_error: float | None = None
+    #: ``(m,)`` figure of every face for a transfer (0 source, 1 target side by side), else None.
+    figures: np.ndarray | None = None
+    #: ``(up, view_dir)`` the figures were placed for (a transfer), else None (the sheet chooses).
+    axes: tuple | None = None
 
 
 def _read_labels(path, n_faces: int) -> np.ndarray:
@@ -43,7 +49,7 @@ def _read_labels(path, n_faces: int) -> np.ndarray:
     return np.asarray(labels, dtype=np.int64)
 
 
-def load_for_display(outdir, inputs=None, reference=None, labels_path=None) -> Shown:
+def load_for_display(outdir, inputs=None, reference=None, labels_path=None, view="auto") -> Shown:
     """Frames, faces, labels and overlays for a result folder or an animation with labels.
 
     Parameters
@@ -56,6 +62,9 @@ def load_for_display(outdir, inputs=None, reference=None, labels_path=None) -> S
         Reference-pose file for ``inputs``.
     labels_path : path, optional
         Labels for ``inputs`` when there is no result folder.
+    view : str or (3,) float64
+        For a transfer result: the view the two figures are placed side by side for
+        (:func:`pipeline.qa.camera.view_axes`).
     """
     from nearrigid import rigidity_error
 
@@ -69,6 +78,8 @@ def load_for_display(outdir, inputs=None, reference=None, labels_path=None) -> S
 
     from ..io.outputs import load_results
 
+    if _is_transfer(outdir):
+        return load_transfer(outdir, inputs, reference, view)
     res = load_results(outdir)
     if inputs is None:
         source = res.report.get("input", {}).get("source")
@@ -95,4 +106,105 @@ def load_for_display(outdir, inputs=None, reference=None, labels_path=None) -> S
         coarse = (c.frames, c.faces, c.labels, c.face_deformation, np.concatenate(c.feature_faces) if len(c.feature_faces) else None)
     history = [(h["parts"], h["rigidity_error"]) for h in (res.report.get("part_count") or {}).get("history", [])] or None
     return Shown(anim.frames, anim.faces, res.labels, heat, rig if rig.size == res.labels.max() + 1 else None, features, coarse,
-                 history)
+                 history, res.report.get("rigidity_error"))
+
+
+def _is_transfer(outdir) -> bool:
+    """A ``nearrigid transfer`` result: its report names a source and a target (see transfer_job)."""
+    import json
+
+    try:
+        report = json.loads((Path(outdir) / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(report, dict) and "source" in report and "target" in report and "files" in report
+
+
+def _target_frames(outdir: Path, report: dict):
+    """The transferred animation: the frames entry of the report's files found in ``outdir``."""
+    from ..io.readers import read_animation
+
+    named = (report.get("files") or {}).get("frames")
+    candidates = ([outdir / Path(named).name] if named else []) + [outdir / "frames", outdir / "transferred.npz"]
+    for path in candidates:
+        if path.exists():
+            return read_animation(path)
+    raise InputError(outdir, "a transfer result without its frames (no frames/ or transferred.npz)")
+
+
+def load_transfer(outdir, inputs=None, reference=None, view="auto") -> Shown:
+    """Source and target of a transfer result side by side, as one :class:`Shown` (figures 0 and 1).
+
+    The source is re-read from the report's ``source`` (or ``inputs``); the parts are
+    ``source_labels.npy`` and ``labels.npy`` (one part for each figure after a plain transfer).
+    """
+    import json
+
+    from nearrigid import rigidity_error
+
+    from ..io.readers import read_animation
+
+    outdir = Path(outdir)
+    report = json.loads((outdir / "report.json").read_text(encoding="utf-8"))
+    try:
+        source = read_animation(report["source"] if inputs is None else (inputs[0] if len(inputs) == 1 else list(inputs)),
+                                reference=reference)
+    except InputError as exc:
+        raise InputError(exc.path, f"{exc.problem} (the source of {outdir}; pass --input if it moved)") from None
+    target = _target_frames(outdir, report)
+    if target.n_frames != source.n_frames:
+        raise InputError(outdir, f"has {target.n_frames} transferred frames but its source {source.n_frames}")
+    Ls = _read_labels(outdir / "source_labels.npy", source.n_faces) if (outdir / "source_labels.npy").exists() \
+        else np.zeros(source.n_faces, dtype=np.int64)
+    Lt = _read_labels(outdir / "labels.npy", target.n_faces) if (outdir / "labels.npy").exists() \
+        else np.zeros(target.n_faces, dtype=np.int64)
+    frames, axes = side_by_side(source.frames, target.frames, view)
+    faces = np.concatenate([source.faces, target.faces + source.n_vertices])
+    figures = np.repeat([0, 1], [source.n_faces, target.n_faces])
+    K = int(max(Ls.max(), Lt.max())) + 1
+    rig = None
+    if source.n_frames > 1 and Ls.max() + 1 == K:
+        rig = rigidity_error(source.frames, source.faces, Ls).per_part
+    return Shown(frames, faces, np.concatenate([Ls, Lt]), None, rig, None, None, figures=figures, axes=axes)
+
+
+def side_by_side(A, B, view="auto", gap: float = 0.15):
+    """``(T, nA + nB, 3)``: ``B`` moved beside ``A`` in every frame, along the camera's right.
+
+    Also returns the camera's ``(up, view_dir)``: the one :func:`pipeline.qa.camera.view_axes`
+    chooses for ``A`` and ``view``;
+    in each frame ``B`` is shifted along its right axis so its left edge sits ``gap`` times
+    ``A``'s size right of ``A``'s right edge, and to ``A``'s height.
+    """
+    from .camera import view_axes
+
+    up, view_dir = view_axes(A, view)
+    right = np.cross(up, view_dir)
+    if np.linalg.norm(right) < 1e-9:  # from above
+        right = np.cross(up, np.eye(3)[int(np.argmin(np.abs(up)))])
+    right /= np.linalg.norm(right)
+    size = float(np.ptp(A[0], axis=0).max()) or 1.0
+    a, b = A @ right, B @ right
+    shift = a.max(axis=1) - b.min(axis=1) + gap * size
+    lift = (A @ up).min(axis=1) - (B @ up).min(axis=1)
+    return np.concatenate([A, B + shift[:, None, None] * right + lift[:, None, None] * up], axis=1), (up, view_dir)
+
+
+def _camera_arguments(shown: Shown, view) -> dict:
+    from .camera import parse_view
+
+    if shown.axes is not None:
+        return {"up": shown.axes[0], "view_dir": shown.axes[1]}
+    return {"up": None, "view_dir": parse_view(view) if isinstance(view, str) else view}
+
+
+def sheet_arguments(shown: Shown, view="auto") -> dict:
+    """Keyword arguments of :func:`pipeline.qa.render.render_sheet` for ``shown`` and ``--view``."""
+    return {"face_heat": shown.face_heat, "rigidity_per_part": shown.rigidity_per_part, "part_history": shown.part_history,
+            "final_error": shown.final_error, "figures": shown.figures, **_camera_arguments(shown, view)}
+
+
+def viewer_arguments(shown: Shown, view="auto") -> dict:
+    """Keyword arguments of :class:`pipeline.qa.viewer.AnimationViewer` for ``shown`` and ``--view``."""
+    return {"face_heat": shown.face_heat, "feature_faces": shown.feature_faces, "coarse": shown.coarse,
+            **_camera_arguments(shown, view)}

@@ -14,97 +14,31 @@ import logging
 import os
 import sys
 import time
-from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from nearrigid.validate import InputError, as_faces, as_frames
-from nearrigid.paper.dual_graph import dual_graph
+from nearrigid.validate import InputError
 from nearrigid.unit_frame import unit_frame
 
 from .camera import frame_camera, view_axes
-from .palette import heat_colors, part_colors
-from .heat import face_heat
+from .meshview import MeshView
 from .raster import BACKGROUND, flat_shade
-from .render import boundary_edges, check_labels
 
 log = logging.getLogger(__name__)
 
 from .viewer_keys import KEY_HELP, KEYS  # noqa: E402  (re-exported)
 
 _FEATURE_COLOR = np.array([0.05, 0.05, 0.05])
+_LINE_COLOR = (0.05, 0.05, 0.05)
+#: The near plane, as a fraction of the scene's diagonal; the text sits at twice that depth.
+_NEAR = 0.002
+
+__all__ = ["AnimationViewer", "KEYS", "KEY_HELP", "MeshView", "NoDisplayError", "view"]
 
 
 class NoDisplayError(RuntimeError):
     """There is no display to open a window on (one line for the user; the CLI prints it)."""
-_LINE_COLOR = (0.05, 0.05, 0.05)
-
-
-@dataclass
-class MeshView:
-    """One mesh the viewer can show: its animation, parts, and optional heat / feature faces.
-
-    ``feature_faces`` is a ``(k,)`` array of face indices or an ``(m,)`` boolean mask.
-    Missing heat is computed from the frames on first use.
-    """
-
-    frames: np.ndarray
-    faces: np.ndarray
-    labels: np.ndarray
-    face_heat: np.ndarray | None = None
-    feature_faces: np.ndarray | None = None
-    name: str = "original"
-
-    def __post_init__(self):
-        self.frames = as_frames(self.frames, name=f"{self.name} frames", min_frames=1)
-        self.faces = as_faces(self.faces, self.frames.shape[1], name=f"{self.name} faces")
-        m = len(self.faces)
-        self.labels = check_labels(self.labels, m, name=f"{self.name} labels")
-        if self.face_heat is not None:
-            self.face_heat = np.asarray(self.face_heat, dtype=np.float64)
-            if self.face_heat.shape != (m,):
-                raise InputError(f"{self.name} face_heat: expected shape ({m},), got {self.face_heat.shape}")
-        self.feature_faces = _feature_indices(self.feature_faces, m, self.name)
-        # Pairs and boundary edges only: built in unit coordinates, where areas cannot overflow.
-        self.graph = dual_graph(unit_frame(self.frames[0]).to_unit(self.frames[0]), self.faces)
-        self.part_rgb = part_colors(self.labels, self.graph.pairs)[self.labels]
-        self.boundary = boundary_edges(self.labels, self.graph)
-        self._heat_rgb = None
-
-    @property
-    def heat_rgb(self) -> np.ndarray:
-        if self._heat_rgb is None:
-            if self.face_heat is None:
-                self.face_heat = face_heat(self.frames, self.faces, self.graph)
-            self._heat_rgb = heat_colors(self.face_heat)
-        return self._heat_rgb
-
-    @classmethod
-    def coerce(cls, value, name: str = "coarse") -> "MeshView":
-        """A :class:`MeshView` from itself or a tuple ``(frames, faces, labels[, heat[, features]])``."""
-        if isinstance(value, MeshView):
-            return value
-        try:
-            parts = tuple(value)
-        except TypeError:
-            raise InputError(f"{name}: expected a MeshView or (frames, faces, labels[, face_heat[, feature_faces]]), got {type(value).__name__}") from None
-        if not 3 <= len(parts) <= 5:
-            raise InputError(f"{name}: expected (frames, faces, labels[, face_heat[, feature_faces]]), got {len(parts)} items")
-        return cls(*parts, name=name)
-
-
-def _feature_indices(value, m: int, name: str) -> np.ndarray:
-    if value is None:
-        return np.empty(0, dtype=np.int64)
-    arr = np.asarray(value)
-    if arr.dtype == bool:
-        if arr.shape != (m,):
-            raise InputError(f"{name} feature_faces: expected a ({m},) mask, got shape {arr.shape}")
-        return np.flatnonzero(arr)
-    arr = arr.reshape(-1)
-    if arr.size and (not np.issubdtype(arr.dtype, np.integer) or arr.min() < 0 or arr.max() >= m):
-        raise InputError(f"{name} feature_faces: expected face indices in [0, {m - 1}], got dtype {arr.dtype}, range [{arr.min()}, {arr.max()}]")
-    return arr.astype(np.int64)
 
 
 class AnimationViewer:
@@ -125,18 +59,22 @@ class AnimationViewer:
     size : (int, int)
         Window width, height.
     title : str
+    view_dir, up : optional
+        The camera: a name of :data:`pipeline.qa.camera.VIEWS` or a direction, and up
+        (default: :func:`pipeline.qa.camera.view_axes`, the figure's front or side).
 
     Notes
     -----
     Nothing opens until :meth:`open`. The frame index is shared by both meshes (taken modulo
-    each one's frame count).
+    each one's frame count) and numbered from 0, as on the sheets. The coarse mesh's parts keep
+    the original's colours (same part numbers, same colours).
     """
 
     def __init__(self, frames, faces, labels, face_heat=None, feature_faces=None, coarse=None,
-                 fps: float = 12.0, size=(1024, 768), title: str = "nearrigid"):
+                 fps: float = 12.0, size=(1024, 768), title: str = "nearrigid", view_dir=None, up=None):
         self.meshes = [MeshView(frames, faces, labels, face_heat, feature_faces, name="original")]
         if coarse is not None:
-            self.meshes.append(MeshView.coerce(coarse))
+            self.meshes.append(MeshView.coerce(coarse, colors=self.meshes[0].colors))
         if not fps > 0:
             raise InputError(f"fps: expected a positive frame rate, got {fps}")
         self.fps = float(fps)
@@ -148,6 +86,7 @@ class AnimationViewer:
         self.show_boundaries = False
         self.show_heat = False
         self.show_features = False
+        self.show_help = False
         self.vis = None
         #: GLFW key code -> the callback registered for it (what a key press calls), once open.
         self.key_callbacks: dict = {}
@@ -159,7 +98,10 @@ class AnimationViewer:
         all_points = np.concatenate([U.reshape(-1, 3) for U in unit_frames])
         # Oriented on the original animation's reference pose (see camera.view_axes); framed on
         # every point, since the window's camera stays put while the animation plays.
-        up, view_dir = view_axes(unit_frames[0])
+        if up is None or view_dir is None or isinstance(view_dir, str):
+            auto_up, auto_dir = view_axes(unit_frames[0], "auto" if view_dir is None else view_dir)
+            up = auto_up if up is None else up
+            view_dir = auto_dir if view_dir is None or isinstance(view_dir, str) else view_dir
         self.camera = frame_camera(all_points[None], aspect=self.size[0] / self.size[1], view_dir=view_dir, up=up)
         self._lo, self._hi = all_points.min(axis=0), all_points.max(axis=0)
         self._marker_radius = 0.012 * float(np.linalg.norm(self._hi - self._lo))
@@ -188,8 +130,9 @@ class AnimationViewer:
         return rgb
 
     def status(self) -> str:
+        """The on-screen line: frame (from 0, as on the sheet), mesh and mode."""
         mv = self.mesh
-        return (f"frame {self.frame + 1}/{self.n_frames} {mv.name} ({len(mv.faces)} faces) "
+        return (f"frame {self.frame}/{self.n_frames}  {mv.name} ({len(mv.faces)} faces)  "
                 f"{'heat' if self.show_heat else 'parts'}{' +boundaries' if self.show_boundaries else ''}"
                 f"{' +features' if self.show_features else ''}{' playing' if self.playing else ''}")
 
@@ -231,6 +174,24 @@ class AnimationViewer:
             return
         self.active = 1 - self.active
         self._refresh()
+
+    def toggle_help(self) -> None:
+        self.show_help = not self.show_help
+        self._place_overlay()
+        self.render()
+
+    def save_screenshot(self, path=None) -> Path:
+        """Write the window as PNG: ``path``, else the first free ``nearrigid-frame-NNNN[-k].png`` here."""
+        from .image_io import write_png
+
+        if path is None:
+            stem = f"nearrigid-frame-{self.frame:04d}"
+            path = next(Path(f"{stem}{f'-{k}' if k else ''}.png") for k in range(10000)
+                        if not Path(f"{stem}{f'-{k}' if k else ''}.png").exists())
+        img = np.round(np.clip(self.capture(), 0, 1) * 255).astype(np.uint8)
+        write_png(path, img)
+        log.warning("saved %s", path)
+        return Path(path)
 
     def close(self) -> None:
         """Close the window (safe to call twice)."""
@@ -282,7 +243,9 @@ class AnimationViewer:
         self._tri = o3d.geometry.TriangleMesh()
         self._lines = o3d.geometry.LineSet()
         self._markers = o3d.geometry.TriangleMesh()
-        self._shown = {"mesh": False, "lines": False, "markers": False}
+        self._overlay = o3d.geometry.TriangleMesh()
+        self._overlay_pose = None
+        self._shown = {"mesh": False, "lines": False, "markers": False, "overlay": False}
         self._sphere = o3d.geometry.TriangleMesh.create_sphere(radius=self._marker_radius, resolution=6)
         self._refresh()
         ctr = vis.get_view_control()
@@ -290,6 +253,9 @@ class AnimationViewer:
         ctr.set_front(self.camera.forward)
         ctr.set_up(self.camera.up)
         ctr.set_zoom(0.5)
+        # The on-screen text sits just beyond a near plane fixed close to the camera.
+        ctr.set_constant_z_near(_NEAR * float(np.linalg.norm(self._hi - self._lo)))
+        self._place_overlay()
         self.key_callbacks = {}
         for codes, _, method, _ in KEYS:
             action = getattr(self, method)
@@ -331,8 +297,12 @@ class AnimationViewer:
         return callback
 
     def _tick(self, vis) -> bool:
+        pose = np.asarray(self.vis.get_view_control().convert_to_pinhole_camera_parameters().extrinsic)
+        moved = self._overlay_pose is not None and not np.allclose(pose, self._overlay_pose)
+        if moved:  # the user turned the view: the text follows
+            self._place_overlay()
         if not self.playing:
-            return False
+            return moved
         now = time.monotonic()
         if now - self._last_tick < 1.0 / self.fps:
             return False
@@ -383,7 +353,25 @@ class AnimationViewer:
             self._show("markers", markers, True)
         else:
             self._show("markers", markers, False)
+        self._place_overlay()
         self.render()
+
+    def _place_overlay(self) -> None:
+        """Put the status line (and the key list if shown) in front of the current camera."""
+        if self.vis is None or not self._shown["mesh"]:
+            return
+        from .overlay import overlay_geometry
+
+        o3d = self._o3d
+        params = self.vis.get_view_control().convert_to_pinhole_camera_parameters()
+        self._overlay_pose = np.asarray(params.extrinsic).copy()
+        lines = [self.status() + "    ? keys"] + (KEY_HELP.splitlines() if self.show_help else [])
+        depth = 2.0 * _NEAR * float(np.linalg.norm(self._hi - self._lo))
+        V, T, C = overlay_geometry(lines, params.intrinsic.intrinsic_matrix, params.extrinsic, depth)
+        ov = self._overlay
+        ov.vertices, ov.triangles = o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(T)
+        ov.vertex_colors = o3d.utility.Vector3dVector(C)
+        self._show("overlay", ov, True)
 
     def _view_direction(self) -> np.ndarray:
         """Direction from the scene towards the camera as the window shows it now."""
@@ -404,11 +392,28 @@ class AnimationViewer:
 
 
 def view(frames, faces, labels, face_heat=None, feature_faces=None, coarse=None, fps: float = 12.0,
-         size=(1024, 768), title: str = "nearrigid") -> None:
+         size=(1024, 768), title: str = "nearrigid", view_dir=None, up=None, screenshot=None, frame: int = 0) -> None:
     """Open the viewer window on an animation and block until it is closed.
 
     Parameters are those of :class:`AnimationViewer`; the keys are :data:`KEYS` (printed to
-    stderr when the window opens, :data:`KEY_HELP` for a ``--help`` text).
+    stderr when the window opens, :data:`KEY_HELP` for a ``--help`` text). With ``screenshot``
+    (a ``.png`` path) the window shows ``frame`` (from 0, as on the sheet), is written there and
+    closes.
     """
-    AnimationViewer(frames, faces, labels, face_heat=face_heat, feature_faces=feature_faces, coarse=coarse,
-                    fps=fps, size=size, title=title).run()
+    v = AnimationViewer(frames, faces, labels, face_heat=face_heat, feature_faces=feature_faces, coarse=coarse,
+                        fps=fps, size=size, title=title, view_dir=view_dir, up=up)
+    if screenshot is None:
+        v.run()
+        return
+    from .image_io import check_png_path
+
+    check_png_path(screenshot)
+    if not 0 <= int(frame) < v.n_frames:
+        raise InputError(f"--frame: expected 0..{v.n_frames - 1}, got {frame}")
+    v.frame = int(frame)
+    try:
+        v.open(announce=False)
+        v.render()
+        v.save_screenshot(screenshot)
+    finally:
+        v.close()

@@ -8,7 +8,9 @@ KEYS = (
     ((66,), "b", "toggle_boundaries", "part boundaries as lines on / off"),
     ((72,), "h", "toggle_heat", "deformation heat map (each face's largest D_ij) / part colours"),
     ((70,), "f", "toggle_features", "feature faces on / off"),
-    ((67,), "c", "toggle_coarse", "coarse / original mesh"),
+    ((67,), "c", "toggle_coarse", "coarse / original mesh (same part colours)"),
+    ((83,), "s", "save_screenshot", "save the window as nearrigid-frame-NNNN.png here"),
+    ((47,), "?", "toggle_help", "this key list on / off"),  # GLFW_KEY_SLASH: shift + / is ?
     ((81, 256), "q / esc", "close", "close the window"),
 )
 
