@@ -13,7 +13,7 @@ from pipeline.qa.camera import facing, parse_view, tile_cameras, view_axes
 Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # z -> y, y -> -z
 
 
-@pytest.mark.parametrize("heading", [0.0, 90.0, 200.0, 300.0])
+@pytest.mark.parametrize("heading", [0.0, 30.0, 90.0, 210.0, 300.0])
 @pytest.mark.parametrize("travel", [0.0, 1.2], ids=["in-place", "walking"])
 @pytest.mark.parametrize("y_up", [False, True], ids=["z-up", "y-up"])
 def test_a_walking_biped_is_drawn_from_its_front(heading, travel, y_up):

@@ -432,8 +432,14 @@ def test_view_axes_up_from_the_reference_and_the_path(extent, path, up):
     np.testing.assert_array_equal(u, np.eye(3)[up])
     # Seen from the side: mostly along the thinnest horizontal axis, raised 15 degrees.
     assert d @ u == pytest.approx(np.sin(np.radians(15.0)), abs=1e-12)
+    # Mostly along the thinnest horizontal axis, unless it walks a circle: then the camera
+    # looks at the way it travels (the chord from the first to the last frame), as for a biped.
+    travel = X[-1].mean(axis=0) - X[0].mean(axis=0)
     side = min((k for k in range(3) if k != up), key=lambda k: extent[k])
-    assert abs(d[side]) > 0.8
+    if np.linalg.norm(travel) < 0.5 * max(extent) or extent[side] < sorted(extent)[1]:
+        assert abs(d[side]) > 0.8
+    else:
+        assert d @ travel / np.linalg.norm(travel) > 0.8
 
 
 def test_tile_cameras_centre_every_frame_at_one_scale(quadruped):

@@ -54,8 +54,9 @@ _SOLE, _ANKLE, _FEET_SHIFT = 0.04, 0.12, 0.01
 #: Head: a figure longer than tall (a quadruped) faces the end its top ``_HEAD`` of height
 #: leans to, when that is this fraction of its length off its centre.
 _HEAD, _HEAD_SHIFT = 0.1, 0.08
-#: A reference pose this many times longer along z than along x and y stands on z.
-_TALL = 1.6
+#: A reference pose this many times longer along z than along x and y stands on z (a person is
+#: 2.5-3.5 times taller than wide; Sumner's Y-up lion, lying along z, is 2.1 times longer).
+_TALL = 2.4
 #: Views ``--view`` names besides an explicit ``X,Y,Z`` direction.
 VIEWS = ("auto", "front", "side", "back", "top")
 
@@ -129,9 +130,10 @@ def view_axes(frames, view="auto") -> tuple[np.ndarray, np.ndarray]:
     frames : (T, n, 3) float64
         ``frames[0]`` is the reference pose.
     view : {"auto", "front", "side", "back", "top"} or (3,) float64
-        ``auto``: along the horizontal axis the reference pose is thinnest across (a horse from
-        its side, a person from the front), on the side it faces (:func:`facing`), turned 25
-        degrees about ``up`` towards its front and raised 15 degrees. ``front`` / ``side`` /
+        ``auto``: when the way it faces is known (:func:`facing`), from its front if it is
+        thinner front to back than across (a person), else from its side (a horse); otherwise
+        along the horizontal axis the reference pose is thinnest along. Turned 25 degrees about
+        ``up`` towards its front and raised 15 degrees. ``front`` / ``side`` /
         ``back``: from that side, turned and raised the same way; ``top``: from above. A vector:
         the direction from the scene to the camera.
 
@@ -140,7 +142,7 @@ def view_axes(frames, view="auto") -> tuple[np.ndarray, np.ndarray]:
     up : (3,) float64
         ``+y`` or ``+z``: the normal of the plane the centroid travels in, when it spans one (a
         character walking a circle); else the axis the centroid does not travel along, when it
-        travels along ``y`` or ``z``; else ``+z`` when the reference pose is 1.6 times longer
+        travels along ``y`` or ``z``; else ``+z`` when the reference pose is 2.4 times longer
         along ``z`` than across (a standing figure) or thinnest along ``y`` (ties included), else
         ``+y``.
     view_dir : (3,) float64
@@ -175,8 +177,11 @@ def view_axes(frames, view="auto") -> tuple[np.ndarray, np.ndarray]:
     side = np.cross(up, front)
     if view == "top":
         return up, up
-    if view == "auto":
-        base = thin * (np.sign(thin @ front) or 1.0) if abs(thin @ front) > 0.7 else thin
+    if view == "auto" and known:  # thinner front to back (a person) than across (a horse): from the front
+        across = side * (np.sign(side @ thin) or 1.0)
+        base = front if np.ptp(X[0] @ front) <= np.ptp(X[0] @ side) * (1 + 1e-6) else across  # ties: front
+    elif view == "auto":
+        base = thin
     else:
         base = {"front": front, "back": -front, "side": thin if abs(thin @ side) > 0.7 else side}[view]
     turn = np.cross(up, base)

@@ -29,6 +29,9 @@ PALETTE = np.array(
     dtype=np.float64,
 )
 
+#: Two parts this many part-adjacency hops apart (or more) count as far apart on the figure.
+_FAR_HOPS = 4
+
 #: Neighbouring parts' colours are at least this far apart in RGB (0..255) whenever the palette
 #: allows it (every pair of :data:`PALETTE` is 100 or more apart).
 MIN_NEIGHBOUR_RGB = 80.0
@@ -101,9 +104,10 @@ def part_colors(labels, pairs) -> np.ndarray:
     Greedy graph colouring, largest degree first (Welsh-Powell order). While ``K <= len(PALETTE)``
     every part gets its own colour from the first ``K``. Beyond that a part takes, among the
     colours no neighbour uses (and at least :data:`MIN_NEIGHBOUR_RGB` from its neighbours'), the
-    one whose other parts are the most part-adjacency hops away, so a repeated colour is far
-    apart on the figure (head and rump, not head and neck); ties go to the colour farthest in
-    CIE Lab from the neighbours' colours, then to palette order. When a part's neighbours use
+    one whose other parts are the most part-adjacency hops away (up to 4: farther counts the
+    same), so a repeated colour is far apart on the figure (head and rump, not head and neck);
+    ties go to the least used colour, then to the one farthest in CIE Lab from the neighbours'
+    colours, then to palette order. When a part's neighbours use
     every colour, darker / paler shades are added. Deterministic.
     """
     labels = np.asarray(labels)
@@ -154,13 +158,15 @@ def _candidates(palette, taken, K: int) -> np.ndarray:
 def _best_colour(palette, cand, taken, hops_row, choice) -> int:
     """The candidate whose users are the most hops away, then farthest in Lab from ``taken``."""
     users = choice[None, :] == cand[:, None]  # (c, K)
-    spread = np.where(users, hops_row[None, :], np.inf).min(axis=1)
+    # Beyond _FAR_HOPS parts apart a repeat reads as another part: then the least used colour.
+    spread = np.minimum(np.where(users, hops_row[None, :], np.inf).min(axis=1), _FAR_HOPS)
+    count = users.sum(axis=1)
     if len(taken):
         lab = _srgb_to_lab(palette)
         dist = np.linalg.norm(lab[cand, None, :] - lab[None, taken, :], axis=2).min(axis=1)
     else:
         dist = np.zeros(len(cand))
-    return int(cand[np.lexsort((cand, -np.round(dist, 6), -spread))[0]])
+    return int(cand[np.lexsort((cand, -np.round(dist, 6), count, -spread))[0]])
 
 
 def heat_scale(values, lo_percentile: float = 5.0, hi_percentile: float = 99.0, decades: float = 3.0):
