@@ -20,18 +20,24 @@ SIZE, MARGIN = 18, 10
 
 
 def text_masks(lines, size: int = SIZE):
-    """``(ink, halo)`` boolean masks ``(h, w)`` of ``lines`` (one per line), halo around the ink."""
+    """``(ink, halo)`` boolean masks ``(h, w)`` of ``lines`` (one per line), halo around the ink.
+
+    A tab starts a second column, aligned across the lines.
+    """
     from PIL import Image, ImageDraw
 
     f = font(size)
     step = int(round(size * 1.35))
-    w = max(int(np.ceil(f.getlength(line))) for line in lines) + 6
+    cells = [line.split("\t", 1) for line in lines]
+    tab = max((f.getlength(c[0]) for c in cells if len(c) > 1), default=0.0) + size
+    w = int(max(f.getlength(c[0]) if len(c) == 1 else tab + f.getlength(c[1]) for c in cells)) + 8
     h = step * len(lines) + 6
     ink, halo = Image.new("L", (w, h)), Image.new("L", (w, h))
     di, dh = ImageDraw.Draw(ink), ImageDraw.Draw(halo)
-    for i, line in enumerate(lines):
-        dh.text((3, 3 + i * step), line, font=f, fill=255, stroke_width=2, stroke_fill=255)
-        di.text((3, 3 + i * step), line, font=f, fill=255)
+    for i, cell in enumerate(cells):
+        for x, text in zip((3, 3 + tab), cell):
+            dh.text((x, 3 + i * step), text, font=f, fill=255, stroke_width=2, stroke_fill=255)
+            di.text((x, 3 + i * step), text, font=f, fill=255)
     ink_mask = np.asarray(ink) >= 90
     return ink_mask, (np.asarray(halo) >= 60) & ~ink_mask
 

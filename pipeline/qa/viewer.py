@@ -365,7 +365,8 @@ class AnimationViewer:
         o3d = self._o3d
         params = self.vis.get_view_control().convert_to_pinhole_camera_parameters()
         self._overlay_pose = np.asarray(params.extrinsic).copy()
-        lines = [self.status() + "    ? keys"] + (KEY_HELP.splitlines() if self.show_help else [])
+        keys = ["keys:"] + [f"  {names}\t{what}" for _, names, _, what in KEYS]
+        lines = [self.status() + "    ? keys"] + (keys if self.show_help else [])
         depth = 2.0 * _NEAR * float(np.linalg.norm(self._hi - self._lo))
         V, T, C = overlay_geometry(lines, params.intrinsic.intrinsic_matrix, params.extrinsic, depth)
         ov = self._overlay
