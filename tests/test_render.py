@@ -17,7 +17,8 @@ from pipeline.qa.palette import HEAT_STOPS, PALETTE, _srgb_to_lab, heat_colors, 
 from pipeline.qa.camera import Camera, frame_camera, tile_cameras, view_axes
 from pipeline.qa.heat import face_heat, face_max
 from pipeline.qa.image_io import read_png, write_png
-from pipeline.qa.raster import rasterize, render_frame
+from pipeline.qa.backends import render_frame
+from pipeline.qa.raster import rasterize
 from pipeline.qa.charts import bar_chart
 from pipeline.qa.render import HEADER, HEAT_BACKGROUND, render_sheet, sample_frames
 

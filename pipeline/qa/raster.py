@@ -4,12 +4,9 @@ Faces are flat-coloured and the shading (a two-sided headlight, :func:`flat_shad
 face's colour, so every pixel is exactly a shaded face colour or the background, which is what
 the tests count.
 
-Two renderers draw the same picture (``backend=``):
-
-* ``"numpy"`` (default): :func:`rasterize`, a vectorised z-buffer in numpy. About 20-60 ms per
-  320 x 240 tile of the 16.8k-face horse, deterministic, no graphics stack at all.
-* ``"open3d"``: Open3D's ``OffscreenRenderer`` (:class:`pipeline.qa.offscreen.OffscreenCanvas`);
-  use it on a machine with a GPU (see that module for why it is not the default).
+:func:`rasterize` is a vectorised z-buffer in numpy: about 20-60 ms per 320 x 240 tile of the
+16.8k-face horse, deterministic, no graphics stack at all. :mod:`pipeline.qa.backends` chooses
+between it and Open3D's ``OffscreenRenderer`` (:mod:`pipeline.qa.offscreen`).
 """
 
 from __future__ import annotations
@@ -20,7 +17,7 @@ import numpy as np
 
 from nearrigid.validate import InputError, as_faces, as_frames
 
-from .camera import Camera, frame_camera
+from .camera import Camera
 
 #: Sheet background (RGB in [0, 1]). Shaded faces never reach it (see ``_SHADE``).
 BACKGROUND = (1.0, 1.0, 1.0)
@@ -62,7 +59,7 @@ def check_size(size) -> tuple[int, int]:
 _RASTER_CHUNK = 2_000_000
 
 
-def _project(V, camera: Camera, w: int, h: int):
+def project(V, camera: Camera, w: int, h: int):
     """Pixel coordinates ``(n, 2)`` (x right, y down, pixel centres at +0.5) and depth towards the camera."""
     right = np.cross(camera.up, camera.forward)
     P = np.asarray(V, dtype=np.float64) - camera.center
@@ -120,7 +117,7 @@ def face_buffer(V, faces, camera: Camera, size=(320, 240)) -> FaceBuffer:
     """
     w, h = check_size(size)
     F = np.asarray(faces, dtype=np.int64)
-    xy, z = _project(V, camera, w, h)
+    xy, z = project(V, camera, w, h)
     tri = xy[F]  # (m, 3, 2)
     lo = np.maximum(np.ceil(tri.min(axis=1) - 0.5).astype(np.int64), 0)
     hi = np.minimum(np.floor(tri.max(axis=1) - 0.5).astype(np.int64), [w - 1, h - 1])
@@ -209,57 +206,3 @@ def _draw_lines(img, depth, xy, z, lines, w, h, camera: Camera) -> None:
     pix = py[ok] * w + px[ok]
     vis = zs[ok] >= depth[pix] - tol
     img[pix[vis]] = color
-
-
-#: Renderers :func:`render_frame` and :func:`render_sheet` accept.
-BACKENDS = ("numpy", "open3d")
-
-
-def renderer(backend: str, size):
-    """A function ``(V, F, colors, camera, lines) -> (H, W, 3) uint8`` for ``backend``."""
-    if backend == "numpy":
-        return lambda V, F, colors, camera, lines=None: rasterize(V, F, colors, camera, size, lines=lines)
-    if backend == "open3d":
-        from .offscreen import OffscreenCanvas
-
-        return OffscreenCanvas(size).render
-    raise InputError(f"backend: expected one of {BACKENDS}, got {backend!r}")
-
-
-def render_frame(V, faces, face_colors, camera: Camera | None = None, size=(320, 240), lines=None, shade=True,
-                 backend: str = "numpy") -> np.ndarray:
-    """Render one pose with per-face colours.
-
-    Parameters
-    ----------
-    V : (n, 3) float64
-        Vertex positions of the pose.
-    faces : (m, 3) int64
-    face_colors : (m, 3) float64 in [0, 1]
-    camera : Camera, optional
-        Default: :func:`frame_camera` of this pose alone.
-    size : (int, int)
-        Width, height in pixels.
-    lines : (B, 2) int64, optional
-        Vertex pairs drawn as dark lines (e.g. :func:`boundary_edges`).
-    shade : bool
-        Scale colours by the headlight (see :func:`flat_shade`); False renders them as given.
-    backend : {"numpy", "open3d"}
-        :func:`rasterize` (default) or Open3D's ``OffscreenRenderer`` (:class:`OffscreenCanvas`).
-        Both give the same flat colours; see the module notes for why numpy is the default.
-
-    Returns
-    -------
-    image : (H, W, 3) uint8
-    """
-    X = as_frames(np.asarray(V)[None], name="V", min_frames=1)[0]
-    F = as_faces(faces, len(X))
-    colors = np.asarray(face_colors, dtype=np.float64)
-    if colors.shape != (len(F), 3):
-        raise InputError(f"face_colors: expected shape ({len(F)}, 3), got {colors.shape}")
-    w, h = check_size(size)
-    if camera is None:
-        camera = frame_camera(X[None], aspect=w / h)
-    if shade:
-        colors = flat_shade(X, F, colors, camera.forward)
-    return renderer(backend, (w, h))(X, F, colors, camera, lines=lines)

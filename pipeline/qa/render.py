@@ -30,7 +30,8 @@ from .heat import face_heat as _face_heat
 from .image_io import check_png_path, write_png
 from .legend import colour_bar, legend, notes
 from .palette import heat_map, heat_scale, part_colors
-from .raster import _project, check_size, face_buffer, flat_shade, renderer
+from .backends import renderer
+from .raster import check_size, face_buffer, flat_shade, project
 from .text import Text, draw_texts
 
 log = logging.getLogger(__name__)
@@ -111,7 +112,7 @@ def _numbers(positions, K: int, size: int) -> list:
 
 def _skeleton_shapes(skeleton, camera, w: int, h: int) -> list:
     """Pillow shapes of bones (parent to child) and joints, projected by ``camera``."""
-    xy, _ = _project(skeleton.joints, camera, w, h)
+    xy, _ = project(skeleton.joints, camera, w, h)
     shapes = []
     for k, p in enumerate(np.asarray(skeleton.parents).tolist()):  # joints (tens)
         if p >= 0:
