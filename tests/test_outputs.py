@@ -14,7 +14,7 @@ import nearrigid
 from pipeline.animation import Animation
 from pipeline.errors import InputError
 from pipeline.io.outputs import REQUIRED_FILES, OutputDirError, check_outdir, load_results, write_results
-from pipeline.qa.palette import part_colors
+from pipeline.colors import part_colors
 from pipeline.progress import stage_progress
 from pipeline.io.readers import read_mesh
 from pipeline.report import build_report, summary_text

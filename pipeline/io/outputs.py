@@ -176,8 +176,8 @@ def _unflat(flat: np.ndarray, offsets: np.ndarray) -> tuple:
 
 
 def result_colors(labels, pairs) -> np.ndarray:
-    """``(K, 3)`` float part colours in ``[0, 1]`` (:func:`pipeline.qa.palette.part_colors`)."""
-    from ..qa.palette import part_colors
+    """``(K, 3)`` float part colours in ``[0, 1]`` (:func:`pipeline.colors.part_colors`)."""
+    from ..colors import part_colors
 
     return part_colors(labels, pairs)
 
