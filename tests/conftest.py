@@ -10,11 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-# The benchmarks and the tests look for the shared animations the same way.
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-from benchlib import default_data  # noqa: E402
-
-SHARED_DATA = default_data()
+from helpers import SHARED_DATA, random_rotation, read_plain_obj  # noqa: F401 (the fixtures' helpers)
 
 
 #: Under mutation testing (scripts/mutation), what a mutant of one of the paper's modules runs
@@ -66,29 +62,6 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: durations.get(item.nodeid, 0.0))
 
 
-def random_rotation(rng) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def read_plain_obj(path: Path):
-    """Vertices and 0-based faces of a plain triangle OBJ (``v x y z`` / ``f i j k`` lines only).
-
-    Deliberately independent of ``pipeline.io.readers``: tests of other modules should not fail
-    because of a reader bug, and the reader's own tests compare against a line-by-line parse.
-    """
-    lines = Path(path).read_text().splitlines()
-    V = np.array(" ".join(line[2:] for line in lines if line.startswith("v ")).split(), dtype=np.float64)
-    F = np.array(" ".join(line[2:] for line in lines if line.startswith("f ")).split(), dtype=np.int64)
-    return V.reshape(-1, 3), F.reshape(-1, 3) - 1
 
 
 @pytest.fixture(scope="session")

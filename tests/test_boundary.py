@@ -8,6 +8,7 @@ import pytest
 from nearrigid import dual_graph, segment
 from nearrigid.paper.segment import SegmentParams
 from nearrigid.testing.synthetic import articulated_animation
+from helpers import grid
 
 
 def _placement(anim, labels):
@@ -143,9 +144,8 @@ def _joint_strip():
     """A 30 x 4 strip of unit quads (two triangles each) labelled 0 left of x = 12, 1 right of it,
     with cheap dual edges (capacity 0.01, else 1) across the line x = 15: the minimum cut of a
     band 5 wide moves the boundary onto x = 15."""
-    from test_features import _grid
 
-    V, F, cx, cy = _grid(30, 4)
+    V, F, cx, cy = grid(30, 4)
     g = dual_graph(V, F)
     labels = np.where(cx < 12, 0, 1).astype(np.int64)
     x = V[g.edge_vertices, 0]
@@ -250,12 +250,11 @@ def test_a_pair_an_earlier_cut_took_away_does_not_stop_the_others(gone):
     - "every face of the pair near it": 0 is cells (2, 1) and (3, 1), its one fixed face the
       lower triangle of (2, 1) with cheap edges all round, 2 the lower triangle of (1, 1): 0
       keeps only its fixed face, which does not touch 2, and 2 has no edge of its own."""
-    from test_features import _grid
 
     from nearrigid import smooth_boundaries
 
-    VA, FA, cx, cy = _grid(8, 3)
-    VB, FB, bx, by = _grid(6, 2)
+    VA, FA, cx, cy = grid(8, 3)
+    VB, FB, bx, by = grid(6, 2)
     labels_b = np.where((bx < 3) | ((bx == 3) & (by == 0)), 3, 4)
     V = np.vstack([VA, VB + [0.0, 100.0, 0.0]])
     F = np.vstack([FA, FB + len(VA)])

@@ -11,6 +11,7 @@ from nearrigid import adjusted_rand_index, dual_graph
 from nearrigid.paper.clustering import _Landmarks, cluster_faces, merge_islands, merge_small_parts
 from nearrigid.paper.dual_graph import combined_weights, deformation_distance
 from nearrigid.testing.synthetic import articulated_animation
+from helpers import grid
 
 
 @pytest.fixture(scope="module")
@@ -231,9 +232,8 @@ def test_the_first_eq7_pass_is_the_nearest_feature_assignment(bar, monkeypatch):
     """Sec. 3.3 starts from F_i = P_i: the first pass's average is over a partition's features,
     never below the distance to the nearest of them, so the first pass gives every face the
     partition of its nearest feature face."""
-    import importlib
-
-    clustering = importlib.import_module("nearrigid.paper.clustering")
+    
+    from nearrigid.paper import clustering
     anim, g, W = bar
     x = g.centroids[:, 0]
     rng = np.random.default_rng(4)
@@ -332,9 +332,8 @@ def test_a_stray_piece_joins_the_neighbour_with_the_longest_shared_boundary():
 def test_of_two_pieces_holding_kept_faces_the_larger_by_area_stays():
     """A label in two pieces, each with a kept (feature) face: neither is a stray by the features,
     so the label keeps the larger piece by area, as without kept faces."""
-    from test_features import _grid
 
-    V, F, cx, cy = _grid(30, 4)
+    V, F, cx, cy = grid(30, 4)
     g = dual_graph(V, F)
     labels = np.where((cx < 5) | (cx >= 20), 0, 1).astype(np.int64)  # label 0: 5 columns left, 10 right
     keep = [int(np.flatnonzero(cx == 2)[0]), int(np.flatnonzero(cx == 25)[0])]
@@ -404,9 +403,8 @@ def test_splits_over_several_rounds_count_every_new_part(features, feature_part,
     and again after the re-run of Eq. 7 ("rounds" split rounds). Each split adds one partition
     per extra piece, so there are K0 + splits parts, each one connected patch holding features of
     a single initial partition."""
-    from test_features import _grid
 
-    V, F, _, _ = _grid(12, 12)
+    V, F, _, _ = grid(12, 12)
     g = dual_graph(V, F)
     labels, info = cluster_faces(g, g.matrix(g.geod), features, feature_part, n_landmarks=None)
     assert len(info["iterations"]) == rounds + 1
@@ -434,9 +432,8 @@ def test_a_partition_keeps_the_piece_holding_its_features_even_when_another_is_l
     """Scattered features on a 12 x 12 grid where Eq. 7 leaves a partition in pieces, the one
     holding its features not the largest: that piece keeps the label, the others join
     neighbours, so no part is left without features and none holds two partitions' features."""
-    from test_features import _grid
 
-    V, F, _, _ = _grid(12, 12)
+    V, F, _, _ = grid(12, 12)
     g = dual_graph(V, F)
     labels, info = cluster_faces(g, g.matrix(g.geod), features, feature_part, n_landmarks=None)
     _assert_connected_parts_each_with_features_of_one_partition(g, labels, features, feature_part,

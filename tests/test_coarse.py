@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from conftest import SHARED_DATA, read_plain_obj
+from helpers import SHARED_DATA, read_plain_obj
 from nearrigid.validate import InputError
 from nearrigid.paper.gradients import degenerate_faces
 from pipeline.coarse import SimplificationError, simplify_animation

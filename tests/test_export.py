@@ -13,7 +13,7 @@ from pipeline.cli import main
 from pipeline.io.gltf import read_glb
 from pipeline.qa.blender_play import aligned_error, blender_playback, rest_alignment
 from pipeline.io.writers import write_animation
-from test_gltf import validate
+from helpers import validate_glb as validate
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -17,24 +17,14 @@ import scipy.sparse as sp
 from nearrigid.constants import STOP_PATIENCE
 from nearrigid.paper.dual_graph import dual_graph
 from nearrigid.paper.features import extract_features
+from helpers import grid
 
-
-def _grid(nx: int, ny: int):
-    """``nx x ny`` unit quads, two triangles each; returns V, F and the (x, y) cell of each face."""
-    xs, ys = np.meshgrid(np.arange(nx + 1), np.arange(ny + 1), indexing="ij")
-    V = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)]).astype(np.float64)
-    vid = np.arange(V.shape[0]).reshape(nx + 1, ny + 1)
-    cx, cy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    cx, cy = cx.ravel(), cy.ravel()
-    a, b, c, d = vid[cx, cy], vid[cx + 1, cy], vid[cx + 1, cy + 1], vid[cx, cy + 1]
-    F = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
-    return V, F, np.concatenate([cx, cx]), np.concatenate([cy, cy])
 
 
 def _case():
     # Columns 0-9: patch L1; 10: wall; 11-24: pocket field (pockets at odd-offset cells); 25: wall;
     # 26-35: patch L2. Rows 0-13, walls on rows 0 and 13 around the pocket field.
-    V, F, cx, cy = _grid(36, 14)
+    V, F, cx, cy = grid(36, 14)
     left = cx <= 9
     right = cx >= 26
     field = (cx >= 11) & (cx <= 24)
@@ -88,7 +78,7 @@ def test_thickness_is_area_over_boundary_length():
 
     from nearrigid.paper.features import _thickness
 
-    V, F, cx, cy = _grid(8, 8)
+    V, F, cx, cy = grid(8, 8)
     graph = dual_graph(V, F)
     block = np.flatnonzero((cx >= 2) & (cx < 5) & (cy >= 1) & (cy < 4))  # 3 x 3 unit cells
     np.testing.assert_allclose(_thickness(graph, block), 9.0 / 12.0, rtol=1e-12)
@@ -134,7 +124,7 @@ def _region(V, F, comp, p, in_A, usable=None):
 
 
 def test_influence_region_is_the_harmonic_field_above_the_threshold_walled_in_by_A(caplog):
-    V, F, cx, cy = _grid(20, 3)
+    V, F, cx, cy = grid(20, 3)
     in_A = cx == 10  # a deformable wall across the strip
     p = int(np.flatnonzero((cx == 3) & (cy == 1))[0])
     with caplog.at_level("WARNING", logger="nearrigid.paper.features"):
@@ -151,7 +141,7 @@ def test_influence_region_is_the_harmonic_field_above_the_threshold_walled_in_by
 def test_influence_region_with_a_single_deformable_face(a_at_start):
     """One face of A at one end of a long strip, ``p`` at the other: the free faces next to A
     have a field below the threshold and stay out of the region."""
-    V, F, cx, cy = _grid(40, 1)
+    V, F, cx, cy = grid(40, 1)
     a_face = 0 if a_at_start else int(np.flatnonzero(cx == 39)[0])
     p = int(np.flatnonzero(cx == (39 if a_at_start else 0))[-1])
     in_A = np.zeros(len(F), dtype=bool)
@@ -164,7 +154,7 @@ def test_influence_region_with_a_single_deformable_face(a_at_start):
 
 
 def test_influence_region_without_a_deformable_face_is_the_whole_free_component():
-    V, F, cx, cy = _grid(8, 2)
+    V, F, cx, cy = grid(8, 2)
     comp = np.flatnonzero(cx < 5)  # the faces the caller hands over: A elsewhere does not count
     in_A = cx >= 6
     np.testing.assert_array_equal(_region(V, F, comp, int(comp[3]), in_A), comp)
@@ -182,7 +172,7 @@ def _with_sliver(V, F):
 
 def test_influence_region_bounded_only_by_unsolvable_faces_is_everything_free():
     """A's only face is degenerate, outside the solve: nothing holds the field at 0, it is 1."""
-    V, F, cx, cy = _grid(8, 2)
+    V, F, cx, cy = grid(8, 2)
     V, F, usable = _with_sliver(V, F)
     in_A = np.zeros(len(F), dtype=bool)
     in_A[-1] = True
@@ -192,7 +182,7 @@ def test_influence_region_bounded_only_by_unsolvable_faces_is_everything_free():
 
 def test_a_degenerate_feature_face_off_the_solve_is_its_own_region():
     """``p`` itself is degenerate, with vertices of its own: no vertex holds 1, the field is 0."""
-    V, F, cx, cy = _grid(8, 2)
+    V, F, cx, cy = grid(8, 2)
     V, F, usable = _with_sliver(V, F)
     in_A = np.zeros(len(F), dtype=bool)
     in_A[np.flatnonzero(cx[: len(cx)] == 7)] = True
@@ -203,7 +193,7 @@ def test_a_degenerate_feature_face_off_the_solve_is_its_own_region():
 def test_non_finite_harmonic_values_count_as_zero_and_are_reported(monkeypatch, caplog):
     import igl
 
-    V, F, cx, cy = _grid(20, 3)
+    V, F, cx, cy = grid(20, 3)
     in_A = cx == 19
     p = int(np.flatnonzero((cx == 3) & (cy == 1))[0])
     clean = _reference_field(V, F, np.arange(len(F)), p, np.flatnonzero(in_A))
@@ -234,7 +224,7 @@ def _attach_sliver(V, F, at):
 
 
 def test_a_degenerate_face_inside_the_mesh_is_left_out_of_the_solve(caplog):
-    V, F, cx, cy = _grid(20, 3)
+    V, F, cx, cy = grid(20, 3)
     in_A = np.append(cx == 10, False)
     corner = (V[:, 0] == 4) & (V[:, 1] == 1)
     V, F = _attach_sliver(V, F, int(np.flatnonzero(corner)[0]))  # a sliver hanging off the free side
@@ -251,7 +241,7 @@ def test_a_degenerate_face_inside_the_mesh_is_left_out_of_the_solve(caplog):
 
 def test_a_degenerate_feature_face_holds_the_field_at_its_one_solvable_vertex():
     """``p`` a sliver sharing only vertex 0 with the mesh: the field is 1 there, 0 on the wall."""
-    V, F, cx, cy = _grid(20, 3)
+    V, F, cx, cy = grid(20, 3)
     V, F = _attach_sliver(V, F, 0)
     in_A = np.append(cx == 10, False)
     usable = np.ones(len(F), dtype=bool)
@@ -268,7 +258,7 @@ def test_a_degenerate_feature_face_holds_the_field_at_its_one_solvable_vertex():
 def test_a_single_vertex_held_at_zero_keeps_the_faces_around_it_out(first_corner):
     """A's only face is a sliver hanging off a corner of a long strip, ``p`` at the other end:
     one vertex at 0 (the first vertex of the mesh, or the last)."""
-    V, F, cx, cy = _grid(150, 1)
+    V, F, cx, cy = grid(150, 1)
     n_strip = len(F)
     V, F = _attach_sliver(V, F, 0 if first_corner else len(V) - 1)
     in_A = np.zeros(len(F), dtype=bool)
@@ -285,9 +275,9 @@ def test_a_single_vertex_held_at_zero_keeps_the_faces_around_it_out(first_corner
 def test_without_a_solvable_zero_every_free_piece_is_in_the_region():
     """A is one sliver off the solve; the component also holds a second, separate piece: the
     field is 1 on all of it (no solve, which would have no value to anchor that piece to)."""
-    V, F, cx, cy = _grid(8, 2)
+    V, F, cx, cy = grid(8, 2)
     V, F, usable = _with_sliver(V, F)
-    Vb, Fb, _, _ = _grid(3, 1)
+    Vb, Fb, _, _ = grid(3, 1)
     F = np.vstack([F, Fb + len(V)])
     V = np.vstack([V, Vb + [0.0, 50.0, 0.0]])
     usable = np.append(usable, np.ones(len(Fb), dtype=bool))
@@ -325,7 +315,7 @@ def _features(V, F, graph, A, M, stop_area, W_weight=None, gamma=0.1, **kw):
 
 def _three_strips(V=None):
     """Three rigid 10 x 4 patches side by side, split by deformable walls one cell wide."""
-    V, F, cx, cy = _grid(32, 4)
+    V, F, cx, cy = grid(32, 4)
     A = (cx == 10) | (cx == 21)
     patches = [np.flatnonzero(cx < 10), np.flatnonzero((cx > 10) & (cx < 21)), np.flatnonzero(cx > 21)]
     return V, F, cx, A, patches
@@ -359,7 +349,7 @@ def test_every_mesh_component_gets_a_feature_face_farthest_from_A():
     V, F, cx, A, patches = _three_strips()
     strips = []
     for k in range(2):  # two 4 x 1 strips far away, each far below stop_area
-        Vs, Fs, sx, _ = _grid(4, 1)
+        Vs, Fs, sx, _ = grid(4, 1)
         strips.append((len(F) + np.arange(len(Fs)), sx))
         F = np.vstack([F, Fs + len(V)])
         V = np.vstack([V, Vs + [0.0, 20.0 + 10.0 * k, 0.0]])
@@ -437,7 +427,7 @@ def test_the_search_gives_up_after_stop_patience_small_regions_in_a_row(n_noisy,
 def test_deformable_faces_are_those_of_dual_edges_strictly_over_epsilon():
     from nearrigid.paper.features import deformable_faces
 
-    V, F, cx, cy = _grid(4, 1)
+    V, F, cx, cy = grid(4, 1)
     graph = dual_graph(V, F)
     D = np.zeros(graph.n_edges)
     D[0], D[1] = 3.0, 2.0  # at D_scale 0.5: 6 over epsilon 4, then 4: not over it
@@ -457,7 +447,7 @@ def test_large_free_faces_measure_each_patch_by_area():
 def test_free_patch_is_the_patch_of_p_and_its_blocked_ring():
     from nearrigid.paper.features import _free_components, _free_patch
 
-    V, F, cx, cy = _grid(12, 3)
+    V, F, cx, cy = grid(12, 3)
     graph = dual_graph(V, F)
     adjacency = graph.matrix(1.0)
     blocked = (cx == 4) | (cx == 8)
@@ -477,7 +467,7 @@ def test_free_patch_is_the_patch_of_p_and_its_blocked_ring():
 def test_the_first_region_is_the_harmonic_region_of_the_face_farthest_from_A():
     """A long strip deformable at one end: the first feature is the far end's face and its region
     the faces where the harmonic field (1 there, 0 on A) exceeds the threshold, short of A."""
-    V, F, cx, cy = _grid(150, 1)
+    V, F, cx, cy = grid(150, 1)
     A = cx >= 148
     graph = dual_graph(V, F)
     M = _motion(len(F), [])
@@ -494,7 +484,7 @@ def test_by_default_a_second_pass_finds_a_part_that_deforms_everywhere_but_no_jo
     """A rigid patch whose every dual edge is deformable (all in A, like a lion's tail) gets a
     feature only from the second pass, which runs unless ``extend_into_A=False``; the wide
     deformable wall beside it, as large as stop_area but thin (a joint band), gets none."""
-    V, F, cx, cy = _grid(33, 12)
+    V, F, cx, cy = grid(33, 12)
     patches = [np.flatnonzero(cx < 10), np.flatnonzero((cx > 10) & (cx < 21)), np.flatnonzero(cx > 22)]
     wall = (cx == 21) | (cx == 22)
     A = (cx == 10) | wall | (cx > 22)
@@ -519,7 +509,7 @@ def test_a_region_keeps_the_faces_turning_with_the_mean_of_the_core_around_p_not
     ``p``, and ``p`` itself always."""
     from nearrigid.paper.features import _moving_with
 
-    V, F, cx, cy = _grid(12, 1)  # triangle k and 12 + k make cell k
+    V, F, cx, cy = grid(12, 1)  # triangle k and 12 + k make cell k
     graph = dual_graph(V, F)
     p = 3  # cell 3's first triangle; its twin is 0.47 away, cell 4's triangles 0.75 and 1.0
     degrees = np.where(cx >= 4, 60.0, 0.0)
@@ -538,7 +528,7 @@ def test_a_component_a_does_not_reach_gets_its_lowest_numbered_face_in_any_face_
     """Every face of a component without A is equally far from A: the tie goes to its lowest
     face number, however the components' faces are interleaved in the face list."""
     V, F, cx, A, patches = _three_strips()
-    Vs, Fs, _, _ = _grid(4, 1)  # far below stop_area: no region of its own in the search
+    Vs, Fs, _, _ = grid(4, 1)  # far below stop_area: no region of its own in the search
     F = np.vstack([F, Fs + len(V)])
     V = np.vstack([V, Vs + [0.0, 20.0, 0.0]])
     A = np.concatenate([A, np.zeros(len(Fs), dtype=bool)])
@@ -600,7 +590,7 @@ def test_a_face_whose_harmonic_value_equals_the_threshold_is_left_out(monkeypatc
 
     c = np.nextafter(HARMONIC_KEEP, 1.0) if up else HARMONIC_KEEP
     assert (np.array([[c, c, c]]).mean(axis=1)[0] > HARMONIC_KEEP) == up
-    V, F, cx, cy = _grid(20, 3)
+    V, F, cx, cy = grid(20, 3)
     in_A = cx == 19
     p = int(np.flatnonzero((cx == 3) & (cy == 1))[0])
 
@@ -622,7 +612,7 @@ def test_a_region_exactly_stop_area_and_exactly_band_thick_is_a_part():
     boundary of length 8: thickness 2. One ulp more of stop_area and it is both."""
     from nearrigid.constants import BAND_THICKNESS
 
-    V, F, cx, cy = _grid(32, 4)
+    V, F, cx, cy = grid(32, 4)
     wall = (cx >= 14) & (cx < 18)
     graph = dual_graph(V, F)
     M = _motion(len(F), [])

@@ -16,28 +16,10 @@ from nearrigid.rig.skeleton import Skeleton, part_skeleton
 from nearrigid.rig.skinning import Skin, rigid_skin, skinning_error, smooth_skin
 from pipeline.errors import InputError
 from pipeline.io.gltf import read_glb, skin_motions, write_glb
-from test_skinning import piecewise_rigid
+from helpers import piecewise_rigid, validate_glb as validate
 
 ROOT = Path(__file__).resolve().parents[1]
 
-VALIDATE_JS = """
-const fs = require("fs");
-const validator = require("gltf-validator");
-const data = new Uint8Array(fs.readFileSync(process.argv[process.argv.length - 1]));
-validator.validateBytes(data, {maxIssues: 100}).then(
-    (report) => console.log(JSON.stringify(report.issues)),
-    (error) => { console.error(String(error)); process.exit(3); });
-"""
-
-
-def validate(path: Path) -> dict:
-    """The Khronos validator's ``issues`` for ``path`` (installed by scripts/_client_tools.sh)."""
-    tools = Path(os.environ.get("NEARRIGID_NODE_TOOLS", ROOT / ".venv" / "node_tools"))
-    assert (tools / "node_modules" / "gltf-validator").is_dir(), f"gltf-validator missing under {tools}: run scripts/_client_tools.sh"
-    proc = subprocess.run(["node", "-e", VALIDATE_JS, str(path)], capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "NODE_PATH": str(tools / "node_modules")})
-    assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)
 
 
 def export_arrays(X, F, labels, vp, skin: str, path: Path, fps: float = 30.0):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from conftest import random_rotation
+from helpers import random_rotation
 from nearrigid import InputError, deformation_gradients, degenerate_faces, reference_frames_inverse
 
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import SHARED_DATA
+from helpers import SHARED_DATA
 from pipeline.animation import Animation
 from pipeline.info import format_mesh_info, mesh_info
 from pipeline.io.readers import read_animation

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import nearrigid
-from conftest import SHARED_DATA
+from helpers import SHARED_DATA
 from nearrigid.refinement.merge_errors import merge_errors
 from pipeline.animation import Animation
 from pipeline.cli import main

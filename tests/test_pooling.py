@@ -2,19 +2,8 @@ import numpy as np
 
 import nearrigid
 from nearrigid import deformation_distance, deformation_gradients, dual_graph, pool_deformation
+from helpers import subdivide
 
-
-def _subdivide(V, F):
-    """1-to-4 midpoint subdivision; returns the new mesh and each child's parent face."""
-    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    uniq, inv = np.unique(edges, axis=0, return_inverse=True)
-    mid = V.shape[-2] + inv.reshape(3, -1).T  # (m, 3): midpoints of edges 01, 12, 20
-    V2 = np.concatenate([V, 0.5 * (V[..., uniq[:, 0], :] + V[..., uniq[:, 1], :])], axis=-2)
-    a, b, c = F.T
-    ab, bc, ca = mid.T
-    F2 = np.concatenate([np.stack(x, 1) for x in ([a, ab, ca], [ab, b, bc], [ca, bc, c], [ab, bc, ca])])
-    parent = np.tile(np.arange(len(F)), 4)
-    return V2, F2, parent
 
 
 def test_identity_pooling_reproduces_the_fine_quantities(chain):
@@ -28,7 +17,7 @@ def test_identity_pooling_reproduces_the_fine_quantities(chain):
 
 def test_pooling_onto_parents_of_a_subdivision(two_bone):
     X, F = two_bone.frames, two_bone.faces
-    X2, F2, parent = _subdivide(X, F)
+    X2, F2, parent = subdivide(X, F)
     coarse = dual_graph(X[0], F)
     pooled = pool_deformation(X2, F2, coarse, parent)
     # Children of a parent are mapped by the parent's affine map: their mean is the parent's.
@@ -63,7 +52,7 @@ def test_segment_accepts_pooled_inputs_and_checks_their_shapes(two_bone):
 def test_coarse_face_without_original_faces_takes_its_nearest_faces_gradients(two_bone):
     """No coarse face pools a zero gradient: an empty one copies the original face nearest to it."""
     X, F = two_bone.frames, two_bone.faces
-    X2, F2, parent = _subdivide(X, F)
+    X2, F2, parent = subdivide(X, F)
     coarse = dual_graph(X[0], F)
     empty = int(np.argmax(coarse.face_area))
     # Hand the empty face's children to a neighbour, as a nearest-face query can.

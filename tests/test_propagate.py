@@ -7,7 +7,7 @@ import igl
 import numpy as np
 import pytest
 
-from conftest import SHARED_DATA, read_plain_obj
+from helpers import SHARED_DATA, read_plain_obj, subdivide
 from nearrigid.validate import InputError
 from pipeline.coarse import simplify_animation
 from pipeline.propagate import nearest_faces, propagate_labels
@@ -17,20 +17,6 @@ DATA = SHARED_DATA
 
 _read_obj = read_plain_obj
 
-
-def _subdivide(V, F):
-    """Split every triangle into four at its edge midpoints; children of face i are 4i..4i+3."""
-    m = len(F)
-    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    keys, inverse = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True)
-    mid = len(V) + inverse.reshape(3, m).T  # mid[i, k]: midpoint of edge k of face i
-    Vs = np.vstack([V, 0.5 * (V[keys[:, 0]] + V[keys[:, 1]])])
-    a, b, c = F.T
-    ab, bc, ca = mid.T
-    children = np.stack(
-        [np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1), np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)], axis=1
-    )
-    return Vs, children.reshape(-1, 3), np.repeat(np.arange(m), 4)
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +38,7 @@ def test_subdivided_children_map_to_their_parent(horse, offset):
     """Far from the origin too: the float32 conversion inside Open3D happens after centring."""
     _, _, Vc, Fc = horse
     Vc = Vc + offset
-    Vs, Fs, parent = _subdivide(Vc, Fc)
+    Vs, Fs, parent = subdivide(Vc, Fc)
     assert len(Fs) == 4 * len(Fc)
     np.testing.assert_array_equal(nearest_faces(Vs, Fs, Vc, Fc), parent)
 
@@ -60,7 +46,7 @@ def test_subdivided_children_map_to_their_parent(horse, offset):
 def test_subdivide_helper_preserves_the_surface():
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
     F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-    Vs, Fs, parent = _subdivide(V, F)
+    Vs, Fs, parent = subdivide(V, F)
     assert Vs.shape == (10, 3) and Fs.shape == (16, 3)
     area = lambda V, F: 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
     np.testing.assert_allclose(np.bincount(parent, weights=area(Vs, Fs)), area(V, F), rtol=1e-12)
@@ -71,7 +57,7 @@ def test_subdivide_helper_preserves_the_surface():
 
 def test_labels_follow_the_parent(horse):
     _, _, Vc, Fc = horse
-    Vs, Fs, parent = _subdivide(Vc, Fc)
+    Vs, Fs, parent = subdivide(Vc, Fc)
     rng = np.random.default_rng(0)
     coarse_labels = rng.integers(0, 12, len(Fc)) * 3 + 5  # values kept as given, not renumbered
     fine = propagate_labels(Vs, Fs, Vc, Fc, coarse_labels)

@@ -1,13 +1,12 @@
 """The rigidity error of coarse labels on the fine mesh (nearrigid.propagated_error), and --parts on lion-poses."""
 
-import importlib
 
 import numpy as np
 import pytest
 
 import nearrigid
+from nearrigid.refinement import propagated_error as pe_module
 
-pe_module = importlib.import_module("nearrigid.refinement.propagated_error")  # the package's name is the function
 
 
 @pytest.fixture(scope="module")

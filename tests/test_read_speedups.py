@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import SHARED_DATA
+from helpers import SHARED_DATA
 import nearrigid
 import pipeline.io.mesh_formats as mesh_formats
 import pipeline.io.parallel_read as parallel_read

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import SHARED_DATA
+from helpers import SHARED_DATA
 import nearrigid
 from pipeline.animation import Animation
 from pipeline.errors import InputError

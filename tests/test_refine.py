@@ -1,6 +1,5 @@
 """The global rigid-fit refinement (nearrigid.refine) and the part count (nearrigid.split_merge)."""
 
-import importlib
 
 import numpy as np
 import pytest
@@ -9,6 +8,8 @@ import nearrigid
 from nearrigid.refinement.refine import RigidEnergy, refine
 from nearrigid.rigidity import fit_weighted_rigid_motions
 from nearrigid.refinement.split_merge import UnreachablePartCount, split_merge
+from helpers import grid, grid_paired, grown, random_rotation, subdivide, turning
+from nearrigid.refinement import refine as refine_module
 
 
 @pytest.fixture(scope="module")
@@ -34,16 +35,6 @@ def _misplaced(anim, shift):
     return (c[:, 0] > shift).astype(np.int64)
 
 
-def _grown(graph, labels, rings):
-    """Every boundary pushed ``rings`` faces into the lower-numbered part (a connected, wrong start)."""
-    L = np.asarray(labels).copy()
-    p, q = graph.pairs[:, 0], graph.pairs[:, 1]
-    for _ in range(rings):
-        lp, lq = L[p].copy(), L[q].copy()
-        L[p[lq > lp]] = lq[lq > lp]
-        L[q[lp > lq]] = lp[lp > lq]
-    return L
-
 
 def test_expanded_square_equals_direct_residuals(quadruped):
     X, F = quadruped.frames, quadruped.faces
@@ -66,9 +57,7 @@ def test_expanded_square_equals_direct_residuals(quadruped):
 def test_vertex_residuals_in_frame_blocks_equal_the_direct_sum(quadruped, monkeypatch, block):
     """Frames are taken in blocks when the rows would be large: 12 frames in blocks of 1 and of
     5 (5 + 5 + 2) give every vertex's residual, each frame counted once."""
-    import importlib
-
-    refine_module = importlib.import_module("nearrigid.refinement.refine")  # the package re-exports refine()
+    
 
     X, F = quadruped.frames, quadruped.faces
     g = nearrigid.dual_graph(X[0], F)
@@ -131,7 +120,7 @@ def test_energy_never_rises_and_parts_stay_connected(quadruped):
     g = nearrigid.dual_graph(X[0], F)
     truth = quadruped.face_parts
     # Start from the truth with a band of faces around every joint handed to a neighbour.
-    start = _grown(g, truth, 4)
+    start = grown(g, truth, 4)
     assert nearrigid.adjusted_rand_index(start, truth) < 0.9
     D = nearrigid.deformation_distance(X, F, g)
     r = refine(X, F, start, graph=g, D=D)
@@ -157,27 +146,13 @@ def test_misplaced_boundary_moves_to_the_joint(bend):
     assert err <= 1.05 * nearrigid.rigidity_error(X, F, bend.face_parts).overall + 1e-6  # the known parts: exactly rigid
 
 
-def _subdivide(frames, faces):
-    """Midpoint subdivision, faces ``4i..4i+3`` from face ``i``, every frame moving the same surface."""
-    F = np.asarray(faces)
-    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    uniq, inv = np.unique(e, axis=0, return_inverse=True)
-    n = frames.shape[1]
-    mid = n + inv.reshape(-1, 3)  # midpoints of edges (0,1), (1,2), (2,0)
-    X = np.concatenate([frames, 0.5 * (frames[:, uniq[:, 0]] + frames[:, uniq[:, 1]])], axis=1)
-    a, b, c = F[:, 0], F[:, 1], F[:, 2]
-    m01, m12, m20 = mid[:, 0], mid[:, 1], mid[:, 2]
-    sub = np.stack([np.stack([a, m01, m20], 1), np.stack([m01, b, m12], 1), np.stack([m20, m12, c], 1),
-                    np.stack([m01, m12, m20], 1)], axis=1).reshape(-1, 3)
-    return X, sub
-
 
 def test_optimum_stays_put_under_midpoint_subdivision(bend):
     X, F = bend.frames, bend.faces
     start = _misplaced(bend, 0.35)
     g = nearrigid.dual_graph(X[0], F)
     coarse = refine(X, F, start, graph=g)
-    Xs, Fs = _subdivide(X, F)
+    Xs, Fs, _ = subdivide(X, F)
     parent = np.repeat(np.arange(len(F)), 4)
     gs = nearrigid.dual_graph(Xs[0], Fs)
     fine = refine(Xs, Fs, start[parent], graph=gs)
@@ -256,20 +231,11 @@ def test_segment_api_counts_and_methods(bend):
         nearrigid.segment(X, F, parts=2, max_error=1.0)
 
 
-def _grid(nx, ny):
-    """A flat ``nx`` x ``ny`` grid of unit squares, two triangles each (faces ``2 c``, ``2 c + 1`` of cell ``c``)."""
-    x, y = np.meshgrid(np.arange(nx + 1.0), np.arange(ny + 1.0), indexing="ij")
-    V = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
-    v = (np.arange(nx)[:, None] * (ny + 1) + np.arange(ny)[None, :]).ravel()
-    F = np.stack([np.stack([v, v + ny + 1, v + ny + 2], axis=1), np.stack([v, v + ny + 2, v + 1], axis=1)], axis=1).reshape(-1, 3)
-    return V, F
-
 
 def test_expansion_is_the_best_move_by_brute_force():
     # The alpha-expansion's min cut must give the lowest energy of all the moves it may make:
     # every subset of the movable nodes switched to alpha (some nodes fixed, some already alpha).
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
-    V, F = _grid(3, 2)
+    V, F = grid_paired(3, 2)
     g = nearrigid.dual_graph(V, F)
     rng = np.random.default_rng(4)
     checked = 0
@@ -301,8 +267,7 @@ def test_a_move_that_cuts_a_part_in_two_is_made_connected(pieces):
     # the cost but leaves both parts in two pieces. The sweeps must not return parts in pieces.
     # With ``pieces`` a third part is already in two pieces (inside part 0, where it is cheapest):
     # the move is then made connected on the whole graph.
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
-    V, F = _grid(10, 4)
+    V, F = grid_paired(10, 4)
     g = nearrigid.dual_graph(V, F)
     c = V[F].mean(axis=1)
     x = c[:, 0]
@@ -334,8 +299,7 @@ def test_a_move_that_cuts_a_part_in_two_is_made_connected(pieces):
 def test_single_faces_that_pay_to_switch_do_switch_one_move_each():
     # One face of part 1 next to part 0 is cheaper in part 0, and one face of part 0 next to part
     # 1 cheaper in part 1: two expansions, one face each.
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
-    V, F = _grid(6, 2)
+    V, F = grid_paired(6, 2)
     g = nearrigid.dual_graph(V, F)
     x = V[F].mean(axis=1)[:, 0]
     labels = (x > 3).astype(np.int64)
@@ -354,8 +318,7 @@ def test_single_faces_that_pay_to_switch_do_switch_one_move_each():
 
 
 def test_candidates_of_a_one_face_part_and_of_an_empty_label():
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
-    V, F = _grid(4, 2)
+    V, F = grid_paired(4, 2)
     g = nearrigid.dual_graph(V, F)
     labels = np.zeros(g.n_faces, dtype=np.int64)
     labels[5] = 2  # label 1 has no face
@@ -405,7 +368,7 @@ def test_a_mesh_without_dual_edges_keeps_its_parts_and_fits_them_exactly():
 def test_face_costs_under_their_own_parts_sum_to_the_data_term(quadruped, monkeypatch, table):
     # sum_f (a_f / A) r_f(L_f) (1000 / d)^2 / 3 is the data term of the fits, on either cost path.
     if not table:
-        monkeypatch.setattr(importlib.import_module("nearrigid.refinement.refine"), "_MOMENT_VALUES", 0)
+        monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
     X, F, L = quadruped.frames, quadruped.faces, quadruped.face_parts
     g = nearrigid.dual_graph(X[0], F)
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
@@ -461,9 +424,8 @@ def test_the_energy_scale_is_the_reference_poses_principal_diagonal(bend):
     # A flat 10 x 4 grid, rotated and moved off the origin in every frame: its principal box is
     # 10 x 4 x 0 whatever its placement, so (1000 / d)^2 / 3 with d = sqrt(116). Later frames are
     # stretched (their boxes differ); only the reference pose counts.
-    from conftest import random_rotation
 
-    V, F = _grid(10, 4)
+    V, F = grid_paired(10, 4)
     R = random_rotation(np.random.default_rng(8))
     X = np.stack([(V * [1.0 + 0.5 * t, 1.0, 1.0]) @ R.T + [3.0, -7.0, 11.0] for t in range(3)])
     g = nearrigid.dual_graph(X[0], F)
@@ -479,9 +441,8 @@ def test_a_part_grows_at_most_64_rings_per_sweep_however_large_the_reach():
     cap; 65 rings would reach the next one), and the full refinement gets there."""
     from scipy.sparse.csgraph import dijkstra
 
-    from test_features import _grid
 
-    V, F, cx, _ = _grid(100, 1)
+    V, F, cx, _ = grid(100, 1)
     X = np.repeat(V[None], 3, axis=0)
     turning = V[:, 0] > 90
     for t, a in enumerate(np.deg2rad([0.0, 20.0, 40.0])):
@@ -499,15 +460,6 @@ def test_a_part_grows_at_most_64_rings_per_sweep_however_large_the_reach():
     np.testing.assert_array_equal(full.labels, (cx >= 90).astype(np.int64))
 
 
-def _turning(P, x0, degrees):
-    """Frames of ``P`` with the points past ``x = x0`` turning about z by ``degrees`` (one per frame)."""
-    out = np.repeat(P[None], len(degrees), axis=0)
-    on = P[:, 0] > x0
-    for t, a in enumerate(np.deg2rad(degrees)):
-        R = np.array([[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]])
-        out[t, on] = (P[on] - [x0, 0.0, 0.0]) @ R + [x0, 0.0, 0.0]
-    return out
-
 
 @pytest.mark.parametrize("corner_part", [False, True])
 def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move(corner_part):
@@ -517,14 +469,13 @@ def test_a_sweep_goes_on_past_parts_that_cannot_or_need_not_move(corner_part):
     already cut at its joint (nothing to gain), and the smallest, parts 3 and 4 on a 10 x 1 strip
     turning past x = 5 but cut at x = 2. The sweep still reaches parts 3 and 4: their cut moves
     onto x = 5, the others keep theirs."""
-    from test_features import _grid
 
     degrees = [0.0, 20.0, 40.0]
-    VA, FA, _, _ = _grid(10, 10)
-    VB, FB, bx, _ = _grid(20, 2)
-    VC, FC, cx, _ = _grid(10, 1)
-    X = np.concatenate([np.repeat(VA[None], 3, axis=0), _turning(VB, 10.0, degrees) + [0.0, 50.0, 0.0],
-                        _turning(VC, 5.0, degrees) + [0.0, 100.0, 0.0]], axis=1)
+    VA, FA, _, _ = grid(10, 10)
+    VB, FB, bx, _ = grid(20, 2)
+    VC, FC, cx, _ = grid(10, 1)
+    X = np.concatenate([np.repeat(VA[None], 3, axis=0), turning(VB, 10.0, degrees) + [0.0, 50.0, 0.0],
+                        turning(VC, 5.0, degrees) + [0.0, 100.0, 0.0]], axis=1)
     F = np.vstack([FA, FB + len(VA), FC + len(VA) + len(VB)])
     start = np.concatenate([np.zeros(len(FA), dtype=np.int64), np.where(bx < 10, 1, 2), np.where(cx < 2, 3, 4)])
     if corner_part:
@@ -541,12 +492,11 @@ def test_a_part_on_two_mesh_components_keeps_the_part_count():
     2 x 2 grid of its own. A move that needs the islands merged would hand that second grid a
     fresh label (an orphaned component): refused, so the result keeps exactly the two parts,
     the small grid in part 1, and the energy never rises."""
-    from test_features import _grid
 
     degrees = [0.0, 20.0, 40.0]
-    VX, FX, cx, _ = _grid(10, 2)
-    VY, FY, _, _ = _grid(2, 2)
-    X = np.concatenate([_turning(VX, 5.0, degrees), np.repeat(VY[None], 3, axis=0) + [0.0, 50.0, 0.0]], axis=1)
+    VX, FX, cx, _ = grid(10, 2)
+    VY, FY, _, _ = grid(2, 2)
+    X = np.concatenate([turning(VX, 5.0, degrees), np.repeat(VY[None], 3, axis=0) + [0.0, 50.0, 0.0]], axis=1)
     F = np.vstack([FX, FY + len(VX)])
     start = np.concatenate([np.where(cx < 3, 0, 1), np.ones(len(FY), dtype=np.int64)])
     r = refine(X, F, start)
@@ -569,8 +519,7 @@ def test_one_sweep_expands_the_parts_largest_area_first():
     largest area first, part 0 gets it (part 1 first if the order were by face count, or smallest
     first). With no boundary term the two outcomes have exactly the same energy: the order
     decides, and it is the documented one."""
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
-    V, F = _grid(7, 2)
+    V, F = grid_paired(7, 2)
     xs = np.array([0.0, 3.0, 6.0, 7.0, 7.5, 8.0, 8.5, 9.0])
     V[:, 0] = xs[V[:, 0].astype(np.int64)]
     g = nearrigid.dual_graph(V, F)
@@ -596,8 +545,7 @@ def test_a_move_that_would_hand_a_fixed_patch_to_a_neighbour_is_refused_and_the_
     the move leaves cell 5 in part 0 and hands the fixed cell 6 to part 1 (its boundary with part
     1 weighs most, so the energy would fall). Fixed faces keep their part: the move is refused,
     and the sweep goes on to part 3, which takes the misplaced cell 15 of part 2."""
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
-    V, F = _grid(19, 1)
+    V, F = grid_paired(19, 1)
     g = nearrigid.dual_graph(V, F)
     i, _ = _cells(F, 1)
     labels = np.select([i < 7, i < 12, i < 15], [0, 1, 3], 2)
@@ -620,7 +568,7 @@ def test_a_move_that_would_hand_a_fixed_patch_to_a_neighbour_is_refused_and_the_
 def _part_in_pieces():
     """A 10 x 5 grid: part 0 on x < 5, part 1 on x > 5, part 2 two islands inside part 0 (cells
     (1, 1) and (2, 1), and cell (1, 3)): ``(graph, i, j, labels, big island, small island)``."""
-    V, F = _grid(10, 5)
+    V, F = grid_paired(10, 5)
     i, j = _cells(F, 5)
     labels = (i >= 5).astype(np.int64)
     big = (i >= 1) & (i <= 2) & (j == 1)
@@ -636,7 +584,6 @@ def test_a_part_in_pieces_is_made_connected_with_the_first_move_that_needs_its_i
     costs a little more in part 0, so the expansion leaves it and the move must be made connected.
     Part 2 is in pieces, so the islands are merged on the whole mesh: the corner cell joins part
     0, and so does part 2's smaller island (it costs a little more there too, still a gain)."""
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     g, i, j, labels, big, small = _part_in_pieces()
     hook = ((i == 5) & (j < 4)) | ((i == 6) & (j >= 3))
     corner = (i == 5) & (j == 4)
@@ -664,8 +611,7 @@ def test_a_move_is_taken_only_if_it_gains_more_than_the_relative_round_off_guard
     0.5e-12 is not."""
     from nearrigid.constants import REFINE_RTOL
 
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
-    V, F = _grid(4, 1)
+    V, F = grid_paired(4, 1)
     g = nearrigid.dual_graph(V, F)
     i, _ = _cells(F, 1)
     labels = (i >= 2).astype(np.int64)
@@ -691,7 +637,6 @@ def test_a_move_that_keeps_its_parts_connected_leaves_a_part_in_pieces_alone():
     """The grid of the test above: part 2 two islands inside part 0, and one cell of part 1 next
     to part 0 cheaper in part 0. Taking it leaves parts 0 and 1 connected, so nothing is merged:
     the move is made as it is, and part 2 keeps both islands (merging them would even gain)."""
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     g, i, j, labels, big, small = _part_in_pieces()
     cell = (i == 5) & (j == 2)
     cost = np.where(labels[:, None] == np.arange(3), 0.0, 5.0)

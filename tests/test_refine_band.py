@@ -1,6 +1,5 @@
 """The refinement in a band of a large mesh: fixed faces' moments summed once, band-only work, same result."""
 
-import importlib
 
 import numpy as np
 import pytest
@@ -11,10 +10,10 @@ from nearrigid.validate import compact_labels
 from nearrigid.paper.clustering import merge_islands
 from nearrigid.refinement.refine import RigidEnergy, refine
 from nearrigid.rigidity import fit_weighted_rigid_motions
-from test_refine import _grown
+from helpers import grown
+from nearrigid.refinement import refine as refine_module
 
 # The module, not the function nearrigid re-exports under the same name.
-refine_module = importlib.import_module("nearrigid.refinement.refine")
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +84,7 @@ def test_band_fits_and_costs_equal_the_direct_ones(creature, monkeypatch, table)
 def test_band_refinement_is_the_same_on_every_path(creature, monkeypatch):
     anim, g, D = creature
     X, F, truth = anim.frames, anim.faces, anim.face_parts
-    start = _grown(g, truth, 3)
+    start = grown(g, truth, 3)
     band = _band(g, start, 6)
     assert 0.1 < band.mean() < 0.9
     kw = dict(D=D, graph=g, active=band)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from conftest import random_rotation
+from helpers import random_rotation
 from nearrigid import InputError, adjusted_rand_index, dual_graph, segment
 
 

@@ -6,26 +6,13 @@ import itertools
 
 import numpy as np
 import pytest
-from conftest import random_rotation
+from helpers import piecewise_rigid, random_rotation
 
 import nearrigid
 from nearrigid.rig.skeleton import joint_poses, part_skeleton
 from nearrigid.rotations import continuous_quaternions, matrix_quaternions, quaternion_matrices
 from nearrigid.rig.skinning import _constrained_ls, rigid_skin, skinning_error, smooth_skin
 
-
-def piecewise_rigid(anim, n_frames=6, seed=1):
-    """Frames in which every vertex follows its part (``vertex_labels``) exactly rigidly."""
-    rng = np.random.default_rng(seed)
-    V0, F = anim.frames[0], anim.faces
-    labels = anim.face_parts
-    vp = nearrigid.vertex_labels(V0, F, labels)
-    K = int(labels.max()) + 1
-    R = np.array([[np.eye(3)] + [random_rotation(rng) for _ in range(n_frames - 1)] for _ in range(K)])
-    t = rng.normal(scale=0.5, size=(K, n_frames, 3))
-    t[:, 0] = 0
-    X = np.einsum("vtab,vb->tva", R[vp], V0) + np.swapaxes(t[vp], 0, 1)
-    return X, F, labels, vp
 
 
 def _rigid_error(X, vp, R, t):

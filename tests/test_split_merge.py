@@ -1,6 +1,5 @@
 """The split/merge search's shortcuts give what the plain computations give (nearrigid.split_merge)."""
 
-import importlib
 
 import numpy as np
 import pytest
@@ -8,9 +7,10 @@ import pytest
 import nearrigid
 from nearrigid.constants import SPLIT_CANDIDATES
 from nearrigid.refinement.refine import RigidEnergy
+from helpers import grid_paired, turning
+from nearrigid.refinement import refine as refine_module
+from nearrigid.refinement import split_merge as sm
 
-sm = importlib.import_module("nearrigid.refinement.split_merge")  # the module: the package re-exports the function under its name
-refine_module = importlib.import_module("nearrigid.refinement.refine")
 
 
 @pytest.fixture(scope="module")
@@ -394,15 +394,14 @@ def test_when_no_part_of_the_first_candidates_can_split_the_best_of_the_next_one
     (data 0.76, its best split gains 0.50), strips bent at their middle by 6.5, 3 and 2 degrees
     a frame (data 0.70, 0.14, 0.06; the first split gains 0.62). The split is the best of all:
     the bent strip's, not that of the first part after the unsplittable ones."""
-    from test_refine import _grid, _turning
 
     T = 4
     tri = np.array([[0.0, 0, 0], [4.0, 0, 0], [0.0, 4.0, 0]])
-    VS, FS = _grid(10, 1)
+    VS, FS = grid_paired(10, 1)
     pieces = [(np.stack([tri * [1 + 0.5 * t, 1, 1] for t in range(T)]) + [0.0, 10.0 * k, 0], np.array([[0, 1, 2]])) for k in range(4)]
     pieces.append((np.stack([VS * [1 + 0.035 * t, 1, 1] for t in range(T)]) + [20.0, 0, 0], FS))
     for k, deg in enumerate([6.5, 3.0, 2.0]):
-        pieces.append((_turning(VS, 5.0, deg * np.arange(T)) + [20.0, 10.0 * (k + 1), 0], FS))
+        pieces.append((turning(VS, 5.0, deg * np.arange(T)) + [20.0, 10.0 * (k + 1), 0], FS))
     start = np.cumsum([0] + [p[0].shape[1] for p in pieces])
     X = np.concatenate([p[0] for p in pieces], axis=1)
     F = np.vstack([p[1] + s for p, s in zip(pieces, start)])

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import SHARED_DATA
+from helpers import SHARED_DATA
 
 from nearrigid.paper.segment import segment
 from nearrigid.transfer.transfer import transfer

@@ -13,7 +13,7 @@ from pipeline.animation import Animation
 from pipeline.cli import main
 from pipeline.run import PipelineParams, segment_animation
 
-from conftest import random_rotation
+from helpers import random_rotation
 
 #: Scales the issue names; 1e6 is not a power of two, so nothing here is exact by accident.
 SCALES = (1e-200, 1e-6, 1e6, 1e200)
