@@ -89,40 +89,31 @@ def _round_up(x: float) -> float:
     return math.ceil(x / q - 1e-9) * q
 
 
-def hold_max_error(X, F, Xs, Fs, coarse_graph, coarse_D, coarse_labels, labels, fine: Callable, *, max_error: float,
-                   scale: float, history: list, pairs) -> tuple:
-    """Labels on the original mesh with rigidity error at most ``max_error`` and no merge that stays within it.
+def hold_max_error(ctx, params, parts, labels, fine: Callable, pairs) -> tuple:
+    """Labels on the original mesh with rigidity error at most ``params.max_error`` and no merge that stays within it.
 
     Parameters
     ----------
-    X : (T, n, 3) float64
-    F : (m, 3) int64
-        The original mesh (unit frame).
-    Xs : (T, ns, 3) float64
-    Fs : (ms, 3) int64
-        The mesh the part count was searched on (the coarse one, or the original).
-    coarse_graph : DualGraph
-    coarse_D : (Es,) float64
-        Its dual graph and ``D_ij``, as :func:`nearrigid.split_merge` takes them.
-    coarse_labels : (ms,) int64
-        The search's result.
+    ctx : pipeline.run.CoarseToFine
+        The original mesh ``X, F``, the mesh the part count was searched on ``Xs, Fs`` (the
+        coarse one, or the original) and its dual graph.
+    params : pipeline.params.PipelineParams
+        ``max_error`` and the refinement parameters the searches use.
+    parts : pipeline.run.CoarseParts
+        The search's result: coarse labels, their ``D_ij``, the ``(K, error)`` steps, the
+        original / coarse error ratio it used.
     labels : (m,) int64
-        ``fine(coarse_labels)``: the parts on the original mesh.
+        ``fine(parts.labels)``: the parts on the original mesh.
     fine : callable
         ``fine(coarse_labels) -> (m,) int64``: the fine stage (propagation and band refinement).
-    max_error : float
-    scale : float
-        Original / coarse error ratio the search used.
-    history : list of (int, float)
-        The search's ``(K, error)`` steps; later searches are appended.
     pairs : (E, 2) int64
         Dual edges of the original mesh (part adjacency).
 
     Returns
     -------
     labels : (m,) int64
-    coarse_labels : (ms,) int64
-    history : list of (int, float)
+    parts : pipeline.run.CoarseParts
+        The last search's, its history extended.
     check : MaxErrorCheck
 
     Raises
@@ -136,9 +127,15 @@ def hold_max_error(X, F, Xs, Fs, coarse_graph, coarse_D, coarse_labels, labels, 
     Each further search tightens the coarse bound strictly: with ``E_c`` the coarse error that
     met ``E / s`` and ``e > E`` the original one, the measured ratio ``e / E_c > s``.
     """
-    E = float(max_error)
+    import dataclasses
+
+    from .params import refine_keywords
+
+    X, F, Xs, Fs = ctx.X, ctx.F, ctx.Xs, ctx.Fs
+    E = float(params.max_error)
+    options = dict(D=parts.D, graph=ctx.graph, **refine_keywords(params.refinement))
+    coarse_labels, scale, history = parts.labels, parts.scale, list(parts.history)
     cap = max_parts(len(Fs))
-    history = list(history)
 
     def measure(lab):
         lab = compact_labels(lab)
@@ -152,10 +149,9 @@ def hold_max_error(X, F, Xs, Fs, coarse_graph, coarse_D, coarse_labels, labels, 
         if searches <= MAX_ERROR_ROUNDS:
             here = nearrigid.rigidity_error(Xs, Fs, coarse_labels).overall
             scale = max(err / here if here > 0 else scale, scale * err / E if E > 0 else scale)
-            res = nearrigid.split_merge(Xs, Fs, coarse_labels, max_error=E, error_scale=scale, D=coarse_D, graph=coarse_graph,
-                                        max_parts=cap)
+            res = nearrigid.split_merge(Xs, Fs, coarse_labels, max_error=E, error_scale=scale, max_parts=cap, **options)
         elif K < cap:  # the ratio keeps moving: one more part at a time
-            res = nearrigid.split_merge(Xs, Fs, coarse_labels, parts=K + 1, D=coarse_D, graph=coarse_graph)
+            res = nearrigid.split_merge(Xs, Fs, coarse_labels, parts=K + 1, **options)
         else:
             break
         searches += 1
@@ -175,7 +171,7 @@ def hold_max_error(X, F, Xs, Fs, coarse_graph, coarse_D, coarse_labels, labels, 
     labels, err, merged, fewer = _merge_within(X, F, labels, err, E, pairs)
     check = MaxErrorCheck(max_error=E, error=float(err), parts=int(labels.max()) + 1, searches=searches, error_scale=float(scale),
                           merged=merged, fewer_parts_error=fewer)
-    return labels, coarse_labels, history, check
+    return labels, dataclasses.replace(parts, labels=coarse_labels, history=history, scale=scale), check
 
 
 def _adjacent(labels, pairs) -> np.ndarray:

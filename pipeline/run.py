@@ -10,74 +10,67 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import asdict, dataclass, field
+from typing import Callable
 
 import numpy as np
 
 import nearrigid
-from nearrigid import SegmentParams
 from nearrigid.paper.clustering import merge_small_parts
 from nearrigid.constants import SMALL_PART_FRACTION
+from nearrigid.refinement.params import RefineParams
 
 from .animation import Animation
+from .params import (FINE_ITERATIONS, METHODS, PARTS_BAND_FACTOR, PARTS_FINE_ITERATIONS,  # noqa: F401 (re-exported)
+                     ParameterError, PipelineParams, refine_keywords)
 
 log = logging.getLogger(__name__)
 
-#: ``PipelineParams.method`` values (``--method``).
-METHODS = ("refined", "paper")
-
-
-@dataclass(frozen=True)
-class PipelineParams:
-    """Everything that decides a result (the report serialises it; batch hashes it).
+@dataclass(frozen=True, eq=False)
+class CoarseToFine:
+    """The meshes of one coarse-to-fine run, built once (:func:`coarse_to_fine`) and passed as one record.
 
     Attributes
     ----------
-    target_faces : int
-        Coarse face count for the segmentation; meshes at or below it are segmented as they are.
-    simplify : bool
-        False segments the original mesh directly (slow on large meshes: the paper's setting).
-    refine : bool
-        Re-cut the propagated boundaries on the original mesh (Sec. 3.4 with fine ``D_ij``).
-    fine_band : float
-        Half-width of the fine refinement band in coarse mean dual-edge lengths.
-    segment : SegmentParams
-        The paper's parameters for the coarse segmentation.
-    method : {"refined", "paper"}
-        ``"refined"``: the paper's segmentation, then the global rigid-fit refinement and part
-        count (:func:`nearrigid.refinement.refine.refine`, :func:`nearrigid.refinement.split_merge.split_merge`) on
-        the coarse mesh and in a band around the boundaries on the original one; ``"paper"``:
-        the paper's steps only.
-    parts : int or None
-        Exactly this many connected parts (``method="refined"``).
-    max_error : float or None
-        The fewest parts whose rigidity error is at most this (``method="refined"``).
+    X : (T, n, 3) float64
+    F : (m, 3) int64
+        The original animation (unit frame).
+    Xs : (T, ns, 3) float64
+    Fs : (ms, 3) int64
+        The mesh that is segmented: the coarse one, or ``X, F`` when not simplified.
+    graph : DualGraph
+        Dual graph of ``(Xs[0], Fs)``, the one every coarse stage uses.
+    coarse : CoarseAnimation or None
+    coarse_of_face : (m,) int64 or None
+        Nearest coarse face of every original face.
+    fine_graph : DualGraph or None
+    fine_D : (E,) float64 or None
+        Dual graph and Eq. 4 of the original mesh.
+    coarse_gradients : (T, ms, 3, 3) float64 or None
+    coarse_D : (Es,) float64 or None
+        The original mesh's deformation pooled onto the coarse one.
     """
 
-    target_faces: int = 3000
-    simplify: bool = True
-    refine: bool = True
-    fine_band: float = 1.5
-    segment: SegmentParams = field(default_factory=SegmentParams)
-    method: str = "refined"
-    parts: int | None = None
-    max_error: float | None = None
+    X: np.ndarray
+    F: np.ndarray
+    Xs: np.ndarray
+    Fs: np.ndarray
+    graph: object
+    coarse: object = None
+    coarse_of_face: np.ndarray | None = None
+    fine_graph: object = None
+    fine_D: np.ndarray | None = None
+    coarse_gradients: np.ndarray | None = None
+    coarse_D: np.ndarray | None = None
 
-    def __post_init__(self):
-        if self.method not in METHODS:
-            raise nearrigid.InputError(f"method: expected one of {', '.join(METHODS)}, got {self.method!r}")
-        if self.parts is not None and self.max_error is not None:
-            raise nearrigid.InputError("parts and max_error: give one of them, not both")
-        if self.parts is not None and self.parts < 1:
-            raise nearrigid.InputError(f"parts: expected a positive number of parts, got {self.parts}")
-        if self.max_error is not None and not (self.max_error >= 0 and np.isfinite(self.max_error)):
-            raise nearrigid.InputError(f"max_error: expected a finite non-negative rigidity error, got {self.max_error}")
-        if (self.parts is not None or self.max_error is not None) and self.method != "refined":
-            raise nearrigid.InputError("parts and max_error need method 'refined'")
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["segment"] = self.segment.to_dict()
-        return d
+@dataclass(frozen=True, eq=False)
+class CoarseParts:
+    """Parts on the segmented mesh and the search that made them: labels, its ``D``, ``(K, error)`` steps, error scale."""
+
+    labels: np.ndarray
+    D: np.ndarray
+    history: list = field(default_factory=list)
+    scale: float = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,140 +169,137 @@ def segment_animation(anim: Animation, params: PipelineParams | None = None, pro
 
 
 def _segment_unit(anim: Animation, params: PipelineParams, progress) -> PipelineResult:
-    """:func:`segment_animation` on an animation already in unit coordinates."""
-    from .coarse import simplify_animation
-    from .propagate import nearest_faces
-
+    """:func:`segment_animation` on an animation already in unit coordinates: context, coarse, fine, fit."""
     X, F = anim.frames, anim.faces
     if params.parts is not None and params.parts > len(F):
         raise nearrigid.UnreachablePartCount(f"{params.parts} parts asked of a mesh of {len(F)} faces; nearest reachable: {len(F)}", len(F))
     timings: dict[str, float] = {}
-
-    def stage(name):
-        bar = progress(name) if progress is not None else None
-        return bar, time.perf_counter()
-
-    coarse = None
-    if params.simplify and len(F) > params.target_faces:
-        bar, t0 = stage("simplifying")
-        coarse = simplify_animation(X, F, params.target_faces, progress=bar)
-        timings["simplify"] = time.perf_counter() - t0
-    Xs, Fs = (coarse.frames, coarse.faces) if coarse is not None else (X, F)
-
-    coarse_of_face = None
-    pooled = None
-    if coarse is not None:
-        bar, t0 = stage("propagating")
-        coarse_of_face = nearest_faces(X[0], F, coarse.frames[0], coarse.faces)
-        timings["propagate"] = time.perf_counter() - t0
-        bar, t0 = stage("fine deformation")
-        coarse_graph = nearrigid.dual_graph(coarse.frames[0], coarse.faces)
-        pooled = nearrigid.pool_deformation(X, F, coarse_graph, coarse_of_face, progress=bar)
-        timings["fine_deformation"] = time.perf_counter() - t0
-
-    bar, t0 = stage("segmenting")
-    inner = (lambda name: progress(f"segmenting: {name}")) if progress is not None else None
-    with _blas_threads(len(Fs)):
-        if pooled is not None:
-            seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, gradients=pooled.coarse_gradients,
-                                    deformation=pooled.coarse_D, method="paper")
-        else:
-            seg = nearrigid.segment(Xs, Fs, params.segment, progress=inner, method="paper")
-    timings["segment"] = time.perf_counter() - t0
-    timings.update({f"segment.{k}": v for k, v in seg.timings.items()})
-
-    seg_labels = seg.labels
-    history = []
-    scale = 1.0
-    if params.method == "refined":
-        bar, t0 = stage("rigid refinement")
-        seg_labels, history, scale = _refine_parts(X, F, Xs, Fs, seg, params, coarse_of_face,
-                                                   pooled.fine_graph if pooled is not None else None)
-        timings["rigid_refinement"] = time.perf_counter() - t0
-
-    if coarse is not None:
-        labels = seg_labels[coarse_of_face]
-        is_feature = np.zeros(len(coarse.faces), dtype=bool)
-        is_feature[np.concatenate(seg.feature_faces)] = True
-        fine_features = np.flatnonzero(is_feature[coarse_of_face])
-        graph, D = pooled.fine_graph, pooled.fine_D
-        width = params.fine_band * coarse_graph.geod.mean()
-
-        def fine(coarse_labels):
-            return _fine_band(X, F, coarse_labels[coarse_of_face], graph, D, width)
-
-        if params.method == "refined":
-            bar, t0 = stage("refining boundaries")
-            wide = params.parts is not None
-            labels = _fine_band(X, F, labels, graph, D, PARTS_BAND_FACTOR * width if wide else width,
-                                PARTS_FINE_ITERATIONS if wide else FINE_ITERATIONS)
-            timings["refine"] = time.perf_counter() - t0
-        elif params.refine:
-            bar, t0 = stage("refining boundaries")
-            cap = nearrigid.cut_capacities(graph, D, params.segment.alpha)
-            labels = nearrigid.smooth_boundaries(graph, labels, cap, params.fine_band * coarse_graph.geod.mean(), fixed=fine_features)
-            timings["refine"] = time.perf_counter() - t0
-        else:
-            labels = nearrigid.merge_islands(graph, labels, keep=fine_features)
-        if params.method == "paper":
-            # The fine cuts can squeeze a coarse part to a few faces (a sliver at a joint): the same
-            # size rule as on the coarse mesh hands it to a neighbour.
-            labels = merge_small_parts(graph, labels, SMALL_PART_FRACTION * params.segment.stop_area * graph.face_area.sum())
-        pairs = graph.pairs
-    else:
-        labels, pairs, D = seg_labels, seg.pairs, seg.D
-        fine_features = np.concatenate(seg.feature_faces)
-
-        def fine(coarse_labels):
-            return coarse_labels
-
-    check = None
+    stage = _stages(progress, timings)
+    ctx = coarse_to_fine(X, F, params, stage)
+    seg, parts = _coarse_stage(ctx, params, stage, progress, timings)
+    fine = _fine_stage(ctx, seg, parts, params, stage)
+    labels, check = fine.labels, None
     if params.max_error is not None:
         from .max_error import hold_max_error
 
-        bar, t0 = stage("holding the error bound")
-        labels, seg_labels, history, check = hold_max_error(
-            X, F, Xs, Fs, nearrigid.dual_graph(Xs[0], Fs), seg.D, seg_labels, labels, fine, max_error=params.max_error,
-            scale=scale, history=history, pairs=pairs)
-        timings["max_error"] = time.perf_counter() - t0
+        with stage("holding the error bound", "max_error"):
+            labels, parts, check = hold_max_error(ctx, params, parts, labels, fine.carry, fine.pairs)
     labels = nearrigid.validate.compact_labels(labels)
     K = int(labels.max()) + 1
-    feature_faces = tuple(fine_features[labels[fine_features] == k] for k in range(K))
-
-    bar, t0 = stage("rigid fits")
-    vertex_part = nearrigid.vertex_labels(X[0], F, labels)
-    R, trans = nearrigid.fit_rigid_motions(X, vertex_part, int(labels.max()) + 1)
-    # labels are compact here, so the fits above are the ones rigidity_error would redo.
-    rigidity = nearrigid.rigidity_error(X, F, labels, vertex_part=vertex_part, motions=(R, trans))
-    timings["rigid_fits"] = time.perf_counter() - t0
-    log.info("%s: %d parts, rigidity error %.3f", anim.source or "animation", int(labels.max()) + 1, rigidity.overall)
+    feature_faces = tuple(fine.features[labels[fine.features] == k] for k in range(K))
+    with stage("rigid fits", "rigid_fits"):
+        R, trans, rigidity = _fit_stage(X, F, labels)
+    log.info("%s: %d parts, rigidity error %.3f", anim.source or "animation", K, rigidity.overall)
     return PipelineResult(
-        labels=labels,
-        feature_faces=feature_faces,
-        pairs=pairs,
-        D=D,
-        face_deformation=_face_max(pairs, D, len(F)),
-        coarse=coarse,
-        coarse_labels=seg_labels if coarse is not None else None,
-        coarse_of_face=coarse_of_face,
-        segmentation=seg,
-        rigidity=rigidity,
-        R=R,
-        t=trans,
-        timings=timings,
-        part_history=history,
+        labels=labels, feature_faces=feature_faces, pairs=fine.pairs, D=fine.D,
+        face_deformation=_face_max(fine.pairs, fine.D, len(F)), coarse=ctx.coarse,
+        coarse_labels=parts.labels if ctx.coarse is not None else None, coarse_of_face=ctx.coarse_of_face,
+        segmentation=seg, rigidity=rigidity, R=R, t=trans, timings=timings, part_history=parts.history,
         max_error_check=check,
     )
 
 
-#: Refinement rounds on the original mesh's band (the coarse refinement already placed the parts).
-FINE_ITERATIONS = 2
-#: With ``parts``: the band this many times wider, and these rounds. At a count asked for, the
-#: boundaries are worth more work (lion-poses K = 30: 3.114 with the default band, 3.108 with 4
-#: rounds, 3.101 with 4 rounds in a band twice as wide; horse-gallop K = 10 / 20 / 30 and
-#: lion-poses K = 10 / 20 within 0.013 of the default width at 4 rounds).
-PARTS_BAND_FACTOR = 2.0
-PARTS_FINE_ITERATIONS = 4
+def _stages(progress, timings: dict):
+    """``stage(name, key)``: a context manager that starts progress stage ``name`` and records its seconds as ``key``."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def stage(name: str, key: str):
+        bar = progress(name) if progress is not None else None
+        t0 = time.perf_counter()
+        yield bar
+        timings[key] = time.perf_counter() - t0
+
+    return stage
+
+
+def coarse_to_fine(X, F, params: PipelineParams, stage) -> CoarseToFine:
+    """The :class:`CoarseToFine` record of ``(X, F)``: simplification, nearest coarse faces, pooled ``D`` (built once)."""
+    from .coarse import simplify_animation
+    from .propagate import nearest_faces
+
+    if not (params.simplify and len(F) > params.target_faces):
+        return CoarseToFine(X=X, F=F, Xs=X, Fs=F, graph=nearrigid.dual_graph(X[0], F))
+    with stage("simplifying", "simplify") as bar:
+        coarse = simplify_animation(X, F, params.target_faces, progress=bar)
+    with stage("propagating", "propagate"):
+        coarse_of_face = nearest_faces(X[0], F, coarse.frames[0], coarse.faces)
+    with stage("fine deformation", "fine_deformation") as bar:
+        graph = nearrigid.dual_graph(coarse.frames[0], coarse.faces)
+        pooled = nearrigid.pool_deformation(X, F, graph, coarse_of_face, progress=bar)
+    return CoarseToFine(X=X, F=F, Xs=coarse.frames, Fs=coarse.faces, graph=graph, coarse=coarse,
+                        coarse_of_face=coarse_of_face, fine_graph=pooled.fine_graph, fine_D=pooled.fine_D,
+                        coarse_gradients=pooled.coarse_gradients, coarse_D=pooled.coarse_D)
+
+
+def _coarse_stage(ctx: CoarseToFine, params: PipelineParams, stage, progress, timings: dict):
+    """The paper's segmentation of the segmented mesh, then (refined) the rigid refinement and part count there."""
+    inner = (lambda name: progress(f"segmenting: {name}")) if progress is not None else None
+    with stage("segmenting", "segment"), _blas_threads(len(ctx.Fs)):
+        if ctx.coarse is not None:
+            seg = nearrigid.segment(ctx.Xs, ctx.Fs, params.segment, progress=inner, gradients=ctx.coarse_gradients,
+                                    deformation=ctx.coarse_D, method="paper")
+        else:
+            seg = nearrigid.segment(ctx.Xs, ctx.Fs, params.segment, progress=inner, method="paper")
+    timings.update({f"segment.{k}": v for k, v in seg.timings.items()})
+    parts = CoarseParts(labels=seg.labels, D=seg.D)
+    if params.method == "refined":
+        with stage("rigid refinement", "rigid_refinement"):
+            parts = _refine_parts(ctx, seg, params)
+    return seg, parts
+
+
+@dataclass(frozen=True, eq=False)
+class FineParts:
+    """The fine stage's result: labels on the original mesh, its dual edges and ``D``, feature faces, the stage itself."""
+
+    labels: np.ndarray
+    pairs: np.ndarray
+    D: np.ndarray
+    features: np.ndarray
+    carry: Callable  # coarse labels -> labels on the original mesh (what --max-error reruns)
+
+
+def _fine_stage(ctx: CoarseToFine, seg, parts: CoarseParts, params: PipelineParams, stage) -> FineParts:
+    """Coarse labels carried to the original mesh and its boundaries re-cut there (refined, or the paper's Eq. 8)."""
+    if ctx.coarse is None:
+        return FineParts(parts.labels, seg.pairs, seg.D, np.concatenate(seg.feature_faces), lambda coarse_labels: coarse_labels)
+    labels = parts.labels[ctx.coarse_of_face]
+    is_feature = np.zeros(len(ctx.Fs), dtype=bool)
+    is_feature[np.concatenate(seg.feature_faces)] = True
+    features = np.flatnonzero(is_feature[ctx.coarse_of_face])
+    graph, D = ctx.fine_graph, ctx.fine_D
+    width = params.fine_band * ctx.graph.geod.mean()
+    rp = params.refinement
+
+    def carry(coarse_labels):
+        return _fine_band(ctx, coarse_labels[ctx.coarse_of_face], width, rp)
+
+    if params.method == "refined":
+        with stage("refining boundaries", "refine"):
+            wide = params.parts is not None
+            labels = _fine_band(ctx, labels, params.parts_band_factor * width if wide else width, rp,
+                                PARTS_FINE_ITERATIONS if wide else FINE_ITERATIONS)
+    elif params.refine:
+        with stage("refining boundaries", "refine"):
+            cap = nearrigid.cut_capacities(graph, D, params.segment.alpha)
+            labels = nearrigid.smooth_boundaries(graph, labels, cap, width, fixed=features)
+    else:
+        labels = nearrigid.merge_islands(graph, labels, keep=features)
+    if params.method == "paper":
+        # The fine cuts can squeeze a coarse part to a few faces (a sliver at a joint): the same
+        # size rule as on the coarse mesh hands it to a neighbour.
+        labels = merge_small_parts(graph, labels, SMALL_PART_FRACTION * params.segment.stop_area * graph.face_area.sum())
+    return FineParts(labels, graph.pairs, D, features, carry)
+
+
+def _fit_stage(X, F, labels):
+    """The best rigid motion of every part in every frame and the rigidity error (``labels`` compact)."""
+    vertex_part = nearrigid.vertex_labels(X[0], F, labels)
+    R, trans = nearrigid.fit_rigid_motions(X, vertex_part, int(labels.max()) + 1)
+    # labels are compact here, so the fits above are the ones rigidity_error would redo.
+    rigidity = nearrigid.rigidity_error(X, F, labels, vertex_part=vertex_part, motions=(R, trans))
+    return R, trans, rigidity
 
 
 def _boundary_band(graph, labels, width: float) -> np.ndarray:
@@ -348,16 +338,18 @@ def _blas_threads(n_faces: int):
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _fine_band(X, F, labels, graph, D, width: float, iterations: int = FINE_ITERATIONS) -> np.ndarray:
+def _fine_band(ctx: CoarseToFine, labels, width: float, rp: RefineParams, iterations: int = FINE_ITERATIONS) -> np.ndarray:
     """The refinement in a band of ``width`` around the propagated boundaries of the original mesh."""
+    graph = ctx.fine_graph
     labels = nearrigid.merge_islands(graph, labels)
     band = _boundary_band(graph, labels, width)
     with _blas_threads(int(np.count_nonzero(band))):
-        return nearrigid.refine(X, F, labels, D=D, graph=graph, active=band, max_iterations=iterations).labels
+        return nearrigid.refine(ctx.X, ctx.F, labels, D=ctx.fine_D, graph=graph, active=band,
+                                **refine_keywords(rp, max_iterations=iterations)).labels
 
 
-def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fine_graph=None):
-    """The rigid-fit refinement and the part count on the mesh that was segmented: labels, history, error scale.
+def _refine_parts(ctx: CoarseToFine, seg, params: PipelineParams) -> CoarseParts:
+    """The rigid-fit refinement and the part count on the mesh that was segmented.
 
     ``max_error`` is the report's figure on the original mesh; the search runs on the coarse one,
     so the threshold is carried over by the ratio of the two errors of the starting parts (and
@@ -367,16 +359,17 @@ def _refine_parts(X, F, Xs, Fs, seg, params: PipelineParams, coarse_of_face, fin
     face by the original vertices it stands for (what that error counts): the coarse mesh's
     error alone let a swap raise the original's (horse-gallop at K = 20: 3.27 -> 3.29).
     """
-    graph = nearrigid.dual_graph(Xs[0], Fs)
+    X, F, Xs, Fs = ctx.X, ctx.F, ctx.Xs, ctx.Fs
     scale, cap = 1.0, None
     if params.max_error is not None:
         from .max_error import error_scale, max_parts
 
-        scale, cap = error_scale(X, F, Xs, Fs, seg.labels, coarse_of_face), max_parts(len(Fs))
+        scale, cap = error_scale(X, F, Xs, Fs, seg.labels, ctx.coarse_of_face), max_parts(len(Fs))
     score = weight = None
-    if params.parts is not None and coarse_of_face is not None and fine_graph is not None:
-        score = nearrigid.propagated_error(X, F, fine_graph, coarse_of_face, len(Fs))
+    if params.parts is not None and ctx.coarse is not None:
+        score = nearrigid.propagated_error(X, F, ctx.fine_graph, ctx.coarse_of_face, len(Fs))
         weight = score.face_weight
-    result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D, graph=graph,
-                                   error_scale=scale, max_parts=cap, score=score, swap_weight=weight)
-    return result.labels, result.history, scale
+    result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D,
+                                   graph=ctx.graph, error_scale=scale, max_parts=cap, score=score, swap_weight=weight,
+                                   **refine_keywords(params.refinement, part_cost=True))
+    return CoarseParts(labels=result.labels, D=seg.D, history=list(result.history), scale=scale)

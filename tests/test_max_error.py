@@ -11,6 +11,8 @@ from nearrigid.refinement.merge_errors import merge_errors
 from pipeline.animation import Animation
 from pipeline.cli import main
 from pipeline.max_error import _round_up, hold_max_error
+from pipeline.params import PipelineParams
+from pipeline.run import CoarseParts, CoarseToFine
 from pipeline.run import PipelineParams, segment_animation
 
 
@@ -118,8 +120,9 @@ def test_hold_merges_parts_the_search_left_apart(creature):
     start = nearrigid.split_merge(X, F, a.face_parts, parts=16).labels
     E = 2.5
     g = nearrigid.dual_graph(X[0], F)
-    labels, _, _, check = hold_max_error(X, F, X, F, g, np.zeros(g.n_edges), start, start, lambda c: c, max_error=E, scale=1.0,
-                                         history=[], pairs=g.pairs)
+    ctx = CoarseToFine(X=X, F=F, Xs=X, Fs=F, graph=g)
+    labels, _, check = hold_max_error(ctx, PipelineParams(max_error=E), CoarseParts(start, np.zeros(g.n_edges)), start,
+                                      lambda c: c, g.pairs)
     assert check.merged > 0 and labels.max() + 1 == 16 - check.merged
     err = nearrigid.rigidity_error(X, F, labels).overall
     assert err <= E and check.fewer_parts_error > E
