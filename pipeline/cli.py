@@ -15,10 +15,10 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import time
 from typing import Callable, NamedTuple
 
-from .options import HELP_DEFAULTS, add_export_options, add_part_count_options, add_skin_options, finite_float, positive_int
+from .options import (DEFAULT, HelpFormatter, add_export_options, add_part_count_options, add_refinement_options,
+                      add_skin_options, finite_float, integer, positive_int)
 
 PROG = "nearrigid"
 
@@ -66,7 +66,7 @@ outputs in OUTDIR (written into a temporary folder, renamed into place at the en
 
 
 def _setup_segment(p: argparse.ArgumentParser) -> None:
-    d = HELP_DEFAULTS
+    d = DEFAULT
     p.add_argument("input", nargs="+", metavar="INPUT",
                    help="a folder of per-frame meshes (.obj .ply .off .stl), a glob, a list of mesh files, "
                         "one .npz, or a .pc2 with its mesh")
@@ -79,12 +79,13 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
     add_export_options(p, "also write OUTDIR/animation.glb (a skinned glTF: one joint per part) and OUTDIR/animation.export.json")
     g = p.add_argument_group("coarse-to-fine")
-    g.add_argument("--target-faces", type=positive_int, metavar="N",
+    g.add_argument("--target-faces", type=integer, metavar="N",
                    help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")
     g.add_argument("--no-simplify", action="store_true", help="segment the original mesh directly (slow on large meshes)")
     g.add_argument("--no-refine", action="store_true",
                    help="keep the propagated boundaries instead of re-cutting them on the original mesh")
     add_part_count_options(p.add_argument_group("parts"))
+    add_refinement_options(p.add_argument_group("rigid-fit refinement"))
     g = p.add_argument_group("segmentation parameters (Lee, Wang & Chen 2006)")
     g.add_argument("--delta", type=finite_float, metavar="X",
                    help=f"Eq. 5 weight of the geodesic term against the deformation term, 0..1 (default {d['delta']})")
@@ -100,20 +101,33 @@ def _setup_segment(p: argparse.ArgumentParser) -> None:
 
 
 def pipeline_params(args: argparse.Namespace):
-    """``PipelineParams`` from parsed ``segment`` arguments (unset options keep the defaults)."""
-    from nearrigid import SegmentParams
+    """``PipelineParams`` from parsed ``segment`` arguments (unset options keep the defaults).
 
-    from .run import PipelineParams
+    The records check the values (once, there); a refused one is reported under its option's name.
+    """
+    import nearrigid
+    from nearrigid import SegmentParams
+    from nearrigid.refinement.params import RefineParams
+
+    from .errors import InputError
+    from .options import option_name
+    from .params import ParameterError, PipelineParams
 
     seg = {k: getattr(args, k) for k in ("delta", "epsilon", "gamma", "alpha", "stop_area")
            if getattr(args, k, None) is not None}
     kw = {"segment": SegmentParams(**seg), "simplify": not args.no_simplify, "refine": not args.no_refine}
-    for k in ("method", "parts", "max_error"):
+    for k in ("method", "parts", "max_error", "target_faces"):
         if getattr(args, k, None) is not None:
             kw[k] = getattr(args, k)
-    if args.target_faces is not None:
-        kw["target_faces"] = args.target_faces
-    return PipelineParams(**kw)
+    try:
+        if getattr(args, "lam", None) is not None:
+            kw["refinement"] = RefineParams(lam=args.lam)
+    except nearrigid.InputError as exc:
+        raise InputError("--lambda", str(exc)) from None
+    try:
+        return PipelineParams(**kw)
+    except ParameterError as exc:
+        raise InputError(option_name(exc.name), exc.problem) from None
 
 
 def _inputs(args) -> str | list:
@@ -121,76 +135,43 @@ def _inputs(args) -> str | list:
 
 
 def _run_segment(args: argparse.Namespace) -> int:
-    import nearrigid
-
-    from .coarse import SimplificationError
-    from .errors import InputError
-    from .max_error import UnreachableMaxError
-    from .io.outputs import check_outdir, write_results
     from .progress import stage_progress
-    from .io.readers import read_animation
-    from .report import summary_text
-    from .run import segment_animation
+    from .segment_job import SegmentJob, check_job, run_segment_job
 
-    params = pipeline_params(args)
-    inputs = list(args.input) + ([args.reference] if args.reference else [])
-    # Refuse a bad OUTDIR (or --fps) before minutes of work, not after.
-    check_outdir(args.output, inputs, args.force)
-    if args.export:
-        from .export_job import check_fps
-
-        check_fps(args.fps)
+    export = (args.export, args.skin, args.fps) if args.export else None
+    job = SegmentJob(inputs=tuple(args.input), reference=args.reference, params=pipeline_params(args),
+                     outdir=args.output, force=args.force, part_meshes=args.part_meshes, export=export,
+                     extra_report={"command": [PROG, *args.argv]})
+    check_job(job)
     progress = stage_progress(quiet=args.quiet)
-
-    t0 = time.perf_counter()
-    anim = read_animation(_inputs(args), reference=args.reference, progress=progress("reading frames"))
-    t_read = time.perf_counter() - t0
-    log.info("%s: %d frames, %d vertices, %d faces", anim.source, anim.n_frames, anim.n_vertices, anim.n_faces)
-    try:
-        result = segment_animation(anim, params, progress=progress)
-    except SimplificationError as exc:
-        raise InputError(anim.source, f"simplification failed: {exc}") from exc
-    except InputError:
-        raise
-    except nearrigid.UnreachablePartCount as exc:
-        raise InputError("--parts", str(exc)) from None
-    except UnreachableMaxError as exc:
-        raise InputError("--max-error", str(exc)) from None
-    except nearrigid.InputError as exc:
-        # Array-level messages do not know the file; run.py's sometimes already start with it.
-        if str(exc).startswith(anim.source):
-            raise
-        raise InputError(anim.source, str(exc)) from exc
-
-    progress("writing results")
-    also = None
-    if args.export:
-        from .export_job import export_into_results
-
-        also = export_into_results(anim, args.skin, args.fps, progress=progress)
-    out = write_results(args.output, anim, result, params, part_meshes=args.part_meshes, force=args.force,
-                        extra_report={"timings": {"read": t_read}, "command": [PROG, *args.argv]}, inputs=inputs,
-                        also=also)
+    done = run_segment_job(job, progress=progress)
     if args.render:
         from .qa.render import render_sheet
 
         progress("rendering sheet.png")
+        result = done.result
         heat = result.face_deformation if result.D.any() else None
-        render_sheet(anim.frames, anim.faces, result.labels, heat, result.rigidity.per_part, path=out / "sheet.png",
-                     part_history=result.part_history or None)
+        render_sheet(done.anim.frames, done.anim.faces, result.labels, heat, result.rigidity.per_part,
+                     path=done.outdir / "sheet.png", part_history=result.part_history or None)
     if not args.quiet:
-        import json
-
-        report = json.loads((out / "report.json").read_text(encoding="utf-8"))
-        print(summary_text(report, outdir=args.output))
-        if args.render:
-            print(f"contact sheet: {out / 'sheet.png'}")
-        if args.export:
-            from .export_job import report_path
-            from .export_job import summary_text as export_summary
-
-            print(export_summary(json.loads(report_path(out / "animation.glb").read_text(encoding="utf-8"))))
+        _print_segment_summary(args, done.outdir)
     return 0
+
+
+def _print_segment_summary(args, out) -> None:
+    import json
+
+    from .report import summary_text
+
+    report = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    print(summary_text(report, outdir=args.output))
+    if args.render:
+        print(f"contact sheet: {out / 'sheet.png'}")
+    if args.export:
+        from .export_job import report_path
+        from .export_job import summary_text as export_summary
+
+        print(export_summary(json.loads(report_path(out / "animation.glb").read_text(encoding="utf-8"))))
 
 
 # ----------------------------------------------------------------------------- export
@@ -537,7 +518,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         run does not import what the others' ``setup`` needs); every command is still listed in
         ``--help``. Default, or a name not in :data:`COMMANDS`: all of them.
     """
-    fmt = argparse.RawDescriptionHelpFormatter
+    fmt = HelpFormatter
     parser = argparse.ArgumentParser(
         prog=PROG, formatter_class=fmt, epilog=MAIN_EPILOG,
         description="Segment animated triangle meshes into near-rigid parts (Lee, Wang & Chen 2006).",
@@ -560,28 +541,6 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
                            formatter_class=fmt, parents=[common])
         cmd.setup(p)
     return parser
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
-
-
-def _user_error(exc: BaseException) -> str | None:
-    """The message for an expected error (bad input, simplification, file system), else None."""
-    if isinstance(exc, OSError):
-        if exc.filename is not None:
-            target = f" -> {exc.filename2}" if getattr(exc, "filename2", None) else ""
-            return f"{exc.filename}{target}: {exc.strerror or exc}"
-        return str(exc) or type(exc).__name__
-    # Imported here: `nearrigid` pulls in scipy, and --help should not pay for it.
-    if "nearrigid" in sys.modules or "pipeline.coarse" in sys.modules:
-        import nearrigid
-
-        from .coarse import SimplificationError
-
-        if isinstance(exc, (nearrigid.InputError, SimplificationError)):
-            return str(exc)
-    return None
 
 
 def main(argv=None) -> int:
@@ -648,12 +607,13 @@ def _main(argv: list) -> int:
     except Exception as exc:
         if debug:
             raise
-        message = _user_error(exc)
-        if message is not None:
-            print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
+        from .segment_job import classify_error
+
+        kind, message = classify_error(exc)
+        if kind != "internal":
+            print(f"{PROG}: error: {message}", file=sys.stderr)
             return 2
-        detail = _one_line(f"{type(exc).__name__}: {exc}")
-        print(f"{PROG}: internal error: {detail} (run with --debug for the traceback)", file=sys.stderr)
+        print(f"{PROG}: internal error: {message} (run with --debug for the traceback)", file=sys.stderr)
         return 1
     finally:
         root.removeHandler(handler)

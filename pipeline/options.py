@@ -1,25 +1,63 @@
 """Command-line option types and the defaults ``--help`` shows: one home for ``cli`` and ``batch``.
 
-Standard library only, so building a parser imports nothing heavy.
+Standard library only, so building a parser imports nothing heavy. Options only parse text
+(a number, an integer); whether a value is allowed is checked once, by the parameter records
+(:class:`pipeline.params.PipelineParams`, :class:`nearrigid.SegmentParams`,
+:class:`nearrigid.refinement.params.RefineParams`). ``--help`` reads the defaults from those
+records' fields when it is printed (:class:`HelpFormatter`), so nothing is copied here.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
+import re
 from typing import Callable
 
-# Defaults shown in --help without importing nearrigid (0.5 s); tests/test_cli.py checks they
-# match nearrigid.SegmentParams() and pipeline.run.PipelineParams().
-HELP_DEFAULTS = {
-    "target_faces": 3000,
-    "delta": 0.15,
-    "epsilon": 1.0,
-    "gamma": 0.1,
-    "alpha": 0.5,
-    "stop_area": 0.003,
-    "method": "refined",
-}
+#: Options whose name is not the field's (``--lambda`` sets ``RefineParams.lam``).
+OPTION_OF_FIELD = {"lam": "--lambda"}
+
+
+def option_name(field: str) -> str:
+    """The command-line option of parameter ``field`` (``max_error`` -> ``--max-error``)."""
+    return OPTION_OF_FIELD.get(field, "--" + field.replace("_", "-"))
+
+
+def field_default(name: str):
+    """The default of parameter ``name``: a field of ``PipelineParams``, ``SegmentParams`` or ``RefineParams``."""
+    from nearrigid import SegmentParams
+    from nearrigid.refinement.params import RefineParams
+
+    from .params import PipelineParams
+
+    for cls in (PipelineParams, SegmentParams, RefineParams):
+        for f in dataclasses.fields(cls):
+            if f.name == name and f.default is not dataclasses.MISSING:
+                return f.default
+    raise KeyError(f"no parameter field {name!r} with a default")
+
+
+class _Placeholders:
+    """``DEFAULT["gamma"]`` is ``"{default:gamma}"``, which :class:`HelpFormatter` fills in."""
+
+    def __getitem__(self, name: str) -> str:
+        return "{default:%s}" % name
+
+
+#: Write ``f"... (default {DEFAULT['gamma']})"`` in an option's help.
+DEFAULT = _Placeholders()
+_PLACEHOLDER = re.compile(r"\{default:(\w+)\}")
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """argparse's raw-description formatter, with ``{default:NAME}`` replaced by the field's default.
+
+    The records are imported only when help is printed: building a parser for a run stays light.
+    """
+
+    def _expand_help(self, action) -> str:
+        return _PLACEHOLDER.sub(lambda m: f"{field_default(m.group(1))}", super()._expand_help(action))
 
 
 def int_at_least(minimum: int, what: str, bound: str) -> Callable[[str], int]:
@@ -52,22 +90,29 @@ def finite_float(text: str) -> float:
     return v
 
 
-def non_negative_error(text: str) -> float:
-    """``--max-error``: a finite rigidity error of 0 or more."""
-    v = finite_float(text)
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a rigidity error of 0 or more, got {text!r}")
-    return v
+def integer(text: str) -> int:
+    """An argparse type: any integer (the parameter record says which are allowed)."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+def add_refinement_options(g) -> None:
+    """``--lambda`` (the refinement's boundary weight), for ``segment`` and ``batch``."""
+    g.add_argument("--lambda", type=finite_float, metavar="X", dest="lam",
+                   help=f"weight of the boundary length against the rigidity error in the rigid-fit refinement, >= 0; "
+                        f"larger gives shorter, smoother cuts (default {DEFAULT['lam']})")
 
 
 def add_part_count_options(g) -> None:
     """``--method``, ``--parts K`` and ``--max-error E`` (``segment`` and ``batch``); the last two exclude each other."""
     g.add_argument("--method", choices=("refined", "paper"),
                    help=f"'refined': the paper's segmentation, then parts moved to where they move most rigidly "
-                        f"(a global rigid-fit refinement); 'paper': the paper's steps only (default {HELP_DEFAULTS['method']})")
+                        f"(a global rigid-fit refinement); 'paper': the paper's steps only (default {DEFAULT['method']})")
     x = g.add_mutually_exclusive_group()
-    x.add_argument("--parts", type=positive_int, metavar="K", help="exactly K connected parts (refined method)")
-    x.add_argument("--max-error", type=non_negative_error, metavar="E",
+    x.add_argument("--parts", type=integer, metavar="K", help="exactly K connected parts (refined method)")
+    x.add_argument("--max-error", type=finite_float, metavar="E",
                    help="the fewest parts whose rigidity error (as in report.json, on your mesh) is at most E: no "
                         "merge of two neighbouring parts stays within E; up to 64 parts (refined method)")
 

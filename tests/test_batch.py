@@ -603,6 +603,47 @@ def test_hash_follows_content_parameters_and_names(data, tmp_path):
     assert batch.item_hash(batch.collect_items([tmp_path / "b"])[0])["hash"] == batch.item_hash(item)["hash"]
 
 
+def test_hash_follows_the_refinement_parameters_and_the_code(data, tmp_path, monkeypatch):
+    from pipeline.batch import resume
+
+    [item] = batch.collect_items([data / "chain.npz"])
+    h0 = batch.item_hash(item)
+    lam = batch.collect_items([data / "chain.npz"], overrides={"lam": 0.25})[0]
+    assert batch.item_hash(lam)["params_hash"] != h0["params_hash"]
+    # A changed source (a default, a constant) is a changed fingerprint: every item runs again.
+    assert len(batch.code_fingerprint()) == 64 and json.loads(batch.params_json(item))["code"] == batch.code_fingerprint()
+    monkeypatch.setattr(resume, "_FINGERPRINT", ["0" * 64])
+    h1 = batch.item_hash(item)
+    assert h1["input_hash"] == h0["input_hash"] and h1["params_hash"] != h0["params_hash"]
+
+
+def test_the_code_fingerprint_covers_the_algorithm_and_the_segment_path(tmp_path, monkeypatch):
+    import nearrigid
+    from pipeline.batch import resume
+
+    src = tmp_path / "src"
+    shutil.copytree(Path(nearrigid.__file__).parent, src / "nearrigid", ignore=shutil.ignore_patterns("__pycache__"))
+    (src / "pipeline" / "batch").mkdir(parents=True)
+    for m in resume.SEGMENT_PATH:
+        (src / "pipeline" / m).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / "pipeline" / m, src / "pipeline" / m)
+
+    def fingerprint():
+        monkeypatch.setattr(resume, "_FINGERPRINT", [])
+        monkeypatch.setattr(nearrigid, "__file__", str(src / "nearrigid" / "__init__.py"))
+        monkeypatch.setattr(resume, "__file__", str(src / "pipeline" / "batch" / "resume.py"))
+        return resume.code_fingerprint()
+
+    f0 = fingerprint()
+    assert f0 == fingerprint()
+    constants = src / "nearrigid" / "constants.py"
+    constants.write_text(constants.read_text() + "\n# changed\n")
+    f1 = fingerprint()
+    run_py = src / "pipeline" / "run.py"
+    run_py.write_text(run_py.read_text() + "\n# changed\n")
+    assert len({f0, f1, fingerprint()}) == 3
+
+
 # ------------------------------------------------------------------------------ command line
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.cli import HELP_DEFAULTS, main
+from pipeline.cli import main
 from pipeline.errors import InputError
 from pipeline.io.outputs import REQUIRED_FILES, load_results
 from pipeline.io.writers import write_animation
@@ -80,14 +80,26 @@ def test_subcommand_help_has_examples(capsys, command, option):
     assert "examples:" in out and f"nearrigid {command} " in out and option in out
 
 
-def test_help_defaults_are_the_real_defaults():
-    from nearrigid import SegmentParams
-    from pipeline.run import PipelineParams
+@pytest.mark.parametrize("command", ["segment", "batch"])
+def test_help_reads_the_defaults_from_the_parameter_fields(capsys, monkeypatch, command):
+    import dataclasses
 
-    seg = SegmentParams()
-    assert HELP_DEFAULTS["target_faces"] == PipelineParams().target_faces
+    from nearrigid import SegmentParams
+    from nearrigid.refinement.params import RefineParams
+    from pipeline.params import PipelineParams
+
+    code, out, _ = run(capsys, command, "--help")
+    text = " ".join(out.split())
+    assert code == 0 and "{default:" not in text
+    seg, rp = SegmentParams(), RefineParams()
+    assert f"(default {PipelineParams().target_faces})" in text and f"(default {rp.lam})" in text
     for k in ("delta", "epsilon", "gamma", "alpha", "stop_area"):
-        assert HELP_DEFAULTS[k] == getattr(seg, k), k
+        assert f"(default {getattr(seg, k)})" in text, k
+    # The field is what --help reads: change its default and the help text follows.
+    (lam,) = [f for f in dataclasses.fields(RefineParams) if f.name == "lam"]
+    monkeypatch.setattr(lam, "default", 0.01234)
+    code, out, _ = run(capsys, command, "--help")
+    assert "(default 0.01234)" in " ".join(out.split())
 
 
 def test_no_command_and_unknown_option_are_usage_errors(capsys):

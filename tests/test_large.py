@@ -9,7 +9,6 @@ subdivided animation. No timings are asserted (``scripts/bench`` measures those)
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ import scipy.sparse as sp
 import nearrigid
 from nearrigid import validate as _validate
 from nearrigid.constants import GEOD_FLOOR_RTOL
+from nearrigid.paper import dual_graph as DG
 from nearrigid.paper.gradients import reference_frames_inverse
 from nearrigid.unit_frame import unit_frame
 from pipeline.animation import Animation
@@ -26,7 +26,6 @@ from pipeline.errors import InputError
 from pipeline.io.readers import read_animation, read_mesh
 from pipeline.io.writers import write_animation
 
-DG = sys.modules["nearrigid.paper.dual_graph"]  # the module (the package exports a function of that name)
 DEFAULT = Path(__file__).resolve().parents[1] / "data" / "default.npz"
 
 

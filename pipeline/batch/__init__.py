@@ -58,13 +58,13 @@ from typing import Callable, Sequence
 from .executors import _cpus, _run_dask, _run_here, _run_local, worker_threads
 from .find import MESH_EXTENSIONS, find_animations
 from .items import MANIFEST_EXAMPLE, BatchItem, collect_items, make_params, read_manifest
-from .resume import HASH_VERSION, item_files, item_hash, nearrigid_version, params_json, plan
+from .resume import HASH_VERSION, code_fingerprint, item_files, item_hash, nearrigid_version, params_json, plan
 from .summary import SUMMARY_NAME, SUMMARY_VERSION, BatchSummary, _Tracker, describe, summary_table
 from .task import THREAD_VARIABLES, ItemTask, _failed, classify_error, run_item
 
 __all__ = ["HASH_VERSION", "MANIFEST_EXAMPLE", "MESH_EXTENSIONS", "SUMMARY_NAME", "SUMMARY_VERSION",
            "THREAD_VARIABLES", "BatchItem", "BatchSummary", "ItemTask", "classify_error", "collect_items",
-           "describe", "find_animations", "item_files", "item_hash", "make_params", "nearrigid_version",
+           "code_fingerprint", "describe", "find_animations", "item_files", "item_hash", "make_params", "nearrigid_version",
            "params_json", "plan", "read_manifest", "run_batch", "run_item", "summary_table", "worker_threads",
            "EPILOG", "setup", "run"]
 
@@ -202,7 +202,8 @@ examples:
 
 manifest (TOML; parameters: the segment options' names with underscores, plus band_width,
 fine_band, n_landmarks, max_features, smooth, simplify, refine, method, parts, max_error,
-part_meshes; precedence: built-in
+parts_band_factor, part_meshes, and the refinement's lam, deformation_weight, reach, max_iterations,
+max_sweeps, part_cost; precedence: built-in
 defaults < [defaults] < command-line options < the item's own values):
 {MANIFEST_EXAMPLE}
 resume: an item whose OUTROOT/<name>/report.json records the same hash of its input files,
@@ -220,8 +221,8 @@ exit status: 0 every item done or unchanged, 2 an item failed on bad input (or b
 
 def setup(p: argparse.ArgumentParser) -> None:
     """Arguments of ``nearrigid batch``."""
-    from ..options import HELP_DEFAULTS as d
-    from ..options import add_export_options, add_part_count_options, finite_float, positive_int, worker_count
+    from ..options import DEFAULT as d
+    from ..options import add_export_options, add_part_count_options, add_refinement_options, finite_float, integer, worker_count
 
     p.add_argument("input", nargs="*", metavar="INPUT",
                    help="an animation (anything `nearrigid segment` reads) or a folder tree searched for them")
@@ -236,17 +237,18 @@ def setup(p: argparse.ArgumentParser) -> None:
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply for every item")
     add_export_options(p, "also write OUTROOT/<name>/animation.glb and animation.export.json for every item (as segment --export)")
     g = p.add_argument_group("parameters for every item (as in `nearrigid segment`)")
-    g.add_argument("--target-faces", type=positive_int, metavar="N", help=f"coarse face count (default {d['target_faces']})")
+    g.add_argument("--target-faces", type=integer, metavar="N", help=f"coarse face count (default {d['target_faces']})")
     g.add_argument("--no-simplify", action="store_true", help="segment the original meshes directly (slow)")
     g.add_argument("--no-refine", action="store_true", help="keep the propagated boundaries")
     add_part_count_options(g)
+    add_refinement_options(g)
     for name in ("delta", "epsilon", "gamma", "alpha", "stop_area"):
         g.add_argument(f"--{name.replace('_', '-')}", type=finite_float, metavar="X", dest=name,
                        help=f"see `nearrigid segment --help` (default {d[name]})")
 
 
 def _overrides(args: argparse.Namespace) -> dict:
-    out = {k: getattr(args, k) for k in ("target_faces", "delta", "epsilon", "gamma", "alpha", "stop_area")
+    out = {k: getattr(args, k) for k in ("target_faces", "delta", "epsilon", "gamma", "alpha", "stop_area", "lam")
            if getattr(args, k, None) is not None}
     if args.no_simplify:
         out["simplify"] = False

@@ -19,7 +19,8 @@ import sys
 import time
 from collections import deque
 
-from .task import THREAD_VARIABLES, ItemTask, _failed, _one_line, run_item
+from ..segment_job import _one_line
+from .task import THREAD_VARIABLES, ItemTask, _failed, run_item
 
 log = logging.getLogger(__name__)
 

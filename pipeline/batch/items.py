@@ -29,21 +29,40 @@ _MAX_NAME = 96
 
 
 def _param_types() -> dict[str, type]:
-    """Flat parameter name -> type: ``PipelineParams`` fields, ``SegmentParams`` fields, ``parts``."""
+    """Flat parameter name -> type: the fields of ``PipelineParams``, ``SegmentParams`` and ``RefineParams``."""
     from nearrigid import SegmentParams
+    from nearrigid.refinement.params import RefineParams
 
-    from ..run import PipelineParams
+    from ..params import PipelineParams
 
     out = {}
-    for cls in (PipelineParams, SegmentParams):
+    for cls in (PipelineParams, SegmentParams, RefineParams):
         obj = cls()
         for f in dataclasses.fields(cls):
-            if f.name != "segment":
+            if f.name not in ("segment", "refinement"):
                 out[f.name] = type(getattr(obj, f.name))
     # Fields whose default is None: their type when given.
     out["parts"], out["max_error"] = int, float
     out["part_meshes"] = bool
     return out
+
+
+def _checked(key: str, value, want: type, where: str):
+    """``value`` as a ``want`` (an int is a float), or :class:`pipeline.errors.InputError` naming ``key``."""
+    from ..errors import InputError
+
+    if want is bool:
+        ok = isinstance(value, bool)
+    elif want is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif want is str:
+        ok = isinstance(value, str)
+    else:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        value = float(value) if ok else value
+    if not ok:
+        raise InputError(where, f"{key} = {value!r}: expected {'a finite number' if want is float else 'a string' if want is str else want.__name__}")
+    return value
 
 
 def make_params(values: dict, where: str = "parameters"):
@@ -52,9 +71,10 @@ def make_params(values: dict, where: str = "parameters"):
     Parameters
     ----------
     values : dict
-        ``{"gamma": 0.2, "target_faces": 2000, "part_meshes": True, ...}``: any field of
-        :class:`pipeline.run.PipelineParams` or :class:`nearrigid.SegmentParams`, and ``part_meshes``
-        (also write one mesh per part). Dashes in names are read as underscores.
+        ``{"gamma": 0.2, "target_faces": 2000, "lam": 0.02, "part_meshes": True, ...}``: any field
+        of :class:`pipeline.params.PipelineParams`, :class:`nearrigid.SegmentParams` or
+        :class:`nearrigid.refinement.params.RefineParams`, and ``part_meshes`` (also write one mesh
+        per part). Dashes in names are read as underscores.
     where : str
         What to name in error messages (the manifest and item).
 
@@ -66,46 +86,31 @@ def make_params(values: dict, where: str = "parameters"):
     Raises
     ------
     pipeline.errors.InputError
-        Unknown name, wrong type, non-finite number or a value the parameters refuse.
+        Unknown name, wrong type, non-finite number or a value the parameter records refuse.
     """
     import nearrigid
     from nearrigid import SegmentParams
+    from nearrigid.refinement.params import RefineParams
 
     from ..errors import InputError
-    from ..run import PipelineParams
+    from ..params import PipelineParams
 
     types = _param_types()
-    seg_names = {f.name for f in dataclasses.fields(SegmentParams)}
-    pipe, seg, part_meshes = {}, {}, False
+    groups = {"segment": {f.name for f in dataclasses.fields(SegmentParams)},
+              "refinement": {f.name for f in dataclasses.fields(RefineParams)}}
+    flat = {"segment": {}, "refinement": {}, "pipeline": {}, "part_meshes": {}}
     for raw, value in values.items():
         key = str(raw).replace("-", "_")
-        want = types.get(key)
-        if want is None:
+        if key not in types:
             raise InputError(where, f"unknown parameter {raw!r}; expected one of {', '.join(sorted(types))}")
-        if want is bool:
-            ok = isinstance(value, bool)
-        elif want is int:
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif want is str:
-            ok = isinstance(value, str)
-        else:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            value = float(value) if ok else value
-        if not ok:
-            raise InputError(where, f"{key} = {value!r}: expected {'a finite number' if want is float else 'a string' if want is str else want.__name__}")
-        if key == "part_meshes":
-            part_meshes = value
-        elif key in seg_names:
-            seg[key] = value
-        else:
-            pipe[key] = value
+        group = next((g for g, names in groups.items() if key in names), "part_meshes" if key == "part_meshes" else "pipeline")
+        flat[group][key] = _checked(key, value, types[key], where)
     try:
-        params = PipelineParams(segment=SegmentParams(**seg), **pipe)
+        params = PipelineParams(segment=SegmentParams(**flat["segment"]), refinement=RefineParams(**flat["refinement"]),
+                                **flat["pipeline"])
     except nearrigid.InputError as exc:
         raise InputError(where, str(exc)) from None
-    if params.target_faces < 1:
-        raise InputError(where, f"target_faces = {params.target_faces}: expected a positive integer")
-    return params, part_meshes
+    return params, bool(flat["part_meshes"].get("part_meshes", False))
 
 
 # ============================================================================== items

@@ -1,8 +1,10 @@
 """Resume: an item's content hash and the skip / run / fail decision of :func:`plan`.
 
 An item's hash (:func:`item_hash`) is the sha256 of its input files' names and bytes (streamed;
-for a folder every mesh file in natural order, the reference pose included), of the canonical JSON
-of its parameters (:func:`params_json`) and of the nearrigid version. An item whose
+for a folder every mesh file in natural order, the reference pose included) and of the canonical
+JSON of its parameters (:func:`params_json`: every field of ``PipelineParams``, the refinement's
+included) with a fingerprint of the code that makes the result (:func:`code_fingerprint`), so a
+changed default or algorithm recomputes the items it affects. An item whose
 ``report.json`` records the same hash and whose listed output files all exist is skipped; anything
 else is (re)computed. Standard library only at import time.
 """
@@ -16,15 +18,44 @@ from pathlib import Path
 from typing import Sequence
 
 from .items import BatchItem
-from .task import classify_error
+from ..segment_job import classify_error
 
 log = logging.getLogger(__name__)
 
 #: Bumped when the hash recipe changes (every item is then recomputed once).
-HASH_VERSION = 1
+HASH_VERSION = 2
+
+#: The pipeline modules on the segment path (beside every ``nearrigid`` source): what decides an
+#: item's results and how they are written. Relative to the ``pipeline`` package.
+SEGMENT_PATH = ("params.py", "run.py", "coarse.py", "propagate.py", "max_error.py", "units.py", "colors.py",
+                "report.py", "segment_job.py", "export_job.py", "io/outputs.py", "io/writers.py", "io/gltf.py",
+                "io/readers.py", "io/mesh_formats.py", "io/text_scan.py", "io/animation_files.py")
+
+_FINGERPRINT: list[str] = []
+
+
+def code_fingerprint() -> str:
+    """sha256 over the sources that make a result: every ``nearrigid/**/*.py`` and :data:`SEGMENT_PATH`.
+
+    By path (relative, sorted) and bytes; computed once per process. A changed constant, default
+    or algorithm changes it, so ``batch`` recomputes items whose results it may change.
+    """
+    if not _FINGERPRINT:
+        import nearrigid
+
+        root = Path(nearrigid.__file__).resolve().parent
+        files = sorted(root.rglob("*.py")) + [Path(__file__).resolve().parents[1] / m for m in SEGMENT_PATH]
+        h = hashlib.sha256(b"nearrigid-code\0")
+        for path in files:
+            if path.is_file():
+                rel = path.relative_to(root.parent).as_posix() if path.is_relative_to(root.parent) else path.name
+                h.update(f"{rel}\0{path.stat().st_size}\0".encode() + path.read_bytes())
+        _FINGERPRINT.append(h.hexdigest())
+    return _FINGERPRINT[0]
 
 
 def nearrigid_version() -> str:
+    """The installed distribution's version ("unknown" from a source tree); recorded, not hashed."""
     try:
         from importlib.metadata import version
 
@@ -66,7 +97,7 @@ def _file_digest(path: Path) -> tuple[int, str]:
 
 def params_json(item: BatchItem) -> str:
     """Canonical JSON of everything besides the input bytes that decides an item's results."""
-    fields = {"hash_version": HASH_VERSION, "nearrigid": nearrigid_version(),
+    fields = {"hash_version": HASH_VERSION, "code": code_fingerprint(),
               "parameters": item.params.to_dict(), "part_meshes": bool(item.part_meshes),
               "reference": Path(item.reference).name if item.reference else None}
     if getattr(item, "export", None):  # absent otherwise: results without an export keep their hash
