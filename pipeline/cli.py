@@ -4,10 +4,11 @@ Commands live in :data:`COMMANDS` (name -> :class:`Command`); adding one means w
 ``setup(parser)`` that declares its arguments and a ``run(args) -> int``, and adding the entry.
 Heavy modules (numpy, nearrigid, Open3D) are imported inside ``run`` so ``--help`` stays instant.
 
-Errors: bad input (:class:`nearrigid.InputError`, which :class:`pipeline.errors.InputError`
-subclasses), a failed simplification and ``OSError`` print one line ``nearrigid: error: <file>:
-<problem>`` on stderr and exit 2; anything else is an internal error: one line, exit 1. With
-``--debug`` the exception propagates with its traceback. Ctrl-C exits 130.
+``segment`` lives in :mod:`pipeline.segment_command`. Errors are classified once
+(:func:`pipeline.segment_job.classify_error`): bad input and a failing environment (a full disk,
+no permission: naming the path) print one line ``nearrigid: error: <file>: <problem>`` on stderr
+and exit 2; anything else is an internal error: one line, exit 1. With ``--debug`` the exception
+propagates with its traceback. Ctrl-C exits 130.
 """
 
 from __future__ import annotations
@@ -17,13 +18,10 @@ import logging
 import sys
 from typing import Callable, NamedTuple
 
-from .options import (DEFAULT, HelpFormatter, add_export_options, add_part_count_options, add_refinement_options,
-                      add_skin_options, finite_float, integer, positive_int)
-
-PROG = "nearrigid"
+from . import segment_command
+from .options import PROG, HelpFormatter, VersionAction, _command_in, add_skin_options, positive_int
 
 log = logging.getLogger("nearrigid.cli")
-
 
 
 class Command(NamedTuple):
@@ -36,142 +34,8 @@ class Command(NamedTuple):
     run: Callable[[argparse.Namespace], int]
 
 
-# ----------------------------------------------------------------------------- segment
-
-SEGMENT_EPILOG = """\
-examples:
-  nearrigid segment ../shared/data/horse-gallop -o out/horse
-      a folder of per-frame OBJ files; the reference pose is the file without digits
-      (horse-gallop.obj), else one named *reference*, else the first in natural order
-  nearrigid segment data/default.npz -o out/demo --force --part-meshes
-      one .npz (frames, faces); replace earlier results, also write one mesh per part
-  nearrigid segment ../shared/data/horse-gallop -o out/horse20 --parts 20
-      exactly 20 connected parts (--max-error 4 instead: the fewest parts with rigidity error <= 4)
-  nearrigid segment 'run/frame_*.obj' --reference run/rest.obj -o out/run
-      a glob (quoted) and an explicit reference pose
-  nearrigid segment anim.pc2 mesh.obj -o out/pc2
-      a point cache with the mesh giving its connectivity
-  nearrigid segment ../shared/data/horse-gallop -o out/fine --no-simplify --gamma 0.2
-      segment the original mesh directly (slow) with a looser merge threshold
-
-outputs in OUTDIR (written into a temporary folder, renamed into place at the end):
-  labels.npy, labels.txt   part of every face, in the input's face order
-  report.json              input summary, parameters, parts, rigidity error, timings, versions
-  segments.ply             reference pose coloured by part (face and vertex colours)
-  rigid.npz                best rigid motion R, t of every part in every frame
-  deformation.npz          D_ij heat map data and feature faces; coarse.npz: the coarse mesh
-  parts/                   one mesh per part (--part-meshes)
-  animation.glb            skinned glTF, one joint per part (--export glb); animation.export.json: its error and size
-"""
-
-
-def _setup_segment(p: argparse.ArgumentParser) -> None:
-    d = DEFAULT
-    p.add_argument("input", nargs="+", metavar="INPUT",
-                   help="a folder of per-frame meshes (.obj .ply .off .stl), a glob, a list of mesh files, "
-                        "one .npz, or a .pc2 with its mesh")
-    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="result folder (must not exist or be empty, "
-                   "unless --force)")
-    p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of a folder or file list "
-                   "(default: picked by name, see the examples)")
-    p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
-    p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
-    p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
-    add_export_options(p, "also write OUTDIR/animation.glb (a skinned glTF: one joint per part) and OUTDIR/animation.export.json")
-    g = p.add_argument_group("coarse-to-fine")
-    g.add_argument("--target-faces", type=integer, metavar="N",
-                   help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")
-    g.add_argument("--no-simplify", action="store_true", help="segment the original mesh directly (slow on large meshes)")
-    g.add_argument("--no-refine", action="store_true",
-                   help="keep the propagated boundaries instead of re-cutting them on the original mesh")
-    add_part_count_options(p.add_argument_group("parts"))
-    add_refinement_options(p.add_argument_group("rigid-fit refinement"))
-    g = p.add_argument_group("segmentation parameters (Lee, Wang & Chen 2006)")
-    g.add_argument("--delta", type=finite_float, metavar="X",
-                   help=f"Eq. 5 weight of the geodesic term against the deformation term, 0..1 (default {d['delta']})")
-    g.add_argument("--epsilon", type=finite_float, metavar="X",
-                   help=f"a face is deformable if a dual edge has D_ij / avg(D) above this, > 0 (default {d['epsilon']})")
-    g.add_argument("--gamma", type=finite_float, metavar="X",
-                   help=f"merge threshold on max_t ||N - N'||_F^2 between regions' rotations, >= 0; "
-                        f"0.1 is about 13 degrees (default {d['gamma']})")
-    g.add_argument("--alpha", type=finite_float, metavar="X",
-                   help=f"Eq. 8 weight of the deformation term in the boundary min-cut, 0..1 (default {d['alpha']})")
-    g.add_argument("--stop-area", type=finite_float, metavar="X",
-                   help=f"stop adding feature regions smaller than this fraction of the area (default {d['stop_area']})")
-
-
-def pipeline_params(args: argparse.Namespace):
-    """``PipelineParams`` from parsed ``segment`` arguments (unset options keep the defaults).
-
-    The records check the values (once, there); a refused one is reported under its option's name.
-    """
-    import nearrigid
-    from nearrigid import SegmentParams
-    from nearrigid.refinement.params import RefineParams
-
-    from .errors import InputError
-    from .options import option_name
-    from .params import ParameterError, PipelineParams
-
-    seg = {k: getattr(args, k) for k in ("delta", "epsilon", "gamma", "alpha", "stop_area")
-           if getattr(args, k, None) is not None}
-    kw = {"segment": SegmentParams(**seg), "simplify": not args.no_simplify, "refine": not args.no_refine}
-    for k in ("method", "parts", "max_error", "target_faces"):
-        if getattr(args, k, None) is not None:
-            kw[k] = getattr(args, k)
-    try:
-        if getattr(args, "lam", None) is not None:
-            kw["refinement"] = RefineParams(lam=args.lam)
-    except nearrigid.InputError as exc:
-        raise InputError("--lambda", str(exc)) from None
-    try:
-        return PipelineParams(**kw)
-    except ParameterError as exc:
-        raise InputError(option_name(exc.name), exc.problem) from None
-
-
 def _inputs(args) -> str | list:
     return args.input[0] if len(args.input) == 1 else list(args.input)
-
-
-def _run_segment(args: argparse.Namespace) -> int:
-    from .progress import stage_progress
-    from .segment_job import SegmentJob, check_job, run_segment_job
-
-    export = (args.export, args.skin, args.fps) if args.export else None
-    job = SegmentJob(inputs=tuple(args.input), reference=args.reference, params=pipeline_params(args),
-                     outdir=args.output, force=args.force, part_meshes=args.part_meshes, export=export,
-                     extra_report={"command": [PROG, *args.argv]})
-    check_job(job)
-    progress = stage_progress(quiet=args.quiet)
-    done = run_segment_job(job, progress=progress)
-    if args.render:
-        from .qa.render import render_sheet
-
-        progress("rendering sheet.png")
-        result = done.result
-        heat = result.face_deformation if result.D.any() else None
-        render_sheet(done.anim.frames, done.anim.faces, result.labels, heat, result.rigidity.per_part,
-                     path=done.outdir / "sheet.png", part_history=result.part_history or None)
-    if not args.quiet:
-        _print_segment_summary(args, done.outdir)
-    return 0
-
-
-def _print_segment_summary(args, out) -> None:
-    import json
-
-    from .report import summary_text
-
-    report = json.loads((out / "report.json").read_text(encoding="utf-8"))
-    print(summary_text(report, outdir=args.output))
-    if args.render:
-        print(f"contact sheet: {out / 'sheet.png'}")
-    if args.export:
-        from .export_job import report_path
-        from .export_job import summary_text as export_summary
-
-        print(export_summary(json.loads(report_path(out / "animation.glb").read_text(encoding="utf-8"))))
 
 
 # ----------------------------------------------------------------------------- export
@@ -312,18 +176,6 @@ def _batch():
     return batch
 
 
-def _batch_epilog() -> str:
-    return _batch().EPILOG
-
-
-def _setup_batch(p: argparse.ArgumentParser) -> None:
-    _batch().setup(p)
-
-
-def _run_batch(args: argparse.Namespace) -> int:
-    return _batch().run(args)
-
-
 # ----------------------------------------------------------------------------- render and view
 
 RENDER_EPILOG = """\
@@ -409,9 +261,9 @@ COMMANDS: dict[str, Command] = {
         description="Segment an animated triangle mesh (one connectivity, T frames; the first is the reference "
                     "pose) into near-rigid parts (Lee, Wang & Chen 2006) and write the labels, a coloured mesh, "
                     "the per-part rigid motions and a report to OUTDIR.",
-        epilog=SEGMENT_EPILOG,
-        setup=_setup_segment,
-        run=_run_segment,
+        epilog=segment_command.EPILOG,
+        setup=segment_command.setup,
+        run=segment_command.run,
     ),
     "info": Command(
         help="print an animation's sizes, components, defects and bounding box",
@@ -462,9 +314,9 @@ COMMANDS: dict[str, Command] = {
                     "OUTROOT/<name>/, exactly as `segment` would, on a local process pool or a Dask cluster. "
                     "Items already done with unchanged inputs and parameters are skipped; failures are "
                     "recorded in OUTROOT/batch-summary.json and the rest go on.",
-        epilog=_batch_epilog,
-        setup=_setup_batch,
-        run=_run_batch,
+        epilog=lambda: _batch().EPILOG,
+        setup=lambda p: _batch().setup(p),
+        run=lambda args: _batch().run(args),
     ),
 }
 
@@ -479,33 +331,6 @@ exit status: 0 success, 2 bad input or arguments (one line naming the file), 1 i
 
 
 # ----------------------------------------------------------------------------- parser and main
-
-
-def _version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("nearrigid")
-    except Exception:  # not installed (running from a source tree)
-        return "unknown"
-
-
-class _VersionAction(argparse.Action):
-    """``--version``: looks the version up only when asked (``importlib.metadata`` costs ~20 ms)."""
-
-    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
-                 help="show program's version number and exit"):
-        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        print(f"{parser.prog} {_version()}")  # stdout, as argparse's own "version" action
-        parser.exit()
-
-
-def _command_in(argv: list) -> str | None:
-    """The subcommand ``argv`` names: its first word not starting with ``-`` (the top-level
-    options take no values), or None."""
-    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -523,7 +348,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         prog=PROG, formatter_class=fmt, epilog=MAIN_EPILOG,
         description="Segment animated triangle meshes into near-rigid parts (Lee, Wang & Chen 2006).",
     )
-    parser.add_argument("--version", action=_VersionAction)
+    parser.add_argument("--version", action=VersionAction)
     parser.add_argument("--debug", action="store_true", help="show tracebacks and DEBUG logs")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("-q", "--quiet", action="store_true", help="no progress bars, log lines or summary; only errors")

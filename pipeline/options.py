@@ -15,6 +15,9 @@ import math
 import re
 from typing import Callable
 
+#: The program's name in messages and ``report.json``'s command.
+PROG = "nearrigid"
+
 #: Options whose name is not the field's (``--lambda`` sets ``RefineParams.lam``).
 OPTION_OF_FIELD = {"lam": "--lambda"}
 
@@ -130,3 +133,30 @@ def add_export_options(p: argparse.ArgumentParser, what: str) -> None:
     g = p.add_argument_group("rigged export (glTF)")
     g.add_argument("--export", choices=("glb",), help=what)
     add_skin_options(g)
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("nearrigid")
+    except Exception:  # not installed (running from a source tree)
+        return "unknown"
+
+
+class VersionAction(argparse.Action):
+    """``--version``: looks the version up only when asked (``importlib.metadata`` costs ~20 ms)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show program's version number and exit"):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{parser.prog} {_version()}")  # stdout, as argparse's own "version" action
+        parser.exit()
+
+
+def _command_in(argv: list) -> str | None:
+    """The subcommand ``argv`` names: its first word not starting with ``-`` (the top-level
+    options take no values), or None."""
+    return next((a for a in argv if not a.startswith("-")), None)
