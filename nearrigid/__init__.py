@@ -13,7 +13,7 @@ Arrays in, arrays out: ``frames (T, n, 3) float64`` with ``frames[0]`` the refer
 from importlib import import_module
 
 from .validate import InputError
-from .paper.boundary import cut_capacities, refine_boundaries, smooth_boundaries
+from .paper.boundary import cut_capacities, smooth_boundaries
 from .paper.clustering import cluster_faces, merge_islands
 from .paper.dual_graph import DualGraph, combined_weights, deformation_distance, dual_graph, robust_mean
 from .paper.features import Features, extract_features
@@ -86,7 +86,6 @@ __all__ = [
     "PooledDeformation",
     "reference_frames_inverse",
     "refine",
-    "refine_boundaries",
     "rigidity_error",
     "robust_mean",
     "segment",

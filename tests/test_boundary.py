@@ -78,12 +78,18 @@ def test_min_cut_keeps_capacities_that_round_to_zero_cheapest():
     np.testing.assert_array_equal(_chain_cut([1.0, 2.5e-5, 1e-9]), [True, True, True, False])
 
 
-def test_refine_boundaries_moves_a_shifted_cut_back_onto_the_joint_plane():
+def test_a_band_cut_moves_a_shifted_cut_back_onto_the_joint_plane():
     """A two-bone bend cut 0.2 (2.7 mean edges) beside its joint: a band wider than the shift
     puts the cut on the joint plane ``x = 0`` exactly; a narrower band cannot reach it, and
     fixed faces between the cut and the joint hold it where it is."""
-    from nearrigid import refine_boundaries
+    from nearrigid import cut_capacities, smooth_boundaries
     from nearrigid.paper.dual_graph import deformation_distance
+
+    def refine_boundaries(frames, faces, labels, alpha, width, fixed=None, progress=None):
+        # Sec. 3.4 after propagation, as the pipeline's paper method runs it on the original mesh.
+        graph = dual_graph(frames[0], faces)
+        D = deformation_distance(frames, faces, graph, progress=progress)
+        return smooth_boundaries(graph, labels, cut_capacities(graph, D, alpha), width, fixed=fixed), graph, D
 
     anim = articulated_animation("two_bone", n_frames=8, target_faces=1500)
     g = dual_graph(anim.frames[0], anim.faces)

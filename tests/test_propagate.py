@@ -10,7 +10,7 @@ import pytest
 from helpers import SHARED_DATA, read_plain_obj, subdivide
 from nearrigid.validate import InputError
 from pipeline.coarse import simplify_animation
-from pipeline.propagate import nearest_faces, propagate_labels
+from pipeline.propagate import nearest_faces
 
 DATA = SHARED_DATA
 
@@ -59,12 +59,9 @@ def test_labels_follow_the_parent(horse):
     _, _, Vc, Fc = horse
     Vs, Fs, parent = subdivide(Vc, Fc)
     rng = np.random.default_rng(0)
-    coarse_labels = rng.integers(0, 12, len(Fc)) * 3 + 5  # values kept as given, not renumbered
-    fine = propagate_labels(Vs, Fs, Vc, Fc, coarse_labels)
-    assert fine.dtype == np.int64
-    np.testing.assert_array_equal(fine, coarse_labels[parent])
-    floats = propagate_labels(Vs, Fs, Vc, Fc, coarse_labels.astype(np.float64))
-    np.testing.assert_array_equal(floats, fine)
+    coarse_labels = rng.integers(0, 12, len(Fc)) * 3 + 5
+    # What the pipeline does with the nearest coarse faces: labels[coarse_of_face].
+    np.testing.assert_array_equal(coarse_labels[nearest_faces(Vs, Fs, Vc, Fc)], coarse_labels[parent])
 
 
 def _distance_to_triangles(p, A, B, C):
@@ -110,21 +107,14 @@ def test_inputs_are_not_mutated(horse):
     arrays = [a.copy() for a in (V, F, Vc, Fc)]
     for a in arrays:
         a.setflags(write=False)
-    labels = np.arange(len(Fc))
-    labels.setflags(write=False)
-    propagate_labels(*arrays, labels)
+    nearest_faces(*arrays)
     for a, b in zip(arrays, (V, F, Vc, Fc)):
         np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(labels, np.arange(len(Fc)))
 
 
 def test_bad_inputs_raise():
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
     F = np.array([[0, 1, 2]])
-    with pytest.raises(InputError, match="coarse_labels"):
-        propagate_labels(V, F, V, F, np.array([0, 1]))
-    with pytest.raises(InputError, match="coarse_labels"):
-        propagate_labels(V, F, V, F, np.array([0.5]))
     with pytest.raises(InputError, match="F_coarse"):
         nearest_faces(V, F, V, np.array([[0, 1, 3]]))
     with pytest.raises(InputError, match="V_fine"):

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.io import writers
 from pipeline.io.readers import read_animation, read_mesh
-from pipeline.io.writers import (atomic_open, atomic_write_bytes, atomic_write_text, write_animation, write_json,
+from pipeline.io.writers import (atomic_open, atomic_write_text, write_animation, write_json,
                               write_labels_txt, write_npy, write_npz, write_obj, write_ply)
 
 
@@ -32,7 +32,8 @@ def listing(folder: Path):
 
 def test_atomic_write_leaves_only_the_target(tmp_path):
     target = tmp_path / "sub" / "out.bin"
-    atomic_write_bytes(target, b"abc")
+    with atomic_open(target, "wb") as f:
+        f.write(b"abc")
     assert target.read_bytes() == b"abc"
     atomic_write_text(tmp_path / "t.txt", "h\u00e9\n")
     assert (tmp_path / "t.txt").read_bytes() == "h\u00e9\n".encode()

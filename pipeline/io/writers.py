@@ -31,12 +31,6 @@ log = logging.getLogger(__name__)
 atomic_open = atomic_file
 
 
-def atomic_write_bytes(path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically. Returns the path."""
-    with atomic_open(path, "wb") as f:
-        f.write(data)
-    return Path(path)
-
 
 def atomic_write_text(path, text: str) -> Path:
     """Write ``text`` (UTF-8, ``\\n`` line ends) to ``path`` atomically. Returns the path."""
