@@ -74,6 +74,32 @@ log = logging.getLogger(__name__)
 # ============================================================================== the batch
 
 
+def _planned_tasks(items: list, outroot: Path, force: bool, tracker, command) -> list:
+    """The :class:`ItemTask` of every item :func:`plan` says to run; skipped and failed ones go to ``tracker``."""
+    by_name = {it.name: it for it in items}
+    tasks = []
+    for entry in plan(items, outroot, force):
+        it = by_name[entry["name"]]
+        base = {"name": it.name, "hash": (entry.get("hashes") or {}).get("hash")}
+        if entry["action"] == "skip":
+            rep = entry["report"]
+            tracker.finished({**base, "status": "skipped", "n_parts": rep.get("n_parts"),
+                              "rigidity_error": rep.get("rigidity_error"), "created": rep.get("created")},
+                             computed=False, announce=False)
+        elif entry["action"] == "fail":
+            tracker.finished({**_failed(it.name, entry["error_kind"], entry["error"]), **base}, computed=False)
+        else:
+            tracker.outcomes[it.name] = {**base, "status": "pending", "reason": entry["reason"]}
+            batch = {"name": it.name, **entry["hashes"], "inputs": list(it.inputs), "reference": it.reference,
+                     "part_meshes": it.part_meshes, "nearrigid": nearrigid_version()}
+            if it.export:
+                batch["export"] = list(it.export)
+            tasks.append(ItemTask(name=it.name, inputs=it.inputs, reference=it.reference, params=it.params,
+                                  part_meshes=it.part_meshes, outdir=str(outroot / it.name), batch=batch,
+                                  command=tuple(command), export=it.export))
+    return tasks
+
+
 def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, scheduler: str | None = None,
               force: bool = False, quiet: bool = False, stream=None, command: Sequence[str] = (),
               _task: Callable | None = None) -> BatchSummary:
@@ -136,27 +162,7 @@ def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, sche
             "versions": package_versions(), "machine": machine_info()}
     tracker = _Tracker(items, outroot, meta, quiet, stream)
 
-    by_name = {it.name: it for it in items}
-    tasks = []
-    for entry in plan(items, outroot, force):
-        it = by_name[entry["name"]]
-        base = {"name": it.name, "hash": (entry.get("hashes") or {}).get("hash")}
-        if entry["action"] == "skip":
-            rep = entry["report"]
-            tracker.finished({**base, "status": "skipped", "n_parts": rep.get("n_parts"),
-                              "rigidity_error": rep.get("rigidity_error"), "created": rep.get("created")},
-                             computed=False, announce=False)
-        elif entry["action"] == "fail":
-            tracker.finished({**_failed(it.name, entry["error_kind"], entry["error"]), **base}, computed=False)
-        else:
-            tracker.outcomes[it.name] = {**base, "status": "pending", "reason": entry["reason"]}
-            batch = {"name": it.name, **entry["hashes"], "inputs": list(it.inputs), "reference": it.reference,
-                     "part_meshes": it.part_meshes, "nearrigid": nearrigid_version()}
-            if it.export:
-                batch["export"] = list(it.export)
-            tasks.append(ItemTask(name=it.name, inputs=it.inputs, reference=it.reference, params=it.params,
-                                  part_meshes=it.part_meshes, outdir=str(outroot / it.name), batch=batch,
-                                  command=tuple(command), export=it.export))
+    tasks = _planned_tasks(items, outroot, force, tracker, command)
     skipped = tracker.counts()["skipped"]
     if skipped:
         tracker.line(f"{skipped} of {len(items)} items unchanged since their last run: skipped")
