@@ -115,67 +115,33 @@ def _read_frames_forked(read_frame: Callable[[int], np.ndarray], frames: np.ndar
     token_r, token_w = os.pipe()
     status_r, status_w = os.pipe()
     pids: list[int] = []
-    ok = np.zeros(T, dtype=bool)
-    ok[0] = True
-    failed: list[int] = []
-    count = [1]
-
-    def finished(i: int) -> None:
-        ok[i] = True
-        count[0] += 1
-        if progress is not None:
-            progress(count[0], T)
-
-    def take_reports(block_until_end: bool) -> None:
-        os.set_blocking(status_r, block_until_end)
-        while True:
-            try:
-                data = os.read(status_r, 1024 * _STATUS.size)
-            except BlockingIOError:
-                return
-            if not data:
-                return
-            for i, good in _STATUS.iter_unpack(data):  # whole records: written <= PIPE_BUF at a time
-                if good:
-                    finished(i)
-                else:
-                    failed.append(i)
-
+    tally = _Tally(T, progress)
     try:
         os.write(token_w, b"".join(_INDEX.pack(t) for t in range(1, T, block)))
         os.close(token_w)
         token_w = -1
-        parent = os.getpid()
-        for _ in range(procs - 1):
-            try:
-                pid = os.fork()
-            except OSError as exc:  # no more processes allowed: read with those there are
-                log.debug("fork failed (%s); reading frames with %d processes", exc, len(pids) + 1)
-                break
-            if pid == 0:  # pragma: no cover - runs in the forked reader, which never returns
-                _forked_reader(read_frame, T, frames, block, token_r, status_r, status_w, parent)
-            pids.append(pid)
+        _fork_readers(read_frame, frames, block, (token_r, status_r, status_w), procs, pids)
         os.close(status_w)
         status_w = -1
         for i in _taken_frames(token_r, block, T):
             try:
                 frames[i] = read_frame(i)
             except Exception:
-                failed.append(i)
+                tally.failed.append(i)
             else:
-                finished(i)
-            take_reports(block_until_end=False)
-        take_reports(block_until_end=True)
+                tally.finished(i)
+            tally.take_reports(status_r, block_until_end=False)
+        tally.take_reports(status_r, block_until_end=True)
         for pid in pids:
             os.waitpid(pid, 0)
         pids = []
-        lost = np.flatnonzero(~ok)  # failed, or taken by a reader that died
-        died = np.setdiff1d(lost, failed)
+        lost = np.flatnonzero(~tally.ok)  # failed, or taken by a reader that died
+        died = np.setdiff1d(lost, tally.failed)
         if died.size:
             log.warning("a process reading frames died (out of memory?); reading its %d frames here", died.size)
         for i in lost.tolist():  # in order: the first bad file raises, as in a serial read
             frames[i] = read_frame(i)
-            finished(i)
+            tally.finished(i)
     finally:
         for pid in pids:  # only after an exception here
             try:
@@ -186,6 +152,59 @@ def _read_frames_forked(read_frame: Callable[[int], np.ndarray], frames: np.ndar
         for fd in (token_r, token_w, status_r, status_w):
             if fd >= 0:
                 os.close(fd)
+
+
+class _Tally:
+    """The frames read so far (``ok``), those a reader failed on, and the progress they make."""
+
+    def __init__(self, T: int, progress):
+        self.T, self.progress = T, progress
+        self.ok = np.zeros(T, dtype=bool)
+        self.ok[0] = True
+        self.failed: list[int] = []
+        self.count = 1
+
+    def finished(self, i: int) -> None:
+        self.ok[i] = True
+        self.count += 1
+        if self.progress is not None:
+            self.progress(self.count, self.T)
+
+    def take_reports(self, status_r: int, block_until_end: bool) -> None:
+        """The forked readers' ``(index, ok)`` records waiting on the status pipe (all, to its end, if blocking)."""
+        os.set_blocking(status_r, block_until_end)
+        while True:
+            try:
+                data = os.read(status_r, 1024 * _STATUS.size)
+            except BlockingIOError:
+                return
+            if not data:
+                return
+            for i, good in _STATUS.iter_unpack(data):  # whole records: written <= PIPE_BUF at a time
+                if good:
+                    self.finished(i)
+                else:
+                    self.failed.append(i)
+
+
+def _fork_readers(read_frame, frames: np.ndarray, block: int, pipes: tuple, procs: int, pids: list) -> None:
+    """Fork up to ``procs - 1`` readers on ``pipes = (token_r, status_r, status_w)``.
+
+    Each pid is appended to ``pids`` as soon as it exists, so that the caller kills every reader
+    started if anything (Ctrl-C included) interrupts the forks.
+    """
+    token_r, status_r, status_w = pipes
+    T = frames.shape[0]
+    parent = os.getpid()
+    for _ in range(procs - 1):
+        try:
+            pid = os.fork()
+        except OSError as exc:  # no more processes allowed: read with those there are
+            log.debug("fork failed (%s); reading frames with %d processes", exc, len(pids) + 1)
+            break
+        if pid == 0:  # pragma: no cover - runs in the forked reader, which never returns
+            _forked_reader(read_frame, T, frames, block, token_r, status_r, status_w, parent)
+        pids.append(pid)
 
 
 def _taken_frames(token_r: int, block: int, T: int):
