@@ -204,6 +204,38 @@ def simplify_animation(
         log.warning("fast-simplification stopped at %d faces for a target of %d (flat or degenerate regions "
                     "block further collapses); the segmentation will run on the larger mesh", len(coarse_faces), target_faces)
 
+    Y, anchor_faces, anchor_coords = _coarse_frames(positions, X, F, (ref, ref_points), collapses, vertex_map,
+                                                    coarse_faces, diag, progress)
+    if not np.all(np.isfinite(Y)):
+        t = int(np.argwhere(~np.isfinite(Y))[0, 0])
+        raise SimplificationError(f"coarse positions are not finite (first at frame {t}, positions={positions!r})")
+
+    used, new_index, coarse_faces, vertex_map = _cleaned(Y[0], coarse_faces, vertex_map, target_faces)
+    if anchor_faces is not None:
+        anchor_faces, anchor_coords = anchor_faces[used], anchor_coords[used]
+    return CoarseAnimation(
+        frames=np.ascontiguousarray(Y[:, used]),
+        faces=np.ascontiguousarray(new_index[coarse_faces]),
+        vertex_map=vertex_map,
+        collapses=collapses,
+        simplified=True,
+        positions=positions,
+        anchor_faces=anchor_faces,
+        anchor_coords=anchor_coords,
+        jittered=jittered,
+    )
+
+
+def _coarse_frames(positions: str, X, F, refs: tuple, collapses, vertex_map, coarse_faces, diag: float, progress):
+    """Coarse positions ``(T, nc, 3)`` of every frame by ``positions`` (embed / replay / survivor), and the anchors.
+
+    ``refs = (ref, ref_points)``: the coarse reference pose kept and replay's own float32 one.
+    """
+    import fast_simplification
+
+    ref, ref_points = refs
+    T, n = X.shape[0], X.shape[1]
+    nc = len(ref_points)
     anchor_faces = anchor_coords = None
     if progress is not None and positions != "survivor":
         progress(1, T)
@@ -238,34 +270,27 @@ def simplify_animation(
         if progress is not None:
             progress(T, T)
 
-    if not np.all(np.isfinite(Y)):
-        t = int(np.argwhere(~np.isfinite(Y))[0, 0])
-        raise SimplificationError(f"coarse positions are not finite (first at frame {t}, positions={positions!r})")
+    return Y, anchor_faces, anchor_coords
 
-    keep_faces = _clean_faces(Y[0], coarse_faces)
+
+def _cleaned(Y0, coarse_faces, vertex_map, target_faces: int):
+    """Degenerate / duplicate coarse faces and unreferenced coarse vertices dropped.
+
+    Returns the kept vertices ``used (nc,) bool``, their new index, the renumbered-to-be faces
+    and the original -> coarse vertex map in the new numbering.
+    """
+    keep_faces = _clean_faces(Y0, coarse_faces)
     if not keep_faces.any():
         raise SimplificationError(f"no non-degenerate coarse face left (target {target_faces}, {len(coarse_faces)} before cleaning)")
     coarse_faces = coarse_faces[keep_faces]
-    used = np.zeros(nc, dtype=bool)
+    used = np.zeros(len(Y0), dtype=bool)
     used[coarse_faces] = True
-    new_index = np.full(nc, -1, dtype=np.int64)
+    new_index = np.full(len(Y0), -1, dtype=np.int64)
     new_index[used] = np.arange(int(used.sum()))
     if (~keep_faces).any() or (~used).any():
         log.info("dropped %d degenerate/duplicate coarse faces and %d unreferenced vertices", int((~keep_faces).sum()), int((~used).sum()))
     vertex_map = np.where(vertex_map >= 0, new_index[np.maximum(vertex_map, 0)], -1)
-    if anchor_faces is not None:
-        anchor_faces, anchor_coords = anchor_faces[used], anchor_coords[used]
-    return CoarseAnimation(
-        frames=np.ascontiguousarray(Y[:, used]),
-        faces=np.ascontiguousarray(new_index[coarse_faces]),
-        vertex_map=vertex_map,
-        collapses=collapses,
-        simplified=True,
-        positions=positions,
-        anchor_faces=anchor_faces,
-        anchor_coords=anchor_coords,
-        jittered=jittered,
-    )
+    return used, new_index, coarse_faces, vertex_map
 
 
 def _decimate(V: np.ndarray, F: np.ndarray, target_faces: int, agg: float):
