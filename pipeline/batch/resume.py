@@ -29,7 +29,7 @@ HASH_VERSION = 2
 #: item's results and how they are written. Relative to the ``pipeline`` package.
 SEGMENT_PATH = ("params.py", "run.py", "coarse.py", "propagate.py", "max_error.py", "units.py", "colors.py",
                 "report.py", "segment_job.py", "export_job.py", "io/outputs.py", "io/writers.py", "io/gltf.py",
-                "io/readers.py", "io/mesh_formats.py", "io/text_scan.py", "io/animation_files.py")
+                "io/readers.py", "io/mesh_formats.py", "io/ply_format.py", "io/text_scan.py", "io/animation_files.py")
 
 _FINGERPRINT: list[str] = []
 
