@@ -192,12 +192,7 @@ def simplify_animation(
     # (a vertex 8 diagonals off on the midpoint x3 horse): the simplifier's points, on the jittered
     # surface, are the ones to keep.
     diag = float(np.linalg.norm(np.ptp(X[0], axis=0)))
-    ref = np.asarray(ref_points, dtype=np.float64)
-    if np.array_equal(simp_faces, coarse_faces) and np.shape(simp_points) == ref.shape \
-            and (jittered or np.abs(simp_points - ref).max() <= 1e-4 * diag):
-        ref = np.asarray(simp_points, dtype=np.float64)
-    else:
-        log.info("simplify and replay disagree on the coarse reference; using replay's float32 positions")
+    ref = _coarse_reference(simp_points, simp_faces, ref_points, coarse_faces, jittered, diag)
     log.info("simplified %d -> %d faces (target %d, agg %g, %d collapses%s)", len(F), len(coarse_faces), target_faces, agg,
              len(collapses), ", jittered reference" if jittered else "")
     if len(coarse_faces) > 2 * target_faces:
@@ -224,6 +219,16 @@ def simplify_animation(
         anchor_coords=anchor_coords,
         jittered=jittered,
     )
+
+
+def _coarse_reference(simp_points, simp_faces, ref_points, coarse_faces, jittered: bool, diag: float) -> np.ndarray:
+    """The coarse reference pose: the simplifier's float64 points where they agree with replay's, else replay's."""
+    ref = np.asarray(ref_points, dtype=np.float64)
+    if np.array_equal(simp_faces, coarse_faces) and np.shape(simp_points) == ref.shape \
+            and (jittered or np.abs(simp_points - ref).max() <= 1e-4 * diag):
+        return np.asarray(simp_points, dtype=np.float64)
+    log.info("simplify and replay disagree on the coarse reference; using replay's float32 positions")
+    return ref
 
 
 def _coarse_frames(positions: str, X, F, refs: tuple, collapses, vertex_map, coarse_faces, diag: float, progress):
