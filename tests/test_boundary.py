@@ -8,6 +8,7 @@ import pytest
 from nearrigid import dual_graph, segment
 from nearrigid.paper.segment import SegmentParams
 from nearrigid.testing.synthetic import articulated_animation
+from helpers import grid
 
 
 def _placement(anim, labels):
@@ -77,12 +78,18 @@ def test_min_cut_keeps_capacities_that_round_to_zero_cheapest():
     np.testing.assert_array_equal(_chain_cut([1.0, 2.5e-5, 1e-9]), [True, True, True, False])
 
 
-def test_refine_boundaries_moves_a_shifted_cut_back_onto_the_joint_plane():
+def test_a_band_cut_moves_a_shifted_cut_back_onto_the_joint_plane():
     """A two-bone bend cut 0.2 (2.7 mean edges) beside its joint: a band wider than the shift
     puts the cut on the joint plane ``x = 0`` exactly; a narrower band cannot reach it, and
     fixed faces between the cut and the joint hold it where it is."""
-    from nearrigid import refine_boundaries
+    from nearrigid import cut_capacities, smooth_boundaries
     from nearrigid.paper.dual_graph import deformation_distance
+
+    def refine_boundaries(frames, faces, labels, alpha, width, fixed=None, progress=None):
+        # Sec. 3.4 after propagation, as the pipeline's paper method runs it on the original mesh.
+        graph = dual_graph(frames[0], faces)
+        D = deformation_distance(frames, faces, graph, progress=progress)
+        return smooth_boundaries(graph, labels, cut_capacities(graph, D, alpha), width, fixed=fixed), graph, D
 
     anim = articulated_animation("two_bone", n_frames=8, target_faces=1500)
     g = dual_graph(anim.frames[0], anim.faces)
@@ -143,9 +150,8 @@ def _joint_strip():
     """A 30 x 4 strip of unit quads (two triangles each) labelled 0 left of x = 12, 1 right of it,
     with cheap dual edges (capacity 0.01, else 1) across the line x = 15: the minimum cut of a
     band 5 wide moves the boundary onto x = 15."""
-    from test_features import _grid
 
-    V, F, cx, cy = _grid(30, 4)
+    V, F, cx, cy = grid(30, 4)
     g = dual_graph(V, F)
     labels = np.where(cx < 12, 0, 1).astype(np.int64)
     x = V[g.edge_vertices, 0]
@@ -250,12 +256,11 @@ def test_a_pair_an_earlier_cut_took_away_does_not_stop_the_others(gone):
     - "every face of the pair near it": 0 is cells (2, 1) and (3, 1), its one fixed face the
       lower triangle of (2, 1) with cheap edges all round, 2 the lower triangle of (1, 1): 0
       keeps only its fixed face, which does not touch 2, and 2 has no edge of its own."""
-    from test_features import _grid
 
     from nearrigid import smooth_boundaries
 
-    VA, FA, cx, cy = _grid(8, 3)
-    VB, FB, bx, by = _grid(6, 2)
+    VA, FA, cx, cy = grid(8, 3)
+    VB, FB, bx, by = grid(6, 2)
     labels_b = np.where((bx < 3) | ((bx == 3) & (by == 0)), 3, 4)
     V = np.vstack([VA, VB + [0.0, 100.0, 0.0]])
     F = np.vstack([FA, FB + len(VA)])

@@ -7,30 +7,16 @@ import igl
 import numpy as np
 import pytest
 
-from conftest import SHARED_DATA, read_plain_obj
+from helpers import SHARED_DATA, read_plain_obj, subdivide
 from nearrigid.validate import InputError
 from pipeline.coarse import simplify_animation
-from pipeline.propagate import nearest_faces, propagate_labels
+from pipeline.propagate import nearest_faces
 
 DATA = SHARED_DATA
 
 
 _read_obj = read_plain_obj
 
-
-def _subdivide(V, F):
-    """Split every triangle into four at its edge midpoints; children of face i are 4i..4i+3."""
-    m = len(F)
-    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    keys, inverse = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True)
-    mid = len(V) + inverse.reshape(3, m).T  # mid[i, k]: midpoint of edge k of face i
-    Vs = np.vstack([V, 0.5 * (V[keys[:, 0]] + V[keys[:, 1]])])
-    a, b, c = F.T
-    ab, bc, ca = mid.T
-    children = np.stack(
-        [np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1), np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)], axis=1
-    )
-    return Vs, children.reshape(-1, 3), np.repeat(np.arange(m), 4)
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +38,7 @@ def test_subdivided_children_map_to_their_parent(horse, offset):
     """Far from the origin too: the float32 conversion inside Open3D happens after centring."""
     _, _, Vc, Fc = horse
     Vc = Vc + offset
-    Vs, Fs, parent = _subdivide(Vc, Fc)
+    Vs, Fs, parent = subdivide(Vc, Fc)
     assert len(Fs) == 4 * len(Fc)
     np.testing.assert_array_equal(nearest_faces(Vs, Fs, Vc, Fc), parent)
 
@@ -60,7 +46,7 @@ def test_subdivided_children_map_to_their_parent(horse, offset):
 def test_subdivide_helper_preserves_the_surface():
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
     F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
-    Vs, Fs, parent = _subdivide(V, F)
+    Vs, Fs, parent = subdivide(V, F)
     assert Vs.shape == (10, 3) and Fs.shape == (16, 3)
     area = lambda V, F: 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
     np.testing.assert_allclose(np.bincount(parent, weights=area(Vs, Fs)), area(V, F), rtol=1e-12)
@@ -71,14 +57,11 @@ def test_subdivide_helper_preserves_the_surface():
 
 def test_labels_follow_the_parent(horse):
     _, _, Vc, Fc = horse
-    Vs, Fs, parent = _subdivide(Vc, Fc)
+    Vs, Fs, parent = subdivide(Vc, Fc)
     rng = np.random.default_rng(0)
-    coarse_labels = rng.integers(0, 12, len(Fc)) * 3 + 5  # values kept as given, not renumbered
-    fine = propagate_labels(Vs, Fs, Vc, Fc, coarse_labels)
-    assert fine.dtype == np.int64
-    np.testing.assert_array_equal(fine, coarse_labels[parent])
-    floats = propagate_labels(Vs, Fs, Vc, Fc, coarse_labels.astype(np.float64))
-    np.testing.assert_array_equal(floats, fine)
+    coarse_labels = rng.integers(0, 12, len(Fc)) * 3 + 5
+    # What the pipeline does with the nearest coarse faces: labels[coarse_of_face].
+    np.testing.assert_array_equal(coarse_labels[nearest_faces(Vs, Fs, Vc, Fc)], coarse_labels[parent])
 
 
 def _distance_to_triangles(p, A, B, C):
@@ -124,21 +107,14 @@ def test_inputs_are_not_mutated(horse):
     arrays = [a.copy() for a in (V, F, Vc, Fc)]
     for a in arrays:
         a.setflags(write=False)
-    labels = np.arange(len(Fc))
-    labels.setflags(write=False)
-    propagate_labels(*arrays, labels)
+    nearest_faces(*arrays)
     for a, b in zip(arrays, (V, F, Vc, Fc)):
         np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(labels, np.arange(len(Fc)))
 
 
 def test_bad_inputs_raise():
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
     F = np.array([[0, 1, 2]])
-    with pytest.raises(InputError, match="coarse_labels"):
-        propagate_labels(V, F, V, F, np.array([0, 1]))
-    with pytest.raises(InputError, match="coarse_labels"):
-        propagate_labels(V, F, V, F, np.array([0.5]))
     with pytest.raises(InputError, match="F_coarse"):
         nearest_faces(V, F, V, np.array([[0, 1, 3]]))
     with pytest.raises(InputError, match="V_fine"):
