@@ -61,7 +61,7 @@ def test_the_graph_sees_lazy_and_relative_imports():
     g = _graph()
     assert "pipeline.batch" in g["pipeline.cli"]  # `from . import batch` inside a function
     assert "pipeline.options" in g["pipeline.batch"]
-    assert "pipeline.segment_job" in g["pipeline.batch.task"] and "pipeline.io.readers" in g["pipeline.segment_job"]
+    assert "pipeline.segment_job" in g["pipeline.batch.task"] and "pipeline.io.clips" in g["pipeline.segment_job"]
 
 
 def test_no_import_cycle():
