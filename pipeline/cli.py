@@ -18,7 +18,7 @@ import logging
 import sys
 from typing import Callable, NamedTuple
 
-from . import segment_command
+from . import segment_command, transfer_command
 from .options import PROG, HelpFormatter, VersionAction, _command_in, add_skin_options, positive_int
 
 log = logging.getLogger("nearrigid.cli")
@@ -124,78 +124,6 @@ def _run_info(args: argparse.Namespace) -> int:
             from .io.cache_reader import cache_summary
 
             print(cache_summary(anim.metadata))
-    return 0
-
-
-# ----------------------------------------------------------------------------- transfer
-
-TRANSFER_EPILOG = """\
-examples:
-  nearrigid transfer ../shared/data/horse-poses --target ../shared/data/camel-poses/camel-reference.obj \\
-      --markers ../shared/data/horse-camel-markers/horse_camel.cons --plain -o out/camel
-      horse poses onto the camel, whose rest pose matches the horse's: plain transfer through a
-      marker correspondence (the Sec. 5 correction would turn the camel's parts to the horse's stance)
-  nearrigid transfer ../shared/data/horse-poses --target ../shared/data/camel-poses/camel-05.obj \\
-      --markers ../shared/data/horse-camel-markers/horse_camel.cons \\
-      --correspondence-mesh ../shared/data/camel-poses/camel-reference.obj -o out/camel05
-      a target whose rest pose differs (camel-05): the Sec. 5 correction (--correction smooth, the
-      default, or parts); the correspondence is found on the camel's reference
-  nearrigid transfer walk/ --target walk-pose.obj --correction posed -o out/walk
-      the same character in another pose: the source's reference is posed onto the target through
-      its own skin and the deformations are taken from there (near exact; across characters of
-      other proportions, e.g. horse -> camel, the Sec. 5 correction measures better)
-  nearrigid transfer anim.npz --target other.obj --plain -o out/plain
-      plain Sumner-Popovic transfer between meshes with the same connectivity
-
-outputs in OUTDIR: frames/<target>_from_<source frame>.obj (or transferred.npz for an .npz source; the
-target's vertex order),
-labels.npy / labels.txt (parts on the target), source_labels.npy, parts.ply, report.json (timings).
-"""
-
-
-def _setup_transfer(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", nargs="+", metavar="SOURCE_ANIM", help="the source animation (anything `segment` reads)")
-    p.add_argument("--target", required=True, metavar="TARGET_MESH", help="the target mesh")
-    p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="result folder (must not exist or be empty, "
-                   "unless --force); written in a temporary folder and renamed into place")
-    p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
-    p.add_argument("--markers", metavar="FILE", help="marker pairs (N, then `src, tgt` 0-based per line) for a target with other connectivity")
-    p.add_argument("--plain", action="store_true", help="plain deformation transfer, no segmentation or Sec. 5 correction")
-    p.add_argument("--correction", choices=("smooth", "parts", "posed", "auto"), default="smooth",
-                   help="rest-pose correction: Sec. 5 per-part rotations blended across part boundaries (smooth, "
-                        "default) or one rotation per part (parts, the paper's Eq. 9 as written), or the source's "
-                        "reference posed onto the target through its smooth skin (posed: best for the same "
-                        "character in another pose), or posed when the posed source lands on the target and "
-                        "smooth otherwise (auto)")
-    p.add_argument("--reference", metavar="FILE", help="the source's reference-pose mesh")
-    p.add_argument("--correspondence-mesh", metavar="FILE", help="the target in a pose like the source reference, used only for the correspondence")
-    p.add_argument("--format", choices=("obj", "npz"), help="output format (default: the source's family)")
-    p.add_argument("--no-cache", action="store_true", help="recompute the marker correspondence instead of using the cache")
-    p.add_argument("--cache", metavar="FILE", help="also write the transferred animation as a point cache for a DCC: "
-                   ".abc (Alembic, needs nearrigid[alembic]) or .usd / .usdc / .usda (needs nearrigid[usd]), one "
-                   "sample per frame")
-    p.add_argument("--fps", type=finite_float, default=30.0, help="samples per second of --cache (default 30)")
-
-
-def _run_transfer(args: argparse.Namespace) -> int:
-    from .progress import stage_progress
-    from .io.readers import stderr_progress
-    from .export_job import check_fps
-    from .transfer_job import transfer_animation
-
-    progress = stage_progress(quiet=args.quiet)
-    report = transfer_animation(
-        _inputs(args), args.target, args.output, markers=args.markers, plain=args.plain,
-        progress=None if args.quiet else stderr_progress("transferring"), reference=args.reference,
-        correspondence_mesh=args.correspondence_mesh, fmt=args.format, cache_dir=False if args.no_cache else None,
-        read_progress=progress("reading frames"), force=args.force, correction=args.correction,
-        point_cache=args.cache, fps=check_fps(args.fps),
-    )
-    if not args.quiet:
-        timings = report.get("timings", {}) if isinstance(report, dict) else {}
-        print(f"transferred onto {args.target}; results in {args.output}/")
-        if timings:
-            print("time (s): " + ", ".join(f"{k} {v:.2f}" for k, v in timings.items() if isinstance(v, (int, float))))
     return 0
 
 
@@ -339,12 +267,12 @@ COMMANDS: dict[str, Command] = {
         description="Deformation transfer (Sumner & Popovic 2004) of a source animation onto a target mesh. Unless "
                     "--plain, the source is segmented into near-rigid parts and each part's rest-pose rotation is "
                     "corrected first (Lee, Wang & Chen 2006, Sec. 5), so the target's rest pose may differ.",
-        epilog=TRANSFER_EPILOG,
-        setup=_setup_transfer,
-        run=_run_transfer,
+        epilog=transfer_command.EPILOG,
+        setup=transfer_command.setup,
+        run=transfer_command.run,
     ),
     "export": Command(
-        help="write a segment result as a skinned glTF (.glb): one joint per part, a key per frame",
+        help="write a segment result as a rig (glTF .glb, USD UsdSkel, FBX): one joint per part, a key per frame",
         description="Turn a `nearrigid segment` result folder into a rigged animation that Blender, game engines "
                     "and web viewers play: a skeleton with one joint per part (a tree over the part adjacency, "
                     "joints at the shared boundaries), a rigid or smooth linear-blend skin, and one keyframe per "
