@@ -20,7 +20,9 @@ from .paper.features import Features, extract_features
 from .refinement.part_swap import PartSwap, part_swap
 from .paper.pooling import PooledDeformation, pool_deformation
 from .refinement.propagated_error import propagated_error
-from .refinement.refine import Refinement, RigidEnergy, refine
+from .refinement.energy import RigidEnergy
+from .refinement.params import RefineParams
+from .refinement.refine import Refinement, refine
 from .refinement.merge_errors import merge_errors
 from .paper.gradients import deformation_gradients, degenerate_faces, frame_gradients, reference_frames_inverse
 from .rigidity import RigidityError, fit_rigid_motions, piecewise_rigid_error, rigidity_error, unit_face_areas, vertex_labels
@@ -59,6 +61,7 @@ __all__ = [
     "PartCount",
     "PartSwap",
     "Refinement",
+    "RefineParams",
     "RigidEnergy",
     "RigidityError",
     "UnreachablePartCount",

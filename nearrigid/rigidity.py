@@ -5,15 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 from . import validate as _validate
 from .constants import AREA_TIE_RTOL
-from .rotations import closest_rotation
+from .geometry import face_areas, fit_weighted_rigid_motions
 from .unit_frame import unit_frame
-
-#: Values per block of frames in the fits (8 bytes each): bounds the centred copy of the frames.
-_FIT_BLOCK_VALUES = 8_000_000
 
 
 @dataclass(frozen=True)
@@ -54,8 +50,7 @@ def vertex_shares(F, n_vertices: int) -> np.ndarray:
 
 def unit_face_areas(V, F) -> np.ndarray:
     """``(m,)`` face areas in the unit frame of ``V`` (:func:`nearrigid.unit_frame.unit_frame`): what :func:`vertex_labels` compares."""
-    tri = unit_frame(V).to_unit(np.asarray(V, dtype=np.float64))[np.asarray(F, dtype=np.int64)]
-    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return face_areas(unit_frame(V).to_unit(np.asarray(V, dtype=np.float64)), F)
 
 
 def vertex_labels(V, F, labels, *, area=None) -> np.ndarray:
@@ -119,90 +114,12 @@ def vertex_labels(V, F, labels, *, area=None) -> np.ndarray:
     return out
 
 
-def fit_weighted_rigid_motions(frames, part, vertex, weight, n_parts: int, *, residuals: bool = False):
-    """Weighted least-squares rigid motion (Kabsch) of every part, vertices shared between parts.
-
-    Parameters
-    ----------
-    frames : (T, n, 3) float64
-    part, vertex : (P,) int64
-        Membership entries: vertex ``vertex[p]`` belongs to part ``part[p]`` ...
-    weight : (P,) float64
-        ... with this non-negative weight (a vertex may belong to several parts).
-    n_parts : int
-    residuals : bool
-        Also return each part's summed squared residual.
-
-    Returns
-    -------
-    R : (K, T, 3, 3) float64
-        Rotations (det +1) minimising ``sum_p w_p ||R x^0_v + t - x^t_v||^2`` per part and frame.
-    t : (K, T, 3) float64
-    sq : (K,) float64, only with ``residuals``
-        ``sum_t sum_p w_p ||R x^0_v + t - x^t_v||^2`` at the optimum, from the weighted moments:
-        ``sum w |x - cx|^2 + sum w |y - cy|^2 - 2 trace(R H)`` per frame, so no per-vertex work.
-
-    Notes
-    -----
-    ``H_k = sum_p w_p (x^0 - c^0)(x^t - c^t)^T``; the rotation maximising ``trace(R H)`` is the
-    closest rotation to ``H^T`` (:func:`nearrigid.rotations.closest_rotation`). Each frame is
-    centred at its vertex mean first: the residual does not change, and the moments lose fewer
-    digits to cancellation.
-    """
-    X = np.asarray(frames, dtype=np.float64)
-    part = np.asarray(part, dtype=np.int64)
-    vertex = np.asarray(vertex, dtype=np.int64)
-    w = np.asarray(weight, dtype=np.float64)
-    K = int(n_parts)
-    used = np.unique(vertex)
-    if 2 * len(used) < X.shape[1]:
-        # A few parts of a large mesh: work on their vertices only.
-        X = X[:, used]
-        vertex = np.searchsorted(used, vertex)
-    T, n, _ = X.shape
-    P = X[0] - X[0].mean(axis=0)
-    S = sp.csr_matrix((w, (part, vertex)), shape=(K, n))
-    S.sum_duplicates()
-    # W @ Q is sum_v w p q^T per part without an (n, 9) temporary: W[3k + a, v] = w P[v, a].
-    Wm = sp.csr_matrix(((w[:, None] * P[vertex]).ravel(), ((3 * part[:, None] + np.arange(3)).ravel(), np.repeat(vertex, 3))),
-                       shape=(3 * K, n))
-    total = np.asarray(S.sum(axis=1)).ravel()
-    count = np.maximum(total, np.finfo(np.float64).tiny)
-    cP = (S @ P) / count[:, None]
-    if residuals:
-        sxx = S @ np.einsum("va,va->v", P, P) - total * np.einsum("ka,ka->k", cP, cP)
-    centre = X.mean(axis=1)  # (T, 3)
-    H = np.empty((K, T, 3, 3))
-    cQ = np.empty((K, T, 3))
-    syy = np.zeros((K, T))
-    # Frames in blocks: one sparse product per block instead of per frame.
-    block = max(1, min(T, _FIT_BLOCK_VALUES // max(3 * n, 1)))
-    for t0 in range(0, T, block):
-        ts = slice(t0, min(t0 + block, T))
-        Q = np.swapaxes(X[ts] - centre[ts, None, :], 0, 1).reshape(n, -1)  # (n, 3b): frame-major columns
-        b = Q.shape[1] // 3
-        cq = (S @ Q).reshape(K, b, 3) / count[:, None, None]
-        cQ[:, ts] = cq
-        # H_k = sum_v w (p - cP)(q - cQ)^T = sum w p q^T - W cP cQ^T
-        h = (Wm @ Q).reshape(K, 3, b, 3).transpose(0, 2, 1, 3)
-        H[:, ts] = h - total[:, None, None, None] * cP[:, None, :, None] * cq[:, :, None, :]
-        if residuals:
-            syy[:, ts] = (S @ (Q * Q).reshape(n, b, 3).sum(axis=2)) - total[:, None] * np.einsum("kta,kta->kt", cq, cq)
-    # Kabsch: the rotation maximising trace(R H) is the closest rotation to H^T.
-    R = closest_rotation(np.swapaxes(H, 2, 3))
-    trans = cQ + centre[None] - np.einsum("ktab,kb->kta", R, cP + X[0].mean(axis=0))
-    if residuals:
-        sq = (T * sxx + syy.sum(axis=1)) - 2.0 * np.einsum("ktab,ktba->k", R, H)
-        return R, trans, np.maximum(sq, 0.0)
-    return R, trans
-
-
 def pair_members(item_part, pairs, n_parts: int):
     """Membership entries of both parts of every pair: ``(pair_of, item_of)``, each ``(N,)`` int64.
 
     ``item_part (n_items,)`` is the part of every item (vertex or face), ``0..n_parts-1``;
     ``pairs (P, 2)`` lists parts. Item ``item_of[e]`` belongs to pair ``pair_of[e]``: the union
-    of the two parts, ready for one :func:`fit_weighted_rigid_motions` call over all pairs.
+    of the two parts, ready for one :func:`nearrigid.geometry.fit_weighted_rigid_motions` call over all pairs.
     """
     item_part = np.asarray(item_part)
     order = np.argsort(item_part, kind="stable")
@@ -366,38 +283,3 @@ def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> 
     if vp.shape != (X.shape[1],):
         raise _validate.InputError(f"vertex_part: expected shape ({X.shape[1]},), got {vp.shape}")
     return piecewise_rigid_error(X, vp, K, motions=motions)
-
-
-def fit_weighted_rigid_motion(P, Q, weights):
-    """Rigid motion minimising ``sum_v w_v ||R p_v + t - q_v||^2`` in every frame (weighted Kabsch).
-
-    Parameters
-    ----------
-    P : (n, 3) float64
-        Rest positions.
-    Q : (T, n, 3) float64
-        Targets in every frame.
-    weights : (n,) float64
-        ``w_v >= 0``, not all zero.
-
-    Returns
-    -------
-    R : (T, 3, 3) float64
-        Rotations (det +1).
-    t : (T, 3) float64
-
-    Notes
-    -----
-    The transformation step of SSDR (Le & Deng 2012, Sec. 4.2) for one bone, all frames at once:
-    centre both point sets at their weighted means and take the rotation closest to the
-    weighted cross-covariance, as :func:`fit_rigid_motions` does per part.
-    """
-    P = np.asarray(P, dtype=np.float64)
-    Q = np.asarray(Q, dtype=np.float64)
-    w = np.asarray(weights, dtype=np.float64)
-    sw = w.sum()
-    cP = (w @ P) / sw
-    cQ = np.matmul(w, Q) / sw  # (T, 3)
-    H = np.matmul((w[:, None] * P).T, Q) - sw * cP[None, :, None] * cQ[:, None, :]
-    Rt = closest_rotation(np.swapaxes(H, 1, 2))
-    return Rt, cQ - Rt @ cP

@@ -60,8 +60,9 @@ def in_memory_pooling(X, F, coarse, cof):
     fine = nearrigid.dual_graph(X[0], F)
     M = np.stack(list(DG.face_gradients(X, F, fine)))  # (T, m, 3, 3), donors applied
     D = np.zeros(fine.n_edges)
-    for t in range(1, len(M)):
-        DG.accumulate_max_difference(D, M[t], fine.pairs)
+    for t in range(1, len(M)):  # the plain whole-array form of Eq. 4's numerator
+        diff = M[t][fine.pairs[:, 0]] - M[t][fine.pairs[:, 1]]
+        np.maximum(D, np.einsum("eab,eab->e", diff, diff), out=D)
     S = sp.csr_matrix((fine.face_area, (cof, np.arange(len(F)))), shape=(coarse.n_faces, len(F)))
     w = np.asarray(S.sum(axis=1)).ravel()
     w[w <= 0] = 1.0

@@ -5,8 +5,9 @@ import pytest
 
 import nearrigid
 from nearrigid.refinement.part_swap import part_swap
-from nearrigid.refinement.refine import RigidEnergy, refine
-from nearrigid.refinement.split_merge import _best_split, _merge_costs
+from nearrigid.refinement.energy import RigidEnergy
+from nearrigid.refinement.moves import best_split, merge_costs
+from nearrigid.refinement.refine import refine
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +19,7 @@ def _search(anim, labels, **options):
     X, F = anim.frames, anim.faces
     g = nearrigid.dual_graph(X[0], F)
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
-    res = part_swap(en, labels, lambda lab, k, cache: _best_split(en, lab, k, cache), lambda lab, k: _merge_costs(en, lab, k),
+    res = part_swap(en, labels, lambda lab, k, cache: best_split(en, lab, k, cache), lambda lab, k: merge_costs(en, lab, k),
                     lambda lab, changed: refine(X, F, lab, graph=g, energy=en, max_iterations=2).labels, **options)
     return res, en, g
 
@@ -105,7 +106,7 @@ def test_the_count_asked_for_follows_the_score_and_its_weights(chain):
     X, F, truth = chain.frames, chain.faces, chain.face_parts
     g = nearrigid.dual_graph(X[0], F)
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
-    pairs, cost = _merge_costs(en, truth, 5)
+    pairs, cost = merge_costs(en, truth, 5)
     np.testing.assert_array_equal(pairs, [[0, 1], [1, 2], [2, 3], [3, 4]])
     assert int(np.argmin(cost)) == 1  # bones 1 and 2: the area energy's cheapest merge
 

@@ -1,13 +1,15 @@
 """The global rigid-fit refinement (nearrigid.refine) and the part count (nearrigid.split_merge)."""
 
-import importlib
-
 import numpy as np
 import pytest
 
 import nearrigid
-from nearrigid.refinement.refine import RigidEnergy, refine
-from nearrigid.rigidity import fit_weighted_rigid_motions
+from nearrigid.geometry import fit_weighted_rigid_motions
+from nearrigid.refinement import energy as energy_module
+from nearrigid.refinement import expansion as expansion_module
+from nearrigid.refinement import moments as moments_module
+from nearrigid.refinement.energy import RigidEnergy
+from nearrigid.refinement.refine import refine
 from nearrigid.refinement.split_merge import UnreachablePartCount, split_merge
 
 
@@ -66,10 +68,6 @@ def test_expanded_square_equals_direct_residuals(quadruped):
 def test_vertex_residuals_in_frame_blocks_equal_the_direct_sum(quadruped, monkeypatch, block):
     """Frames are taken in blocks when the rows would be large: 12 frames in blocks of 1 and of
     5 (5 + 5 + 2) give every vertex's residual, each frame counted once."""
-    import importlib
-
-    refine_module = importlib.import_module("nearrigid.refinement.refine")  # the package re-exports refine()
-
     X, F = quadruped.frames, quadruped.faces
     g = nearrigid.dual_graph(X[0], F)
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
@@ -77,7 +75,7 @@ def test_vertex_residuals_in_frame_blocks_equal_the_direct_sum(quadruped, monkey
     R, t = en.fit(L, int(L.max()) + 1)
     t = t + 0.01 * np.random.default_rng(2).standard_normal(t.shape)
     v = np.arange(0, X.shape[1], 5)
-    monkeypatch.setattr(refine_module, "_BLOCK_VALUES", 12 * len(v) * block)
+    monkeypatch.setattr(moments_module, "BLOCK_VALUES", 12 * len(v) * block)
     e = en.vertex_residuals(v, R, t)
     pred = np.einsum("ktab,vb->ktva", R, X[0, v]) + t[:, :, None, :]
     direct = ((pred - X[None, :, v]) ** 2).sum(axis=-1).mean(axis=1).T
@@ -100,7 +98,7 @@ def test_energy_is_the_data_term_plus_the_weighted_cut_length(quadruped):
     np.testing.assert_allclose(en.energy(L, n_parts=int(L.max()) + 3), data + expected, rtol=1e-9)  # empty parts cost nothing
     # D_ij = avg(D) on every cut edge, 0 elsewhere: c = (1 - alpha) + alpha / 2 there.
     D = np.where(cut, 1.0, 0.0)
-    half = RigidEnergy(X, F, g, D, lam=0.5, alpha=0.5)
+    half = RigidEnergy(X, F, g, D, lam=0.5, deformation_weight=0.5)
     from nearrigid.paper.dual_graph import robust_mean
 
     c = 0.5 + 0.5 * robust_mean(D) / (robust_mean(D) + 1.0)
@@ -268,7 +266,6 @@ def _grid(nx, ny):
 def test_expansion_is_the_best_move_by_brute_force():
     # The alpha-expansion's min cut must give the lowest energy of all the moves it may make:
     # every subset of the movable nodes switched to alpha (some nodes fixed, some already alpha).
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(3, 2)
     g = nearrigid.dual_graph(V, F)
     rng = np.random.default_rng(4)
@@ -276,21 +273,21 @@ def test_expansion_is_the_best_move_by_brute_force():
     for trial in range(12):
         labels = rng.integers(0, 3, g.n_faces)
         active = rng.random(g.n_faces) < 0.8
-        ng = refine_module._NodeGraph(g, labels, active, rng.uniform(0.1, 1.0, g.n_edges))
+        ng = expansion_module.NodeGraph(g, labels, active, rng.uniform(0.1, 1.0, g.n_edges))
         cost = rng.uniform(0.0, 2.0, (ng.n_active, 3))
         lab = ng.node_label
-        for alpha in range(3):
-            nodes = np.flatnonzero((np.arange(ng.n_nodes) < ng.n_active) & (lab != alpha))
+        for label in range(3):
+            nodes = np.flatnonzero((np.arange(ng.n_nodes) < ng.n_active) & (lab != label))
             if nodes.size == 0:
                 continue
             best = np.inf
             for subset in range(2 ** nodes.size):
                 new = lab.copy()
-                new[nodes[(subset >> np.arange(nodes.size)) & 1 == 1]] = alpha
-                best = min(best, refine_module._node_energy(ng, new, cost))
+                new[nodes[(subset >> np.arange(nodes.size)) & 1 == 1]] = label
+                best = min(best, expansion_module._node_energy(ng, new, cost))
             got = lab.copy()
-            got[refine_module._expansion(ng, lab, cost, alpha, nodes)] = alpha
-            np.testing.assert_allclose(refine_module._node_energy(ng, got, cost), best, rtol=1e-12, atol=1e-12)
+            got[expansion_module._best_expansion(ng, lab, cost, label, nodes)] = label
+            np.testing.assert_allclose(expansion_module._node_energy(ng, got, cost), best, rtol=1e-12, atol=1e-12)
             checked += 1
     assert checked >= 30
 
@@ -301,7 +298,6 @@ def test_a_move_that_cuts_a_part_in_two_is_made_connected(pieces):
     # the cost but leaves both parts in two pieces. The sweeps must not return parts in pieces.
     # With ``pieces`` a third part is already in two pieces (inside part 0, where it is cheapest):
     # the move is then made connected on the whole graph.
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(10, 4)
     g = nearrigid.dual_graph(V, F)
     c = V[F].mean(axis=1)
@@ -319,10 +315,10 @@ def test_a_move_that_cuts_a_part_in_two_is_made_connected(pieces):
         K = 3
     else:
         cost = cost[:, :2]
-    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
-    before = refine_module._node_energy(ng, ng.node_label, cost)
-    out, moves = refine_module._sweeps(ng, ng.node_label, cost, K, 64, 3, keep_all=True)
-    assert refine_module._node_energy(ng, out, cost) <= before
+    ng = expansion_module.NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    before = expansion_module._node_energy(ng, ng.node_label, cost)
+    out, moves = expansion_module.expansion(ng, ng.node_label, cost, K, 64, 3, keep_all=True)
+    assert expansion_module._node_energy(ng, out, cost) <= before
     # Made connected, the stripe's move no longer pays (x in (5, 6) would switch to 0 at cost 5
     # per face, or the stripe would go back): the start stays, part 2's islands included.
     assert moves == 0
@@ -334,7 +330,6 @@ def test_a_move_that_cuts_a_part_in_two_is_made_connected(pieces):
 def test_single_faces_that_pay_to_switch_do_switch_one_move_each():
     # One face of part 1 next to part 0 is cheaper in part 0, and one face of part 0 next to part
     # 1 cheaper in part 1: two expansions, one face each.
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(6, 2)
     g = nearrigid.dual_graph(V, F)
     x = V[F].mean(axis=1)[:, 0]
@@ -345,8 +340,8 @@ def test_single_faces_that_pay_to_switch_do_switch_one_move_each():
     cost = np.where(np.stack([x < 3, x > 3], axis=1), 0.0, 5.0)
     cost[to0] = [0.0, 5.0]
     cost[to1] = [5.0, 0.0]
-    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
-    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 2, 64, 3, keep_all=True)
+    ng = expansion_module.NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    out, moves = expansion_module.expansion(ng, ng.node_label, cost, 2, 64, 3, keep_all=True)
     want = labels.copy()
     want[[to0, to1]] = [0, 1]
     np.testing.assert_array_equal(out[ng.node], want)
@@ -354,13 +349,12 @@ def test_single_faces_that_pay_to_switch_do_switch_one_move_each():
 
 
 def test_candidates_of_a_one_face_part_and_of_an_empty_label():
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(4, 2)
     g = nearrigid.dual_graph(V, F)
     labels = np.zeros(g.n_faces, dtype=np.int64)
     labels[5] = 2  # label 1 has no face
-    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.ones(g.n_edges))
-    cand = refine_module._candidates(ng, ng.node_label, 3, 1)
+    ng = expansion_module.NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.ones(g.n_edges))
+    cand = expansion_module._candidates(ng, ng.node_label, 3, 1)
     ring = np.sort(np.concatenate([[5], g.pairs[g.pairs[:, 0] == 5, 1], g.pairs[g.pairs[:, 1] == 5, 0]]))
     np.testing.assert_array_equal(cand[2], ring)
     assert len(cand[1]) == 0
@@ -405,7 +399,7 @@ def test_a_mesh_without_dual_edges_keeps_its_parts_and_fits_them_exactly():
 def test_face_costs_under_their_own_parts_sum_to_the_data_term(quadruped, monkeypatch, table):
     # sum_f (a_f / A) r_f(L_f) (1000 / d)^2 / 3 is the data term of the fits, on either cost path.
     if not table:
-        monkeypatch.setattr(importlib.import_module("nearrigid.refinement.refine"), "_MOMENT_VALUES", 0)
+        monkeypatch.setattr(energy_module, "_MOMENT_VALUES", 0)
     X, F, L = quadruped.frames, quadruped.faces, quadruped.face_parts
     g = nearrigid.dual_graph(X[0], F)
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
@@ -423,8 +417,8 @@ def test_the_reported_energies_are_those_of_the_weights_asked_for(bend):
     g = nearrigid.dual_graph(X[0], F)
     D = np.random.default_rng(6).gamma(1.0, 1.0, g.n_edges)
     start = nearrigid.validate.compact_labels(_misplaced(bend, 0.4))
-    r = refine(X, F, start, graph=g, D=D, lam=2.0, alpha=0.3)
-    en = RigidEnergy(X, F, g, D, lam=2.0, alpha=0.3)
+    r = refine(X, F, start, graph=g, D=D, lam=2.0, deformation_weight=0.3)
+    en = RigidEnergy(X, F, g, D, lam=2.0, deformation_weight=0.3)
     np.testing.assert_allclose(r.energy[0], en.energy(start), rtol=1e-9)
     np.testing.assert_allclose(r.energy[-1], en.energy(r.labels), rtol=1e-9)
     assert r.moves > 0 and r.energy[-1] < r.energy[0]
@@ -569,7 +563,6 @@ def test_one_sweep_expands_the_parts_largest_area_first():
     largest area first, part 0 gets it (part 1 first if the order were by face count, or smallest
     first). With no boundary term the two outcomes have exactly the same energy: the order
     decides, and it is the documented one."""
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(7, 2)
     xs = np.array([0.0, 3.0, 6.0, 7.0, 7.5, 8.0, 8.5, 9.0])
     V[:, 0] = xs[V[:, 0].astype(np.int64)]
@@ -582,8 +575,8 @@ def test_one_sweep_expands_the_parts_largest_area_first():
     top = (i == 2) & (j == 1)
     cost = np.where(labels[:, None] == np.arange(3), 0.0, 5.0)
     cost[top] = [0.0, 0.0, 5.0]
-    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.zeros(g.n_edges))
-    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
+    ng = expansion_module.NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.zeros(g.n_edges))
+    out, moves = expansion_module.expansion(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
     want = np.where(top, 0, labels)
     np.testing.assert_array_equal(out[ng.node], want)
     assert moves == 1
@@ -596,7 +589,6 @@ def test_a_move_that_would_hand_a_fixed_patch_to_a_neighbour_is_refused_and_the_
     the move leaves cell 5 in part 0 and hands the fixed cell 6 to part 1 (its boundary with part
     1 weighs most, so the energy would fall). Fixed faces keep their part: the move is refused,
     and the sweep goes on to part 3, which takes the misplaced cell 15 of part 2."""
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(19, 1)
     g = nearrigid.dual_graph(V, F)
     i, _ = _cells(F, 1)
@@ -608,10 +600,10 @@ def test_a_move_that_would_hand_a_fixed_patch_to_a_neighbour_is_refused_and_the_
     weight = np.full(g.n_edges, 0.01)
     li, lj = i[g.pairs[:, 0]], i[g.pairs[:, 1]]
     weight[(np.minimum(li, lj) == 6) & (np.maximum(li, lj) == 7)] = 1.0
-    ng = refine_module._NodeGraph(g, labels, active, weight)
+    ng = expansion_module.NodeGraph(g, labels, active, weight)
     assert ng.n_active == len(F) - 2 and ng.n_nodes == ng.n_active + 1  # the fixed cell is one node
     cost = cost_of[ng.active_faces]
-    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 4, 64, 3, keep_all=True)
+    out, moves = expansion_module.expansion(ng, ng.node_label, cost, 4, 64, 3, keep_all=True)
     want = np.where(i == 15, 3, labels)
     np.testing.assert_array_equal(out[ng.node], want)
     assert moves == 1
@@ -636,7 +628,6 @@ def test_a_part_in_pieces_is_made_connected_with_the_first_move_that_needs_its_i
     costs a little more in part 0, so the expansion leaves it and the move must be made connected.
     Part 2 is in pieces, so the islands are merged on the whole mesh: the corner cell joins part
     0, and so does part 2's smaller island (it costs a little more there too, still a gain)."""
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     g, i, j, labels, big, small = _part_in_pieces()
     hook = ((i == 5) & (j < 4)) | ((i == 6) & (j >= 3))
     corner = (i == 5) & (j == 4)
@@ -645,15 +636,15 @@ def test_a_part_in_pieces_is_made_connected_with_the_first_move_that_needs_its_i
     cost[corner] = [1.0, 0.0, 5.0]
     cost[big | small] = [0.5, 5.0, 0.0]
     assert g.label_components(labels)[0] == 4
-    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
-    before = refine_module._node_energy(ng, ng.node_label, cost)
-    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
+    ng = expansion_module.NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    before = expansion_module._node_energy(ng, ng.node_label, cost)
+    out, moves = expansion_module.expansion(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
     want = labels.copy()
     want[hook | corner | small] = 0
     np.testing.assert_array_equal(out[ng.node], want)
     assert moves == 1
     assert g.label_components(out[ng.node])[0] == 3
-    assert refine_module._node_energy(ng, out, cost) < before
+    assert expansion_module._node_energy(ng, out, cost) < before
 
 
 @pytest.mark.parametrize("scale", [1e6, 0.0])
@@ -664,7 +655,6 @@ def test_a_move_is_taken_only_if_it_gains_more_than_the_relative_round_off_guard
     0.5e-12 is not."""
     from nearrigid.constants import REFINE_RTOL
 
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     V, F = _grid(4, 1)
     g = nearrigid.dual_graph(V, F)
     i, _ = _cells(F, 1)
@@ -678,8 +668,8 @@ def test_a_move_is_taken_only_if_it_gains_more_than_the_relative_round_off_guard
         cost = np.where(labels[:, None] == np.arange(2), 0.0, 5.0)
         cost[f] = [0.25 - gain, 0.25]
         cost[0] = [scale, 2.0 * scale + 5.0]
-        ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.zeros(g.n_edges))
-        out, moves = refine_module._sweeps(ng, ng.node_label, cost, 2, 64, 3, keep_all=True)
+        ng = expansion_module.NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.zeros(g.n_edges))
+        out, moves = expansion_module.expansion(ng, ng.node_label, cost, 2, 64, 3, keep_all=True)
         want = labels.copy()
         if taken:
             want[f] = 0
@@ -691,14 +681,13 @@ def test_a_move_that_keeps_its_parts_connected_leaves_a_part_in_pieces_alone():
     """The grid of the test above: part 2 two islands inside part 0, and one cell of part 1 next
     to part 0 cheaper in part 0. Taking it leaves parts 0 and 1 connected, so nothing is merged:
     the move is made as it is, and part 2 keeps both islands (merging them would even gain)."""
-    refine_module = importlib.import_module("nearrigid.refinement.refine")
     g, i, j, labels, big, small = _part_in_pieces()
     cell = (i == 5) & (j == 2)
     cost = np.where(labels[:, None] == np.arange(3), 0.0, 5.0)
     cost[cell] = [0.0, 5.0, 5.0]
     cost[big | small] = [0.5, 5.0, 0.0]
-    ng = refine_module._NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
-    out, moves = refine_module._sweeps(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
+    ng = expansion_module.NodeGraph(g, labels, np.ones(g.n_faces, dtype=bool), np.full(g.n_edges, 0.01))
+    out, moves = expansion_module.expansion(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
     np.testing.assert_array_equal(out[ng.node], np.where(cell, 0, labels))
     assert moves == 1
     assert g.label_components(out[ng.node])[0] == 4

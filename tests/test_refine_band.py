@@ -1,7 +1,5 @@
 """The refinement in a band of a large mesh: fixed faces' moments summed once, band-only work, same result."""
 
-import importlib
-
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -9,12 +7,16 @@ import scipy.sparse as sp
 import nearrigid
 from nearrigid.validate import compact_labels
 from nearrigid.paper.clustering import merge_islands
-from nearrigid.refinement.refine import RigidEnergy, refine
-from nearrigid.rigidity import fit_weighted_rigid_motions
+from nearrigid.geometry import fit_weighted_rigid_motions
+from nearrigid.refinement import active_moments as active_module
+from nearrigid.refinement import energy as energy_module
+from nearrigid.refinement import expansion as expansion_module
+from nearrigid.refinement import moments as moments_module
+from nearrigid.refinement.energy import RigidEnergy
+from nearrigid.refinement.refine import refine
 from test_refine import _grown
 
 # The module, not the function nearrigid re-exports under the same name.
-refine_module = importlib.import_module("nearrigid.refinement.refine")
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def _band(graph, labels, rings):
 
 def _node_graph(creature, labels, active):
     anim, g, D = creature
-    return refine_module._NodeGraph(g, labels, active, RigidEnergy(anim.frames, anim.faces, g, D).pair_weight)
+    return expansion_module.NodeGraph(g, labels, active, RigidEnergy(anim.frames, anim.faces, g, D).pair_weight)
 
 
 def test_summed_moments_are_the_weighted_vertex_rows(creature):
@@ -55,13 +57,13 @@ def test_summed_moments_are_the_weighted_vertex_rows(creature):
 def test_band_fits_and_costs_equal_the_direct_ones(creature, monkeypatch, table):
     anim, g, D = creature
     if not table:
-        monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
+        monkeypatch.setattr(energy_module, "_MOMENT_VALUES", 0)
     X, F, truth = anim.frames, anim.faces, anim.face_parts
     K = int(truth.max()) + 1
     en = RigidEnergy(X, F, g, D)
     assert (en.face_moments is not None) == table
     active = np.flatnonzero(_band(g, truth, 3))
-    am = refine_module._ActiveMoments.build(en, truth, active, K)
+    am = active_module.ActiveMoments.build(en, truth, active, K)
     # Any labelling that differs from the one the helper was built with on the band only.
     moved = truth.copy()
     rng = np.random.default_rng(1)
@@ -90,9 +92,9 @@ def test_band_refinement_is_the_same_on_every_path(creature, monkeypatch):
     assert 0.1 < band.mean() < 0.9
     kw = dict(D=D, graph=g, active=band)
     table = refine(X, F, start, **kw)
-    monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
+    monkeypatch.setattr(energy_module, "_MOMENT_VALUES", 0)
     rows = refine(X, F, start, **kw)  # band vertex rows and the fixed faces' summed moments
-    monkeypatch.setattr(refine_module, "_ACTIVE_VALUES", 0)
+    monkeypatch.setattr(active_module, "_ACTIVE_VALUES", 0)
     direct = refine(X, F, start, **kw)  # direct fits and per-vertex residuals every round
     for r in (rows, direct):
         np.testing.assert_array_equal(r.labels, table.labels)
@@ -118,7 +120,7 @@ def test_candidates_are_the_labels_within_the_rings(creature):
         for _ in range(rings):
             reach = step @ reach
         reach = reach.toarray() > 0
-        got = refine_module._candidates(ng, lab, K, rings)
+        got = expansion_module._candidates(ng, lab, K, rings)
         for k in range(K):
             np.testing.assert_array_equal(got[k], np.flatnonzero(reach[:, k]))
 
@@ -138,10 +140,10 @@ def test_local_island_merge_equals_the_whole_graph_one(creature):
         new = labels.copy()
         new[rng.choice(inside, max(1, len(inside) // 6), replace=False)] = b
         which = np.array(sorted((a, b)))
-        if refine_module._connected(ng, new, which):
+        if expansion_module._connected(ng, new, which):
             continue
         checked += 1
-        np.testing.assert_array_equal(refine_module._merge_islands_of(ng, new, which), merge_islands(ng.graph, new))
+        np.testing.assert_array_equal(expansion_module._merge_islands_of(ng, new, which), merge_islands(ng.graph, new))
     assert checked >= 10
 
 
@@ -157,8 +159,8 @@ def test_energy_change_is_the_difference_of_energies(creature):
         new = old.copy()
         pick = rng.choice(ng.n_nodes, 50, replace=False)
         new[pick] = rng.integers(0, K, 50)
-        expected = refine_module._node_energy(ng, new, cost) - refine_module._node_energy(ng, old, cost)
-        np.testing.assert_allclose(refine_module._energy_change(ng, old, new, cost), expected, rtol=1e-9, atol=1e-12)
+        expected = expansion_module._node_energy(ng, new, cost) - expansion_module._node_energy(ng, old, cost)
+        np.testing.assert_allclose(expansion_module._energy_change(ng, old, new, cost), expected, rtol=1e-9, atol=1e-12)
 
 
 def test_energy_change_of_a_fixed_patch_is_its_edges_only(creature):
@@ -173,9 +175,9 @@ def test_energy_change_of_a_fixed_patch_is_its_edges_only(creature):
     for node in (ng.n_active, ng.n_nodes - 1):
         new = old.copy()
         new[node] = (old[node] + 1) % K
-        expected = refine_module._node_energy(ng, new, cost) - refine_module._node_energy(ng, old, cost)
+        expected = expansion_module._node_energy(ng, new, cost) - expansion_module._node_energy(ng, old, cost)
         assert expected != 0.0
-        np.testing.assert_allclose(refine_module._energy_change(ng, old, new, cost), expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(expansion_module._energy_change(ng, old, new, cost), expected, rtol=1e-9, atol=1e-12)
 
 
 def test_blocks_of_a_few_vertices_give_the_same_moments_fits_and_costs(creature, monkeypatch):
@@ -184,7 +186,7 @@ def test_blocks_of_a_few_vertices_give_the_same_moments_fits_and_costs(creature,
     anim, g, D = creature
     n = anim.frames.shape[1]
     whole = RigidEnergy(anim.frames, anim.faces, g, D).vertex_rows(np.arange(n))
-    monkeypatch.setattr(refine_module, "_BLOCK_VALUES", 13 * anim.frames.shape[0] * 7 + 5)
+    monkeypatch.setattr(moments_module, "BLOCK_VALUES", 13 * anim.frames.shape[0] * 7 + 5)
     rows = RigidEnergy(anim.frames, anim.faces, g, D).vertex_rows(np.arange(n))
     np.testing.assert_allclose(rows, whole, rtol=1e-12, atol=1e-12 * np.abs(whole).max())
     test_band_fits_and_costs_equal_the_direct_ones(creature, monkeypatch, table=False)

@@ -68,7 +68,7 @@ def test_free_components_are_the_patches_of_the_unblocked_faces(creature_graph):
 
 
 def test_one_hot_products_equal_the_csr_products_bit_for_bit():
-    from nearrigid.refinement.refine import _one_hot
+    from nearrigid.refinement.moments import one_hot
 
     rng = np.random.default_rng(11)
     for n, K in ((1, 1), (50, 3), (3000, 25)):
@@ -76,18 +76,18 @@ def test_one_hot_products_equal_the_csr_products_bit_for_bit():
         cols = np.sort(rng.choice(n + 7, n, replace=False))
         rows = rng.integers(0, K, n)
         want = sp.csr_matrix((np.ones(n), (rows, cols)), shape=(K, n + 7)) @ X
-        got = _one_hot(rows, cols, (K, n + 7)) @ X
+        got = one_hot(rows, cols, (K, n + 7)) @ X
         assert np.array_equal(got, want)
 
 
 def test_candidates_searched_again_for_the_changed_labels_only_equal_a_fresh_search():
-    from nearrigid.refinement.refine import _candidates, _NodeGraph
+    from nearrigid.refinement.expansion import NodeGraph, _candidates
 
     a = articulated_animation("quadruped", n_frames=3, target_faces=1500, seed=2)
     g = dual_graph(a.frames[0], a.faces)
     labels = a.face_parts.astype(np.int64)
     K = int(labels.max()) + 1
-    ng = _NodeGraph(g, labels, np.ones(len(labels), dtype=bool), np.ones(g.n_edges))
+    ng = NodeGraph(g, labels, np.ones(len(labels), dtype=bool), np.ones(g.n_edges))
     before = _candidates(ng, labels, K, 3)
     # A move: a patch of label 0 next to label 1 goes to label 1.
     new = labels.copy()

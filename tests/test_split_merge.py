@@ -7,10 +7,13 @@ import pytest
 
 import nearrigid
 from nearrigid.constants import SPLIT_CANDIDATES
-from nearrigid.refinement.refine import RigidEnergy
+from nearrigid.refinement import moves
+from nearrigid.refinement.energy import RigidEnergy
+from nearrigid.refinement.params import RefineParams
+from nearrigid.refinement.search_energy import SearchEnergy
 
 sm = importlib.import_module("nearrigid.refinement.split_merge")  # the module: the package re-exports the function under its name
-refine_module = importlib.import_module("nearrigid.refinement.refine")
+energy_module = importlib.import_module("nearrigid.refinement.energy")
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +27,7 @@ def energies(quadruped):
     X, F = quadruped.frames, quadruped.faces
     g = nearrigid.dual_graph(X[0], F)
     D = np.random.default_rng(1).gamma(1.0, 1.0, g.n_edges)
-    return g, sm._SearchEnergy(X, F, g, D), RigidEnergy(X, F, g, D)
+    return g, SearchEnergy(X, F, g, D), RigidEnergy(X, F, g, D)
 
 
 def _labellings(g, labels):
@@ -66,7 +69,7 @@ def test_search_energy_fits_equal_direct_fits(quadruped, energies):
 def test_moments_are_updated_from_the_changed_faces(quadruped, energies):
     g, _, plain = energies
     X, F = quadruped.frames, quadruped.faces
-    en = sm._SearchEnergy(X, F, g, np.zeros(g.n_edges))
+    en = SearchEnergy(X, F, g, np.zeros(g.n_edges))
     walk = _labellings(g, quadruped.face_parts)
     K = int(walk[0].max()) + 1
     en.moments(walk[0], K)
@@ -80,8 +83,8 @@ def test_merge_costs_equal_with_and_without_the_shortcuts(quadruped, energies):
     _, fast, plain = energies
     L = quadruped.face_parts
     K = int(L.max()) + 1
-    pairs, cost = sm._merge_costs(fast, L, K)
-    pairs0, cost0 = sm._merge_costs(plain, L, K)
+    pairs, cost = moves.merge_costs(fast, L, K)
+    pairs0, cost0 = moves.merge_costs(plain, L, K)
     np.testing.assert_array_equal(pairs, pairs0)
     np.testing.assert_allclose(cost, cost0, rtol=1e-9, atol=1e-12)
 
@@ -94,12 +97,12 @@ def test_pruned_split_search_finds_the_exhaustive_best(quadruped, energies, grou
     # merged, so one split gains more than any other part's data term and the rest are skipped.
     L = nearrigid.validate.compact_labels(quadruped.face_parts // group)
     K = int(L.max()) + 1
-    data = sm._part_data(en, L, K)
+    data = moves.part_data(en, L, K)
     order = np.argsort(-data)[:SPLIT_CANDIDATES]
-    splits = [s for s in (sm._split(en, L, int(k), float(data[k])) for k in order) if s is not None]
+    splits = [s for s in (moves.split_part(en, L, int(k), float(data[k])) for k in order) if s is not None]
     best = max(splits, key=lambda s: s[0])
     cache = {}
-    got = sm._best_split(en, L, K, cache, floor)
+    got = moves.best_split(en, L, K, cache, floor)
     if best[0] > floor:
         assert got is not None and got[0] == best[0]
         np.testing.assert_array_equal(got[1], best[1])
@@ -144,11 +147,11 @@ def test_search_error_is_the_reports_rigidity_error(quadruped, scale):
     X = np.concatenate([X[:1], X[1:] * 1.25])  # later frames stretched: not piecewise rigid, and a larger box
     F = quadruped.faces
     g = nearrigid.dual_graph(X[0], F)
-    en = sm._SearchEnergy(X, F, g, np.zeros(g.n_edges))
+    en = SearchEnergy(X, F, g, np.zeros(g.n_edges))
     labels = 2 * quadruped.face_parts  # parts 0, 2, 4, ...: compacted the way rigidity_error numbers them
     want = nearrigid.rigidity_error(X, F, labels).overall
     assert want > 1.0  # the stretch leaves a residual to get right
-    np.testing.assert_allclose(sm._error(en, labels), want, rtol=1e-9)
+    np.testing.assert_allclose(moves.search_error(en, labels), want, rtol=1e-9)
 
 
 @pytest.fixture(scope="module")
@@ -167,11 +170,11 @@ def _split_and_drop(anim, g, D, labels, k, table, monkeypatch):
     """``_split`` of part ``k`` on the moment table or the direct fits, and E(labels) - E(labels with the split) from scratch."""
     X, F = anim.frames, anim.faces
     if not table:
-        monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
-    en = sm._SearchEnergy(X, F, g, D)
+        monkeypatch.setattr(energy_module, "_MOMENT_VALUES", 0)
+    en = SearchEnergy(X, F, g, D)
     assert (en.face_moments is not None) == table
     K = int(labels.max()) + 1
-    s = sm._split(en, labels, k, float(sm._part_data(en, labels, K)[k]))
+    s = moves.split_part(en, labels, k, float(moves.part_data(en, labels, K)[k]))
     assert s is not None
     gain, faces, side = s
     np.testing.assert_array_equal(faces, np.flatnonzero(labels == k))
@@ -190,7 +193,7 @@ def test_split_of_a_two_motion_part_lands_on_the_joint_and_gains_the_energy_drop
     agree = max(area[side == truth].sum(), area[side != truth].sum()) / area.sum()
     assert agree > 0.97  # the start's halves agree on 0.7: the fits and cuts moved the split to the joint
     np.testing.assert_allclose(gain, drop, rtol=1e-9)
-    assert gain > 0.9 * sm._part_data(RigidEnergy(anim.frames, anim.faces, g, D), labels, 2)[0]  # two motions fit it
+    assert gain > 0.9 * moves.part_data(RigidEnergy(anim.frames, anim.faces, g, D), labels, 2)[0]  # two motions fit it
 
 
 @pytest.mark.parametrize("table", [True, False])
@@ -216,16 +219,16 @@ def test_split_of_a_rigid_part_keeps_the_halves_across_its_long_axis(off_centre,
 def test_a_part_of_two_faces_splits_into_one_face_each(off_centre):
     anim, g, D, labels = off_centre
     X, F = anim.frames, anim.faces
-    en = sm._SearchEnergy(X, F, g, D)
+    en = SearchEnergy(X, F, g, D)
     i, j = g.pairs[np.flatnonzero(labels[g.pairs[:, 0]] == 0)[0]]
     L = np.zeros(len(F), dtype=np.int64)
     L[[i, j]] = 1
-    assert sm._split(en, L, 1, float(sm._part_data(en, L, 2)[1])) is not None
-    gain, faces, side = sm._split(en, L, 1, float(sm._part_data(en, L, 2)[1]))
+    assert moves.split_part(en, L, 1, float(moves.part_data(en, L, 2)[1])) is not None
+    gain, faces, side = moves.split_part(en, L, 1, float(moves.part_data(en, L, 2)[1]))
     np.testing.assert_array_equal(faces, sorted((i, j)))
     assert sorted(side) == [0, 1]
     L[i] = 0
-    assert sm._split(en, L, 1, float(sm._part_data(en, L, 2)[1])) is None  # one face: nothing to split
+    assert moves.split_part(en, L, 1, float(moves.part_data(en, L, 2)[1])) is None  # one face: nothing to split
 
 
 
@@ -237,12 +240,12 @@ def test_merge_costs_are_the_energy_change_of_each_merge_refitted_from_scratch(q
     D = np.random.default_rng(3).gamma(1.0, 1.0, g.n_edges)
     plain = RigidEnergy(X, F, g, D)  # built first: the reference keeps the moment table
     if not table:
-        monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
-    en = (sm._SearchEnergy if search else RigidEnergy)(X, F, g, D)
+        monkeypatch.setattr(energy_module, "_MOMENT_VALUES", 0)
+    en = (SearchEnergy if search else RigidEnergy)(X, F, g, D)
     assert (en.face_moments is not None) == table
     L = quadruped.face_parts
     K = int(L.max()) + 1
-    pairs, cost = sm._merge_costs(en, L, K)
+    pairs, cost = moves.merge_costs(en, L, K)
     li, lj = L[g.pairs[:, 0]], L[g.pairs[:, 1]]
     cut = li != lj
     expected = np.unique(np.stack([np.minimum(li, lj)[cut], np.maximum(li, lj)[cut]], axis=1), axis=0)
@@ -257,11 +260,11 @@ def test_merge_costs_are_the_energy_change_of_each_merge_refitted_from_scratch(q
 
 def test_with_fewer_parts_than_candidates_the_best_split_is_the_best_of_all(off_centre):
     anim, g, D, labels = off_centre
-    en = sm._SearchEnergy(anim.frames, anim.faces, g, D)
-    data = sm._part_data(en, labels, 2)
-    splits = [sm._split(en, labels, k, float(data[k])) for k in (0, 1)]
+    en = SearchEnergy(anim.frames, anim.faces, g, D)
+    data = moves.part_data(en, labels, 2)
+    splits = [moves.split_part(en, labels, k, float(data[k])) for k in (0, 1)]
     best = max(splits, key=lambda s: s[0])
-    got = sm._best_split(en, labels, 2, {})
+    got = moves.best_split(en, labels, 2, {})
     assert got is not None and got[0] == best[0] and best is splits[0]  # the two-motion part, not the rigid one
     np.testing.assert_array_equal(got[2], best[2])
 
@@ -270,7 +273,7 @@ def test_search_energy_keeps_the_boundary_weights_asked_for(quadruped):
     X, F, L = quadruped.frames, quadruped.faces, quadruped.face_parts
     g = nearrigid.dual_graph(X[0], F)
     D = np.random.default_rng(4).gamma(1.0, 1.0, g.n_edges)
-    fast, plain = sm._SearchEnergy(X, F, g, D, lam=2.5, alpha=0.3), RigidEnergy(X, F, g, D, lam=2.5, alpha=0.3)
+    fast, plain = SearchEnergy(X, F, g, D, lam=2.5, deformation_weight=0.3), RigidEnergy(X, F, g, D, lam=2.5, deformation_weight=0.3)
     np.testing.assert_allclose(fast.pair_weight, plain.pair_weight, rtol=1e-12)
     np.testing.assert_allclose(fast.energy(L), plain.energy(L), rtol=1e-9)
     assert abs(plain.energy(L) - RigidEnergy(X, F, g, D).energy(L)) > 1e-3 * plain.energy(L)  # not the defaults'
@@ -281,7 +284,7 @@ def test_moments_are_updated_when_the_last_part_keeps_its_faces(quadruped, energ
     g, _, plain = energies
     X, F, L = quadruped.frames, quadruped.faces, quadruped.face_parts
     K = int(L.max()) + 1
-    en = sm._SearchEnergy(X, F, g, np.zeros(g.n_edges))
+    en = SearchEnergy(X, F, g, np.zeros(g.n_edges))
     en.moments(L, K)
     base = en._base[0]
     p = g.pairs[(L[g.pairs[:, 0]] == 0) & (L[g.pairs[:, 1]] == 1)]
@@ -300,16 +303,16 @@ def test_search_error_is_the_reports_rigidity_error_on_every_path(quadruped, mon
     X, F = quadruped.frames, quadruped.faces
     X = np.concatenate([X[:1], X[1:] * 1.25])
     if case == "direct fits":
-        monkeypatch.setattr(refine_module, "_MOMENT_VALUES", 0)
+        monkeypatch.setattr(energy_module, "_MOMENT_VALUES", 0)
     if case == "unused vertex":
         X = np.concatenate([X, X[:, :1] + 5.0], axis=1)
     g = nearrigid.dual_graph(X[0], F)
-    en = sm._SearchEnergy(X, F, g, np.zeros(g.n_edges))
+    en = SearchEnergy(X, F, g, np.zeros(g.n_edges))
     assert (en.face_moments is None) == (case == "direct fits")
     labels = 2 * quadruped.face_parts
     want = nearrigid.rigidity_error(X, F, labels).overall
     assert want > 1.0
-    np.testing.assert_allclose(sm._error(en, labels), want, rtol=1e-9)
+    np.testing.assert_allclose(moves.search_error(en, labels), want, rtol=1e-9)
 
 
 def test_search_energy_answers_like_the_plain_one_without_residuals_and_for_no_parts(quadruped, energies):
@@ -323,7 +326,7 @@ def test_search_energy_answers_like_the_plain_one_without_residuals_and_for_no_p
     empty = np.zeros((0, 5 + 13 * fast.T))
     for a, b in zip(fast.fit_moments(empty), plain.fit_moments(empty)):
         assert a.shape == b.shape and a.shape[0] == 0
-    pairs, cost = sm._merge_costs(fast, np.zeros(len(L), dtype=np.int64), 1)  # one part: nothing to merge
+    pairs, cost = moves.merge_costs(fast, np.zeros(len(L), dtype=np.int64), 1)  # one part: nothing to merge
     assert pairs.shape == (0, 2) and cost.shape == (0,)
 
 
@@ -333,8 +336,8 @@ def test_swap_energy_weighs_faces_as_asked_and_keeps_the_rest(quadruped):
     X, F = quadruped.frames, quadruped.faces
     g = nearrigid.dual_graph(X[0], F)
     D = np.random.default_rng(10).gamma(1.0, 1.0, g.n_edges)
-    opts = dict(lam=2.0, alpha=0.3, max_iterations=3)
-    en = sm._SearchEnergy(X, F, g, D, lam=2.0, alpha=0.3)
+    opts = RefineParams(lam=2.0, deformation_weight=0.3, max_iterations=3)
+    en = SearchEnergy(X, F, g, D, lam=2.0, deformation_weight=0.3)
     deg = np.bincount(F.ravel(), minlength=X.shape[1])
     shares = (1.0 / deg[F]).sum(axis=1)  # every vertex split evenly among its faces
     np.testing.assert_allclose(shares.sum(), X.shape[1], rtol=1e-12)
@@ -378,7 +381,7 @@ def test_split_start_is_across_the_area_weighted_long_axis_whatever_the_face_siz
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
     L = np.zeros(len(F), dtype=np.int64)
     assert np.count_nonzero(g.face_area < 1e-3) > 0.9 * len(F)
-    s = sm._split(en, L, 0, float(sm._part_data(en, L, 1)[0]))
+    s = moves.split_part(en, L, 0, float(moves.part_data(en, L, 1)[0]))
     assert s is not None
     _, faces, side = s
     np.testing.assert_array_equal(faces, np.arange(len(F)))
@@ -409,13 +412,13 @@ def test_when_no_part_of_the_first_candidates_can_split_the_best_of_the_next_one
     L = np.repeat(np.arange(8), [len(p[1]) for p in pieces])
     g = nearrigid.dual_graph(X[0], F)
     en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
-    data = sm._part_data(en, L, 8)
+    data = moves.part_data(en, L, 8)
     order = np.argsort(-data)
     assert set(order[:SPLIT_CANDIDATES].tolist()) == {0, 1, 2, 3}
-    splits = [sm._split(en, L, k, float(data[k])) for k in range(8)]
+    splits = [moves.split_part(en, L, k, float(data[k])) for k in range(8)]
     assert all(s is None for s in splits[:4]) and all(s is not None for s in splits[4:])
     assert order[SPLIT_CANDIDATES] == 4 and splits[5][0] > splits[4][0]  # not the first one tried
-    got = sm._best_split(en, L, 8, {})
+    got = moves.best_split(en, L, 8, {})
     assert got is not None
     np.testing.assert_array_equal(got[1], np.flatnonzero(L == 5))
     assert got[0] == splits[5][0]

@@ -15,6 +15,14 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from . import gradients
 from ..constants import GEOD_FLOOR_RTOL, GRADIENT_NOISE
+from ..geometry import face_areas
+
+#: Faces per block for the gradients and dual edges per block for ``D_ij``. Measured on a
+#: 1.08M-face mesh (49 frames, busy 2-core machine): gradients 220-240 ms per frame for 4k-32k
+#: blocks against 430 ms in one pass; ``D_ij`` 83 ms with 4k blocks, 145 ms with 64k, 300 ms in one.
+FACE_CHUNK = 16384
+EDGE_CHUNK = 4096
+
 
 
 @dataclass(frozen=True)
@@ -146,7 +154,7 @@ def dual_graph(V, F) -> DualGraph:
 
     tri = V[F]
     centroids = tri.mean(axis=1)
-    face_area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    face_area = face_areas(V, F)
     edge_length = np.linalg.norm(V[shared[:, 0]] - V[shared[:, 1]], axis=1)
     geod = np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1)
     if len(geod):
@@ -217,20 +225,26 @@ def deformation_distance(frames, F, graph: DualGraph, progress=None) -> np.ndarr
     -----
     Lee, Wang & Chen 2006, Eq. 4. Units: inverse length (the squared Frobenius norm is
     dimensionless, ``Geod`` is a length). Degenerate faces take the gradient of their nearest
-    non-degenerate face (:func:`donor_faces`) so that every ``D_ij`` is finite.
+    non-degenerate face (:func:`donor_faces`) so that every ``D_ij`` is finite. The one
+    streamer of Eq. 1-4 (:class:`FrameGradients`, :class:`MaxDifference`), which
+    :func:`nearrigid.paper.pooling.pool_deformation` and :func:`nearrigid.segment` use too.
     """
     total = len(frames) if hasattr(frames, "__len__") else None
+    F = np.asarray(F, dtype=np.int64)
     D = np.zeros(graph.n_edges)
-    for t, M in enumerate(face_gradients(frames, F, graph)):
-        if t:
-            accumulate_max_difference(D, M, graph.pairs)
+    grad = accumulate = None
+    for t, X in enumerate(frames):
+        if t == 0:
+            grad, accumulate = FrameGradients(X, F, graph), MaxDifference(graph.pairs)
+        else:
+            accumulate(D, grad(X))
         if progress is not None:
             progress(t + 1, total)
     return finish_deformation_distance(D, graph)
 
 
 def face_gradients(frames, F, graph: DualGraph):
-    """Yield the ``(m, 3, 3)`` deformation gradients of each frame, degenerate faces replaced.
+    """Yield the ``(m, 3, 3)`` deformation gradients of each frame, degenerate faces replaced (a fresh array each).
 
     The first yielded value is the reference pose's (identity). Degenerate faces take the
     gradient of their nearest good face (:func:`donor_faces`).
@@ -238,11 +252,10 @@ def face_gradients(frames, F, graph: DualGraph):
     F = np.asarray(F, dtype=np.int64)
     it = iter(frames)
     X0 = np.asarray(next(it), dtype=np.float64)
-    Vinv, degenerate = gradients.reference_frames_inverse(X0, F)
-    donor = donor_faces(graph, degenerate)
-    yield gradients.frame_gradients(Vinv, X0, F)[donor]
+    grad = FrameGradients(X0, F, graph)
+    yield grad(X0).copy()
     for X in it:
-        yield gradients.frame_gradients(Vinv, X, F)[donor]
+        yield grad(X).copy()
 
 
 def finish_deformation_distance(D_numerator, graph: DualGraph) -> np.ndarray:
@@ -253,10 +266,61 @@ def finish_deformation_distance(D_numerator, graph: DualGraph) -> np.ndarray:
     return np.where(D_numerator < GRADIENT_NOISE, 0.0, D_numerator) / graph.geod
 
 
-def accumulate_max_difference(D, M, pairs) -> None:
-    """``D = max(D, ||M_i - M_j||_F^2)`` over dual edges ``pairs``, in place (Eq. 4's numerator)."""
-    diff = M[pairs[:, 0]] - M[pairs[:, 1]]
-    np.maximum(D, np.einsum("eab,eab->e", diff, diff), out=D)
+def _blocks(n: int, size: int):
+    return [(a, min(a + size, n)) for a in range(0, n, size)]
+
+
+class FrameGradients:
+    """Deformation gradients (Eq. 1-3) of one frame into a reused ``(m, 3, 3)`` buffer, block by block.
+
+    Block-wise :func:`nearrigid.paper.gradients.frame_gradients` gives bit-for-bit the values of one
+    call on all faces (every face is computed on its own); degenerate faces then take their
+    donor's gradient (:func:`donor_faces`). The returned array is overwritten by the next call.
+    """
+
+    def __init__(self, X0, F, graph: DualGraph, chunk: int = FACE_CHUNK):
+        self.F = F
+        self.Vinv, degenerate = gradients.reference_frames_inverse(X0, F)
+        donor = donor_faces(graph, degenerate)
+        self.donor = None if np.array_equal(donor, np.arange(len(F))) else donor
+        self.blocks = _blocks(len(F), chunk)
+        self.out = np.empty((len(F), 3, 3))
+
+    def __call__(self, X) -> np.ndarray:
+        X = np.asarray(X, dtype=np.float64)
+        for a, b in self.blocks:
+            self.out[a:b] = gradients.frame_gradients(self.Vinv[a:b], X, self.F[a:b])
+        if self.donor is not None:
+            return self.out[self.donor]
+        return self.out
+
+
+class MaxDifference:
+    """``D = max(D, ||M_i - M_j||_F^2)`` over dual edges (Eq. 4's numerator), block by block into reused buffers.
+
+    One subtraction and one ``einsum`` over the 9 entries per edge, whatever the block size, so
+    the result does not depend on it.
+    """
+
+    def __init__(self, pairs: np.ndarray, chunk: int = EDGE_CHUNK):
+        self.i = np.ascontiguousarray(pairs[:, 0])
+        self.j = np.ascontiguousarray(pairs[:, 1])
+        self.blocks = _blocks(len(pairs), chunk)
+        size = min(chunk, len(pairs))
+        self.a = np.empty((size, 9))
+        self.b = np.empty((size, 9))
+        self.sq = np.empty(size)
+
+    def __call__(self, D: np.ndarray, M: np.ndarray) -> None:
+        M9 = M.reshape(len(M), 9)
+        for lo, hi in self.blocks:
+            k = hi - lo
+            a, b, sq = self.a[:k], self.b[:k], self.sq[:k]
+            np.take(M9, self.i[lo:hi], axis=0, out=a)
+            np.take(M9, self.j[lo:hi], axis=0, out=b)
+            np.subtract(a, b, out=a)
+            np.einsum("ea,ea->e", a, a, out=sq)
+            np.maximum(D[lo:hi], sq, out=D[lo:hi])
 
 
 def robust_mean(values) -> float:

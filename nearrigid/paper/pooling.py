@@ -20,15 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from . import gradients
-from .dual_graph import DualGraph, donor_faces, dual_graph, finish_deformation_distance
-
-#: Faces per block for the gradients and dual edges per block for ``D_ij``. Measured on a
-#: 1.08M-face mesh (49 frames, busy 2-core machine): gradients 220-240 ms per frame for 4k-32k
-#: blocks against 430 ms in one pass; ``D_ij`` 83 ms with 4k blocks, 145 ms with 64k, 300 ms in one.
-FACE_CHUNK = 16384
-EDGE_CHUNK = 4096
-
+from .dual_graph import EDGE_CHUNK, FACE_CHUNK, DualGraph, FrameGradients, MaxDifference, dual_graph, finish_deformation_distance
 
 @dataclass(frozen=True, eq=False)
 class PooledDeformation:
@@ -69,63 +61,6 @@ def _nearest_points(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
     return np.asarray([int(np.argmin(sq - 2.0 * (points @ q))) for q in queries], dtype=np.int64)
 
 
-def _blocks(n: int, size: int):
-    return [(a, min(a + size, n)) for a in range(0, n, size)]
-
-
-class _FrameGradients:
-    """Deformation gradients of one frame into a reused ``(m, 3, 3)`` buffer, block by block.
-
-    Block-wise :func:`nearrigid.paper.gradients.frame_gradients` gives bit-for-bit the values of one
-    call on all faces (every face is computed on its own); degenerate faces then take their
-    donor's gradient, as :func:`nearrigid.paper.dual_graph.face_gradients` does.
-    """
-
-    def __init__(self, X0, F, graph: DualGraph, chunk: int):
-        self.F = F
-        self.Vinv, degenerate = gradients.reference_frames_inverse(X0, F)
-        donor = donor_faces(graph, degenerate)
-        self.donor = None if np.array_equal(donor, np.arange(len(F))) else donor
-        self.blocks = _blocks(len(F), chunk)
-        self.out = np.empty((len(F), 3, 3))
-
-    def __call__(self, X) -> np.ndarray:
-        X = np.asarray(X, dtype=np.float64)
-        for a, b in self.blocks:
-            self.out[a:b] = gradients.frame_gradients(self.Vinv[a:b], X, self.F[a:b])
-        if self.donor is not None:
-            return self.out[self.donor]
-        return self.out
-
-
-class _MaxDifference:
-    """``D = max(D, ||M_i - M_j||_F^2)`` over dual edges, block by block into reused buffers.
-
-    The same arithmetic as :func:`nearrigid.paper.dual_graph.accumulate_max_difference` (one
-    subtraction and one ``einsum`` over the 9 entries per edge), so the result is bit-for-bit equal.
-    """
-
-    def __init__(self, pairs: np.ndarray, chunk: int):
-        self.i = np.ascontiguousarray(pairs[:, 0])
-        self.j = np.ascontiguousarray(pairs[:, 1])
-        self.blocks = _blocks(len(pairs), chunk)
-        size = min(chunk, len(pairs))
-        self.a = np.empty((size, 9))
-        self.b = np.empty((size, 9))
-        self.sq = np.empty(size)
-
-    def __call__(self, D: np.ndarray, M: np.ndarray) -> None:
-        M9 = M.reshape(len(M), 9)
-        for lo, hi in self.blocks:
-            k = hi - lo
-            a, b, sq = self.a[:k], self.b[:k], self.sq[:k]
-            np.take(M9, self.i[lo:hi], axis=0, out=a)
-            np.take(M9, self.j[lo:hi], axis=0, out=b)
-            np.subtract(a, b, out=a)
-            np.einsum("ea,ea->e", a, a, out=sq)
-            np.maximum(D[lo:hi], sq, out=D[lo:hi])
-
-
 def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, progress=None, *,
                      fine_graph: DualGraph | None = None, chunk: int | None = None) -> PooledDeformation:
     """One pass over the original frames: fine ``D_ij`` and the coarse pooled gradients and distances.
@@ -154,7 +89,7 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
 
     Notes
     -----
-    ``fine_D`` is Eq. 4 (Lee, Wang & Chen 2006) on the original mesh, equal bit for bit to
+    ``fine_D`` is Eq. 4 (Lee, Wang & Chen 2006) on the original mesh, by the same streamer as
     :func:`nearrigid.paper.dual_graph.deformation_distance`. Peak memory beyond the frames: one frame
     of gradients ``(m, 3, 3)``, ``D (E,)``, the graph, and ``(T, m_c, 3, 3)`` pooled gradients.
     """
@@ -180,8 +115,8 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
     T = len(frames)
     pooled = np.empty((T, mc, 3, 3))
     D = np.zeros(fine.n_edges)
-    grad = _FrameGradients(X0, F, fine, FACE_CHUNK if chunk is None else max(int(chunk), 1))
-    accumulate = _MaxDifference(fine.pairs, EDGE_CHUNK if chunk is None else max(int(chunk), 1))
+    grad = FrameGradients(X0, F, fine, FACE_CHUNK if chunk is None else max(int(chunk), 1))
+    accumulate = MaxDifference(fine.pairs, EDGE_CHUNK if chunk is None else max(int(chunk), 1))
     for t, X in enumerate(frames):
         M = grad(X)
         pooled[t] = (S @ M.reshape(m, 9)).reshape(mc, 3, 3) / weight[:, None, None]

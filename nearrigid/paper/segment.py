@@ -11,17 +11,12 @@ import numpy as np
 from .. import validate as _validate
 from .boundary import cut_capacities, smooth_boundaries
 from .clustering import cluster_faces
-from .dual_graph import (
-    accumulate_max_difference,
-    combined_weights,
-    dual_graph,
-    face_gradients,
-    finish_deformation_distance,
-    robust_mean,
-)
 from ..constants import SMALL_PART_FRACTION
-from .features import extract_features
+from ..geometry import face_max
+from ..refinement.params import RefineParams
 from ..unit_frame import unit_frame
+from .dual_graph import FrameGradients, MaxDifference, combined_weights, dual_graph, finish_deformation_distance, robust_mean
+from .features import extract_features
 
 log = logging.getLogger(__name__)
 
@@ -141,15 +136,82 @@ class Segmentation:
         return int(self.labels.max()) + 1
 
 
-def _tick(bar, t, total, value):
-    if bar is not None:
-        bar(t + 1, total)
-    return value
+class _Stages:
+    """Progress callbacks and seconds per stage of :func:`segment`."""
+
+    def __init__(self, progress):
+        self.progress, self.bars, self.timings, self._t0 = progress, {}, {}, 0.0
+
+    def start(self, name: str):
+        """Stage ``name`` begins: its progress bar (or None)."""
+        self.bars[name] = self.progress(name) if self.progress is not None else None
+        self._t0 = time.perf_counter()
+        return self.bars[name]
+
+    def stop(self, key: str) -> None:
+        self.timings[key] = time.perf_counter() - self._t0
+
+
+def _check_options(method: str, parts, max_error) -> None:
+    """The one place :func:`segment`'s method and part-count options are checked."""
+    if method not in ("refined", "paper"):
+        raise _validate.InputError(f"method: expected 'refined' or 'paper', got {method!r}")
+    if (parts is not None or max_error is not None) and method != "refined":
+        raise _validate.InputError("parts and max_error need method='refined'")
+    if parts is not None and max_error is not None:
+        raise _validate.InputError("parts and max_error: give one of them, not both")
+    if parts is not None and (isinstance(parts, bool) or not isinstance(parts, (int, np.integer)) or parts < 1):
+        raise _validate.InputError(f"parts: expected a positive integer, got {parts!r}")
+    if max_error is not None and not (np.isfinite(max_error) and max_error >= 0):
+        raise _validate.InputError(f"max_error: expected a finite rigidity error of 0 or more, got {max_error!r}")
+
+
+def _gradients_and_D(X, F, graph, gradients, deformation, length: float, bar):
+    """``M (T, m, 3, 3)`` (Eq. 1-3, or the given gradients) and ``D (E,)`` (Eq. 4, or the given one scaled into the unit frame)."""
+    T, m = X.shape[0], len(F)
+    if gradients is None:
+        M = np.empty((T, m, 3, 3))
+        grad = FrameGradients(X[0], F, graph)
+        for t in range(T):
+            M[t] = grad(X[t])
+            if bar is not None:
+                bar(t + 1, T)
+    else:
+        M = np.asarray(gradients, dtype=np.float64)
+        if M.shape != (T, m, 3, 3):
+            raise _validate.InputError(f"gradients: expected shape {(T, m, 3, 3)}, got {M.shape}")
+    if deformation is None:
+        D = np.zeros(graph.n_edges)
+        accumulate = MaxDifference(graph.pairs)
+        for t in range(1, len(M)):
+            accumulate(D, M[t])
+        return M, finish_deformation_distance(D, graph)
+    D = np.asarray(deformation, dtype=np.float64)
+    if D.shape != (graph.n_edges,) or not np.all(np.isfinite(D)) or np.any(D < 0):
+        raise _validate.InputError(f"deformation: expected {graph.n_edges} finite non-negative values, got shape {D.shape}")
+    return M, D * length
+
+
+def _clusters(graph, W, D, D_scale, feats, params: SegmentParams, stages: _Stages):
+    """Sec. 3.3-3.4 from the features: Eq. 7 clustering, then the min-cut smoothing; compact labels and the clustering's counts."""
+    bar = stages.start("clustering")
+    labels, cinfo = cluster_faces(
+        graph, W, feats.faces, feats.part, params.n_landmarks, min_area=SMALL_PART_FRACTION * params.stop_area * graph.face_area.sum(),
+        progress=bar,
+    )
+    stages.stop("clustering")
+    stages.start("boundary smoothing")
+    if params.smooth and params.band_width > 0:
+        cap = cut_capacities(graph, D, params.alpha, D_scale)
+        labels = smooth_boundaries(graph, labels, cap, params.band_width * graph.geod.mean(), fixed=feats.faces)
+    stages.stop("smoothing")
+    return _validate.compact_labels(labels), cinfo
 
 
 def segment(
     frames, faces, params: SegmentParams | None = None, progress=None, *, gradients=None, deformation=None,
-    method: str = "refined", parts: int | None = None, max_error: float | None = None, **overrides
+    method: str = "refined", parts: int | None = None, max_error: float | None = None,
+    refine_params: RefineParams | None = None, **overrides
 ) -> Segmentation:
     """Segment a deforming mesh into near-rigid parts (Lee, Wang & Chen 2006).
 
@@ -176,6 +238,9 @@ def segment(
         Exactly this many connected parts (``"refined"``).
     max_error : float, optional
         The fewest parts whose rigidity error is at most this (``"refined"``).
+    refine_params : RefineParams, optional
+        The refinement's parameters (``lam``, ``deformation_weight``, ``reach``, iterations,
+        sweeps, ``part_cost``; ``"refined"``), default :class:`RefineParams()`.
     **overrides
         Any :class:`SegmentParams` field, e.g. ``segment(X, F, gamma=0.2)``.
 
@@ -193,16 +258,9 @@ def segment(
     finite coordinates work (1e-200 or 1e200); ``D``, ``D_scale`` and ``face_deformation`` are
     returned in the input's units (inverse length).
     """
-    if method not in ("refined", "paper"):
-        raise _validate.InputError(f"method: expected 'refined' or 'paper', got {method!r}")
-    if (parts is not None or max_error is not None) and method != "refined":
-        raise _validate.InputError("parts and max_error need method='refined'")
-    if parts is not None and max_error is not None:
-        raise _validate.InputError("parts and max_error: give one of them, not both")
-    if parts is not None and (isinstance(parts, bool) or not isinstance(parts, (int, np.integer)) or parts < 1):
-        raise _validate.InputError(f"parts: expected a positive integer, got {parts!r}")
-    if max_error is not None and not (np.isfinite(max_error) and max_error >= 0):
-        raise _validate.InputError(f"max_error: expected a finite rigidity error of 0 or more, got {max_error!r}")
+    _check_options(method, parts, max_error)
+    if refine_params is not None and not isinstance(refine_params, RefineParams):
+        raise _validate.InputError(f"refine_params: expected a RefineParams, got {type(refine_params).__name__}")
     if params is None:
         params = SegmentParams(**overrides)
     elif overrides:
@@ -213,76 +271,38 @@ def segment(
     frame = unit_frame(X[0])
     X = frame.to_unit(X)
     length = frame.scale
-    timings = {}
+    stages = _Stages(progress)
 
-    bars = {}
-
-    def stage(name):
-        bars[name] = progress(name) if progress is not None else None
-        return time.perf_counter()
-
-    t0 = stage("dual graph")
+    stages.start("dual graph")
     graph = dual_graph(X[0], F)
-    timings["dual_graph"] = time.perf_counter() - t0
+    stages.stop("dual_graph")
 
-    t0 = stage("deformation gradients")
-    from .gradients import degenerate_faces
-
-    usable = ~degenerate_faces(X[0], F)
-    if gradients is None:
-        M = np.stack([_tick(bars.get("deformation gradients"), t, X.shape[0], M_t) for t, M_t in enumerate(face_gradients(X, F, graph))])
-    else:
-        M = np.asarray(gradients, dtype=np.float64)
-        if M.shape != (X.shape[0], len(F), 3, 3):
-            raise _validate.InputError(f"gradients: expected shape {(X.shape[0], len(F), 3, 3)}, got {M.shape}")
-    if deformation is None:
-        D = np.zeros(graph.n_edges)
-        for t in range(1, len(M)):
-            accumulate_max_difference(D, M[t], graph.pairs)
-        D = finish_deformation_distance(D, graph)
-    else:
-        D = np.asarray(deformation, dtype=np.float64)
-        if D.shape != (graph.n_edges,) or not np.all(np.isfinite(D)) or np.any(D < 0):
-            raise _validate.InputError(f"deformation: expected {graph.n_edges} finite non-negative values, got shape {D.shape}")
-        D = D * length
+    bar = stages.start("deformation gradients")
+    M, D = _gradients_and_D(X, F, graph, gradients, deformation, length, bar)
     D_scale = robust_mean(D)
     W = graph.matrix(combined_weights(graph, D, params.delta))
-    face_def = np.zeros(graph.n_faces)
-    np.maximum.at(face_def, graph.pairs[:, 0], D)
-    np.maximum.at(face_def, graph.pairs[:, 1], D)
-    timings["deformation"] = time.perf_counter() - t0
+    face_def = face_max(graph.pairs, D, graph.n_faces)
+    stages.stop("deformation")
 
-    t0 = stage("feature faces")
+    from .gradients import degenerate_faces
+
+    bar = stages.start("feature faces")
     feats = extract_features(
-        X[0], F, graph, W, D, D_scale, M, params.epsilon, params.gamma, params.stop_area, params.max_features, usable,
-        progress=bars.get("feature faces"),
+        X[0], F, graph, W, D, D_scale, M, params.epsilon, params.gamma, params.stop_area, params.max_features,
+        ~degenerate_faces(X[0], F), progress=bar,
     )
     del M
-    timings["features"] = time.perf_counter() - t0
-
-    t0 = stage("clustering")
-    labels, cinfo = cluster_faces(
-        graph, W, feats.faces, feats.part, params.n_landmarks, min_area=SMALL_PART_FRACTION * params.stop_area * graph.face_area.sum(),
-        progress=bars.get("clustering"),
-    )
-    timings["clustering"] = time.perf_counter() - t0
-
-    t0 = stage("boundary smoothing")
-    if params.smooth and params.band_width > 0:
-        cap = cut_capacities(graph, D, params.alpha, D_scale)
-        labels = smooth_boundaries(graph, labels, cap, params.band_width * graph.geod.mean(), fixed=feats.faces)
-    timings["smoothing"] = time.perf_counter() - t0
-
-    labels = _validate.compact_labels(labels)
+    stages.stop("features")
+    labels, cinfo = _clusters(graph, W, D, D_scale, feats, params, stages)
     paper_labels = labels
     history = []
     if method == "refined":
         from ..refinement.split_merge import split_merge
 
-        t0 = stage("rigid refinement")
-        counted = split_merge(X, F, labels, parts=parts, max_error=max_error, D=D, graph=graph)
+        stages.start("rigid refinement")
+        counted = split_merge(X, F, labels, parts=parts, max_error=max_error, D=D, graph=graph, refine_params=refine_params)
         labels, history = _validate.compact_labels(counted.labels), counted.history
-        timings["refinement"] = time.perf_counter() - t0
+        stages.stop("refinement")
     K = int(labels.max()) + 1
     feat_label = labels[feats.faces]
     feature_faces = tuple(feats.faces[feat_label == k] for k in range(K))
@@ -302,7 +322,7 @@ def segment(
         deformable=feats.deformable,
         face_deformation=face_def / length,
         params=params,
-        timings=timings,
+        timings=stages.timings,
         info=info,
         paper_labels=paper_labels,
         part_history=history,

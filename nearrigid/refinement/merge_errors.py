@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from .. import validate as _validate
-from ..rigidity import bbox_diagonal, fit_weighted_rigid_motions, pair_members, per_mille_rms, vertex_labels
+from ..geometry import fit_weighted_rigid_motions
+from ..rigidity import bbox_diagonal, pair_members, per_mille_rms, vertex_labels
 from ..unit_frame import unit_frame
 
 

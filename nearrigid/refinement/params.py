@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 from ..constants import (REFINE_ALPHA, REFINE_LAMBDA, REFINE_MAX_ITERATIONS, REFINE_MAX_SWEEPS, REFINE_REACH,
                          SPLIT_MERGE_PART_COST)
@@ -48,3 +48,19 @@ class RefineParams:
                     raise InputError(f"RefineParams.{f.name} must be an integer >= 1, got {value!r}")
             elif isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= float(value) < float("inf"):
                 raise InputError(f"RefineParams.{f.name} must be a finite number >= 0, got {value!r}")
+
+    def updated(self, **overrides) -> "RefineParams":
+        """A copy with the named fields replaced (validated again); an unknown name is an :class:`InputError`."""
+        if not overrides:
+            return self
+        unknown = sorted(set(overrides) - {f.name for f in fields(self)})
+        if unknown:
+            raise InputError(f"unknown refinement parameter(s) {', '.join(unknown)}; expected {', '.join(f.name for f in fields(self))}")
+        return replace(self, **overrides)
+
+
+def as_refine_params(params: RefineParams | None = None, **overrides) -> RefineParams:
+    """``params`` (default :class:`RefineParams()`) with ``overrides`` of its fields: what every refinement entry point takes."""
+    if params is not None and not isinstance(params, RefineParams):
+        raise InputError(f"refine_params: expected a RefineParams, got {type(params).__name__}")
+    return (RefineParams() if params is None else params).updated(**overrides)

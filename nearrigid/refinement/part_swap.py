@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import validate as _validate
 from ..constants import PART_SWAP_MERGES, PART_SWAP_TRIALS, REFINE_RTOL
-from .refine import RigidEnergy
+from .energy import RigidEnergy
 
 log = logging.getLogger(__name__)
 

@@ -79,7 +79,7 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
     decompositions, instead of the per-frame residual pass of :func:`rigidity_error` (several
     times slower on horse-gallop's 17k faces and 49 frames). The inputs are not modified.
     """
-    from .refine import RigidEnergy
+    from .energy import RigidEnergy
 
     X, F = _validate.as_mesh_animation(frames, faces)
     face_map = np.asarray(face_map)
@@ -95,7 +95,7 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
     # Moments are sums of squares in the input's units: far from unit scale they over- or
     # underflow, and the direct error is the safe path.
     moments = 1e-50 < diag < 1e50
-    table = en.vertex_rows(np.arange(n)) if moments and n * (5 + 13 * T) <= _TABLE_VALUES else None
+    table = en.vertex_rows(np.arange(n)) if moments and n * en.columns.width <= _TABLE_VALUES else None
     area = unit_face_areas(V0, F)
     # A mesh too large to score exactly at every move: a fixed sample of its vertices, each with
     # its part from its own incident faces (no island merging). Every call uses the same sample,

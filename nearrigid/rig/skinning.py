@@ -9,7 +9,8 @@ import numpy as np
 
 from .. import validate as _validate
 from ..constants import SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_ITERATIONS, SKIN_MIN_WEIGHT, SKIN_RIDGE
-from ..rigidity import bbox_diagonal, fit_weighted_rigid_motion, per_mille_rms
+from ..geometry import weighted_kabsch
+from ..rigidity import bbox_diagonal, per_mille_rms
 from ..unit_frame import unit_frame
 
 log = logging.getLogger(__name__)
@@ -283,7 +284,7 @@ def _bone_step(X, P, C, W, R, t, Y):
         Pj = P[v]
         old = np.matmul(Pj, np.swapaxes(R[j], 1, 2)) + t[j][:, None, :]
         q = (X[v] - Y[v]).transpose(1, 0, 2) + w[None, :, None] * old
-        Rj, tj = fit_weighted_rigid_motion(Pj, q / w[None, :, None], w * w)
+        Rj, tj = weighted_kabsch(Pj, q / w[None, :, None], w * w)
         new = np.matmul(Pj, np.swapaxes(Rj, 1, 2)) + tj[:, None, :]
         # A vertex influenced twice by j cannot happen: candidate slots are distinct joints.
         Y[v] += (w[None, :, None] * (new - old)).transpose(1, 0, 2)

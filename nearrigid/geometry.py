@@ -1,0 +1,189 @@
+"""Mesh primitives shared by the whole package: face normals and areas, per-face maxima, Kabsch fits.
+
+Each is written once here; the stages call these instead of their own cross products and
+rotation fits, so a change of convention (a degenerate face's normal, a reflection's sign fix)
+is made in one place.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .rotations import closest_rotation
+
+#: Values per block of frames in the membership fits (8 bytes each): bounds the centred copy of the frames.
+_FIT_BLOCK_VALUES = 8_000_000
+
+
+def face_area_vectors(V, F) -> np.ndarray:
+    """``(m, 3)``: ``(v1 - v0) x (v2 - v0)`` of every face, twice its area times its unit normal.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+
+
+def face_areas(V, F) -> np.ndarray:
+    """``(m,)`` float64 area of every face of ``V (n, 3)``, ``F (m, 3)``."""
+    return 0.5 * np.linalg.norm(face_area_vectors(V, F), axis=1)
+
+
+def face_normals(V, F) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals ``(m, 3)`` and areas ``(m,)`` of every face; a zero-area face has a zero normal.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+    """
+    n = face_area_vectors(V, F)
+    double_area = np.linalg.norm(n, axis=1)
+    return n / np.maximum(double_area, np.finfo(np.float64).tiny)[:, None], 0.5 * double_area
+
+
+def face_max(pairs, values, n_faces: int) -> np.ndarray:
+    """``(n_faces,)``: the largest of ``values (E,)`` over each face's dual edges ``pairs (E, 2)``, 0 for none.
+
+    E.g. the paper's Fig. 2a heat map, every face's largest ``D_ij`` to a neighbour.
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    out = np.zeros(n_faces)
+    np.maximum.at(out, pairs[:, 0], values)
+    np.maximum.at(out, pairs[:, 1], values)
+    return out
+
+
+def kabsch_rotation(H) -> np.ndarray:
+    """Rotations ``R`` (det +1) maximising ``trace(R H)`` for a stack ``H (..., 3, 3)`` of covariances.
+
+    Notes
+    -----
+    With ``H = sum w a b^T`` this is the rotation taking the ``a`` onto the ``b`` (``R a ~ b``):
+    the closest rotation to ``H^T`` (Kabsch 1976; :func:`nearrigid.rotations.closest_rotation`
+    holds the polar iteration and the reflection's sign fix).
+    """
+    return closest_rotation(np.swapaxes(np.asarray(H, dtype=np.float64), -1, -2))
+
+
+def weighted_kabsch(P, Q, weights):
+    """Rigid motion minimising ``sum_v w_v ||R p_v + t - q_v||^2`` in every frame (weighted Kabsch).
+
+    Parameters
+    ----------
+    P : (n, 3) float64
+        Rest positions.
+    Q : (T, n, 3) float64
+        Targets in every frame.
+    weights : (n,) float64
+        ``w_v >= 0``, not all zero.
+
+    Returns
+    -------
+    R : (T, 3, 3) float64
+        Rotations (det +1).
+    t : (T, 3) float64
+
+    Notes
+    -----
+    The transformation step of SSDR (Le & Deng 2012, Sec. 4.2) for one bone, all frames at once:
+    centre both point sets at their weighted means and take the rotation closest to the
+    weighted cross-covariance, as :func:`fit_weighted_rigid_motions` does per part.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    sw = w.sum()
+    cP = (w @ P) / sw
+    cQ = np.matmul(w, Q) / sw  # (T, 3)
+    H = np.matmul((w[:, None] * P).T, Q) - sw * cP[None, :, None] * cQ[:, None, :]
+    Rt = kabsch_rotation(H)
+    return Rt, cQ - Rt @ cP
+
+
+def fit_weighted_rigid_motions(frames, part, vertex, weight, n_parts: int, *, residuals: bool = False):
+    """Weighted least-squares rigid motion (Kabsch) of every part, vertices shared between parts.
+
+    Parameters
+    ----------
+    frames : (T, n, 3) float64
+    part, vertex : (P,) int64
+        Membership entries: vertex ``vertex[p]`` belongs to part ``part[p]`` ...
+    weight : (P,) float64
+        ... with this non-negative weight (a vertex may belong to several parts).
+    n_parts : int
+    residuals : bool
+        Also return each part's summed squared residual.
+
+    Returns
+    -------
+    R : (K, T, 3, 3) float64
+        Rotations (det +1) minimising ``sum_p w_p ||R x^0_v + t - x^t_v||^2`` per part and frame.
+    t : (K, T, 3) float64
+    sq : (K,) float64, only with ``residuals``
+        ``sum_t sum_p w_p ||R x^0_v + t - x^t_v||^2`` at the optimum, from the weighted moments:
+        ``sum w |x - cx|^2 + sum w |y - cy|^2 - 2 trace(R H)`` per frame, so no per-vertex work.
+
+    Notes
+    -----
+    ``H_k = sum_p w_p (x^0 - c^0)(x^t - c^t)^T``; the rotation maximising ``trace(R H)`` is
+    :func:`kabsch_rotation`. Each frame is centred at its vertex mean first: the residual does
+    not change, and the moments lose fewer digits to cancellation.
+    """
+    X = np.asarray(frames, dtype=np.float64)
+    part = np.asarray(part, dtype=np.int64)
+    vertex = np.asarray(vertex, dtype=np.int64)
+    w = np.asarray(weight, dtype=np.float64)
+    K = int(n_parts)
+    used = np.unique(vertex)
+    if 2 * len(used) < X.shape[1]:
+        # A few parts of a large mesh: work on their vertices only.
+        X = X[:, used]
+        vertex = np.searchsorted(used, vertex)
+    T, n, _ = X.shape
+    P = X[0] - X[0].mean(axis=0)
+    S = sp.csr_matrix((w, (part, vertex)), shape=(K, n))
+    S.sum_duplicates()
+    # W @ Q is sum_v w p q^T per part without an (n, 9) temporary: W[3k + a, v] = w P[v, a].
+    Wm = sp.csr_matrix(((w[:, None] * P[vertex]).ravel(), ((3 * part[:, None] + np.arange(3)).ravel(), np.repeat(vertex, 3))),
+                       shape=(3 * K, n))
+    total = np.asarray(S.sum(axis=1)).ravel()
+    count = np.maximum(total, np.finfo(np.float64).tiny)
+    cP = (S @ P) / count[:, None]
+    centre = X.mean(axis=1)  # (T, 3)
+    H, cQ, syy = _blocked_covariances(X, S, Wm, P, total, count, cP, centre, residuals)
+    R = kabsch_rotation(H)
+    trans = cQ + centre[None] - np.einsum("ktab,kb->kta", R, cP + X[0].mean(axis=0))
+    if residuals:
+        sxx = S @ np.einsum("va,va->v", P, P) - total * np.einsum("ka,ka->k", cP, cP)
+        sq = (T * sxx + syy.sum(axis=1)) - 2.0 * np.einsum("ktab,ktba->k", R, H)
+        return R, trans, np.maximum(sq, 0.0)
+    return R, trans
+
+
+def _blocked_covariances(X, S, Wm, P, total, count, cP, centre, residuals: bool):
+    """``H (K, T, 3, 3)``, ``cQ (K, T, 3)``, ``syy (K, T)`` of :func:`fit_weighted_rigid_motions`, frames in blocks."""
+    T, n, _ = X.shape
+    K = S.shape[0]
+    H = np.empty((K, T, 3, 3))
+    cQ = np.empty((K, T, 3))
+    syy = np.zeros((K, T))
+    # Frames in blocks: one sparse product per block instead of per frame.
+    block = max(1, min(T, _FIT_BLOCK_VALUES // max(3 * n, 1)))
+    for t0 in range(0, T, block):
+        ts = slice(t0, min(t0 + block, T))
+        Q = np.swapaxes(X[ts] - centre[ts, None, :], 0, 1).reshape(n, -1)  # (n, 3b): frame-major columns
+        b = Q.shape[1] // 3
+        cq = (S @ Q).reshape(K, b, 3) / count[:, None, None]
+        cQ[:, ts] = cq
+        # H_k = sum_v w (p - cP)(q - cQ)^T = sum w p q^T - W cP cQ^T
+        h = (Wm @ Q).reshape(K, 3, b, 3).transpose(0, 2, 1, 3)
+        H[:, ts] = h - total[:, None, None, None] * cP[:, None, :, None] * cq[:, :, None, :]
+        if residuals:
+            syy[:, ts] = (S @ (Q * Q).reshape(n, b, 3).sum(axis=2)) - total[:, None] * np.einsum("kta,kta->kt", cq, cq)
+    return H, cQ, syy

@@ -1,0 +1,266 @@
+"""α-expansion on the refinement's energy: the node graph of a band and the expansion sweeps.
+
+Each move offers one label to the faces within reach of it and solves the binary choice (keep
+the current label or take the offered one) by one s-t min cut (PyMaxflow). The offered label is
+called ``label`` here; ``alpha`` elsewhere is the deformation weight of the boundary term.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..constants import REFINE_RTOL
+from ..paper.clustering import merge_islands
+from ..paper.dual_graph import DualGraph, graph_components
+
+
+class NodeGraph:
+    """The faces that may move, with every fixed same-label patch contracted to one node.
+
+    Expansions and the connectivity rule then run on a graph of band size however large the mesh:
+    a fixed patch is connected through itself, so a label stays connected iff it is on this graph.
+    """
+
+    def __init__(self, graph: DualGraph, labels, active, pair_weight):
+        m = graph.n_faces
+        act = np.flatnonzero(active)
+        n_act = len(act)
+        node = np.full(m, -1, dtype=np.int64)
+        node[act] = np.arange(n_act)
+        i, j = graph.pairs[:, 0], graph.pairs[:, 1]
+        if n_act < m:
+            fixed = ~active
+            same = fixed[i] & fixed[j] & (labels[i] == labels[j])
+            n_patch, patch = graph.components(same)
+            used = np.unique(patch[fixed])
+            remap = np.full(n_patch, -1, dtype=np.int64)
+            remap[used] = n_act + np.arange(len(used))
+            node[fixed] = remap[patch[fixed]]
+        N = int(node.max()) + 1
+        a, b = node[i], node[j]
+        keep = a != b
+        lo, hi = np.minimum(a[keep], b[keep]), np.maximum(a[keep], b[keep])
+        key, inv = np.unique(lo * N + hi, return_inverse=True)
+        self.pairs = np.stack([key // N, key % N], axis=1)
+        self.weight = np.bincount(inv, weights=pair_weight[keep], minlength=len(key))
+        length = np.bincount(inv, weights=graph.edge_length[keep], minlength=len(key))
+        self.node, self.active_faces, self.n_active, self.n_nodes = node, act, n_act, N
+        self.node_label = np.zeros(N, dtype=np.int64)
+        self.node_label[node] = labels
+        self.graph = DualGraph(
+            pairs=self.pairs,
+            edge_vertices=np.zeros((len(key), 2), dtype=np.int64),
+            edge_length=length,
+            geod=np.ones(len(key)),
+            face_area=np.bincount(node, weights=graph.face_area, minlength=N),
+            centroids=np.zeros((N, 3)),
+        )
+        self.adjacency = self.graph.matrix(1.0)
+        # Node -> its dual edges (CSR), so that a move looks at the edges of the nodes it may switch only.
+        ends = self.pairs.T.ravel()
+        self.edge_of = np.argsort(ends, kind="stable") % len(key)
+        self.edge_start = np.concatenate([[0], np.cumsum(np.bincount(ends, minlength=N))])
+
+    def edges_at(self, nodes) -> np.ndarray:
+        """Sorted ids of the dual edges with an end in ``nodes``."""
+        start = self.edge_start[nodes]
+        count = self.edge_start[np.asarray(nodes) + 1] - start
+        at = np.repeat(start - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+        touched = np.zeros(len(self.pairs), dtype=bool)
+        touched[self.edge_of[at]] = True
+        return np.flatnonzero(touched)
+
+
+def _candidates(ng: NodeGraph, labels, K: int, rings: int, stale=None, previous=None) -> list:
+    """Per label ``k < K``: the nodes (sorted) within ``rings`` dual rings of ``k``'s nodes.
+
+    One breadth-first search per label (unit-weight Dijkstra stopped at ``rings``): the work is
+    the nodes each label reaches, not ``rings`` products over the whole graph. With ``previous``
+    (this function's answer for an earlier labelling) only the labels marked in ``stale (K,)
+    bool``, those whose nodes changed since, are searched again: the others' answers stand.
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(K + 1))
+    out = [None] * K if previous is None else list(previous)
+    for k in range(K) if previous is None else np.flatnonzero(stale).tolist():
+        src = order[bounds[k]:bounds[k + 1]]
+        if src.size == 0:
+            out[k] = src
+            continue
+        d = dijkstra(ng.adjacency, directed=True, indices=src, min_only=True, limit=rings + 0.5)
+        out[k] = np.flatnonzero(np.isfinite(d))
+    return out
+
+
+def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
+    """Best expansion of ``label`` over ``labels`` restricted to ``nodes`` (active, may take ``label``, do not have it now).
+
+    The move is submodular for the Potts term, so one s-t min cut solves it (Kolmogorov & Zabih
+    2004): per edge ``A = w [L_p != L_q]``, ``B = C = w``, ``D = 0``.
+    """
+    import maxflow
+
+    N = ng.n_nodes
+    local = np.full(N, -1, dtype=np.int64)
+    local[nodes] = np.arange(len(nodes))
+    u = cost[nodes, label] - cost[nodes, labels[nodes]]
+    # Only the edges at a movable node enter the move's energy.
+    edges = ng.edges_at(nodes)
+    p, q = ng.pairs[edges, 0], ng.pairs[edges, 1]
+    w = ng.weight[edges]
+    lp, lq = local[p], local[q]
+    both = (lp >= 0) & (lq >= 0)
+    # One end movable: its switch changes the edge from [L_p != L_q] to [label != L_q].
+    for mov, other, lm in ((p, q, lp), (q, p, lq)):
+        one = (lm >= 0) & (local[other] < 0)
+        delta = w[one] * ((labels[other[one]] != label).astype(np.float64) - (labels[mov[one]] != labels[other[one]]))
+        u += np.bincount(lm[one], weights=delta, minlength=len(nodes))
+    bp, bq, bw = lp[both], lq[both], w[both]
+    A = bw * (labels[p[both]] != labels[q[both]])
+    # A + (C - A) x_p + (D - C) x_q + (B + C - A - D) (1 - x_p) x_q
+    u += np.bincount(bp, weights=bw - A, minlength=len(nodes)) - np.bincount(bq, weights=bw, minlength=len(nodes))
+    g = maxflow.Graph[float](len(nodes), len(bp))
+    ids = g.add_nodes(len(nodes))
+    g.add_edges(ids[bp], ids[bq], 2.0 * bw - A, np.zeros(len(bp)))
+    g.add_grid_tedges(ids, np.maximum(u, 0.0), np.maximum(-u, 0.0))
+    g.maxflow()
+    take = g.get_grid_segments(ids)  # sink side: x = 1, switch to label
+    return nodes[take]
+
+
+def _connected(ng: NodeGraph, labels, which) -> bool:
+    """True if each of the labels ``which`` is one connected patch of the node graph."""
+    sel = np.isin(labels, which)
+    idx = np.flatnonzero(sel)
+    loc = np.full(ng.n_nodes, -1, dtype=np.int64)
+    loc[idx] = np.arange(len(idx))
+    p, q = ng.pairs[:, 0], ng.pairs[:, 1]
+    e = sel[p] & sel[q] & (labels[p] == labels[q])
+    n_comp, _ = graph_components(len(idx), loc[p[e]], loc[q[e]])
+    return n_comp == len(np.unique(labels[idx]))
+
+
+def _merge_islands_of(ng: NodeGraph, labels, which) -> np.ndarray:
+    """:func:`nearrigid.merge_islands` of the node graph where only the labels ``which`` can be in pieces.
+
+    The other labels are connected, so each of their neighbours of ``which``'s nodes is
+    contracted to one node per label: a piece joins the neighbour label with the longest shared
+    edge there as on the whole graph (the lengths to a label add up either way), at the cost
+    of the moved labels, not of the graph. Nodes keep their order, so ties break the same way.
+    """
+    sel = np.isin(labels, which)
+    idx = np.flatnonzero(sel)
+    p, q = ng.pairs[:, 0], ng.pairs[:, 1]
+    e = sel[p] | sel[q]
+    p, q, length = p[e], q[e], ng.graph.edge_length[e]
+    ring = np.unique(np.concatenate([p[~sel[p]], q[~sel[q]]]))
+    ring_label, ring_node = np.unique(labels[ring], return_inverse=True)
+    loc = np.full(ng.n_nodes, -1, dtype=np.int64)
+    loc[idx] = np.arange(len(idx))
+    loc[ring] = len(idx) + ring_node
+    n = len(idx) + len(ring_label)
+    a, b = loc[p], loc[q]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    key, inv = np.unique(lo * n + hi, return_inverse=True)
+    area = ng.graph.face_area
+    sub = DualGraph(
+        pairs=np.stack([key // n, key % n], axis=1),
+        edge_vertices=np.zeros((len(key), 2), dtype=np.int64),
+        edge_length=np.bincount(inv, weights=length, minlength=len(key)),
+        geod=np.ones(len(key)),
+        face_area=np.concatenate([area[idx], np.bincount(ring_node, weights=area[ring], minlength=len(ring_label))]),
+        centroids=np.zeros((n, 3)),
+    )
+    out = labels.copy()
+    out[idx] = merge_islands(sub, np.concatenate([labels[idx], ring_label]))[:len(idx)]
+    return out
+
+
+def _node_energy(ng: NodeGraph, labels, cost) -> float:
+    p, q = ng.pairs[:, 0], ng.pairs[:, 1]
+    na = ng.n_active
+    return float(cost[np.arange(na), labels[:na]].sum() + ng.weight[labels[p] != labels[q]].sum())
+
+
+def _energy_change(ng: NodeGraph, old, new, cost) -> float:
+    """``_node_energy(new) - _node_energy(old)`` from the nodes that changed and their edges only."""
+    changed = np.flatnonzero(old != new)
+    act = changed[changed < ng.n_active]
+    d = cost[act, new[act]].sum() - cost[act, old[act]].sum()
+    e = ng.edges_at(changed)
+    p, q = ng.pairs[e, 0], ng.pairs[e, 1]
+    cut = (new[p] != new[q]).astype(np.float64) - (old[p] != old[q])
+    return float(d + ng.weight[e] @ cut)
+
+
+def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, keep_all: bool):
+    """α-expansion sweeps over all labels on the node graph; a move is kept if, made connected, it lowers the energy.
+
+    Parameters
+    ----------
+    ng : NodeGraph
+    labels : (N,) int64
+        Label of every node (``ng.node_label`` at the start), ``0..K-1``.
+    cost : (n_active, K) float64
+        Data cost of every active node under every label.
+    K : int
+    rings : int
+        A node may take the labels within this many dual rings of it (per sweep).
+    max_sweeps : int
+    keep_all : bool
+        Refuse a move that would leave a label without nodes.
+
+    Returns
+    -------
+    labels : (N,) int64
+    moves : int
+        Accepted moves.
+
+    Notes
+    -----
+    Labels are offered largest part first; a move's islands are merged into neighbours
+    (:func:`nearrigid.merge_islands`) before its energy change is measured, fixed nodes never
+    change, and a move is kept only if ``E`` falls by more than ``REFINE_RTOL`` of it, so ``E``
+    never rises and the sweeps end. The input is not modified.
+    """
+    current = _node_energy(ng, labels, cost)
+    moves = 0
+    # Islands are merged near the moved labels only when every other label is one patch.
+    n_pieces, _ = ng.graph.label_components(labels)
+    whole = n_pieces == np.count_nonzero(np.bincount(labels))
+    cand, stale = None, None
+    for _ in range(max_sweeps):
+        cand = _candidates(ng, labels, K, rings, stale, cand)
+        stale = np.zeros(K, dtype=bool)  # labels whose nodes change in this sweep
+        changed = False
+        # Largest parts first: an order that does not depend on how the input numbers faces or parts.
+        for label in np.argsort(-np.bincount(labels, weights=ng.graph.face_area, minlength=K), kind="stable").tolist():
+            col = cand[label]
+            nodes = col[(col < ng.n_active) & (labels[col] != label)]
+            if nodes.size == 0:
+                continue
+            flip = _best_expansion(ng, labels, cost, label, nodes)
+            if flip.size == 0:
+                continue
+            new = labels.copy()
+            new[flip] = label
+            which = np.union1d(labels[flip], label)
+            merged = not _connected(ng, new, which)
+            if merged:
+                new = _merge_islands_of(ng, new, which) if whole else merge_islands(ng.graph, new)
+            if new.max() >= K or (keep_all and np.count_nonzero(np.bincount(new, minlength=K)) < K):
+                continue
+            if np.any(new[ng.n_active:] != labels[ng.n_active:]):
+                continue  # made connected by handing a fixed patch to a neighbour: fixed faces keep their part
+            delta = _energy_change(ng, labels, new, cost)
+            if delta < -REFINE_RTOL * max(abs(current), 1.0):
+                moved = labels != new
+                stale[labels[moved]] = stale[new[moved]] = True
+                labels, current, changed = new, current + delta, True
+                whole = whole or merged
+                moves += 1
+        if not changed:
+            break
+    return labels, moves
