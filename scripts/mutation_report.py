@@ -44,7 +44,8 @@ Z95 = 1.959963984540054
 
 
 def _metas() -> dict:
-    return {m.name[: -len(".py.meta")]: m for m in sorted(MUTANTS.glob("*.py.meta"))}
+    """``{module: meta file}``, the module named by its path under nearrigid/ without ``.py`` (e.g. ``refinement/energy``)."""
+    return {m.relative_to(MUTANTS).as_posix()[: -len(".py.meta")]: m for m in sorted(MUTANTS.rglob("*.py.meta"))}
 
 
 def _load(meta: Path) -> dict:

@@ -54,7 +54,7 @@ def pytest_collection_modifyitems(config, items):
     mutant = os.environ.get("MUTANT_UNDER_TEST", "")
     if "__mutmut_" not in mutant:
         return
-    module = mutant.split(".")[1]
+    module = mutant.split(".")[-2]  # nearrigid.<folder>.<module>.<mutant>: the module's own name
     dropped = [item for item in items if not _mutation_keeps(module, item.nodeid)]
     if dropped:
         config.hook.pytest_deselected(items=dropped)

@@ -13,8 +13,8 @@ from nearrigid.testing.synthetic import (
     majority_face_parts,
     resolution_for_faces,
     two_bone_bend,
-    voxel_surface,
 )
+from nearrigid.testing.voxel_surface import voxel_surface
 
 
 # ----------------------------------------------------------------------------- helpers

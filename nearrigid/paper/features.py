@@ -192,6 +192,87 @@ def _sub_adjacency(adjacency: sp.csr_matrix, keep) -> sp.csr_matrix:
     return sp.csr_matrix((adjacency.data[at[ok]], cols[ok].astype(np.int32), indptr), shape=(k, k))
 
 
+class _FeatureSearch:
+    """Steps 2-4 of Sec. 3.2: feature faces, their influence regions and the partitions they join."""
+
+    def __init__(self, V, F, graph: DualGraph, W, M, gamma: float, stop_area: float, max_features: int, usable, progress):
+        self.V, self.F, self.graph, self.W, self.M = V, F, graph, W, M
+        self.gamma, self.stop_area, self.max_features, self.usable, self.progress = gamma, stop_area, max_features, usable, progress
+        self.area = graph.face_area
+        self.total_area = max(self.area.sum(), np.finfo(np.float64).tiny)
+        self.core_radius = np.sqrt(stop_area * self.total_area)
+        # Face-major (m, T * 9): one contiguous row per face for the many region gathers below.
+        self.rot = np.ascontiguousarray(np.moveaxis(closest_rotation(M), 0, 1)).reshape(len(F), -1)
+        self.adjacency = graph.matrix(1.0)
+        # Per partition: area-weighted sum of gradients (T, 3, 3) and its projected rotation.
+        self.part_sum: list[np.ndarray] = []
+        self.part_rot: list[np.ndarray] = []
+        self.feats, self.feat_part, self.feat_area, self.regions = [], [], [], []
+
+    def add_region(self, region, p) -> None:
+        """Feature ``p`` with its region: into the partition of the nearest average rotation within ``gamma``, else a new one."""
+        a = self.area[region]
+        S = np.einsum("r,trab->tab", a, self.M[:, region])
+        N = closest_rotation(S)
+        best, best_d = -1, np.inf
+        if self.part_rot:
+            d = ((np.stack(self.part_rot) - N[None]) ** 2).sum(axis=(2, 3)).max(axis=1)
+            best = int(np.argmin(d))
+            best_d = float(d[best])
+        if best >= 0 and best_d <= self.gamma:
+            self.part_sum[best] = self.part_sum[best] + S
+            self.part_rot[best] = closest_rotation(self.part_sum[best])
+            part = best
+        else:
+            self.part_sum.append(S)
+            self.part_rot.append(N)
+            part = len(self.part_sum) - 1
+        self.feats.append(int(p))
+        self.feat_part.append(part)
+        self.feat_area.append(float(a.sum()))
+        self.regions.append(np.asarray(region, dtype=np.int64))
+
+    def grow(self, blocked, reject_bands: bool) -> None:
+        """Steps 2-4 while a free patch could still hold a region of ``stop_area``; ``blocked`` plays A (updated in place)."""
+        area, total_area, graph, adjacency = self.area, self.total_area, self.graph, self.adjacency
+        small = 0
+        for _ in range(MAX_REGION_TRIES):
+            if len(self.feats) >= self.max_features or small >= STOP_PATIENCE:
+                break
+            patch = _free_components(adjacency, blocked)
+            candidates = _large_free_faces(patch, area, self.stop_area * total_area)
+            if not candidates.any():
+                break
+            dist = multi_source_distance(self.W, np.flatnonzero(blocked))
+            p = int(np.argmax(np.where(candidates, dist, -1.0)))
+            region = influence_region(self.V, self.F, _free_patch(adjacency, patch, p), p, blocked, self.usable)
+            region = _moving_with(graph, adjacency, region, p, self.rot, RIGID_SLACK * self.gamma, self.core_radius)
+            # A band along the regions found so far (a joint ring) is not a part of its own.
+            band = reject_bands and _thickness(graph, region) < BAND_THICKNESS * self.core_radius
+            blocked[region] = True
+            if band or (area[region].sum() < self.stop_area * total_area and np.isfinite(dist[p])):
+                small += 1
+                continue
+            small = 0
+            self.add_region(region, p)
+            if self.progress is not None:
+                self.progress(len(self.feats), self.max_features)
+
+    def cover_components(self, n_comp: int, comp, A0) -> None:
+        """A mesh component without a feature face gets one: its face farthest from A (its lowest-numbered on a tie)."""
+        covered = np.zeros(n_comp, dtype=bool)
+        covered[comp[np.asarray(self.feats, dtype=np.int64)]] = True
+        if covered.all():
+            return
+        comp_faces = np.split(np.argsort(comp, kind="stable"), np.cumsum(np.bincount(comp, minlength=n_comp))[:-1])
+        dist = multi_source_distance(self.W, np.flatnonzero(A0))
+        for c in np.flatnonzero(~covered):
+            faces = comp_faces[c]
+            d = np.where(np.isfinite(dist[faces]), dist[faces], 0.0)
+            p = int(faces[np.argmax(d)])
+            self.add_region(np.array([p]), p)
+
+
 def extract_features(
     V,
     F,
@@ -268,89 +349,21 @@ def extract_features(
     """
     F = np.asarray(F, dtype=np.int64)
     m = len(F)
-    area = graph.face_area
-    total_area = max(area.sum(), np.finfo(np.float64).tiny)
     n_comp, comp = graph.components()
-    comp_faces = np.split(np.argsort(comp, kind="stable"), np.cumsum(np.bincount(comp, minlength=n_comp))[:-1])
     A0 = deformable_faces(graph, D, epsilon, D_scale)
-    in_A = A0.copy()
-    # Face-major (m, T * 9): one contiguous row per face for the many region gathers below.
-    rot = np.ascontiguousarray(np.moveaxis(closest_rotation(M), 0, 1)).reshape(m, -1)
-    adjacency = graph.matrix(1.0)
-    # Per partition: area-weighted sum of gradients (T, 3, 3) and its projected rotation.
-    part_sum: list[np.ndarray] = []
-    part_rot: list[np.ndarray] = []
-    feats, feat_part, feat_area, regions = [], [], [], []
-
-    def add_region(region, p):
-        a = area[region]
-        S = np.einsum("r,trab->tab", a, M[:, region])
-        N = closest_rotation(S)
-        best, best_d = -1, np.inf
-        if part_rot:
-            d = ((np.stack(part_rot) - N[None]) ** 2).sum(axis=(2, 3)).max(axis=1)
-            best = int(np.argmin(d))
-            best_d = float(d[best])
-        if best >= 0 and best_d <= gamma:
-            part_sum[best] = part_sum[best] + S
-            part_rot[best] = closest_rotation(part_sum[best])
-            part = best
-        else:
-            part_sum.append(S)
-            part_rot.append(N)
-            part = len(part_sum) - 1
-        feats.append(int(p))
-        feat_part.append(part)
-        feat_area.append(float(a.sum()))
-        regions.append(np.asarray(region, dtype=np.int64))
-
-    core_radius = np.sqrt(stop_area * total_area)
-
-    def grow(blocked, reject_bands):
-        """Steps 2-4 while a free patch could still hold a region of ``stop_area``; ``blocked`` plays A."""
-        small = 0
-        for _ in range(MAX_REGION_TRIES):
-            if len(feats) >= max_features or small >= STOP_PATIENCE:
-                break
-            patch = _free_components(adjacency, blocked)
-            candidates = _large_free_faces(patch, area, stop_area * total_area)
-            if not candidates.any():
-                break
-            dist = multi_source_distance(W, np.flatnonzero(blocked))
-            p = int(np.argmax(np.where(candidates, dist, -1.0)))
-            region = influence_region(V, F, _free_patch(adjacency, patch, p), p, blocked, usable)
-            region = _moving_with(graph, adjacency, region, p, rot, RIGID_SLACK * gamma, core_radius)
-            # A band along the regions found so far (a joint ring) is not a part of its own.
-            band = reject_bands and _thickness(graph, region) < BAND_THICKNESS * core_radius
-            blocked[region] = True
-            if band or (area[region].sum() < stop_area * total_area and np.isfinite(dist[p])):
-                small += 1
-                continue
-            small = 0
-            add_region(region, p)
-            if progress is not None:
-                progress(len(feats), max_features)
-
+    search = _FeatureSearch(V, F, graph, W, M, gamma, stop_area, max_features, usable, progress)
     # Phase 1, the paper's: features in B, regions bounded by A.
-    grow(in_A, reject_bands=False)
+    search.grow(A0.copy(), reject_bands=False)
     # Phase 2: a long region that deforms everywhere (a tail bending along its length) is all in A
     # and would get no feature: grow rigid regions in what no region covers, bounded by the
     # regions; joint rings are rejected as bands.
     if extend_into_A:
         assigned = np.zeros(m, dtype=bool)
-        if regions:
-            assigned[np.concatenate(regions)] = True
-        grow(assigned, reject_bands=True)
-
-    covered = np.zeros(n_comp, dtype=bool)
-    covered[comp[np.asarray(feats, dtype=np.int64)]] = True
-    if not covered.all():
-        dist = multi_source_distance(W, np.flatnonzero(A0))
-        for c in np.flatnonzero(~covered):
-            faces = comp_faces[c]
-            d = np.where(np.isfinite(dist[faces]), dist[faces], 0.0)
-            p = int(faces[np.argmax(d)])
-            add_region(np.array([p]), p)
+        if search.regions:
+            assigned[np.concatenate(search.regions)] = True
+        search.grow(assigned, reject_bands=True)
+    search.cover_components(n_comp, comp, A0)
+    feats, feat_part, feat_area, part_sum = search.feats, search.feat_part, search.feat_area, search.part_sum
     log.debug("%d feature faces in %d partitions", len(feats), len(part_sum))
     return Features(
         faces=np.asarray(feats, dtype=np.int64),

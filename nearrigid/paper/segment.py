@@ -152,8 +152,10 @@ class _Stages:
         self.timings[key] = time.perf_counter() - self._t0
 
 
-def _check_options(method: str, parts, max_error) -> None:
-    """The one place :func:`segment`'s method and part-count options are checked."""
+def _check_options(params, overrides: dict, method: str, parts, max_error, refine_params) -> SegmentParams:
+    """The one place :func:`segment`'s options are checked: its :class:`SegmentParams` with ``overrides`` applied."""
+    if refine_params is not None and not isinstance(refine_params, RefineParams):
+        raise _validate.InputError(f"refine_params: expected a RefineParams, got {type(refine_params).__name__}")
     if method not in ("refined", "paper"):
         raise _validate.InputError(f"method: expected 'refined' or 'paper', got {method!r}")
     if (parts is not None or max_error is not None) and method != "refined":
@@ -164,6 +166,9 @@ def _check_options(method: str, parts, max_error) -> None:
         raise _validate.InputError(f"parts: expected a positive integer, got {parts!r}")
     if max_error is not None and not (np.isfinite(max_error) and max_error >= 0):
         raise _validate.InputError(f"max_error: expected a finite rigidity error of 0 or more, got {max_error!r}")
+    if params is None:
+        return SegmentParams(**overrides)
+    return SegmentParams(**{**params.to_dict(), **overrides}) if overrides else params
 
 
 def _gradients_and_D(X, F, graph, gradients, deformation, length: float, bar):
@@ -258,13 +263,7 @@ def segment(
     finite coordinates work (1e-200 or 1e200); ``D``, ``D_scale`` and ``face_deformation`` are
     returned in the input's units (inverse length).
     """
-    _check_options(method, parts, max_error)
-    if refine_params is not None and not isinstance(refine_params, RefineParams):
-        raise _validate.InputError(f"refine_params: expected a RefineParams, got {type(refine_params).__name__}")
-    if params is None:
-        params = SegmentParams(**overrides)
-    elif overrides:
-        params = SegmentParams(**{**params.to_dict(), **overrides})
+    params = _check_options(params, overrides, method, parts, max_error, refine_params)
     X, F = _validate.as_mesh_animation(frames, faces)
     # Work in the reference's unit frame (areas of 1e200-unit meshes overflow); D_ij is an inverse
     # length, so a given one is scaled in and every one handed back is scaled out.
@@ -305,17 +304,12 @@ def segment(
         stages.stop("refinement")
     K = int(labels.max()) + 1
     feat_label = labels[feats.faces]
-    feature_faces = tuple(feats.faces[feat_label == k] for k in range(K))
-    info = {
-        "features": int(len(feats.faces)),
-        "initial_partitions": int(feats.part.max()) + 1 if len(feats.part) else 0,
-        "deformable_faces": int(feats.deformable.sum()),
-        **cinfo,
-    }
+    info = {"features": int(len(feats.faces)), "initial_partitions": int(feats.part.max()) + 1 if len(feats.part) else 0,
+            "deformable_faces": int(feats.deformable.sum()), **cinfo}
     log.info("segmented %d faces into %d parts (%d features)", len(F), K, len(feats.faces))
     return Segmentation(
         labels=labels,
-        feature_faces=feature_faces,
+        feature_faces=tuple(feats.faces[feat_label == k] for k in range(K)),
         pairs=graph.pairs,
         D=D / length,
         D_scale=float(D_scale / length),

@@ -13,13 +13,13 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..constants import REFINE_ALPHA, REFINE_LAMBDA
 from ..geometry import fit_weighted_rigid_motions, kabsch_rotation
 from ..paper.boundary import deformation_weight as _deformation_factor
 from ..paper.dual_graph import DualGraph, robust_mean
 from ..rigidity import bbox_diagonal
 from . import moments as _moments
 from .moments import MomentLayout, one_hot, times_p, vertex_moment_rows
+from .params import RefineParams
 
 #: Largest per-face moment table :class:`RigidEnergy` keeps (8 bytes each; a 3000-face coarse mesh of 50 frames needs 2M).
 _MOMENT_VALUES = 6_000_000
@@ -77,7 +77,8 @@ class RigidEnergy:
     l c [.]`` this is ``lambda' = 3 lambda sqrt(A) (d / 1000)^2``.
     """
 
-    def __init__(self, frames, faces, graph: DualGraph, D, lam: float = REFINE_LAMBDA, deformation_weight: float = REFINE_ALPHA):
+    def __init__(self, frames, faces, graph: DualGraph, D, lam: float = RefineParams.lam,
+                 deformation_weight: float = RefineParams.deformation_weight):
         self.X = frames
         self.F = faces
         self.graph = graph

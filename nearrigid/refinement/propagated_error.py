@@ -45,6 +45,48 @@ class PropagatedError:
         return self._score(coarse_labels)
 
 
+class _PartMoments:
+    """Moments of the parts ``vp (n,)`` gives the vertices (of the sample, if any): ``self(vp, K) -> (K, width)``.
+
+    From the per-vertex table when there is one; else from the recently summed (vertex labels,
+    part moments, updates since a full sum): a search scores trials made from its current labels,
+    which it scored before, so one of the recent sums is usually a few boundaries away.
+    """
+
+    def __init__(self, en, table, sample):
+        self.en, self.table, self.sample = en, table, sample
+        self.recent: list = []
+
+    def __call__(self, vp, K: int) -> np.ndarray:
+        use = np.flatnonzero(vp >= 0)
+        if self.table is not None:
+            return np.asarray(sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, len(vp))) @ self.table)
+        recent, sample = self.recent, self.sample
+        M, depth = None, 0
+        if recent:
+            moved_by = [np.flatnonzero(vp != vb) for vb, _, _ in recent]
+            best = int(np.argmin([len(m) for m in moved_by]))
+            moved, (vb, Mb, depth) = moved_by[best], recent[best]
+            # Moments add: the nearest sum plus the vertices that changed part, in proportion to
+            # those vertices; a bounded chain of updates keeps the round-off at a few ulps.
+            if len(moved) <= UPDATE_MOMENTS_FRACTION * len(vp) and depth < _MAX_UPDATES:
+                K_all = max(K, len(Mb))
+                to, fro = vp[moved], vb[moved]
+                col = np.arange(len(moved))
+                gain, loss = to >= 0, fro >= 0
+                change = sp.csr_matrix((np.r_[np.ones(gain.sum()), -np.ones(loss.sum())],
+                                        (np.r_[to[gain], fro[loss]], np.r_[col[gain], col[loss]])), shape=(K_all, len(moved)))
+                M = self.en.summed_moments(change, vertices=moved if sample is None else sample[moved])
+                M[:len(Mb)] += Mb
+                depth += 1
+        if M is None:
+            S = sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, len(vp)))
+            M, depth = self.en.summed_moments(S, vertices=sample), 0
+        recent.append((vp, M, depth))
+        del recent[:-_RECENT_SUMS]
+        return M[:K]
+
+
 def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | None = None) -> PropagatedError:
     """The rigidity error of coarse labels carried to the fine mesh, as a function of the coarse labels.
 
@@ -108,39 +150,7 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
         in_sample[sample] = True
         near = np.flatnonzero(in_sample[F].any(axis=1))
         F_near, map_near, area_near = F[near], face_map[near], area[near]
-    # Without the table: recently summed (vertex labels, part moments, updates since a full sum).
-    # A search scores trials made from its current labels, which it scored before, so one of the
-    # recent sums is usually a few boundaries away.
-    recent: list = []
-
-    def part_moments(vp, K):
-        """Moments of the parts ``vp`` gives the vertices (of the sample, if any)."""
-        use = np.flatnonzero(vp >= 0)
-        if table is not None:
-            return np.asarray(sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, n)) @ table)
-        M, depth = None, 0
-        if recent:
-            moved_by = [np.flatnonzero(vp != vb) for vb, _, _ in recent]
-            best = int(np.argmin([len(m) for m in moved_by]))
-            moved, (vb, Mb, depth) = moved_by[best], recent[best]
-            # Moments add: the nearest sum plus the vertices that changed part, in proportion to
-            # those vertices; a bounded chain of updates keeps the round-off at a few ulps.
-            if len(moved) <= UPDATE_MOMENTS_FRACTION * len(vp) and depth < _MAX_UPDATES:
-                K_all = max(K, len(Mb))
-                to, fro = vp[moved], vb[moved]
-                col = np.arange(len(moved))
-                gain, loss = to >= 0, fro >= 0
-                change = sp.csr_matrix((np.r_[np.ones(gain.sum()), -np.ones(loss.sum())],
-                                        (np.r_[to[gain], fro[loss]], np.r_[col[gain], col[loss]])), shape=(K_all, len(moved)))
-                M = en.summed_moments(change, vertices=moved if sample is None else sample[moved])
-                M[:len(Mb)] += Mb
-                depth += 1
-        if M is None:
-            S = sp.csr_matrix((np.ones(len(use)), (vp[use], use)), shape=(K, len(vp)))
-            M, depth = en.summed_moments(S, vertices=sample), 0
-        recent.append((vp, M, depth))
-        del recent[:-_RECENT_SUMS]
-        return M[:K]
+    part_moments = _PartMoments(en, table, sample)
 
     def score(coarse_labels) -> float:
         coarse_labels = np.asarray(coarse_labels, dtype=np.int64)

@@ -8,6 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .. import validate as _validate
+from ..geometry import face_areas
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,8 +78,7 @@ def part_skeleton(V, F, labels) -> Skeleton:
     K = int(lab.max()) + 1
     A = _incidence(F, lab, len(V), K)
     shared = (A.T @ A).toarray()
-    area_vec = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    face_area = 0.5 * np.linalg.norm(area_vec, axis=1)
+    face_area = face_areas(V, F)
     part_area = np.bincount(lab, weights=face_area, minlength=K)
     centroid = np.stack([np.bincount(lab, weights=face_area * V[F].mean(axis=1)[:, d], minlength=K)
                          for d in range(3)], axis=1) / np.maximum(part_area, np.finfo(float).tiny)[:, None]

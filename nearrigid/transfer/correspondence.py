@@ -12,6 +12,7 @@ import logging
 import numpy as np
 
 from .. import validate as _validate
+from ..geometry import face_normals
 from ..unit_frame import unit_frame
 
 log = logging.getLogger(__name__)
@@ -85,10 +86,7 @@ def read_markers_text(text: str, name: str = "markers") -> np.ndarray:
 
 
 def _centroids_normals(V, F):
-    tri = V[F]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=1), np.finfo(np.float64).tiny)[:, None]
-    return tri.mean(axis=1), n
+    return V[F].mean(axis=1), face_normals(V, F)[0]
 
 
 def _closest_compatible(query_c, query_n, ref_c, ref_n, k: int) -> np.ndarray:

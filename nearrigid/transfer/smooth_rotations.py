@@ -7,6 +7,7 @@ import scipy.sparse as sp
 
 from .. import validate as _validate
 from ..constants import ROTATION_BLEND_STEPS
+from ..geometry import face_areas
 from ..rotations import closest_rotation
 
 __all__ = ["smooth_rotations"]
@@ -58,8 +59,7 @@ def smooth_rotations(V, F, rotations, steps: int = ROTATION_BLEND_STEPS) -> np.n
     if steps == 0:
         return R.copy()
     n, m = len(V), len(F)
-    tri = V[F]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = face_areas(V, F)
     # A mesh of zero-area faces still averages, with equal weights.
     area = np.where(area > 0, area, area.max() if area.max() > 0 else 1.0)
     faces_of = sp.csr_matrix((np.repeat(area, 3), (F.ravel(), np.repeat(np.arange(m), 3))), shape=(n, m))

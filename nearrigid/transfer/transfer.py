@@ -24,7 +24,7 @@ from .. import validate as _validate
 from ..constants import SEAM_FACE_WEIGHT
 from ..paper.dual_graph import dual_graph
 from ..paper.gradients import degenerate_faces, frame_gradients, reference_frames_inverse
-from ..rotations import closest_rotation
+from ..geometry import face_normals, kabsch_rotation
 from .smooth_rotations import smooth_rotations
 
 log = logging.getLogger(__name__)
@@ -37,13 +37,6 @@ __all__ = [
     "rigid_motions",
     "require_one_piece",
 ]
-
-
-def _face_normals_areas(V: np.ndarray, F: np.ndarray):
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    double_area = np.linalg.norm(n, axis=1)
-    unit = n / np.maximum(double_area, np.finfo(np.float64).tiny)[:, None]
-    return unit, 0.5 * double_area
 
 
 def _as_correspondence(correspondence, m_source: int | None, m_target: int) -> np.ndarray:
@@ -106,16 +99,6 @@ def require_one_piece(n_vertices: int, F: np.ndarray, name: str = "target_F") ->
                                    f"got {pieces} separate pieces (use a plain transfer, or join the pieces)")
 
 
-def _kabsch_rotations(H: np.ndarray) -> np.ndarray:
-    """Rotations ``R`` maximising ``trace(R H)`` for a stack of ``(..., 3, 3)`` covariances ``H``.
-
-    With ``H = sum w a b^T`` this is the rotation taking the ``a`` onto the ``b``: ``R a ~ b``.
-    """
-    # Maximising trace(R H) over rotations is the closest rotation to H^T (one SVD sign fix,
-    # kept in nearrigid.rotations).
-    return closest_rotation(np.swapaxes(np.asarray(H, dtype=np.float64), -1, -2))
-
-
 def rigid_motions(frames) -> tuple[np.ndarray, np.ndarray]:
     """Best rigid motion of every frame relative to ``frames[0]`` (Kabsch over the vertices).
 
@@ -133,7 +116,7 @@ def rigid_motions(frames) -> tuple[np.ndarray, np.ndarray]:
     c = X.mean(axis=1)
     X0 = X[0] - c[0]
     H = np.einsum("vi,tvj->tij", X0, X - c[:, None, :])
-    R = _kabsch_rotations(H)
+    R = kabsch_rotation(H)
     b = c - np.einsum("tij,j->ti", R, c[0])
     return R, b
 
@@ -211,8 +194,8 @@ def part_rotations(source_V, source_F, target_V, target_F, correspondence, sourc
     C = _as_correspondence(correspondence, len(Fs), len(Ft))
     K = int(labels_s.max()) + 1
     labels_t = carry_labels(C, labels_s, len(Ft))
-    ns, _ = _face_normals_areas(Vs, Fs)
-    nt, at = _face_normals_areas(Vt, Ft)
+    ns, _ = face_normals(Vs, Fs)
+    nt, at = face_normals(Vt, Ft)
     part = labels_t[C[:, 1]]
     pairs = dual_graph(Vt, Ft).pairs
     seam = np.zeros(len(Ft), dtype=bool)
@@ -220,7 +203,7 @@ def part_rotations(source_V, source_F, target_V, target_F, correspondence, sourc
     w = (at * np.where(seam, SEAM_FACE_WEIGHT, 1.0))[C[:, 1]]
     H = np.zeros((K, 3, 3))
     np.add.at(H, part, w[:, None, None] * nt[C[:, 1]][:, :, None] * ns[C[:, 0]][:, None, :])
-    P = _kabsch_rotations(H)
+    P = kabsch_rotation(H)
     # Parts the correspondence never reached on the target get no correction.
     empty = np.bincount(part, minlength=K) == 0
     P[empty] = np.eye(3)
@@ -284,7 +267,7 @@ class DeformationTransfer:
         Vinv, _ = reference_frames_inverse(Vt, Ft)
         w = np.ones(k)
         if weights == "area":
-            _, area = _face_normals_areas(Vt, Ft)
+            _, area = face_normals(Vt, Ft)
             w = area[C[:, 1]] / area.mean()
         w[degenerate_faces(Vt, Ft)[C[:, 1]]] = 0.0
         if pair_weights is not None:

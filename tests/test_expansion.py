@@ -1,0 +1,76 @@
+"""α-expansion on the node graph (nearrigid.refinement.expansion): the public sweeps and the graph they run on."""
+
+import numpy as np
+
+import nearrigid
+from nearrigid.refinement.expansion import NodeGraph, _best_expansion, _node_energy, expansion
+
+
+def _strip(n):
+    """A 1 x ``n`` strip of unit squares, two triangles each (faces ``2 c``, ``2 c + 1`` of cell ``c``)."""
+    x = np.arange(n + 1.0)
+    V = np.concatenate([np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1), np.stack([x, np.ones_like(x), np.zeros_like(x)], 1)])
+    c = np.arange(n)
+    F = np.concatenate([np.stack([c, c + 1, c + n + 2], 1), np.stack([c, c + n + 2, c + n + 1], 1)], axis=1).reshape(-1, 3)
+    return V, F
+
+
+def test_sweeps_reach_the_labelling_the_costs_ask_for_and_lower_the_energy_every_move():
+    V, F = _strip(12)
+    g = nearrigid.dual_graph(V, F)
+    cell = np.arange(len(F)) // 2
+    start = (cell >= 2).astype(np.int64)  # the cut at cell 2
+    want = (cell >= 8).astype(np.int64)  # the costs' cut at cell 8
+    cost = np.where(np.arange(2)[None, :] == want[:, None], 0.0, 1.0)
+    ng = NodeGraph(g, start, np.ones(len(F), dtype=bool), np.full(g.n_edges, 0.01))
+    before = _node_energy(ng, ng.node_label, cost)
+    out, moves = expansion(ng, ng.node_label, cost, 2, 64, 5, keep_all=True)
+    np.testing.assert_array_equal(out[ng.node], want)
+    assert moves >= 1 and _node_energy(ng, out, cost) < before
+    again, more = expansion(ng, out, cost, 2, 64, 5, keep_all=True)
+    np.testing.assert_array_equal(again, out)  # at the optimum nothing moves
+    assert more == 0
+
+
+def test_no_label_is_lost_with_keep_all_and_one_may_be_without_it():
+    V, F = _strip(6)
+    g = nearrigid.dual_graph(V, F)
+    cell = np.arange(len(F)) // 2
+    start = np.where(cell < 3, 0, np.where(cell < 4, 1, 2))  # part 1: one cell between 0 and 2
+    cost = np.zeros((len(F), 3))
+    cost[:, 1] = 5.0  # nobody wants part 1
+    ng = NodeGraph(g, start, np.ones(len(F), dtype=bool), np.full(g.n_edges, 0.01))
+    kept, _ = expansion(ng, ng.node_label, cost, 3, 64, 3, keep_all=True)
+    assert set(np.unique(kept)) == {0, 1, 2}
+    lost, moves = expansion(ng, ng.node_label, cost, 3, 64, 3, keep_all=False)
+    assert moves >= 1 and 1 not in set(np.unique(lost))
+
+
+def test_a_move_changes_only_the_nodes_offered_and_the_input_is_not_modified():
+    V, F = _strip(8)
+    g = nearrigid.dual_graph(V, F)
+    labels = np.zeros(len(F), dtype=np.int64)
+    labels[8:] = 1
+    ng = NodeGraph(g, labels, np.ones(len(F), dtype=bool), np.zeros(g.n_edges))
+    cost = np.zeros((len(F), 2))
+    cost[:, 0] = 1.0  # every node would rather be 1
+    lab = ng.node_label.copy()
+    nodes = np.array([0, 3, 5])
+    flip = _best_expansion(ng, lab, cost, 1, nodes)
+    np.testing.assert_array_equal(np.sort(flip), nodes)
+    np.testing.assert_array_equal(lab, ng.node_label)
+
+
+def test_edges_at_are_the_dual_edges_touching_the_nodes():
+    a = nearrigid.articulated_animation(target_faces=800, n_frames=2, seed=4)
+    g = nearrigid.dual_graph(a.frames[0], a.faces)
+    rng = np.random.default_rng(0)
+    active = rng.random(g.n_faces) < 0.5
+    ng = NodeGraph(g, a.face_parts.astype(np.int64), active, np.ones(g.n_edges))
+    for nodes in (np.array([0]), np.unique(rng.integers(0, ng.n_nodes, 40)), np.arange(ng.n_nodes)):
+        want = np.flatnonzero(np.isin(ng.pairs, nodes).any(axis=1))
+        np.testing.assert_array_equal(ng.edges_at(nodes), want)
+    # Contracted fixed patches keep the total boundary weight: every dual edge across two nodes counted once.
+    node = ng.node
+    across = node[g.pairs[:, 0]] != node[g.pairs[:, 1]]
+    np.testing.assert_allclose(ng.weight.sum(), np.count_nonzero(across), rtol=1e-12)
