@@ -127,15 +127,11 @@ def _is_finite(v, lo: float) -> bool:
 
 
 def refine_keywords(rp: RefineParams, *, part_cost: bool = False, **changes) -> dict:
-    """The refinement parameters as keyword arguments of ``nearrigid.refine`` / ``nearrigid.split_merge``.
+    """The refinement parameters as the keyword of ``nearrigid.refine`` / ``nearrigid.split_merge``.
 
-    The one place the pipeline spells them out: every call of the refinement takes
-    ``**refine_keywords(params.refinement, ...)``. ``changes`` replace fields (the band's
-    ``max_iterations``); ``part_cost=True`` adds ``split_merge``'s part cost.
+    The one place the pipeline hands them over: every call of the refinement takes
+    ``**refine_keywords(params.refinement, ...)``, i.e. ``refine_params=``. ``changes`` replace
+    fields (the band's ``max_iterations``). ``part_cost`` is kept for the callers' spelling: the
+    part cost travels in the record either way (only ``split_merge`` reads it).
     """
-    rp = dataclasses.replace(rp, **changes) if changes else rp
-    out = {"lam": rp.lam, "alpha": rp.deformation_weight, "reach": rp.reach, "max_iterations": rp.max_iterations,
-           "max_sweeps": rp.max_sweeps}
-    if part_cost:
-        out["part_cost"] = rp.part_cost
-    return out
+    return {"refine_params": dataclasses.replace(rp, **changes) if changes else rp}

@@ -50,7 +50,7 @@ def pytest_collection_modifyitems(config, items):
     mutant = os.environ.get("MUTANT_UNDER_TEST", "")
     if "__mutmut_" not in mutant:
         return
-    module = mutant.split(".")[1]
+    module = mutant.split(".")[-2]  # nearrigid.<folder>.<module>.<mutant>: the module's own name
     dropped = [item for item in items if not _mutation_keeps(module, item.nodeid)]
     if dropped:
         config.hook.pytest_deselected(items=dropped)
@@ -108,3 +108,18 @@ def creature(tmp_path_factory):
     path = tmp_path_factory.mktemp("creature") / "creature.npz"
     np.savez(path, frames=a.frames, faces=a.faces)
     return path, a
+
+
+@pytest.fixture(scope="module")
+def segmented(tmp_path_factory):
+    """A quadruped animation (.npz) and its segment result folder (export, export-format and cache tests)."""
+    from nearrigid.testing.synthetic import articulated_animation
+    from pipeline.cli import main
+    from pipeline.io.writers import write_animation
+
+    anim = articulated_animation("quadruped", n_frames=8, blend=0.1)
+    base = tmp_path_factory.mktemp("export")
+    npz = write_animation(base / "quadruped.npz", anim.frames, anim.faces, fmt="npz")[0]
+    out = base / "seg"
+    assert main(["segment", str(npz), "-o", str(out), "-q"]) == 0
+    return anim, npz, out

@@ -143,3 +143,65 @@ def validate_glb(path: Path) -> dict:
                           env={**os.environ, "NODE_PATH": str(tools / "node_modules")})
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout)
+
+
+def run(capsys, *argv):
+    """``nearrigid ARGV`` in this process: exit code, stdout, stderr."""
+    from pipeline.cli import main
+
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def one_error_line(err: str) -> str:
+    """The one ``nearrigid: error: ...`` line of ``err`` (progress lines aside); fails otherwise."""
+    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("reading", "smooth skin"))
+             and " ..." not in ln and "nearrigid: read " not in ln]
+    assert len(lines) == 1 and lines[0].startswith("nearrigid: error: "), err
+    return lines[0]
+
+
+# USD stages written directly with pxr (the cache readers' analytic cases).
+SQUARE = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+CCW = np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def usd_stage(path, up="Y", meters=1.0, tcps=24.0, fps=24.0):
+    """A new USD stage at ``path`` with its up axis, metres per unit and time code rates."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if up == "Z" else UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, meters)
+    stage.SetTimeCodesPerSecond(tcps)
+    stage.SetFramesPerSecond(fps)
+    return stage
+
+
+def usd_mesh(stage, prim_path, frames, counts, indices, codes=None, left=False):
+    """A Mesh prim; ``frames (S, n, 3)`` at time codes ``codes`` (default 1..S), or one unsampled pose."""
+    from pxr import UsdGeom, Vt
+
+    mesh = UsdGeom.Mesh.Define(stage, prim_path)
+    points = mesh.CreatePointsAttr()
+    if codes is None and len(frames) == 1:
+        points.Set(Vt.Vec3fArray.FromNumpy(np.asarray(frames[0], dtype=np.float32)))
+    else:
+        for code, X in zip(codes if codes is not None else range(1, len(frames) + 1), frames):
+            points.Set(Vt.Vec3fArray.FromNumpy(np.asarray(X, dtype=np.float32)), float(code))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray(list(map(int, counts))))
+    if isinstance(indices, list):  # one per time code: a topology change
+        attr = mesh.CreateFaceVertexIndicesAttr()
+        for code, idx in enumerate(indices, start=1):
+            attr.Set(Vt.IntArray(np.asarray(idx).ravel().tolist()), float(code))
+    else:
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(np.asarray(indices).ravel().tolist()))
+    if left:
+        mesh.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
+    return mesh
+
+
+def square_frames(T: int) -> np.ndarray:
+    """``T`` frames of the unit square moving along +z."""
+    return np.stack([SQUARE + [0.0, 0.0, 0.25 * t] for t in range(T)])

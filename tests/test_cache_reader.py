@@ -184,18 +184,18 @@ def test_no_mesh_is_one_line(tmp_path, capsys):
 
 
 def test_two_meshes_and_a_topology_change_at_the_command_line(tmp_path, capsys):
-    from test_usd_cache import CCW, _mesh, _stage, square_frames
+    from helpers import CCW, square_frames, usd_mesh, usd_stage
 
     two = tmp_path / "two.usda"
-    stage = _stage(two)
-    _mesh(stage, "/a", square_frames(2), [3, 3], CCW)
-    _mesh(stage, "/b", square_frames(2), [3, 3], CCW)
+    stage = usd_stage(two)
+    usd_mesh(stage, "/a", square_frames(2), [3, 3], CCW)
+    usd_mesh(stage, "/b", square_frames(2), [3, 3], CCW)
     stage.GetRootLayer().Save()
     assert _cli_fails(capsys, two).endswith("2 animated meshes: /a, /b; pick one with --mesh PATH")
     assert _cli_fails(capsys, two, "--mesh", "/c").endswith("no mesh '/c' here; its meshes are: /a, /b")
     topo = tmp_path / "topo.usda"
-    stage = _stage(topo)
-    _mesh(stage, "/a", square_frames(2), [3, 3], [CCW, CCW[::-1]])
+    stage = usd_stage(topo)
+    usd_mesh(stage, "/a", square_frames(2), [3, 3], [CCW, CCW[::-1]])
     stage.GetRootLayer().Save()
     assert "/a: sample 1 (time code 2.0): the faces differ" in _cli_fails(capsys, topo)
 
@@ -209,11 +209,11 @@ def test_mesh_with_an_input_that_is_not_a_cache_is_refused(tmp_path, capsys):
 @pytest.mark.parametrize("how", ["segfault", "abort", "exit_silently", "hang"])
 def test_a_crashing_library_is_one_line(tmp_path, capsys, monkeypatch, how):
     """A corrupt file that crashes the C++ library kills only the reading child: one line, exit 2."""
-    from test_usd_cache import CCW, _mesh, _stage, square_frames
+    from helpers import CCW, square_frames, usd_mesh, usd_stage
 
     path = tmp_path / "fine.usda"
-    stage = _stage(path)
-    _mesh(stage, "/a", square_frames(2), [3, 3], CCW)
+    stage = usd_stage(path)
+    usd_mesh(stage, "/a", square_frames(2), [3, 3], CCW)
     stage.GetRootLayer().Save()
     body = {"segfault": "import ctypes; ctypes.string_at(0)",
             "abort": "import os, sys; sys.stderr.write('libfoo: assertion failed\\n'); sys.stderr.flush(); os.abort()",

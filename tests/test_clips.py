@@ -16,7 +16,7 @@ from pipeline.io.clips import clip_inputs, clip_name, clip_scale, unique_names
 from pipeline.io.gltf import read_glb, skin_motions
 from pipeline.io.readers import read_animation
 from pipeline.io.writers import write_animation
-from test_gltf import validate
+from helpers import validate_glb as validate
 
 SPLIT = 6  # the synthetic animation's frames 0..5 are clip "walk", 6..9 clip "run"
 

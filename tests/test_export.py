@@ -13,35 +13,9 @@ from pipeline.cli import main
 from pipeline.io.gltf import read_glb
 from pipeline.qa.blender_play import aligned_error, blender_playback, rest_alignment
 from pipeline.io.writers import write_animation
-from helpers import validate_glb as validate
+from helpers import one_error_line, run, validate_glb as validate
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def run(capsys, *argv):
-    code = main([str(a) for a in argv])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def one_error_line(err: str) -> str:
-    lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(("reading", "smooth skin"))
-             and " ..." not in ln and "nearrigid: read " not in ln]
-    assert len(lines) == 1 and lines[0].startswith("nearrigid: error: "), err
-    return lines[0]
-
-
-@pytest.fixture(scope="module")
-def segmented(tmp_path_factory):
-    """A quadruped animation (.npz) and its segment result folder."""
-    from nearrigid.testing.synthetic import articulated_animation
-
-    anim = articulated_animation("quadruped", n_frames=8, blend=0.1)
-    base = tmp_path_factory.mktemp("export")
-    npz = write_animation(base / "quadruped.npz", anim.frames, anim.faces, fmt="npz")[0]
-    out = base / "seg"
-    assert main(["segment", str(npz), "-o", str(out), "-q"]) == 0
-    return anim, npz, out
 
 
 @pytest.mark.parametrize("skin", ["rigid", "smooth"])

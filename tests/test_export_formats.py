@@ -14,7 +14,7 @@ from nearrigid.rig.skinning import rigid_skin
 from nearrigid.rigidity import fit_rigid_motions, vertex_labels
 from pipeline.io.usd_rig import write_usd_rig
 from pipeline.qa.blender_play import aligned_error, blender_playback, rest_alignment
-from test_export import one_error_line, run, segmented  # noqa: F401  (segmented: a fixture)
+from helpers import one_error_line, run
 
 
 def usdskel_frames(path):

@@ -12,7 +12,7 @@ from nearrigid.testing.synthetic import articulated_animation
 from pipeline.io.readers import read_animation
 from pipeline.io.writers import write_obj
 from pipeline.qa.blender_play import aligned_error, blender_playback, rest_alignment
-from test_export import one_error_line, run
+from helpers import one_error_line, run
 
 
 @pytest.fixture(scope="module")

@@ -14,53 +14,14 @@ from pipeline.errors import InputError
 from pipeline.io.cache_reader import read_cache
 from pipeline.io.readers import read_animation
 
-SQUARE = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
-CCW = np.array([[0, 1, 2], [0, 2, 3]])
-
-
-def _stage(path, up="Y", meters=1.0, tcps=24.0, fps=24.0):
-    from pxr import Usd, UsdGeom
-
-    stage = Usd.Stage.CreateNew(str(path))
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z if up == "Z" else UsdGeom.Tokens.y)
-    UsdGeom.SetStageMetersPerUnit(stage, meters)
-    stage.SetTimeCodesPerSecond(tcps)
-    stage.SetFramesPerSecond(fps)
-    return stage
-
-
-def _mesh(stage, prim_path, frames, counts, indices, codes=None, left=False):
-    """A Mesh prim; ``frames (S, n, 3)`` at time codes ``codes`` (default 1..S), or one unsampled pose."""
-    from pxr import UsdGeom, Vt
-
-    mesh = UsdGeom.Mesh.Define(stage, prim_path)
-    points = mesh.CreatePointsAttr()
-    if codes is None and len(frames) == 1:
-        points.Set(Vt.Vec3fArray.FromNumpy(np.asarray(frames[0], dtype=np.float32)))
-    else:
-        for code, X in zip(codes if codes is not None else range(1, len(frames) + 1), frames):
-            points.Set(Vt.Vec3fArray.FromNumpy(np.asarray(X, dtype=np.float32)), float(code))
-    mesh.CreateFaceVertexCountsAttr(Vt.IntArray(list(map(int, counts))))
-    if isinstance(indices, list):  # one per time code: a topology change
-        attr = mesh.CreateFaceVertexIndicesAttr()
-        for code, idx in enumerate(indices, start=1):
-            attr.Set(Vt.IntArray(np.asarray(idx).ravel().tolist()), float(code))
-    else:
-        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(np.asarray(indices).ravel().tolist()))
-    if left:
-        mesh.CreateOrientationAttr(UsdGeom.Tokens.leftHanded)
-    return mesh
-
-
-def square_frames(T: int) -> np.ndarray:
-    return np.stack([SQUARE + [0.0, 0.0, 0.25 * t] for t in range(T)])
+from helpers import CCW, SQUARE, square_frames, usd_mesh, usd_stage
 
 
 def test_transforms_are_applied_per_time_code(tmp_path):
     from pxr import Gf, UsdGeom
 
     path, T = tmp_path / "chain.usda", 4
-    stage = _stage(path)
+    stage = usd_stage(path)
     root = UsdGeom.Xform.Define(stage, "/root")
     arm = UsdGeom.Xform.Define(stage, "/root/arm")
     move, turn = root.AddTranslateOp(), arm.AddRotateZOp()
@@ -68,7 +29,7 @@ def test_transforms_are_applied_per_time_code(tmp_path):
         move.Set(Gf.Vec3d(float(t), 2.0, 0.0), float(t + 1))
         turn.Set(30.0 * t, float(t + 1))
     X = square_frames(T)
-    mesh = _mesh(stage, "/root/arm/square", X, [3, 3], CCW)
+    mesh = usd_mesh(stage, "/root/arm/square", X, [3, 3], CCW)
     mesh.AddScaleOp().Set(Gf.Vec3f(2.0, 2.0, 2.0))
     stage.GetRootLayer().Save()
     anim = read_cache(path)
@@ -86,11 +47,11 @@ def test_unsampled_points_under_animated_transforms_take_their_time_codes(tmp_pa
     from pxr import Gf, UsdGeom
 
     path = tmp_path / "rigid.usda"
-    stage = _stage(path)
+    stage = usd_stage(path)
     op = UsdGeom.Xform.Define(stage, "/root").AddTranslateOp()
     for code in (10.0, 12.0, 14.0):
         op.Set(Gf.Vec3d(0.0, code, 0.0), code)
-    _mesh(stage, "/root/square", SQUARE[None], [3, 3], CCW)
+    usd_mesh(stage, "/root/square", SQUARE[None], [3, 3], CCW)
     stage.GetRootLayer().Save()
     anim = read_cache(path)
     np.testing.assert_allclose(anim.frames, np.stack([SQUARE + [0.0, c, 0.0] for c in (10, 12, 14)]), atol=1e-6)
@@ -98,8 +59,8 @@ def test_unsampled_points_under_animated_transforms_take_their_time_codes(tmp_pa
 
 def test_left_handed_orientation_is_turned_round(tmp_path):
     path = tmp_path / "left.usda"
-    stage = _stage(path)
-    _mesh(stage, "/square", square_frames(2), [3, 3], CCW[:, ::-1], left=True)
+    stage = usd_stage(path)
+    usd_mesh(stage, "/square", square_frames(2), [3, 3], CCW[:, ::-1], left=True)
     stage.GetRootLayer().Save()
     anim = read_cache(path)
     np.testing.assert_array_equal(anim.faces, CCW)
@@ -109,9 +70,9 @@ def test_left_handed_orientation_is_turned_round(tmp_path):
 @pytest.mark.parametrize("counts, corners", [([4], [0, 1, 2, 3]), ([3, 5], [0, 1, 2, 0, 1, 2, 3, 4])])
 def test_polygons_are_refused_as_the_obj_reader_refuses_them(tmp_path, counts, corners):
     path = tmp_path / "poly.usdc"
-    stage = _stage(path)
+    stage = usd_stage(path)
     pts = np.vstack([SQUARE, [[0.5, 1.5, 0.0]]])
-    _mesh(stage, "/poly", np.stack([pts, pts + 1]), counts, np.array(corners))
+    usd_mesh(stage, "/poly", np.stack([pts, pts + 1]), counts, np.array(corners))
     stage.GetRootLayer().Save()
     with pytest.raises(InputError) as err:
         read_cache(path)
@@ -121,10 +82,10 @@ def test_polygons_are_refused_as_the_obj_reader_refuses_them(tmp_path, counts, c
 
 
 def _three_meshes(path):
-    stage = _stage(path)
-    _mesh(stage, "/a/walk", square_frames(3), [3, 3], CCW)
-    _mesh(stage, "/b/run", square_frames(3) * 2, [3, 3], CCW)
-    _mesh(stage, "/ground", (SQUARE * 9)[None], [3, 3], CCW)
+    stage = usd_stage(path)
+    usd_mesh(stage, "/a/walk", square_frames(3), [3, 3], CCW)
+    usd_mesh(stage, "/b/run", square_frames(3) * 2, [3, 3], CCW)
+    usd_mesh(stage, "/ground", (SQUARE * 9)[None], [3, 3], CCW)
     stage.GetRootLayer().Save()
 
 
@@ -143,8 +104,8 @@ def test_several_meshes_need_mesh(tmp_path, capsys):
 
 def test_topology_change_names_the_sample(tmp_path):
     path = tmp_path / "topo.usda"
-    stage = _stage(path)
-    _mesh(stage, "/square", square_frames(3), [3, 3], [CCW, CCW, np.array([[0, 1, 3], [1, 2, 3]])])
+    stage = usd_stage(path)
+    usd_mesh(stage, "/square", square_frames(3), [3, 3], [CCW, CCW, np.array([[0, 1, 3], [1, 2, 3]])])
     stage.GetRootLayer().Save()
     with pytest.raises(InputError, match=r"/square: sample 2 \(time code 3\.0\): the faces differ from sample 0's"):
         read_cache(path)
@@ -162,11 +123,11 @@ def test_segment_records_time_codes_fps_up_axis_and_units(quadruped8, tmp_path):
     from pipeline.io.writers import write_animation
 
     path = tmp_path / "quad.usdc"
-    stage = _stage(path, up="Z", meters=0.01, tcps=48.0, fps=24.0)
+    stage = usd_stage(path, up="Z", meters=0.01, tcps=48.0, fps=24.0)
     codes = [101.0 + 2 * t for t in range(len(quadruped8.frames))]
     counts = np.full(len(quadruped8.faces), 3)
-    _mesh(stage, "/rig/body", quadruped8.frames, counts, quadruped8.faces, codes=codes)
-    _mesh(stage, "/rig/copy", quadruped8.frames + 5.0, counts, quadruped8.faces, codes=codes)
+    usd_mesh(stage, "/rig/body", quadruped8.frames, counts, quadruped8.faces, codes=codes)
+    usd_mesh(stage, "/rig/copy", quadruped8.frames + 5.0, counts, quadruped8.faces, codes=codes)
     stage.GetRootLayer().Save()
     npz = write_animation(tmp_path / "quad.npz", quadruped8.frames, quadruped8.faces, fmt="npz")[0]
     assert main(["segment", str(path), "-o", str(tmp_path / "usd"), "-q", "--mesh", "/rig/body"]) == 0
@@ -186,8 +147,8 @@ def test_segment_records_time_codes_fps_up_axis_and_units(quadruped8, tmp_path):
 
 def test_missing_usd_extra_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
     path = tmp_path / "x.usda"
-    stage = _stage(path)
-    _mesh(stage, "/square", square_frames(2), [3, 3], CCW)
+    stage = usd_stage(path)
+    usd_mesh(stage, "/square", square_frames(2), [3, 3], CCW)
     stage.GetRootLayer().Save()
     monkeypatch.setitem(sys.modules, "pxr", None)  # `import pxr` now raises ImportError
     with pytest.raises(InputError) as err:
@@ -203,8 +164,8 @@ def test_every_usd_container_reads_the_same(tmp_path, ext, capsys):
     from pxr import Sdf, UsdUtils
 
     src = tmp_path / "src.usda"
-    stage = _stage(src, up="Z", meters=0.1)
-    _mesh(stage, "/square", square_frames(3), [3, 3], CCW)
+    stage = usd_stage(src, up="Z", meters=0.1)
+    usd_mesh(stage, "/square", square_frames(3), [3, 3], CCW)
     stage.GetRootLayer().Save()
     dest = tmp_path / f"anim.{ext}"
     if ext == "usdz":

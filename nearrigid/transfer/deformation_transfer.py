@@ -15,18 +15,12 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
 from .. import validate as _validate
+from ..geometry import face_normals
 from ..paper.gradients import degenerate_faces, reference_frames_inverse
 
 log = logging.getLogger(__name__)
 
 __all__ = ["DeformationTransfer"]
-
-
-def _face_normals_areas(V: np.ndarray, F: np.ndarray):
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    double_area = np.linalg.norm(n, axis=1)
-    unit = n / np.maximum(double_area, np.finfo(np.float64).tiny)[:, None]
-    return unit, 0.5 * double_area
 
 
 def _as_correspondence(correspondence, m_source: int | None, m_target: int) -> np.ndarray:
@@ -67,7 +61,7 @@ def _pair_weights(Vt, Ft, C, weights, pair_weights) -> np.ndarray:
     k = len(C)
     w = np.ones(k)
     if weights == "area":
-        _, area = _face_normals_areas(Vt, Ft)
+        _, area = face_normals(Vt, Ft)
         w = area[C[:, 1]] / area.mean()
     w[degenerate_faces(Vt, Ft)[C[:, 1]]] = 0.0
     if pair_weights is not None:

@@ -19,7 +19,8 @@ import scipy.sparse as sp
 from .. import validate as _validate
 from ..constants import POSE_SEED_FRAMES, POSE_SKIN_ITERATIONS, POSE_SWEEPS, SKIN_MIN_WEIGHT
 from .deformation_transfer import _as_correspondence
-from ..rigidity import fit_rigid_motions, fit_weighted_rigid_motion, fit_weighted_rigid_motions, vertex_labels
+from ..geometry import fit_weighted_rigid_motions, weighted_kabsch
+from ..rigidity import fit_rigid_motions, vertex_labels
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +99,7 @@ def _initial_motions(Ps, Qt, a, part, interior, K):
     R, t = R[:, 1], t[:, 1]
     empty = np.bincount(part, weights=w, minlength=K) <= 0
     if empty.any():
-        R0, t0 = fit_weighted_rigid_motion(Ps, Qt[None], a)
+        R0, t0 = weighted_kabsch(Ps, Qt[None], a)
         R[empty], t[empty] = R0[0], t0[0]
     return R, t, float(sq.sum() / max(w.sum(), np.finfo(np.float64).tiny))
 
@@ -135,7 +136,7 @@ def _solve_bones(terms, Qt, a, R, t, sweeps):
                 continue
             own = s[:, None] * (p @ R[j].T + t[j])
             r = Qt[rows] - Y[rows] + own
-            Rj, tj = fit_weighted_rigid_motion(p, (r / s[:, None])[None], a[rows] * s * s)
+            Rj, tj = weighted_kabsch(p, (r / s[:, None])[None], a[rows] * s * s)
             R[j], t[j] = Rj[0], tj[0]
             Y[rows] += s[:, None] * (p @ R[j].T + t[j]) - own
     return R, t, Y

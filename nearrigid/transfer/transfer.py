@@ -25,8 +25,8 @@ from ..constants import POSE_AUTO_RESIDUAL, SEAM_FACE_WEIGHT
 from ..paper.dual_graph import dual_graph
 from ..paper.gradients import frame_gradients, reference_frames_inverse
 from ..rigidity import bbox_diagonal
-from ..rotations import closest_rotation
-from .deformation_transfer import DeformationTransfer, _as_correspondence, _face_normals_areas
+from ..geometry import face_normals, kabsch_rotation
+from .deformation_transfer import DeformationTransfer, _as_correspondence
 from .posing import pose_source
 from .smooth_rotations import smooth_rotations
 
@@ -69,16 +69,6 @@ def require_one_piece(n_vertices: int, F: np.ndarray, name: str = "target_F") ->
                                    f"got {pieces} separate pieces (use a plain transfer, or join the pieces)")
 
 
-def _kabsch_rotations(H: np.ndarray) -> np.ndarray:
-    """Rotations ``R`` maximising ``trace(R H)`` for a stack of ``(..., 3, 3)`` covariances ``H``.
-
-    With ``H = sum w a b^T`` this is the rotation taking the ``a`` onto the ``b``: ``R a ~ b``.
-    """
-    # Maximising trace(R H) over rotations is the closest rotation to H^T (one SVD sign fix,
-    # kept in nearrigid.rotations).
-    return closest_rotation(np.swapaxes(np.asarray(H, dtype=np.float64), -1, -2))
-
-
 def rigid_motions(frames) -> tuple[np.ndarray, np.ndarray]:
     """Best rigid motion of every frame relative to ``frames[0]`` (Kabsch over the vertices).
 
@@ -96,7 +86,7 @@ def rigid_motions(frames) -> tuple[np.ndarray, np.ndarray]:
     c = X.mean(axis=1)
     X0 = X[0] - c[0]
     H = np.einsum("vi,tvj->tij", X0, X - c[:, None, :])
-    R = _kabsch_rotations(H)
+    R = kabsch_rotation(H)
     b = c - np.einsum("tij,j->ti", R, c[0])
     return R, b
 
@@ -174,8 +164,8 @@ def part_rotations(source_V, source_F, target_V, target_F, correspondence, sourc
     C = _as_correspondence(correspondence, len(Fs), len(Ft))
     K = int(labels_s.max()) + 1
     labels_t = carry_labels(C, labels_s, len(Ft))
-    ns, _ = _face_normals_areas(Vs, Fs)
-    nt, at = _face_normals_areas(Vt, Ft)
+    ns, _ = face_normals(Vs, Fs)
+    nt, at = face_normals(Vt, Ft)
     part = labels_t[C[:, 1]]
     pairs = dual_graph(Vt, Ft).pairs
     seam = np.zeros(len(Ft), dtype=bool)
@@ -183,7 +173,7 @@ def part_rotations(source_V, source_F, target_V, target_F, correspondence, sourc
     w = (at * np.where(seam, SEAM_FACE_WEIGHT, 1.0))[C[:, 1]]
     H = np.zeros((K, 3, 3))
     np.add.at(H, part, w[:, None, None] * nt[C[:, 1]][:, :, None] * ns[C[:, 0]][:, None, :])
-    P = _kabsch_rotations(H)
+    P = kabsch_rotation(H)
     # Parts the correspondence never reached on the target get no correction.
     empty = np.bincount(part, minlength=K) == 0
     P[empty] = np.eye(3)
