@@ -155,3 +155,27 @@ SKIN_CANDIDATES = 6
 #: candidates: the error falls 5.64 (rigid) -> 2.04 after 3, 1.76 after 6, 1.66 after 8; each
 #: costs ~0.25 s there.
 SKIN_ITERATIONS = 8
+
+#: Pull of a rotation-only joint's pivot toward the centre of its part's boundary with its
+#: parent, per frame and vertex, against the squared relative rotation ``||R_p - R_k||^2``
+#: (``nearrigid.rig.rotation_joints``): a hinge leaves a line of pivots that fit equally, and a
+#: joint that hardly turns leaves the pivot undetermined; a relative turn of ~0.2 degrees RMS
+#: weighs as much as the pull, so a moving joint's pivot is set by the motion. Horse-gallop, 24
+#: parts, 5 sweeps: rigid 3.14 / 3.04 and smooth skin 1.90 / 1.80 at 1e-3 / 1e-5.
+RIG_PIVOT_PULL = 1e-5
+
+#: Coordinate-descent sweeps (every joint's rotations, then every pivot) of the rotation-only
+#: joint fit, at most, and the relative fall of the squared error below which it stops.
+RIG_SWEEPS = 40
+RIG_TOLERANCE = 1e-4
+
+#: The rotation-only joint fit works on a fixed seeded sample of at most this many vertices:
+#: tens of joints are set by far fewer, and the fit holds (n, T, 3) arrays.
+RIG_FIT_VERTICES = 50_000
+
+#: A pose is bilaterally symmetric (``nearrigid.rig.joint_names.mirror_plane``) when at least
+#: MIRROR_MATCHED of its vertices have a vertex within MIRROR_TOLERANCE of the bounding-box
+#: diagonal of their mirror image. Horse-gallop's reference pose: see the tests; a pose that is
+#: not mirrored (a random blob) matches far fewer.
+MIRROR_TOLERANCE = 0.01
+MIRROR_MATCHED = 0.6

@@ -203,6 +203,11 @@ examples:
       up to 4 joints per vertex, weights and joint motions fitted to the animation (SSDR)
   nearrigid export out/horse -o horse.glb --input ../data/horse-gallop
       the animation moved: say where it is (it must be the same animation)
+  nearrigid export out/horse -o horse.glb --joint-names names.json
+      rename joints: {"0": "hips", "leg_front.L.2": "forearm.L"} (part index or default name)
+
+Joints sit at the pivots the parts turn about and only rotate (the root also moves); each
+joint's +Y points along its bone; mirrored chains are named .L / .R (leg_front.L.2).
 
 The animation is re-read from the input recorded in OUTDIR/report.json and must be unchanged.
 FILE.export.json is written beside FILE.glb: the error of the written animation (read back and
@@ -217,6 +222,8 @@ def _setup_export(p: argparse.ArgumentParser) -> None:
     add_skin_options(p)
     p.add_argument("--input", nargs="+", metavar="INPUT", help="the animation (default: the input recorded in OUTDIR's report)")
     p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of --input")
+    p.add_argument("--joint-names", metavar="FILE", help='a JSON object renaming joints: {"3": "hip.L", '
+                                                         '"leg_front.L.2": "forearm.L", ...} (part index or default name)')
 
 
 def _run_export(args: argparse.Namespace) -> int:
@@ -224,7 +231,8 @@ def _run_export(args: argparse.Namespace) -> int:
     from .progress import stage_progress
 
     report = export_animation(args.outdir, args.output, skin=args.skin, fps=args.fps, inputs=args.input,
-                              reference=args.reference, progress=stage_progress(quiet=args.quiet))
+                              reference=args.reference, progress=stage_progress(quiet=args.quiet),
+                              joint_names=args.joint_names)
     if not args.quiet:
         print(summary_text(report))
     return 0
@@ -468,9 +476,9 @@ COMMANDS: dict[str, Command] = {
     "export": Command(
         help="write a segment result as a skinned glTF (.glb): one joint per part, a key per frame",
         description="Turn a `nearrigid segment` result folder into a rigged animation that Blender, game engines "
-                    "and web viewers play: a skeleton with one joint per part (a tree over the part adjacency, "
-                    "joints at the shared boundaries), a rigid or smooth linear-blend skin, and one keyframe per "
-                    "input frame.",
+                    "and web viewers play: a skeleton with one joint per part (a tree along the longest part "
+                    "boundaries, joints at the pivots, rotation-only below the root, +Y along the bones, mirrored "
+                    "names), a rigid or smooth linear-blend skin, and one keyframe per input frame.",
         epilog=EXPORT_EPILOG,
         setup=_setup_export,
         run=_run_export,

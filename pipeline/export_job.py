@@ -2,8 +2,9 @@
 
 The result folder holds the parts (``labels.npy``) and their rigid motions (``rigid.npz``) but
 not the animation, which is re-read from the input ``report.json`` records and checked against
-the content hash recorded there. The skeleton and the skin are fitted (:mod:`nearrigid.rig.skeleton`,
-:mod:`nearrigid.rig.skinning`), the file is written atomically, then read back and played
+the content hash recorded there. The rig is fitted (:func:`nearrigid.rig.fit_rig.fit_rig`:
+rotation-only joints at the pivots, a rigid or smooth skin, bones along the limbs, mirrored
+names, part colours), the file is written atomically, then read back and played
 (:func:`pipeline.io.gltf.skin_motions`) to measure the error of what was written.
 """
 
@@ -22,6 +23,8 @@ from .errors import InputError
 log = logging.getLogger(__name__)
 
 SKINS = ("rigid", "smooth")
+#: Colour of a vertex in no face (in no part).
+UNASSIGNED_GREY = (0.5, 0.5, 0.5)
 DEFAULT_FPS = 30.0
 #: The report written beside the exported file ``NAME.glb`` is ``NAME`` + this suffix.
 REPORT_SUFFIX = ".export.json"
@@ -122,7 +125,7 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
 
 def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS, inputs=None, reference=None,
                      iterations: int | None = None, progress=None, anim=None, results=None,
-                     recorded_path=None) -> dict:
+                     recorded_path=None, joint_names=None) -> dict:
     """Export a segment result folder as a skinned glTF and write ``NAME.export.json`` beside it.
 
     Parameters
@@ -144,85 +147,115 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
         The animation and the loaded result folder when the caller has them (``segment --export``).
     recorded_path : path, optional
         Where ``dest`` will end up, for the report (``dest`` is then inside a temporary folder).
+    joint_names : path, optional
+        A JSON file renaming joints (:func:`read_joint_names`).
 
     Returns
     -------
     dict
         The content of ``NAME.export.json`` (:func:`report_path`).
     """
-    import nearrigid
-    from nearrigid.constants import SKIN_ITERATIONS
-    from nearrigid.rig.rig import part_rig
-    from nearrigid.rig.skeleton import part_skeleton
-    from nearrigid.rig.skinning import rigid_skin, skinning_error, smooth_skin
-
     from .io.atomic import recover
-    from .io.gltf import read_glb, skin_motions, write_glb
     from .io.writers import write_json
 
     if skin not in SKINS:
         raise InputError("--skin", f"expected one of {', '.join(SKINS)}, got {skin!r}")
     fps = check_fps(fps)
     dest = check_destination(dest)
+    overrides = read_joint_names(joint_names) if joint_names is not None else None
     stage = progress if progress is not None else (lambda name: None)
     timings = {}
     t0 = time.perf_counter()
     if anim is None or results is None:
         results, anim = load_segment_input(outdir, inputs, reference, progress=progress)
     timings["read"] = time.perf_counter() - t0
-
     t1 = time.perf_counter()
-    X, F, labels = anim.frames, anim.faces, results.labels
-    # glTF stores float32: coordinates beyond its range (or so small that it flushes them to
-    # zero) cannot be written faithfully.
+    fitted = _fit(anim, results, skin, iterations, stage, overrides, joint_names)
+    timings["fit"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    stage(f"writing {recorded_path or dest}")
+    _write(dest, anim, fitted.rig, fps)
+    timings["write"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    stage("measuring the written file")
+    glb, error = _measure(dest, anim.frames, results.vertex_part)
+    timings["measure"] = time.perf_counter() - t3
+    timings["total"] = time.perf_counter() - t0
+    report = _report(dest, outdir, recorded_path, anim, results, fitted, glb, skin, fps, error, timings)
+    # Written straight into the user's folder: a killed export's temporary report goes first.
+    recover(report_path(dest))
+    write_json(report_path(dest), report)
+    log.debug("export: %s", report)
+    return report
+
+
+def _check_float32(anim) -> None:
+    """glTF stores float32: coordinates beyond its range (or so small that it flushes them to
+    zero) cannot be written faithfully."""
+    X = anim.frames
     f32 = np.finfo(np.float32)
     big = float(np.abs(X).max())
     diag = float(np.linalg.norm(X[0].max(axis=0) - X[0].min(axis=0)))
     if not big < float(f32.max) / 16 or not diag > float(f32.tiny) * 2**23:
         raise InputError(anim.source, f"coordinates (largest {big:.3g}, reference size {diag:.3g}) are outside what "
                                       f"glTF's float32 can store; rescale the animation first")
-    stage("fitting the skeleton and the skin")
-    skeleton = part_skeleton(X[0], F, labels)
-    vp = results.vertex_part
-    if skin == "rigid":
-        fit = rigid_skin(vp, results.R, results.t, fallback=skeleton.root)
-    else:
-        fit = smooth_skin(X, vp, skeleton.adjacency, results.R, results.t,
-                          iterations=SKIN_ITERATIONS if iterations is None else int(iterations),
-                          progress=stage("smooth skin (SSDR)"))
-        if (vp < 0).any():
-            joints = fit.joints.copy()
-            joints[vp < 0, 0] = skeleton.root
-            fit = type(fit)(joints=joints, weights=fit.weights, R=fit.R, t=fit.t)
-    rig = part_rig(skeleton, fit)
-    timings["fit"] = time.perf_counter() - t1
 
-    t2 = time.perf_counter()
-    stage(f"writing {recorded_path or dest}")
+
+def _fit(anim, results, skin, iterations, stage, overrides, names_path):
+    """The rig (:func:`nearrigid.rig.fit_rig.fit_rig`) with part colours and the names asked for."""
+    from nearrigid.constants import SKIN_ITERATIONS
+    from nearrigid.paper.dual_graph import dual_graph
+    from nearrigid.rig.fit_rig import fit_rig
+
+    from .qa.palette import part_colors
+
+    _check_float32(anim)
+    X, F, labels, vp = anim.frames, anim.faces, results.labels, results.vertex_part
+    palette = part_colors(labels, dual_graph(X[0], F).pairs)
+    colors = np.where((vp >= 0)[:, None], palette[np.maximum(vp, 0)], UNASSIGNED_GREY)
+    stage("fitting the skeleton and the skin")
+    fitted = fit_rig(X, F, labels, vp, results.R, results.t, skin=skin, colors=colors,
+                     iterations=SKIN_ITERATIONS if iterations is None else int(iterations),
+                     progress=stage("smooth skin (SSDR)") if skin == "smooth" else None)
+    if overrides is None:
+        return fitted
+    from dataclasses import replace
+
+    names = rename_joints(fitted.rig.names, overrides, names_path)
+    return replace(fitted, rig=replace(fitted.rig, names=names))
+
+
+def _write(dest, anim, rig, fps) -> None:
     import importlib.metadata as md
+
+    from .io.gltf import write_glb
 
     try:
         version = md.version("nearrigid")
     except md.PackageNotFoundError:
         version = "unknown"
-    write_glb(dest, X[0], F, rig, fps, generator=f"nearrigid {version}")
-    timings["write"] = time.perf_counter() - t2
+    write_glb(dest, anim.frames[0], anim.faces, rig, fps, generator=f"nearrigid {version}")
 
-    t3 = time.perf_counter()
-    stage("measuring the written file")
+
+def _measure(dest, X, vp):
+    """The written file read back and played (:func:`pipeline.io.gltf.skin_motions`): its error."""
+    from nearrigid.rig.skinning import skinning_error
+
+    from .io.gltf import read_glb, skin_motions
+
     glb = read_glb(dest)
     R_w, t_w = skin_motions(glb)
-    used = vp >= 0
     error = skinning_error(X, glb.joints, glb.weights.astype(np.float64), R_w, t_w,
-                           rest=glb.positions.astype(np.float64), used=used)
-    timings["measure"] = time.perf_counter() - t3
-    timings["total"] = time.perf_counter() - t0
+                           rest=glb.positions.astype(np.float64), used=vp >= 0)
+    return glb, float(error)
 
+
+def _report(dest, outdir, recorded_path, anim, results, fitted, glb, skin, fps, error, timings) -> dict:
     size = dest.stat().st_size
     raw = int(anim.n_frames) * int(anim.n_vertices) * 3 * 4
-    K = len(skeleton.parents)
-    width = max(2, len(str(K - 1)))
-    report = {
+    rig = fitted.rig
+    names = list(rig.names)
+    return {
         "tool": "nearrigid export",
         "file": str(recorded_path or dest),
         "result": str(Path(recorded_path).parent if recorded_path else outdir),
@@ -231,11 +264,16 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
         "fps": fps,
         "frames": int(anim.n_frames),
         "keyframes": int(len(glb.times)),
-        "joints": K,
-        "root": f"part_{skeleton.root:0{width}d}",
-        "parents": [None if p < 0 else f"part_{p:0{width}d}" for p in skeleton.parents],
+        "joints": rig.n_joints,
+        "joint_names": names,
+        "root": names[int(np.flatnonzero(rig.parents < 0)[0])],
+        "parents": [None if p < 0 else names[p] for p in rig.parents],
+        "max_children": int(np.bincount(rig.parents[rig.parents >= 0], minlength=1).max(initial=0)),
         "max_influences": int((glb.weights > 0).sum(axis=1).max()),
+        "joint_channels": "rotation only (the root: rotation and translation)",
         "error": float(error),
+        "rotation_only_rigid_error": fitted.rigid_error,
+        "free_rigid_error": fitted.free_error,
         "rigidity_error": results.report.get("rigidity_error"),
         "file_bytes": int(size),
         "raw_cache_bytes": raw,
@@ -243,11 +281,39 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
         "axes": "input coordinates written unchanged; glTF reads them as +Y up",
         "timings": timings,
     }
-    # Written straight into the user's folder: a killed export's temporary report goes first.
-    recover(report_path(dest))
-    write_json(report_path(dest), report)
-    log.debug("export: %s", report)
-    return report
+
+
+def read_joint_names(path) -> dict:
+    """``--joint-names FILE``: a JSON object mapping a part index (``"3"``) or a default joint
+    name (``"leg_front.L.2"``) to the name to write; InputError naming the file otherwise."""
+    import json
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(path, "no such file (--joint-names)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(path, f"not a JSON file of joint names ({type(exc).__name__}: {exc})") from None
+    if not isinstance(doc, dict) or not all(isinstance(v, str) and v.strip() for v in doc.values()):
+        raise InputError(path, 'expected a JSON object {"part index or joint name": "new name", ...}')
+    return {str(k): v.strip() for k, v in doc.items()}
+
+
+def rename_joints(names, overrides: dict, path) -> tuple:
+    """``names`` with ``overrides`` applied (keys: index or old name); unknown keys and repeated
+    names are refused, naming the file."""
+    out = list(names)
+    index = {nm: k for k, nm in enumerate(names)}
+    for key, new in overrides.items():
+        k = int(key) if key.isdigit() else index.get(key)
+        if k is None or not 0 <= k < len(out):
+            raise InputError(path, f"names no joint {key!r} (joints: 0..{len(out) - 1} or {', '.join(names[:3])}, ...)")
+        out[k] = new
+    dup = sorted({nm for nm in out if out.count(nm) > 1})
+    if dup:
+        raise InputError(path, f"gives two joints the name {dup[0]!r}")
+    return tuple(out)
 
 
 def summary_text(report: dict) -> str:
@@ -255,9 +321,11 @@ def summary_text(report: dict) -> str:
     rig = report.get("rigidity_error")
     rig_text = f" (parts' piecewise-rigid error {rig:.3f})" if isinstance(rig, (int, float)) else ""
     return "\n".join([
-        f"wrote {report['file']}: {report['joints']} joints (root {report['root']}), {report['skin']} skin, "
+        f"wrote {report['file']}: {report['joints']} joints (rotating about fixed pivots below the root, "
+        f"{report['root']}), {report['skin']} skin, "
         f"{report['keyframes']} keyframes at {report['fps']:g} fps",
-        f"error of the written animation: {report['error']:.3f} (1000 x RMS / bbox diagonal){rig_text}",
+        f"error of the written animation: {report['error']:.3f} (1000 x RMS / bbox diagonal){rig_text}; "
+        f"rigid skin on these joints {report['rotation_only_rigid_error']:.3f}",
         f"size: {report['file_bytes'] / 1e6:.2f} MB, raw float32 vertex cache {report['raw_cache_bytes'] / 1e6:.2f} MB "
         f"(ratio {report['compression_ratio']:.1f}:1)",
         f"time: {report['timings']['total']:.2f} s; report: {report_path(report['file'])}",

@@ -56,9 +56,12 @@ def test_export_writes_a_valid_glb_and_its_report(segmented, tmp_path, capsys, s
     assert rep["keyframes"] == rep["frames"] == T and rep["fps"] == 24 and rep["skin"] == skin
     assert rep["joints"] == seg["n_parts"] == len(read_glb(dest).joint_names)
     assert rep["file_bytes"] == dest.stat().st_size and rep["raw_cache_bytes"] == T * n * 12
+    # The free joints' error is the one report.json states; rotation-only joints cost a little.
+    assert rep["free_rigid_error"] == pytest.approx(seg["rigidity_error"], rel=1e-9)
+    assert seg["rigidity_error"] <= rep["rotation_only_rigid_error"] <= 1.25 * seg["rigidity_error"]
     if skin == "rigid":
-        # The same assignment and motions as rigid.npz: the error report.json states, to float32.
-        assert rep["error"] == pytest.approx(seg["rigidity_error"], rel=1e-3)
+        # The rotation-only rigid skin as fitted, to float32.
+        assert rep["error"] == pytest.approx(rep["rotation_only_rigid_error"], rel=1e-3)
     else:
         assert rep["error"] < 0.8 * seg["rigidity_error"] and rep["max_influences"] <= 4
     assert "error of the written animation" in stdout and f"{rep['joints']} joints" in stdout

@@ -90,7 +90,8 @@ def test_validator_catches_a_broken_file(quadruped, tmp_path):
     data = bytearray(gltf.glb_bytes(X[0], F, part_rig(sk, rigid_skin(vp, R, t)), 30))
     doc_len = int.from_bytes(data[12:16], "little")
     doc = json.loads(data[20:20 + doc_len])
-    view = doc["bufferViews"][doc["accessors"][2]["bufferView"]]  # WEIGHTS_0
+    weights = doc["meshes"][0]["primitives"][0]["attributes"]["WEIGHTS_0"]
+    view = doc["bufferViews"][doc["accessors"][weights]["bufferView"]]
     start = 20 + doc_len + 8 + view["byteOffset"]
     w = np.frombuffer(bytes(data[start:start + view["byteLength"]]), dtype="<f4").copy()
     w[::4] = 0.5

@@ -45,6 +45,10 @@ class Rig:
         Rows summing to 1.
     clips : tuple of Clip
         Named frame ranges of the keys; one clip ``"animation"`` over all frames by default.
+    normals : (n, 3) float64 or None
+        Unit vertex normals of the bind pose; None: the writer computes them from the faces.
+    colors : (n, 3) float64 or None
+        Vertex colours in ``[0, 1]`` (the part palette), or None.
     """
 
     names: tuple
@@ -55,6 +59,8 @@ class Rig:
     skin_joints: np.ndarray
     skin_weights: np.ndarray
     clips: tuple = field(default=())
+    normals: np.ndarray | None = None
+    colors: np.ndarray | None = None
 
     @property
     def n_joints(self) -> int:
@@ -151,29 +157,39 @@ def keys_from_motions(parents, bind, R, t):
     return quats, L[..., :3, 3].copy()
 
 
-def part_rig(skeleton, skin, names=None, clips=()) -> Rig:
+def part_rig(skeleton, skin, names=None, clips=(), axes=None, colors=None) -> Rig:
     """The rig of a part skeleton and a skin fitted to it.
 
     Parameters
     ----------
     skeleton : nearrigid.rig.skeleton.Skeleton
     skin : nearrigid.rig.skinning.Skin
-        Its ``R, t`` are the joints' world motions from the reference pose.
+        Its ``R, t`` are the joints' world motions from the reference pose; with ``skin.tree``
+        (rotation-only joints) the joints sit at its pivots and every non-root joint's local
+        translation keys are constant.
     names : sequence of str, optional
         Joint names; default ``part_00``, ``part_01``, ...
     clips : sequence of Clip
+    axes : (K, 3, 3) float64, optional
+        Bind rotations (:func:`nearrigid.rig.bone_frames.bone_frames`); default unrotated.
+    colors : (n, 3) float64, optional
+        Vertex colours.
 
     Returns
     -------
     Rig
-        Joints unrotated in the bind pose, at ``skeleton.joints``.
+        Bind pose: the reference frame, joints at ``skin.tree.pivots`` (else ``skeleton.joints``).
     """
     K = len(skeleton.parents)
     width = max(2, len(str(K - 1)))
     names = tuple(f"part_{k:0{width}d}" for k in range(K)) if names is None else tuple(str(s) for s in names)
+    tree = getattr(skin, "tree", None)
     bind = np.tile(np.eye(4), (K, 1, 1))
-    bind[:, :3, 3] = skeleton.joints
+    bind[:, :3, 3] = skeleton.joints if tree is None else tree.pivots
+    if axes is not None:
+        bind[:, :3, :3] = axes
     rotations, translations = keys_from_motions(skeleton.parents, bind, skin.R, skin.t)
     return Rig(names=names, parents=np.asarray(skeleton.parents, dtype=np.int64), bind=bind, rotations=rotations,
                translations=translations, skin_joints=np.asarray(skin.joints, dtype=np.int64),
-               skin_weights=np.asarray(skin.weights, dtype=np.float64), clips=tuple(clips))
+               skin_weights=np.asarray(skin.weights, dtype=np.float64), clips=tuple(clips),
+               colors=None if colors is None else np.asarray(colors, dtype=np.float64))

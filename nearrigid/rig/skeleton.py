@@ -42,8 +42,44 @@ def _incidence(F: np.ndarray, labels: np.ndarray, n: int, K: int) -> sp.csr_matr
     return A
 
 
+def boundary_lengths(V, F, labels, K: int) -> np.ndarray:
+    """``(K, K)`` float64: total length of the mesh edges between the faces of two parts.
+
+    An edge with faces of parts ``a != b`` on its two sides adds its reference length to
+    ``[a, b]`` and ``[b, a]``; a non-manifold edge pairs its faces in the order met.
+    """
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    face = np.tile(np.arange(len(F)), 3)
+    order = np.lexsort((e[:, 1], e[:, 0]))
+    e, face = e[order], face[order]
+    same = np.all(e[1:] == e[:-1], axis=1)
+    a, b = labels[face[:-1][same]], labels[face[1:][same]]
+    cross = a != b
+    length = np.linalg.norm(V[e[1:][same][cross, 1]] - V[e[1:][same][cross, 0]], axis=1)
+    L = np.zeros((K, K))
+    np.add.at(L, (a[cross], b[cross]), length)
+    return L + L.T
+
+
+def _tree_centre(members, edges, area) -> int:
+    """The node of a tree whose removal leaves the smallest largest piece, by area (ties: larger
+    area, lower index): the body of a creature, not the end of a long limb."""
+    from scipy.sparse.csgraph import breadth_first_order
+
+    order, pred = breadth_first_order(edges, int(members[0]), directed=False)
+    sub = np.asarray(area, dtype=np.float64).copy()
+    for k in order[:0:-1]:  # parts (tens), leaves first
+        sub[pred[k]] += sub[k]
+    biggest_child = np.zeros(len(sub))
+    for k in order[1:]:
+        biggest_child[pred[k]] = max(biggest_child[pred[k]], sub[k])
+    worst = np.full(len(sub), np.inf)
+    worst[order] = np.maximum(sub[order[0]] - sub[order], biggest_child[order])
+    return int(np.lexsort((np.arange(len(sub)), -np.asarray(area), worst))[0])
+
+
 def part_skeleton(V, F, labels) -> Skeleton:
-    """Skeleton of a segmentation: a tree over the part adjacency rooted at its most central part.
+    """Skeleton of a segmentation: a tree along the longest part boundaries, rooted at the body.
 
     Parameters
     ----------
@@ -59,17 +95,17 @@ def part_skeleton(V, F, labels) -> Skeleton:
 
     Notes
     -----
-    Parts are adjacent when they share a vertex. The root is the graph centre: the part with the
-    smallest eccentricity in edges, ties broken by the smallest sum of edge distances, then the
-    largest area. Every other part's parent is its neighbour one edge closer to the root (ties:
-    the one sharing more boundary vertices, then the lower index), so the tree follows the paths
-    of a breadth-first search. A part graph in several pieces (a mesh with separate components)
-    hangs the centre of each other piece from the root, with its joint at its own centroid.
+    Parts are adjacent when they share a vertex. The tree is the maximum spanning tree of the
+    part graph weighted by the length of the shared boundary (parts touching at vertices only
+    come last), so patches of a torso chain into a spine along their long seams and a limb
+    hangs from the patch it is cut from. The root is the tree's area centroid: the part whose
+    removal leaves the smallest largest piece. A part graph in several pieces (separate mesh
+    components) hangs the centroid of each other piece from the root, its joint at its centroid.
 
-    Joints sit where parts bend against each other: the mean reference position of the vertices
-    a part shares with its parent, which for a limb is the centre of the ring around the joint.
-    The root's joint is its area-weighted centroid. This is the skeleton extraction that Lee et
-    al. (2006, Sec. 1) list among the uses of a near-rigid segmentation.
+    Joints start where parts bend against each other: the mean reference position of the
+    vertices a part shares with its parent, the centre of the ring around a limb
+    (:func:`nearrigid.rig.rotation_joints.rotation_joints` moves them to the pivots). The root's
+    joint is its area-weighted centroid.
     """
     V = _validate.as_vertices(V, name="V")
     F = _validate.as_faces(F, len(V), name="F")
@@ -84,45 +120,41 @@ def part_skeleton(V, F, labels) -> Skeleton:
                          for d in range(3)], axis=1) / np.maximum(part_area, np.finfo(float).tiny)[:, None]
     adjacency = shared > 0
     np.fill_diagonal(adjacency, False)
-
-    from scipy.sparse.csgraph import connected_components, shortest_path
-
-    hops = shortest_path(sp.csr_matrix(adjacency.astype(np.float64)), unweighted=True, directed=False)
-    n_comp, comp = connected_components(sp.csr_matrix(adjacency), directed=False)
-    finite = np.where(np.isfinite(hops), hops, 0.0)
-    ecc, total = finite.max(axis=1), finite.sum(axis=1)
-    # lexsort: last key first; the centre of every piece of the graph.
-    rank = np.empty(K, dtype=np.int64)
-    rank[np.lexsort((-part_area, total, ecc))] = np.arange(K)
-    centres = np.array([np.flatnonzero(comp == c)[np.argmin(rank[comp == c])] for c in range(n_comp)])
-    main = int(np.argmax(np.bincount(comp, weights=part_area, minlength=n_comp)))
-    root = int(centres[main])
-
+    parents, root = _spanning_tree(adjacency, boundary_lengths(V, F, lab, K), part_area)
     Ac = A.tocsc()
     Ac.sort_indices()
-    parents = np.full(K, -1, dtype=np.int64)
     joints = centroid.copy()
-    for c in range(n_comp):  # pieces of the part graph (one for a connected mesh)
-        centre = centres[c]
-        if c != main:
-            parents[centre] = root
-        members = np.flatnonzero((comp == c) & (np.arange(K) != centre))
-        depth = hops[centre]
-        for k in members:  # loop over parts (tens), never over faces
-            closer = np.flatnonzero(adjacency[k] & (depth == depth[k] - 1))
-            best = closer[np.lexsort((closer, -shared[k, closer]))[0]]
-            parents[k] = best
-            ring = np.intersect1d(Ac.indices[Ac.indptr[k]:Ac.indptr[k + 1]],
-                                  Ac.indices[Ac.indptr[best]:Ac.indptr[best + 1]], assume_unique=True)
+    for k in np.flatnonzero(parents >= 0):  # parts (tens), never faces
+        p = parents[k]
+        ring = np.intersect1d(Ac.indices[Ac.indptr[k]:Ac.indptr[k + 1]],
+                              Ac.indices[Ac.indptr[p]:Ac.indptr[p + 1]], assume_unique=True)
+        if ring.size:
             joints[k] = V[ring].mean(axis=0)
-    depth_all = np.zeros(K, dtype=np.int64)
-    for k in range(K):
-        p, d = parents[k], 0
-        while p >= 0:
-            p, d = parents[p], d + 1
-        depth_all[k] = d
-    order = np.lexsort((np.arange(K), depth_all)).astype(np.int64)
-    return Skeleton(parents=parents, joints=joints, order=order, root=root, adjacency=adjacency)
+    from .rotation_joints import tree_order
+
+    return Skeleton(parents=parents, joints=joints, order=tree_order(parents), root=root, adjacency=adjacency)
+
+
+def _spanning_tree(adjacency, lengths, area):
+    """Parents ``(K,)`` and root of the maximum spanning tree of the boundary lengths."""
+    from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+
+    K = len(area)
+    # Longest boundaries first: minimum spanning tree of (longest + 1 - length) on adjacent pairs.
+    cost = np.where(adjacency, lengths.max() + 1.0 - lengths, 0.0)
+    mst = minimum_spanning_tree(sp.csr_matrix(np.triu(cost)))
+    edges = (mst + mst.T).tocsr()
+    n_comp, comp = connected_components(sp.csr_matrix(adjacency), directed=False)
+    centres = [_tree_centre(np.flatnonzero(comp == c), edges, area) for c in range(n_comp)]
+    main = int(np.argmax(np.bincount(comp, weights=area, minlength=n_comp)))
+    root = int(centres[main])
+    parents = np.full(K, -1, dtype=np.int64)
+    for c in range(n_comp):  # pieces of the part graph (one for a connected mesh)
+        order, pred = breadth_first_order(edges, centres[c], directed=False)
+        parents[order[1:]] = pred[order[1:]]
+        if c != main:
+            parents[centres[c]] = root
+    return parents, root
 
 
 def joint_poses(skeleton: Skeleton, R, t):

@@ -11,6 +11,7 @@ from .. import validate as _validate
 from ..constants import SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_ITERATIONS, SKIN_MIN_WEIGHT, SKIN_RIDGE
 from ..rigidity import bbox_diagonal, fit_weighted_rigid_motion, per_mille_rms
 from ..unit_frame import unit_frame
+from .rotation_joints import joint_sweep
 
 log = logging.getLogger(__name__)
 
@@ -28,12 +29,15 @@ class Skin:
     R : (K, T, 3, 3) float64
         World motion of every joint from the reference pose, ``x_t = R x_0 + t``.
     t : (K, T, 3) float64
+    tree : nearrigid.rig.rotation_joints.JointTree or None
+        The rotation-only joints (with their re-fitted pivots) the motions satisfy, if any.
     """
 
     joints: np.ndarray
     weights: np.ndarray
     R: np.ndarray
     t: np.ndarray
+    tree: object = None
 
 
 def rigid_skin(vertex_part, R, t, fallback: int = 0) -> Skin:
@@ -292,7 +296,7 @@ def _bone_step(X, P, C, W, R, t, Y):
 
 
 def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4, iterations: int = SKIN_ITERATIONS,
-                candidates: int = SKIN_CANDIDATES, progress=None) -> Skin:
+                candidates: int = SKIN_CANDIDATES, progress=None, tree=None) -> Skin:
     """Smooth linear blend skin of a part skeleton, fitted to the animation (SSDR).
 
     Parameters
@@ -314,6 +318,10 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
         Joints a vertex's weights are solved over: its part and the adjacent parts nearest to it.
     progress : callable, optional
         ``progress(i, total)`` as chunks of vertices and joint updates finish.
+    tree : nearrigid.rig.rotation_joints.JointTree, optional
+        Rotation-only joints: ``R, t`` satisfy them (:func:`nearrigid.rig.rotation_joints.rotation_joints`)
+        and the motion step keeps them (one :func:`~nearrigid.rig.rotation_joints.joint_sweep`
+        of rotations and pivots instead of free per-joint Kabsch fits).
 
     Returns
     -------
@@ -327,7 +335,8 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     ``min_w sum_t ||sum_j w_j (R_j^t p + t_j^t) - x^t||^2`` with ``w >= 0``, ``sum w = 1`` over
     the vertex's part and the parts adjacent to it, keeping the ``max_influences`` largest, and
     each motion step re-fits every joint's rigid motions to those weights. Both steps never
-    increase the error, so the result is at least as good as the rigid skin.
+    increase the error, so the result is at least as good as the rigid skin (with ``tree``: as
+    the rigid skin of the same rotation-only joints).
     """
     X = _validate.as_frames(frames)
     vp = np.asarray(vertex_part, dtype=np.int64)
@@ -346,6 +355,7 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     Xu = np.ascontiguousarray(frame.to_unit(X[:, use]).transpose(1, 0, 2))  # vertex-major (n, T, 3)
     P = np.ascontiguousarray(Xu[:, 0])
     C, valid = _candidates(P, vp[use], adjacency, int(candidates))
+    utree = None if tree is None else _unit_tree(tree, frame)
     W = np.zeros(C.shape)
     W[:, 0] = 1.0
     P1 = np.concatenate([P, np.ones((len(P), 1))], axis=1)
@@ -362,8 +372,11 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     for it in range(int(iterations)):
         M = np.concatenate([R, t[..., None]], axis=-1)  # (K, T, 3, 4)
         W = _weight_step(Xu, P1, C, valid, W, M, int(max_influences), tick)
-        Y = _skinned_frames(P1, C, W, M)
-        R, t = _bone_step(Xu, P, C, W, R, t, Y)
+        if utree is None:
+            Y = _skinned_frames(P1, C, W, M)
+            R, t = _bone_step(Xu, P, C, W, R, t, Y)
+        else:
+            R, t, utree, Y = joint_sweep(Xu, P, C, W, R, t, utree)
         tick()
         if log.isEnabledFor(logging.DEBUG):  # an (n, T, 3) temporary: only when asked
             log.debug("smooth skin iteration %d: %.4g RMS (unit frame)", it, float(np.sqrt(((Y - Xu) ** 2).mean())))
@@ -375,4 +388,9 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     weights[use] = np.take_along_axis(W, top, axis=1)
     joints[use] = np.where(weights[use] > 0, joints[use], 0)
     weights[vp < 0, 0] = 1.0
-    return Skin(joints=joints, weights=weights, R=R, t=frame.translations_from_unit(R, t))
+    out_tree = None if utree is None else type(tree)(tree.parents, frame.from_unit(utree.pivots), tree.centres)
+    return Skin(joints=joints, weights=weights, R=R, t=frame.translations_from_unit(R, t), tree=out_tree)
+
+
+def _unit_tree(tree, frame):
+    return type(tree)(tree.parents, frame.to_unit(tree.pivots), frame.to_unit(tree.centres))

@@ -1,8 +1,10 @@
 """Skinned, animated glTF 2.0 binary files (``.glb``): our own numpy packer and its reader.
 
-One mesh (the reference pose, the input's vertex and face order), one skin whose joints are the
-parts' skeleton (``part_00``, ``part_01``, ...), one animation with a keyframe per input frame
-(local rotation quaternion and translation of every joint, ``LINEAR``). Coordinates are written
+One mesh (the reference pose, the input's vertex and face order, its vertex normals and, when
+the rig has them, part colours as ``COLOR_0``), one skin whose joints are the rig's (at the
+pivots, local +Y along the bones), one animation with a keyframe per input frame (every joint's
+local rotation; translation only for joints whose translation moves, the root of rotation-only
+joints; ``LINEAR``). Coordinates are written
 as they are: glTF calls +Y up, so an input modelled Z-up lies on its back in a glTF viewer
 (Blender's importer turns +Y up into its +Z up). The frame rate is the key times' spacing
 (``t / fps`` seconds) and ``scenes[0].extras.fps``.
@@ -29,6 +31,9 @@ _FLOAT, _UBYTE, _USHORT, _UINT = 5126, 5121, 5123, 5125
 _DTYPES = {_FLOAT: "<f4", _UBYTE: "u1", _USHORT: "<u2", _UINT: "<u4", 5120: "i1", 5122: "<i2"}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+#: A joint whose translation keys stay within this fraction of the rig's size of its bind
+#: translation gets no translation channel (float32 keeps ~6e-8).
+FIXED_TRANSLATION_RTOL = 1e-7
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,6 +61,9 @@ class GlbAnimation:
     interpolation : set of str
     fps : float or None
         ``scenes[0].extras.fps``.
+    normals : (n, 3) float32 or None
+    colors : (n, 3) or (n, 4) float32 or None
+        ``COLOR_0``.
     """
 
     positions: np.ndarray
@@ -71,6 +79,8 @@ class GlbAnimation:
     translations: np.ndarray
     interpolation: set
     fps: float | None
+    normals: np.ndarray | None = None
+    colors: np.ndarray | None = None
 
 
 class _Packer:
@@ -109,6 +119,101 @@ def _num(v):
     return int(v) if np.issubdtype(type(v), np.integer) else float(v)
 
 
+def vertex_normals(V, F) -> np.ndarray:
+    """``(n, 3)`` unit area-weighted vertex normals of ``V (n, 3)``, ``F (m, 3)``; a vertex in no
+    face (or only in degenerate ones) gets +Z, so every normal is a unit vector (glTF asks it)."""
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # twice the area times the normal
+    N = np.zeros_like(V)
+    for c in range(3):
+        np.add.at(N, F[:, c], fn)
+    length = np.linalg.norm(N, axis=1)
+    ok = length > 0
+    N[ok] /= length[ok, None]
+    N[~ok] = (0.0, 0.0, 1.0)
+    return N
+
+
+def _skin_attributes(rig, n: int):
+    """``JOINTS_0`` / ``WEIGHTS_0``: four slots, unused ones joint 0, float32 rows summing to 1."""
+    J4 = np.zeros((n, 4), dtype=np.int64)
+    W4 = np.zeros((n, 4), dtype=np.float32)
+    J4[:, :rig.skin_joints.shape[1]] = rig.skin_joints
+    W4[:, :rig.skin_weights.shape[1]] = rig.skin_weights
+    J4[W4 == 0] = 0
+    # Sum to 1 in float32 (the validator's check): the largest weight takes the round-off.
+    big = np.argmax(W4, axis=1)
+    W4[np.arange(n), big] = 0
+    W4[np.arange(n), big] = np.float32(1) - W4.sum(axis=1, dtype=np.float32)
+    return J4, W4
+
+
+def _mesh(pk: _Packer, rest, faces, rig) -> dict:
+    """The mesh's one primitive: positions, normals, colours (when the rig has them), skin."""
+    n, K = len(rest), rig.n_joints
+    J4, W4 = _skin_attributes(rig, n)
+    normals = rig.normals if rig.normals is not None else vertex_normals(rest, faces)
+    attrs = {"POSITION": pk.add(rest.astype(np.float32), "VEC3", _FLOAT, _ARRAY_BUFFER, bounds=True),
+             "NORMAL": pk.add(np.asarray(normals, dtype=np.float64), "VEC3", _FLOAT, _ARRAY_BUFFER)}
+    if rig.colors is not None:
+        attrs["COLOR_0"] = pk.add(np.clip(rig.colors, 0.0, 1.0), "VEC3", _FLOAT, _ARRAY_BUFFER)
+    attrs["JOINTS_0"] = pk.add(J4, "VEC4", _UBYTE if K <= 256 else _USHORT, _ARRAY_BUFFER)
+    attrs["WEIGHTS_0"] = pk.add(W4, "VEC4", _FLOAT, _ARRAY_BUFFER)
+    idx = pk.add(faces.reshape(-1), "SCALAR", _USHORT if n <= 65535 else _UINT, _ELEMENT_ARRAY_BUFFER, bounds=True)
+    prim = {"attributes": attrs, "indices": idx, "mode": 4}
+    if rig.colors is not None:
+        prim["material"] = 0
+    return {"name": "mesh", "primitives": [prim]}
+
+
+def _joint_nodes(rig) -> list:
+    """One node per joint: its bind pose relative to its parent (translation, rotation)."""
+    from nearrigid.rotations import matrix_quaternions
+
+    parents = np.asarray(rig.parents, dtype=np.int64)
+    local_bind = rig.local_bind()
+    rest_q = matrix_quaternions(local_bind[:, :3, :3])
+    nodes = []
+    for k in range(rig.n_joints):  # joints (tens)
+        node = {"name": rig.names[k], "translation": [float(v) for v in local_bind[k, :3, 3].astype(np.float32)]}
+        if not np.allclose(rest_q[k], [0, 0, 0, 1], rtol=0, atol=1e-12):
+            node["rotation"] = [float(v) for v in rest_q[k].astype(np.float32)]
+        kids = [int(c) for c in np.flatnonzero(parents == k)]
+        if kids:
+            node["children"] = kids
+        nodes.append(node)
+    return nodes
+
+
+def _animation(pk: _Packer, rig, fps: float) -> dict:
+    """A rotation channel per joint; a translation channel only where the keys move (the root of a
+    rig with rotation-only joints), so a player shows fixed bone lengths."""
+    K, T = rig.rotations.shape[:2]
+    times = pk.add(np.arange(T, dtype=np.float64) / float(fps), "SCALAR", _FLOAT, bounds=True)
+    rest_t = rig.local_bind()[:, :3, 3]
+    size = float(np.abs(rig.bind[:, :3, 3]).max()) or 1.0
+    samplers, channels = [], []
+    for k in range(K):  # joints (tens)
+        moving = np.abs(rig.translations[k] - rest_t[k]).max() > FIXED_TRANSLATION_RTOL * size
+        for path, keys, kind in (("rotation", rig.rotations[k], "VEC4"), ("translation", rig.translations[k], "VEC3")):
+            if path == "translation" and not moving:
+                continue
+            out = pk.add(np.asarray(keys, dtype=np.float64), kind, _FLOAT)
+            samplers.append({"input": times, "output": out, "interpolation": "LINEAR"})
+            channels.append({"sampler": len(samplers) - 1, "target": {"node": k, "path": path}})
+    return {"name": "animation", "samplers": samplers, "channels": channels}
+
+
+def _container(gltf: dict, pk: _Packer) -> bytes:
+    text = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
+    text += b" " * ((-len(text)) % 4)
+    binary = b"".join(pk.blobs)
+    total = 12 + 8 + len(text) + 8 + len(binary)
+    return b"".join([struct.pack("<III", _MAGIC, 2, total), struct.pack("<II", len(text), _JSON), text,
+                     struct.pack("<II", len(binary), _BIN), binary])
+
+
 def glb_bytes(rest, faces, rig, fps: float, generator: str = "nearrigid") -> bytes:
     """Pack a skinned animation into GLB bytes.
 
@@ -118,7 +223,8 @@ def glb_bytes(rest, faces, rig, fps: float, generator: str = "nearrigid") -> byt
         Bind-pose vertices (written as float32).
     faces : (m, 3) int64
     rig : nearrigid.rig.rig.Rig
-        Joints, bind pose, keys and skin (at most 4 influences per vertex).
+        Joints, bind pose, keys and skin (at most 4 influences per vertex); its normals (else
+        computed from ``rest``) and vertex colours (``COLOR_0`` with a plain material) if any.
     fps : float
         Keys at ``t / fps`` seconds.
     generator : str
@@ -129,79 +235,28 @@ def glb_bytes(rest, faces, rig, fps: float, generator: str = "nearrigid") -> byt
     """
     rest = np.asarray(rest, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
-    parents = np.asarray(rig.parents, dtype=np.int64)
-    rotations, translations = rig.rotations, rig.translations
-    joints, weights = rig.skin_joints, rig.skin_weights
-    K, T = rotations.shape[:2]
-    n = len(rest)
-    names = list(rig.names)
-
-    J4 = np.zeros((n, 4), dtype=np.int64)
-    W4 = np.zeros((n, 4), dtype=np.float32)
-    J4[:, :joints.shape[1]] = joints
-    W4[:, :weights.shape[1]] = weights
-    J4[W4 == 0] = 0
-    # Sum to 1 in float32 (the validator's check): the largest weight takes the round-off.
-    big = np.argmax(W4, axis=1)
-    W4[np.arange(n), big] = 0
-    W4[np.arange(n), big] = np.float32(1) - W4.sum(axis=1, dtype=np.float32)
-
+    K = rig.n_joints
     pk = _Packer()
-    pos = pk.add(rest.astype(np.float32), "VEC3", _FLOAT, _ARRAY_BUFFER, bounds=True)
-    jnt = pk.add(J4, "VEC4", _UBYTE if K <= 256 else _USHORT, _ARRAY_BUFFER)
-    wgt = pk.add(W4, "VEC4", _FLOAT, _ARRAY_BUFFER)
-    idx_type = _USHORT if n <= 65535 else _UINT
-    idx = pk.add(faces.reshape(-1), "SCALAR", idx_type, _ELEMENT_ARRAY_BUFFER, bounds=True)
+    mesh = _mesh(pk, rest, faces, rig)
     ibm = np.linalg.inv(np.asarray(rig.bind, dtype=np.float64))
     ibm_acc = pk.add(np.ascontiguousarray(ibm.transpose(0, 2, 1)).reshape(K, 16), "MAT4", _FLOAT)
-    times = pk.add(np.arange(T, dtype=np.float64) / float(fps), "SCALAR", _FLOAT, bounds=True)
-
-    from nearrigid.rotations import matrix_quaternions
-
-    local_bind = rig.local_bind()
-    rest_t = local_bind[:, :3, 3]
-    rest_q = matrix_quaternions(local_bind[:, :3, :3])
-    children = [[] for _ in range(K)]
-    for k in np.flatnonzero(parents >= 0):  # joints (tens)
-        children[int(parents[k])].append(int(k))
-    nodes = []
-    for k in range(K):
-        node = {"name": names[k], "translation": [float(v) for v in rest_t[k].astype(np.float32)]}
-        if not np.allclose(rest_q[k], [0, 0, 0, 1], rtol=0, atol=1e-12):
-            node["rotation"] = [float(v) for v in rest_q[k].astype(np.float32)]
-        if children[k]:
-            node["children"] = children[k]
-        nodes.append(node)
-    nodes.append({"name": "mesh", "mesh": 0, "skin": 0})
-    roots = [int(k) for k in np.flatnonzero(parents < 0)]
-
-    samplers, channels = [], []
-    for k in range(K):  # two channels per joint
-        for path, keys, kind in (("rotation", rotations[k], "VEC4"), ("translation", translations[k], "VEC3")):
-            out = pk.add(np.asarray(keys, dtype=np.float64), kind, _FLOAT)
-            samplers.append({"input": times, "output": out, "interpolation": "LINEAR"})
-            channels.append({"sampler": len(samplers) - 1, "target": {"node": k, "path": path}})
-
+    animation = _animation(pk, rig, fps)
+    roots = [int(k) for k in np.flatnonzero(np.asarray(rig.parents) < 0)]
     gltf = {
         "asset": {"version": "2.0", "generator": generator},
         "scene": 0,
         "scenes": [{"name": "nearrigid", "nodes": [K] + roots, "extras": {"fps": float(fps)}}],
-        "nodes": nodes,
-        "meshes": [{"name": "mesh", "primitives": [{
-            "attributes": {"POSITION": pos, "JOINTS_0": jnt, "WEIGHTS_0": wgt}, "indices": idx, "mode": 4}]}],
-        "skins": [{"name": "parts", "joints": list(range(K)), "inverseBindMatrices": ibm_acc,
-                   "skeleton": roots[0]}],
-        "animations": [{"name": "animation", "samplers": samplers, "channels": channels}],
+        "nodes": _joint_nodes(rig) + [{"name": "mesh", "mesh": 0, "skin": 0}],
+        "meshes": [mesh],
+        "skins": [{"name": "parts", "joints": list(range(K)), "inverseBindMatrices": ibm_acc, "skeleton": roots[0]}],
+        "animations": [animation],
         "accessors": pk.accessors,
         "bufferViews": pk.views,
         "buffers": [{"byteLength": pk.size}],
     }
-    text = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
-    text += b" " * ((-len(text)) % 4)
-    binary = b"".join(pk.blobs)
-    total = 12 + 8 + len(text) + 8 + len(binary)
-    return b"".join([struct.pack("<III", _MAGIC, 2, total), struct.pack("<II", len(text), _JSON), text,
-                     struct.pack("<II", len(binary), _BIN), binary])
+    if rig.colors is not None:  # white base colour times COLOR_0: the part colours
+        gltf["materials"] = [{"name": "parts", "pbrMetallicRoughness": {"metallicFactor": 0.0, "roughnessFactor": 0.8}}]
+    return _container(gltf, pk)
 
 
 def write_glb(path, *args, **kwargs) -> Path:
@@ -285,6 +340,8 @@ def read_glb(path) -> GlbAnimation:
         faces = _accessor(doc, binary, prim["indices"]).reshape(-1, 3).astype(np.int64)
         joints = _accessor(doc, binary, attrs["JOINTS_0"]).astype(np.int64)
         weights = _accessor(doc, binary, attrs["WEIGHTS_0"]).astype(np.float32)
+        extra = {key: _accessor(doc, binary, attrs[name]).astype(np.float32)
+                 for key, name in (("normals", "NORMAL"), ("colors", "COLOR_0")) if name in attrs}
         joint_nodes = list(skin["joints"])
         K = len(joint_nodes)
         slot = {node: k for k, node in enumerate(joint_nodes)}
@@ -329,7 +386,7 @@ def read_glb(path) -> GlbAnimation:
     return GlbAnimation(positions=positions, faces=faces, joints=joints, weights=weights,
                         joint_names=[doc["nodes"][j].get("name", "") for j in joint_nodes], parents=parents,
                         rest_local=rest_local, inverse_bind=inverse_bind, times=times, rotations=rot,
-                        translations=tr, interpolation=interp, fps=fps)
+                        translations=tr, interpolation=interp, fps=fps, **extra)
 
 
 def skin_motions(glb: GlbAnimation):
