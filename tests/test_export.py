@@ -14,6 +14,7 @@ from pipeline.io.gltf import read_glb
 from pipeline.qa.blender_play import aligned_error, blender_playback, rest_alignment
 from pipeline.io.writers import write_animation
 from test_gltf import validate
+from test_rig import check_posable
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -213,7 +214,29 @@ def test_blender_plays_the_horse_as_the_report_says(shared_data, tmp_path, capsy
         err = aligned_error(played["rest"], played["frames"], X, vp >= 0)
         assert err == pytest.approx(rep["error"], rel=0.01), (glb.name, err, rep["error"])
         if rep["skin"] == "rigid":
-            assert err <= 1.02 * rigidity
+            assert err <= 1.25 * rigidity  # rotation-only joints (the free ones: rigidity)
         else:
-            assert err < 0.5 * rigidity
+            assert err < 0.75 * rigidity
+        check_bone_curves(played, read_glb(glb))
+        check_posable(read_glb(glb), min_pairs=4)
         assert validate(glb)["numErrors"] == 0
+
+
+def check_bone_curves(played, glb):
+    """In Blender every non-root pose bone's location curves are constant (or absent) while its
+    rotation curves carry the motion; the root's location moves."""
+    import re
+
+    root = glb.joint_names[int(np.flatnonzero(glb.parents < 0)[0])]
+    spans = {}
+    for path, span in zip(played["curve_paths"].tolist(), played["curve_spans"].tolist()):
+        m = re.fullmatch(r'pose\.bones\["(.+)"\]\.(location|rotation_quaternion)', path)
+        assert m, path
+        spans.setdefault(m.group(2), {}).setdefault(m.group(1), []).append(span)
+    size = float(np.abs(glb.positions).max())
+    for bone, s in spans.get("location", {}).items():
+        if bone != root:
+            assert max(s) < 1e-5 * size, (bone, s)
+    assert max(spans["location"][root]) > 1e-3 * size
+    turning = [b for b, s in spans["rotation_quaternion"].items() if b != root and max(s) > 1e-2]
+    assert len(turning) >= len(glb.joint_names) // 2, spans["rotation_quaternion"]

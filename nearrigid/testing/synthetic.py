@@ -28,7 +28,7 @@ import scipy.sparse as sp
 
 logger = logging.getLogger(__name__)
 
-SHAPES = ("two_bone", "chain", "quadruped")
+SHAPES = ("two_bone", "chain", "quadruped", "biped")
 
 #: Face count used when neither ``resolution`` nor ``target_faces`` is given.
 DEFAULT_TARGET_FACES = 2000
@@ -123,6 +123,10 @@ def _skeleton(shape: str, n_bones: int) -> list:
         return _bar_skeleton(n_bones, 0.8)
     if shape == "quadruped":
         return _quadruped_skeleton()
+    if shape == "biped":
+        from .biped import biped_bones
+
+        return biped_bones(_Bone)
     raise ValueError(f"shape: expected one of {SHAPES}, got {shape!r}")
 
 
@@ -494,10 +498,11 @@ def articulated_animation(shape: str = "quadruped", n_frames: int = 20, resoluti
 
     Parameters
     ----------
-    shape : {"two_bone", "chain", "quadruped"}
+    shape : {"two_bone", "chain", "quadruped", "biped"}
         ``"two_bone"``: a 2 x 0.4 x 0.4 bar bent in the middle; ``"chain"``: ``n_bones`` bars of
         length 0.8 in a row; ``"quadruped"``: torso, four two-segment legs, neck, head and a
-        two-segment tail (13 parts, about 3.4 units long).
+        two-segment tail (13 parts, about 3.4 units long); ``"biped"``: three torso patches,
+        neck, head, two-segment arms and three-segment legs (15 parts, :mod:`.biped`).
     n_frames : int
         ``T >= 2``; frame 0 is the rest pose.
     resolution : float, optional

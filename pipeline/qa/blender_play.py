@@ -2,7 +2,9 @@
 
 ``python -m pipeline.qa.blender_play FILE.glb OUT.npz FPS`` writes ``rest (n, 3)`` (the imported mesh's
 vertices), ``frames (T, n, 3)`` (the evaluated, skinned mesh in world coordinates at every frame
-of the action) and ``keyframes (c,)`` (keyframe points of every animation curve). The export
+of the action), ``keyframes (c,)`` (keyframe points of every animation curve), ``curve_paths (c,)``
+(their data paths, ``pose.bones["NAME"].location``) and ``curve_spans (c,)`` (max - min of their
+key values). The export
 tests and ``scripts/bench_export`` run it in a separate process, so Blender's own start-up and
 any crash stay out of theirs; nothing in ``pipeline`` imports it.
 """
@@ -32,7 +34,11 @@ def main(path, out, fps):
     bpy.ops.import_scene.gltf(filepath=path)
     mesh = next(o for o in bpy.data.objects if o.type == "MESH" and any(m.type == "ARMATURE" for m in o.modifiers))
     action = next(iter(bpy.data.actions))
-    keys = np.array([len(fc.keyframe_points) for fc in fcurves(action)])
+    curves = list(fcurves(action))
+    keys = np.array([len(fc.keyframe_points) for fc in curves])
+    paths = np.array([fc.data_path for fc in curves])
+    spans = np.array([np.ptp([kp.co[1] for kp in fc.keyframe_points]) if len(fc.keyframe_points) else 0.0
+                      for fc in curves])
     first, last = (int(round(f)) for f in action.frame_range)
     n = len(mesh.data.vertices)
     rest = np.empty(n * 3)
@@ -49,7 +55,8 @@ def main(path, out, fps):
         co = co.reshape(-1, 3) @ W[:3, :3].T + W[:3, 3]
         ev.to_mesh_clear()
         frames.append(co)
-    np.savez(out, rest=rest.reshape(-1, 3), frames=np.array(frames), keyframes=keys, first=first, last=last)
+    np.savez(out, rest=rest.reshape(-1, 3), frames=np.array(frames), keyframes=keys, first=first, last=last,
+             curve_paths=paths, curve_spans=spans)
 
 
 def blender_python():
@@ -62,7 +69,8 @@ def blender_python():
 
 
 def blender_playback(path, fps: float, workdir, timeout: float = 600) -> dict:
-    """Play ``path`` in Blender in a child process; ``{"rest", "frames", "keyframes"}`` arrays.
+    """Play ``path`` in Blender in a child process; ``{"rest", "frames", "keyframes", "curve_paths",
+    "curve_spans"}`` arrays.
 
     The child is :func:`blender_python` (bpy pins numpy < 2, so it lives in a venv of its own)
     running this module; it imports nothing of ours beyond it.
@@ -84,7 +92,7 @@ def blender_playback(path, fps: float, workdir, timeout: float = 600) -> dict:
         if proc.returncode != 0:
             raise RuntimeError(f"Blender could not play {path}: {proc.stderr.strip()[-2000:]}")
         with np.load(out) as d:
-            return {k: d[k] for k in ("rest", "frames", "keyframes")}
+            return {k: d[k] for k in ("rest", "frames", "keyframes", "curve_paths", "curve_spans")}
     finally:
         os.unlink(out)
 
