@@ -164,9 +164,12 @@ SKIN_ITERATIONS = 8
 #: parts, 5 sweeps: rigid 3.14 / 3.04 and smooth skin 1.90 / 1.80 at 1e-3 / 1e-5.
 RIG_PIVOT_PULL = 1e-5
 
-#: Coordinate-descent sweeps (every joint's rotations, then every pivot) of the rotation-only
-#: joint fit, at most, and the relative fall of the squared error below which it stops.
-RIG_SWEEPS = 40
+#: Sweeps (a Levenberg-Marquardt step of all rotations per frame, every joint's rotations, then
+#: every pivot) of the rotation-only joint fit, at most, and the relative fall of the squared
+#: error below which it stops. Horse-gallop, 24 parts (free 2.795): rigid 2.952 after 5 sweeps,
+#: 2.941 after 10 with 2 steps each (3.5x the CPU); coordinate descent alone: 3.36 after 1
+#: sweep, 3.14 after 5, 3.06 after 40. The smooth skin on top: 1.593 / 1.588.
+RIG_SWEEPS = 5
 RIG_TOLERANCE = 1e-4
 
 #: The rotation-only joint fit works on a fixed seeded sample of at most this many vertices:
@@ -179,3 +182,12 @@ RIG_FIT_VERTICES = 50_000
 #: not mirrored (a random blob) matches far fewer.
 MIRROR_TOLERANCE = 0.01
 MIRROR_MATCHED = 0.6
+
+#: Levenberg-Marquardt steps over all joint rotations of a frame at once that start every sweep
+#: of the rotation-only joint fit (``nearrigid.rig.joint_newton``), and the damping factors
+#: (times the normal matrix's diagonal) tried in turn until a step lowers the frame's error.
+RIG_NEWTON_STEPS = 1
+RIG_NEWTON_DAMPING = (1e-4, 1e-2, 1.0, 1e2)
+#: ... solved on a fixed seeded sample of at most this many vertices (75 unknowns per frame for
+#: 24 joints), each step kept only if it lowers the error over all vertices.
+RIG_NEWTON_VERTICES = 3000

@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .. import validate as _validate
-from ..constants import RIG_FIT_VERTICES, RIG_PIVOT_PULL, RIG_SWEEPS, RIG_TOLERANCE
+from ..constants import RIG_FIT_VERTICES, RIG_NEWTON_STEPS, RIG_PIVOT_PULL, RIG_SWEEPS, RIG_TOLERANCE
 from ..rotations import closest_rotation
 from ..unit_frame import unit_frame
 
@@ -220,7 +220,7 @@ def _slide(state: _State, tree: JointTree, j: int, sub, pivots, pull: float):
 
 
 def joint_sweep(X, P, C, W, R, t, tree: JointTree, *, sweeps: int = 1, pivots: bool = True,
-                pull: float = RIG_PIVOT_PULL, tolerance: float = 0.0):
+                pull: float = RIG_PIVOT_PULL, tolerance: float = 0.0, newton: int = RIG_NEWTON_STEPS):
     """Block coordinate descent of the joints' rotations (top-down), then pivots, ``sweeps`` times.
 
     Parameters
@@ -236,17 +236,32 @@ def joint_sweep(X, P, C, W, R, t, tree: JointTree, *, sweeps: int = 1, pivots: b
     tree : JointTree
     sweeps, pivots, pull, tolerance
         Stop early when a sweep lowers the squared error by less than ``tolerance`` of it.
+    newton : int
+        Levenberg-Marquardt steps of all rotations at once (:func:`nearrigid.rig.joint_newton.joint_newton`)
+        that start every sweep.
 
     Returns
     -------
     R, t, tree, Y
         Constrained motions, the tree with its new pivots, the skinned frames ``(n, T, 3)``.
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):  # small products: threads only contend (10x slower under load)
+        return _sweeps(X, P, C, W, R, t, tree, sweeps, pivots, pull, tolerance, newton)
+
+
+def _sweeps(X, P, C, W, R, t, tree, sweeps, pivots, pull, tolerance, newton):
+    from .joint_newton import joint_newton
+
     state = _State(X, P, C, W, R, t)
     sub = tree.subtrees()
     piv = np.array(tree.pivots, dtype=np.float64)
     before = float(((state.Y - X) ** 2).sum())
     for it in range(int(sweeps)):
+        if newton:
+            cur = JointTree(tree.parents, piv, tree.centres)
+            state = _State(X, P, C, W, *joint_newton(X, P, C, W, state.R, state.t, cur, sub, iterations=newton))
         for j in tree.order:  # joints (tens), each vectorised over its vertices and frames
             _turn(state, j, sub[j], int(tree.parents[j]), piv[j])
         if pivots:
