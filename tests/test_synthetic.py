@@ -90,6 +90,7 @@ def animations():
         "two_bone": articulated_animation("two_bone", n_frames=12, target_faces=1200, seed=1),
         "chain": articulated_animation("chain", n_frames=12, target_faces=1500, seed=2, n_bones=5),
         "quadruped": articulated_animation("quadruped", n_frames=16, target_faces=2500, seed=3),
+        "biped": articulated_animation("biped", n_frames=12, target_faces=4000, seed=4),
     }
 
 

@@ -55,7 +55,7 @@ def _normal_equations(D, r, sub_root):
 
 def _apply(tree, R, t, w, tau, root):
     """Motions of one frame after turning every joint ``a`` by ``Exp(w_a)`` about its world pivot."""
-    from .rotation_joints import compose_motions
+    from .joint_tree import compose_motions
 
     parents = tree.parents
     Q = R.copy()

@@ -130,7 +130,7 @@ def part_skeleton(V, F, labels) -> Skeleton:
                               Ac.indices[Ac.indptr[p]:Ac.indptr[p + 1]], assume_unique=True)
         if ring.size:
             joints[k] = V[ring].mean(axis=0)
-    from .rotation_joints import tree_order
+    from .joint_tree import tree_order
 
     return Skeleton(parents=parents, joints=joints, order=tree_order(parents), root=root, adjacency=adjacency)
 
