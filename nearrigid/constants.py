@@ -185,3 +185,39 @@ POSE_AUTO_RESIDUAL = 0.01
 #: export). Horse poses with pose k left out (k = 1, 5, 9): 3 give 0.659 / 0.543 / 0.295 % mean,
 #: 8 give 0.680 / 0.561 / 0.293, at under half the time.
 POSE_SKIN_ITERATIONS = 3
+
+#: Pull of a rotation-only joint's pivot toward the centre of its part's boundary with its
+#: parent, per frame and vertex, against the squared relative rotation ``||R_p - R_k||^2``
+#: (``nearrigid.rig.rotation_joints``): a hinge leaves a line of pivots that fit equally, and a
+#: joint that hardly turns leaves the pivot undetermined; a relative turn of ~0.2 degrees RMS
+#: weighs as much as the pull, so a moving joint's pivot is set by the motion. Horse-gallop, 24
+#: parts, 5 sweeps: rigid 3.14 / 3.04 and smooth skin 1.90 / 1.80 at 1e-3 / 1e-5.
+RIG_PIVOT_PULL = 1e-5
+
+#: Sweeps (a Levenberg-Marquardt step of all rotations per frame, every joint's rotations, then
+#: every pivot) of the rotation-only joint fit, at most, and the relative fall of the squared
+#: error below which it stops. Horse-gallop, 24 parts (free 2.795): rigid 2.952 after 5 sweeps,
+#: 2.941 after 10 with 2 steps each (3.5x the CPU); coordinate descent alone: 3.36 after 1
+#: sweep, 3.14 after 5, 3.06 after 40. The smooth skin on top: 1.593 / 1.588.
+RIG_SWEEPS = 5
+RIG_TOLERANCE = 1e-4
+
+#: The rotation-only joint fit works on a fixed seeded sample of at most this many vertices:
+#: tens of joints are set by far fewer, and the fit holds (n, T, 3) arrays.
+RIG_FIT_VERTICES = 50_000
+
+#: A pose is bilaterally symmetric (``nearrigid.rig.joint_names.mirror_plane``) when at least
+#: MIRROR_MATCHED of its vertices have a vertex within MIRROR_TOLERANCE of the bounding-box
+#: diagonal of their mirror image. Horse-gallop's reference pose: see the tests; a pose that is
+#: not mirrored (a random blob) matches far fewer.
+MIRROR_TOLERANCE = 0.01
+MIRROR_MATCHED = 0.6
+
+#: Levenberg-Marquardt steps over all joint rotations of a frame at once that start every sweep
+#: of the rotation-only joint fit (``nearrigid.rig.joint_newton``), and the damping factors
+#: (times the normal matrix's diagonal) tried in turn until a step lowers the frame's error.
+RIG_NEWTON_STEPS = 1
+RIG_NEWTON_DAMPING = (1e-4, 1e-2, 1.0, 1e2)
+#: ... solved on a fixed seeded sample of at most this many vertices (75 unknowns per frame for
+#: 24 joints), each step kept only if it lowers the error over all vertices.
+RIG_NEWTON_VERTICES = 3000

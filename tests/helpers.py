@@ -205,3 +205,40 @@ def usd_mesh(stage, prim_path, frames, counts, indices, codes=None, left=False):
 def square_frames(T: int) -> np.ndarray:
     """``T`` frames of the unit square moving along +z."""
     return np.stack([SQUARE + [0.0, 0.0, 0.25 * t] for t in range(T)])
+
+
+# The rig issue's checks of a written glTF (tests/test_rig.py, tests/test_export.py).
+def bone_angles(glb) -> np.ndarray:
+    """Degrees between every joint's local +Y (bind pose) and the direction to the mean of its
+    children's joints, for the joints that have children."""
+    bind = np.linalg.inv(glb.inverse_bind)
+    out = []
+    for k in range(len(glb.parents)):
+        kids = np.flatnonzero(glb.parents == k)
+        if kids.size == 0:
+            continue
+        d = bind[kids, :3, 3].mean(axis=0) - bind[k, :3, 3]
+        y = bind[k, :3, 1]
+        out.append(np.degrees(np.arccos(np.clip(d @ y / np.linalg.norm(d) / np.linalg.norm(y), -1, 1))))
+    return np.array(out)
+
+
+def check_posable(glb, min_pairs: int) -> None:
+    """What the issue asks of a written file: fixed bone lengths, +Y along the bones, normals, names."""
+    child = glb.parents >= 0
+    rest_t = glb.rest_local[:, :3, 3]
+    scale = np.abs(glb.positions).max()
+    np.testing.assert_allclose(glb.translations[child], np.broadcast_to(rest_t[child][:, None], glb.translations[child].shape),
+                               rtol=0, atol=1e-6 * scale)
+    root = np.flatnonzero(~child)[0]
+    assert np.ptp(glb.translations[root], axis=0).max() > 1e-3 * scale  # the root does move
+    ang = bone_angles(glb)
+    assert np.median(ang) < 5 and ang.max() < 20, ang
+    assert glb.normals is not None and glb.normals.shape == glb.positions.shape
+    np.testing.assert_allclose(np.linalg.norm(glb.normals, axis=1), 1.0, atol=1e-5)
+    assert glb.colors is not None and glb.colors.shape[0] == len(glb.positions)
+    names = glb.joint_names
+    assert len(set(names)) == len(names)
+    left = sum(nm.split(".")[1:2] == ["L"] for nm in names)
+    right = sum(nm.split(".")[1:2] == ["R"] for nm in names)
+    assert left == right >= min_pairs, names

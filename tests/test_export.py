@@ -13,7 +13,7 @@ from pipeline.cli import main
 from pipeline.io.gltf import read_glb
 from pipeline.qa.blender_play import aligned_error, blender_playback, rest_alignment
 from pipeline.io.writers import write_animation
-from helpers import one_error_line, run, validate_glb as validate
+from helpers import check_posable, one_error_line, run, validate_glb as validate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,9 +30,12 @@ def test_export_writes_a_valid_glb_and_its_report(segmented, tmp_path, capsys, s
     assert rep["keyframes"] == rep["frames"] == T and rep["fps"] == 24 and rep["skin"] == skin
     assert rep["joints"] == seg["n_parts"] == len(read_glb(dest).joint_names)
     assert rep["file_bytes"] == dest.stat().st_size and rep["raw_cache_bytes"] == T * n * 12
+    # The free joints' error is the one report.json states; rotation-only joints cost a little.
+    assert rep["free_rigid_error"] == pytest.approx(seg["rigidity_error"], rel=1e-9)
+    assert seg["rigidity_error"] <= rep["rotation_only_rigid_error"] <= 1.25 * seg["rigidity_error"]
     if skin == "rigid":
-        # The same assignment and motions as rigid.npz: the error report.json states, to float32.
-        assert rep["error"] == pytest.approx(seg["rigidity_error"], rel=1e-3)
+        # The rotation-only rigid skin as fitted, to float32.
+        assert rep["error"] == pytest.approx(rep["rotation_only_rigid_error"], rel=1e-3)
     else:
         assert rep["error"] < 0.8 * seg["rigidity_error"] and rep["max_influences"] <= 4
     assert "error of the written animation" in stdout and f"{rep['joints']} joints" in stdout
@@ -184,7 +187,29 @@ def test_blender_plays_the_horse_as_the_report_says(shared_data, tmp_path, capsy
         err = aligned_error(played["rest"], played["frames"], X, vp >= 0)
         assert err == pytest.approx(rep["error"], rel=0.01), (glb.name, err, rep["error"])
         if rep["skin"] == "rigid":
-            assert err <= 1.02 * rigidity
+            assert err <= 1.25 * rigidity  # rotation-only joints (the free ones: rigidity)
         else:
-            assert err < 0.5 * rigidity
+            assert err < 0.75 * rigidity
+        check_bone_curves(played, read_glb(glb))
+        check_posable(read_glb(glb), min_pairs=4)
         assert validate(glb)["numErrors"] == 0
+
+
+def check_bone_curves(played, glb):
+    """In Blender every non-root pose bone's location curves are constant (or absent) while its
+    rotation curves carry the motion; the root's location moves."""
+    import re
+
+    root = glb.joint_names[int(np.flatnonzero(glb.parents < 0)[0])]
+    spans = {}
+    for path, span in zip(played["curve_paths"].tolist(), played["curve_spans"].tolist()):
+        m = re.fullmatch(r'pose\.bones\["(.+)"\]\.(location|rotation_quaternion)', path)
+        assert m, path
+        spans.setdefault(m.group(2), {}).setdefault(m.group(1), []).append(span)
+    size = float(np.abs(glb.positions).max())
+    for bone, s in spans.get("location", {}).items():
+        if bone != root:
+            assert max(s) < 1e-5 * size, (bone, s)
+    assert max(spans["location"][root]) > 1e-3 * size
+    turning = [b for b, s in spans["rotation_quaternion"].items() if b != root and max(s) > 1e-2]
+    assert len(turning) >= len(glb.joint_names) // 2, spans["rotation_quaternion"]

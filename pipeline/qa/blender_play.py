@@ -5,7 +5,8 @@ own importer by its suffix (.glb / .gltf, .fbx, .usd / .usda / .usdc, .abc) and 
 (the imported mesh's vertices), ``frames (T, n, 3)`` (the evaluated mesh in world coordinates at
 every frame of the action — for a glTF, of its animation ANIMATION, an index or a name, default
 the first — or of the scene's frame range for a point cache) and ``keyframes (c,)`` (keyframe
-points of every animation curve; empty for a point cache). The export
+points of every animation curve; empty for a point cache), ``curve_paths (c,)`` (their data paths,
+``pose.bones["NAME"].location``) and ``curve_spans (c,)`` (max - min of their key values). The export
 tests and ``scripts/bench_export`` run it in a separate process, so Blender's own start-up and
 any crash stay out of theirs; nothing in ``pipeline`` imports it.
 """
@@ -88,11 +89,15 @@ def main(path, out, fps, animation="0"):
     mesh = import_file(path)
     glb = path.lower().endswith((".glb", ".gltf")) and len(bpy.data.actions) > 0
     action = play_action(animation_name(path, animation)) if glb else next(iter(bpy.data.actions), None)
+    curves = list(fcurves(action)) if action is not None else []
+    keys = np.array([len(fc.keyframe_points) for fc in curves], dtype=np.int64)
+    paths = np.array([fc.data_path for fc in curves], dtype=str)
+    spans = np.array([np.ptp([kp.co[1] for kp in fc.keyframe_points]) if len(fc.keyframe_points) else 0.0
+                      for fc in curves], dtype=np.float64)
     if action is not None:
-        keys = np.array([len(fc.keyframe_points) for fc in fcurves(action)])
         first, last = (int(round(f)) for f in action.frame_range)
     else:
-        keys, first, last = np.zeros(0, dtype=np.int64), scene.frame_start, scene.frame_end
+        first, last = scene.frame_start, scene.frame_end
     n = len(mesh.data.vertices)
     rest = np.empty(n * 3)
     mesh.data.vertices.foreach_get("co", rest)
@@ -110,11 +115,13 @@ def main(path, out, fps, animation="0"):
         co = co.reshape(-1, 3) @ W[:3, :3].T + W[:3, 3]
         ev.to_mesh_clear()
         frames.append(co)
-    np.savez(out, rest=rest, frames=np.array(frames), keyframes=keys, first=first, last=last)
+    np.savez(out, rest=rest, frames=np.array(frames), keyframes=keys, first=first, last=last,
+             curve_paths=paths, curve_spans=spans)
 
 
 def blender_playback(path, fps: float, workdir, timeout: float = 600, animation: int | str = 0) -> dict:
-    """Play ``path`` in Blender in a child process; ``{"rest", "frames", "keyframes"}`` arrays.
+    """Play ``path`` in Blender in a child process; ``{"rest", "frames", "keyframes", "curve_paths",
+    "curve_spans"}`` arrays.
 
     ``animation``: the glTF animation (clip) to play, by index or name (default the first).
 
@@ -139,7 +146,7 @@ def blender_playback(path, fps: float, workdir, timeout: float = 600, animation:
         if proc.returncode != 0:
             raise RuntimeError(f"Blender could not play {path}: {proc.stderr.strip()[-2000:]}")
         with np.load(out) as d:
-            return {k: d[k] for k in ("rest", "frames", "keyframes")}
+            return {k: d[k] for k in ("rest", "frames", "keyframes", "curve_paths", "curve_spans")}
     finally:
         os.unlink(out)
 
