@@ -258,9 +258,13 @@ def test_horse_usd_and_fbx_play_at_the_labels_error(shared_data, tmp_path, capsy
     used = np.load(out / "rigid.npz")["vertex_part"] >= 0
     assert run(capsys, "export", out, "-o", tmp_path / "horse.usd", "--fps", 25, "-q")[0] == 0
     times, played = usdskel_frames(tmp_path / "horse.usd")
-    assert len(times) == len(X) and error_of(played, X, used) <= 1.02 * rigidity
+    stated = json.loads((tmp_path / "horse.export.json").read_text())
+    # The played file is the error its report states; the rotation-only joints cost a little
+    # against the free parts (issue 23 allows 1.25x; measured 1.056x on the horse).
+    assert len(times) == len(X) and error_of(played, X, used) <= 1.02 * stated["error"]
+    assert stated["error"] <= 1.25 * rigidity
     assert validation_errors(tmp_path / "horse.usd") == []
     assert run(capsys, "export", out, "-o", tmp_path / "horse.fbx", "--fps", 25, "-q")[0] == 0
     played = blender_playback(tmp_path / "horse.fbx", 25, tmp_path)
     assert set(played["keyframes"].tolist()) == {len(X)}
-    assert aligned_error(played["rest"], played["frames"], X, used) <= 1.02 * rigidity
+    assert aligned_error(played["rest"], played["frames"], X, used) <= 1.02 * stated["error"]

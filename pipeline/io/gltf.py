@@ -377,8 +377,6 @@ def read_glb(path, animation: int | str = 0) -> GlbAnimation:
         inverse_bind = _accessor(doc, binary, skin["inverseBindMatrices"]).reshape(K, 4, 4).transpose(0, 2, 1)
         anim = doc["animations"][which]
         times = None
-        rot = np.repeat(rest_rot[:, None], 1, axis=1)
-        tr = np.repeat(rest_tr[:, None], 1, axis=1)
         interp = set()
         keyed = {}
         for chn in anim["channels"]:
