@@ -47,6 +47,28 @@ def face_normals(V, F) -> tuple[np.ndarray, np.ndarray]:
     return n / np.maximum(double_area, np.finfo(np.float64).tiny)[:, None], 0.5 * double_area
 
 
+
+def vertex_normals(V, F) -> np.ndarray:
+    """Unit area-weighted vertex normals.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+
+    Returns
+    -------
+    (n, 3) float64
+        The normalised sum of the area vectors of every face around a vertex; ``+z`` for a vertex
+        in no face (or only in degenerate ones), so every row is a unit vector (glTF and USD ask it).
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    N = face_area_vectors(V, F)
+    out = np.stack([np.bincount(F.ravel(), np.repeat(N[:, c], 3), minlength=len(V)) for c in range(3)], axis=1)
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.where(length > 0, out / np.where(length > 0, length, 1.0), [0.0, 0.0, 1.0])
+
 def face_max(pairs, values, n_faces: int) -> np.ndarray:
     """``(n_faces,)``: the largest of ``values (E,)`` over each face's dual edges ``pairs (E, 2)``, 0 for none.
 

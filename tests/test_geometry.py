@@ -121,3 +121,16 @@ def test_membership_fits_equal_weighted_kabsch_on_each_part(shared):
         Rk, tk = weighted_kabsch(X[0, m], X[:, m], w[part == k])
         np.testing.assert_allclose(R[k], Rk, rtol=0, atol=1e-10)
         np.testing.assert_allclose(t[k], tk, rtol=0, atol=1e-10)
+
+
+def test_vertex_normals_of_a_regular_tetrahedron_point_away_from_its_centre_and_follow_a_rotation():
+    from nearrigid.geometry import vertex_normals
+
+    V = np.array([[1.0, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1], [5, 5, 5]])  # the last in no face
+    F = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]])
+    N = vertex_normals(V, F)
+    np.testing.assert_allclose(N[:4], V[:4] / np.sqrt(3.0), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(N[4], [0.0, 0.0, 1.0], rtol=0, atol=0)
+    c, s = np.cos(0.7), np.sin(0.7)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    np.testing.assert_allclose(vertex_normals(V @ R.T * 3.0, F)[:4], N[:4] @ R.T, rtol=0, atol=1e-12)

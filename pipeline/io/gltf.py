@@ -122,22 +122,6 @@ def _num(v):
     return int(v) if np.issubdtype(type(v), np.integer) else float(v)
 
 
-def vertex_normals(V, F) -> np.ndarray:
-    """``(n, 3)`` unit area-weighted vertex normals of ``V (n, 3)``, ``F (m, 3)``; a vertex in no
-    face (or only in degenerate ones) gets +Z, so every normal is a unit vector (glTF asks it)."""
-    V = np.asarray(V, dtype=np.float64)
-    F = np.asarray(F, dtype=np.int64)
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # twice the area times the normal
-    N = np.zeros_like(V)
-    for c in range(3):
-        np.add.at(N, F[:, c], fn)
-    length = np.linalg.norm(N, axis=1)
-    ok = length > 0
-    N[ok] /= length[ok, None]
-    N[~ok] = (0.0, 0.0, 1.0)
-    return N
-
-
 def _skin_attributes(rig, n: int):
     """``JOINTS_0`` / ``WEIGHTS_0``: four slots, unused ones joint 0, float32 rows summing to 1."""
     J4 = np.zeros((n, 4), dtype=np.int64)
@@ -156,6 +140,8 @@ def _mesh(pk: _Packer, rest, faces, rig) -> dict:
     """The mesh's one primitive: positions, normals, colours (when the rig has them), skin."""
     n, K = len(rest), rig.n_joints
     J4, W4 = _skin_attributes(rig, n)
+    from nearrigid.geometry import vertex_normals
+
     normals = rig.normals if rig.normals is not None else vertex_normals(rest, faces)
     attrs = {"POSITION": pk.add(rest.astype(np.float32), "VEC3", _FLOAT, _ARRAY_BUFFER, bounds=True),
              "NORMAL": pk.add(np.asarray(normals, dtype=np.float64), "VEC3", _FLOAT, _ARRAY_BUFFER)}

@@ -62,15 +62,6 @@ def joint_paths(names, parents) -> list:
     return paths
 
 
-def vertex_normals(V, F) -> np.ndarray:
-    """``(n, 3)`` unit area-weighted vertex normals (``+z`` where a vertex has no area)."""
-    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
-    N = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    out = np.stack([np.bincount(F.ravel(), np.repeat(N[:, c], 3), minlength=len(V)) for c in range(3)], axis=1)
-    length = np.linalg.norm(out, axis=1, keepdims=True)
-    return np.where(length > 0, out / np.where(length > 0, length, 1), [0.0, 0.0, 1.0])
-
-
 def _mat(M):
     """Our column-vector ``(..., 4, 4)`` matrices as USD's row-vector ``Matrix4dArray``."""
     from pxr import Vt
@@ -101,13 +92,16 @@ def _mesh(stage, path, rest, faces, labels, J, W, skel_path):
     """The bound mesh: points, normals, part primvar and subsets, skin primvars."""
     from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
 
+    from nearrigid.geometry import vertex_normals
+
     mesh = UsdGeom.Mesh.Define(stage, path)
     mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(rest, dtype=np.float32)))
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, dtype=np.int32)))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(faces.ravel(), dtype=np.int32)))
     mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)  # counter-clockwise, as ours
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-    mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(vertex_normals(rest, faces).astype(np.float32)))
+    normals = rig.normals if rig.normals is not None else vertex_normals(rest, faces)
+    mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(normals, dtype=np.float32)))
     mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
     lo, hi = rest.min(axis=0), rest.max(axis=0)
     mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([lo, hi]).astype(np.float32)))
