@@ -88,8 +88,8 @@ def _animation(stage, path, tokens, rotations, translations, start: int = 0):
     return anim
 
 
-def _mesh(stage, path, rest, faces, labels, J, W, skel_path):
-    """The bound mesh: points, normals, part primvar and subsets, skin primvars."""
+def _mesh(stage, path, rest, faces, labels, J, W, skel_path, normals=None):
+    """The bound mesh: points, normals (``None``: from the faces), part primvar and subsets, skin primvars."""
     from pxr import Gf, Sdf, UsdGeom, UsdSkel, Vt
 
     from nearrigid.geometry import vertex_normals
@@ -100,7 +100,7 @@ def _mesh(stage, path, rest, faces, labels, J, W, skel_path):
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(faces.ravel(), dtype=np.int32)))
     mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)  # counter-clockwise, as ours
     mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-    normals = rig.normals if rig.normals is not None else vertex_normals(rest, faces)
+    normals = vertex_normals(rest, faces) if normals is None else normals
     mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(normals, dtype=np.float32)))
     mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
     lo, hi = rest.min(axis=0), rest.max(axis=0)
@@ -162,7 +162,7 @@ def usd_rig_stage(stage, rest, faces, labels, rig, fps: float, meters_per_unit: 
     anim = _animation(stage, "/Rig/Skeleton/Animation", tokens, rot, tra)
     UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
     J, W = _skin(rig, order)
-    _mesh(stage, "/Rig/Mesh", rest, faces, labels, J, W, skel.GetPath())
+    _mesh(stage, "/Rig/Mesh", rest, faces, labels, J, W, skel.GetPath(), normals=rig.normals)
     clips = rig.all_clips()
     if len(clips) > 1:
         for c in clips:
