@@ -290,3 +290,26 @@ def test_a_point_cache_with_its_mesh_is_one_clip(quadruped, folders, tmp_path, c
                                                                      ("run", 10 - SPLIT, [str(pc2), str(mesh)])]
     assert run(capsys, "export", out, "-o", tmp_path / "again.glb", "-q")[0] == 0
     assert [len(read_glb(tmp_path / "again.glb", animation=i).times) for i in (0, 1)] == [SPLIT, 10 - SPLIT]
+
+
+def test_a_several_clip_result_exports_to_usd_per_clip_and_is_refused_for_fbx(npz_clips, tmp_path, capsys):
+    """USD carries one SkelAnimation per clip and the report an error per clip; FBX (one take here)
+    refuses a several-clip result in one line naming the file, and writes nothing."""
+    base, _, _ = npz_clips
+    code, _, err = run(capsys, "export", base / "two", "-o", tmp_path / "two.usda", "-q")
+    assert code == 0, err
+    rep = json.loads((tmp_path / "two.export.json").read_text())
+    assert rep["format"] == "usd" and [c["name"] for c in rep["clips"]] == ["walk", "run"]
+    assert [c["frames"] for c in rep["clips"]] == [SPLIT, 10 - SPLIT]
+    assert all(c["error"] <= 2 * rep["error"] + 1e-9 for c in rep["clips"])
+    from pxr import Usd
+
+    stage = Usd.Stage.Open(str(tmp_path / "two.usda"))
+    animations = [str(p.GetPath()) for p in stage.Traverse() if p.GetTypeName() == "SkelAnimation"]
+    assert animations == ["/Rig/Skeleton/Animation", "/Rig/Clips/walk", "/Rig/Clips/run"]
+    assert stage.GetPrimAtPath("/Rig/Clips/run").GetAttribute("rotations").GetNumTimeSamples() == 10 - SPLIT
+    code, _, err = run(capsys, "export", base / "two", "-o", tmp_path / "two.fbx", "-q")
+    assert code == 2
+    assert one_error_line(err) == (f"nearrigid: error: {tmp_path / 'two.fbx'}: FBX carries one clip here and this "
+                                   f"result has 2; export .glb or .usd (one animation per clip)")
+    assert not (tmp_path / "two.fbx").exists() and not list(tmp_path.glob("two.fbx*"))
