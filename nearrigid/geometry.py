@@ -11,6 +11,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .rotations import closest_rotation
+from .validate import InputError
 
 #: Values per block of frames in the membership fits (8 bytes each): bounds the centred copy of the frames.
 _FIT_BLOCK_VALUES = 8_000_000
@@ -75,6 +76,9 @@ def face_max(pairs, values, n_faces: int) -> np.ndarray:
     E.g. the paper's Fig. 2a heat map, every face's largest ``D_ij`` to a neighbour.
     """
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape != (len(pairs),):
+        raise InputError(f"values: expected shape ({len(pairs)},), got {values.shape}")
     out = np.zeros(n_faces)
     np.maximum.at(out, pairs[:, 0], values)
     np.maximum.at(out, pairs[:, 1], values)

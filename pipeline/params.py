@@ -126,12 +126,12 @@ def _is_finite(v, lo: float) -> bool:
     return isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and np.isfinite(v) and v >= lo
 
 
-def refine_keywords(rp: RefineParams, *, part_cost: bool = False, **changes) -> dict:
+def refine_keywords(rp: RefineParams, **changes) -> dict:
     """The refinement parameters as the keyword of ``nearrigid.refine`` / ``nearrigid.split_merge``.
 
     The one place the pipeline hands them over: every call of the refinement takes
     ``**refine_keywords(params.refinement, ...)``, i.e. ``refine_params=``. ``changes`` replace
-    fields (the band's ``max_iterations``). ``part_cost`` is kept for the callers' spelling: the
-    part cost travels in the record either way (only ``split_merge`` reads it).
+    fields (the band's ``max_iterations``). The part cost travels in the record (only
+    ``split_merge`` reads it).
     """
     return {"refine_params": dataclasses.replace(rp, **changes) if changes else rp}

@@ -17,6 +17,7 @@ import numpy as np
 import nearrigid
 from nearrigid.paper.clustering import merge_small_parts
 from nearrigid.constants import SMALL_PART_FRACTION
+from nearrigid.geometry import face_max
 from nearrigid.refinement.params import RefineParams
 
 from .animation import Animation
@@ -130,13 +131,6 @@ class PipelineResult:
         return int(self.labels.max()) + 1
 
 
-def _face_max(pairs, D, m):
-    out = np.zeros(m)
-    np.maximum.at(out, pairs[:, 0], D)
-    np.maximum.at(out, pairs[:, 1], D)
-    return out
-
-
 def segment_animation(anim: Animation, params: PipelineParams | None = None, progress=None) -> PipelineResult:
     """Segment an animation coarse-to-fine.
 
@@ -192,7 +186,7 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
     log.info("%s: %d parts, rigidity error %.3f", anim.source or "animation", K, rigidity.overall)
     return PipelineResult(
         labels=labels, feature_faces=feature_faces, pairs=fine.pairs, D=fine.D,
-        face_deformation=_face_max(fine.pairs, fine.D, len(F)), coarse=ctx.coarse,
+        face_deformation=face_max(fine.pairs, fine.D, len(F)), coarse=ctx.coarse,
         coarse_labels=parts.labels if ctx.coarse is not None else None, coarse_of_face=ctx.coarse_of_face,
         segmentation=seg, rigidity=rigidity, R=R, t=trans, timings=timings, part_history=parts.history,
         max_error_check=check,
@@ -371,5 +365,5 @@ def _refine_parts(ctx: CoarseToFine, seg, params: PipelineParams) -> CoarseParts
         weight = score.face_weight
     result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D,
                                    graph=ctx.graph, error_scale=scale, max_parts=cap, score=score, swap_weight=weight,
-                                   **refine_keywords(params.refinement, part_cost=True))
+                                   **refine_keywords(params.refinement))
     return CoarseParts(labels=result.labels, D=seg.D, history=list(result.history), scale=scale)

@@ -327,7 +327,7 @@ def _write_result(final, outdir, inputs, force, frames, names, Vt, Vtu, Ft, labe
     A failure or a rerun never leaves a mix of old and new frames. ``cache``: ``(path, fps)`` of
     a point cache also written (``--cache``).
     """
-    from .qa.palette import part_colors
+    from .colors import part_colors
     from .io.writers import write_animation, write_json, write_labels_txt, write_npy, write_ply
 
     t0 = time.perf_counter()

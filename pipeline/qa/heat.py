@@ -4,35 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from nearrigid.validate import InputError, as_faces, as_frames
+from nearrigid.validate import as_faces, as_frames
 from nearrigid.paper.dual_graph import DualGraph, deformation_distance, dual_graph
+from nearrigid.geometry import face_max  # noqa: F401  (re-exported: the heat map's per-face maximum)
 from nearrigid.unit_frame import unit_frame
-
-
-def face_max(pairs, values, n_faces: int) -> np.ndarray:
-    """Largest value over each face's dual edges.
-
-    Parameters
-    ----------
-    pairs : (E, 2) int64
-        Adjacent faces.
-    values : (E,) float64
-        One value per pair, e.g. ``D_ij``.
-    n_faces : int
-
-    Returns
-    -------
-    (n_faces,) float64
-        0 for faces with no neighbour.
-    """
-    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    values = np.asarray(values, dtype=np.float64)
-    if values.shape != (len(pairs),):
-        raise InputError(f"values: expected shape ({len(pairs)},), got {values.shape}")
-    out = np.zeros(n_faces)
-    np.maximum.at(out, pairs[:, 0], values)
-    np.maximum.at(out, pairs[:, 1], values)
-    return out
 
 
 def face_heat(frames, faces, graph: DualGraph | None = None) -> np.ndarray:
