@@ -5,9 +5,9 @@ Commands live in :data:`COMMANDS` (name -> :class:`Command`); adding one means w
 Heavy modules (numpy, nearrigid, Open3D) are imported inside ``run`` so ``--help`` stays instant.
 
 ``segment`` lives in :mod:`pipeline.segment_command`. Errors are classified once
-(:func:`pipeline.segment_job.classify_error`): bad input and a failing environment (a full disk,
-no permission: naming the path) print one line ``nearrigid: error: <file>: <problem>`` on stderr
-and exit 2; anything else is an internal error: one line, exit 1. With ``--debug`` the exception
+(:func:`pipeline.segment_job.classify_error`): bad input (exit 2) and a failing environment (a
+full disk, no permission: naming the path; exit 3) print one line ``nearrigid: error: <file>:
+<problem>`` on stderr; anything else is an internal error: one line, exit 1. With ``--debug`` the exception
 propagates with its traceback. Ctrl-C exits 130.
 """
 
@@ -413,12 +413,12 @@ def _main(argv: list) -> int:
     except Exception as exc:
         if debug:
             raise
-        from .segment_job import classify_error
+        from .segment_job import EXIT_CODES, classify_error
 
         kind, message = classify_error(exc)
         if kind != "internal":
             print(f"{PROG}: error: {message}", file=sys.stderr)
-            return 2
+            return EXIT_CODES[kind]
         print(f"{PROG}: internal error: {message} (run with --debug for the traceback)", file=sys.stderr)
         return 1
     finally:

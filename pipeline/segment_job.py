@@ -19,8 +19,11 @@ log = logging.getLogger(__name__)
 #: ``OSError`` numbers that mean the input is not there or not a file: bad input, not environment.
 INPUT_ERRNOS = frozenset({errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG, errno.ELOOP})
 
-#: The three kinds :func:`classify_error` returns; the CLI exits 2 on the first two, 1 on the last.
+#: The three kinds :func:`classify_error` returns.
 ERROR_KINDS = ("input", "environment", "internal")
+#: The exit status of each kind (every command, and ``batch`` by its worst item: internal, then
+#: environment, then input). 0 is success, 130 Ctrl-C.
+EXIT_CODES = {"input": 2, "environment": 3, "internal": 1}
 
 
 def _one_line(text) -> str:
@@ -40,11 +43,17 @@ def _os_error(exc: OSError) -> tuple[str, str]:
 def classify_error(exc: BaseException, source: str = "") -> tuple[str, str]:
     """``(kind, message)`` of an exception: ``kind`` one of :data:`ERROR_KINDS`, ``message`` one line.
 
-    ``"input"``: bad files, arrays or parameters (:class:`nearrigid.InputError`, which
-    :class:`pipeline.errors.InputError` subclasses), a failed simplification, a missing path;
-    array-level messages are prefixed with ``source`` (the animation) when they do not name it.
-    ``"environment"``: any other ``OSError`` (a full disk, no permission), naming the path.
-    ``"internal"``: everything else, ``MemoryError`` as "out of memory".
+    The one convention of every command (exit status :data:`EXIT_CODES`):
+
+    ``"input"`` (exit 2): what the user gave is wrong: bad files, arrays or parameters
+    (:class:`nearrigid.InputError`, which :class:`pipeline.errors.InputError` subclasses), a
+    failed simplification, a missing input path, an ``OUTDIR`` that cannot take results
+    (:class:`pipeline.io.outdir.OutputDirError`); array-level messages are prefixed with
+    ``source`` (the animation) when they do not name it.
+    ``"environment"`` (exit 3): the machine failed a correct request: any other ``OSError`` (a
+    full disk, no permission, a read-only file system, an I/O error, an ``OUTROOT`` locked by
+    another batch), naming the path.
+    ``"internal"`` (exit 1): everything else (our bug), ``MemoryError`` as "out of memory".
     """
     if isinstance(exc, OSError):
         return _os_error(exc)

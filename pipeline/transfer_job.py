@@ -36,8 +36,8 @@ from nearrigid.transfer import transfer as tr
 from nearrigid.unit_frame import unit_frame
 
 from .errors import InputError
-from .io.atomic import replace_dir, staging_dir
-from .io.outputs import check_outdir
+from .io.atomic import staging_dir
+from .io.outputs import check_outdir, replace_into, seal
 from .io.readers import read_animation, read_mesh
 from .units import to_unit
 
@@ -351,10 +351,8 @@ def _write_result(final, outdir, inputs, force, frames, names, Vt, Vtu, Ft, labe
             files.update(labels="labels.npy", labels_txt="labels.txt", source_labels="source_labels.npy", parts="parts.ply")
         timings["write"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
-        report = make_report(files)
-        write_json(tmp / "report.json", report)
-        check_outdir(outdir, inputs, force)  # again: the run may have taken minutes
-        replace_dir(tmp, final)
+        report = seal(tmp, {**make_report(files), "outputs": {"dir": str(final)}}, write_json)
+        replace_into(tmp, final, outdir, inputs, force)  # checks OUTDIR again: the run may have taken minutes
     return report
 
 

@@ -220,6 +220,16 @@ def test_rerun_skips_done_items_and_a_changed_input_recomputes_only_it(first_run
 
     s = articulated_animation("chain", n_frames=6, target_faces=1000, seed=11)
     write_animation(work / "chain.npz", s.frames, s.faces, fmt="npz")
+    # The copied results were computed from data/chain.npz, which is still there and not this
+    # input: another input of the same name, whose results are not replaced.
+    code, stdout, stderr = run(capsys, "batch", *inputs, "--manifest", man, "-o", out, "--jobs", "0")
+    assert code == 2 and statuses(out)["chain"] == "failed"
+    assert f"holds the results of {os.path.realpath(data / 'chain.npz')}, not of {work / 'chain.npz'}" in stderr
+    assert fingerprint(out, GOOD) == before
+    # Once removed, the folder is this input's; new bytes of it then recompute it.
+    shutil.rmtree(out / "chain")
+    assert run(capsys, "batch", work / "chain.npz", "-o", out, "--jobs", "0", "-q")[0] == 0
+    write_animation(work / "chain.npz", s.frames[:5], s.faces, fmt="npz")
     code, stdout, stderr = run(capsys, "batch", *inputs, "--manifest", man, "-o", out, "--jobs", "0")
     assert code == 0, stderr
     assert statuses(out) == {**{g: "skipped" for g in GOOD}, "chain": "done"}
@@ -271,13 +281,13 @@ def test_failed_write_leaves_no_half_item_and_keeps_old_results(data, tmp_path, 
 
     monkeypatch.setattr(pipeline.io.outputs, "write_npz", fail_second)
     code, _, err = run(capsys, "batch", data / "two_bone.npz", "-o", out, "-j", "0", "--force", "--gamma", "0.3")
-    assert code == 2 and "No space left on device" in err and calls == ["rigid.npz", "deformation.npz"]
+    assert code == 3 and "No space left on device" in err and calls == ["rigid.npz", "deformation.npz"]
     assert (out / "two_bone" / "report.json").read_bytes() == old  # the earlier results, complete
     assert load_results(out / "two_bone").n_parts >= 1 and leftovers(out) == []
     # Never-computed item: a failure while writing leaves no folder at all.
     calls.clear()
     code, _, _ = run(capsys, "batch", data / "chain.npz", "-o", out, "-j", "0", "-q")
-    assert code == 2 and not (out / "chain").exists() and leftovers(out) == []
+    assert code == 3 and not (out / "chain").exists() and leftovers(out) == []
 
 
 def test_stale_temporary_folders_of_dead_runs_are_removed(data, tmp_path, capsys):
@@ -520,11 +530,11 @@ def test_names_are_safe_unique_and_deterministic(tmp_path):
     (tmp_path / "c" / "run_1.npz").write_bytes(b"x")
     paths = [tmp_path / "b" / "run 1.npz", tmp_path / "c" / "run_1.npz", tmp_path / "a" / "run 1.npz"]
     names = {str(it.inputs[0]): it.name for it in batch.collect_items(paths)}
-    assert sorted(names.values()) == ["run_1", "run_1-2", "run_1-3"]
-    # The smallest path keeps the plain name whatever the order on the command line.
-    assert names[str(tmp_path / "a" / "run 1.npz")] == "run_1"
+    # Colliding names are the paths below the inputs' common folder, whatever the order.
+    assert names == {str(paths[0]): "b__run_1", str(paths[1]): "c__run_1", str(paths[2]): "a__run_1"}
     again = {str(it.inputs[0]): it.name for it in batch.collect_items(paths[::-1])}
     assert again == names
+    assert {it.name for it in batch.collect_items(paths[:1])} == {"run_1"}  # alone: its own name
     assert batch_items._safe_name("../we!rd name") == "we_rd_name" and batch_items._safe_name("...") == "item"
     long = batch_items._safe_name("x" * 300)
     assert len(long) <= 96 and long != batch_items._safe_name("x" * 301)

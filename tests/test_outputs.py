@@ -13,6 +13,7 @@ import pytest
 import nearrigid
 from pipeline.animation import Animation
 from pipeline.errors import InputError
+from pipeline.io.outdir import MARKER
 from pipeline.io.outputs import REQUIRED_FILES, OutputDirError, check_outdir, load_results, write_results
 from pipeline.colors import part_colors
 from pipeline.progress import stage_progress
@@ -71,7 +72,7 @@ def read_ply_colors(path: Path):
 def test_all_files_and_round_trip(segmented, written):
     anim, result, params = segmented
     names = {p.name for p in written.iterdir()}
-    assert set(REQUIRED_FILES) | {"coarse.npz", "parts"} == names
+    assert set(REQUIRED_FILES) | {"coarse.npz", "parts", MARKER} == names
     assert leftovers(written.parent) == []
 
     r = load_results(written)
@@ -178,7 +179,10 @@ def test_report_fields(segmented, written):
     assert rep["outputs"]["dir"] == str(written.resolve())
     listed = set(rep["outputs"]["files"])
     on_disk = {str(p.relative_to(written)) for p in written.rglob("*") if p.is_file()}
-    assert listed == on_disk
+    assert listed | {MARKER} == on_disk  # the marker, written last, vouches for the report
+    assert rep["outputs"]["sizes"] == {f: (written / f).stat().st_size for f in listed - {"report.json"}}
+    marker = json.loads((written / MARKER).read_text())
+    assert marker["run_id"] == rep["outputs"]["run_id"] and len(marker["run_id"]) == 16
 
 
 def test_part_meshes_map_back_to_the_input(segmented, written):
@@ -239,10 +243,13 @@ def test_force_replaces_and_leaves_nothing_behind(segmented, tmp_path):
     anim, result, params = segmented
     out = tmp_path / "out"
     write_results(out, anim, result, params, part_meshes=True)
-    (out / "stale.txt").write_text("from before")
     write_results(out, anim, result, params, force=True)
-    assert not (out / "stale.txt").exists() and not (out / "parts").exists()
+    assert not (out / "parts").exists()
     assert (out / "report.json").is_file() and leftovers(tmp_path) == []
+    (out / "stale.txt").write_text("mine")  # a file nearrigid did not write: refused, kept
+    with pytest.raises(OutputDirError, match=r"holds files nearrigid did not write \(stale.txt\)"):
+        write_results(out, anim, result, params, force=True)
+    assert (out / "stale.txt").read_text() == "mine"
 
 
 def test_empty_existing_outdir_is_used(segmented, tmp_path):

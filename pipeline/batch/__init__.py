@@ -58,15 +58,17 @@ from typing import Callable, Sequence
 from .executors import _cpus, _run_dask, _run_here, _run_local, worker_threads
 from .find import MESH_EXTENSIONS, find_animations
 from .items import MANIFEST_EXAMPLE, BatchItem, collect_items, make_params, read_manifest
-from .resume import HASH_VERSION, code_fingerprint, item_files, item_hash, nearrigid_version, params_json, plan
-from .summary import SUMMARY_NAME, SUMMARY_VERSION, BatchSummary, _Tracker, describe, summary_table
+from .lock import LOCK_NAME, outroot_lock
+from .resume import (HASH_VERSION, code_fingerprint, item_files, item_hash, item_sources, nearrigid_version, params_json,
+                     plan)
+from .summary import SUMMARY_NAME, SUMMARY_VERSION, BatchSummary, _Tracker, describe, exit_code_of, summary_table
 from .task import THREAD_VARIABLES, ItemTask, _failed, classify_error, run_item
 
 __all__ = ["HASH_VERSION", "MANIFEST_EXAMPLE", "MESH_EXTENSIONS", "SUMMARY_NAME", "SUMMARY_VERSION",
            "THREAD_VARIABLES", "BatchItem", "BatchSummary", "ItemTask", "classify_error", "collect_items",
            "code_fingerprint", "describe", "find_animations", "item_files", "item_hash", "make_params", "nearrigid_version",
            "params_json", "plan", "read_manifest", "run_batch", "run_item", "summary_table", "worker_threads",
-           "EPILOG", "setup", "run"]
+           "EPILOG", "LOCK_NAME", "exit_code_of", "outroot_lock", "setup", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +93,8 @@ def _planned_tasks(items: list, outroot: Path, force: bool, tracker, command) ->
         else:
             tracker.outcomes[it.name] = {**base, "status": "pending", "reason": entry["reason"]}
             batch = {"name": it.name, **entry["hashes"], "inputs": list(it.inputs), "reference": it.reference,
-                     "part_meshes": it.part_meshes, "nearrigid": nearrigid_version()}
+                     "sources": item_sources(it), "run_id": tracker.meta["run_id"], "part_meshes": it.part_meshes,
+                     "nearrigid": nearrigid_version()}
             if it.export:
                 batch["export"] = list(it.export)
             tasks.append(ItemTask(name=it.name, inputs=it.inputs, reference=it.reference, params=it.params,
@@ -102,7 +105,7 @@ def _planned_tasks(items: list, outroot: Path, force: bool, tracker, command) ->
 
 def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, scheduler: str | None = None,
               force: bool = False, quiet: bool = False, stream=None, command: Sequence[str] = (),
-              _task: Callable | None = None) -> BatchSummary:
+              _task: Callable | None = None, wait: bool = False) -> BatchSummary:
     """Compute every item that is not already done; write ``OUTROOT/batch-summary.json``.
 
     Parameters
@@ -125,39 +128,54 @@ def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, sche
         Where progress goes (default ``sys.stderr``).
     command : sequence of str
         The command line, recorded in every report and the summary.
+    wait : bool
+        Wait for another batch writing ``outroot`` instead of refusing (:mod:`pipeline.batch.lock`).
 
     Returns
     -------
     BatchSummary
-        ``exit_code`` 0 when every item is done or skipped, 2 when items failed on bad input,
-        1 when one failed with an internal error (an exception in the algorithm, a dead worker).
+        ``exit_code`` 0 when every item is done or skipped, else the worst failure's
+        (:data:`pipeline.segment_job.EXIT_CODES`: internal 1, environment 3, input 2).
 
     Raises
     ------
     pipeline.errors.InputError
         ``outroot`` is not a folder; the scheduler cannot be reached.
+    OSError
+        Another batch holds ``outroot`` (``BlockingIOError``); ``batch-summary.json`` could not
+        be written (a full disk: no summary of an earlier run is left to be mistaken for this one's).
     KeyboardInterrupt
         After stopping the workers (their items' temporary folders removed) and writing the
         summary with ``interrupted`` and ``pending`` items; a rerun redoes exactly those.
     """
     from ..errors import InputError
-    from ..report import machine_info, package_versions
 
     outroot = Path(outroot)
     if outroot.exists() and not outroot.is_dir():
         raise InputError(outroot, "exists and is not a folder")
     try:
         outroot.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(outroot, f"cannot create the output folder ({exc.strerror or exc})") from None
+    except OSError as exc:  # no permission, a read-only or full disk: the environment's, naming the folder
+        raise OSError(exc.errno, f"cannot create the output folder ({exc.strerror or exc})", str(outroot)) from None
     items = list(items)
     jobs = _cpus() if jobs is None else int(jobs)
     if jobs < 0:
         raise InputError("--jobs", f"expected 0 or more workers, got {jobs}")
+    with outroot_lock(outroot, wait=wait):
+        return _run_locked(items, outroot, jobs, scheduler, force, quiet, stream, command, _task)
+
+
+def _run_locked(items, outroot, jobs, scheduler, force, quiet, stream, command, _task) -> BatchSummary:
+    """:func:`run_batch` once ``outroot``'s lock is held."""
+    import secrets
+
+    from ..report import machine_info, package_versions
+
     backend = ({"kind": "dask", "scheduler": scheduler} if scheduler else
                {"kind": "in-process"} if jobs == 0 else
                {"kind": "local", "jobs": jobs, "threads_per_worker": worker_threads(jobs)})
-    meta = {"created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "outroot": str(outroot),
+    meta = {"run_id": secrets.token_hex(8),
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"), "outroot": str(outroot),
             "command": list(command), "backend": backend, "nearrigid": nearrigid_version(),
             "versions": package_versions(), "machine": machine_info()}
     tracker = _Tracker(items, outroot, meta, quiet, stream)
@@ -166,6 +184,7 @@ def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, sche
     skipped = tracker.counts()["skipped"]
     if skipped:
         tracker.line(f"{skipped} of {len(items)} items unchanged since their last run: skipped")
+    tracker.save(strict=True)  # this run's summary from the start, or an environment error before computing
     tracker.start_computing(len(tasks))
     tracker.tick(force=True)
     try:
@@ -186,7 +205,7 @@ def run_batch(items: Sequence[BatchItem], outroot, jobs: int | None = None, sche
             print(f"nearrigid: batch interrupted: {c['done']} done, {c['interrupted']} interrupted, {c['pending']} "
                   f"not started; run the same command again to resume", file=tracker.stream)
         raise
-    tracker.close()
+    tracker.close(strict=True)
     return BatchSummary(outroot / SUMMARY_NAME, tracker.summary())
 
 
@@ -220,8 +239,14 @@ outputs: OUTROOT/<name>/ exactly as `nearrigid segment` writes it (report.json g
 entry), and OUTROOT/{SUMMARY_NAME} listing every item's status, error and timing (with the
 traceback of an internal error).
 
-exit status: 0 every item done or unchanged, 2 an item failed on bad input (or bad arguments),
-1 an item failed with an internal error; 130 interrupted.
+exit status: 0 every item done or unchanged; else the worst failure's: 1 an internal error, 3 the
+environment (a full disk, no permission, OUTROOT locked by another batch: naming the path), 2 bad
+input or arguments; 130 interrupted. --dry-run exits the same way for the items that would fail.
+
+one batch at a time per OUTROOT (a lock file, OUTROOT/{LOCK_NAME}): a second one refuses in one
+line, or waits with --wait. An item folder is replaced only if nearrigid wrote it for the same
+input (its .nearrigid-result marker, every file listed in report.json); a folder holding other
+files, or another input's results of the same name, fails the item and is left untouched.
 """
 
 
@@ -239,7 +264,10 @@ def setup(p: argparse.ArgumentParser) -> None:
                         f"(debugging)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster, e.g. tcp://host:8786")
     p.add_argument("--force", action="store_true", help="recompute every item, even those that are up to date")
-    p.add_argument("--dry-run", action="store_true", help="list the items and what would be done, compute nothing")
+    p.add_argument("--dry-run", action="store_true", help="list the items and what would be done, compute nothing "
+                                                          "(exit status: as the run would end for items that would fail)")
+    p.add_argument("--wait", action="store_true", help="wait for another batch writing into OUTROOT instead of "
+                                                       "refusing")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply for every item")
     add_export_options(p, "also write OUTROOT/<name>/animation.glb|.usd|.fbx and animation.export.json for every item (as segment --export)")
     g = p.add_argument_group("parameters for every item (as in `nearrigid segment`)")
@@ -295,9 +323,12 @@ def run(args: argparse.Namespace) -> int:
             what = {"skip": "skip (unchanged)", "run": f"run ({e.get('reason')})",
                     "fail": f"fail: {e.get('error')}"}[e["action"]]
             print(f"{it.name:<{w}}  {what:<28} {' '.join(it.inputs)}")
-        return 0
+        failing = [e for e in entries if e["action"] == "fail"]
+        for e in failing:
+            print(f"nearrigid: error: {e['name']}: {e.get('error')}", file=sys.stderr)
+        return exit_code_of(e.get("error_kind") for e in failing)
     summary = run_batch(items, args.output, jobs=args.jobs, scheduler=args.scheduler, force=args.force,
-                        quiet=args.quiet, command=command)
+                        quiet=args.quiet, command=command, wait=args.wait)
     if args.quiet:
         for o in summary.items:
             if o["status"] == "failed":

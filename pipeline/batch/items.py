@@ -164,34 +164,51 @@ def _safe_name(text: str) -> str:
     return name
 
 
-def _assign_names(wanted: list[tuple[str, bool, str]]) -> list[str]:
-    """Unique names from ``(name, explicit, key)``; auto names colliding get ``-2``, ``-3`` ...
+_KNOWN_SUFFIXES = (".npz", ".pc2", ".obj", ".ply", ".off", ".stl", ".abc", ".usd", ".usda", ".usdc")
 
-    Within a group of colliding automatic names the one with the smallest ``key`` (the resolved
-    input) keeps the plain name, so the result depends only on the set of inputs.
+
+def _path_names(paths: list[str]) -> list[str]:
+    """Names of ``paths`` from their path below their common folder (``a/x.npz``, ``b/x.npz`` -> ``a__x``, ``b__x``)."""
+    parts = []
+    for p in paths:
+        q = Path(p)
+        if any(c in q.name for c in "*?["):  # a pattern of frames: its folder is the animation
+            q = q.parent
+        parts.append(q.with_suffix("") if q.suffix.lower() in _KNOWN_SUFFIXES else q)
+    root = Path(os.path.commonpath([str(q.parent) for q in parts]))
+    return [_safe_name("__".join(q.relative_to(root).parts)) for q in parts]
+
+
+def _assign_names(wanted: list[tuple[str, bool, str]]) -> list[str]:
+    """Unique names from ``(name, explicit, key)``: ``key`` the resolved inputs, joined by NUL.
+
+    Automatic names that collide (case-insensitively) are all replaced by their input's path below
+    the colliding inputs' common folder (:func:`_path_names`), so an item's name depends on the
+    inputs it shares a name with, never on the order; names that still collide, or an automatic
+    name taken by a manifest ``name``, are refused naming both inputs.
     """
     from ..errors import InputError
 
-    taken = {SUMMARY_NAME.lower()}
+    taken = {SUMMARY_NAME.lower(): "the batch summary"}
     out: list[str | None] = [None] * len(wanted)
-    for i, (name, explicit, _) in enumerate(wanted):
+    for i, (name, explicit, key) in enumerate(wanted):
         if explicit:
             if name.lower() in taken:
                 raise InputError(name, "item name used twice (or reserved); names must be unique")
-            taken.add(name.lower())
+            taken[name.lower()] = key.split("\0")[0]
             out[i] = name
     groups: dict[str, list[int]] = {}
     for i, (name, explicit, _) in enumerate(wanted):
         if not explicit:
             groups.setdefault(name.lower(), []).append(i)
     for members in groups.values():
-        members.sort(key=lambda i: wanted[i][2])
-        for i in members:
-            base, n, name = wanted[i][0], 1, wanted[i][0]
-            while name.lower() in taken:
-                n += 1
-                name = f"{base}-{n}"
-            taken.add(name.lower())
+        paths = [wanted[i][2].split("\0")[0] for i in members]
+        names = _path_names(paths) if len(members) > 1 else [wanted[members[0]][0]]
+        for i, name, path in zip(members, names, paths):
+            if name.lower() in taken:
+                raise InputError(path, f"would have the result folder {name!r}, as {taken[name.lower()]}; name the "
+                                       f"items in a manifest (name = \"...\")")
+            taken[name.lower()] = path
             out[i] = name
     return out  # type: ignore[return-value]
 
@@ -319,8 +336,8 @@ def collect_items(inputs: Sequence = (), manifest=None, overrides: dict | None =
     list of BatchItem
         In input order; an animation reached twice with the same parameters is listed once.
         Names are the input's relative path under its searched folder joined by ``__`` (or its
-        file / folder name), made filesystem-safe; colliding names get ``-2``, ``-3`` ...
-        (see :func:`_assign_names`).
+        file / folder name), made filesystem-safe; colliding names are the inputs' paths below
+        their common folder, or refused (see :func:`_assign_names`).
 
     Raises
     ------

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 from pathlib import Path
 from typing import Sequence
 
@@ -127,6 +128,32 @@ def item_hash(item: BatchItem) -> dict:
     return {"hash": both, "input_hash": input_hash, "params_hash": params_hash}
 
 
+def item_sources(item: BatchItem) -> list[str]:
+    """The item's inputs (and reference) as absolute paths, symbolic links resolved: who owns ``OUTROOT/<name>``."""
+    return [os.path.realpath(p) for p in item.all_inputs]
+
+
+def _other_item(item: BatchItem, outdir: Path, input_hash: str) -> str | None:
+    """Why ``outdir`` (a nearrigid result folder) holds another input's results, or None if they are ``item``'s.
+
+    Results of the same sources are the item's; so are those of the same input bytes (a data
+    tree moved elsewhere). Anything else (another input of the same name, a ``segment`` result)
+    is not replaced.
+    """
+    try:
+        report = json.loads((outdir / "report.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None  # an empty folder: check_outdir has vouched for anything else
+    batch = report.get("batch") if isinstance(report, dict) else None
+    if not isinstance(batch, dict):
+        source = (report.get("input") or {}).get("source") if isinstance(report, dict) else None
+        return f"holds the results of `nearrigid {report.get('command', 'segment')}` on {source}, not of a batch item"
+    if batch.get("sources") == item_sources(item) or batch.get("input_hash") == input_hash:
+        return None
+    theirs = ", ".join(batch.get("sources") or batch.get("inputs") or ["?"])
+    return f"holds the results of {theirs}, not of {', '.join(item_sources(item))}"
+
+
 def _recorded(outdir: Path) -> dict | None:
     """``report.json`` of a complete result folder, or None."""
     try:
@@ -149,7 +176,7 @@ def plan(items: Sequence[BatchItem], outroot, force: bool = False, threads: int 
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    from ..io.outputs import check_outdir
+    from ..io.outputs import OutputDirError, check_outdir
 
     outroot = Path(outroot)
 
@@ -167,6 +194,10 @@ def plan(items: Sequence[BatchItem], outroot, force: bool = False, threads: int 
             return {**entry, "action": "skip", "report": report}
         try:
             check_outdir(outdir, item.all_inputs, force=True)
+            other = _other_item(item, outdir, entry["hashes"]["input_hash"]) if outdir.is_dir() else None
+            if other is not None:
+                raise OutputDirError(outdir, f"{other}: two inputs of one name; name the items in a manifest "
+                                             f"(name = \"...\"), use another OUTROOT, or remove {outdir}")
         except Exception as exc:
             kind, message = classify_error(exc, item.inputs[0])
             return {**entry, "action": "fail", "error_kind": kind, "error": message}

@@ -117,12 +117,12 @@ class _Tracker:
             self.line(f"[{k}/{c['total']}] {describe(self.outcomes[name])}")
         self.tick()
 
-    def close(self):
+    def close(self, strict: bool = False):
         if self.tty and not self.quiet:
             self._clear()
             self.stream.write(self._bar_text() + "\n")
             self.stream.flush()
-        self.save()
+        self.save(strict=strict)
 
     # --------------------------------------------------------------- summary
     def summary(self) -> dict:
@@ -148,18 +148,37 @@ class _Tracker:
             "items": items,
         }
 
-    def save(self):
+    def save(self, strict: bool = False):
+        """Write ``batch-summary.json``; a failure is a warning, or with ``strict`` (the first and
+        the last save) removes the stale summary and raises, naming the path (an environment error)."""
         from ..io.atomic import recover
         from ..io.writers import write_json
 
         self._saved = time.monotonic()
+        path = self.outroot / SUMMARY_NAME
         try:
             if not self._recovered:  # a killed batch may have left batch-summary.json.tmp-* behind
                 self._recovered = True
-                recover(self.outroot / SUMMARY_NAME)
-            write_json(self.outroot / SUMMARY_NAME, self.summary())
+                recover(path)
+            write_json(path, self.summary())
         except OSError as exc:
-            log.warning("could not write %s (%s)", self.outroot / SUMMARY_NAME, exc)
+            if not strict:
+                log.warning("could not write %s (%s)", path, exc.strerror or exc)
+                return
+            _drop_stale_summary(path)
+            raise OSError(exc.errno, f"{exc.strerror or exc} (the batch summary could not be written; no earlier "
+                                     f"run's summary is left in its place)", str(path)) from None
+
+
+def _drop_stale_summary(path: Path) -> None:
+    """Remove ``batch-summary.json`` if nearrigid wrote it, so no earlier statuses pass for this run's."""
+    import json
+
+    try:
+        if json.loads(path.read_text(encoding="utf-8")).get("tool") == "nearrigid batch":
+            path.unlink()
+    except (OSError, ValueError, AttributeError):
+        pass
 
 
 def describe(o: dict) -> str:
@@ -192,11 +211,20 @@ class BatchSummary:
 
     @property
     def exit_code(self) -> int:
-        """0 all done or skipped; 1 an item failed with an internal error; 2 items failed on bad input."""
-        failed = [o for o in self.items if o["status"] == "failed"]
-        if any(o.get("error_kind") == "internal" for o in failed):
-            return 1
-        return 2 if failed else 0
+        """0 all done or skipped; else the exit status of the worst failure: internal 1, environment 3, input 2."""
+        return exit_code_of(o.get("error_kind") for o in self.items if o["status"] == "failed")
+
+
+def exit_code_of(kinds) -> int:
+    """0 for no failures, else :data:`pipeline.segment_job.EXIT_CODES` of the worst kind (internal,
+    environment, input)."""
+    from ..segment_job import EXIT_CODES
+
+    kinds = set(kinds)
+    for kind in ("internal", "environment", "input"):
+        if kind in kinds:
+            return EXIT_CODES[kind]
+    return EXIT_CODES["internal"] if kinds else 0
 
 
 def summary_table(summary: dict, max_rows: int = 40) -> str:

@@ -250,7 +250,28 @@ def recover(dest) -> list[str]:
 # ------------------------------------------------------------------------------ replacing
 
 
-def replace_dir(new, dest) -> None:
+def _remove_owned(path: str, dest: Path, owned) -> None:
+    """Delete the old results at ``path``: all of it, or with ``owned`` only those files (then empty folders).
+
+    Whatever else is there (a file someone added after ``owned`` was listed) is kept, in a folder
+    ``NAME.kept-HEX`` beside ``dest`` that :func:`recover` leaves alone, and said in one warning.
+    """
+    if owned is None:
+        _remove(path)
+        return
+    for rel in owned:
+        with contextlib.suppress(FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            os.unlink(os.path.join(path, rel))
+    for dirpath, _dirs, _files in os.walk(path, topdown=False):
+        with contextlib.suppress(OSError):
+            os.rmdir(dirpath)
+    if os.path.lexists(path):
+        kept = dest.parent / f"{dest.name}.kept-{secrets.token_hex(4)}"
+        os.rename(path, kept)
+        log.warning("%s: files nearrigid did not write appeared during the swap; they are kept in %s", dest, kept)
+
+
+def replace_dir(new, dest, owned=None) -> None:
     """Put the complete folder ``new`` at ``dest`` in one step; delete what ``dest`` held.
 
     Parameters
@@ -259,6 +280,10 @@ def replace_dir(new, dest) -> None:
         A folder on the same file system, normally ``sibling(dest, "tmp")``.
     dest : str or os.PathLike
         Absent, or an existing folder (its contents are replaced, not merged).
+    owned : sequence of str, optional
+        The relative paths of ``dest``'s files that may be deleted
+        (:func:`pipeline.io.outdir.owned_files`); anything else found in the old folder after the
+        swap is kept (:func:`_remove_owned`). Default: delete the old folder entirely.
 
     Notes
     -----
@@ -276,7 +301,7 @@ def replace_dir(new, dest) -> None:
         return
     if rename2(new, dest, RENAME_EXCHANGE):
         fsync_dir(dest.parent)
-        _remove(os.fspath(new))  # now the old results
+        _remove_owned(os.fspath(new), dest, owned)  # now the old results
         return
     old = sibling(dest, "old")
     fd = os.open(dest, os.O_RDONLY)
@@ -289,7 +314,7 @@ def replace_dir(new, dest) -> None:
             os.rename(old, dest)
             raise
         fsync_dir(dest.parent)
-        _remove(os.fspath(old))
+        _remove_owned(os.fspath(old), dest, owned)
     finally:
         os.close(fd)
     if os.path.lexists(old):
@@ -300,6 +325,21 @@ def replace_file(new, dest) -> None:
     """Rename the complete file ``new`` onto ``dest`` (atomic on every platform) and make it durable."""
     os.replace(new, dest)
     fsync_dir(Path(dest).parent)
+
+
+def _naming(exc: OSError, path, inside=None) -> OSError:
+    """``exc`` naming ``path`` when it names no file (a ``write`` on a full disk), or with the
+    temporary folder ``inside`` in its file name replaced by ``path`` (what the user will look for)."""
+    name = exc.filename
+    if name is None:
+        name = os.fspath(path)
+    elif inside is not None and os.fspath(name).startswith(os.fspath(inside) + os.sep):
+        name = os.fspath(path) + os.fspath(name)[len(os.fspath(inside)):]
+    else:
+        return exc
+    named = OSError(exc.errno, exc.strerror or str(exc), name)
+    named.__cause__ = exc
+    return named
 
 
 @contextlib.contextmanager
@@ -329,6 +369,9 @@ def staging_dir(dest, cleanup: bool = True):
     try:
         _try_lock(fd)
         yield tmp
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise _naming(exc, dest, tmp) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -374,11 +417,13 @@ def atomic_file(dest, mode: str = "wb", cleanup: bool = False):
             f.flush()
             os.fsync(f.fileno())
             replace_file(tmp, dest)  # while the lock is still held
-    except BaseException:
+    except BaseException as exc:
         if fd >= 0:
             os.close(fd)
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise _naming(exc, dest) from None
         raise
 
 

@@ -48,7 +48,6 @@ one line (:func:`pipeline.io.atomic.recover`). Inputs are only ever read.
 
 from __future__ import annotations
 
-import glob
 import logging
 import os
 import time
@@ -58,9 +57,9 @@ import numpy as np
 
 import nearrigid
 
-from ..errors import InputError
 from ..report import build_report
 from .atomic import replace_dir, staging_dir
+from .outdir import OutputDirError, adopt, check_outdir, owned_files, seal  # noqa: F401 (re-exported)
 from .results import REQUIRED_FILES, CoarseResults, Results, load_results, result_colors  # noqa: F401 (re-exported)
 from .writers import write_json, write_labels_txt, write_npy, write_npz, write_ply
 
@@ -69,90 +68,6 @@ log = logging.getLogger(__name__)
 
 #: Colour of vertices that belong to no face.
 UNASSIGNED_COLOR = (0.5, 0.5, 0.5)
-
-
-class OutputDirError(InputError):
-    """``OUTDIR`` cannot be used: it exists with results (no ``force``), is a file, or holds the input."""
-
-
-# ------------------------------------------------------------------------------ checking OUTDIR
-
-
-def _input_paths(inputs) -> list[Path]:
-    """Existing paths named by ``inputs`` (paths, glob patterns, or a list of them)."""
-    if inputs is None:
-        return []
-    items = [inputs] if isinstance(inputs, (str, os.PathLike)) else list(inputs)
-    out = []
-    for item in items:
-        if item is None:
-            continue
-        p = Path(item)
-        if p.exists():
-            out.append(p)
-        elif any(c in str(item) for c in "*?["):
-            out += [Path(h) for h in glob.glob(str(item))]
-    return out
-
-
-def _real(p) -> Path:
-    return Path(os.path.realpath(p))
-
-
-def check_outdir(outdir, inputs=None, force: bool = False) -> Path:
-    """Refuse an ``OUTDIR`` that cannot take new results; return its resolved path.
-
-    Parameters
-    ----------
-    outdir : str or os.PathLike
-    inputs : path, pattern or sequence of them, optional
-        What the results are computed from (files, folders, the reference mesh).
-    force : bool
-        Allow replacing an existing non-empty ``OUTDIR`` that holds earlier results.
-
-    Returns
-    -------
-    Path
-        ``outdir`` with symbolic links resolved: the folder that will be replaced.
-
-    Raises
-    ------
-    OutputDirError
-        ``OUTDIR`` is an input, contains one, or lies inside an input folder; is not a folder;
-        is non-empty and ``force`` is off; or is non-empty without a ``report.json`` (it does not
-        look like results, so even ``force`` will not delete it); or, with ``force``, it is the
-        current folder or one of its parents.
-    """
-    given = Path(outdir)
-    target = _real(given)
-    for p in _input_paths(inputs):
-        rp = _real(p)
-        if rp == target:
-            raise OutputDirError(given, "is the input itself; choose another output folder")
-        if target in rp.parents:
-            raise OutputDirError(given, f"contains the input {p}; choose an output folder outside the inputs")
-        if rp.is_dir() and rp in target.parents:
-            raise OutputDirError(given, f"is inside the input folder {p}; choose an output folder outside the inputs")
-    if not (target.exists() or given.is_symlink()):
-        return target
-    if not target.is_dir():
-        raise OutputDirError(given, "exists and is not a folder")
-    try:
-        entries = [e.name for e in os.scandir(target)]
-    except OSError as exc:
-        raise OutputDirError(given, f"cannot list the folder ({exc.strerror or exc})") from None
-    if not entries:
-        return target
-    if not force:
-        raise OutputDirError(given, f"already exists and is not empty ({len(entries)} entries, results of an earlier "
-                                    f"run?); use --force to replace it")
-    if "report.json" not in entries:
-        raise OutputDirError(given, "exists, is not empty and has no report.json: it does not look like nearrigid "
-                                    "results, so --force will not delete it; choose another output folder")
-    cwd = _real(os.getcwd())
-    if target == cwd or target in cwd.parents:
-        raise OutputDirError(given, "is the current folder or contains it; --force would delete it")
-    return target
 
 
 # ------------------------------------------------------------------------------ writing
@@ -304,10 +219,22 @@ def write_results(outdir, anim, result, params, part_meshes: bool = False, force
         report["outputs"] = {"dir": str(target), "files": ["report.json"] + files}
         write_json(tmp / "report.json", report)
         if also is not None:
-            report["outputs"]["files"] += list(also(tmp, target))
-            write_json(tmp / "report.json", report)
-        # Checked again: the run may have taken minutes since the caller's first check.
-        check_outdir(outdir, inputs, force)
-        replace_dir(tmp, target)
+            also(tmp, target)
+        seal(tmp, report, write_json)  # every file listed, then the marker
+        replace_into(tmp, target, outdir, inputs, force)
     log.info("wrote %s (%d files) in %.2f s", target, len(files) + 1, time.perf_counter() - t0)
     return target
+
+
+def replace_into(tmp: Path, target: Path, outdir, inputs, force: bool) -> None:
+    """Swap the sealed ``tmp`` in for ``target``, deleting only what nearrigid wrote there.
+
+    ``OUTDIR`` is checked again (the run may have taken minutes since the first check); the new
+    folder takes an existing ``OUTDIR``'s mode and owner.
+    """
+    check_outdir(outdir, inputs, force)
+    owned = None
+    if os.path.isdir(target):
+        adopt(tmp, target)
+        owned = owned_files(target, outdir) if os.listdir(target) else []
+    replace_dir(tmp, target, owned=owned)
