@@ -59,7 +59,9 @@ def setup(p: argparse.ArgumentParser) -> None:
                    "file list (default: picked by name, see the examples)")
     p.add_argument("--mesh", metavar="PATH", help="the mesh to read inside an .abc or .usd file (default: its "
                    "only mesh, else its only animated one)")
-    p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing OUTDIR holding nearrigid's earlier results (refused if it "
+                        "holds any file nearrigid did not write)")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
     add_export_options(p, "also write OUTDIR/animation.glb|.usd|.fbx (a skinned glTF, UsdSkel or FBX (through Blender): "

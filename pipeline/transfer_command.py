@@ -37,7 +37,9 @@ def setup(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target", required=True, metavar="TARGET_MESH", help="the target mesh")
     p.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="result folder (must not exist or be empty, "
                    "unless --force); written in a temporary folder and renamed into place")
-    p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing OUTDIR holding nearrigid's earlier results (refused if it "
+                        "holds any file nearrigid did not write)")
     p.add_argument("--markers", metavar="FILE", help="marker pairs (N, then `src, tgt` 0-based per line) for a target with other connectivity")
     p.add_argument("--plain", action="store_true", help="plain deformation transfer, no segmentation or Sec. 5 correction")
     p.add_argument("--correction", choices=("smooth", "parts", "posed", "auto"), default="smooth",

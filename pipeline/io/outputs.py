@@ -44,6 +44,13 @@ instant ``OUTDIR`` holds the old complete results or the new ones, whenever the 
 killed. A failure before the swap leaves the old results untouched. Siblings left by a killed
 run are cleaned up (or a moved-aside ``OUTDIR.old-*`` restored) by the next run, which says so in
 one line (:func:`pipeline.io.atomic.recover`). Inputs are only ever read.
+
+Ownership
+---------
+``report.json`` lists every file with its size and the marker ``.nearrigid-result`` is written
+last (:func:`pipeline.io.outdir.seal`); an existing ``OUTDIR`` is replaced only with ``force`` and
+only if it holds nothing but what such a listing names, and only those files are deleted
+(:func:`pipeline.io.outdir.owned_files`, :func:`replace_into`).
 """
 
 from __future__ import annotations
