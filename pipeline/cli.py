@@ -146,7 +146,7 @@ def _batch():
 
 RENDER_EPILOG = """\
 examples:
-  nearrigid render out/horse -o out/horse/sheet.png
+  nearrigid render out/horse -o out/horse-sheet.png
       six frames of the animation: parts coloured (top), deformation heat map (bottom), and a bar
       chart of the rigidity error per part; the animation is re-read from the input recorded in
       out/horse/report.json
