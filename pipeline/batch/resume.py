@@ -146,12 +146,13 @@ def _other_item(item: BatchItem, outdir: Path, input_hash: str) -> str | None:
         return None  # an empty folder: check_outdir has vouched for anything else
     batch = report.get("batch") if isinstance(report, dict) else None
     if not isinstance(batch, dict):
-        source = (report.get("input") or {}).get("source") if isinstance(report, dict) else None
-        return f"holds the results of `nearrigid {report.get('command', 'segment')}` on {source}, not of a batch item"
+        tool = report.get("tool") or f"nearrigid {report.get('command')}" if isinstance(report, dict) else "?"
+        source = ((report.get("input") or {}).get("source") or report.get("source")) if isinstance(report, dict) else None
+        return f"holds the results of `{tool}` on {source}, not of a batch item"
     if batch.get("sources") == item_sources(item) or batch.get("input_hash") == input_hash:
         return None
     theirs = ", ".join(batch.get("sources") or batch.get("inputs") or ["?"])
-    return f"holds the results of {theirs}, not of {', '.join(item_sources(item))}"
+    return f"holds the results of {theirs}, not of {', '.join(item_sources(item))} (two inputs of one name)"
 
 
 def _recorded(outdir: Path) -> dict | None:
@@ -196,7 +197,7 @@ def plan(items: Sequence[BatchItem], outroot, force: bool = False, threads: int 
             check_outdir(outdir, item.all_inputs, force=True)
             other = _other_item(item, outdir, entry["hashes"]["input_hash"]) if outdir.is_dir() else None
             if other is not None:
-                raise OutputDirError(outdir, f"{other}: two inputs of one name; name the items in a manifest "
+                raise OutputDirError(outdir, f"{other}; name the items in a manifest "
                                              f"(name = \"...\"), use another OUTROOT, or remove {outdir}")
         except Exception as exc:
             kind, message = classify_error(exc, item.inputs[0])

@@ -251,11 +251,8 @@ def recover(dest) -> list[str]:
 
 
 def _remove_owned(path: str, dest: Path, owned) -> None:
-    """Delete the old results at ``path``: all of it, or with ``owned`` only those files (then empty folders).
-
-    Whatever else is there (a file someone added after ``owned`` was listed) is kept, in a folder
-    ``NAME.kept-HEX`` beside ``dest`` that :func:`recover` leaves alone, and said in one warning.
-    """
+    """Delete the old results at ``path``: all of it, or only the ``owned`` files (then empty folders);
+    anything else (added after ``owned`` was listed) is kept in ``NAME.kept-HEX``, said in one warning."""
     if owned is None:
         _remove(path)
         return
@@ -267,7 +264,10 @@ def _remove_owned(path: str, dest: Path, owned) -> None:
             os.rmdir(dirpath)
     if os.path.lexists(path):
         kept = dest.parent / f"{dest.name}.kept-{secrets.token_hex(4)}"
-        os.rename(path, kept)
+        try:
+            os.rename(path, kept)
+        except OSError:  # never an exception here: the caller's clean-up would delete the folder
+            kept = path
         log.warning("%s: files nearrigid did not write appeared during the swap; they are kept in %s", dest, kept)
 
 
@@ -281,9 +281,8 @@ def replace_dir(new, dest, owned=None) -> None:
     dest : str or os.PathLike
         Absent, or an existing folder (its contents are replaced, not merged).
     owned : sequence of str, optional
-        The relative paths of ``dest``'s files that may be deleted
-        (:func:`pipeline.io.outdir.owned_files`); anything else found in the old folder after the
-        swap is kept (:func:`_remove_owned`). Default: delete the old folder entirely.
+        The relative paths of ``dest``'s files that may be deleted (:func:`pipeline.io.outdir.owned_files`);
+        anything else is kept (:func:`_remove_owned`). Default: delete the old folder entirely.
 
     Notes
     -----
