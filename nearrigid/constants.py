@@ -113,6 +113,14 @@ MAX_ERROR_ROUNDS = 3
 PART_SWAP_TRIALS = 250
 PART_SWAP_MERGES = 8
 
+#: ``nearrigid.part_swap`` with a score: a move whose score before the settling refinement is
+#: more than this fraction above the current score is turned down unsettled. Over the 1,382
+#: moves of horse-gallop and lion-poses at K = 10 / 20 / 30 (scored with the islands merged), the
+#: 47 kept ones rose by at most 7.6 % before settling but one (10.4 %, horse K = 10, which then
+#: lowered the score by 0.17 %); 8 % turns down 478 of them unsettled (horse K = 10 / 20: 205 /
+#: 119 of 250, lion K = 10 / 20: 110 / 44; K = 30: none).
+PART_SWAP_SCREEN = 0.08
+
 #: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
 #: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ
 #: by round-off, which must not decide, or the same mesh in other units gets other rigid fits.

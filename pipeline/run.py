@@ -238,8 +238,8 @@ def _coarse_stage(ctx: CoarseToFine, params: PipelineParams, stage, progress, ti
     timings.update({f"segment.{k}": v for k, v in seg.timings.items()})
     parts = CoarseParts(labels=seg.labels, D=seg.D)
     if params.method == "refined":
-        with stage("rigid refinement", "rigid_refinement"):
-            parts = _refine_parts(ctx, seg, params)
+        with stage("rigid refinement", "rigid_refinement") as bar:
+            parts = _refine_parts(ctx, seg, params, bar)
     return seg, parts
 
 
@@ -342,7 +342,7 @@ def _fine_band(ctx: CoarseToFine, labels, width: float, rp: RefineParams, iterat
                                 **refine_keywords(rp, max_iterations=iterations)).labels
 
 
-def _refine_parts(ctx: CoarseToFine, seg, params: PipelineParams) -> CoarseParts:
+def _refine_parts(ctx: CoarseToFine, seg, params: PipelineParams, progress=None) -> CoarseParts:
     """The rigid-fit refinement and the part count on the mesh that was segmented.
 
     ``max_error`` is the report's figure on the original mesh; the search runs on the coarse one,
@@ -361,9 +361,11 @@ def _refine_parts(ctx: CoarseToFine, seg, params: PipelineParams) -> CoarseParts
         scale, cap = error_scale(X, F, Xs, Fs, seg.labels, ctx.coarse_of_face), max_parts(len(Fs))
     score = weight = None
     if params.parts is not None and ctx.coarse is not None:
-        score = nearrigid.propagated_error(X, F, ctx.fine_graph, ctx.coarse_of_face, len(Fs))
+        from nearrigid.refinement.carried_error import carried_error
+
+        score = carried_error(X, F, ctx.fine_graph, ctx.coarse_of_face, len(Fs))
         weight = score.face_weight
     result = nearrigid.split_merge(Xs, Fs, seg.labels, parts=params.parts, max_error=params.max_error, D=seg.D,
                                    graph=ctx.graph, error_scale=scale, max_parts=cap, score=score, swap_weight=weight,
-                                   **refine_keywords(params.refinement))
+                                   progress=progress, **refine_keywords(params.refinement))
     return CoarseParts(labels=result.labels, D=seg.D, history=list(result.history), scale=scale)

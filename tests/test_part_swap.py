@@ -144,3 +144,52 @@ def test_swap_weight_is_checked(chain):
         nearrigid.split_merge(X, F, chain.face_parts, parts=5, swap_weight=np.zeros(len(F)))
     with pytest.raises(nearrigid.InputError, match="swap_weight"):
         nearrigid.split_merge(X, F, chain.face_parts, parts=5, swap_weight=np.ones(3))
+
+
+def test_a_move_far_above_the_score_is_turned_down_unsettled(chain):
+    X, F = chain.frames, chain.faces
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    score = _weighted_error(chain, np.ones(len(F)))
+    start = refine(X, F, _wrong_cuts(chain)).labels
+
+    def run(screen):
+        settled, ticks = [], []
+
+        def settle(lab, changed):
+            settled.append(score(lab))
+            return refine(X, F, lab, graph=g, energy=en, max_iterations=2).labels
+
+        res = part_swap(en, start, lambda lab, k, cache: best_split(en, lab, k, cache), lambda lab, k: merge_costs(en, lab, k),
+                        settle, score=score, screen=screen, max_trials=40, progress=lambda i, n: ticks.append((i, n)))
+        assert ticks == [(i, 40) for i in range(1, res.trials + 1)]  # every move counted, screened or settled
+        return res, settled
+
+    full, settled_all = run(np.inf)
+    assert len(settled_all) == full.trials
+    screened, settled = run(0.0)
+    # Without a margin only the moves not above the start's score before settling are settled.
+    assert len(settled) < screened.trials
+    assert max(settled) <= score(start) * (1 + 1e-12)
+    assert score(screened.labels) <= score(start)
+    assert screened.labels.max() + 1 == start.max() + 1
+
+
+def test_split_merge_counts_its_moves_with_parts_only(chain):
+    X, F = chain.frames, chain.faces
+    g = nearrigid.dual_graph(X[0], F)
+    ticks = []
+    res = nearrigid.split_merge(X, F, _wrong_cuts(chain), parts=5, graph=g, progress=lambda i, n: ticks.append((i, n)))
+    total = ticks[-1][1]
+    assert ticks[-1] == (total, total) and len(ticks) >= 3
+    assert ticks.count((total, total)) == 1  # a bar ends its line once
+    assert all(n == total for _, n in ticks)
+    assert [i for i, _ in ticks] == sorted(i for i, _ in ticks)
+    # Splits to K + 1 (over-split by 20 %), one merge back, then at most PART_SWAP_TRIALS swaps.
+    from nearrigid.constants import PART_SWAP_TRIALS
+
+    assert total == 2 + PART_SWAP_TRIALS
+    assert res.n_parts == 5
+    ticks.clear()
+    nearrigid.split_merge(X, F, _wrong_cuts(chain), graph=g, progress=lambda i, n: ticks.append((i, n)))
+    assert ticks == []  # the default's count is a few moves: no progress

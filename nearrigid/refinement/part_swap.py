@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from .. import validate as _validate
-from ..constants import PART_SWAP_MERGES, PART_SWAP_TRIALS, REFINE_RTOL
+from ..constants import PART_SWAP_MERGES, PART_SWAP_SCREEN, PART_SWAP_TRIALS, REFINE_RTOL
 from .energy import RigidEnergy
 
 log = logging.getLogger(__name__)
@@ -46,7 +46,8 @@ def _merged(labels, a: int, b: int, last: int) -> np.ndarray:
 
 
 def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callable, settle: Callable, *,
-              score: Callable | None = None, max_trials: int = PART_SWAP_TRIALS, merges: int = PART_SWAP_MERGES) -> PartSwap:
+              score: Callable | None = None, max_trials: int = PART_SWAP_TRIALS, merges: int = PART_SWAP_MERGES,
+              screen: float = PART_SWAP_SCREEN, progress: Callable | None = None) -> PartSwap:
     """Lower the energy at a fixed part count by moves that split one part and merge two others.
 
     Parameters
@@ -72,6 +73,12 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
         Moves evaluated at most (the search's cost bound).
     merges : int
         Cheapest merges tried with each split before that split is given up.
+    screen : float
+        With ``score``: a move whose score before settling exceeds the current one by more than
+        this fraction counts as evaluated and is turned down without settling (the settling
+        refinement is most of a move's cost, and a cheap ``score`` makes the check cheap).
+    progress : callable, optional
+        ``progress(trials, max_trials)`` after every move evaluated.
 
     Returns
     -------
@@ -119,8 +126,13 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
             if trials >= max_trials:
                 break
             a, b = (int(v) for v in pairs[p])
-            trial = settle(_merged(cut, a, b, K), [a, b, k])
+            merged = _merged(cut, a, b, K)
             trials += 1
+            if progress is not None:
+                progress(trials, max_trials)
+            if score is not None and score(merged) > S * (1.0 + screen):
+                continue  # too far above to be settled below S: not worth a settling refinement
+            trial = settle(merged, [a, b, k])
             if int(trial.max()) + 1 != K:
                 continue
             if score is not None:

@@ -87,6 +87,16 @@ class _PartMoments:
         return M[:K]
 
 
+def face_map_weights(F, n: int, face_map, n_coarse: int | None):
+    """``face_map`` checked and as int64, the coarse face count ``c`` and :attr:`PropagatedError.face_weight` ``(c,)``."""
+    face_map = np.asarray(face_map)
+    if face_map.shape != (len(F),) or not np.issubdtype(face_map.dtype, np.integer) or (len(F) and face_map.min() < 0):
+        raise _validate.InputError(f"face_map: expected shape ({len(F)},) non-negative integers, got {face_map.shape} {face_map.dtype}")
+    face_map = face_map.astype(np.int64, copy=False)
+    c = int(face_map.max()) + 1 if n_coarse is None else int(n_coarse)
+    return face_map, c, np.bincount(face_map, weights=vertex_shares(F, n), minlength=c)
+
+
 def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | None = None) -> PropagatedError:
     """The rigidity error of coarse labels carried to the fine mesh, as a function of the coarse labels.
 
@@ -124,13 +134,8 @@ def propagated_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | 
     from .energy import RigidEnergy
 
     X, F = _validate.as_mesh_animation(frames, faces)
-    face_map = np.asarray(face_map)
-    if face_map.shape != (len(F),) or not np.issubdtype(face_map.dtype, np.integer) or (len(F) and face_map.min() < 0):
-        raise _validate.InputError(f"face_map: expected shape ({len(F)},) non-negative integers, got {face_map.shape} {face_map.dtype}")
-    face_map = face_map.astype(np.int64, copy=False)
-    c = int(face_map.max()) + 1 if n_coarse is None else int(n_coarse)
+    face_map, c, weight = face_map_weights(F, X.shape[1], face_map, n_coarse)
     n, T = X.shape[1], X.shape[0]
-    weight = np.bincount(face_map, weights=vertex_shares(F, n), minlength=c)
     V0 = X[0]
     diag = bbox_diagonal(V0)
     en = RigidEnergy(X, F, graph, np.zeros(graph.n_edges))

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import validate as _validate
-from ..constants import SPLIT_MERGE_STEP_ITERATIONS, SPLIT_OVERSHOOT
+from ..constants import PART_SWAP_TRIALS, SPLIT_MERGE_STEP_ITERATIONS, SPLIT_OVERSHOOT
 from ..paper.dual_graph import DualGraph, dual_graph
 from ..rigidity import vertex_shares
 from .energy import RigidEnergy
@@ -103,6 +103,14 @@ class _Search:
     K: int = 0
     history: list = field(default_factory=list)
     split_cache: dict = field(default_factory=dict)
+    progress: object = None  # progress(moves, total) after every move, or None
+    moves: int = 0
+    total: int = 0
+
+    def tick(self, moves: int = 1) -> None:
+        self.moves += moves
+        if self.progress is not None:
+            self.progress(min(self.moves, self.total), self.total)
 
     def settle(self, lab, iterations: int = SPLIT_MERGE_STEP_ITERATIONS, changed=None, energy=None) -> np.ndarray:
         """A short refinement of ``lab``; with ``changed``, of those parts and their neighbours only (the rest is settled)."""
@@ -126,6 +134,7 @@ class _Search:
         self.L = self.settle(move.labels, changed=move.changed)
         self.K = int(self.L.max()) + 1
         self.history.append((self.K, self.error(self.L)))
+        self.tick()
 
     def split(self, floor: float = -np.inf) -> Move | None:
         return split_move(self.en, self.L, self.K, self.split_cache, floor)
@@ -150,6 +159,7 @@ def _exact_parts(s: _Search, parts: int, score, swap_weight) -> None:
     them does.
     """
     over = max(parts, s.K) + int(np.ceil(SPLIT_OVERSHOOT * parts))
+    s.total = (over - s.K) + (over - parts) + PART_SWAP_TRIALS
     while s.K < over:
         move = s.split()
         if move is None:
@@ -162,7 +172,7 @@ def _exact_parts(s: _Search, parts: int, score, swap_weight) -> None:
     ew = _swap_energy(s.en, s.D, swap_weight, s.params)
     swapped = part_swap(ew, s.L, lambda lab, k, cache: best_split(ew, lab, k, cache), lambda lab, k: merge_costs(ew, lab, k),
                         lambda lab, changed: s.settle(lab, 1, changed=changed, energy=ew),
-                        score=score if score is not None else s.error)
+                        score=score if score is not None else s.error, progress=lambda i, n: s.tick())
     if swapped.swaps:
         s.L = swapped.labels
         s.history.append((s.K, s.error(s.L)))
@@ -205,7 +215,7 @@ def _by_part_cost(s: _Search, part_cost: float) -> None:
 def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: float | None = None, D=None,
                 graph: DualGraph | None = None, energy: RigidEnergy | None = None, error_scale: float = 1.0,
                 max_parts: int | None = None, score=None, swap_weight=None, refine_params: RefineParams | None = None,
-                **overrides) -> PartCount:
+                progress=None, **overrides) -> PartCount:
     """Change the number of parts by splits and merges on the refinement energy, refining after each.
 
     Parameters
@@ -235,6 +245,10 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
         With ``parts``: what each face weighs in the swaps' data term instead of its area
         (default: its share of this mesh's vertices, which the rigidity error counts; a coarse
         mesh's caller can give the original mesh's vertices per coarse face).
+    progress : callable, optional
+        With ``parts``: ``progress(moves, total)`` after every split, merge and fixed-K swap
+        evaluated, ``total`` the most the search makes (it may end sooner: the last call is
+        ``progress(total, total)``).
     refine_params : RefineParams, optional
         The refinement's parameters (passed on to :func:`nearrigid.refinement.refine.refine`) and
         ``part_cost``: without ``parts`` or ``max_error``, a split is made if it lowers the energy
@@ -271,7 +285,7 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
     n_comp, _ = graph.components()
     if parts is not None:
         _check_reachable(parts, n_comp, len(F))
-    s = _Search(X=X, F=F, graph=graph, D=D, en=en, params=p, n_comp=n_comp)
+    s = _Search(X=X, F=F, graph=graph, D=D, en=en, params=p, n_comp=n_comp, progress=progress if parts is not None else None)
     s.start(L)
     if parts is not None:
         _exact_parts(s, parts, score, swap_weight)
@@ -279,6 +293,8 @@ def split_merge(frames, faces, labels, *, parts: int | None = None, max_error: f
         _within_error(s, max_error, error_scale, max_parts)
     else:
         _by_part_cost(s, p.part_cost)
+    if s.progress is not None and s.moves < s.total:
+        s.progress(s.total, s.total)  # the search ended before its bound: end the count
     L, history = s.L, s.history
     r = refine(X, F, L, D=D, graph=graph, energy=en, refine_params=p) if len(history) > 1 else None
     if r is None:

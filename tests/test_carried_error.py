@@ -1,0 +1,74 @@
+"""The rigidity error of coarse labels carried to the fine mesh at the coarse mesh's cost (carried_error)."""
+
+import numpy as np
+import pytest
+
+import nearrigid
+from nearrigid.refinement import carried_error as ce_module
+from nearrigid.refinement.carried_error import carried_error
+from test_propagated_error import coarse_fine  # noqa: F401 (the same fixture)
+
+
+def _direct(X, F, face_map, labels):
+    return nearrigid.rigidity_error(X, F, nearrigid.validate.compact_labels(labels[face_map])).overall
+
+
+def _labellings(labels, c):
+    one = np.flatnonzero(labels == 2)
+    split = labels.copy()
+    split[one[: len(one) // 2]] = labels.max() + 1  # a part more
+    scattered = labels.copy()
+    scattered[::7] = 4  # parts in many pieces: islands are scored where they are
+    # Numbered backwards: ties between parts at a vertex go to the lower part of the fine numbering.
+    backwards = labels.max() - labels
+    return labels, np.where(labels == 3, 5, labels), split, scattered, backwards, np.zeros(c, dtype=np.int64)
+
+
+@pytest.mark.parametrize("rows", [True, False])
+def test_equals_the_rigidity_error_of_the_carried_labels(coarse_fine, monkeypatch, rows):
+    X, F, g, face_map, c, labels = coarse_fine
+    if not rows:
+        monkeypatch.setattr(ce_module, "_SHARED_VALUES", 0)  # the shared vertices summed at every call
+    X0, labels0 = X.copy(), labels.copy()
+    score = carried_error(X, F, g, face_map, c)
+    for lab in _labellings(labels, c):
+        expected = _direct(X, F, face_map, lab)
+        assert expected > 0.1
+        np.testing.assert_allclose(score(lab), expected, rtol=1e-9)
+    np.testing.assert_array_equal(X, X0)
+    np.testing.assert_array_equal(labels, labels0)
+
+
+def test_most_vertices_are_decided_by_one_coarse_face(coarse_fine):
+    X, F, g, face_map, c, _ = coarse_fine
+    v, _, decided = ce_module._coarse_shares(F, face_map, nearrigid.unit_face_areas(X[0], F), c)
+    np.testing.assert_array_equal(v, np.arange(X.shape[1]))  # closed mesh: every vertex, once
+    # About six fine faces per coarse face here: most vertices still have a majority coarse face.
+    assert 0.5 < decided.mean() < 1.0
+
+
+def test_close_to_propagated_error_which_merges_the_islands(coarse_fine):
+    X, F, g, face_map, c, labels = coarse_fine
+    ours, theirs = carried_error(X, F, g, face_map, c), nearrigid.propagated_error(X, F, g, face_map, c)
+    np.testing.assert_array_equal(ours.face_weight, theirs.face_weight)
+    fine = labels[face_map]
+    assert g.label_components(fine)[0] > len(np.unique(fine))  # the nearest coarse face leaves islands
+    # Few faces at the coarse boundaries of ragged parts (six fine faces per coarse face): the
+    # errors differ by 14 % here; islands count where they are, each vertex in its own part.
+    np.testing.assert_allclose(ours(labels), theirs(labels), rtol=0.2)
+    assert ours(labels) != theirs(labels)
+
+
+def test_far_from_unit_scale_it_is_the_direct_error(coarse_fine):
+    X, F, g, face_map, c, labels = coarse_fine
+    tiny = X * 1e-60
+    score = carried_error(tiny, F, nearrigid.dual_graph(tiny[0], F), face_map, c)
+    np.testing.assert_allclose(score(labels), _direct(tiny, F, face_map, labels), rtol=1e-9)
+
+
+def test_a_bad_face_map_is_refused(coarse_fine):
+    X, F, g, face_map, c, _ = coarse_fine
+    with pytest.raises(nearrigid.InputError, match="face_map"):
+        carried_error(X, F, g, face_map[:-1])
+    with pytest.raises(nearrigid.InputError, match="face_map"):
+        carried_error(X, F, g, face_map - 1)
