@@ -273,9 +273,10 @@ def _blocks(n: int, size: int):
 class FrameGradients:
     """Deformation gradients (Eq. 1-3) of one frame into a reused ``(m, 3, 3)`` buffer, block by block.
 
-    Block-wise :func:`nearrigid.paper.gradients.frame_gradients` gives bit-for-bit the values of one
-    call on all faces (every face is computed on its own); degenerate faces then take their
-    donor's gradient (:func:`donor_faces`). The returned array is overwritten by the next call.
+    Block-wise :class:`nearrigid.paper.gradients.GradientKernel` gives bit-for-bit the values of
+    :func:`nearrigid.paper.gradients.frame_gradients` on all faces (every face is computed on
+    its own); degenerate faces then take their donor's gradient (:func:`donor_faces`). The
+    returned array is overwritten by the next call.
     """
 
     def __init__(self, X0, F, graph: DualGraph, chunk: int = FACE_CHUNK):
@@ -284,12 +285,14 @@ class FrameGradients:
         donor = donor_faces(graph, degenerate)
         self.donor = None if np.array_equal(donor, np.arange(len(F))) else donor
         self.blocks = _blocks(len(F), chunk)
+        self.kernel = gradients.GradientKernel(self.Vinv, F, chunk)
         self.out = np.empty((len(F), 3, 3))
 
     def __call__(self, X) -> np.ndarray:
-        X = np.asarray(X, dtype=np.float64)
+        Xt = np.ascontiguousarray(np.asarray(X, dtype=np.float64).T)
+        out9 = self.out.reshape(len(self.F), 9)
         for a, b in self.blocks:
-            self.out[a:b] = gradients.frame_gradients(self.Vinv[a:b], X, self.F[a:b])
+            self.kernel(Xt, a, b, out9[a:b])
         if self.donor is not None:
             return self.out[self.donor]
         return self.out

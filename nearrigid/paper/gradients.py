@@ -93,8 +93,66 @@ def frame_gradients(Vinv: np.ndarray, X, F) -> np.ndarray:
     -------
     M : (m, 3, 3) float64
     """
-    E, _ = _sumner_frames(np.asarray(X, dtype=np.float64), F)
-    return np.matmul(E, Vinv)
+    F = np.asarray(F, dtype=np.int64)
+    m = len(F)
+    out = np.empty((m, 3, 3))
+    kernel = GradientKernel(Vinv, F, m)
+    kernel(np.ascontiguousarray(np.asarray(X, dtype=np.float64).T), 0, m, out.reshape(m, 9))
+    return out
+
+
+class GradientKernel:
+    """Eq. 1-3 for a block of faces from component arrays: every operation on contiguous ``(k,)`` rows.
+
+    ``kernel(Xt, a, b, out)`` writes the gradients of faces ``a:b`` into ``out (b - a, 9)``
+    (row-major 3x3) from the frame's ``Xt (3, n)`` (coordinates as rows). The Sumner frame is
+    never stacked into ``(k, 3, 3)`` matrices and the product ``Ṽ V^{-1}`` is written out as
+    ``M[r, j] = e1_r V^{-1}[0, j] + e2_r V^{-1}[1, j] + e3_r V^{-1}[2, j]``: on a 1.08M-face mesh
+    a quarter of the time of ``np.matmul`` over the stack (one BLAS call per 3x3 product) plus
+    the stacking. Every face is computed on its own, so blocks give the values of one call.
+    Buffers for ``chunk`` faces are reused.
+    """
+
+    def __init__(self, Vinv, F, chunk: int):
+        m = len(F)
+        self.corners = np.ascontiguousarray(np.asarray(F, dtype=np.int64).T)  # (3, m)
+        self.Vt = np.ascontiguousarray(np.asarray(Vinv, dtype=np.float64).reshape(m, 9).T)  # (9, m): V^{-1}[c, j] at 3c + j
+        k = max(1, min(int(chunk), m))
+        self.x = np.empty((3, 3, k))  # corner, coordinate, face
+        self.e = np.empty((3, 3, k))  # e1, e2, e3 (the scaled normal)
+        self.M = np.empty((9, k))
+        self.tmp = np.empty((3, k))
+        self.len = np.empty(k)
+
+    def __call__(self, Xt, a: int, b: int, out) -> None:
+        k = b - a
+        x, e, M, tmp, ln = self.x[:, :, :k], self.e[:, :, :k], self.M[:, :k], self.tmp[:, :k], self.len[:k]
+        for c in range(3):
+            np.take(Xt, self.corners[c, a:b], axis=1, out=x[c])
+        np.subtract(x[1], x[0], out=e[0])
+        np.subtract(x[2], x[0], out=e[1])
+        e1, e2, n = e[0], e[1], e[2]
+        for r, (p, q) in enumerate(((1, 2), (2, 0), (0, 1))):  # n = e1 x e2
+            np.multiply(e1[p], e2[q], out=n[r])
+            np.multiply(e1[q], e2[p], out=tmp[0])
+            n[r] -= tmp[0]
+        # Eq. 1: v4 - v1 = n / sqrt(|n|), so |v4 - v1| = sqrt(2 area) scales like an edge.
+        np.multiply(n, n, out=tmp)
+        np.add(tmp[0], tmp[1], out=ln)
+        ln += tmp[2]
+        np.sqrt(ln, out=ln)
+        np.maximum(ln, np.finfo(np.float64).tiny, out=ln)
+        np.sqrt(ln, out=ln)
+        np.divide(1.0, ln, out=ln)
+        n *= ln
+        V = self.Vt[:, a:b]
+        for r in range(3):
+            row = M[3 * r:3 * r + 3]
+            np.multiply(V[0:3], e[0, r], out=row)
+            for c in (1, 2):
+                np.multiply(V[3 * c:3 * c + 3], e[c, r], out=tmp)
+                row += tmp
+        out[...] = M.T
 
 
 def deformation_gradients(frames, faces) -> np.ndarray:
