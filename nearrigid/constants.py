@@ -221,3 +221,8 @@ RIG_NEWTON_DAMPING = (1e-4, 1e-2, 1.0, 1e2)
 #: ... solved on a fixed seeded sample of at most this many vertices (75 unknowns per frame for
 #: 24 joints), each step kept only if it lowers the error over all vertices.
 RIG_NEWTON_VERTICES = 3000
+
+#: Original meshes of at least this many faces stream their frames through Eq. 1-4 on two
+#: threads (``nearrigid.paper.pooling``); below, the threads' start-up and hand-over cost more
+#: than they save (17k-face horse: 0.30 s on one thread).
+PARALLEL_FRAME_FACES = 200_000

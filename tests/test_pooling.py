@@ -63,3 +63,20 @@ def test_coarse_face_without_original_faces_takes_its_nearest_faces_gradients(tw
     nearest = int(np.argmin(np.linalg.norm(fine.centroids - coarse.centroids[empty], axis=1)))
     np.testing.assert_allclose(pooled.coarse_gradients[:, empty], deformation_gradients(X2, F2)[:, nearest], atol=1e-12)
     assert np.all(np.linalg.norm(pooled.coarse_gradients, axis=(2, 3)) > 0.5)
+
+
+def test_two_streaming_threads_give_the_one_thread_result_bit_for_bit(two_bone, monkeypatch):
+    """Large meshes stream frames on two threads, each with its own running maximum: the same arrays exactly."""
+    import nearrigid.paper.pooling as pooling
+
+    X, F = two_bone.frames, two_bone.faces
+    X2, F2, parent = subdivide(X, F)
+    coarse = dual_graph(X[0], F)
+    one = pool_deformation(X2, F2, coarse, parent, chunk=97)
+    monkeypatch.setattr(pooling, "PARALLEL_FRAME_FACES", 0)
+    monkeypatch.setattr("nearrigid.rotations._threads", lambda n: 2)
+    ticks = []
+    two = pool_deformation(X2, F2, coarse, parent, chunk=97, progress=lambda i, n: ticks.append((i, n)))
+    assert ticks == [(t + 1, len(X2)) for t in range(len(X2))]
+    for a, b in ((one.fine_D, two.fine_D), (one.coarse_gradients, two.coarse_gradients), (one.coarse_D, two.coarse_D)):
+        assert np.array_equal(a, b)

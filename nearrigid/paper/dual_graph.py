@@ -7,6 +7,7 @@ dropped and nothing crashes on messy input.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -287,6 +288,13 @@ class FrameGradients:
         self.blocks = _blocks(len(F), chunk)
         self.kernel = gradients.GradientKernel(self.Vinv, F, chunk)
         self.out = np.empty((len(F), 3, 3))
+
+    def buffers(self) -> "FrameGradients":
+        """A copy sharing the reference frames and donors, with its own buffers (for another thread)."""
+        other = copy.copy(self)
+        other.kernel = self.kernel.buffers()
+        other.out = np.empty_like(self.out)
+        return other
 
     def __call__(self, X) -> np.ndarray:
         Xt = np.ascontiguousarray(np.asarray(X, dtype=np.float64).T)

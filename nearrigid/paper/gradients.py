@@ -117,12 +117,24 @@ class GradientKernel:
         m = len(F)
         self.corners = np.ascontiguousarray(np.asarray(F, dtype=np.int64).T)  # (3, m)
         self.Vt = np.ascontiguousarray(np.asarray(Vinv, dtype=np.float64).reshape(m, 9).T)  # (9, m): V^{-1}[c, j] at 3c + j
-        k = max(1, min(int(chunk), m))
+        self.size = max(1, min(int(chunk), m))
+        self._allocate()
+
+    def _allocate(self) -> None:
+        k = self.size
         self.x = np.empty((3, 3, k))  # corner, coordinate, face
         self.e = np.empty((3, 3, k))  # e1, e2, e3 (the scaled normal)
         self.M = np.empty((9, k))
         self.tmp = np.empty((3, k))
         self.len = np.empty(k)
+
+    def buffers(self) -> "GradientKernel":
+        """A copy sharing the reference frames, with its own buffers (for another thread)."""
+        import copy
+
+        other = copy.copy(self)
+        other._allocate()
+        return other
 
     def __call__(self, Xt, a: int, b: int, out) -> None:
         k = b - a

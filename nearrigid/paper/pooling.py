@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from ..constants import PARALLEL_FRAME_FACES
 from .dual_graph import EDGE_CHUNK, FACE_CHUNK, DualGraph, FrameGradients, MaxDifference, dual_graph, finish_deformation_distance
 
 @dataclass(frozen=True, eq=False)
@@ -59,6 +60,55 @@ def _nearest_points(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
         return np.asarray(cKDTree(points).query(queries)[1], dtype=np.int64)
     sq = np.einsum("ij,ij->i", points, points)
     return np.asarray([int(np.argmin(sq - 2.0 * (points @ q))) for q in queries], dtype=np.int64)
+
+
+def _stream_frames(frames, X0, F, fine: DualGraph, S, weight, size: tuple, progress):
+    """Pooled gradients ``(T, m_c, 3, 3)`` and Eq. 4's numerator ``max_t ||M_i - M_j||^2 (E,)``, frame by frame.
+
+    Frames are read here, in order, and handed to up to two threads (:func:`nearrigid.rotations._threads`),
+    each with its own gradient buffers and its own running maximum; numpy releases the GIL in
+    the blocks' kernels, so on two idle cores the pass takes about half the time. The maxima are
+    merged at the end: a maximum does not depend on the order, so the result is the one-thread
+    result bit for bit.
+    """
+    import queue
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ..rotations import _threads
+
+    T, m, mc = len(frames), len(F), S.shape[0]
+    n_threads = _threads(T) if m >= PARALLEL_FRAME_FACES else 1
+    pooled = np.empty((T, mc, 3, 3))
+    first = FrameGradients(X0, F, fine, size[0])
+    states = [(first if k == 0 else first.buffers(), MaxDifference(fine.pairs, size[1]), np.zeros(fine.n_edges))
+              for k in range(n_threads)]
+    free = queue.SimpleQueue()
+    for state in states:
+        free.put(state)
+
+    def one(t, X):
+        state = free.get()
+        grad, accumulate, D = state
+        M = grad(X)
+        pooled[t] = (S @ M.reshape(m, 9)).reshape(mc, 3, 3) / weight[:, None, None]
+        if t:
+            accumulate(D, M)
+        free.put(state)
+
+    done = 0
+    with ThreadPoolExecutor(n_threads) as pool:
+        pending = []
+        for t, X in enumerate(frames):
+            pending.append(pool.submit(one, t, X))
+            while pending and (len(pending) > n_threads or t == T - 1):  # at most one frame waiting per thread
+                pending.pop(0).result()
+                done += 1
+                if progress is not None:
+                    progress(done, T)
+    D = states[0][2]
+    for other in states[1:]:
+        np.maximum(D, other[2], out=D)
+    return pooled, D
 
 
 def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, progress=None, *,
@@ -112,18 +162,8 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
     S = sp.csr_matrix((vals, (rows, cols)), shape=(mc, m))
     weight = np.asarray(S.sum(axis=1)).ravel()
     weight[weight <= 0] = 1.0
-    T = len(frames)
-    pooled = np.empty((T, mc, 3, 3))
-    D = np.zeros(fine.n_edges)
-    grad = FrameGradients(X0, F, fine, FACE_CHUNK if chunk is None else max(int(chunk), 1))
-    accumulate = MaxDifference(fine.pairs, EDGE_CHUNK if chunk is None else max(int(chunk), 1))
-    for t, X in enumerate(frames):
-        M = grad(X)
-        pooled[t] = (S @ M.reshape(m, 9)).reshape(mc, 3, 3) / weight[:, None, None]
-        if t:
-            accumulate(D, M)
-        if progress is not None:
-            progress(t + 1, T)
+    size = (FACE_CHUNK, EDGE_CHUNK) if chunk is None else (max(int(chunk), 1),) * 2
+    pooled, D = _stream_frames(frames, X0, F, fine, S, weight, size, progress)
     fine_D = finish_deformation_distance(D, fine)
 
     a, b = cof[fine.pairs[:, 0]], cof[fine.pairs[:, 1]]
