@@ -180,6 +180,8 @@ def simplify_animation(
 
     import fast_simplification
 
+    if progress is not None:
+        progress(0, T)  # the bar is drawn while the collapses are found (seconds on 1M faces)
     simp_points, simp_faces, collapses, jittered = _decimate(X[0], F, int(target_faces), float(agg))
     # Replay gives the original -> coarse vertex map that simplify does not return.
     ref_points, coarse_faces, vertex_map = fast_simplification.replay_simplification(X[0].copy(), F.copy(), collapses.copy())

@@ -181,8 +181,8 @@ def _segment_unit(anim: Animation, params: PipelineParams, progress) -> Pipeline
     labels = nearrigid.validate.compact_labels(labels)
     K = int(labels.max()) + 1
     feature_faces = tuple(fine.features[labels[fine.features] == k] for k in range(K))
-    with stage("rigid fits", "rigid_fits"):
-        R, trans, rigidity = _fit_stage(X, F, labels)
+    with stage("rigid fits", "rigid_fits") as bar:
+        R, trans, rigidity = _fit_stage(X, F, labels, bar)
     log.info("%s: %d parts, rigidity error %.3f", anim.source or "animation", K, rigidity.overall)
     return PipelineResult(
         labels=labels, feature_faces=feature_faces, pairs=fine.pairs, D=fine.D,
@@ -270,10 +270,10 @@ def _fine_stage(ctx: CoarseToFine, seg, parts: CoarseParts, params: PipelinePara
         return _fine_band(ctx, coarse_labels[ctx.coarse_of_face], width, rp)
 
     if params.method == "refined":
-        with stage("refining boundaries", "refine"):
+        with stage("refining boundaries", "refine") as bar:
             wide = params.parts is not None
             labels = _fine_band(ctx, labels, params.parts_band_factor * width if wide else width, rp,
-                                PARTS_FINE_ITERATIONS if wide else FINE_ITERATIONS)
+                                PARTS_FINE_ITERATIONS if wide else FINE_ITERATIONS, progress=bar)
     elif params.refine:
         with stage("refining boundaries", "refine"):
             cap = nearrigid.cut_capacities(graph, D, params.segment.alpha)
@@ -287,12 +287,19 @@ def _fine_stage(ctx: CoarseToFine, seg, parts: CoarseParts, params: PipelinePara
     return FineParts(labels, graph.pairs, D, features, carry)
 
 
-def _fit_stage(X, F, labels):
-    """The best rigid motion of every part in every frame and the rigidity error (``labels`` compact)."""
+def _fit_stage(X, F, labels, progress=None):
+    """The best rigid motion of every part in every frame and the rigidity error (``labels`` compact).
+
+    ``progress(i, 3)`` after each of the three steps (vertex parts, fits, error).
+    """
+    tick = progress if progress is not None else (lambda i, n: None)
     vertex_part = nearrigid.vertex_labels(X[0], F, labels)
+    tick(1, 3)
     R, trans = nearrigid.fit_rigid_motions(X, vertex_part, int(labels.max()) + 1)
+    tick(2, 3)
     # labels are compact here, so the fits above are the ones rigidity_error would redo.
     rigidity = nearrigid.rigidity_error(X, F, labels, vertex_part=vertex_part, motions=(R, trans))
+    tick(3, 3)
     return R, trans, rigidity
 
 
@@ -332,13 +339,14 @@ def _blas_threads(n_faces: int):
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def _fine_band(ctx: CoarseToFine, labels, width: float, rp: RefineParams, iterations: int = FINE_ITERATIONS) -> np.ndarray:
-    """The refinement in a band of ``width`` around the propagated boundaries of the original mesh."""
+def _fine_band(ctx: CoarseToFine, labels, width: float, rp: RefineParams, iterations: int = FINE_ITERATIONS,
+               progress=None) -> np.ndarray:
+    """The refinement in a band of ``width`` around the propagated boundaries of the original mesh (``progress`` as :func:`nearrigid.refine`'s)."""
     graph = ctx.fine_graph
     labels = nearrigid.merge_islands(graph, labels)
     band = _boundary_band(graph, labels, width)
     with _blas_threads(int(np.count_nonzero(band))):
-        return nearrigid.refine(ctx.X, ctx.F, labels, D=ctx.fine_D, graph=graph, active=band,
+        return nearrigid.refine(ctx.X, ctx.F, labels, D=ctx.fine_D, graph=graph, active=band, progress=progress,
                                 **refine_keywords(rp, max_iterations=iterations)).labels
 
 

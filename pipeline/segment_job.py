@@ -157,8 +157,7 @@ def run_segment_job(job: SegmentJob, progress=None) -> SegmentOutcome:
         if named is exc:
             raise
         raise named from exc
-    if progress is not None:
-        progress("writing results")
+    bar = progress("writing results") if progress is not None else None
     also = None
     if job.export:
         from .export_job import export_into_results
@@ -167,7 +166,7 @@ def run_segment_job(job: SegmentJob, progress=None) -> SegmentOutcome:
         also = export_into_results(anim, skin, fps, progress=progress, fmt=fmt)
     extra = {**job.extra_report, "timings": {"read": t_read, **job.extra_report.get("timings", {})}}
     out = write_results(job.outdir, anim, result, job.params, part_meshes=job.part_meshes, force=job.force,
-                        extra_report=extra, inputs=job.recorded_inputs, also=also)
+                        extra_report=extra, inputs=job.recorded_inputs, also=also, progress=bar)
     return SegmentOutcome(anim=anim, result=result, outdir=out, read_seconds=t_read)
 
 

@@ -245,7 +245,7 @@ def test_progress_reports_every_frame(horse):
     X, F = horse
     seen = []
     simplify_animation(X[:5], F, progress=lambda done, total: seen.append((done, total)))
-    assert seen == [(t, 5) for t in range(1, 6)]
+    assert seen == [(t, 5) for t in range(0, 6)]  # 0: drawn before the collapses are found
 
 
 @pytest.mark.parametrize(

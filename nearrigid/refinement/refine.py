@@ -56,7 +56,7 @@ class Refinement:
 
 
 def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, refine_params: RefineParams | None = None,
-           active=None, energy: RigidEnergy | None = None, **overrides) -> Refinement:
+           active=None, energy: RigidEnergy | None = None, progress=None, **overrides) -> Refinement:
     """Move part boundaries to where the parts move most rigidly (a global rigid-fit energy).
 
     Parameters
@@ -79,6 +79,9 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, ref
         Faces that may change part (default all); the others keep theirs (a band on a fine mesh).
     energy : RigidEnergy, optional
         Reuse one built for the same mesh (its ``lam`` and ``deformation_weight`` then count).
+    progress : callable, optional
+        ``progress(i, n)`` with ``n = max_iterations + 1``: after the starting fit, after every
+        round, and ``(n, n)`` when the rounds stop early.
     **overrides
         Any :class:`RefineParams` field, e.g. ``refine(X, F, L, max_iterations=1)``.
 
@@ -99,6 +102,8 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, ref
     lost: the part count stays ``K``. Inputs are not modified.
     """
     p = as_refine_params(refine_params, **overrides)
+    tick = progress if progress is not None else (lambda i, n: None)
+    tick(0, p.max_iterations + 1)
     X, F = _validate.as_mesh_animation(frames, faces)
     L = _validate.as_labels(labels, len(F)).copy()
     K = int(L.max()) + 1
@@ -118,8 +123,9 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, ref
 
     R, t, sq = fit(L)
     history.append(en.data_total(sq) + en.boundary_total(L))
+    tick(1, p.max_iterations + 1)
     node_label = ng.node_label.copy() if ng is not None else None
-    for _ in range(p.max_iterations):
+    for it in range(p.max_iterations):
         if ng is None:
             break
         cost = am.costs(R, t) if am is not None else en.face_costs(ng.active_faces, R, t)
@@ -130,5 +136,8 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, ref
         L = node_label[ng.node]
         R, t, sq = fit(L)
         history.append(en.data_total(sq) + en.boundary_total(L))
+        tick(it + 2, p.max_iterations + 1)
+    if len(history) < p.max_iterations + 1:
+        tick(p.max_iterations + 1, p.max_iterations + 1)
     log.debug("refinement: %d moves, E %s", moves, " -> ".join(f"{e:.4g}" for e in history))
     return Refinement(labels=L, energy=np.asarray(history), R=R, t=t, moves=moves)

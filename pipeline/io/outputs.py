@@ -249,7 +249,7 @@ def _write_all(folder: Path, anim, result, params, part_meshes: bool) -> tuple[l
 
 
 def write_results(outdir, anim, result, params, part_meshes: bool = False, force: bool = False,
-                  extra_report: dict | None = None, inputs=None, also=None) -> Path:
+                  extra_report: dict | None = None, inputs=None, also=None, progress=None) -> Path:
     """Write a segmentation's result folder atomically (see the module docstring for the files).
 
     Parameters
@@ -276,6 +276,8 @@ def write_results(outdir, anim, result, params, part_meshes: bool = False, force
         (a complete result folder by then, ``report.json`` included) that will become
         ``target``, and returns their names; they are listed in ``report.json`` and swapped in
         with the rest, so a failure leaves no ``OUTDIR`` (``segment --export``).
+    progress : callable, optional
+        ``progress(i, 3)``: after the result files, the report built, the report written (a bar for the CLI).
 
     Returns
     -------
@@ -295,14 +297,19 @@ def write_results(outdir, anim, result, params, part_meshes: bool = False, force
     extra = dict(extra_report or {})
     extra_timings = dict(extra.pop("timings", {}) or {})
 
+    tick = progress if progress is not None else (lambda i, n: None)
     t0 = time.perf_counter()
     with staging_dir(target) as tmp:
+        tick(0, 3)
         files, colors, vertex_part = _write_all(tmp, anim, result, params, part_meshes)
+        tick(1, 3)
         timings = {**extra_timings, **result.timings, "write": time.perf_counter() - t0}
         report = build_report(anim, result, params, timings, colors=colors, vertex_part=vertex_part)
+        tick(2, 3)
         report.update(extra)
         report["outputs"] = {"dir": str(target), "files": ["report.json"] + files}
         write_json(tmp / "report.json", report)
+        tick(3, 3)  # before ``also``, which draws its own stages
         if also is not None:
             report["outputs"]["files"] += list(also(tmp, target))
             write_json(tmp / "report.json", report)
