@@ -417,24 +417,39 @@ def _canonical_ties(F: np.ndarray, idx: np.ndarray, bary: np.ndarray, n: int, to
     faces_idx = np.arange(m, dtype=np.int64)
     out = idx.copy()
 
+    # Only faces at the asked vertices are visited (a mask over the corners), not every face of a
+    # 1M-face mesh; the lowest index among them is the same.
+    flat = F.ravel()
     at_vertex = np.flatnonzero(n_on == 1)
     if at_vertex.size:
-        first_face = np.full(n, m, dtype=np.int64)
-        np.minimum.at(first_face, F.ravel(), np.repeat(faces_idx, 3))
         vertex = F[idx[at_vertex], np.argmax(on[at_vertex], axis=1)]
+        asked = np.zeros(n, dtype=bool)
+        asked[vertex] = True
+        hit = np.flatnonzero(asked[flat])
+        first_face = np.full(n, m, dtype=np.int64)
+        np.minimum.at(first_face, flat[hit], hit // 3)
         out[at_vertex] = first_face[vertex]
 
     at_edge = np.flatnonzero(n_on == 2)
     if at_edge.size:
-        edges = np.sort(np.concatenate([F[:, [1, 2]], F[:, [2, 0]], F[:, [0, 1]]]), axis=1)
-        # One int64 key per edge sorts like the rows (lexicographically) and is ~10x faster to
-        # unique than rows on a 1M-face mesh.
-        keys, inverse = np.unique(edges[:, 0] * np.int64(n) + edges[:, 1], return_inverse=True)
-        first_face = np.full(len(keys), m, dtype=np.int64)
-        np.minimum.at(first_face, inverse.reshape(-1), np.tile(faces_idx, 3))
-        # Edge k of face f is the one opposite corner k, stored at row k * m + f above.
+        # Edge k of a face is the one opposite corner k; one int64 key per edge (sorted ends).
         corner = np.argmin(on[at_edge], axis=1)
-        out[at_edge] = first_face[inverse.reshape(-1)[corner * m + idx[at_edge]]]
+        rows = np.arange(len(at_edge))
+        tri = F[idx[at_edge]]
+        ends = np.sort(np.stack([tri[rows, (corner + 1) % 3], tri[rows, (corner + 2) % 3]], axis=1), axis=1)
+        key = ends[:, 0] * np.int64(n) + ends[:, 1]
+        asked_keys = np.unique(key)
+        asked = np.zeros(n, dtype=bool)
+        asked[ends.ravel()] = True
+        near = np.flatnonzero(asked[F].sum(axis=1) >= 2)  # faces with two corners at asked ends
+        first_face = np.full(len(asked_keys), m, dtype=np.int64)
+        for a, b in ((1, 2), (2, 0), (0, 1)):
+            lo, hi = np.minimum(F[near, a], F[near, b]), np.maximum(F[near, a], F[near, b])
+            k = lo * np.int64(n) + hi
+            pos = np.minimum(np.searchsorted(asked_keys, k), len(asked_keys) - 1)
+            match = asked_keys[pos] == k
+            np.minimum.at(first_face, pos[match], near[match])
+        out[at_edge] = first_face[np.searchsorted(asked_keys, key)]
     return out
 
 

@@ -27,6 +27,23 @@ def _diagonal(lo, hi) -> float:
     return 2.0 * math.hypot(*(0.5 * np.asarray(hi, dtype=np.float64) - 0.5 * np.asarray(lo, dtype=np.float64)))
 
 
+def _max_displacement(X, frame, U0, source) -> float:
+    """Largest ``|x_t - x_0|`` over the frames after the first, in the unit frame.
+
+    Squared lengths summed per column, in the order of a sum over the last axis (the same
+    values), in place: a reduction over an axis of length 3 is the slow part of the pass.
+    """
+    best = 0.0
+    for t in range(1, X.shape[0]):
+        d = to_unit(X[t], frame, source)
+        d -= U0
+        np.multiply(d, d, out=d)
+        sq = d[:, 0] + d[:, 1]
+        sq += d[:, 2]
+        best = max(best, float(sq.max()))
+    return math.sqrt(best)
+
+
 def mesh_info(anim: Animation) -> dict:
     """Summary of an animation's connectivity and extent, as plain JSON-ready values.
 
@@ -90,10 +107,7 @@ def mesh_info(anim: Animation) -> dict:
     # meshes overflow, of 1e-200-unit meshes underflow.
     frame = unit_frame(V0)
     U0 = frame.to_unit(V0)
-    if T > 1:
-        disp = max(float(np.sqrt(((to_unit(X[t], frame, anim.source) - U0) ** 2).sum(axis=1).max())) for t in range(1, T))
-    else:
-        disp = 0.0
+    disp = _max_displacement(X, frame, U0, anim.source)
     diag_unit = _diagonal(U0.min(axis=0), U0.max(axis=0))
     n_boundary = int(np.count_nonzero(per_edge == 1))
     n_nonmanifold = int(np.count_nonzero(per_edge >= 3))
@@ -106,7 +120,7 @@ def mesh_info(anim: Animation) -> dict:
         "edge_components": edge_components,
         "boundary_edges": n_boundary,
         "non_manifold_edges": n_nonmanifold,
-        "unreferenced_vertices": int(n - np.unique(F).size),
+        "unreferenced_vertices": int(n - np.count_nonzero(np.bincount(F.ravel(), minlength=n))),
         "duplicate_faces": duplicate,
         "degenerate_faces": int(np.count_nonzero(nearrigid.degenerate_faces(U0, F))),
         "watertight": n_boundary == 0 and n_nonmanifold == 0,

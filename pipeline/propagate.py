@@ -57,7 +57,10 @@ def nearest_faces(V_fine, F_fine, V_coarse, F_coarse) -> np.ndarray:
 
     import igl
 
-    centroids = Vf[Ff].mean(axis=1)
+    # (v1 + v2 + v3) / 3 in mean's order, without the (m, 3, 3) gather and its strided reduction.
+    centroids = Vf[Ff[:, 0]] + Vf[Ff[:, 1]]
+    centroids += Vf[Ff[:, 2]]
+    centroids /= 3.0
     _, nearest, _ = igl.point_mesh_squared_distance(centroids, Vc, Fc)
     nearest = np.asarray(nearest, dtype=np.int64).reshape(-1)
     if nearest.shape != (len(Ff),) or (len(Ff) and (nearest.min() < 0 or nearest.max() >= len(Fc))):

@@ -153,8 +153,10 @@ def dual_graph(V, F) -> DualGraph:
     _, first = np.unique(pairs[:, 0] * np.int64(max(m, 1)) + pairs[:, 1], return_index=True)
     pairs, shared = pairs[first], shared[first]
 
-    tri = V[F]
-    centroids = tri.mean(axis=1)
+    # (v1 + v2 + v3) / 3 in mean's order, without the (m, 3, 3) gather and its strided reduction.
+    centroids = V[F[:, 0]] + V[F[:, 1]]
+    centroids += V[F[:, 2]]
+    centroids /= 3.0
     face_area = face_areas(V, F)
     edge_length = np.linalg.norm(V[shared[:, 0]] - V[shared[:, 1]], axis=1)
     geod = np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1)
