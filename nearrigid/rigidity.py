@@ -231,8 +231,12 @@ def piecewise_rigid_error(frames, vertex_part, n_parts: int | None = None, *, mo
             a, b = bounds[k], bounds[k + 1]
             if a == b:
                 continue
-            pred = np.einsum("ab,vb->va", R[k, t], P[a:b]) + trans[k, t]
-            sq_sorted[a:b] += ((Q[a:b] - pred) ** 2).sum(axis=1)
+            d = np.einsum("ab,vb->va", R[k, t], P[a:b]) + trans[k, t]
+            np.subtract(Q[a:b], d, out=d)
+            d *= d
+            # The sum over the 3 coordinates column by column: the order of .sum(axis=1), without
+            # its slow reduction over an axis of length 3.
+            sq_sorted[a:b] += d[:, 0] + d[:, 1] + d[:, 2]
     sq = np.empty(len(use))
     sq[np.searchsorted(use, order)] = sq_sorted
     diag = bbox_diagonal(X[0])
