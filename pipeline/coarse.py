@@ -180,8 +180,8 @@ def simplify_animation(
 
     import fast_simplification
 
-    if progress is not None:
-        progress(0, T)  # the bar is drawn while the collapses are found (seconds on 1M faces)
+    if progress is not None:  # the bar is drawn while the collapses are found (seconds on 1M faces)
+        progress(0, T)
     simp_points, simp_faces, collapses, jittered = _decimate(X[0], F, int(target_faces), float(agg))
     # Replay gives the original -> coarse vertex map that simplify does not return.
     ref_points, coarse_faces, vertex_map = fast_simplification.replay_simplification(X[0].copy(), F.copy(), collapses.copy())
@@ -414,12 +414,8 @@ def _canonical_ties(F: np.ndarray, idx: np.ndarray, bary: np.ndarray, n: int, to
     m = len(F)
     on = bary > tol  # corners the closest point does not sit on have barycentric ~0
     n_on = on.sum(axis=1)
-    faces_idx = np.arange(m, dtype=np.int64)
-    out = idx.copy()
-
-    # Only faces at the asked vertices are visited (a mask over the corners), not every face of a
-    # 1M-face mesh; the lowest index among them is the same.
-    flat = F.ravel()
+    out, flat = idx.copy(), F.ravel()
+    # Only the faces at the asked vertices (a mask over the corners) are visited, not all of a 1M-face mesh.
     at_vertex = np.flatnonzero(n_on == 1)
     if at_vertex.size:
         vertex = F[idx[at_vertex], np.argmax(on[at_vertex], axis=1)]
@@ -429,23 +425,18 @@ def _canonical_ties(F: np.ndarray, idx: np.ndarray, bary: np.ndarray, n: int, to
         first_face = np.full(n, m, dtype=np.int64)
         np.minimum.at(first_face, flat[hit], hit // 3)
         out[at_vertex] = first_face[vertex]
-
     at_edge = np.flatnonzero(n_on == 2)
-    if at_edge.size:
-        # Edge k of a face is the one opposite corner k; one int64 key per edge (sorted ends).
-        corner = np.argmin(on[at_edge], axis=1)
+    if at_edge.size:  # edge k of a face is the one opposite corner k; one int64 key per edge (sorted ends)
+        corner, tri = np.argmin(on[at_edge], axis=1), F[idx[at_edge]]
         rows = np.arange(len(at_edge))
-        tri = F[idx[at_edge]]
         ends = np.sort(np.stack([tri[rows, (corner + 1) % 3], tri[rows, (corner + 2) % 3]], axis=1), axis=1)
         key = ends[:, 0] * np.int64(n) + ends[:, 1]
-        asked_keys = np.unique(key)
-        asked = np.zeros(n, dtype=bool)
+        asked_keys, asked = np.unique(key), np.zeros(n, dtype=bool)
         asked[ends.ravel()] = True
         near = np.flatnonzero(asked[F].sum(axis=1) >= 2)  # faces with two corners at asked ends
         first_face = np.full(len(asked_keys), m, dtype=np.int64)
         for a, b in ((1, 2), (2, 0), (0, 1)):
-            lo, hi = np.minimum(F[near, a], F[near, b]), np.maximum(F[near, a], F[near, b])
-            k = lo * np.int64(n) + hi
+            k = np.minimum(F[near, a], F[near, b]) * np.int64(n) + np.maximum(F[near, a], F[near, b])
             pos = np.minimum(np.searchsorted(asked_keys, k), len(asked_keys) - 1)
             match = asked_keys[pos] == k
             np.minimum.at(first_face, pos[match], near[match])
