@@ -7,6 +7,7 @@ dropped and nothing crashes on messy input.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -152,8 +153,10 @@ def dual_graph(V, F) -> DualGraph:
     _, first = np.unique(pairs[:, 0] * np.int64(max(m, 1)) + pairs[:, 1], return_index=True)
     pairs, shared = pairs[first], shared[first]
 
-    tri = V[F]
-    centroids = tri.mean(axis=1)
+    # (v1 + v2 + v3) / 3 in mean's order, without the (m, 3, 3) gather and its strided reduction.
+    centroids = V[F[:, 0]] + V[F[:, 1]]
+    centroids += V[F[:, 2]]
+    centroids /= 3.0
     face_area = face_areas(V, F)
     edge_length = np.linalg.norm(V[shared[:, 0]] - V[shared[:, 1]], axis=1)
     geod = np.linalg.norm(centroids[pairs[:, 0]] - centroids[pairs[:, 1]], axis=1)
@@ -273,9 +276,10 @@ def _blocks(n: int, size: int):
 class FrameGradients:
     """Deformation gradients (Eq. 1-3) of one frame into a reused ``(m, 3, 3)`` buffer, block by block.
 
-    Block-wise :func:`nearrigid.paper.gradients.frame_gradients` gives bit-for-bit the values of one
-    call on all faces (every face is computed on its own); degenerate faces then take their
-    donor's gradient (:func:`donor_faces`). The returned array is overwritten by the next call.
+    Block-wise :class:`nearrigid.paper.gradients.GradientKernel` gives bit-for-bit the values of
+    :func:`nearrigid.paper.gradients.frame_gradients` on all faces (every face is computed on
+    its own); degenerate faces then take their donor's gradient (:func:`donor_faces`). The
+    returned array is overwritten by the next call.
     """
 
     def __init__(self, X0, F, graph: DualGraph, chunk: int = FACE_CHUNK):
@@ -284,12 +288,21 @@ class FrameGradients:
         donor = donor_faces(graph, degenerate)
         self.donor = None if np.array_equal(donor, np.arange(len(F))) else donor
         self.blocks = _blocks(len(F), chunk)
+        self.kernel = gradients.GradientKernel(self.Vinv, F, chunk)
         self.out = np.empty((len(F), 3, 3))
 
+    def buffers(self) -> "FrameGradients":
+        """A copy sharing the reference frames and donors, with its own buffers (for another thread)."""
+        other = copy.copy(self)
+        other.kernel = self.kernel.buffers()
+        other.out = np.empty_like(self.out)
+        return other
+
     def __call__(self, X) -> np.ndarray:
-        X = np.asarray(X, dtype=np.float64)
+        Xt = np.ascontiguousarray(np.asarray(X, dtype=np.float64).T)
+        out9 = self.out.reshape(len(self.F), 9)
         for a, b in self.blocks:
-            self.out[a:b] = gradients.frame_gradients(self.Vinv[a:b], X, self.F[a:b])
+            self.kernel(Xt, a, b, out9[a:b])
         if self.donor is not None:
             return self.out[self.donor]
         return self.out
