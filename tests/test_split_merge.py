@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 
 import nearrigid
-from nearrigid.constants import SPLIT_CANDIDATES
+from nearrigid.constants import SPLIT_CANDIDATES, SPLIT_MERGE_STEP_ITERATIONS
 from nearrigid.refinement import moves
 from nearrigid.refinement.energy import RigidEnergy
 from nearrigid.refinement.params import RefineParams
 from nearrigid.refinement.search_energy import SearchEnergy
+from nearrigid.validate import as_labels
 from helpers import grid_paired, turning
 from nearrigid.refinement import split_merge as sm
 from nearrigid.refinement import energy as energy_module
@@ -421,3 +422,111 @@ def test_when_no_part_of_the_first_candidates_can_split_the_best_of_the_next_one
     np.testing.assert_array_equal(got[1], np.flatnonzero(L == 5))
     assert got[0] == splits[5][0]
     np.testing.assert_array_equal(got[2], splits[5][2])
+
+
+@pytest.fixture(scope="module")
+def chain5():
+    """A chain of five bones, its faces numbered along the chain (0 at one end) and its dual graph."""
+    anim = nearrigid.articulated_animation("chain", n_bones=5, target_faces=2000, n_frames=8, seed=1)
+    X, F, truth = anim.frames, anim.faces, anim.face_parts
+    x = X[0][F].mean(axis=1)[:, 0]
+    order = np.argsort([x[truth == k].mean() for k in range(5)])
+    bone = np.empty_like(truth)
+    for i, k in enumerate(order):
+        bone[truth == k] = i
+    assert np.all(np.diff([x[bone == k].mean() for k in range(5)]) > 0)  # the chain runs along x
+    return X, F, bone, x, nearrigid.dual_graph(X[0], F)
+
+
+def test_a_step_settles_the_changed_parts_and_their_neighbours(chain5):
+    """The faces of bone 3 nearest bone 2 labelled 2: a settle after a step that changed part 1
+    refines parts 1 and its neighbours 0 and 2, so the cut 2 | 3 goes back to the joint; parts 3
+    and 4, neither changed nor next to a changed part, keep every face."""
+    X, F, bone, x, g = chain5
+    wrong = (bone == 3) & (x < np.quantile(x[bone == 3], 0.3))
+    lab = as_labels(np.where(wrong, 2, bone), len(F))  # numbered as refine numbers them
+    part = [int(lab[np.flatnonzero((bone == k) & ~wrong)[0]]) for k in range(5)]
+    D = np.zeros(g.n_edges)
+    s = sm._Search(X=X, F=F, graph=g, D=D, en=SearchEnergy(X, F, g, D), params=RefineParams(), n_comp=1)
+    out = s.settle(lab, changed=[part[1]])
+    assert np.mean(out[wrong] == part[3]) > 0.9
+    far = (bone >= 3) & ~wrong
+    np.testing.assert_array_equal(out[far], lab[far])
+    out = s.settle(lab, changed=[part[0]])  # part 2 is not next to part 0: the misplaced cut stays
+    np.testing.assert_array_equal(out[wrong], lab[wrong])
+
+
+def _recording(monkeypatch, name):
+    """Replace ``split_merge.<name>`` by a wrapper that records each call's arguments and result."""
+    calls = []
+    real = getattr(sm, name)
+
+    def spy(*args, **kwargs):
+        out = real(*args, **kwargs)
+        calls.append((args, kwargs, out))
+        return out
+
+    monkeypatch.setattr(sm, name, spy)
+    return calls
+
+
+@pytest.mark.parametrize("mode", ["parts", "max_error", "part_cost"])
+def test_every_history_entry_is_the_count_and_error_of_a_labelling_the_search_held(chain5, monkeypatch, mode):
+    """History entries are (K, error) of labellings the search scored; from ten parts (each bone
+    cut in two) the search merges, in ``max_error`` mode while within the bound (1 per mille)."""
+    X, F, bone, x, g = chain5
+    halves = 2 * bone + (x > np.array([np.median(x[bone == k]) for k in range(5)])[bone])
+    start = {"parts": bone, "max_error": halves, "part_cost": halves}[mode]
+    options = {"parts": {"parts": 7}, "max_error": {"max_error": 1.0}, "part_cost": {"part_cost": 0.05}}[mode]
+    scored = _recording(monkeypatch, "search_error")
+    res = sm.split_merge(X, F, start, graph=g, **options)
+    seen = {(int(args[1].max()) + 1, out) for args, _, out in scored}
+    assert res.history and all((k, e) in seen for k, e in res.history)
+    assert res.history[-1][0] == res.n_parts
+    counts = [k for k, _ in res.history]
+    assert any(b < a for a, b in zip(counts, counts[1:]))  # merges were made
+    if mode == "max_error":
+        assert all(e <= 1.0 for _, e in res.history) and res.n_parts < 10
+
+
+def test_with_max_parts_the_search_splits_no_further(chain5):
+    """A bound no count meets: splits stop at ``max_parts``, and no merge keeps the error within it."""
+    X, F, bone, x, g = chain5
+    res = sm.split_merge(X, F, np.zeros(len(F), dtype=np.int64), graph=g, max_error=1e-9, max_parts=4)
+    assert [k for k, _ in res.history][:4] == [1, 2, 3, 4]
+    assert max(k for k, _ in res.history) == 4 and res.n_parts == 4
+
+
+def test_the_start_and_the_result_get_full_refinements_the_steps_short_ones_the_swaps_one_on_their_energy(chain5, monkeypatch):
+    X, F, bone, x, g = chain5
+    weight = np.where(bone == 2, 5.0, 1.0)
+    calls = _recording(monkeypatch, "refine")
+    res = sm.split_merge(X, F, bone, graph=g, parts=6, swap_weight=weight, max_iterations=3)
+    assert res.n_parts == 6
+    iterations = [kw.get("max_iterations") for _, kw, _ in calls]
+    active = [kw.get("active") is not None for _, kw, _ in calls]
+    area = [kw["energy"].graph.face_area for _, kw, _ in calls]
+    assert iterations[0] == 3 and not active[0]  # the start
+    assert iterations[-1] is None and not active[-1]  # the result, with the refine_params given (3)
+    assert calls[-1][1]["refine_params"].max_iterations == 3
+    steps = [i for i, n in enumerate(iterations) if n == SPLIT_MERGE_STEP_ITERATIONS]
+    swaps = [i for i, n in enumerate(iterations) if n == 1]
+    assert steps and swaps and len(steps) + len(swaps) + 2 == len(calls)
+    assert all(active[i] for i in steps + swaps)
+    for i in steps:
+        np.testing.assert_allclose(area[i], g.face_area, rtol=1e-12)
+    for i in swaps:  # the swaps' energy: each face weighed as asked
+        np.testing.assert_allclose(area[i], weight * (g.face_area.sum() / weight.sum()), rtol=1e-12)
+
+
+def test_a_count_no_split_can_reach_names_the_count_reached():
+    """One part over three separate triangles: every way to cut it leaves a side in pieces, so no
+    split is offered and the search stops at one part, which the error names."""
+    tri = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 1.0, 0]])
+    V = np.concatenate([tri + [3.0 * k, 0, 0] for k in range(3)])
+    X = np.stack([V, V * [1.2, 1.0, 1.0], V * [1.0, 0.8, 1.0]])
+    F = np.arange(9).reshape(3, 3)
+    with pytest.raises(sm.UnreachablePartCount, match="^3 connected parts cannot be made: none of 1 parts splits into two "
+                       "connected patches; nearest reachable: 1$") as info:
+        sm.split_merge(X, F, np.zeros(3, dtype=np.int64), parts=3)
+    assert info.value.nearest == 1
