@@ -155,9 +155,10 @@ def sample(modules, n: int, seed: int) -> dict:
     return out
 
 
-def pending(modules, chosen=None, retest=()) -> list:
-    """The mutants scripts/mutation runs: no verdict yet, surviving, without tests, or named by a
-    ``retest`` pattern (fnmatch; whatever their verdict, e.g. a timeout a new test now kills)."""
+def pending(modules, chosen=None, retest=(), timeouts=False) -> list:
+    """The mutants scripts/mutation runs: no verdict yet, surviving, without tests, named by a
+    ``retest`` pattern (fnmatch; whatever their verdict, e.g. a timeout a new test now kills), and
+    with ``timeouts`` every timed-out one."""
     from fnmatch import fnmatchcase
 
     names = []
@@ -167,7 +168,8 @@ def pending(modules, chosen=None, retest=()) -> list:
         codes = _load(meta).get("exit_code_by_key", {})
         for key in (chosen[module] if chosen is not None else codes):
             code = codes.get(key)
-            if code is None or code in SURVIVED or code in NO_TESTS or any(fnmatchcase(key, p) for p in retest):
+            if (code is None or code in SURVIVED or code in NO_TESTS or (timeouts and code in TIMEOUT)
+                    or any(fnmatchcase(key, p) for p in retest)):
                 names.append(key)
     return names
 
@@ -320,6 +322,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sample-file", help="JSON of the sampled mutants (written with --pending)")
     ap.add_argument("--retest", action="append", default=[], help="with --pending: also these mutants (fnmatch)")
+    ap.add_argument("--retest-timeouts", action="store_true", help="with --pending: also the timed-out mutants")
     ap.add_argument("modules", nargs="*")
     args = ap.parse_args()
     if args.generate:
@@ -335,7 +338,7 @@ def main() -> None:
         if args.sample_size:
             chosen = sample(args.modules, args.sample_size, args.seed)
             Path(args.sample_file).write_text(json.dumps(chosen))
-        print("\n".join(pending(args.modules, chosen, args.retest)))
+        print("\n".join(pending(args.modules, chosen, args.retest, args.retest_timeouts)))
     else:
         report(args)
 
