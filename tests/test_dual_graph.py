@@ -248,3 +248,37 @@ def test_a_99th_percentile_exactly_at_the_noise_bound_clips_nothing():
     above = np.nextafter(c, 1.0)
     v2 = np.r_[np.full(995, above), np.full(5, top)]
     np.testing.assert_allclose(robust_mean(v2), above, rtol=1e-12)
+
+
+def test_a_degenerate_face_moves_with_its_donor_in_eq4():
+    """A strip with a zero-area face (0, m, 1) on its end edge (m the midpoint of 0-1), the strip
+    turning about x = 2 beyond it: the degenerate face takes its donor's gradient (the end face,
+    at rest), so D across their dual edge is 0 and every D is finite."""
+    from nearrigid.paper.dual_graph import FrameGradients
+
+    V, F = _strip(4)
+    m = len(V)
+    V = np.vstack([V, [0.5, 0.0, 0.0]])
+    F = np.vstack([F, [0, m, 1]])
+    deg = len(F) - 1
+    frames = []
+    for a in np.deg2rad([0.0, 20.0, 45.0]):
+        X = V.copy()
+        far = X[:, 0] > 2.0
+        x, z = X[far, 0] - 2.0, X[far, 2]
+        X[far, 0], X[far, 2] = 2.0 + np.cos(a) * x - np.sin(a) * z, np.sin(a) * x + np.cos(a) * z
+        frames.append(X)
+    g = dual_graph(frames[0], F)
+    bad = np.zeros(len(F), bool)
+    bad[deg] = True
+    donor = int(donor_faces(g, bad)[deg])
+    assert donor != deg and sorted((deg, donor)) in g.pairs.tolist()
+    grad = FrameGradients(frames[0], F, g)
+    for X in frames[1:]:
+        M = grad(X)
+        np.testing.assert_array_equal(M[deg], M[donor])
+        np.testing.assert_allclose(M[donor], np.eye(3), atol=1e-12)
+    D = deformation_distance(np.stack(frames), F, g)
+    assert np.all(np.isfinite(D)) and D.max() > 0.1
+    edge = g.pairs.tolist().index(sorted((deg, donor)))
+    assert D[edge] == 0.0

@@ -530,3 +530,89 @@ def test_a_count_no_split_can_reach_names_the_count_reached():
                        "connected patches; nearest reachable: 1$") as info:
         sm.split_merge(X, F, np.zeros(3, dtype=np.int64), parts=3)
     assert info.value.nearest == 1
+
+
+def test_a_merge_move_joins_the_cheapest_pair_and_keeps_the_parts_numbered_0_to_k_minus_2(chain5):
+    """Bone 1 cut in two (parts 1 and 2) among six parts: its halves turn alike, the cheapest
+    merge; the last part (5) takes the freed number 2."""
+    X, F, bone, x, g = chain5
+    en = SearchEnergy(X, F, g, np.zeros(g.n_edges))
+    move = moves.merge_move(en, _six_parts(chain5), 6)
+    assert move.changed == [1]
+    np.testing.assert_array_equal(move.labels, np.select([bone == 4, bone >= 2], [2, bone + 1], bone))
+
+
+def _six_parts(chain5):
+    """The five bones, bone 1 cut in two (parts 1 and 2)."""
+    X, F, bone, x, g = chain5
+    labels = np.where(bone >= 2, bone + 1, bone)
+    labels[(bone == 1) & (x > np.median(x[bone == 1]))] = 2
+    return labels
+
+
+def test_an_error_equal_to_the_bound_is_within_it(chain5):
+    """``max_error`` holds with equality: a start exactly at the bound is not split, and a merge
+    whose error is exactly the bound is made. From six parts (bone 1 in two) the search merges
+    the halves (error e5 > e6, the start's) and stops before joining two bones."""
+    X, F, bone, x, g = chain5
+    six = _six_parts(chain5)
+    (k6, e6), (k5, e5) = sm.split_merge(X, F, six, graph=g, max_error=1.0).history
+    assert (k6, k5) == (6, 5) and e5 > e6
+    assert sm.split_merge(X, F, six, graph=g, max_error=e5).history == [(6, e6), (5, e5)]
+    assert sm.split_merge(X, F, six, graph=g, max_error=e6).history == [(6, e6)]
+
+
+def test_a_merge_is_tried_with_a_short_refinement_of_the_merged_part_and_its_neighbours(chain5, monkeypatch):
+    X, F, bone, x, g = chain5
+    calls = _recording(monkeypatch, "refine")
+    res = sm.split_merge(X, F, _six_parts(chain5), graph=g, max_error=1.0)
+    assert [k for k, _ in res.history] == [6, 5]
+    trials = calls[1:-1]  # between the start's and the result's refinements
+    assert len(trials) == 2  # the halves' merge, then the one that breaks the bound
+    for args, kw, _ in trials:
+        assert kw["max_iterations"] == SPLIT_MERGE_STEP_ITERATIONS
+        merged, active = args[2], kw["active"]
+        li, lj = merged[g.pairs[:, 0]], merged[g.pairs[:, 1]]
+        bands = [np.isin(merged, np.union1d([a], np.concatenate([lj[li == a], li[lj == a]]))) for a in range(5)]
+        assert active is not None and any(np.array_equal(active, band) for band in bands)
+        assert 0 < active.sum() < len(F)
+
+
+def test_a_labelling_asked_again_is_not_refitted(quadruped, energies, monkeypatch):
+    """:meth:`SearchEnergy.fit` remembers: the same labelling again gives the same (read-only)
+    arrays without a new fit."""
+    g = energies[0]
+    en = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    L = quadruped.face_parts
+    K = int(L.max()) + 1
+    first = en.fit(L, K, residuals=True)
+    calls = []
+    real = RigidEnergy.fit_moments
+    monkeypatch.setattr(RigidEnergy, "fit_moments", lambda self, M: calls.append(len(M)) or real(self, M))
+    again = en.fit(L, K, residuals=True)
+    assert calls == [] and all(a is b for a, b in zip(first, again))
+    assert not any(a.flags.writeable for a in again)
+
+
+def test_the_part_fits_remembered_are_the_last_max_parts_rows(quadruped, energies, monkeypatch):
+    """With the smallest memory (64 part fits): 64 rows asked again are all remembered; one more
+    row pushes out the oldest, which alone is fitted again."""
+    from nearrigid.refinement import search_energy as search_module
+
+    monkeypatch.setattr(search_module, "_REMEMBERED_PART_BYTES", 0)
+    g = energies[0]
+    en = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    assert en._max_parts == 64
+    M = en.part_moments(np.arange(65), np.arange(65), 65)  # one face a part: 65 different rows
+    calls = []
+    real = RigidEnergy.fit_moments
+    monkeypatch.setattr(RigidEnergy, "fit_moments", lambda self, rows: calls.append(len(rows)) or real(self, rows))
+    en.fit_moments(M[:64])
+    en.fit_moments(M[:64])
+    assert calls == [64]
+    en.fit_moments(M[64:])
+    R, t, sq = en.fit_moments(M[:64])
+    assert calls == [64, 1, 1]
+    R0, t0, sq0 = real(en, M[:64])
+    np.testing.assert_allclose(R, R0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sq, sq0, rtol=1e-12, atol=1e-15)
