@@ -616,3 +616,50 @@ def test_the_part_fits_remembered_are_the_last_max_parts_rows(quadruped, energie
     R0, t0, sq0 = real(en, M[:64])
     np.testing.assert_allclose(R, R0, rtol=0, atol=1e-12)
     np.testing.assert_allclose(sq, sq0, rtol=1e-12, atol=1e-15)
+
+
+def test_the_default_search_takes_at_most_two_steps_per_starting_part(chain5):
+    """From one part with every split worth making (part cost 0): two splits, then it stops."""
+    X, F, bone, x, g = chain5
+    res = sm.split_merge(X, F, np.zeros(len(F), dtype=np.int64), graph=g, part_cost=0.0)
+    assert [k for k, _ in res.history][:3] == [1, 2, 3] and res.n_parts == 3
+
+
+def test_the_default_search_merges_while_a_merge_costs_less_than_the_part_cost(chain5):
+    """From ten parts (each bone cut in two): the five needless cuts go, one merge at a time."""
+    X, F, bone, x, g = chain5
+    halves = 2 * bone + (x > np.array([np.median(x[bone == k]) for k in range(5)])[bone])
+    res = sm.split_merge(X, F, halves, graph=g, part_cost=0.05)
+    assert [k for k, _ in res.history][:6] == [10, 9, 8, 7, 6, 5] and res.n_parts == 5
+
+
+def test_a_step_whose_gain_equals_the_part_cost_is_not_made(chain5, monkeypatch):
+    """The part cost is a strict bar: the first split (from one part) and the first merge (of two
+    bones) made at a lower cost are not made when the part cost equals their gain or cost."""
+    X, F, bone, x, g = chain5
+    one = np.zeros(len(F), dtype=np.int64)
+    splits = _recording(monkeypatch, "split_move")
+    assert sm.split_merge(X, F, one, graph=g, part_cost=0.0).history[1][0] == 2
+    gain = splits[0][2].gain
+    assert gain > 0 and sm.split_merge(X, F, one, graph=g, part_cost=gain).history[1:] == []
+    merges = _recording(monkeypatch, "merge_move")
+    assert sm.split_merge(X, F, bone, graph=g, part_cost=1e6).history[1][0] == 4
+    cost = -merges[0][2].gain
+    assert cost > 0 and all(k >= 5 for k, _ in sm.split_merge(X, F, bone, graph=g, part_cost=cost).history)
+
+
+def test_an_exact_count_over_splits_by_a_fifth_then_merges_down(chain5):
+    X, F, bone, x, g = chain5
+    res = sm.split_merge(X, F, bone, graph=g, parts=7)
+    assert max(k for k, _ in res.history) == 7 + 2 and res.n_parts == 7  # ceil(0.2 * 7) = 2
+
+
+def test_an_exact_count_is_kept_when_the_over_split_finds_nothing_to_split():
+    """Two separate triangles, one part each, two parts asked for: the over-split (to three)
+    finds no part to split, and the two parts are the answer."""
+    tri = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 1.0, 0]])
+    V = np.concatenate([tri, tri + [3.0, 0, 0]])
+    X = np.stack([V, V * [1.2, 1.0, 1.0], V * [1.0, 0.8, 1.0]])
+    F = np.arange(6).reshape(2, 3)
+    res = sm.split_merge(X, F, np.array([0, 1]), parts=2)
+    np.testing.assert_array_equal(res.labels, [0, 1])
