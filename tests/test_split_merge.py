@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 
 import nearrigid
-from nearrigid.constants import SPLIT_CANDIDATES
+from nearrigid.constants import SPLIT_CANDIDATES, SPLIT_MERGE_STEP_ITERATIONS
 from nearrigid.refinement import moves
 from nearrigid.refinement.energy import RigidEnergy
 from nearrigid.refinement.params import RefineParams
 from nearrigid.refinement.search_energy import SearchEnergy
+from nearrigid.validate import as_labels
 from helpers import grid_paired, turning
 from nearrigid.refinement import split_merge as sm
 from nearrigid.refinement import energy as energy_module
@@ -421,3 +422,244 @@ def test_when_no_part_of_the_first_candidates_can_split_the_best_of_the_next_one
     np.testing.assert_array_equal(got[1], np.flatnonzero(L == 5))
     assert got[0] == splits[5][0]
     np.testing.assert_array_equal(got[2], splits[5][2])
+
+
+@pytest.fixture(scope="module")
+def chain5():
+    """A chain of five bones, its faces numbered along the chain (0 at one end) and its dual graph."""
+    anim = nearrigid.articulated_animation("chain", n_bones=5, target_faces=2000, n_frames=8, seed=1)
+    X, F, truth = anim.frames, anim.faces, anim.face_parts
+    x = X[0][F].mean(axis=1)[:, 0]
+    order = np.argsort([x[truth == k].mean() for k in range(5)])
+    bone = np.empty_like(truth)
+    for i, k in enumerate(order):
+        bone[truth == k] = i
+    assert np.all(np.diff([x[bone == k].mean() for k in range(5)]) > 0)  # the chain runs along x
+    return X, F, bone, x, nearrigid.dual_graph(X[0], F)
+
+
+def test_a_step_settles_the_changed_parts_and_their_neighbours(chain5):
+    """The faces of bone 3 nearest bone 2 labelled 2: a settle after a step that changed part 1
+    refines parts 1 and its neighbours 0 and 2, so the cut 2 | 3 goes back to the joint; parts 3
+    and 4, neither changed nor next to a changed part, keep every face."""
+    X, F, bone, x, g = chain5
+    wrong = (bone == 3) & (x < np.quantile(x[bone == 3], 0.3))
+    lab = as_labels(np.where(wrong, 2, bone), len(F))  # numbered as refine numbers them
+    part = [int(lab[np.flatnonzero((bone == k) & ~wrong)[0]]) for k in range(5)]
+    D = np.zeros(g.n_edges)
+    s = sm._Search(X=X, F=F, graph=g, D=D, en=SearchEnergy(X, F, g, D), params=RefineParams(), n_comp=1)
+    out = s.settle(lab, changed=[part[1]])
+    assert np.mean(out[wrong] == part[3]) > 0.9
+    far = (bone >= 3) & ~wrong
+    np.testing.assert_array_equal(out[far], lab[far])
+    out = s.settle(lab, changed=[part[0]])  # part 2 is not next to part 0: the misplaced cut stays
+    np.testing.assert_array_equal(out[wrong], lab[wrong])
+
+
+def _recording(monkeypatch, name):
+    """Replace ``split_merge.<name>`` by a wrapper that records each call's arguments and result."""
+    calls = []
+    real = getattr(sm, name)
+
+    def spy(*args, **kwargs):
+        out = real(*args, **kwargs)
+        calls.append((args, kwargs, out))
+        return out
+
+    monkeypatch.setattr(sm, name, spy)
+    return calls
+
+
+@pytest.mark.parametrize("mode", ["parts", "max_error", "part_cost"])
+def test_every_history_entry_is_the_count_and_error_of_a_labelling_the_search_held(chain5, monkeypatch, mode):
+    """History entries are (K, error) of labellings the search scored; from ten parts (each bone
+    cut in two) the search merges, in ``max_error`` mode while within the bound (1 per mille)."""
+    X, F, bone, x, g = chain5
+    halves = 2 * bone + (x > np.array([np.median(x[bone == k]) for k in range(5)])[bone])
+    start = {"parts": bone, "max_error": halves, "part_cost": halves}[mode]
+    options = {"parts": {"parts": 7}, "max_error": {"max_error": 1.0}, "part_cost": {"part_cost": 0.05}}[mode]
+    scored = _recording(monkeypatch, "search_error")
+    res = sm.split_merge(X, F, start, graph=g, **options)
+    seen = {(int(args[1].max()) + 1, out) for args, _, out in scored}
+    assert res.history and all((k, e) in seen for k, e in res.history)
+    assert res.history[-1][0] == res.n_parts
+    counts = [k for k, _ in res.history]
+    assert any(b < a for a, b in zip(counts, counts[1:]))  # merges were made
+    if mode == "max_error":
+        assert all(e <= 1.0 for _, e in res.history) and res.n_parts < 10
+
+
+def test_with_max_parts_the_search_splits_no_further(chain5):
+    """A bound no count meets: splits stop at ``max_parts``, and no merge keeps the error within it."""
+    X, F, bone, x, g = chain5
+    res = sm.split_merge(X, F, np.zeros(len(F), dtype=np.int64), graph=g, max_error=1e-9, max_parts=4)
+    assert [k for k, _ in res.history][:4] == [1, 2, 3, 4]
+    assert max(k for k, _ in res.history) == 4 and res.n_parts == 4
+
+
+def test_the_start_and_the_result_get_full_refinements_the_steps_short_ones_the_swaps_one_on_their_energy(chain5, monkeypatch):
+    X, F, bone, x, g = chain5
+    weight = np.where(bone == 2, 5.0, 1.0)
+    calls = _recording(monkeypatch, "refine")
+    res = sm.split_merge(X, F, bone, graph=g, parts=6, swap_weight=weight, max_iterations=3)
+    assert res.n_parts == 6
+    iterations = [kw.get("max_iterations") for _, kw, _ in calls]
+    active = [kw.get("active") is not None for _, kw, _ in calls]
+    area = [kw["energy"].graph.face_area for _, kw, _ in calls]
+    assert iterations[0] == 3 and not active[0]  # the start
+    assert iterations[-1] is None and not active[-1]  # the result, with the refine_params given (3)
+    assert calls[-1][1]["refine_params"].max_iterations == 3
+    steps = [i for i, n in enumerate(iterations) if n == SPLIT_MERGE_STEP_ITERATIONS]
+    swaps = [i for i, n in enumerate(iterations) if n == 1]
+    assert steps and swaps and len(steps) + len(swaps) + 2 == len(calls)
+    assert all(active[i] for i in steps + swaps)
+    for i in steps:
+        np.testing.assert_allclose(area[i], g.face_area, rtol=1e-12)
+    for i in swaps:  # the swaps' energy: each face weighed as asked
+        np.testing.assert_allclose(area[i], weight * (g.face_area.sum() / weight.sum()), rtol=1e-12)
+
+
+def test_a_count_no_split_can_reach_names_the_count_reached():
+    """One part over three separate triangles: every way to cut it leaves a side in pieces, so no
+    split is offered and the search stops at one part, which the error names."""
+    tri = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 1.0, 0]])
+    V = np.concatenate([tri + [3.0 * k, 0, 0] for k in range(3)])
+    X = np.stack([V, V * [1.2, 1.0, 1.0], V * [1.0, 0.8, 1.0]])
+    F = np.arange(9).reshape(3, 3)
+    with pytest.raises(sm.UnreachablePartCount, match="^3 connected parts cannot be made: none of 1 parts splits into two "
+                       "connected patches; nearest reachable: 1$") as info:
+        sm.split_merge(X, F, np.zeros(3, dtype=np.int64), parts=3)
+    assert info.value.nearest == 1
+
+
+def test_a_merge_move_joins_the_cheapest_pair_and_keeps_the_parts_numbered_0_to_k_minus_2(chain5):
+    """Bone 1 cut in two (parts 1 and 2) among six parts: its halves turn alike, the cheapest
+    merge; the last part (5) takes the freed number 2."""
+    X, F, bone, x, g = chain5
+    en = SearchEnergy(X, F, g, np.zeros(g.n_edges))
+    move = moves.merge_move(en, _six_parts(chain5), 6)
+    assert move.changed == [1]
+    np.testing.assert_array_equal(move.labels, np.select([bone == 4, bone >= 2], [2, bone + 1], bone))
+
+
+def _six_parts(chain5):
+    """The five bones, bone 1 cut in two (parts 1 and 2)."""
+    X, F, bone, x, g = chain5
+    labels = np.where(bone >= 2, bone + 1, bone)
+    labels[(bone == 1) & (x > np.median(x[bone == 1]))] = 2
+    return labels
+
+
+def test_an_error_equal_to_the_bound_is_within_it(chain5):
+    """``max_error`` holds with equality: a start exactly at the bound is not split, and a merge
+    whose error is exactly the bound is made. From six parts (bone 1 in two) the search merges
+    the halves (error e5 > e6, the start's) and stops before joining two bones."""
+    X, F, bone, x, g = chain5
+    six = _six_parts(chain5)
+    (k6, e6), (k5, e5) = sm.split_merge(X, F, six, graph=g, max_error=1.0).history
+    assert (k6, k5) == (6, 5) and e5 > e6
+    assert sm.split_merge(X, F, six, graph=g, max_error=e5).history == [(6, e6), (5, e5)]
+    assert sm.split_merge(X, F, six, graph=g, max_error=e6).history == [(6, e6)]
+
+
+def test_a_merge_is_tried_with_a_short_refinement_of_the_merged_part_and_its_neighbours(chain5, monkeypatch):
+    X, F, bone, x, g = chain5
+    calls = _recording(monkeypatch, "refine")
+    res = sm.split_merge(X, F, _six_parts(chain5), graph=g, max_error=1.0)
+    assert [k for k, _ in res.history] == [6, 5]
+    trials = calls[1:-1]  # between the start's and the result's refinements
+    assert len(trials) == 2  # the halves' merge, then the one that breaks the bound
+    for args, kw, _ in trials:
+        assert kw["max_iterations"] == SPLIT_MERGE_STEP_ITERATIONS
+        merged, active = args[2], kw["active"]
+        li, lj = merged[g.pairs[:, 0]], merged[g.pairs[:, 1]]
+        bands = [np.isin(merged, np.union1d([a], np.concatenate([lj[li == a], li[lj == a]]))) for a in range(5)]
+        assert active is not None and any(np.array_equal(active, band) for band in bands)
+        assert 0 < active.sum() < len(F)
+
+
+def test_a_labelling_asked_again_is_not_refitted(quadruped, energies, monkeypatch):
+    """:meth:`SearchEnergy.fit` remembers: the same labelling again gives the same (read-only)
+    arrays without a new fit."""
+    g = energies[0]
+    en = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    L = quadruped.face_parts
+    K = int(L.max()) + 1
+    first = en.fit(L, K, residuals=True)
+    calls = []
+    real = RigidEnergy.fit_moments
+    monkeypatch.setattr(RigidEnergy, "fit_moments", lambda self, M: calls.append(len(M)) or real(self, M))
+    again = en.fit(L, K, residuals=True)
+    assert calls == [] and all(a is b for a, b in zip(first, again))
+    assert not any(a.flags.writeable for a in again)
+
+
+def test_the_part_fits_remembered_are_the_last_max_parts_rows(quadruped, energies, monkeypatch):
+    """With the smallest memory (64 part fits): 64 rows asked again are all remembered; one more
+    row pushes out the oldest, which alone is fitted again."""
+    from nearrigid.refinement import search_energy as search_module
+
+    monkeypatch.setattr(search_module, "_REMEMBERED_PART_BYTES", 0)
+    g = energies[0]
+    en = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    assert en._max_parts == 64
+    M = en.part_moments(np.arange(65), np.arange(65), 65)  # one face a part: 65 different rows
+    calls = []
+    real = RigidEnergy.fit_moments
+    monkeypatch.setattr(RigidEnergy, "fit_moments", lambda self, rows: calls.append(len(rows)) or real(self, rows))
+    en.fit_moments(M[:64])
+    en.fit_moments(M[:64])
+    assert calls == [64]
+    en.fit_moments(M[64:])
+    R, t, sq = en.fit_moments(M[:64])
+    assert calls == [64, 1, 1]
+    R0, t0, sq0 = real(en, M[:64])
+    np.testing.assert_allclose(R, R0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sq, sq0, rtol=1e-12, atol=1e-15)
+
+
+def test_the_default_search_takes_at_most_two_steps_per_starting_part(chain5):
+    """From one part with every split worth making (part cost 0): two splits, then it stops."""
+    X, F, bone, x, g = chain5
+    res = sm.split_merge(X, F, np.zeros(len(F), dtype=np.int64), graph=g, part_cost=0.0)
+    assert [k for k, _ in res.history][:3] == [1, 2, 3] and res.n_parts == 3
+
+
+def test_the_default_search_merges_while_a_merge_costs_less_than_the_part_cost(chain5):
+    """From ten parts (each bone cut in two): the five needless cuts go, one merge at a time."""
+    X, F, bone, x, g = chain5
+    halves = 2 * bone + (x > np.array([np.median(x[bone == k]) for k in range(5)])[bone])
+    res = sm.split_merge(X, F, halves, graph=g, part_cost=0.05)
+    assert [k for k, _ in res.history][:6] == [10, 9, 8, 7, 6, 5] and res.n_parts == 5
+
+
+def test_a_step_whose_gain_equals_the_part_cost_is_not_made(chain5, monkeypatch):
+    """The part cost is a strict bar: the first split (from one part) and the first merge (of two
+    bones) made at a lower cost are not made when the part cost equals their gain or cost."""
+    X, F, bone, x, g = chain5
+    one = np.zeros(len(F), dtype=np.int64)
+    splits = _recording(monkeypatch, "split_move")
+    assert sm.split_merge(X, F, one, graph=g, part_cost=0.0).history[1][0] == 2
+    gain = splits[0][2].gain
+    assert gain > 0 and sm.split_merge(X, F, one, graph=g, part_cost=gain).history[1:] == []
+    merges = _recording(monkeypatch, "merge_move")
+    assert sm.split_merge(X, F, bone, graph=g, part_cost=1e6).history[1][0] == 4
+    cost = -merges[0][2].gain
+    assert cost > 0 and all(k >= 5 for k, _ in sm.split_merge(X, F, bone, graph=g, part_cost=cost).history)
+
+
+def test_an_exact_count_over_splits_by_a_fifth_then_merges_down(chain5):
+    X, F, bone, x, g = chain5
+    res = sm.split_merge(X, F, bone, graph=g, parts=7)
+    assert max(k for k, _ in res.history) == 7 + 2 and res.n_parts == 7  # ceil(0.2 * 7) = 2
+
+
+def test_an_exact_count_is_kept_when_the_over_split_finds_nothing_to_split():
+    """Two separate triangles, one part each, two parts asked for: the over-split (to three)
+    finds no part to split, and the two parts are the answer."""
+    tri = np.array([[0.0, 0, 0], [1.0, 0, 0], [0.0, 1.0, 0]])
+    V = np.concatenate([tri, tri + [3.0, 0, 0]])
+    X = np.stack([V, V * [1.2, 1.0, 1.0], V * [1.0, 0.8, 1.0]])
+    F = np.arange(6).reshape(2, 3)
+    res = sm.split_merge(X, F, np.array([0, 1]), parts=2)
+    np.testing.assert_array_equal(res.labels, [0, 1])
