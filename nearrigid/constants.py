@@ -156,6 +156,15 @@ SKIN_CANDIDATES = 6
 #: costs ~0.25 s there.
 SKIN_ITERATIONS = 8
 
+#: Vertices the smooth skin's alternations are fitted on at most (a fixed sample stratified by
+#: part; then one weight solve of every vertex against the fitted motions): the joint motions
+#: have a few hundred unknowns per frame, so a sample fixes them, and the cost of a million-face
+#: skin follows the sample. Above the 17k-face horse's 8431 vertices, so its skin is the full fit.
+SKIN_FIT_VERTICES = 20_000
+
+#: Vertices of every part the smooth skin's sample keeps at least (all of a smaller part).
+SKIN_SAMPLE_PART_MIN = 200
+
 #: A clip whose median edge length differs from the bind pose's by more than this fraction is in
 #: other units and is scaled to the first clip's (pipeline/io/clips.py). Within one unit the
 #: median edge ratio of a pose to the reference stays within 1.3e-3 (lion poses; horse gallop

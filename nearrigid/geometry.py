@@ -166,7 +166,7 @@ def fit_weighted_rigid_motions(frames, part, vertex, weight, n_parts: int, *, re
     vertex = np.asarray(vertex, dtype=np.int64)
     w = np.asarray(weight, dtype=np.float64)
     K = int(n_parts)
-    used = np.unique(vertex)
+    used = np.flatnonzero(np.bincount(vertex, minlength=X.shape[1]))  # np.unique, 100x faster on 1e5 ints
     if 2 * len(used) < X.shape[1]:
         # A few parts of a large mesh: work on their vertices only.
         X = X[:, used]

@@ -11,7 +11,9 @@ from helpers import piecewise_rigid, random_rotation
 import nearrigid
 from nearrigid.rig.skeleton import joint_poses, part_skeleton
 from nearrigid.rotations import continuous_quaternions, matrix_quaternions, quaternion_matrices
-from nearrigid.rig.skinning import _constrained_ls, rigid_skin, skinning_error, smooth_skin
+from nearrigid.constants import SKIN_SAMPLE_PART_MIN
+from nearrigid.rig.rotation_joints import rotation_joints
+from nearrigid.rig.skinning import _constrained_ls, _fit_sample, rigid_skin, skinning_error, smooth_skin
 
 
 
@@ -126,12 +128,16 @@ def test_constrained_least_squares_matches_enumerating_every_active_set():
     assert np.mean(gap < 1e-9) > 0.95 and gap.max() < 0.05
 
 
-def test_smooth_skin_recovers_blended_weights_and_beats_the_rigid_skin():
-    anim = nearrigid.articulated_animation("chain", n_frames=12, blend=0.25, target_faces=1500, n_bones=4)
+def _chain(target_faces: int):
+    anim = nearrigid.articulated_animation("chain", n_frames=12, blend=0.25, target_faces=target_faces, n_bones=4)
     X, F, labels = anim.frames, anim.faces, anim.face_parts
     vp = nearrigid.vertex_labels(X[0], F, labels)
     R, t = nearrigid.fit_rigid_motions(X, vp)
-    sk = part_skeleton(X[0], F, labels)
+    return X, vp, part_skeleton(X[0], F, labels), R, t
+
+
+def test_smooth_skin_recovers_blended_weights_and_beats_the_rigid_skin():
+    X, vp, sk, R, t = _chain(1500)
     rigid = _rigid_error(X, vp, R, t)
     smooth = smooth_skin(X, vp, sk.adjacency, R, t, iterations=6)
     err = skinning_error(X, smooth.joints, smooth.weights, smooth.R, smooth.t)
@@ -185,3 +191,46 @@ def test_smooth_skin_is_the_same_at_any_scale():
         np.testing.assert_allclose(got.weights, ref.weights, atol=1e-9)
         np.testing.assert_allclose(got.R, ref.R, atol=1e-9)
         np.testing.assert_allclose(got.t / s, ref.t, atol=1e-9)
+
+
+def _jointed_chain():
+    X, vp, sk, R, t = _chain(8000)
+    Rc, tc, tree = rotation_joints(X, vp, sk.parents, R, t, sk.joints)
+    return X, vp, sk, Rc, tc, tree
+
+
+@pytest.mark.parametrize("jointed", [False, True])
+def test_smooth_skin_fitted_on_a_vertex_sample_plays_like_the_full_fit(jointed):
+    """The million-vertex path: motions fitted on a sample, then every vertex's weights solved once."""
+    X, vp, sk, R, t, tree = _jointed_chain()
+    n = X.shape[1]
+    kw = {"iterations": 4, "tree": tree if jointed else None}
+    full = smooth_skin(X, vp, sk.adjacency, R, t, max_vertices=n, **kw)
+    ticks = []
+    fast = smooth_skin(X, vp, sk.adjacency, R, t, max_vertices=n // 8, progress=lambda i, m: ticks.append((i, m)), **kw)
+    assert ticks == [(i, 5) for i in range(1, 6)]  # the four alternations, then the pass over every vertex
+    rigid = skinning_error(X, *_one_hot(vp), R, t)
+    e_full = skinning_error(X, full.joints, full.weights, full.R, full.t)
+    e_fast = skinning_error(X, fast.joints, fast.weights, fast.R, fast.t)
+    assert e_full < 0.3 * rigid, (e_full, rigid)
+    assert e_fast < 1.1 * e_full, (e_fast, e_full)
+    # Not the full fit under another name: the motions come from the sample.
+    assert np.abs(fast.R - full.R).max() > 1e-9
+    np.testing.assert_allclose(fast.weights.sum(axis=1), 1.0, atol=1e-12)
+    # Every vertex, sampled or not, blends like the full fit where the full fit blends.
+    agree = np.abs(fast.weights[:, 0] - full.weights[:, 0]) < 0.1
+    assert agree.mean() > 0.95, agree.mean()
+
+
+def test_the_fit_sample_is_fixed_bounded_and_keeps_every_part():
+    vp = np.repeat(np.arange(4), [10_000, 5000, 150, 20])
+    fit = _fit_sample(vp, 2000)
+    assert len(fit) <= 2000 + 4 * SKIN_SAMPLE_PART_MIN and np.all(np.diff(fit) > 0)
+    np.testing.assert_array_equal(np.bincount(vp[fit])[2:], [150, 20])  # small parts whole
+    assert abs(np.bincount(vp[fit])[0] / np.bincount(vp[fit])[1] - 2.0) < 0.05  # large ones in proportion
+    np.testing.assert_array_equal(fit, _fit_sample(vp, 2000))
+    assert _fit_sample(vp, len(vp)) is None
+
+
+def _one_hot(vp):
+    return vp[:, None], np.ones((len(vp), 1))

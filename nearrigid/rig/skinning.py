@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import validate as _validate
-from ..constants import SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_ITERATIONS, SKIN_MIN_WEIGHT, SKIN_RIDGE
+from ..constants import (SKIN_CANDIDATES, SKIN_CHUNK_BYTES, SKIN_FIT_VERTICES, SKIN_ITERATIONS, SKIN_MIN_WEIGHT,
+                         SKIN_RIDGE, SKIN_SAMPLE_PART_MIN)
 from ..geometry import weighted_kabsch
 from ..rigidity import bbox_diagonal, per_mille_rms
 from ..unit_frame import unit_frame
@@ -207,20 +208,21 @@ def _objective(G, h, w):
 
 def _chunk_size(c: int, T: int, K: int) -> int:
     """Vertices per chunk of the weight step: its largest temporaries stay near SKIN_CHUNK_BYTES."""
-    return int(max(256, SKIN_CHUNK_BYTES // (8 * max(c * c * 16, 3 * T, 4 * K))))
+    return int(max(256, SKIN_CHUNK_BYTES // (8 * max(c * c, 16, 3 * T, 4 * K, K * K))))
 
 
-def _weight_step(X, P1, C, valid, W, M, max_influences, progress_chunk):
+def _weight_step(X, P1, C, valid, W, M, max_influences):
     """One SSDR weight update (Le & Deng 2012, Sec. 4.1) for every vertex, chunk by chunk.
 
     ``||sum_a w_a M_a p - x||^2`` summed over frames is a quadratic in ``w`` whose Gram matrix is
     ``p~^T (sum_t M_a^T M_b) p~``: the ``(K, K, 4, 4)`` frame sums are formed once, so a vertex
-    costs ``O(c^2)`` plus one row of ``X (n, 3T) @ M (3T, 4K)``. A vertex keeps its old weights
-    when the new ones fit worse, so the step never increases the error.
+    costs one row of ``vec(p~ p~^T) (n, 16) @ (16, K^2)`` and one of ``X (n, 3T) @ M (3T, 4K)``.
+    A vertex keeps its old weights when the new ones fit worse, so the step never increases the
+    error.
     """
     n, T, _ = X.shape
     K = M.shape[0]
-    S = np.einsum("itra,jtrb->ijab", M, M)  # (K, K, 4, 4)
+    S16 = np.einsum("itra,jtrb->abij", M, M).reshape(16, K * K)  # (4, 4, K, K) frame sums
     Mmat = M.transpose(1, 2, 0, 3).reshape(T * 3, K * 4)
     c = C.shape[1]
     chunk = _chunk_size(c, T, K)
@@ -228,7 +230,8 @@ def _weight_step(X, P1, C, valid, W, M, max_influences, progress_chunk):
     for lo in range(0, n, chunk):  # vertex chunks bound the temporaries
         sl = slice(lo, min(n, lo + chunk))
         Cs, p = C[sl], P1[sl]
-        G = np.einsum("vabij,vi,vj->vab", S[Cs[:, :, None], Cs[:, None, :]], p, p, optimize=True)
+        pair = (Cs[:, :, None] * K + Cs[:, None, :]).reshape(len(p), c * c)
+        G = np.take_along_axis((p[:, :, None] * p[:, None, :]).reshape(-1, 16) @ S16, pair, axis=1).reshape(-1, c, c)
         U = (X[sl].reshape(-1, 3 * T) @ Mmat).reshape(-1, K, 4)
         h = np.einsum("vai,vi->va", np.take_along_axis(U, Cs[:, :, None], axis=1), p)
         w = _constrained_ls(G, h, valid[sl])
@@ -240,8 +243,6 @@ def _weight_step(X, P1, C, valid, W, M, max_influences, progress_chunk):
             w[over] = _constrained_ls(G[over], h[over], keep)
         better = _objective(G, h, w) < _objective(G, h, W[sl])
         out[sl][better] = w[better]
-        if progress_chunk is not None:
-            progress_chunk()
     return out
 
 
@@ -297,7 +298,8 @@ def _bone_step(X, P, C, W, R, t, Y):
 
 
 def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4, iterations: int = SKIN_ITERATIONS,
-                candidates: int = SKIN_CANDIDATES, progress=None, tree=None) -> Skin:
+                candidates: int = SKIN_CANDIDATES, progress=None, tree=None,
+                max_vertices: int = SKIN_FIT_VERTICES) -> Skin:
     """Smooth linear blend skin of a part skeleton, fitted to the animation (SSDR).
 
     Parameters
@@ -318,11 +320,15 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     candidates : int
         Joints a vertex's weights are solved over: its part and the adjacent parts nearest to it.
     progress : callable, optional
-        ``progress(i, total)`` as chunks of vertices and joint updates finish.
+        ``progress(i, total)`` after every alternation (and the weight pass over all vertices
+        when the motions are fitted on a sample).
     tree : nearrigid.rig.rotation_joints.JointTree, optional
         Rotation-only joints: ``R, t`` satisfy them (:func:`nearrigid.rig.rotation_joints.rotation_joints`)
         and the motion step keeps them (one :func:`~nearrigid.rig.rotation_joints.joint_sweep`
         of rotations and pivots instead of free per-joint Kabsch fits).
+    max_vertices : int
+        The alternations run on a fixed sample of this many vertices at most (stratified by
+        part); every vertex's weights are then solved once against the fitted motions.
 
     Returns
     -------
@@ -337,7 +343,10 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     the vertex's part and the parts adjacent to it, keeping the ``max_influences`` largest, and
     each motion step re-fits every joint's rigid motions to those weights. Both steps never
     increase the error, so the result is at least as good as the rigid skin (with ``tree``: as
-    the rigid skin of the same rotation-only joints).
+    the rigid skin of the same rotation-only joints). Above ``max_vertices`` the joint motions
+    are fitted on the sample only (they have a few hundred unknowns per frame; the sample
+    determines them) and the last weight step is every vertex's own exact solve against them,
+    so a vertex outside the sample still never fits worse than its rigid skin.
     """
     X = _validate.as_frames(frames)
     vp = np.asarray(vertex_part, dtype=np.int64)
@@ -346,41 +355,35 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     K = len(adjacency)
     if vp.shape != (n,) or vp.max() >= K:
         raise _validate.InputError(f"vertex_part: expected ({n},) parts below {K}, got shape {vp.shape}")
-    if int(max_influences) < 1 or int(iterations) < 0:
-        raise _validate.InputError("max_influences: expected >= 1 and iterations >= 0")
+    if int(max_influences) < 1 or int(iterations) < 0 or int(max_vertices) < 1:
+        raise _validate.InputError("max_influences, max_vertices: expected >= 1 and iterations >= 0")
     R = np.array(R, dtype=np.float64)
     # Fitted in the unit frame of the reference pose: the Gram matrices square coordinates.
     frame = unit_frame(X[0])
     t = frame.translations_to_unit(R, np.asarray(t, dtype=np.float64))
     use = np.flatnonzero(vp >= 0)
-    Xu = np.ascontiguousarray(frame.to_unit(X[:, use]).transpose(1, 0, 2))  # vertex-major (n, T, 3)
-    P = np.ascontiguousarray(Xu[:, 0])
+    P = frame.to_unit(X[0, use])
     C, valid = _candidates(P, vp[use], adjacency, int(candidates))
+    fit = _fit_sample(vp[use], int(max_vertices))
     utree = None if tree is None else _unit_tree(tree, frame)
     W = np.zeros(C.shape)
     W[:, 0] = 1.0
     P1 = np.concatenate([P, np.ones((len(P), 1))], axis=1)
+    total = int(iterations) + (fit is not None)
+    bar = (lambda i: progress(i, total)) if progress is not None else (lambda i: None)
+    sub = slice(None) if fit is None else fit
+    Xs = np.ascontiguousarray(frame.to_unit(X[:, use[sub]]).transpose(1, 0, 2))  # vertex-major (n, T, 3)
+    Ws, R, t, utree = _alternate(Xs, P1[sub], C[sub], valid[sub], W[sub], R, t, utree, int(iterations),
+                                 int(max_influences), bar)
+    del Xs
+    if fit is None:
+        W = Ws
+    else:  # the motions fitted on the sample; every vertex's weights solved once against them
+        W[fit] = Ws
+        W = _all_weights(X, frame, use, P1, C, valid, W, np.concatenate([R, t[..., None]], axis=-1),
+                         int(max_influences))
+        bar(total)
     c = C.shape[1]
-    chunk = _chunk_size(c, T, K)
-    n_chunks = -(-len(P) // chunk) if len(P) else 0
-    total, done = int(iterations) * (n_chunks + 1), [0]
-
-    def tick():
-        done[0] += 1
-        if progress is not None:
-            progress(done[0], total)
-
-    for it in range(int(iterations)):
-        M = np.concatenate([R, t[..., None]], axis=-1)  # (K, T, 3, 4)
-        W = _weight_step(Xu, P1, C, valid, W, M, int(max_influences), tick)
-        if utree is None:
-            Y = _skinned_frames(P1, C, W, M)
-            R, t = _bone_step(Xu, P, C, W, R, t, Y)
-        else:
-            R, t, utree, Y = joint_sweep(Xu, P, C, W, R, t, utree)
-        tick()
-        if log.isEnabledFor(logging.DEBUG):  # an (n, T, 3) temporary: only when asked
-            log.debug("smooth skin iteration %d: %.4g RMS (unit frame)", it, float(np.sqrt(((Y - Xu) ** 2).mean())))
     J = min(int(max_influences), c)
     top = np.argsort(-W, axis=1, kind="stable")[:, :J]
     joints = np.zeros((n, J), dtype=np.int64)
@@ -391,6 +394,56 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
     weights[vp < 0, 0] = 1.0
     out_tree = None if utree is None else type(tree)(tree.parents, frame.from_unit(utree.pivots), tree.centres)
     return Skin(joints=joints, weights=weights, R=R, t=frame.translations_from_unit(R, t), tree=out_tree)
+
+
+def _fit_sample(vp: np.ndarray, limit: int):
+    """Sorted indices of at most ``limit`` vertices the motions are fitted on, or None for all.
+
+    A fixed random sample, stratified by part so that a small part keeps its share (at least
+    ``min(its size, SKIN_SAMPLE_PART_MIN)`` vertices).
+    """
+    n = len(vp)
+    if n <= limit:
+        return None
+    rng = np.random.default_rng(0)
+    key = rng.random(n)
+    order = np.lexsort((key, vp))  # by part, random within a part
+    counts = np.bincount(vp, minlength=int(vp.max()) + 1)
+    keep = np.minimum(counts, np.maximum(np.round(counts * (limit / n)).astype(np.int64), SKIN_SAMPLE_PART_MIN))
+    rank = np.arange(n) - np.repeat(np.cumsum(counts) - counts, counts)
+    return np.sort(order[rank < np.repeat(keep, counts)])
+
+
+def _alternate(X, P1, C, valid, W, R, t, utree, iterations, max_influences, bar):
+    """SSDR alternations of the weight and the motion steps on vertex-major ``X (n, T, 3)``."""
+    P = P1[:, :3]
+    for it in range(iterations):
+        M = np.concatenate([R, t[..., None]], axis=-1)  # (K, T, 3, 4)
+        W = _weight_step(X, P1, C, valid, W, M, max_influences)
+        if utree is None:
+            Y = _skinned_frames(P1, C, W, M)
+            R, t = _bone_step(X, P, C, W, R, t, Y)
+        else:
+            R, t, utree, Y = joint_sweep(X, P, C, W, R, t, utree)
+        bar(it + 1)
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("smooth skin iteration %d: %.4g RMS (unit frame)", it, float(np.sqrt(((Y - X) ** 2).mean())))
+    return W, R, t, utree
+
+
+def _all_weights(X, frame, use, P1, C, valid, W, M, max_influences):
+    """The weight step of every vertex ``use`` against the motions ``M``, a block of frames at a time.
+
+    Reads ``X (T, n, 3)`` (world frame) block by block: no ``(n, T, 3)`` copy of the animation.
+    """
+    T = X.shape[0]
+    block = max(1024, SKIN_CHUNK_BYTES // (8 * 3 * T))
+    out = W.copy()
+    for lo in range(0, len(use), block):  # vertex blocks bound the unit-frame copies
+        sl = slice(lo, lo + block)
+        Xb = np.ascontiguousarray(frame.to_unit(X[:, use[sl]]).transpose(1, 0, 2))
+        out[sl] = _weight_step(Xb, P1[sl], C[sl], valid[sl], W[sl], M, max_influences)
+    return out
 
 
 def _unit_tree(tree, frame):
