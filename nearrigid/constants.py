@@ -212,8 +212,9 @@ RIG_SWEEPS = 5
 RIG_TOLERANCE = 1e-4
 
 #: The rotation-only joint fit works on a fixed seeded sample of at most this many vertices:
-#: tens of joints are set by far fewer, and the fit holds (n, T, 3) arrays.
-RIG_FIT_VERTICES = 50_000
+#: tens of joints are set by far fewer, and the fit holds (n, T, 3) arrays. The 1.08M-face horse
+#: (539k vertices, 25 joints): rigid skin 2.663 at 50k, 2.664 at 20k, the fit 2.5x faster.
+RIG_FIT_VERTICES = 20_000
 
 #: A pose is bilaterally symmetric (``nearrigid.rig.joint_names.mirror_plane``) when at least
 #: MIRROR_MATCHED of its vertices have a vertex within MIRROR_TOLERANCE of the bounding-box
@@ -221,6 +222,11 @@ RIG_FIT_VERTICES = 50_000
 #: not mirrored (a random blob) matches far fewer.
 MIRROR_TOLERANCE = 0.01
 MIRROR_MATCHED = 0.6
+
+#: Vertices whose mirror images the symmetry plane is fitted and checked with, at most (a fixed
+#: sample above it): a wrong candidate plane puts the images off the surface, where each
+#: nearest-vertex query is slow (the 1.08M-face horse: ~100 s of CPU with all 539k vertices).
+MIRROR_VERTICES = 20_000
 
 #: Levenberg-Marquardt steps over all joint rotations of a frame at once that start every sweep
 #: of the rotation-only joint fit (``nearrigid.rig.joint_newton``), and the damping factors

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..constants import MIRROR_MATCHED, MIRROR_TOLERANCE
+from ..constants import MIRROR_MATCHED, MIRROR_TOLERANCE, MIRROR_VERTICES
 
 #: Share of a part's vertices on one side of the mirror plane that puts it on that side.
 SIDE_SHARE = 0.8
@@ -35,6 +35,8 @@ def mirror_plane(V) -> MirrorPlane | None:
     the normal is the mean pair direction, the point their mean midpoint) and kept when at
     least :data:`nearrigid.constants.MIRROR_MATCHED` of the vertices have a partner within the
     tolerance. The normal's largest component is positive, so reruns agree on which side is ``.L``.
+    Above :data:`nearrigid.constants.MIRROR_VERTICES` vertices a fixed sample of them is mirrored
+    (the tree still holds every vertex).
     """
     from scipy.spatial import cKDTree
 
@@ -43,6 +45,8 @@ def mirror_plane(V) -> MirrorPlane | None:
     tree = cKDTree(V)
     c = V.mean(axis=0)
     _, axes = np.linalg.eigh((V - c).T @ (V - c))
+    if len(V) > MIRROR_VERTICES:  # a wrong plane's images lie off the surface: slow queries
+        V = V[np.sort(np.random.default_rng(0).choice(len(V), MIRROR_VERTICES, replace=False))]
 
     def reflect(point, normal):
         return V - 2.0 * ((V - point) @ normal)[:, None] * normal
@@ -54,12 +58,12 @@ def mirror_plane(V) -> MirrorPlane | None:
     point = c
     for _ in range(3):  # refinement rounds
         partner = tree.query(reflect(point, normal))[1]
-        d = V - V[partner]
+        d = V - tree.data[partner]
         d[d @ normal < 0] *= -1
         if np.linalg.norm(d.sum(axis=0)) == 0:
             break
         normal = d.sum(axis=0) / np.linalg.norm(d.sum(axis=0))
-        point = 0.5 * (V + V[partner]).mean(axis=0)
+        point = 0.5 * (V + tree.data[partner]).mean(axis=0)
     dist = tree.query(reflect(point, normal))[0]
     matched = float(np.mean(dist <= MIRROR_TOLERANCE * diag))
     if matched < MIRROR_MATCHED:

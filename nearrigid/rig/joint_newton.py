@@ -116,9 +116,12 @@ def joint_newton(X, P, C, W, R, t, tree, sub, *, iterations: int = 1, max_vertic
     P1 = np.concatenate([P, np.ones((n, 1))], axis=1)
     Z = _skin_matrix(P1, Wfull)
 
+    Xf = np.ascontiguousarray(X.transpose(1, 0, 2))  # frame-major: one frame is contiguous
+
     def error(Rf, tf, f):
         M = np.concatenate([Rf, tf[..., None]], axis=-1).transpose(0, 2, 1).reshape(4 * K, 3)
-        return float(((X[:, f] - Z @ M) ** 2).sum())
+        d = (Z @ M - Xf[f]).ravel()
+        return float(d @ d)
 
     for f in range(T):  # frames, each vectorised over vertices and joints
         Rf, tf = R[:, f], t[:, f]

@@ -97,12 +97,15 @@ class _State:
         K, T = self.R.shape[:2]
         M = np.concatenate([self.R, self.t[..., None]], axis=-1) * joints[:, None, None, None]
         Mmat = M.transpose(0, 3, 1, 2).reshape(4 * K, 3 * T)
-        return (self.Z[rows] @ Mmat).reshape(len(rows), T, 3)
+        Zr = self.Z if isinstance(rows, slice) else self.Z[rows]
+        return (Zr @ Mmat).reshape(Zr.shape[0], T, 3)
 
     def share(self, sub):
-        """Rows with weight on the joints ``sub`` and that weight ``s (rows,)``."""
+        """Rows with weight on the joints ``sub`` (``slice(None)`` for all) and that weight ``s (rows,)``."""
         s = (self.W * sub[self.C]).sum(axis=1)
         rows = np.flatnonzero(s > 0)
+        if rows.size == s.size:  # every row (the root's subtree): views instead of gathers
+            return slice(None), s
         return rows, s[rows]
 
 
@@ -114,7 +117,7 @@ def _cross(B, A) -> np.ndarray:
 def _turn(state: _State, j: int, sub, parent: int, pivot):
     """Best rotation of subtree ``j`` about its world pivot, every frame (root: rotation + shift)."""
     rows, s = state.share(sub)
-    if rows.size < 2:
+    if s.size < 2:
         return
     a = state.predict(rows, sub)
     r = state.X[rows] - state.Y[rows]
@@ -140,11 +143,11 @@ def _turn(state: _State, j: int, sub, parent: int, pivot):
 def _slide(state: _State, tree: JointTree, j: int, sub, pivots, pull: float):
     """Best pivot of joint ``j`` (rest coordinates): its subtree shifts by ``(R_p - R_j) dc``."""
     rows, s = state.share(sub)
-    if rows.size == 0:
+    if s.size == 0:
         return
     T = state.R.shape[1]
     B = state.R[tree.parents[j]] - state.R[j]  # (T, 3, 3)
-    g = (s @ (state.X[rows] - state.Y[rows]).reshape(len(rows), -1)).reshape(T, 3)
+    g = (s @ (state.X[rows] - state.Y[rows]).reshape(s.size, -1)).reshape(T, 3)
     s2 = float(s @ s)
     lam = pull * s2 * T
     A = s2 * np.einsum("tab,tac->bc", B, B) + lam * np.eye(3)

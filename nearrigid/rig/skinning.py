@@ -98,8 +98,9 @@ def skinning_error(frames, joints, weights, R, t, rest=None, used=None) -> float
     step = max(1, SKIN_CHUNK_BYTES // (8 * 6 * T))
     for lo in range(0, len(idx), step):  # vertex chunks: O(chunk T) memory
         sl = slice(lo, lo + step)
-        pred = _skinned_frames(P1[sl], J[sl], W[sl], M)
-        sq += float(((X[:, idx[sl]].transpose(1, 0, 2) - pred) ** 2).sum())
+        d = _skinned_frames(P1[sl], J[sl], W[sl], M)
+        d -= (X[:, sl] if use.all() else X[:, idx[sl]]).transpose(1, 0, 2)
+        sq += float(d.ravel() @ d.ravel())
     return per_mille_rms(sq, max(len(idx), 1), T, bbox_diagonal(X[0]))
 
 
@@ -383,8 +384,7 @@ def smooth_skin(frames, vertex_part, adjacency, R, t, *, max_influences: int = 4
         W = _all_weights(X, frame, use, P1, C, valid, W, np.concatenate([R, t[..., None]], axis=-1),
                          int(max_influences))
         bar(total)
-    c = C.shape[1]
-    J = min(int(max_influences), c)
+    J = min(int(max_influences), C.shape[1])
     top = np.argsort(-W, axis=1, kind="stable")[:, :J]
     joints = np.zeros((n, J), dtype=np.int64)
     weights = np.zeros((n, J))
