@@ -213,3 +213,15 @@ def check_bone_curves(played, glb):
     assert max(spans["location"][root]) > 1e-3 * size
     turning = [b for b, s in spans["rotation_quaternion"].items() if b != root and max(s) > 1e-2]
     assert len(turning) >= len(glb.joint_names) // 2, spans["rotation_quaternion"]
+
+
+def test_smooth_export_counts_its_alternations_and_is_silent_with_quiet(segmented, tmp_path, capsys):
+    from nearrigid.constants import SKIN_ITERATIONS
+
+    anim, npz, out = segmented
+    code, _, err = run(capsys, "export", out, "-o", tmp_path / "s.glb", "--skin", "smooth")
+    assert code == 0, err
+    bar = [line for line in err.replace("\r", "\n").splitlines() if line.startswith("smooth skin (SSDR)")]
+    assert bar and bar[-1].endswith(f"{SKIN_ITERATIONS}/{SKIN_ITERATIONS}"), err
+    code, stdout, err = run(capsys, "export", out, "-o", tmp_path / "q.glb", "--skin", "smooth", "-q")
+    assert code == 0 and err == "", err
