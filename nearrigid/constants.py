@@ -160,7 +160,8 @@ SKIN_ITERATIONS = 8
 #: part; then one weight solve of every vertex against the fitted motions): the joint motions
 #: have a few hundred unknowns per frame, so a sample fixes them, and the cost of a million-face
 #: skin follows the sample. Above the 17k-face horse's 8431 vertices, so its skin is the full fit.
-SKIN_FIT_VERTICES = 20_000
+#: The 1.08M-face horse (539k vertices, 25 joints): 1.443 with a 20k sample, 1.444 with 10k.
+SKIN_FIT_VERTICES = 10_000
 
 #: Vertices of every part the smooth skin's sample keeps at least (all of a smaller part).
 SKIN_SAMPLE_PART_MIN = 200
@@ -213,8 +214,8 @@ RIG_TOLERANCE = 1e-4
 
 #: The rotation-only joint fit works on a fixed seeded sample of at most this many vertices:
 #: tens of joints are set by far fewer, and the fit holds (n, T, 3) arrays. The 1.08M-face horse
-#: (539k vertices, 25 joints): rigid skin 2.663 at 50k, 2.664 at 20k, the fit 2.5x faster.
-RIG_FIT_VERTICES = 20_000
+#: (539k vertices, 25 joints): rigid skin 2.663 at 50k, 2.664 at 20k, 2.667 at 10k (the fit ~5x faster).
+RIG_FIT_VERTICES = 10_000
 
 #: A pose is bilaterally symmetric (``nearrigid.rig.joint_names.mirror_plane``) when at least
 #: MIRROR_MATCHED of its vertices have a vertex within MIRROR_TOLERANCE of the bounding-box

@@ -51,10 +51,14 @@ def mirror_plane(V) -> MirrorPlane | None:
     def reflect(point, normal):
         return V - 2.0 * ((V - point) @ normal)[:, None] * normal
 
-    def score(point, normal):
-        return np.median(tree.query(reflect(point, normal))[0])
+    def score(point, normal, bound=np.inf):
+        return np.median(tree.query(reflect(point, normal), distance_upper_bound=bound)[0])
 
-    normal = min((axes[:, i] for i in range(3)), key=lambda nrm: score(c, nrm))
+    # Far images pruned (the symmetry plane's median is near 0); all three far: measured in full.
+    scores = [score(c, axes[:, i], 0.1 * diag) for i in range(3)]
+    if not np.isfinite(min(scores)):
+        scores = [score(c, axes[:, i]) for i in range(3)]
+    normal = axes[:, int(np.argmin(scores))]
     point = c
     for _ in range(3):  # refinement rounds
         partner = tree.query(reflect(point, normal))[1]
@@ -64,7 +68,7 @@ def mirror_plane(V) -> MirrorPlane | None:
             break
         normal = d.sum(axis=0) / np.linalg.norm(d.sum(axis=0))
         point = 0.5 * (V + tree.data[partner]).mean(axis=0)
-    dist = tree.query(reflect(point, normal))[0]
+    dist = tree.query(reflect(point, normal), distance_upper_bound=2.0 * MIRROR_TOLERANCE * diag)[0]
     matched = float(np.mean(dist <= MIRROR_TOLERANCE * diag))
     if matched < MIRROR_MATCHED:
         return None
