@@ -164,6 +164,16 @@ SKIN_CANDIDATES = 6
 #: costs ~0.25 s there.
 SKIN_ITERATIONS = 8
 
+#: Vertices the smooth skin's alternations are fitted on at most (a fixed sample stratified by
+#: part; then one weight solve of every vertex against the fitted motions): the joint motions
+#: have a few hundred unknowns per frame, so a sample fixes them, and the cost of a million-face
+#: skin follows the sample. Above the 17k-face horse's 8431 vertices, so its skin is the full fit.
+#: The 1.08M-face horse (539k vertices, 25 joints): 1.443 with a 20k sample, 1.444 with 10k.
+SKIN_FIT_VERTICES = 10_000
+
+#: Vertices of every part the smooth skin's sample keeps at least (all of a smaller part).
+SKIN_SAMPLE_PART_MIN = 200
+
 #: A clip whose median edge length differs from the bind pose's by more than this fraction is in
 #: other units and is scaled to the first clip's (pipeline/io/clips.py). Within one unit the
 #: median edge ratio of a pose to the reference stays within 1.3e-3 (lion poses; horse gallop
@@ -211,8 +221,9 @@ RIG_SWEEPS = 5
 RIG_TOLERANCE = 1e-4
 
 #: The rotation-only joint fit works on a fixed seeded sample of at most this many vertices:
-#: tens of joints are set by far fewer, and the fit holds (n, T, 3) arrays.
-RIG_FIT_VERTICES = 50_000
+#: tens of joints are set by far fewer, and the fit holds (n, T, 3) arrays. The 1.08M-face horse
+#: (539k vertices, 25 joints): rigid skin 2.663 at 50k, 2.664 at 20k, 2.667 at 10k (the fit ~5x faster).
+RIG_FIT_VERTICES = 10_000
 
 #: A pose is bilaterally symmetric (``nearrigid.rig.joint_names.mirror_plane``) when at least
 #: MIRROR_MATCHED of its vertices have a vertex within MIRROR_TOLERANCE of the bounding-box
@@ -220,6 +231,11 @@ RIG_FIT_VERTICES = 50_000
 #: not mirrored (a random blob) matches far fewer.
 MIRROR_TOLERANCE = 0.01
 MIRROR_MATCHED = 0.6
+
+#: Vertices whose mirror images the symmetry plane is fitted and checked with, at most (a fixed
+#: sample above it): a wrong candidate plane puts the images off the surface, where each
+#: nearest-vertex query is slow (the 1.08M-face horse: ~100 s of CPU with all 539k vertices).
+MIRROR_VERTICES = 20_000
 
 #: Levenberg-Marquardt steps over all joint rotations of a frame at once that start every sweep
 #: of the rotation-only joint fit (``nearrigid.rig.joint_newton``), and the damping factors
