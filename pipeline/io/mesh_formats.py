@@ -23,9 +23,11 @@ from .text_scan import (
     _blank_comments,
     _check_face_range,
     _check_finite,
+    _clean_text,
     _columns,
     _count_per_line,
     _first_nonblank,
+    _first_tokens,
     _line_table,
     _lines_numbers,
     _nonblank_lines,
@@ -35,6 +37,7 @@ from .text_scan import (
     _select_lines,
     non_triangle_problem,
     _token_starts,
+    _token_text,
 )
 
 #: Per-frame mesh formats read from folders, globs and lists.
@@ -67,16 +70,47 @@ def _obj_corner_indices(block: np.ndarray, line_starts: np.ndarray):
     return values[keep], _count_per_line(number_pos[keep], line_starts)
 
 
-def _obj_lines(buf: np.ndarray):
-    """Line table of an OBJ buffer and the indices of its ``v`` and ``f`` lines."""
+#: Every statement of the OBJ specification (Wavefront's Appendix B1, superseded ones included).
+_OBJ_STATEMENTS = np.array(
+    b"v vt vn vp cstype deg bmat step p l f curv curv2 surf parm trim hole scrv sp end con g s mg o "
+    b"bevel c_interp d_interp lod usemtl mtllib shadow_obj trace_obj ctech stech maplib usemap call csh "
+    b"bsp bzp cdc cdp res".split(), dtype="S16")
+
+
+def _obj_lines(path: Path, buf: np.ndarray):
+    """Line table of an OBJ buffer and the indices of its ``v`` and ``f`` lines.
+
+    Any line that is not blank, a ``#`` comment or a statement of the specification is refused
+    (:func:`_unknown_statement`): a vertex line hidden behind a byte-order mark, a zero-width
+    space or an uppercase ``V`` would shift every later face index.
+    """
     starts, ends = _line_table(buf)
     first = _first_nonblank(buf, starts)
     c0 = buf[first]
     c1 = buf[np.minimum(first + 1, buf.size - 1)]
     one_letter = c1 <= 32  # "v " / "f " but not "vt", "vn", "fo"
-    vlines = np.flatnonzero((c0 == ord("v")) & one_letter)
-    flines = np.flatnonzero((c0 == ord("f")) & one_letter)
-    return starts, ends, first, vlines, flines
+    is_v = (c0 == ord("v")) & one_letter
+    is_f = (c0 == ord("f")) & one_letter
+    other = np.flatnonzero(~(is_v | is_f) & (c0 != _NL) & (c0 != _HASH))
+    if other.size:
+        known = np.isin(_first_tokens(buf, first[other]), _OBJ_STATEMENTS)
+        if not known.all():
+            k = int(other[np.argmin(known)])
+            raise InputError(path, _unknown_statement(k, buf, int(first[k])))
+    return starts, ends, first, np.flatnonzero(is_v), np.flatnonzero(is_f)
+
+
+def _unknown_statement(k: int, buf: np.ndarray, start: int) -> str:
+    """The refusal of OBJ line ``k`` (0-based), whose first token starts at ``start``."""
+    token = _token_text(buf, start)
+    word = token[1:-1]
+    if word.lower().encode() in _OBJ_STATEMENTS.tolist():
+        hint = f"keywords are lowercase ({word.lower()!r}); Blender and trimesh skip this line"
+    elif not word.isascii() or "\\x" in word or "\\u" in word:
+        hint = "it holds non-ASCII bytes (a byte-order mark, zero-width or non-breaking space?)"
+    else:
+        hint = "not a statement of the OBJ format (a line cut, glued or corrupted?)"
+    return f"line {k + 1}: unknown OBJ statement {token}; {hint}"
 
 
 def _obj_vertices(path: Path, data: bytes, buf, starts, ends, first, vlines) -> np.ndarray:
@@ -104,14 +138,15 @@ def _parse_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _parse_obj_with_tail(path: Path, data: bytes):
-    """``V, F`` and where the face tail starts: the first ``f`` line, if no ``v`` line follows it.
+    """``V, F`` and the face tail: the text from the first ``f`` line on, if no ``v`` line follows it.
 
     Two files with the same tail and no face line before it have the same faces (relative
     indices included, once their vertex counts agree): :func:`_obj_frame_vertices` then parses
     only the vertices of a frame.
     """
+    data = _clean_text(path, data)
     buf = _as_buffer(data)
-    starts, ends, first, vlines, flines = _obj_lines(buf)
+    starts, ends, first, vlines, flines = _obj_lines(path, buf)
     if vlines.size == 0:
         raise InputError(path, "no vertices ('v x y z' lines); is this an OBJ file?")
     if flines.size == 0:
@@ -145,8 +180,8 @@ def _parse_obj_with_tail(path: Path, data: bytes):
     else:
         F = F - 1
     _check_face_range(path, F, n, flines, base=1)
-    tail_start = int(starts[flines[0]]) if vlines[-1] < flines[0] else None
-    return V, np.ascontiguousarray(F), tail_start
+    tail = data[int(starts[flines[0]]):] if vlines[-1] < flines[0] else None
+    return V, np.ascontiguousarray(F), tail
 
 
 def _line_end_variants(tail: bytes) -> tuple:
@@ -161,6 +196,7 @@ def _obj_frame_vertices(path: Path, data: bytes, tails: tuple):
     Only the part before the tail is parsed; it must hold no face line. Errors in it are
     reported with the same line numbers as a full parse (it is a prefix of the file).
     """
+    data = _clean_text(path, data)
     for tail in tails:
         cut = len(data) - len(tail)
         if cut > 0 and data[cut - 1] == _NL and data.endswith(tail):
@@ -169,7 +205,7 @@ def _obj_frame_vertices(path: Path, data: bytes, tails: tuple):
         return None
     head = data[:cut]
     buf = np.frombuffer(head, dtype=np.uint8)
-    starts, ends, first, vlines, flines = _obj_lines(buf)
+    starts, ends, first, vlines, flines = _obj_lines(path, buf)
     if flines.size or vlines.size == 0:
         return None
     return _obj_vertices(path, data, buf, starts, ends, first, vlines)
@@ -320,9 +356,9 @@ def _read_mesh_file(path: Path, reference: bool = False) -> _MeshFile:
                                f"{', '.join(MESH_EXTENSIONS + ANIMATION_EXTENSIONS)}")
     data = _read_bytes(path)
     if ext == ".obj":
-        V, F, tail_start = _parse_obj_with_tail(path, data)
+        V, F, tail = _parse_obj_with_tail(path, data)
         # A reference keeps its face text so frames sharing it skip parsing their faces.
-        tail = _line_end_variants(data[tail_start:]) if reference and tail_start is not None else None
+        tail = _line_end_variants(tail) if reference and tail is not None else None
         return _MeshFile(path, V, F, obj_tail=tail)
     elif ext == ".ply":
         V, F = _parse_ply(path, data)

@@ -36,6 +36,69 @@ def _read_bytes(path: Path) -> bytes:
     return data
 
 
+_BOM = b"\xef\xbb\xbf"
+_UTF16_BOMS = (b"\xff\xfe", b"\xfe\xff")
+_CONTROL_NAMES = {0: "NUL", 26: "SUB (DOS end of file)", 27: "ESC"}
+
+
+def _line_of(data: bytes, pos: int) -> int:
+    """1-based line number of byte ``pos`` (error path only)."""
+    return data.count(b"\n", 0, pos) + 1
+
+
+def _clean_text(path, data: bytes) -> bytes:
+    """A text format's bytes as the scanners read them: the same length, so positions keep their lines.
+
+    A leading UTF-8 byte-order mark becomes blanks; a carriage return not followed by ``\\n``
+    (classic Mac or mixed line ends) becomes ``\\n`` (so ``\\r``, ``\\n`` and ``\\r\\n`` each
+    end one line). Any other control byte than tab, ``\\n`` and ``\\r`` (NUL, ...) and UTF-16
+    text are refused naming the line: the scanners treat every byte <= 0x20 as a blank, so a
+    NUL would otherwise split or hide tokens.
+    """
+    if data[:2] in _UTF16_BOMS:
+        raise InputError(path, "UTF-16 text (it starts with a UTF-16 byte-order mark); save it as UTF-8 or ASCII")
+    buf = np.frombuffer(data, dtype=np.uint8)
+    crs, crlfs = data.count(b"\r"), data.count(b"\r\n")
+    if np.count_nonzero(buf < 32) != data.count(b"\n") + crs + data.count(b"\t"):
+        pos = int(np.flatnonzero((buf < 32) & (buf != 9) & (buf != 10) & (buf != 13))[0])
+        byte = int(buf[pos])
+        name = _CONTROL_NAMES.get(byte, f"0x{byte:02x}")
+        raise InputError(path, f"line {_line_of(data, pos)}: control byte {name} in a text file "
+                               f"(binary, damaged or not fully written?)")
+    if not data.startswith(_BOM) and crs == crlfs:
+        return data
+    out = bytearray(data)
+    if data.startswith(_BOM):
+        out[:3] = b"   "
+    if crs != crlfs:
+        cr = np.flatnonzero(buf == 13)
+        after = buf[np.minimum(cr + 1, buf.size - 1)]
+        lone = cr[(after != _NL) | (cr + 1 == buf.size)]
+        np.frombuffer(out, dtype=np.uint8)[lone] = _NL
+    return bytes(out)
+
+
+def _first_tokens(buf: np.ndarray, first: np.ndarray, width: int = 16) -> np.ndarray:
+    """The first token of each line (at ``first``) as ``S{width}`` strings; longer tokens end in ``b"~"``.
+
+    Vectorised: a ``(lines, width + 1)`` window of bytes, cut at the first blank. Lines must
+    end in ``\\n`` inside ``buf`` (so the window stops at the buffer's last byte).
+    """
+    window = buf[np.minimum(first[:, None] + np.arange(width + 1), buf.size - 1)]
+    cut = np.cumsum(window <= 32, axis=1) > 0
+    window[cut] = 0
+    window[~cut[:, width], width - 1] = ord("~")  # no blank within width bytes: too long for a keyword
+    return np.ascontiguousarray(window[:, :width]).view(f"S{width}").ravel()
+
+
+def _token_text(buf: np.ndarray, start: int) -> str:
+    """The token at ``start``, printable (non-ASCII escaped, at most 40 characters); error path only."""
+    end = start
+    while end < buf.size and buf[end] > 32 and end - start < 40:
+        end += 1
+    return ascii(buf[start:end].tobytes().decode("utf-8", "backslashreplace"))
+
+
 def _as_buffer(data: bytes) -> np.ndarray:
     if not data.endswith(b"\n"):
         data = data + b"\n"

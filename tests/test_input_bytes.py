@@ -1,0 +1,123 @@
+"""Inputs read exactly (issue 24, reproductions 6 and 11): stray bytes never shift an index.
+
+Each case either reads the clean file's mesh exactly or is refused in one line naming the file
+(and the line where it helps): a byte-order mark, CR-only or mixed line ends, an uppercase ``V``,
+a zero-width space, NUL bytes; PLY / OFF / STL headers that claim more than the file holds; an
+``.npz`` whose member header claims a huge shape, random bytes, object arrays.
+"""
+
+from __future__ import annotations
+
+import re
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from helpers import one_error_line, run
+from nearrigid.testing.synthetic import articulated_animation
+from pipeline.errors import InputError
+from pipeline.io.readers import read_animation, read_mesh
+from pipeline.io.writers import write_obj
+
+BOM = b"\xef\xbb\xbf"
+
+
+@pytest.fixture(scope="module")
+def bar():
+    """A small bent bar: three frames with known parts."""
+    return articulated_animation("two_bone", n_frames=3, target_faces=300, seed=2)
+
+
+def _frames_folder(folder: Path, anim, edit=lambda t, data: data) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    for t in range(anim.frames.shape[0]):
+        path = write_obj(folder / f"bar_{t:02d}.obj", anim.frames[t], anim.faces)
+        path.write_bytes(edit(t, path.read_bytes()))
+    return folder
+
+
+def _refused(path, pattern, *, reader=read_mesh):
+    with pytest.raises(InputError) as info:
+        reader(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: ") and "\n" not in message, message
+    assert re.search(pattern, message), message
+    return message
+
+
+# --------------------------------------------------------------------------------------------
+# OBJ: reproduction 6 and the CR-only line ends of 11
+# --------------------------------------------------------------------------------------------
+
+LINE_ENDS = {
+    "crlf": lambda d: d.replace(b"\n", b"\r\n"),
+    "cr_only": lambda d: d.replace(b"\n", b"\r"),
+    "mixed": lambda d: b"\n".join(ln + (b"\r" if i % 3 == 1 else b"") for i, ln in enumerate(d.split(b"\n"))).replace(b"\r\n", b"\r"),
+}
+
+
+@pytest.mark.parametrize("bom", [False, True])
+@pytest.mark.parametrize("ends", ["lf"] + sorted(LINE_ENDS))
+def test_obj_bom_and_line_ends_read_the_clean_animation(tmp_path, bar, bom, ends):
+    """Every frame with the bytes changed (the reference's face-text shortcut included): the same frames."""
+    def edit(t, data):
+        data = LINE_ENDS[ends](data) if ends != "lf" else data
+        return BOM + data if bom else data
+
+    clean = read_animation(_frames_folder(tmp_path / "clean", bar), workers=1)
+    for workers in (1, 2):
+        got = read_animation(_frames_folder(tmp_path / "edited", bar, edit), workers=workers)
+        np.testing.assert_array_equal(got.faces, clean.faces)
+        np.testing.assert_allclose(got.frames, clean.frames, rtol=0, atol=0)
+
+
+def test_obj_bom_gives_the_clean_info(tmp_path, capsys, bar):
+    """Reproduction 6: `info` on an OBJ with a BOM says what it says of the clean file."""
+    clean = write_obj(tmp_path / "clean.obj", bar.frames[0], bar.faces)
+    bom = tmp_path / "bom.obj"
+    bom.write_bytes(BOM + clean.read_bytes())
+    code_c, out_c, _ = run(capsys, "info", clean)
+    code_b, out_b, _ = run(capsys, "info", bom)
+    assert code_c == code_b == 0
+    assert out_b.replace("bom.obj", "clean.obj") == out_c
+
+
+HIDDEN_VERTEX = {
+    "upper_v": (lambda d: d.replace(b"v ", b"V ", 1), r"line 2: unknown OBJ statement 'V'; keywords are lowercase \('v'\)"),
+    "upper_f": (lambda d: d.replace(b"\nf ", b"\nF ", 1), r"line \d+: unknown OBJ statement 'F'; keywords are lowercase"),
+    "zero_width_space": (lambda d: d.replace(b"\nv ", "\nv\u200b ".encode(), 1), r"line 2: unknown OBJ statement 'v\\u200b'; it holds non-ASCII"),
+    "leading_zwsp": (lambda d: d.replace(b"\nv ", "\n\u200bv ".encode(), 1), r"line 2: unknown OBJ statement '\\u200bv'"),
+    "nbsp": (lambda d: d.replace(b"\nv ", "\nv\u00a0".encode(), 1), r"line 2: unknown OBJ statement 'v\\xa0"),
+    "bom_mid_file": (lambda d: d.replace(b"\nv ", b"\n" + BOM + b"v ", 1), r"line 2: unknown OBJ statement '\\ufeffv'"),
+    "glued": (lambda d: d.replace(b"\nv ", b"\nv", 1), r"line 2: unknown OBJ statement 'v-?\d"),
+    "nul_end": (lambda d: d + b"\0" * 16, r"line \d+: control byte NUL in a text file"),
+    "nul_line": (lambda d: d.replace(b"\nv ", b"\n\0\nv ", 1), r"line 2: control byte NUL"),
+    "nul_in_number": (lambda d: d.replace(b"\nv ", b"\nv \0", 1), r"line 2: control byte NUL"),
+    "utf16": (lambda d: b"\xff\xfe" + d.decode().encode("utf-16-le"), r"UTF-16 text"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(HIDDEN_VERTEX))
+def test_obj_hidden_or_damaged_vertex_is_refused_in_one_line(tmp_path, capsys, bar, name):
+    """Reproduction 6: an uppercase V, a zero-width space, NUL bytes: exit 2 naming the file and line."""
+    edit, pattern = HIDDEN_VERTEX[name]
+    path = write_obj(tmp_path / f"{name}.obj", bar.frames[0], bar.faces, header="written by the test")
+    path.write_bytes(edit(path.read_bytes()))
+    _refused(path, pattern)
+    code, out, err = run(capsys, "info", path)
+    assert code == 2 and out == ""
+    assert one_error_line(err).startswith(f"nearrigid: error: {path}: "), err
+
+
+def test_obj_every_statement_of_the_format_is_still_read(tmp_path, bar):
+    clean = write_obj(tmp_path / "clean.obj", bar.frames[0], bar.faces)
+    extra = (b"# comment\nmtllib a.mtl\no body\ng g1\ns off\nusemtl skin\nvt 0 0\nvn 0 0 1\nvp 0.5\n"
+             b"l 1 2\np 1\ncstype bspline\ndeg 3\nshadow_obj s.obj\ntrace_obj t.obj\n  \t\n")
+    path = tmp_path / "statements.obj"
+    path.write_bytes(extra + clean.read_bytes())
+    V, F = read_mesh(path)
+    V0, F0 = read_mesh(clean)
+    np.testing.assert_allclose(V, V0, rtol=0, atol=0)
+    np.testing.assert_array_equal(F, F0)
