@@ -8,7 +8,9 @@ a zero-width space, NUL bytes; PLY / OFF / STL headers that claim more than the 
 
 from __future__ import annotations
 
+import io
 import re
+import struct
 import zipfile
 from pathlib import Path
 
@@ -121,3 +123,89 @@ def test_obj_every_statement_of_the_format_is_still_read(tmp_path, bar):
     V0, F0 = read_mesh(clean)
     np.testing.assert_allclose(V, V0, rtol=0, atol=0)
     np.testing.assert_array_equal(F, F0)
+
+
+# --------------------------------------------------------------------------------------------
+# .npz: reproduction 11 (a huge claimed shape, random bytes, object arrays)
+# --------------------------------------------------------------------------------------------
+
+def _npy(header: bytes, body: bytes) -> bytes:
+    header += b" " * (-(10 + len(header) + 1) % 64) + b"\n"
+    return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header + body
+
+
+def _npz(path: Path, members: dict, compression=zipfile.ZIP_STORED) -> Path:
+    with zipfile.ZipFile(path, "w", compression=compression) as zf:
+        for name, data in members.items():
+            zf.writestr(name + ".npy", data)
+    return path
+
+
+def _npy_of(array) -> bytes:
+    out = io.BytesIO()
+    np.save(out, array)
+    return out.getvalue()
+
+
+@pytest.mark.parametrize("compression", [zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED])
+def test_npz_header_claiming_a_huge_shape_is_refused_before_allocating(tmp_path, capsys, bar, compression):
+    """Reproduction 11: a member whose header claims 1e11 x 4000 x 3 doubles (9.6 PB): exit 2, no allocation."""
+    body = _npy(b"{'descr': '<f8', 'fortran_order': False, 'shape': (100000000000, 4000, 3), }", bar.frames.tobytes())
+    path = _npz(tmp_path / "huge.npz", {"frames": body, "faces": _npy_of(bar.faces)}, compression)
+    _refused(path, r"'frames': its header says shape \(100000000000, 4000, 3\) of float64 = 9600000000000000 "
+                   r"bytes, the member holds \d+ \(cut off or damaged\?\)", reader=read_animation)
+    code, _, err = run(capsys, "segment", path, "-o", tmp_path / "out")
+    assert code == 2 and not (tmp_path / "out").exists()
+    assert one_error_line(err).startswith(f"nearrigid: error: {path}: "), err
+
+
+def test_npz_member_cut_short_and_zip_directory_lies(tmp_path, bar):
+    good = _npy_of(bar.frames)
+    path = _npz(tmp_path / "short.npz", {"frames": good[:-24], "faces": _npy_of(bar.faces)})
+    _refused(path, r"'frames': its header says shape \(3, \d+, 3\) of float64 = \d+ bytes, the member holds \d+",
+             reader=read_animation)
+    data = bytearray(_npz(tmp_path / "ok.npz", {"frames": good, "faces": _npy_of(bar.faces)}).read_bytes())
+    data[len(data) // 3] ^= 0xFF  # a flipped byte inside the stored frames: the zip's CRC says so
+    (tmp_path / "flipped.npz").write_bytes(bytes(data))
+    _refused(tmp_path / "flipped.npz", r"member frames\.npy fails its CRC-32 check", reader=read_animation)
+    deflated = _npz(tmp_path / "deflated.npz", {"frames": good, "faces": _npy_of(bar.faces)}, zipfile.ZIP_DEFLATED)
+    cut = deflated.read_bytes()
+    (tmp_path / "cut.npz").write_bytes(cut[: len(cut) // 2])
+    _refused(tmp_path / "cut.npz", r"a damaged or cut-off zip archive", reader=read_animation)
+
+
+NOT_AN_NPZ = {
+    "random": (lambda anim: np.random.default_rng(5).bytes(700), r"not an \.npz archive \(a zip of \.npy arrays\); it starts with the bytes"),
+    "npy": (lambda anim: _npy_of(anim.frames), r"a single \.npy array, not an \.npz archive"),
+    "text": (lambda anim: b"frames faces\n", r"not an \.npz archive"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(NOT_AN_NPZ))
+def test_npz_that_is_no_archive_never_shows_numpys_pickle_text(tmp_path, capsys, bar, name):
+    """Reproduction 11: random bytes gave numpy's allow_pickle text; now one line saying what the file is."""
+    make, pattern = NOT_AN_NPZ[name]
+    path = tmp_path / f"{name}.npz"
+    path.write_bytes(make(bar))
+    message = _refused(path, pattern, reader=read_animation)
+    assert "pickle" not in message
+    code, _, err = run(capsys, "segment", path, "-o", tmp_path / "out")
+    assert code == 2 and "pickle" not in err
+    one_error_line(err)
+
+
+def test_npz_object_arrays_are_refused_never_unpickled(tmp_path, bar):
+    path = tmp_path / "objects.npz"
+    np.savez(path, frames=bar.frames, faces=bar.faces, frame_names=np.array(["a", "b", None], dtype=object))
+    _refused(path, r"'frame_names' holds Python objects \(a pickled object array\), which is never loaded",
+             reader=read_animation)
+
+
+@pytest.mark.parametrize("save", [np.savez, np.savez_compressed])
+def test_npz_fortran_order_and_compression_read_the_same_frames(tmp_path, bar, save):
+    path = tmp_path / "f.npz"
+    save(path, frames=np.asfortranarray(bar.frames), faces=bar.faces, frame_names=np.array(["r", "a", "b"]))
+    anim = read_animation(path)
+    np.testing.assert_allclose(anim.frames, bar.frames, rtol=0, atol=0)
+    np.testing.assert_array_equal(anim.faces, bar.faces)
+    assert anim.frame_names == ["r", "a", "b"]

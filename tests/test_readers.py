@@ -448,7 +448,7 @@ def test_bad_npz(tmp_path):
     with pytest.raises(InputError, match=r"names\.npz: 'frame_names' has 1 entries, expected 2"):
         read_animation(tmp_path / "names.npz")
     write(tmp_path / "junk.npz", b"this is not a zip file")
-    with pytest.raises(InputError, match=r"junk\.npz: not a readable \.npz"):
+    with pytest.raises(InputError, match=r"junk\.npz: not an \.npz archive"):
         read_animation(tmp_path / "junk.npz")
     np.savez(tmp_path / "ok.npz", frames=np.zeros((2, 4, 3)), faces=TET_F)
     with pytest.raises(InputError, match=r"ok\.npz: an \.npz holds a whole animation"):

@@ -7,8 +7,10 @@ from one mesh file read there.
 
 from __future__ import annotations
 
+import os
 import struct
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -22,57 +24,122 @@ from .text_scan import _read_bytes
 
 
 _ZIP_LOCAL_HEADER = struct.Struct("<4s5H3L2H")
+_NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+#: Deflate's largest expansion (about 1032:1) with room: a member claiming more is damaged.
+_MAX_DEFLATE_RATIO = 1100
+_ZIP_ERRORS = (OSError, EOFError, ValueError, zipfile.BadZipFile, zlib.error, NotImplementedError, RuntimeError,
+               struct.error, OverflowError)
 
 
-def _stored_npy(path: Path, zf: zipfile.ZipFile, name: str):
-    """Fast path: an uncompressed ``.npz`` member read straight from the file, else None.
-
-    ``np.load`` copies a member through the zip reader (a bytes object, then the array: twice
-    the memory, 1.6-2.0 s for 634 MB); ``np.lib.format.read_array`` on the file itself, seeked
-    to the member's data, reads it once with ``np.fromfile`` (about 3x faster).
-    """
+def _npy_header(path: Path, f, name: str):
+    """``shape, fortran_order, dtype`` of the ``.npy`` member open in ``f`` (left at its data)."""
     try:
-        info = zf.getinfo(name + ".npy")
-    except KeyError:
-        return None
-    if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 0x1:  # compressed or encrypted
-        return None
-    with open(path, "rb") as f:
-        f.seek(info.header_offset)
-        head = f.read(_ZIP_LOCAL_HEADER.size)
-        if len(head) != _ZIP_LOCAL_HEADER.size:
-            return None
-        fields = _ZIP_LOCAL_HEADER.unpack(head)
-        if fields[0] != b"PK\x03\x04":
-            return None
-        start = info.header_offset + _ZIP_LOCAL_HEADER.size + fields[-2] + fields[-1]
+        version = np.lib.format.read_magic(f)
+        read = _NPY_HEADERS.get(version) or (lambda fp: np.lib.format._read_array_header(fp, version))
+        shape, fortran, dtype = read(f)
+    except _ZIP_ERRORS as exc:
+        raise InputError(path, f"member {name}.npy is not a readable .npy array ({exc})") from None
+    if dtype.hasobject:
+        raise InputError(path, f"'{name}' holds Python objects (a pickled object array), which is never loaded; "
+                               f"store numbers, and names as a fixed-width string array")
+    return shape, fortran, dtype
+
+
+def _member_start(path: Path, f, info: zipfile.ZipInfo) -> int:
+    """File offset of a member's bytes, from its local header."""
+    f.seek(info.header_offset)
+    fields = _ZIP_LOCAL_HEADER.unpack(f.read(_ZIP_LOCAL_HEADER.size).ljust(_ZIP_LOCAL_HEADER.size, b"\0"))
+    if fields[0] != b"PK\x03\x04":
+        raise InputError(path, f"member {info.filename} has no local header where the zip directory says (damaged?)")
+    return info.header_offset + _ZIP_LOCAL_HEADER.size + fields[-2] + fields[-1]
+
+
+def _npz_member(path: Path, zf: zipfile.ZipFile, name: str) -> np.ndarray:
+    """One ``.npy`` member, its header checked against the bytes it has before anything is allocated.
+
+    A header claiming more (or fewer) bytes than the member holds is refused in one line, so a
+    damaged or truncated file never asks for a huge array, and object arrays are never unpickled.
+    An uncompressed member is read straight from the file (``np.fromfile`` at its offset: no copy
+    through the zip reader, about 3x faster than ``np.load`` for 634 MB).
+    """
+    info = zf.getinfo(name + ".npy")
+    stored = info.compress_type == zipfile.ZIP_STORED
+    if not stored and info.file_size > _MAX_DEFLATE_RATIO * max(info.compress_size, 1):
+        raise InputError(path, f"member {name}.npy claims {info.file_size} bytes from {info.compress_size} "
+                               f"compressed ones (damaged?)")
+    try:
+        with zf.open(info) as member:
+            shape, fortran, dtype = _npy_header(path, member, name)
+            header = member.tell()
+            nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if nbytes != info.file_size - header:
+                raise InputError(path, f"'{name}': its header says shape {shape} of {dtype} = {nbytes} bytes, the "
+                                       f"member holds {info.file_size - header} (cut off or damaged?)")
+            arr = np.empty(nbytes // max(dtype.itemsize, 1), dtype=dtype)
+            if stored and not info.flag_bits & 0x1:
+                _read_stored(path, info, header, memoryview(arr).cast("B"))
+            elif nbytes and member.readinto(memoryview(arr).cast("B")) != nbytes:
+                raise EOFError("fewer bytes than its header says")
+            elif not nbytes:
+                member.read()  # the zip reader checks the CRC at the member's end
+    except InputError:
+        raise
+    except _ZIP_ERRORS as exc:
+        raise InputError(path, f"member {name}.npy cannot be read ({exc}; cut off or damaged?)") from None
+    return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+
+
+_CHUNK = 64 << 20
+
+
+def _read_stored(path: Path, info: zipfile.ZipInfo, header: int, out: memoryview) -> None:
+    """An uncompressed member's data read into ``out`` straight from the file, its CRC-32 checked.
+
+    In chunks while they are in cache (the CRC costs about 0.4 s per GB of CPU); ``np.load``
+    copies a member through the zip reader instead (twice the memory, about 3x slower).
+    """
+    with open(path, "rb", buffering=0) as f:
+        start = _member_start(path, f, info)
+        if start + header + len(out) > os.fstat(f.fileno()).st_size:
+            raise InputError(path, f"member {info.filename} ends beyond the end of the file (cut off?)")
         f.seek(start)
-        try:
-            arr = np.lib.format.read_array(f, allow_pickle=False)
-        except (ValueError, OSError, EOFError):
-            return None
-        if f.tell() - start != info.file_size:  # header and member size disagree: let np.load judge
-            return None
-    return arr
+        crc = zlib.crc32(f.read(header))
+        done = 0
+        while done < len(out):
+            got = f.readinto(out[done:done + _CHUNK])
+            if not got:
+                raise InputError(path, f"member {info.filename} ends beyond the end of the file (cut off?)")
+            crc = zlib.crc32(out[done:done + got], crc)
+            done += got
+    if crc != info.CRC:
+        raise InputError(path, f"member {info.filename} fails its CRC-32 check (damaged bytes?)")
+
+
+def _open_npz(path: Path) -> zipfile.ZipFile:
+    """The zip archive of an ``.npz``, or one line saying what the file is instead."""
+    try:
+        return zipfile.ZipFile(path)
+    except _ZIP_ERRORS as exc:
+        reason = str(exc)
+    head = _read_bytes(path)[:8]
+    if head.startswith(b"\x93NUMPY"):
+        problem = "a single .npy array, not an .npz archive; save frames and faces with np.savez"
+    elif head.startswith(b"PK"):
+        problem = f"a damaged or cut-off zip archive ({reason})"
+    else:
+        problem = f"not an .npz archive (a zip of .npy arrays); it starts with the bytes {head!r}"
+    raise InputError(path, problem)
 
 
 def _read_npz(path: Path) -> Animation:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            keys = set(z.files)
-            missing = {"frames", "faces"} - keys
-            if missing:
-                raise InputError(path, f"npz needs arrays 'frames' (T, V, 3) and 'faces' (F, 3); missing "
-                                       f"{', '.join(sorted(missing))} (has: {', '.join(sorted(keys)) or 'none'})")
-            frames = _stored_npy(path, z.zip, "frames")
-            if frames is None:
-                frames = z["frames"]
-            faces = z["faces"]
-            names = z["frame_names"] if "frame_names" in keys else None
-    except InputError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-        raise InputError(path, f"not a readable .npz archive ({exc})") from None
+    with _open_npz(path) as zf:
+        keys = {n.removesuffix(".npy") for n in zf.namelist() if n.endswith(".npy")}
+        missing = {"frames", "faces"} - keys
+        if missing:
+            raise InputError(path, f"npz needs arrays 'frames' (T, V, 3) and 'faces' (F, 3); missing "
+                                   f"{', '.join(sorted(missing))} (has: {', '.join(sorted(keys)) or 'none'})")
+        frames, faces = _npz_member(path, zf, "frames"), _npz_member(path, zf, "faces")
+        names = _npz_member(path, zf, "frame_names") if "frame_names" in keys else None
     try:
         X = nearrigid.validate.as_frames(frames, name="'frames'", min_frames=1)
         F = nearrigid.validate.as_faces(faces, X.shape[1], name="'faces'")
