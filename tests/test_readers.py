@@ -379,7 +379,7 @@ BAD_OTHER = {
     "range.off": (b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 3\n", "references vertex 3 but the file has 3"),
     "header.off": (b"PLY\n3 1 0\n", "expected an 'OFF' header"),
     "truncated.stl": (stl_bytes(TET_V, TET_F)[:-10], "neither an ASCII STL"),
-    "cut.stl": (stl_ascii(TET_V, TET_F)[:-60].encode(), "not a multiple of 3|vertex with"),
+    "cut.stl": (stl_ascii(TET_V, TET_F)[:-60].encode(), "ends inside a facet, before its 'vertex' line"),
     "mesh.xyz": (b"1 2 3\n", "unknown extension '.xyz'"),
 }
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..errors import InputError
 from .ply_format import _parse_ply
+from .stl_format import _stl_corners
 from .text_scan import (
     _HASH,
     _NL,
@@ -215,11 +216,10 @@ def _obj_frame_vertices(path: Path, data: bytes, tails: tuple):
 # OFF
 # ----------------------------------------------------------------------------------------------
 
-def _parse_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
-    buf = _as_buffer(data)
-    if (buf == _HASH).any():
-        buf = _blank_comments(buf)
-    starts, ends, lines = _nonblank_lines(buf)
+def _off_header(path: Path, buf, starts, ends, lines) -> tuple[int, int, int]:
+    """The vertex and face counts of an OFF header and the index of its first data line."""
+    if lines.size == 0:
+        raise InputError(path, "empty file (blanks and comments only)")
     text = lambda i: buf[starts[lines[i]]:ends[lines[i]]].tobytes().split()  # noqa: E731 - header only
     head = text(0)
     keyword = head[0].upper()
@@ -238,6 +238,16 @@ def _parse_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(path, f"expected 'vertices faces edges' counts, got {b' '.join(counts_tokens)[:60].decode('ascii', 'replace')!r}") from None
     if nv <= 0 or nf <= 0:
         raise InputError(path, f"header declares {nv} vertices and {nf} faces; expected a non-empty triangle mesh")
+    return nv, nf, body
+
+
+def _parse_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    data = _clean_text(path, data)
+    buf = _as_buffer(data)
+    if (buf == _HASH).any():
+        buf = _blank_comments(buf)
+    starts, ends, lines = _nonblank_lines(buf)
+    nv, nf, body = _off_header(path, buf, starts, ends, lines)
     have = lines.size - body
     if have < nv + nf:
         raise InputError(path, f"header declares {nv} vertices and {nf} faces but only {have} data lines follow "
@@ -280,48 +290,6 @@ def _parse_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------------------------
 # STL
 # ----------------------------------------------------------------------------------------------
-
-_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
-
-
-def _stl_corners(path: Path, data: bytes) -> np.ndarray:
-    """``(m, 3, 3)`` float64 triangle corners of a binary or ASCII STL, in file order."""
-    if len(data) >= 84:
-        m = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
-        if len(data) == 84 + 50 * m:
-            if m == 0:
-                raise InputError(path, "STL file has no triangles")
-            rec = np.frombuffer(data, dtype=_STL_RECORD, count=m, offset=84)
-            C = rec["corners"].astype(np.float64)
-            return C
-    if not data.lstrip()[:5].lower() == b"solid":
-        size_hint = ""
-        if len(data) >= 84:
-            m = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
-            size_hint = f"; as binary STL its header says {m} triangles = {84 + 50 * m} bytes, the file has {len(data)}"
-        raise InputError(path, f"neither an ASCII STL (starting with 'solid') nor a binary STL of consistent size{size_hint}")
-    buf = _as_buffer(data)
-    starts, ends = _line_table(buf)
-    first = _first_nonblank(buf, starts)
-    word = buf[np.minimum(first[:, None] + np.arange(7), buf.size - 1)]  # "vertex " at line starts
-    lower = word | 0x20
-    is_vertex = np.all(lower[:, :6] == np.frombuffer(b"vertex", np.uint8), axis=1) & (word[:, 6] <= 32)
-    vlines = np.flatnonzero(is_vertex)
-    if vlines.size == 0:
-        raise InputError(path, "ASCII STL has no 'vertex x y z' lines")
-    try:
-        block, bstarts = _select_lines(buf, starts, ends, vlines, blank_at=first[vlines, None] + np.arange(6))
-        vals, counts = _numbers(block, np.float64, bstarts)
-    except _BadNumbers:
-        raise _bad_number_error(path, data, vlines, False, "vertex", keyword=True) from None
-    wrong = counts != 3
-    if wrong.any():
-        k = int(np.argmax(wrong))
-        raise InputError(path, f"line {int(vlines[k]) + 1}: vertex with {int(counts[k])} coordinates, expected 3")
-    if vlines.size % 3:
-        raise InputError(path, f"ASCII STL has {vlines.size} vertex lines, not a multiple of 3 (file cut off?)")
-    return vals.reshape(-1, 3, 3)
-
 
 def _merge_corners(path: Path, C: np.ndarray):
     """Merge exactly equal corners. Returns ``V, F, first`` (corner index of each vertex)."""

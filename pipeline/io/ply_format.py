@@ -6,17 +6,20 @@ Read through :mod:`pipeline.io.mesh_formats` (which dispatches on the extension)
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 from .text_scan import (
+    _BOM,
     _as_buffer,
     _bad_number_error,
     _BadNumbers,
     _check_face_range,
     _check_finite,
+    _clean_text,
     _columns,
     _lines_numbers,
     _nonblank_lines,
@@ -30,17 +33,34 @@ _PLY_TYPES = {
 }
 
 
-def _ply_header(path: Path, data: bytes):
-    if not data.startswith(b"ply"):
-        raise InputError(path, "expected a PLY file starting with 'ply'")
-    end = data.find(b"end_header")
+_MAGIC = re.compile(rb"ply[ \t]*(\r\n|\r|\n)")
+
+
+def _header_end(path: Path, data: bytes) -> int:
+    """Where the body starts: after the ``end_header`` line, ended as the ``ply`` line is.
+
+    The first line's end (``\\n``, ``\\r\\n`` or a lone ``\\r``) is the header's, so a binary
+    body that starts with a ``\\n`` byte after a ``\\r`` header is not cut one byte late.
+    """
+    magic = _MAGIC.match(data)
+    if magic is None:
+        raise InputError(path, "expected a PLY file starting with a 'ply' line")
+    eol = magic.group(1)
+    end = data.find(eol + b"end_header")
     if end < 0:
         raise InputError(path, "PLY header has no 'end_header' line (file cut off?)")
-    nl = data.find(b"\n", end)
-    body_start = len(data) if nl < 0 else nl + 1
+    rest = re.compile(rb"[ \t]*" + re.escape(eol)).match(data, end + len(eol) + 10)
+    if rest is None:
+        raise InputError(path, "PLY 'end_header' line does not end as the 'ply' line does (file cut off or corrupted?)")
+    return rest.end()
+
+
+def _ply_header(path: Path, data: bytes):
+    body_start = _header_end(path, data)
+    header = _clean_text(path, data[:body_start])  # NUL and other control bytes refused with their line
     fmt = None
     elements = []  # [name, count, [(name, type) | (name, "list", count_type, item_type)]]
-    for raw in data[:end].decode("ascii", "replace").splitlines()[1:]:
+    for raw in header.decode("ascii", "replace").splitlines()[1:-1]:
         words = raw.split()
         if not words or words[0] in ("comment", "obj_info"):
             continue
@@ -49,6 +69,8 @@ def _ply_header(path: Path, data: bytes):
                 fmt = words[1]
             elif words[0] == "element":
                 elements.append([words[1], int(words[2]), []])
+                if elements[-1][1] < 0 or len(words) != 3:
+                    raise ValueError
             elif words[0] == "property":
                 if not elements:
                     raise ValueError
@@ -81,9 +103,10 @@ def _face_list_position(path, props):
 
 
 def _parse_ply(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    data = data.removeprefix(_BOM)  # a UTF-8 byte-order mark before 'ply': offsets count from after it
     fmt, elements, body = _ply_header(path, data)
     if fmt == "ascii":
-        return _parse_ply_ascii(path, data, elements, body)
+        return _parse_ply_ascii(path, _clean_text(path, data), elements, body)
     endian = "<" if fmt == "binary_little_endian" else ">"
     offset = body
     V = F = None
