@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -242,3 +243,41 @@ def check_posable(glb, min_pairs: int) -> None:
     left = sum(nm.split(".")[1:2] == ["L"] for nm in names)
     right = sum(nm.split(".")[1:2] == ["R"] for nm in names)
     assert left == right >= min_pairs, names
+
+
+# Mesh files as bytes (the readers' byte-level tests: test_input_bytes, test_reader_fuzz).
+
+def ply_bytes(V, F, fmt: str, real: str = "float") -> bytes:
+    """A PLY file of ``V, F``: ``fmt`` ascii or binary_little/big_endian, coordinates as ``real`` (float, double)."""
+    head = (f"ply\nformat {fmt} 1.0\ncomment made by the tests\nelement vertex {len(V)}\n"
+            + "".join(f"property {real} {axis}\n" for axis in "xyz")
+            + f"element face {len(F)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
+    if fmt == "ascii":
+        return head + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in V.tolist()).encode() + \
+            "".join(f"3 {a} {b} {c}\n" for a, b, c in F.tolist()).encode()
+    e = "<" if fmt == "binary_little_endian" else ">"
+    rec = np.zeros(len(F), dtype=[("n", "u1"), ("i", e + "i4", (3,))])
+    rec["n"], rec["i"] = 3, F
+    return head + V.astype(e + ("f4" if real == "float" else "f8")).tobytes() + rec.tobytes()
+
+
+def off_bytes(V, F) -> bytes:
+    """An OFF file of ``V, F`` (one comment line)."""
+    return (f"OFF\n# made by the tests\n{len(V)} {len(F)} 0\n" + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in V.tolist())
+            + "".join(f"3 {a} {b} {c}\n" for a, b, c in F.tolist())).encode()
+
+
+def stl_ascii_bytes(V, F) -> bytes:
+    """An ASCII STL of ``V, F``: each facet's seven statements."""
+    out = ["solid test"]
+    for tri in V[F].tolist():
+        out += ["facet normal 0 0 1", " outer loop"] + [f"  vertex {x!r} {y!r} {z!r}" for x, y, z in tri]
+        out += [" endloop", "endfacet"]
+    return ("\n".join(out + ["endsolid test"]) + "\n").encode()
+
+
+def stl_binary_bytes(V, F) -> bytes:
+    """A binary STL of ``V, F`` whose 80-byte header starts with 'solid', as many exporters write it."""
+    rec = np.zeros(len(F), dtype=[("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
+    rec["corners"] = V[F]
+    return b"solid made by the tests (binary)".ljust(80, b" ") + struct.pack("<I", len(F)) + rec.tobytes()

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import one_error_line, run
+from helpers import off_bytes, one_error_line, ply_bytes, run, stl_ascii_bytes
 from nearrigid.testing.synthetic import articulated_animation
 from pipeline.errors import InputError
 from pipeline.io.readers import read_animation, read_mesh
@@ -215,27 +215,15 @@ def test_npz_fortran_order_and_compression_read_the_same_frames(tmp_path, bar, s
 # PLY, OFF, STL: the same bytes, and counts that claim what the file does not hold
 # --------------------------------------------------------------------------------------------
 
-def _ply(V, F, fmt: str, eol: bytes = b"\n") -> bytes:
-    head = (f"ply\nformat {fmt} 1.0\ncomment made by the test\nelement vertex {len(V)}\nproperty double x\n"
-            f"property double y\nproperty double z\nelement face {len(F)}\nproperty list uchar int vertex_indices\n"
-            f"end_header\n").encode().replace(b"\n", eol)
-    if fmt == "ascii":
-        return head + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in V.tolist()).encode() + \
-            "".join(f"3 {a} {b} {c}\n" for a, b, c in F.tolist()).encode()
-    rec = np.zeros(len(F), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    rec["n"], rec["i"] = 3, F
-    return head + V.astype("<f8").tobytes() + rec.tobytes()
-
-
 @pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian"])
 @pytest.mark.parametrize("eol", [b"\n", b"\r\n", b"\r"])
 @pytest.mark.parametrize("bom", [b"", BOM])
 def test_ply_bom_and_header_line_ends_read_the_same_mesh(tmp_path, bar, fmt, eol, bom):
     V, F = bar.frames[0], bar.faces
     path = tmp_path / "m.ply"
-    data = _ply(V, F, fmt, eol if fmt != "ascii" else b"\n")
-    if fmt == "ascii":
-        data = data.replace(b"\n", eol)
+    data = ply_bytes(V, F, fmt, "double")
+    head = data.index(b"end_header") + 11
+    data = data.replace(b"\n", eol) if fmt == "ascii" else data[:head].replace(b"\n", eol) + data[head:]
     path.write_bytes(bom + data)
     got_V, got_F = read_mesh(path)
     np.testing.assert_allclose(got_V, V, rtol=0, atol=0)
@@ -246,7 +234,7 @@ def test_ply_bom_and_header_line_ends_read_the_same_mesh(tmp_path, bar, fmt, eol
 @pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian"])
 def test_ply_impossible_element_counts_are_one_line(tmp_path, capsys, bar, fmt, count):
     """A negative count read every record of a binary PLY ('buffer size must be a multiple', exit 1)."""
-    data = _ply(bar.frames[0], bar.faces, fmt).replace(f"element vertex {len(bar.frames[0])}".encode(),
+    data = ply_bytes(bar.frames[0], bar.faces, fmt, "double").replace(f"element vertex {len(bar.frames[0])}".encode(),
                                                        f"element vertex {count}".encode())
     path = tmp_path / "counts.ply"
     path.write_bytes(data)
@@ -258,8 +246,7 @@ def test_ply_impossible_element_counts_are_one_line(tmp_path, capsys, bar, fmt, 
 
 def test_off_bom_cr_only_and_blank_file(tmp_path, bar):
     V, F = bar.frames[0], bar.faces
-    text = (f"OFF\n{len(V)} {len(F)} 0\n" + "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in V.tolist())
-            + "".join(f"3 {a} {b} {c}\n" for a, b, c in F.tolist())).encode()
+    text = off_bytes(V, F)
     for name, data in {"bom.off": BOM + text, "cr.off": text.replace(b"\n", b"\r")}.items():
         (tmp_path / name).write_bytes(data)
         got_V, got_F = read_mesh(tmp_path / name)
@@ -269,17 +256,9 @@ def test_off_bom_cr_only_and_blank_file(tmp_path, bar):
     _refused(tmp_path / "blank.off", r"empty file \(blanks and comments only\)")
 
 
-def _stl_text(V, F) -> bytes:
-    out = ["solid test"]
-    for tri in V[F].tolist():
-        out += ["  facet normal 0 0 1", "    outer loop"] + [f"      vertex {x!r} {y!r} {z!r}" for x, y, z in tri]
-        out += ["    endloop", "  endfacet"]
-    return ("\n".join(out + ["endsolid test"]) + "\n").encode()
-
-
 def test_stl_three_lost_vertex_lines_never_shift_the_corners(tmp_path, bar):
     """Three vertex lines hidden by a zero-width space kept a multiple of 3 and shifted every later corner."""
-    clean = _stl_text(bar.frames[0], bar.faces)
+    clean = stl_ascii_bytes(bar.frames[0], bar.faces)
     lines = clean.split(b"\n")
     for i in (3, 11, 19):  # a corner of each of the first three facets
         assert lines[i].strip().startswith(b"vertex")
@@ -295,5 +274,5 @@ def test_stl_three_lost_vertex_lines_never_shift_the_corners(tmp_path, bar):
         V, F = read_mesh(tmp_path / name)
         np.testing.assert_allclose(V, V0, rtol=0, atol=0)
         np.testing.assert_array_equal(F, F0)
-    (tmp_path / "dropped.stl").write_bytes(clean.replace(b"    endloop\n", b"", 1))
+    (tmp_path / "dropped.stl").write_bytes(clean.replace(b" endloop\n", b"", 1))
     _refused(tmp_path / "dropped.stl", r"line 7: expected 'endloop'")

@@ -20,6 +20,7 @@ import importlib.util
 import json
 import logging
 import os
+import re
 import select
 import struct
 import subprocess
@@ -32,7 +33,7 @@ import numpy as np
 
 from ..animation import Animation
 from ..errors import InputError
-from .text_scan import non_triangle_problem
+from .text_scan import _BOM, _clean_text, _line_of, _read_bytes, non_triangle_problem
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +48,26 @@ STALL_SECONDS = 300.0
 
 def _kind(path: Path) -> str:
     return "abc" if path.suffix.lower() == ".abc" else "usd"
+
+
+def _check_usd_text(path: Path) -> None:
+    """A text layer (``.usda``, or ``.usd`` starting ``#usda``) refused before the child if USD's parser would
+    fail on bytes it does not say: a byte-order mark, CR-only line ends, NUL or other control bytes.
+
+    The parser's own message names neither the cause nor the line ("Failed to open layer").
+    """
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head.startswith(_BOM + b"#usda"):
+        raise InputError(path, "starts with a UTF-8 byte-order mark, which USD's text reader does not accept "
+                               "(remove the first 3 bytes)")
+    if not head.startswith(b"#usda"):
+        return
+    data = _read_bytes(path)
+    if _clean_text(path, data) is not data:  # lone CRs (no BOM here): nothing else is changed
+        line = _line_of(data, re.search(rb"\r(?!\n)", data).start())
+        raise InputError(path, f"line {line}: CR-only (classic Mac) line ends, which USD's text reader does not "
+                               f"accept; convert them to LF")
 
 
 def _require_library(path: Path, kind: str) -> None:
@@ -226,6 +247,8 @@ def read_cache(path, mesh: str | None = None, progress=None) -> Animation:
     if path.stat().st_size == 0:
         raise InputError(path, "empty file")
     _require_library(path, kind)
+    if path.suffix.lower() in (".usda", ".usd"):
+        _check_usd_text(path)
     t0 = time.perf_counter()
     head, counts, indices, frames = _stream(path, kind, mesh, progress)
     meta = head["meta"]
