@@ -261,12 +261,31 @@ def transfer_animation(source_input, target_mesh_path, outdir, markers=None, pla
 
 
 def output_frame_names(target_mesh_path, source_frame_names) -> list[str]:
-    """``<target>_from_<source frame>`` for every source frame: what each output frame is.
+    """``<target>_from_<source frame>`` for every source frame: what each output frame is, as file names.
 
     E.g. ``camel-05_from_horse-03`` for the target ``camel-05.obj`` in the source's ``horse-03``.
+    Characters a file name should not hold become ``_`` (as :func:`pipeline.io.writers.write_animation`
+    writes them), and names equal but for case or such characters (an ``.npz`` source's ``a`` and
+    ``A``, ``a b`` and ``a_b``) are told apart by ``-2``, ``-3``, ... in source order, so every
+    frame has its own file on a case-insensitive file system too; the report keeps the source names.
     """
+    from .io.writers import _UNSAFE
+
     stem = Path(target_mesh_path).stem
-    return [f"{stem}_from_{name}" for name in source_frame_names]
+    names = [_UNSAFE.sub("_", f"{stem}_from_{name}") for name in source_frame_names]
+    taken = {n.lower() for n in names}
+    seen: set = set()
+    for t, name in enumerate(names):
+        if name.lower() in seen:
+            k = 2
+            while f"{name}-{k}".lower() in taken:
+                k += 1
+            names[t] = f"{name}-{k}"
+            taken.add(names[t].lower())
+            log.info("output frame %d named %s: %s is taken (names differ only in case or unsafe characters)",
+                     t, names[t], name)
+        seen.add(names[t].lower())
+    return names
 
 
 def _correspondence(anim, Vt, Ft, target_mesh_path, markers, correspondence_mesh, cache_dir):

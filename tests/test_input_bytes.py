@@ -276,3 +276,31 @@ def test_stl_three_lost_vertex_lines_never_shift_the_corners(tmp_path, bar):
         np.testing.assert_array_equal(F, F0)
     (tmp_path / "dropped.stl").write_bytes(clean.replace(b" endloop\n", b"", 1))
     _refused(tmp_path / "dropped.stl", r"line 7: expected 'endloop'")
+
+
+# --------------------------------------------------------------------------------------------
+# transfer: output frame names that collide (reproduction 11)
+# --------------------------------------------------------------------------------------------
+
+def test_transfer_frame_names_equal_but_for_case_or_unsafe_characters_get_their_own_files(tmp_path, capsys, bar):
+    """'a' and 'A' (or 'a b' and 'a_b') ended as "internal error" (exit 1); now one file each."""
+    import json
+
+    from pipeline.transfer_job import output_frame_names
+
+    assert output_frame_names("t.obj", ["a", "A", "a b", "a_b", "a-2"]) == [
+        "t_from_a", "t_from_A-3", "t_from_a_b", "t_from_a_b-2", "t_from_a-2"]
+    T = 5
+    frames = np.concatenate([bar.frames, bar.frames[1:3] * 1.01])[:T]
+    src = tmp_path / "src.npz"
+    np.savez(src, frames=frames, faces=bar.faces, frame_names=np.array(["rest", "a", "A", "a b", "a_b"]))
+    target = write_obj(tmp_path / "target.obj", bar.frames[0] * 1.5, bar.faces)
+    out = tmp_path / "out"
+    code, _, err = run(capsys, "transfer", src, "--target", target, "-o", out, "--plain", "--format", "obj", "--quiet")
+    assert code == 0, err
+    files = sorted(p.name for p in (out / "frames").iterdir())
+    assert files == sorted(f"target_from_{n}.obj" for n in ("rest", "a", "A-2", "a_b", "a_b-2")), files
+    report = json.loads((out / "report.json").read_text())
+    assert report["source_frame_names"] == ["rest", "a", "A", "a b", "a_b"]
+    back = read_animation(out / "frames", reference=out / "frames" / "target_from_rest.obj")
+    assert back.frames.shape == (T, len(bar.frames[0]), 3)

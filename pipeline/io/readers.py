@@ -7,7 +7,10 @@ Formats
     the vertices (extra columns ignored), ``f`` lines the triangles in any of the ``a``, ``a/b``,
     ``a/b/c`` and ``a//c`` forms with 1-based or negative (relative) indices; ``#`` comments,
     ``\\r\\n`` line ends, leading blanks and every other statement (``vt``, ``vn``, ``o``, ``g``,
-    ``usemtl`` ...) are allowed and ignored. Line continuations (``\\``) are not supported.
+    ``usemtl`` ...) are allowed and ignored. Line continuations (``\\``) are not supported. A
+    line that is no statement of the format (an uppercase ``V`` or ``F``, which Blender and
+    trimesh skip; a keyword behind a zero-width or non-breaking space; ``v1 2 3``) is refused
+    naming the line, never skipped: a lost vertex line would shift every later index.
     Frames of an animation whose text from the first ``f`` line on is the reference's (line ends
     aside) have the reference's faces; only their vertex lines are parsed.
 ``.ply``
@@ -27,7 +30,9 @@ Formats
 ``.npz``
     ``frames (T, V, 3)`` and ``faces (F, 3)`` arrays, optional ``frame_names (T,)`` strings;
     ``frames[0]`` is the reference pose (what :func:`pipeline.io.writers.write_animation` writes).
-    Uncompressed members are read straight from the file (no copy through the zip reader).
+    Uncompressed members are read straight from the file (no copy through the zip reader), their
+    CRC-32 checked; each member's header is checked against the bytes it holds before anything is
+    allocated; object (pickled) arrays are refused.
 ``.pc2``
     A point cache (``POINTCACHE2``) plus one mesh giving the connectivity, passed together as
     ``read_animation(["anim.pc2", "mesh.obj"])`` (or ``read_animation("anim.pc2",
@@ -37,6 +42,10 @@ Formats
     One animated polygon mesh of an Alembic or USD cache (``mesh=`` picks one of several), in
     world space, every sample in order: :mod:`pipeline.io.cache_reader` (needs the ``alembic``
     or ``usd`` extra).
+
+Text formats (OBJ, OFF, ASCII PLY and STL, a PLY header) may start with a UTF-8 byte-order mark
+and end their lines with ``\\n``, ``\\r\\n`` or a lone ``\\r`` (mixed too); NUL and other control
+bytes (tab aside) and UTF-16 text are refused with their line.
 
 Every problem with a file raises :class:`pipeline.errors.InputError` naming the file (and the
 line for text formats) and saying what was expected and what was found.
