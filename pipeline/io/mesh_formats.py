@@ -76,6 +76,8 @@ _OBJ_STATEMENTS = np.array(
     b"v vt vn vp cstype deg bmat step p l f curv curv2 surf parm trim hole scrv sp end con g s mg o "
     b"bevel c_interp d_interp lod usemtl mtllib shadow_obj trace_obj ctech stech maplib usemap call csh "
     b"bsp bzp cdc cdp res".split(), dtype="S16")
+_VT_VN_VP = np.frombuffer(b"tnp", dtype=np.uint8)
+_ONE_LETTER = np.frombuffer(b"plgso", dtype=np.uint8)
 
 
 def _obj_lines(path: Path, buf: np.ndarray):
@@ -93,6 +95,10 @@ def _obj_lines(path: Path, buf: np.ndarray):
     is_v = (c0 == ord("v")) & one_letter
     is_f = (c0 == ord("f")) & one_letter
     other = np.flatnonzero(~(is_v | is_f) & (c0 != _NL) & (c0 != _HASH))
+    if other.size:  # the common ones ("vt ", "vn ", "g ", "s ", "o " ...) by their first bytes, the rest by token
+        c2 = buf[np.minimum(first[other] + 2, buf.size - 1)]
+        vx = (c0[other] == ord("v")) & np.isin(c1[other], _VT_VN_VP) & (c2 <= 32)
+        other = other[~(vx | (np.isin(c0[other], _ONE_LETTER) & one_letter[other]))]
     if other.size:
         known = np.isin(_first_tokens(buf, first[other]), _OBJ_STATEMENTS)
         if not known.all():

@@ -58,23 +58,23 @@ def _clean_text(path, data: bytes) -> bytes:
     if data[:2] in _UTF16_BOMS:
         raise InputError(path, "UTF-16 text (it starts with a UTF-16 byte-order mark); save it as UTF-8 or ASCII")
     buf = np.frombuffer(data, dtype=np.uint8)
-    crs, crlfs = data.count(b"\r"), data.count(b"\r\n")
-    if np.count_nonzero(buf < 32) != data.count(b"\n") + crs + data.count(b"\t"):
-        pos = int(np.flatnonzero((buf < 32) & (buf != 9) & (buf != 10) & (buf != 13))[0])
-        byte = int(buf[pos])
-        name = _CONTROL_NAMES.get(byte, f"0x{byte:02x}")
-        raise InputError(path, f"line {_line_of(data, pos)}: control byte {name} in a text file "
-                               f"(binary, damaged or not fully written?)")
-    if not data.startswith(_BOM) and crs == crlfs:
+    low = buf < 32
+    lone = np.zeros(0, dtype=np.int64)
+    if np.count_nonzero(low) != np.count_nonzero(buf == _NL):  # tabs, CRs or worse: the rare, slower look
+        bad = np.flatnonzero(low & (buf != 9) & (buf != _NL) & (buf != 13))
+        if bad.size:
+            byte = int(buf[bad[0]])
+            name = _CONTROL_NAMES.get(byte, f"0x{byte:02x}")
+            raise InputError(path, f"line {_line_of(data, int(bad[0]))}: control byte {name} in a text file "
+                                   f"(binary, damaged or not fully written?)")
+        cr = np.flatnonzero(buf == 13)
+        lone = cr[(buf[np.minimum(cr + 1, buf.size - 1)] != _NL) | (cr + 1 == buf.size)]
+    if not data.startswith(_BOM) and not lone.size:
         return data
     out = bytearray(data)
     if data.startswith(_BOM):
         out[:3] = b"   "
-    if crs != crlfs:
-        cr = np.flatnonzero(buf == 13)
-        after = buf[np.minimum(cr + 1, buf.size - 1)]
-        lone = cr[(after != _NL) | (cr + 1 == buf.size)]
-        np.frombuffer(out, dtype=np.uint8)[lone] = _NL
+    np.frombuffer(out, dtype=np.uint8)[lone] = _NL
     return bytes(out)
 
 
