@@ -14,6 +14,7 @@ import numpy as np
 
 from ..errors import InputError
 from .ply_format import _parse_ply
+from .stl_format import _stl_corners
 from .text_scan import (
     _HASH,
     _NL,
@@ -23,9 +24,11 @@ from .text_scan import (
     _blank_comments,
     _check_face_range,
     _check_finite,
+    _clean_text,
     _columns,
     _count_per_line,
     _first_nonblank,
+    _first_tokens,
     _line_table,
     _lines_numbers,
     _nonblank_lines,
@@ -35,6 +38,7 @@ from .text_scan import (
     _select_lines,
     non_triangle_problem,
     _token_starts,
+    _token_text,
 )
 
 #: Per-frame mesh formats read from folders, globs and lists.
@@ -67,16 +71,53 @@ def _obj_corner_indices(block: np.ndarray, line_starts: np.ndarray):
     return values[keep], _count_per_line(number_pos[keep], line_starts)
 
 
-def _obj_lines(buf: np.ndarray):
-    """Line table of an OBJ buffer and the indices of its ``v`` and ``f`` lines."""
+#: Every statement of the OBJ specification (Wavefront's Appendix B1, superseded ones included).
+_OBJ_STATEMENTS = np.array(
+    b"v vt vn vp cstype deg bmat step p l f curv curv2 surf parm trim hole scrv sp end con g s mg o "
+    b"bevel c_interp d_interp lod usemtl mtllib shadow_obj trace_obj ctech stech maplib usemap call csh "
+    b"bsp bzp cdc cdp res".split(), dtype="S16")
+_VT_VN_VP = np.frombuffer(b"tnp", dtype=np.uint8)
+_ONE_LETTER = np.frombuffer(b"plgso", dtype=np.uint8)
+
+
+def _obj_lines(path: Path, buf: np.ndarray):
+    """Line table of an OBJ buffer and the indices of its ``v`` and ``f`` lines.
+
+    Any line that is not blank, a ``#`` comment or a statement of the specification is refused
+    (:func:`_unknown_statement`): a vertex line hidden behind a byte-order mark, a zero-width
+    space or an uppercase ``V`` would shift every later face index.
+    """
     starts, ends = _line_table(buf)
     first = _first_nonblank(buf, starts)
     c0 = buf[first]
     c1 = buf[np.minimum(first + 1, buf.size - 1)]
     one_letter = c1 <= 32  # "v " / "f " but not "vt", "vn", "fo"
-    vlines = np.flatnonzero((c0 == ord("v")) & one_letter)
-    flines = np.flatnonzero((c0 == ord("f")) & one_letter)
-    return starts, ends, first, vlines, flines
+    is_v = (c0 == ord("v")) & one_letter
+    is_f = (c0 == ord("f")) & one_letter
+    other = np.flatnonzero(~(is_v | is_f) & (c0 != _NL) & (c0 != _HASH))
+    if other.size:  # the common ones ("vt ", "vn ", "g ", "s ", "o " ...) by their first bytes, the rest by token
+        c2 = buf[np.minimum(first[other] + 2, buf.size - 1)]
+        vx = (c0[other] == ord("v")) & np.isin(c1[other], _VT_VN_VP) & (c2 <= 32)
+        other = other[~(vx | (np.isin(c0[other], _ONE_LETTER) & one_letter[other]))]
+    if other.size:
+        known = np.isin(_first_tokens(buf, first[other]), _OBJ_STATEMENTS)
+        if not known.all():
+            k = int(other[np.argmin(known)])
+            raise InputError(path, _unknown_statement(k, buf, int(first[k])))
+    return starts, ends, first, np.flatnonzero(is_v), np.flatnonzero(is_f)
+
+
+def _unknown_statement(k: int, buf: np.ndarray, start: int) -> str:
+    """The refusal of OBJ line ``k`` (0-based), whose first token starts at ``start``."""
+    token = _token_text(buf, start)
+    word = token[1:-1]
+    if word.lower().encode() in _OBJ_STATEMENTS.tolist():
+        hint = f"keywords are lowercase ({word.lower()!r}); Blender and trimesh skip this line"
+    elif not word.isascii() or "\\x" in word or "\\u" in word:
+        hint = "it holds non-ASCII bytes (a byte-order mark, zero-width or non-breaking space?)"
+    else:
+        hint = "not a statement of the OBJ format (a line cut, glued or corrupted?)"
+    return f"line {k + 1}: unknown OBJ statement {token}; {hint}"
 
 
 def _obj_vertices(path: Path, data: bytes, buf, starts, ends, first, vlines) -> np.ndarray:
@@ -104,14 +145,15 @@ def _parse_obj(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _parse_obj_with_tail(path: Path, data: bytes):
-    """``V, F`` and where the face tail starts: the first ``f`` line, if no ``v`` line follows it.
+    """``V, F`` and the face tail: the text from the first ``f`` line on, if no ``v`` line follows it.
 
     Two files with the same tail and no face line before it have the same faces (relative
     indices included, once their vertex counts agree): :func:`_obj_frame_vertices` then parses
     only the vertices of a frame.
     """
+    data = _clean_text(path, data)
     buf = _as_buffer(data)
-    starts, ends, first, vlines, flines = _obj_lines(buf)
+    starts, ends, first, vlines, flines = _obj_lines(path, buf)
     if vlines.size == 0:
         raise InputError(path, "no vertices ('v x y z' lines); is this an OBJ file?")
     if flines.size == 0:
@@ -145,8 +187,8 @@ def _parse_obj_with_tail(path: Path, data: bytes):
     else:
         F = F - 1
     _check_face_range(path, F, n, flines, base=1)
-    tail_start = int(starts[flines[0]]) if vlines[-1] < flines[0] else None
-    return V, np.ascontiguousarray(F), tail_start
+    tail = data[int(starts[flines[0]]):] if vlines[-1] < flines[0] else None
+    return V, np.ascontiguousarray(F), tail
 
 
 def _line_end_variants(tail: bytes) -> tuple:
@@ -161,6 +203,7 @@ def _obj_frame_vertices(path: Path, data: bytes, tails: tuple):
     Only the part before the tail is parsed; it must hold no face line. Errors in it are
     reported with the same line numbers as a full parse (it is a prefix of the file).
     """
+    data = _clean_text(path, data)
     for tail in tails:
         cut = len(data) - len(tail)
         if cut > 0 and data[cut - 1] == _NL and data.endswith(tail):
@@ -169,7 +212,7 @@ def _obj_frame_vertices(path: Path, data: bytes, tails: tuple):
         return None
     head = data[:cut]
     buf = np.frombuffer(head, dtype=np.uint8)
-    starts, ends, first, vlines, flines = _obj_lines(buf)
+    starts, ends, first, vlines, flines = _obj_lines(path, buf)
     if flines.size or vlines.size == 0:
         return None
     return _obj_vertices(path, data, buf, starts, ends, first, vlines)
@@ -179,11 +222,10 @@ def _obj_frame_vertices(path: Path, data: bytes, tails: tuple):
 # OFF
 # ----------------------------------------------------------------------------------------------
 
-def _parse_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
-    buf = _as_buffer(data)
-    if (buf == _HASH).any():
-        buf = _blank_comments(buf)
-    starts, ends, lines = _nonblank_lines(buf)
+def _off_header(path: Path, buf, starts, ends, lines) -> tuple[int, int, int]:
+    """The vertex and face counts of an OFF header and the index of its first data line."""
+    if lines.size == 0:
+        raise InputError(path, "empty file (blanks and comments only)")
     text = lambda i: buf[starts[lines[i]]:ends[lines[i]]].tobytes().split()  # noqa: E731 - header only
     head = text(0)
     keyword = head[0].upper()
@@ -202,6 +244,16 @@ def _parse_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(path, f"expected 'vertices faces edges' counts, got {b' '.join(counts_tokens)[:60].decode('ascii', 'replace')!r}") from None
     if nv <= 0 or nf <= 0:
         raise InputError(path, f"header declares {nv} vertices and {nf} faces; expected a non-empty triangle mesh")
+    return nv, nf, body
+
+
+def _parse_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    data = _clean_text(path, data)
+    buf = _as_buffer(data)
+    if (buf == _HASH).any():
+        buf = _blank_comments(buf)
+    starts, ends, lines = _nonblank_lines(buf)
+    nv, nf, body = _off_header(path, buf, starts, ends, lines)
     have = lines.size - body
     if have < nv + nf:
         raise InputError(path, f"header declares {nv} vertices and {nf} faces but only {have} data lines follow "
@@ -245,48 +297,6 @@ def _parse_off(path: Path, data: bytes) -> tuple[np.ndarray, np.ndarray]:
 # STL
 # ----------------------------------------------------------------------------------------------
 
-_STL_RECORD = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
-
-
-def _stl_corners(path: Path, data: bytes) -> np.ndarray:
-    """``(m, 3, 3)`` float64 triangle corners of a binary or ASCII STL, in file order."""
-    if len(data) >= 84:
-        m = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
-        if len(data) == 84 + 50 * m:
-            if m == 0:
-                raise InputError(path, "STL file has no triangles")
-            rec = np.frombuffer(data, dtype=_STL_RECORD, count=m, offset=84)
-            C = rec["corners"].astype(np.float64)
-            return C
-    if not data.lstrip()[:5].lower() == b"solid":
-        size_hint = ""
-        if len(data) >= 84:
-            m = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
-            size_hint = f"; as binary STL its header says {m} triangles = {84 + 50 * m} bytes, the file has {len(data)}"
-        raise InputError(path, f"neither an ASCII STL (starting with 'solid') nor a binary STL of consistent size{size_hint}")
-    buf = _as_buffer(data)
-    starts, ends = _line_table(buf)
-    first = _first_nonblank(buf, starts)
-    word = buf[np.minimum(first[:, None] + np.arange(7), buf.size - 1)]  # "vertex " at line starts
-    lower = word | 0x20
-    is_vertex = np.all(lower[:, :6] == np.frombuffer(b"vertex", np.uint8), axis=1) & (word[:, 6] <= 32)
-    vlines = np.flatnonzero(is_vertex)
-    if vlines.size == 0:
-        raise InputError(path, "ASCII STL has no 'vertex x y z' lines")
-    try:
-        block, bstarts = _select_lines(buf, starts, ends, vlines, blank_at=first[vlines, None] + np.arange(6))
-        vals, counts = _numbers(block, np.float64, bstarts)
-    except _BadNumbers:
-        raise _bad_number_error(path, data, vlines, False, "vertex", keyword=True) from None
-    wrong = counts != 3
-    if wrong.any():
-        k = int(np.argmax(wrong))
-        raise InputError(path, f"line {int(vlines[k]) + 1}: vertex with {int(counts[k])} coordinates, expected 3")
-    if vlines.size % 3:
-        raise InputError(path, f"ASCII STL has {vlines.size} vertex lines, not a multiple of 3 (file cut off?)")
-    return vals.reshape(-1, 3, 3)
-
-
 def _merge_corners(path: Path, C: np.ndarray):
     """Merge exactly equal corners. Returns ``V, F, first`` (corner index of each vertex)."""
     flat = C.reshape(-1, 3) + 0.0  # -0.0 becomes 0.0 so bitwise equality is value equality
@@ -320,9 +330,9 @@ def _read_mesh_file(path: Path, reference: bool = False) -> _MeshFile:
                                f"{', '.join(MESH_EXTENSIONS + ANIMATION_EXTENSIONS)}")
     data = _read_bytes(path)
     if ext == ".obj":
-        V, F, tail_start = _parse_obj_with_tail(path, data)
+        V, F, tail = _parse_obj_with_tail(path, data)
         # A reference keeps its face text so frames sharing it skip parsing their faces.
-        tail = _line_end_variants(data[tail_start:]) if reference and tail_start is not None else None
+        tail = _line_end_variants(tail) if reference and tail is not None else None
         return _MeshFile(path, V, F, obj_tail=tail)
     elif ext == ".ply":
         V, F = _parse_ply(path, data)
