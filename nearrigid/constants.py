@@ -92,6 +92,14 @@ SPLIT_OVERSHOOT = 0.2
 MAX_ERROR_PARTS = 64
 MAX_ERROR_FACES_PER_PART = 16
 
+#: ``parts=K`` (``segment --parts``): at most this many parts, and at least
+#: ``MIN_FACES_PER_PART`` faces per part on average on the mesh the search runs on (the coarse
+#: one: ``min(faces, target_faces)``). The search's time grows with K (10k faces: 23 s CPU at
+#: K = 64, 48 s at 128; 1000 parts took over 300 s); 256 joints is also what common game-engine
+#: skins take, and a part of fewer than 16 faces is a few triangles whose rigid fit means little.
+MAX_PARTS = 256
+MIN_FACES_PER_PART = 16
+
 #: ``max_error=E`` on the original mesh: coarse searches with the measured original / coarse
 #: error ratio before the search goes on one part at a time (``pipeline.max_error``). The first
 #: search already held in every case measured (horse-gallop E = 2.5, 3, 4; lion-poses 3.5, 4.5, 6;

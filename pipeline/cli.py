@@ -207,7 +207,7 @@ def _setup_view(p: argparse.ArgumentParser) -> None:
     p.add_argument("source", nargs="+", metavar="OUTDIR_OR_INPUT", help="a result folder, or an animation with --labels")
     p.add_argument("--labels", metavar="NPY", help="labels (.npy or .txt, one per face) for an animation INPUT")
     p.add_argument("--reference", metavar="FILE", help="the reference-pose mesh of the input")
-    p.add_argument("--fps", type=float, default=12.0, help="playback frames per second (default 12)")
+    p.add_argument("--fps", type=float, default=12.0, help="playback frames per second, 0.001 to 1000 (default 12)")
     p.add_argument("--view", default="auto", metavar="VIEW", help=VIEW_HELP)
     p.add_argument("--screenshot", metavar="PNG", help="render one frame (--frame) to PNG and exit")
     p.add_argument("--frame", type=int, default=0, help="the frame --screenshot shows, numbered as on the sheet (default 0)")
@@ -215,11 +215,13 @@ def _setup_view(p: argparse.ArgumentParser) -> None:
 
 def _run_view(args: argparse.Namespace) -> int:
     from .errors import InputError
+    from .export_job import check_fps
     from .qa.camera import parse_view
     from .qa.display import load_for_display, viewer_arguments
     from .qa.viewer import NoDisplayError, view
 
     direction = parse_view(args.view)
+    check_fps(args.fps)
     if args.labels:
         shown = load_for_display(None, args.source, args.reference, labels_path=args.labels)
     else:

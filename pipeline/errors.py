@@ -40,3 +40,25 @@ class InputError(nearrigid.InputError):
 
     def __str__(self) -> str:
         return f"{self.path}: {self.problem}"
+
+
+def regular_file(path, what: str = "input"):
+    """``path`` as a ``pathlib.Path`` when it is a regular file (symbolic links followed), else
+    :class:`InputError` naming it: a FIFO, a device, a socket or a folder would make a reader
+    block or fail deep down. Only ``stat`` is called, so a FIFO is never opened."""
+    import stat
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise InputError(path, f"no such file ({what})") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot be read ({what}: {exc.strerror or exc})") from None
+    if stat.S_ISREG(mode):
+        return path
+    kind = ("a folder" if stat.S_ISDIR(mode) else "a FIFO (named pipe)" if stat.S_ISFIFO(mode)
+            else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode)
+            else "not a regular file")
+    raise InputError(path, f"is {kind}; expected a regular file ({what})")

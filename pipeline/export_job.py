@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, regular_file
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +27,8 @@ SKINS = ("rigid", "smooth")
 #: Colour of a vertex in no face (in no part).
 UNASSIGNED_GREY = (0.5, 0.5, 0.5)
 DEFAULT_FPS = 30.0
+#: ``--fps`` accepted, frames per second (:func:`check_fps`).
+FPS_RANGE = (1e-3, 1000.0)
 #: The report written beside the exported file ``NAME.glb`` is ``NAME`` + this suffix.
 REPORT_SUFFIX = ".export.json"
 #: Export formats by suffix; ``pipeline.export_formats.WRITERS[format]`` writes and measures each.
@@ -78,10 +80,17 @@ def check_destination(dest) -> Path:
 
 
 def check_fps(fps) -> float:
-    """``fps`` as a float, or InputError naming ``--fps`` when it is not a rate > 0."""
+    """``fps`` as a float, or InputError naming ``--fps`` when it is not in :data:`FPS_RANGE`.
+
+    ``export``, ``segment`` / ``batch --export``, ``transfer --cache`` and ``view`` take it: above
+    1000 no player shows the frames (and ``1e308`` puts every key at time 0); below 0.001 (a
+    frame every 1000 s) key times leave float32 seconds (``1e-300`` wrote Infinity).
+    """
+    lo, hi = FPS_RANGE
     fps = float(fps)
-    if not np.isfinite(fps) or fps <= 0:
-        raise InputError("--fps", f"expected a frame rate > 0, got {fps:g}")
+    if not lo <= fps <= hi:  # NaN fails too
+        raise InputError("--fps", f"expected a frame rate in (0, {hi:g}] frames per second, at least {lo:g}; "
+                                  f"got {fps:g}")
     return fps
 
 
@@ -305,7 +314,7 @@ def read_joint_names(path) -> dict:
 
     path = Path(path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = json.loads(regular_file(path, "--joint-names").read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise InputError(path, "no such file (--joint-names)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:

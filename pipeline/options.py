@@ -125,7 +125,7 @@ def add_skin_options(p) -> None:
     p.add_argument("--skin", choices=("rigid", "smooth"), default="rigid",
                    help="rigid: every vertex follows its part; smooth: up to 4 joints per vertex from its part and "
                         "the adjacent ones, weights fitted to the animation (default rigid)")
-    p.add_argument("--fps", type=finite_float, default=30.0, help="frames per second of the keys, > 0 (default 30)")
+    p.add_argument("--fps", type=finite_float, default=30.0, help="frames per second of the keys, 0.001 to 1000 (default 30)")
 
 
 def add_export_options(p: argparse.ArgumentParser, what: str) -> None:

@@ -16,6 +16,7 @@ import numpy as np
 
 import nearrigid
 from nearrigid import SegmentParams
+from nearrigid.constants import MAX_PARTS, MIN_FACES_PER_PART
 from nearrigid.refinement.params import RefineParams
 
 #: ``PipelineParams.method`` values (``--method``).
@@ -90,8 +91,8 @@ class PipelineParams:
         need(self.parts is None or self.max_error is None, "max_error", "give parts or max_error, not both")
         need(_is_int(self.target_faces) and self.target_faces >= 1, "target_faces",
              f"expected a positive integer, got {self.target_faces!r}")
-        need(self.parts is None or (_is_int(self.parts) and self.parts >= 1), "parts",
-             f"expected a positive number of parts, got {self.parts!r}")
+        need(self.parts is None or (_is_int(self.parts) and 1 <= self.parts <= MAX_PARTS), "parts",
+             f"expected a number of parts from 1 to {MAX_PARTS}, got {self.parts!r}")
         need(self.max_error is None or _is_finite(self.max_error, 0.0), "max_error",
              f"expected a finite non-negative rigidity error, got {self.max_error!r}")
         need(_is_finite(self.fine_band, 0.0), "fine_band", f"expected a finite number >= 0, got {self.fine_band!r}")
@@ -116,6 +117,24 @@ class ParameterError(nearrigid.InputError):
 
     def __reduce__(self):
         return type(self), (self.name, self.problem)
+
+
+def max_part_count(params: PipelineParams, n_faces: int) -> int:
+    """Most parts ``parts=K`` may ask for on a mesh of ``n_faces`` faces: ``min(MAX_PARTS, faces
+    searched / MIN_FACES_PER_PART)``, the faces searched being the coarse mesh's (``min(n_faces,
+    target_faces)``) when simplifying (:data:`nearrigid.constants.MAX_PARTS`)."""
+    searched = min(int(n_faces), int(params.target_faces)) if params.simplify else int(n_faces)
+    return max(1, min(MAX_PARTS, searched // MIN_FACES_PER_PART))
+
+
+def check_part_count(params: PipelineParams, n_faces: int) -> None:
+    """Refuse ``parts`` above :func:`max_part_count` before the search starts (ParameterError ``parts``)."""
+    top = max_part_count(params, n_faces)
+    if params.parts is not None and params.parts > top:
+        searched = "the coarse mesh's " if params.simplify and n_faces > params.target_faces else ""
+        raise ParameterError("parts", f"{params.parts} parts asked, at most {top} on this mesh (at least "
+                                      f"{MIN_FACES_PER_PART} of {searched}{min(n_faces, params.target_faces) if searched else n_faces} "
+                                      f"faces per part, never more than {MAX_PARTS})")
 
 
 def _is_int(v) -> bool:

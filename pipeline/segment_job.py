@@ -143,6 +143,7 @@ def run_segment_job(job: SegmentJob, progress=None) -> SegmentOutcome:
     """
     from .io.clips import read_segment_input
     from .io.outputs import write_results
+    from .params import check_part_count
     from .run import segment_animation
 
     t0 = time.perf_counter()
@@ -151,6 +152,7 @@ def run_segment_job(job: SegmentJob, progress=None) -> SegmentOutcome:
     t_read = time.perf_counter() - t0
     log.info("%s: %d frames, %d vertices, %d faces", anim.source, anim.n_frames, anim.n_vertices, anim.n_faces)
     try:
+        check_part_count(job.params, anim.n_faces)
         result = segment_animation(anim, job.params, progress=progress)
     except Exception as exc:
         named = _named(exc, anim.source)
@@ -186,6 +188,8 @@ def _named(exc: Exception, source: str) -> Exception:
         return InputError("--parts", str(exc))
     if isinstance(exc, UnreachableMaxError):
         return InputError("--max-error", str(exc))
+    if isinstance(exc, ParameterError) and exc.name == "parts":
+        return InputError("--parts", exc.problem)
     if isinstance(exc, ParameterError) or not isinstance(exc, nearrigid.InputError) or isinstance(exc, InputError):
         return exc
     kind, message = classify_error(exc, source)

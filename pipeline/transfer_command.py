@@ -53,7 +53,7 @@ def setup(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", metavar="FILE", help="also write the transferred animation as a point cache for a DCC: "
                    ".abc (Alembic, needs nearrigid[alembic]) or .usd / .usdc / .usda (needs nearrigid[usd]), one "
                    "sample per frame")
-    p.add_argument("--fps", type=finite_float, default=30.0, help="samples per second of --cache (default 30)")
+    p.add_argument("--fps", type=finite_float, default=30.0, help="samples per second of --cache, 0.001 to 1000 (default 30)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -35,7 +35,7 @@ from nearrigid.transfer import correspondence as corr
 from nearrigid.transfer import transfer as tr
 from nearrigid.unit_frame import unit_frame
 
-from .errors import InputError
+from .errors import InputError, regular_file
 from .io.atomic import replace_dir, staging_dir
 from .io.outputs import check_outdir
 from .io.readers import read_animation, read_mesh
@@ -72,7 +72,7 @@ def read_markers(path) -> np.ndarray:
     """Read a marker file: ``N`` then ``src, tgt`` 0-based vertex pairs per line; ``(N, 2)`` int64."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        text = regular_file(path, "markers").read_text(encoding="utf-8", errors="replace")
     except FileNotFoundError:
         raise InputError(path, "no such marker file") from None
     except OSError as exc:

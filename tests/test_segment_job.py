@@ -58,10 +58,10 @@ def test_the_job_writes_what_the_cli_writes(small, tmp_path, capsys):
 
 
 def test_cli_and_batch_name_the_same_unreachable_part_count(small, tmp_path, capsys):
-    code = main(["segment", str(small), "-o", str(tmp_path / "cli"), "-q", "--parts", "99999"])
+    code = main(["segment", str(small), "-o", str(tmp_path / "cli"), "-q", "--parts", "200"])
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert code == 2 and err.startswith("nearrigid: error: --parts:"), err
-    task = ItemTask(name="chain", inputs=(str(small),), reference=None, params=PipelineParams(parts=99999),
+    task = ItemTask(name="chain", inputs=(str(small),), reference=None, params=PipelineParams(parts=200),
                     part_meshes=False, outdir=str(tmp_path / "batch"), batch={})
     out = run_item(task)
     assert out["status"] == "failed" and out["error_kind"] == "input"

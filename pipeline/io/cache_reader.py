@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..animation import Animation
-from ..errors import InputError
+from ..errors import InputError, regular_file
 from .text_scan import non_triangle_problem
 
 log = logging.getLogger(__name__)
@@ -221,9 +221,7 @@ def read_cache(path, mesh: str | None = None, progress=None) -> Animation:
     """
     path = Path(path)
     kind = _kind(path)
-    if not path.is_file():
-        raise InputError(path, "no such file")
-    if path.stat().st_size == 0:
+    if regular_file(path).stat().st_size == 0:
         raise InputError(path, "empty file")
     _require_library(path, kind)
     t0 = time.perf_counter()

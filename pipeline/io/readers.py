@@ -63,7 +63,7 @@ from . import mesh_formats
 from ..animation import Animation
 from .cache_reader import CACHE_EXTENSIONS, read_cache
 from .animation_files import _read_npz, _read_pc2_animation, read_pc2  # noqa: F401 - read_pc2 is public here
-from ..errors import InputError
+from ..errors import InputError, regular_file
 from .mesh_formats import ANIMATION_EXTENSIONS, MESH_EXTENSIONS, _read_mesh_file
 from .parallel_read import _read_frames_forked, _reader_processes, _shared_array
 
@@ -98,7 +98,7 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if not path.exists():
         raise InputError(path, "no such file")
-    m = _read_mesh_file(path)
+    m = _read_mesh_file(regular_file(path, "a mesh"))
     return m.V, m.F
 
 
@@ -150,7 +150,7 @@ def expand_inputs(inputs) -> tuple[list[Path], str, Path | None]:
             files += _folder_meshes(p)
             folder = p
         elif p.exists():
-            files.append(p)
+            files.append(regular_file(p))
         elif _GLOB_CHARS.search(str(item)):
             hits = [Path(h) for h in glob.glob(str(item)) if Path(h).is_file()]
             known = [h for h in hits if h.suffix.lower() in MESH_EXTENSIONS + ANIMATION_EXTENSIONS + CACHE_EXTENSIONS]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, regular_file
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +39,7 @@ class Shown:
 
 
 def _read_labels(path, n_faces: int) -> np.ndarray:
-    path = Path(path)
+    path = regular_file(path, "labels")
     try:
         labels = np.load(path) if path.suffix == ".npy" else np.loadtxt(path, dtype=np.int64, ndmin=1)
     except (OSError, ValueError) as exc:
