@@ -61,7 +61,8 @@ def setup(p: argparse.ArgumentParser) -> None:
                    "only mesh, else its only animated one)")
     p.add_argument("--force", action="store_true", help="replace an existing OUTDIR holding earlier results")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
-    p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
+    p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part "
+                   "(drawn with the other results, before they are put in place)")
     add_export_options(p, "also write OUTDIR/animation.glb|.usd|.fbx (a skinned glTF, UsdSkel or FBX (through Blender): "
                           "one joint per part) and OUTDIR/animation.export.json")
     g = p.add_argument_group("coarse-to-fine")
@@ -123,19 +124,11 @@ def run(args: argparse.Namespace) -> int:
     export = (args.export, args.skin, args.fps) if args.export else None
     job = SegmentJob(inputs=tuple(args.input), reference=args.reference, params=pipeline_params(args),
                      outdir=args.output, force=args.force, part_meshes=args.part_meshes, export=export,
-                     extra_report={"command": [PROG, *args.argv]}, frames=tuple(args.frames or ()), mesh=args.mesh)
+                     extra_report={"command": [PROG, *args.argv]}, frames=tuple(args.frames or ()), mesh=args.mesh,
+                     render=args.render)
     check_job(job)
     progress = stage_progress(quiet=args.quiet)
     done = run_segment_job(job, progress=progress)
-    if args.render:
-        from .qa.render import render_sheet
-
-        progress("rendering sheet.png")
-        result = done.result
-        heat = result.face_deformation if result.D.any() else None
-        render_sheet(done.anim.frames, done.anim.faces, result.labels, heat, result.rigidity.per_part,
-                     path=done.outdir / "sheet.png", part_history=result.part_history or None,
-                     final_error=result.rigidity.overall)
     if not args.quiet:
         _print_summary(args, done.outdir)
     return 0

@@ -92,6 +92,8 @@ class SegmentJob:
         The mesh inside an Alembic or USD cache (``--mesh``).
     extra_report : dict
         Merged into ``report.json`` (``command``, ``batch``).
+    render : bool
+        Also draw ``sheet.png`` (``segment --render``), inside the temporary folder before the swap.
     """
 
     inputs: tuple
@@ -104,6 +106,7 @@ class SegmentJob:
     extra_report: dict = dataclasses.field(default_factory=dict)
     frames: tuple = ()
     mesh: str | None = None
+    render: bool = False
 
     @property
     def recorded_inputs(self) -> list:
@@ -161,16 +164,37 @@ def run_segment_job(job: SegmentJob, progress=None) -> SegmentOutcome:
         raise named from exc
     if progress is not None:
         progress("writing results")
-    also = None
+    extras = []
     if job.export:
         from .export_job import export_into_results
 
         fmt, skin, fps = job.export
-        also = export_into_results(anim, skin, fps, progress=progress, fmt=fmt)
+        extras.append(export_into_results(anim, skin, fps, progress=progress, fmt=fmt))
+    if job.render:
+        extras.append(_sheet_into_results(anim, result, progress))
+    also = (lambda folder, target: [name for add in extras for name in add(folder, target)]) if extras else None
     extra = {**job.extra_report, "timings": {"read": t_read, **job.extra_report.get("timings", {})}}
     out = write_results(job.outdir, anim, result, job.params, part_meshes=job.part_meshes, force=job.force,
                         extra_report=extra, inputs=job.recorded_inputs, also=also)
     return SegmentOutcome(anim=anim, result=result, outdir=out, read_seconds=t_read)
+
+
+def _sheet_into_results(anim, result, progress):
+    """``write_results(also=...)`` hook: ``sheet.png`` drawn into the new result folder before the
+    swap, so a failure (a full disk) leaves the old result as it was and nothing new."""
+
+    def also(folder, target) -> list[str]:
+        from .qa.render import render_sheet
+
+        if progress is not None:
+            progress("rendering sheet.png")
+        heat = result.face_deformation if result.D.any() else None
+        render_sheet(anim.frames, anim.faces, result.labels, heat, result.rigidity.per_part,
+                     path=folder / "sheet.png", part_history=result.part_history or None,
+                     final_error=result.rigidity.overall)
+        return ["sheet.png"]
+
+    return also
 
 
 def _named(exc: Exception, source: str) -> Exception:

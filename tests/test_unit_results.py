@@ -17,8 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nearrigid.testing.synthetic import articulated_animation
-from pipeline.io.writers import write_obj
+from test_fault_injection import small  # noqa: F401 (the fixture: a.npz and target.obj)
 
 CLI = [sys.executable, "-m", "pipeline.cli"]
 STRACE = shutil.which("strace") or "/usr/bin/strace"
@@ -38,12 +37,6 @@ def _one_error_line(proc, *names) -> str:
     return lines[0]
 
 
-@pytest.fixture()
-def small(tmp_path):
-    anim = articulated_animation("two_bone", n_frames=4, target_faces=400)
-    np.savez(tmp_path / "a.npz", frames=anim.frames, faces=anim.faces)
-    write_obj(tmp_path / "target.obj", anim.frames[0] * np.array([1.0, 1.3, 1.3]), anim.faces)
-    return tmp_path
 
 
 @pytest.fixture()
@@ -121,3 +114,39 @@ def test_10_inputs_must_be_regular_files_no_hang(small, kind):
         proc = _run([*args, "-q"], d, timeout=60)  # a FIFO opened would block: the timeout fails the test
         assert proc.returncode == 2, (args, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr, (args, proc.stderr)
+
+
+# ------------------------------------------------------------------ 5: the sheet is part of the unit
+
+
+def _listing(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_5_segment_render_draws_the_sheet_before_the_swap(segmented, monkeypatch, capsys):
+    """A full disk while drawing sheet.png: exit 2 naming the file, the old result byte for byte,
+    nothing new swapped in, no temporary left; without the fault the sheet lands with the result."""
+    import errno
+
+    from pipeline.cli import main
+    from pipeline.qa import render
+
+    d = segmented
+    monkeypatch.chdir(d)
+    old = _listing(d / "out")
+
+    def full_disk(path, image):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(render, "write_png", full_disk)
+    code = main(["segment", "a.npz", "-o", "out", "--force", "--render", "-q", "--delta", "0.3"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "sheet.png" in err[0] and "No space left" in err[0], err
+    assert _listing(d / "out") == old
+    assert sorted(os.listdir(d)) == sorted(["a.npz", "target.obj", "out"]), os.listdir(d)
+    monkeypatch.undo()
+    monkeypatch.chdir(d)
+    assert main(["segment", "a.npz", "-o", "out", "--force", "--render", "-q", "--delta", "0.3"]) == 0
+    report = json.loads((d / "out" / "report.json").read_text())
+    assert "sheet.png" in report["outputs"]["files"] and (d / "out" / "sheet.png").is_file()
+    assert report["parameters"]["segment"]["delta"] == 0.3
