@@ -28,6 +28,9 @@ class ClipSource:
         :meth:`Animation.digest` of the clip as read (before ``scale``).
     scale : float
         Factor the clip's coordinates were multiplied by to be in the first clip's units.
+    digests : dict
+        ``faces_sha256`` / ``reference_sha256`` of the clip as read
+        (:func:`pipeline.io.recorded_input.part_digests`), so a changed clip is told apart.
     """
 
     name: str
@@ -38,12 +41,13 @@ class ClipSource:
     stop: int
     content_sha256: str
     scale: float = 1.0
+    digests: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """The clip's entry in ``report.json`` (``clips``)."""
         return {"name": self.name, "source": self.source, "inputs": list(self.inputs), "reference": self.reference,
                 "start": int(self.start), "stop": int(self.stop), "frames": int(self.stop - self.start),
-                "content_sha256": self.content_sha256, "scale": float(self.scale)}
+                "content_sha256": self.content_sha256, "scale": float(self.scale), **self.digests}
 
 
 @dataclass(eq=False)

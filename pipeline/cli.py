@@ -60,11 +60,13 @@ joint's +Y points along its bone; mirrored chains are named .L / .R (leg_front.L
 
 The animation is re-read from the input recorded in OUTDIR/report.json and must be unchanged;
 a result made from several clips is exported with one animation per clip, named after it, all
-sharing one skeleton and skin (glTF and USD; FBX carries the first clip). NAME.export.json is
-written beside NAME.glb|.usd|.fbx: the error of the written animation (the file played back:
-glTF by our reader, USD by UsdSkel.BakeSkinning, FBX by Blender's importer; 1000 x RMS / bbox
-diagonal, as report.json), per clip too, its size against the raw float32 vertex cache, the
-joints. Coordinates are written as they are, +Y up (glTF's and the USD stage's upAxis).
+sharing one skeleton and skin (glTF and USD; FBX carries the first clip). NAME.glb.export.json
+(NAME.usd.export.json, ...) is written beside NAME.glb|.usd|.fbx: the file's sha256, the error
+of the written animation (the file played back: glTF by our reader, USD by UsdSkel.BakeSkinning,
+FBX by Blender's importer; 1000 x RMS / bbox diagonal, as report.json), per clip too, its size
+against the raw float32 vertex cache, the joints. An existing FILE is replaced only when
+nearrigid wrote it (its report names its sha256, or our id is inside); the file lands first,
+then its report, so a report always describes the file beside it. Coordinates are written as they are, +Y up (glTF's and the USD stage's upAxis).
 """
 
 

@@ -1,11 +1,14 @@
-"""``nearrigid export``: a segment result folder -> a rig (``NAME.glb``, ``.usd*`` or ``.fbx``) + ``NAME.export.json``.
+"""``nearrigid export``: a segment result folder -> a rig (``NAME.glb``, ``.usd*`` or ``.fbx``) + ``NAME.glb.export.json``.
 
 The result folder holds the parts (``labels.npy``) and their rigid motions (``rigid.npz``) but
 not the animation, which is re-read from the input ``report.json`` records and checked against
 the content hash recorded there. The rig is fitted (:func:`nearrigid.rig.fit_rig.fit_rig`:
 rotation-only joints at the pivots, a rigid or smooth skin, bones along the limbs, mirrored
-names, part colours), the file is written atomically, then read back and played
-(:func:`pipeline.io.gltf.skin_motions`) to measure the error of what was written.
+names, part colours), the file is written into a temporary folder beside it, read back and
+played (:func:`pipeline.io.gltf.skin_motions`) to measure the error of what was written, then
+landed with its report, which names its sha256 (:mod:`pipeline.io.provenance`: an existing file
+is replaced only when nearrigid wrote it; a kill or a full disk never leaves a report that
+describes another file than the one beside it).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -29,17 +33,35 @@ UNASSIGNED_GREY = (0.5, 0.5, 0.5)
 DEFAULT_FPS = 30.0
 #: ``--fps`` accepted, frames per second (:func:`check_fps`).
 FPS_RANGE = (1e-3, 1000.0)
-#: The report written beside the exported file ``NAME.glb`` is ``NAME`` + this suffix.
+#: The report written beside the exported file ``NAME.glb`` is ``NAME.glb`` + this suffix.
 REPORT_SUFFIX = ".export.json"
 #: Export formats by suffix; ``pipeline.export_formats.WRITERS[format]`` writes and measures each.
 FORMATS = {".glb": "glb", ".usd": "usd", ".usda": "usd", ".usdc": "usd", ".fbx": "fbx"}
 
 
 def report_path(dest) -> Path:
-    """``NAME.export.json`` beside ``NAME.glb``: one report per exported file, so two exports
-    into one folder keep their own."""
+    """``NAME.glb.export.json`` beside ``NAME.glb``: one report per exported file, so two exports
+    into one folder (``horse.glb`` and ``horse.usd`` too) keep their own."""
     dest = Path(dest)
-    return dest.with_name(dest.stem + REPORT_SUFFIX)
+    return dest.with_name(dest.name + REPORT_SUFFIX)
+
+
+def find_report(dest) -> dict | None:
+    """The complete report of the file now at ``dest`` (its sha256 checked), else None.
+
+    Reads ``NAME.glb.export.json``, else the ``NAME.export.json`` of earlier versions when it
+    names ``dest`` (those carry no hash: their ``file_bytes`` must match).
+    """
+    from .io.provenance import describes, read_report
+
+    dest = Path(dest)
+    report = read_report(report_path(dest))
+    if report is not None:
+        return report if describes(report, dest) else None
+    legacy = read_report(dest.with_name(dest.stem + REPORT_SUFFIX))
+    if legacy is None or Path(legacy.get("file", "")).name != dest.name or "file_sha256" in legacy:
+        return None
+    return legacy if dest.is_file() and dest.stat().st_size == legacy.get("file_bytes") else None
 
 
 def check_destination(dest) -> Path:
@@ -71,8 +93,9 @@ def check_destination(dest) -> Path:
         os.close(fd)
         with contextlib.suppress(FileNotFoundError):  # another run's recover may have taken it
             os.unlink(probe)
-    if dest.exists() and not os.access(dest, os.W_OK):
-        raise InputError(dest, "exists and is not writable")
+    from .io.provenance import check_replaceable
+
+    check_replaceable(dest, report_path(dest))  # never a file nearrigid did not write
     from .export_formats import check
 
     check(FORMATS[dest.suffix.lower()], dest)
@@ -117,6 +140,7 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
     anim : pipeline.animation.Animation
     """
     from .io.outputs import load_results
+    from .io.recorded_input import check_same_input, recorded_inputs
 
     outdir = Path(outdir)
     if not (outdir / "report.json").is_file() and outdir.is_dir():
@@ -133,21 +157,14 @@ def load_segment_input(outdir, inputs=None, reference=None, progress=None):
         anim = reread_clips(clips, outdir, inputs, reference, stage=progress, mesh=mesh)
     else:
         if inputs is None:
-            source = recorded.get("source")
-            if not source:
+            inputs = recorded_inputs(recorded)  # absolute paths: never a namesake in the current folder
+            if not inputs:
                 raise InputError(outdir / "report.json", "names no input animation; pass it with --input")
-            inputs = [source]
         anim = _read_input(outdir, [str(p) for p in inputs], reference, progress, mesh)
-    what = f"differs from the animation {outdir} was made from"
-    if anim.n_vertices != len(res.reference) or anim.n_faces != len(res.labels) or anim.n_frames != res.R.shape[1]:
-        raise InputError(anim.source, f"{what}: {anim.n_frames} frames / {anim.n_vertices} vertices / "
-                                      f"{anim.n_faces} faces, the result has {res.R.shape[1]} / "
-                                      f"{len(res.reference)} / {len(res.labels)}")
-    digest = None if clips else recorded.get("content_sha256")
-    if digest is not None and digest != anim.digest():
-        raise InputError(anim.source, f"{what} (its content hash changed: edited, or another reference pose)")
-    if digest is None and not np.array_equal(anim.faces, res.faces):
-        raise InputError(anim.source, f"{what}: other faces")
+    counts = (res.R.shape[1], len(res.reference), len(res.labels))
+    check_same_input(anim, {"content_sha256": None} if clips else recorded, outdir, counts=counts)
+    if (clips or recorded.get("content_sha256") is None) and not np.array_equal(anim.faces, res.faces):
+        raise InputError(anim.source, f"is not the animation {outdir} was made from: other faces")
     return res, anim
 
 
@@ -183,9 +200,6 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     dict
         The content of ``NAME.export.json`` (:func:`report_path`).
     """
-    from .io.atomic import recover
-    from .io.writers import write_json
-
     if skin not in SKINS:
         raise InputError("--skin", f"expected one of {', '.join(SKINS)}, got {skin!r}")
     fps = check_fps(fps)
@@ -200,18 +214,46 @@ def export_animation(outdir, dest, skin: str = "rigid", fps: float = DEFAULT_FPS
     t1 = time.perf_counter()
     fitted = _fit(anim, results, skin, iterations, stage, overrides, joint_names)
     timings["fit"] = time.perf_counter() - t1
-    t2 = time.perf_counter()
     stage(f"writing {recorded_path or dest}")
-    played = _write_and_play(dest, anim, results, fitted.rig, fps)
-    timings["write"] = played["seconds_write"]
-    timings["measure"] = time.perf_counter() - t2 - played["seconds_write"]
-    timings["total"] = time.perf_counter() - t0
-    report = _report(dest, outdir, recorded_path, anim, results, fitted, played, skin, fps, timings)
-    # Written straight into the user's folder: a killed export's temporary report goes first.
-    recover(report_path(dest))
-    write_json(report_path(dest), report)
+    report = _write_unit(dest, outdir, recorded_path, anim, results, fitted, skin, fps, timings, t0)
     log.debug("export: %s", report)
     return report
+
+
+def _write_unit(dest, outdir, recorded_path, anim, results, fitted, skin, fps, timings, t0) -> dict:
+    """Write and play the file in a temporary folder beside ``dest``, then land it with its report
+    (:func:`pipeline.io.provenance.land_with_report`: a kill or a full disk never leaves a
+    report describing another file than the one at ``dest``)."""
+    from .io.atomic import staging_dir
+    from .io.provenance import file_sha256, land_with_report
+    from .io.writers import write_json
+
+    if FORMATS[dest.suffix.lower()] == "fbx" and len(fitted.rig.all_clips()) > 1:
+        raise InputError(dest, f"FBX carries one clip here and this result has {len(fitted.rig.all_clips())}; "
+                               f"export .glb or .usd (one animation per clip)")
+    t2 = time.perf_counter()
+    with _naming(dest), staging_dir(dest) as tmp:
+        staged = tmp / dest.name
+        played = _write_and_play(staged, anim, results, fitted.rig, fps)
+        timings["write"] = played["seconds_write"]
+        timings["measure"] = time.perf_counter() - t2 - played["seconds_write"]
+        timings["total"] = time.perf_counter() - t0
+        report = _report(staged, dest, outdir, recorded_path, anim, results, fitted, played, skin, fps, timings)
+        report.update(state="complete", file_sha256=file_sha256(staged))
+        land_with_report(staged, dest, report_path(dest), report, write_json)
+        shutil.rmtree(tmp, ignore_errors=True)  # emptied but for what the writers left (FBX's work files)
+    return report
+
+
+@contextlib.contextmanager
+def _naming(dest):
+    """An ``OSError`` without a file name (a full disk met by a ``write``) re-raised naming ``dest``."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), str(dest)) from exc
 
 
 def _check_float32(anim) -> None:
@@ -262,17 +304,14 @@ def _write_and_play(dest, anim, results, rig, fps) -> dict:
     from .export_formats import WRITERS
 
     fmt = FORMATS[dest.suffix.lower()]
-    if fmt == "fbx" and len(rig.all_clips()) > 1:
-        raise InputError(dest, f"FBX carries one clip here and this result has {len(rig.all_clips())}; "
-                               f"export .glb or .usd (one animation per clip)")
     meta = {"meters_per_unit": float((results.report.get("input") or {}).get("meters_per_unit") or 1.0)}
     played = WRITERS[fmt](dest, anim.frames, anim.faces, results.labels, rig, fps, _generator(),
                           results.vertex_part >= 0, meta)
     return {**played, "format": fmt}
 
 
-def _report(dest, outdir, recorded_path, anim, results, fitted, played, skin, fps, timings) -> dict:
-    size = dest.stat().st_size
+def _report(staged, dest, outdir, recorded_path, anim, results, fitted, played, skin, fps, timings) -> dict:
+    size = staged.stat().st_size
     raw = int(anim.n_frames) * int(anim.n_vertices) * 3 * 4
     rig = fitted.rig
     names = list(rig.names)
@@ -375,7 +414,7 @@ def check_export(fmt: str, fps) -> None:
 
 
 def export_into_results(anim, skin: str, fps: float, progress=None, fmt: str = "glb"):
-    """``write_results(also=...)`` hook: ``animation.FMT`` and ``animation.export.json`` in the new result folder."""
+    """``write_results(also=...)`` hook: ``animation.FMT`` and ``animation.FMT.export.json`` in the new result folder."""
     name = export_name(fmt)
 
     def also(folder: Path, target: Path) -> list[str]:

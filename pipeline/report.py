@@ -7,7 +7,8 @@ non-finite floats into ``null``). Keys, in order:
     Schema version (bumped when a key changes meaning), ``"nearrigid segment"``, UTC time.
 ``input``
     ``source`` (as given), ``frame_names``, ``content_sha256``
-    (:meth:`pipeline.animation.Animation.digest`: the frames and faces as read), and
+    (:meth:`pipeline.animation.Animation.digest`: the frames and faces as read), ``paths``
+    (absolute), ``faces_sha256`` / ``reference_sha256`` (:mod:`pipeline.io.recorded_input`), and
     :func:`pipeline.info.mesh_info` of the input.
 ``clips``
     The clips the input was put together from (:mod:`pipeline.io.clips`), in frame order:
@@ -58,6 +59,7 @@ import nearrigid
 from nearrigid.unit_frame import unit_frame
 
 from .info import mesh_info
+from .io.recorded_input import input_record
 
 REPORT_VERSION = 1
 
@@ -172,7 +174,7 @@ def build_report(anim, result, params, timings: dict | None = None, colors=None,
         "tool": "nearrigid segment",
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "input": {"source": anim.source, "frame_names": list(anim.frame_names), "content_sha256": anim.digest(),
-                  **mesh_info(anim), **({"cache": dict(anim.metadata)} if anim.metadata else {})},
+                  **input_record(anim), **mesh_info(anim), **({"cache": dict(anim.metadata)} if anim.metadata else {})},
         **({"clips": [c.to_dict() for c in anim.clips]} if anim.clips else {}),
         "parameters": params.to_dict(),
         "n_parts": K,

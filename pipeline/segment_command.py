@@ -41,7 +41,7 @@ outputs in OUTDIR (written into a temporary folder, renamed into place at the en
   deformation.npz          D_ij heat map data and feature faces; coarse.npz: the coarse mesh
   parts/                   one mesh per part (--part-meshes)
   animation.glb            skinned glTF, one joint per part (--export glb; or animation.usd / .fbx: --export usd / fbx);
-                           animation.export.json: its error and size
+                           animation.glb.export.json (.usd..., .fbx...): its sha256, error and size
 """
 
 
@@ -64,7 +64,7 @@ def setup(p: argparse.ArgumentParser) -> None:
     p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part "
                    "(drawn with the other results, before they are put in place)")
     add_export_options(p, "also write OUTDIR/animation.glb|.usd|.fbx (a skinned glTF, UsdSkel or FBX (through Blender): "
-                          "one joint per part) and OUTDIR/animation.export.json")
+                          "one joint per part) and OUTDIR/animation.FORMAT.export.json")
     g = p.add_argument_group("coarse-to-fine")
     g.add_argument("--target-faces", type=integer, metavar="N",
                    help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")

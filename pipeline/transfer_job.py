@@ -72,7 +72,7 @@ def read_markers(path) -> np.ndarray:
     """Read a marker file: ``N`` then ``src, tgt`` 0-based vertex pairs per line; ``(N, 2)`` int64."""
     path = Path(path)
     try:
-        text = regular_file(path, "markers").read_text(encoding="utf-8", errors="replace")
+        text = (regular_file(path, "markers") if path.exists() else path).read_text(encoding="utf-8", errors="replace")
     except FileNotFoundError:
         raise InputError(path, "no such marker file") from None
     except OSError as exc:
@@ -360,6 +360,8 @@ def _write_result(final, outdir, inputs, force, frames, names, Vt, Vtu, Ft, labe
 
 def _report(anim, target_mesh_path, mode, Vt, Ft, corr_info, seg_info, used, names, files, timings) -> dict:
     """The ``report.json`` of a transfer."""
+    from .io.recorded_input import input_record
+
     plain, correction, translation = mode["plain"], mode["correction"], mode["translation"]
     rotations = None if plain else [round(float(a), 3) for a in _angle_deg(used["P"])]
     used_correction = None if plain else used["correction"]
@@ -369,6 +371,9 @@ def _report(anim, target_mesh_path, mode, Vt, Ft, corr_info, seg_info, used, nam
     return {
         "command": "transfer",
         "source": anim.source,
+        # Where and what the source is, checked by `render` (pipeline.io.recorded_input).
+        "source_input": {"content_sha256": anim.digest(), "frames": anim.n_frames, "vertices": anim.n_vertices,
+                         "faces": anim.n_faces, **input_record(anim)},
         "target": str(target_mesh_path),
         "mode": "plain" if plain else ("through the source posed onto the target" if used_correction == "posed"
                                        else "variant-pose (Lee et al. 2006, Sec. 5)"),

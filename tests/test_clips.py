@@ -114,7 +114,7 @@ def test_two_clips_segment_all_frames_and_export_one_animation_each(quadruped, n
     assert validate(glb_path)["numErrors"] == 0
     doc_one = read_glb(glb_path)
     assert doc_one.animation_names == ["walk", "run"]
-    export = json.loads((two / "animation.export.json").read_text())
+    export = json.loads((two / "animation.glb.export.json").read_text())
     whole_keys = read_glb(whole / "animation.glb")
     for i, (name, lo, hi) in enumerate((("walk", 0, SPLIT), ("run", SPLIT, 10))):
         glb = read_glb(glb_path, animation=name)
@@ -144,8 +144,8 @@ def test_a_clip_in_other_units_is_scaled_to_the_first(quadruped, npz_clips, tmp_
     rep = json.loads((tmp_path / "out" / "report.json").read_text())
     assert rep["clips"][1]["scale"] == pytest.approx(0.4, rel=1e-9)
     np.testing.assert_array_equal(np.load(tmp_path / "out" / "labels.npy"), np.load(base / "two" / "labels.npy"))
-    ours = json.loads((tmp_path / "out" / "animation.export.json").read_text())["clips"]
-    theirs = json.loads((base / "two" / "animation.export.json").read_text())["clips"]
+    ours = json.loads((tmp_path / "out" / "animation.glb.export.json").read_text())["clips"]
+    theirs = json.loads((base / "two" / "animation.glb.export.json").read_text())["clips"]
     np.testing.assert_allclose([c["error"] for c in ours], [c["error"] for c in theirs], rtol=1e-4, atol=1e-5)
     # export re-reads the clip and applies the recorded factor again
     assert run(capsys, "export", tmp_path / "out", "-o", tmp_path / "again.glb", "-q")[0] == 0
@@ -218,7 +218,7 @@ def test_two_folders_are_two_clips_and_export_reads_both_again(folders, tmp_path
     lines[i] = " ".join(["v", repr(float(x[1]) + 1e-3)] + x[2:])  # one coordinate moved by 1e-3
     frame.write_text("\n".join(lines) + "\n")
     code, _, err = run(capsys, "export", out, "-o", tmp_path / "h.glb", "--input", a, moved)
-    assert code == 2 and "clip run differs from the one" in one_error_line(err) and str(moved) in err
+    assert code == 2 and "is not the clip run" in one_error_line(err) and str(moved) in err
     assert not (tmp_path / "h.glb").exists()
 
 
@@ -257,7 +257,7 @@ def test_horse_gallop_and_poses_give_one_skin_with_two_animations_blender_plays(
     code, _, err = run(capsys, "segment", shared_data / "horse-gallop", shared_data / "horse-poses", "-o", out,
                        "--export", "glb", "--skin", "smooth")
     assert code == 0, err
-    rep = json.loads((out / "animation.export.json").read_text())
+    rep = json.loads((out / "animation.glb.export.json").read_text())
     glb = out / "animation.glb"
     assert validate(glb)["numErrors"] == 0
     doc = json.loads(glb.read_bytes()[20:20 + int.from_bytes(glb.read_bytes()[12:16], "little")])
@@ -298,7 +298,7 @@ def test_a_several_clip_result_exports_to_usd_per_clip_and_is_refused_for_fbx(np
     base, _, _ = npz_clips
     code, _, err = run(capsys, "export", base / "two", "-o", tmp_path / "two.usda", "-q")
     assert code == 0, err
-    rep = json.loads((tmp_path / "two.export.json").read_text())
+    rep = json.loads((tmp_path / "two.usda.export.json").read_text())
     assert rep["format"] == "usd" and [c["name"] for c in rep["clips"]] == ["walk", "run"]
     assert [c["frames"] for c in rep["clips"]] == [SPLIT, 10 - SPLIT]
     assert all(c["error"] <= 2 * rep["error"] + 1e-9 for c in rep["clips"])

@@ -24,7 +24,7 @@ def test_export_writes_a_valid_glb_and_its_report(segmented, tmp_path, capsys, s
     dest = tmp_path / "sub" / f"{skin}.glb"
     code, stdout, err = run(capsys, "export", out, "-o", dest, "--skin", skin, "--fps", 24)
     assert code == 0, err
-    rep = json.loads((dest.parent / f"{skin}.export.json").read_text())
+    rep = json.loads((dest.parent / f"{skin}.glb.export.json").read_text())
     seg = json.loads((out / "report.json").read_text())
     T, n = anim.frames.shape[:2]
     assert rep["keyframes"] == rep["frames"] == T and rep["fps"] == 24 and rep["skin"] == skin
@@ -47,13 +47,13 @@ def test_two_exports_into_one_folder_keep_their_own_reports(segmented, tmp_path,
     for name, fps in (("slow", 12), ("fast", 48)):
         code, stdout, err = run(capsys, "export", out, "-o", tmp_path / f"{name}.glb", "--fps", fps)
         assert code == 0, err
-        assert f"report: {tmp_path / f'{name}.export.json'}" in stdout
+        assert f"report: {tmp_path / f'{name}.glb.export.json'}" in stdout
     for name, fps in (("slow", 12), ("fast", 48)):
-        rep = json.loads((tmp_path / f"{name}.export.json").read_text())
+        rep = json.loads((tmp_path / f"{name}.glb.export.json").read_text())
         assert rep["file"] == str(tmp_path / f"{name}.glb") and rep["fps"] == fps
         times = read_glb(tmp_path / f"{name}.glb").times
         np.testing.assert_allclose(np.diff(times), 1.0 / fps, rtol=1e-6)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["fast.export.json", "fast.glb", "slow.export.json", "slow.glb"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fast.glb", "fast.glb.export.json", "slow.glb", "slow.glb.export.json"]
 
 
 def test_segment_export_puts_the_glb_in_the_result_folder(segmented, tmp_path, capsys):
@@ -62,8 +62,8 @@ def test_segment_export_puts_the_glb_in_the_result_folder(segmented, tmp_path, c
     code, stdout, err = run(capsys, "segment", npz, "-o", out, "--export", "glb", "--fps", 12)
     assert code == 0, err
     rep = json.loads((out / "report.json").read_text())
-    assert {"animation.glb", "animation.export.json"} <= set(rep["outputs"]["files"])
-    exp = json.loads((out / "animation.export.json").read_text())
+    assert {"animation.glb", "animation.glb.export.json"} <= set(rep["outputs"]["files"])
+    exp = json.loads((out / "animation.glb.export.json").read_text())
     assert exp["file"] == str(out.resolve() / "animation.glb") and exp["fps"] == 12
     assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
     assert "wrote " in stdout and "animation.glb" in stdout
@@ -82,7 +82,7 @@ def test_bad_input_one_line_exit_2_no_file(segmented, tmp_path, capsys):
         code, _, err = run(capsys, *argv)
         assert code == 2, (argv, err)
         assert needle in one_error_line(err)
-        assert not dest.exists() and not (tmp_path / "x.export.json").exists()
+        assert not dest.exists() and not (tmp_path / "x.glb.export.json").exists()
     blocker = tmp_path / "file"
     blocker.write_text("x")
     code, _, err = run(capsys, "export", out, "-o", blocker / "a.glb")
@@ -121,7 +121,7 @@ def test_changed_or_missing_input_is_refused(segmented, tmp_path, capsys):
     frames[3] += 1e-3  # same sizes, other content
     write_animation(copy, frames, anim.faces, fmt="npz")
     code, _, err = run(capsys, "export", out, "-o", dest)
-    assert code == 2 and "content hash changed" in one_error_line(err) and not dest.exists()
+    assert code == 2 and "other frames after the reference pose" in one_error_line(err) and not dest.exists()
     moved = tmp_path / "moved.npz"
     copy.rename(moved)
     code, _, err = run(capsys, "export", out, "-o", dest)
@@ -144,7 +144,7 @@ def test_batch_export_resumes_and_isolates_failures(segmented, tmp_path, capsys)
     code, _, err = run(capsys, "batch", src, "-o", outroot, "--jobs", "0", "--export", "glb", "-q")
     assert code != 0  # bad.npz fails ...
     good = outroot / "good"
-    assert (good / "animation.glb").is_file() and (good / "animation.export.json").is_file()  # ... good.npz does not
+    assert (good / "animation.glb").is_file() and (good / "animation.glb.export.json").is_file()  # ... good.npz does not
     assert not (outroot / "bad").exists()
     summary = json.loads((outroot / "batch-summary.json").read_text())
     status = {o["name"]: o["status"] for o in summary["items"]}
@@ -156,7 +156,7 @@ def test_batch_export_resumes_and_isolates_failures(segmented, tmp_path, capsys)
     run(capsys, "batch", src / "good.npz", "-o", outroot, "--jobs", "0", "--export", "glb", "-q")
     assert (good / "animation.glb").is_file()  # a listed output missing: recomputed
     run(capsys, "batch", src / "good.npz", "-o", outroot, "--jobs", "0", "--export", "glb", "--skin", "smooth", "-q")
-    assert json.loads((good / "animation.export.json").read_text())["skin"] == "smooth"  # parameters changed
+    assert json.loads((good / "animation.glb.export.json").read_text())["skin"] == "smooth"  # parameters changed
     code, _, err = run(capsys, "batch", src, "-o", outroot, "--export", "glb", "--fps", "0")
     assert code == 2 and "--fps" in one_error_line(err)
 
@@ -177,7 +177,7 @@ def test_blender_plays_the_horse_as_the_report_says(shared_data, tmp_path, capsy
     seg = json.loads((out / "report.json").read_text())
     rigidity = seg["rigidity_error"]
     vp = np.load(out / "rigid.npz")["vertex_part"]
-    for glb, report in ((tmp_path / "rigid.glb", tmp_path / "rigid.export.json"), (out / "animation.glb", out / "animation.export.json")):
+    for glb, report in ((tmp_path / "rigid.glb", tmp_path / "rigid.glb.export.json"), (out / "animation.glb", out / "animation.glb.export.json")):
         rep = json.loads(report.read_text())
         played = blender_playback(glb, rep["fps"], tmp_path)
         assert played["frames"].shape[0] == len(X)  # every frame of the action

@@ -61,7 +61,7 @@ def test_usd_export_plays_in_usdskel_as_its_report_says(segmented, tmp_path, cap
     dest = tmp_path / f"horse{suffix}"
     code, stdout, err = run(capsys, "export", out, "-o", dest, "--skin", skin, "--fps", 24)
     assert code == 0, err
-    rep = json.loads((tmp_path / "horse.export.json").read_text())
+    rep = json.loads((tmp_path / f"horse{suffix}.export.json").read_text())
     seg = json.loads((out / "report.json").read_text())
     X, T = anim.frames, len(anim.frames)
     used = np.load(out / "rigid.npz")["vertex_part"] >= 0
@@ -199,7 +199,7 @@ def test_blender_plays_the_fbx_and_the_usd_as_reported(segmented, tmp_path, caps
     for name in ("a.fbx", "a.usdc"):
         code, _, err = run(capsys, "export", out, "-o", tmp_path / name, "--skin", skin, "--fps", 24, "-q")
         assert code == 0, err
-        rep = json.loads((tmp_path / "a.export.json").read_text())
+        rep = json.loads((tmp_path / f"{name}.export.json").read_text())
         played = blender_playback(tmp_path / name, 24, tmp_path)
         assert played["frames"].shape == X.shape and set(played["keyframes"].tolist()) == {len(X)}
         # FBX and USD say +Y up; Blender turns that into its +Z up: (x, y, z) -> (x, -z, y).
@@ -227,8 +227,8 @@ def test_segment_and_batch_export_usd_and_fbx(segmented, tmp_path, capsys):
     code, stdout, err = run(capsys, "segment", npz, "-o", out, "--export", "usd", "--fps", 12)
     assert code == 0, err
     rep = json.loads((out / "report.json").read_text())
-    assert {"animation.usd", "animation.export.json"} <= set(rep["outputs"]["files"])
-    exp = json.loads((out / "animation.export.json").read_text())
+    assert {"animation.usd", "animation.usd.export.json"} <= set(rep["outputs"]["files"])
+    exp = json.loads((out / "animation.usd.export.json").read_text())
     assert exp["format"] == "usd" and exp["file"] == str(out.resolve() / "animation.usd") and "animation.usd" in stdout
     times, played = usdskel_frames(out / "animation.usd")
     assert len(times) == len(anim.frames)
@@ -240,7 +240,7 @@ def test_segment_and_batch_export_usd_and_fbx(segmented, tmp_path, capsys):
         root = tmp_path / f"batch-{fmt}"
         code, _, err = run(capsys, "batch", src, "-o", root, "--jobs", "0", "--export", fmt, "-q")
         assert code == 0, err
-        exp = json.loads((root / "quad" / "animation.export.json").read_text())
+        exp = json.loads((root / "quad" / f"animation.{fmt}.export.json").read_text())
         assert exp["format"] == fmt and (root / "quad" / f"animation.{fmt}").is_file()
         assert exp["keyframes"] == len(anim.frames) and exp["error"] <= 1.02 * rep["rigidity_error"]
     assert not [p for p in tmp_path.rglob("*.tmp-*")]
@@ -258,7 +258,7 @@ def test_horse_usd_and_fbx_play_at_the_labels_error(shared_data, tmp_path, capsy
     used = np.load(out / "rigid.npz")["vertex_part"] >= 0
     assert run(capsys, "export", out, "-o", tmp_path / "horse.usd", "--fps", 25, "-q")[0] == 0
     times, played = usdskel_frames(tmp_path / "horse.usd")
-    stated = json.loads((tmp_path / "horse.export.json").read_text())
+    stated = json.loads((tmp_path / "horse.usd.export.json").read_text())
     # The played file is the error its report states; the rotation-only joints cost a little
     # against the free parts (issue 23 allows 1.25x; measured 1.056x on the horse).
     assert len(times) == len(X) and error_of(played, X, used) <= 1.02 * stated["error"]

@@ -61,8 +61,10 @@ def _strays(folder: Path, name: str) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if re.fullmatch(rf"{re.escape(name)}\.(tmp|old)-\d+-[0-9a-f]+", p.name))
 
 
-def _inject_everywhere(args, cwd, outdirs, snapshot, restore, check, expected_points: int):
-    """Kill ``args`` at each point; after each kill ``check()``; then rerun and check no strays."""
+def _inject_everywhere(args, cwd, outdirs, snapshot, restore, check, expected_points: int,
+                       allowed=("old", "new")):
+    """Kill ``args`` at each point; after each kill ``check()`` (one of ``allowed``); then rerun
+    and check no strays."""
     counts = _kill_points(args, cwd, cwd)
     assert sum(counts.values()) >= expected_points, counts
     kills = 0
@@ -75,7 +77,7 @@ def _inject_everywhere(args, cwd, outdirs, snapshot, restore, check, expected_po
             assert proc.returncode in (-signal.SIGKILL, 128 + signal.SIGKILL), (call, k, proc.returncode, proc.stderr)
             kills += 1
             what = check()
-            assert what in ("old", "new"), (call, k, what)
+            assert what in allowed, (call, k, what)
             again = _run(args, cwd)
             assert again.returncode == 0, (call, k, again.stderr)
             assert check() == "new", (call, k)
@@ -207,25 +209,31 @@ def test_render_killed_anywhere_keeps_a_complete_sheet(small):
 
 
 def test_export_killed_anywhere_keeps_a_complete_file_and_report(small):
-    """The ``.glb`` and its report are two files, each replaced in one step: after a kill each
-    is complete, old or new (a kill between the two renames pairs a new file with the old
-    report); the rerun leaves both new."""
+    """The ``.glb`` and its report land in three renames (pipeline.io.provenance): after a kill
+    the file is one run's complete file and the report either describes it (its sha256) or is a
+    landing record naming it; the rerun leaves both new."""
     from pipeline.io.gltf import read_glb
+    from pipeline.io.provenance import file_sha256
 
     assert _run(["segment", "a.npz", "-o", "out", "-q"], small).returncode == 0
-    glb, report = small / "a.glb", small / "a.export.json"
+    glb, report = small / "a.glb", small / "a.glb.export.json"
     base = ["export", "out", "-o", glb, "-q"]
     assert _run([*base, "--fps", "10"], small).returncode == 0
-    snapshot, restore = _snapshotter(small, ["a.glb", "a.export.json"])
+    snapshot, restore = _snapshotter(small, ["a.glb", "a.glb.export.json"])
     keep = snapshot()
     state = {10.0: "old", 20.0: "new"}
 
     def check():
         # A cut-off .glb or JSON does not read; each must be one run's complete file.
         of_file = state.get(round(1.0 / float(np.diff(read_glb(glb).times).mean()), 6), "neither")
-        of_report = state.get(json.loads(report.read_text())["fps"], "neither")
-        assert {of_file, of_report} <= {"old", "new"}, (of_file, of_report)
-        return "new" if of_file == of_report == "new" else "old"
+        rep = json.loads(report.read_text())
+        if rep["state"] == "landing":  # the pair is being replaced: the file is one of the two it names
+            assert file_sha256(glb) in (rep["replacing_sha256"], rep["landing_sha256"]), rep
+            return "old" if of_file == "old" else "landing"
+        assert rep["file_sha256"] == file_sha256(glb), "a report describing another file"
+        assert state.get(rep["fps"]) == of_file, (of_file, rep["fps"])
+        return of_file
 
-    kills = _inject_everywhere([*base, "--fps", "20"], small, [glb, report], keep, restore, check, expected_points=2)
-    assert kills >= 2
+    kills = _inject_everywhere([*base, "--fps", "20"], small, [glb, report], keep, restore, check, expected_points=3,
+                               allowed=("old", "new", "landing"))
+    assert kills >= 3

@@ -114,7 +114,7 @@ def test_exported_rig_is_posable(quadruped_result, tmp_path, skin):
     assert main(["export", str(out), "-o", str(dest), "--skin", skin, "-q"]) == 0
     glb = read_glb(dest)
     check_posable(glb, min_pairs=4)
-    rep = json.loads((tmp_path / f"{skin}.export.json").read_text())
+    rep = json.loads((tmp_path / f"{skin}.glb.export.json").read_text())
     assert rep["joint_names"] == glb.joint_names and rep["max_children"] == 6  # torso: 4 legs, neck, tail
     R, t = skin_motions(glb)
     err = skinning_error(anim.frames, glb.joints, glb.weights.astype(float), R, t, rest=glb.positions.astype(float))

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_fault_injection import small  # noqa: F401 (the fixture: a.npz and target.obj)
+from test_fault_injection import _strays, small  # noqa: F401 (the fixture: a.npz and target.obj)
 
 CLI = [sys.executable, "-m", "pipeline.cli"]
 STRACE = shutil.which("strace") or "/usr/bin/strace"
@@ -150,3 +150,170 @@ def test_5_segment_render_draws_the_sheet_before_the_swap(segmented, monkeypatch
     report = json.loads((d / "out" / "report.json").read_text())
     assert "sheet.png" in report["outputs"]["files"] and (d / "out" / "sheet.png").is_file()
     assert report["parameters"]["segment"]["delta"] == 0.3
+
+
+# ------------------------------------------------------------------ 4: an export and its report are one unit
+
+
+def _pair_state(glb: Path) -> str:
+    """"old" / "new" (fps 10 / 20) of a file whose report describes it, or "landing"; anything
+    else (a report describing another file, a cut-off file) fails."""
+    from pipeline.io.gltf import read_glb
+    from pipeline.io.provenance import file_sha256
+
+    fps = round(1.0 / float(np.diff(read_glb(glb).times).mean()), 6)
+    rep = json.loads(Path(str(glb) + ".export.json").read_text())
+    if rep["state"] == "landing":
+        assert file_sha256(glb) in (rep["replacing_sha256"], rep["landing_sha256"]), rep
+        return "landing"
+    assert rep["state"] == "complete" and rep["file_sha256"] == file_sha256(glb), "a report describing another file"
+    assert rep["fps"] == fps
+    return {10.0: "old", 20.0: "new"}[fps]
+
+
+def _main_writes(args, cwd, scratch: Path, call: str = "write") -> int:
+    log = scratch / "writes.txt"
+    proc = _run(args, cwd, [STRACE, "-f", "-qq", "-o", str(log), "-e", f"trace={call}"])
+    assert proc.returncode == 0, proc.stderr
+    lines = [ln for ln in log.read_text().splitlines() if f" {call}(" in ln]
+    main_pid = lines[0].split()[0]
+    return sum(1 for ln in lines if ln.split()[0] == main_pid)
+
+
+def test_4_export_on_a_full_disk_at_every_write_keeps_the_pair(segmented):
+    """ENOSPC injected at each write of the export in turn: exit 2 in one line naming a path, and the
+    folder holds the old pair, or the old file with a landing record, never a report of another
+    file; no temporary is left behind; the next export replaces the pair."""
+    d = segmented
+    glb = d / "a.glb"
+    base = ["export", "out", "-o", glb, "-q"]
+    assert _run([*base, "--fps", "10"], d).returncode == 0
+    pristine = {n: (d / n).read_bytes() for n in ("a.glb", "a.glb.export.json")}
+    n = _main_writes([*base, "--fps", "20"], d, d / "out")
+    assert n >= 3
+    for k in range(1, n + 1):
+        for name, data in pristine.items():
+            (d / name).write_bytes(data)
+        proc = _run([*base, "--fps", "20"], d, [STRACE, "-f", "-qq", "-o", "/dev/null", "-e", "trace=write",
+                                                "-e", f"inject=write:error=ENOSPC:when={k}"])
+        if proc.returncode == 0:  # a write whose failure nothing needs (none so far): the new pair
+            assert _pair_state(glb) == "new", k
+        else:
+            line = _one_error_line(proc, "No space left")
+            assert str(d) in line or "a.glb" in line, line
+            assert _pair_state(glb) in ("old", "landing"), k
+        assert _strays(d, "a.glb") == [] and _strays(d, "a.glb.export.json") == [], (k, os.listdir(d))
+    assert _run([*base, "--fps", "20"], d).returncode == 0 and _pair_state(glb) == "new"
+
+
+def test_4_export_never_overwrites_a_file_nearrigid_did_not_write(segmented):
+    d = segmented
+    theirs = {"my.glb": b"glTF from another tool", "my.usda": b"#usda 1.0\n", "my.fbx": b"Kaydara FBX Binary",
+              "notes.glb.export.json": b'{"mine": true}'}
+    for name, data in theirs.items():
+        (d / name).write_bytes(data)
+    for dest in ("my.glb", "my.usda", "my.fbx"):
+        _one_error_line(_run(["export", "out", "-o", dest, "-q"], d), dest, "did not write")
+    _one_error_line(_run(["export", "out", "-o", "notes.glb", "-q"], d), "notes.glb.export.json")
+    (d / "c.abc").write_bytes(b"not ours")
+    _one_error_line(_run(["transfer", "a.npz", "--target", "target.obj", "-o", "t", "--plain", "--cache", "c.abc",
+                          "-q"], d), "c.abc", "did not write")
+    assert not (d / "t").exists()
+    for name, data in theirs.items():
+        assert (d / name).read_bytes() == data, name
+    # Ours: replaced, the glTF and the USD with separate reports in one folder, each naming its file's hash.
+    from pipeline.io.provenance import file_sha256
+
+    for _ in range(2):
+        for dest in ("horse.glb", "horse.usda"):
+            assert _run(["export", "out", "-o", dest, "-q"], d).returncode == 0
+            rep = json.loads((d / f"{dest}.export.json").read_text())
+            assert rep["file_sha256"] == file_sha256(d / dest) and rep["file"] == dest
+        for cache in ("c.usdc", "c2.abc"):
+            args = ["transfer", "a.npz", "--target", "target.obj", "-o", "t", "--plain", "--cache", cache, "-q", "--force"]
+            assert _run(args, d).returncode == 0, cache
+    assert not (d / "horse.export.json").exists()
+
+
+# ------------------------------------------------------------------ 7: the input recorded and checked
+
+
+def _edited(src: Path, dest: Path, frame: int = 2, faces: bool = False) -> Path:
+    d = dict(np.load(src))
+    if faces:
+        d["faces"] = d["faces"][:, [1, 2, 0]].copy()  # the same triangles, another corner order
+    else:
+        d["frames"][frame] += 0.01
+    np.savez(dest, **d)
+    return dest
+
+
+def test_7_report_records_the_input_by_absolute_path_and_hashes(segmented):
+    from pipeline.io.readers import read_animation
+    from pipeline.io.recorded_input import part_digests
+
+    rep = json.loads((segmented / "out" / "report.json").read_text())
+    anim = read_animation(segmented / "a.npz")
+    assert rep["input"]["paths"] == [str(segmented / "a.npz")]
+    assert rep["input"]["content_sha256"] == anim.digest()
+    assert {k: rep["input"][k] for k in ("faces_sha256", "reference_sha256")} == part_digests(anim.frames, anim.faces)
+    assert {k: rep["clips"][0][k] for k in ("faces_sha256", "reference_sha256")} == part_digests(anim.frames, anim.faces)
+
+
+@pytest.mark.parametrize("how, differs", [("frame", "other frames after the reference pose"),
+                                          ("reference", "another reference pose"), ("faces", "other faces")])
+def test_7_an_edited_input_is_refused_by_render_view_and_export_naming_what_differs(segmented, how, differs):
+    d = segmented
+    original = (d / "a.npz").read_bytes()
+    _edited(d / "a.npz", d / "a.npz", frame=0 if how == "reference" else 2, faces=how == "faces")
+    for args in (["render", "out", "-o", "s.png"], ["view", "out", "--screenshot", "v.png"],
+                 ["export", "out", "-o", "x.glb"]):
+        line = _one_error_line(_run([*args, "-q"], d), d / "a.npz", differs)
+        assert "out" in line, line
+    assert not any((d / n).exists() for n in ("s.png", "v.png", "x.glb", "x.glb.export.json"))  # no window: no screenshot
+    (d / "a.npz").write_bytes(original)
+    assert _run(["render", "out", "-o", "s.png", "-q"], d).returncode == 0
+
+
+def test_7_render_from_another_folder_reads_the_recorded_file_not_a_namesake(segmented):
+    d = segmented
+    (d / "elsewhere").mkdir()
+    _edited(d / "a.npz", d / "elsewhere" / "a.npz")  # a namesake, the same shape
+    assert _run(["render", "../out", "-o", "s.png", "-q", "--tile", "48", "32"], d / "elsewhere").returncode == 0
+    (d / "a.npz").rename(d / "moved.npz")  # moved: named by its absolute path, one line
+    _one_error_line(_run(["render", "../out", "-o", "s2.png", "-q"], d / "elsewhere"), d / "a.npz", "--input")
+    _one_error_line(_run(["render", "out", "-o", "s2.png", "-q", "--input", "elsewhere/a.npz"], d), "elsewhere/a.npz",
+                    "other frames")
+    assert _run(["render", "out", "-o", "s2.png", "-q", "--input", "moved.npz", "--tile", "48", "32"], d).returncode == 0
+
+
+def test_7_a_result_of_one_animation_read_without_clips_records_absolute_paths(small, monkeypatch):
+    """The API path (read_animation, no clips): report.json's input.paths is absolute, and render
+    run elsewhere reads that file and checks its hash."""
+    from pipeline.io.outputs import write_results
+    from pipeline.io.readers import read_animation
+    from pipeline.params import PipelineParams
+    from pipeline.run import segment_animation
+
+    monkeypatch.chdir(small)
+    anim = read_animation("a.npz")
+    assert not anim.clips
+    params = PipelineParams()
+    write_results("api", anim, segment_animation(anim, params), params)
+    rep = json.loads((small / "api" / "report.json").read_text())
+    assert "clips" not in rep and rep["input"]["paths"] == [str(small / "a.npz")]
+    (small / "sub").mkdir()
+    _edited(small / "a.npz", small / "sub" / "a.npz")
+    assert _run(["render", "../api", "-o", "s.png", "-q", "--tile", "48", "32"], small / "sub").returncode == 0
+    _one_error_line(_run(["render", "api", "-o", "s.png", "-q", "--input", "sub/a.npz"], small), "sub/a.npz",
+                    "other frames")
+
+
+def test_7_render_of_a_transfer_checks_its_source(small):
+    d = small
+    args = ["transfer", "a.npz", "--target", "target.obj", "-o", "t", "--plain", "-q"]
+    assert _run(args, d).returncode == 0
+    rep = json.loads((d / "t" / "report.json").read_text())
+    assert rep["source_input"]["paths"] == [str(d / "a.npz")]
+    _edited(d / "a.npz", d / "a.npz")
+    _one_error_line(_run(["render", "t", "-o", "s.png", "-q"], d), d / "a.npz", "other frames")

@@ -241,7 +241,7 @@ def setup(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="recompute every item, even those that are up to date")
     p.add_argument("--dry-run", action="store_true", help="list the items and what would be done, compute nothing")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply for every item")
-    add_export_options(p, "also write OUTROOT/<name>/animation.glb|.usd|.fbx and animation.export.json for every item (as segment --export)")
+    add_export_options(p, "also write OUTROOT/<name>/animation.glb|.usd|.fbx and animation.FORMAT.export.json for every item (as segment --export)")
     g = p.add_argument_group("parameters for every item (as in `nearrigid segment`)")
     g.add_argument("--target-faces", type=integer, metavar="N", help=f"coarse face count (default {d['target_faces']})")
     g.add_argument("--no-simplify", action="store_true", help="segment the original meshes directly (slow)")

@@ -135,7 +135,7 @@ class BatchItem:
     origin : str
         Where the item came from (command-line input or manifest entry), for messages.
     export : tuple or None
-        ``(format, skin, fps)``: also write ``animation.FORMAT`` (glb, usd, fbx) and ``animation.export.json`` (``segment --export``).
+        ``(format, skin, fps)``: also write ``animation.FORMAT`` (glb, usd, fbx) and ``animation.FORMAT.export.json`` (``segment --export``).
     """
 
     name: str

@@ -171,6 +171,7 @@ def read_clips(specs: Sequence[Sequence[str]], reference=None, stage: Stage | No
     0), which :func:`concatenate` moves.
     """
     from .readers import read_animation
+    from .recorded_input import part_digests
 
     names = unique_names([clip_name(s) for s in specs])
     anims = []
@@ -183,7 +184,7 @@ def read_clips(specs: Sequence[Sequence[str]], reference=None, stage: Stage | No
             check_connectivity(anims[0], names[0], anim, name)
         anim.clips = (ClipSource(name=name, source=anim.source, inputs=_abs_inputs(spec),
                                  reference=_abs_reference(ref, spec), start=0, stop=anim.n_frames,
-                                 content_sha256=anim.digest()),)
+                                 content_sha256=anim.digest(), digests=part_digests(anim.frames, anim.faces)),)
         anims.append(anim)
     return anims
 
@@ -217,7 +218,8 @@ def concatenate(anims: Sequence[Animation], scales: Sequence[float] | None = Non
                         anim.source, src.name, anims[0].clips[0].name, 1.0 / s, s)
         parts.append(anim.frames if s == 1.0 else anim.frames * s)
         stop = start + anim.n_frames
-        clips.append(ClipSource(src.name, src.source, src.inputs, src.reference, start, stop, src.content_sha256, s))
+        clips.append(ClipSource(src.name, src.source, src.inputs, src.reference, start, stop, src.content_sha256, s,
+                                src.digests))
         names += [f"{src.name}/{fn}" for fn in anim.frame_names]
         start = stop
     frames = np.concatenate(parts, axis=0)
@@ -249,6 +251,7 @@ def reread_clips(records: Sequence[dict], outdir, inputs=None, reference=None, s
         One line naming the clip: missing, another clip count, or its content hash changed.
     """
     from .readers import read_animation
+    from .recorded_input import check_same_input, part_digests
 
     names = [str(r["name"]) for r in records]
     if inputs is not None:
@@ -268,11 +271,9 @@ def reread_clips(records: Sequence[dict], outdir, inputs=None, reference=None, s
                                   mesh=mesh)
         except InputError as exc:
             raise InputError(exc.path, f"{exc.problem} (clip {name} of {outdir}; pass --input if it moved)") from None
-        if anim.digest() != rec.get("content_sha256"):
-            raise InputError(anim.source, f"clip {name} differs from the one {outdir} was made from "
-                                          f"(its content hash changed: edited, or another reference pose)")
+        check_same_input(anim, {"content_sha256": None, **rec}, outdir, f"the clip {name}")
         anim.clips = (ClipSource(name, anim.source, _abs_inputs(spec), rec.get("reference"), 0, anim.n_frames,
-                                 rec["content_sha256"]),)
+                                 rec["content_sha256"], digests=part_digests(anim.frames, anim.faces)),)
         anims.append(anim)
     return concatenate(anims, scales=[float(r.get("scale", 1.0)) for r in records])
 

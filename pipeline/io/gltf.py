@@ -235,7 +235,7 @@ def glb_bytes(rest, faces, rig, fps: float, generator: str = "nearrigid") -> byt
     animations = [_animation(pk, rig, fps, clip) for clip in rig.all_clips()]
     roots = [int(k) for k in np.flatnonzero(np.asarray(rig.parents) < 0)]
     gltf = {
-        "asset": {"version": "2.0", "generator": generator},
+        "asset": {"version": "2.0", "generator": generator, "extras": {"nearrigid": {"writer": generator}}},
         "scene": 0,
         "scenes": [{"name": "nearrigid", "nodes": [K] + roots, "extras": {"fps": float(fps)}}],
         "nodes": _joint_nodes(rig) + [{"name": "mesh", "mesh": 0, "skin": 0}],

@@ -17,6 +17,7 @@ import numpy as np
 from ..errors import InputError
 from .atomic import atomic_path
 from .extras import need
+from .provenance import ID_KEY, check_replaceable
 
 #: suffix -> the module it needs.
 SUFFIXES = {".abc": "alembic3d", ".usd": "pxr", ".usdc": "pxr", ".usda": "pxr"}
@@ -36,6 +37,7 @@ def check_cache_destination(path) -> Path:
     if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
         raise InputError(path, f"cannot be written: {existing} is not a writable folder")
     need(SUFFIXES[suffix], path, f"writing {suffix}")
+    check_replaceable(path)  # an existing file only when nearrigid wrote it
     return path
 
 
@@ -60,6 +62,7 @@ def write_point_cache(path, frames, faces, fps: float, name: str = "mesh") -> Pa
     F = np.ascontiguousarray(faces, dtype=np.int32)
     with atomic_path(path) as tmp:
         (_alembic if path.suffix.lower() == ".abc" else _usd)(tmp, X, F, float(fps), name)
+        check_replaceable(path)  # again, just before the rename: the run may have taken minutes
     return path
 
 
@@ -68,7 +71,7 @@ def _alembic(path, X, F, fps: float, name: str) -> None:
     abc = need("alembic3d", path, "writing .abc")
     import imath
 
-    archive = abc.Abc.OArchive(str(path))
+    archive = abc.Abc.CreateArchiveWithInfo(str(path), ID_KEY, "point cache")  # our id (pipeline.io.provenance)
     index = archive.addTimeSampling(abc.AbcCoreAbstract.TimeSampling(1.0 / fps, 0.0))
     mesh = abc.AbcGeom.OPolyMesh(archive.getTop(), name, index)
     schema = mesh.getSchema()
@@ -85,6 +88,7 @@ def _usd(path, X, F, fps: float, name: str) -> None:
     from pxr import Usd, UsdGeom, Vt
 
     stage = Usd.Stage.CreateNew(str(path))
+    stage.GetRootLayer().customLayerData = {ID_KEY: {"writer": "nearrigid transfer"}}  # our id (pipeline.io.provenance)
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.SetTimeCodesPerSecond(fps)

@@ -151,6 +151,7 @@ def usd_rig_stage(stage, rest, faces, labels, rig, fps: float, meters_per_unit: 
     stage.SetStartTimeCode(0)
     stage.SetEndTimeCode(max(T - 1, 0))
     stage.GetRootLayer().documentation = f"written by {generator}"
+    stage.GetRootLayer().customLayerData = {"nearrigid": {"writer": generator}}  # our id (pipeline.io.provenance)
     root = UsdSkel.Root.Define(stage, "/Rig")
     stage.SetDefaultPrim(root.GetPrim())
     skel = UsdSkel.Skeleton.Define(stage, "/Rig/Skeleton")

@@ -57,7 +57,7 @@ def load_for_display(outdir, inputs=None, reference=None, labels_path=None, view
     outdir : path or None
         A folder written by ``nearrigid segment``; None with ``labels_path``.
     inputs : path or list of paths, optional
-        The animation; default: ``report.json``'s ``input.source``.
+        The animation; default: the absolute paths ``report.json`` records (``input.paths``).
     reference : path, optional
         Reference-pose file for ``inputs``.
     labels_path : path, optional
@@ -76,30 +76,13 @@ def load_for_display(outdir, inputs=None, reference=None, labels_path=None, view
         rig = rigidity_error(anim.frames, anim.faces, labels).per_part if anim.n_frames > 1 else None
         return Shown(anim.frames, anim.faces, labels, None, rig, None, None)
 
-    from ..io.outputs import load_results
+    from ..export_job import load_segment_input
 
     if _is_transfer(outdir):
         return load_transfer(outdir, inputs, reference, view)
-    res = load_results(outdir)
-    if res.report.get("clips"):  # several clips (or one recorded as a clip): read and checked one by one
-        from ..io.clips import reread_clips
-
-        anim = reread_clips(res.report["clips"], outdir, inputs, reference)
-        inputs = [anim.source]
-    else:
-        if inputs is None:
-            source = res.report.get("input", {}).get("source")
-            if not source:
-                raise InputError(outdir, "report.json names no input; pass the animation with --input")
-            inputs = [source]
-        try:
-            anim = read_animation(inputs[0] if len(inputs) == 1 else list(inputs), reference=reference)
-        except InputError as exc:
-            raise InputError(exc.path, f"{exc.problem} (the animation of {outdir}; pass --input if it moved)") from None
-    if anim.n_faces != len(res.labels) or anim.n_vertices != len(res.reference):
-        raise InputError(
-            inputs[0], f"has {anim.n_vertices} vertices / {anim.n_faces} faces but {outdir} was made from "
-            f"{len(res.reference)} / {len(res.labels)}: not the same animation")
+    # Read again from the absolute paths recorded (or --input) and checked against the recorded
+    # content hash, as export does: a moved or edited input is refused naming what differs.
+    res, anim = load_segment_input(outdir, inputs, reference)
     names = res.report.get("input", {}).get("frame_names")
     if names and list(anim.frame_names) != list(names):
         log.warning("%s: frames differ from the ones %s was made from", anim.source, outdir)
@@ -151,12 +134,16 @@ def load_transfer(outdir, inputs=None, reference=None, view="auto") -> Shown:
     from ..io.readers import read_animation
 
     outdir = Path(outdir)
+    from ..io.recorded_input import check_same_input, recorded_inputs
+
     report = json.loads((outdir / "report.json").read_text(encoding="utf-8"))
+    record = report.get("source_input") or {"source": report["source"]}  # absolute paths and hashes, or as typed
+    given = recorded_inputs(record) if inputs is None else list(inputs)
     try:
-        source = read_animation(report["source"] if inputs is None else (inputs[0] if len(inputs) == 1 else list(inputs)),
-                                reference=reference)
+        source = read_animation(given[0] if len(given) == 1 else given, reference=reference)
     except InputError as exc:
         raise InputError(exc.path, f"{exc.problem} (the source of {outdir}; pass --input if it moved)") from None
+    check_same_input(source, record, outdir, "the source")
     target = _target_frames(outdir, report)
     if target.n_frames != source.n_frames:
         raise InputError(outdir, f"has {target.n_frames} transferred frames but its source {source.n_frames}")
