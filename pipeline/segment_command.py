@@ -144,7 +144,9 @@ def _print_summary(args, out) -> None:
     if args.render:
         print(f"contact sheet: {out / 'sheet.png'}")
     if args.export:
-        from .export_job import export_name, report_path
+        from .export_job import export_name, find_report
         from .export_job import summary_text as export_summary
 
-        print(export_summary(json.loads(report_path(out / export_name(args.export)).read_text(encoding="utf-8"))))
+        report = find_report(out / export_name(args.export))  # the report that names the file's sha256
+        if report is not None:
+            print(export_summary(report))

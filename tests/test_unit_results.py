@@ -317,3 +317,23 @@ def test_7_render_of_a_transfer_checks_its_source(small):
     assert rep["source_input"]["paths"] == [str(d / "a.npz")]
     _edited(d / "a.npz", d / "a.npz")
     _one_error_line(_run(["render", "t", "-o", "s.png", "-q"], d), d / "a.npz", "other frames")
+
+
+def test_4_find_report_trusts_only_a_report_of_the_file_present(tmp_path):
+    """The new report is read only when it names the file's sha256; an earlier version's
+    ``NAME.export.json`` (no hash) still reads when it names the file and its size."""
+    from pipeline.export_job import find_report
+    from pipeline.io.provenance import file_sha256
+
+    glb = tmp_path / "h.glb"
+    glb.write_bytes(b"glTF" + bytes(40))
+    (tmp_path / "h.glb.export.json").write_text(json.dumps(
+        {"tool": "nearrigid export", "state": "complete", "file": str(glb), "file_sha256": file_sha256(glb)}))
+    assert find_report(glb)["file_sha256"] == file_sha256(glb)
+    glb.write_bytes(b"glTF" + bytes(41))  # another file now: its report is not this one
+    assert find_report(glb) is None
+    (tmp_path / "h.glb.export.json").unlink()
+    (tmp_path / "h.export.json").write_text(json.dumps({"tool": "nearrigid export", "file": str(glb), "file_bytes": 45}))
+    assert find_report(glb)["file_bytes"] == 45
+    (tmp_path / "h.export.json").write_text(json.dumps({"tool": "nearrigid export", "file": str(glb), "file_bytes": 9}))
+    assert find_report(glb) is None
