@@ -209,7 +209,7 @@ def test_4_export_on_a_full_disk_at_every_write_keeps_the_pair(segmented):
 def test_4_export_never_overwrites_a_file_nearrigid_did_not_write(segmented):
     d = segmented
     theirs = {"my.glb": b"glTF from another tool", "my.usda": b"#usda 1.0\n", "my.fbx": b"Kaydara FBX Binary",
-              "notes.glb.export.json": b'{"mine": true}'}
+              "notes.glb.export.json": b'{"mine": true}', "horse.export.json": b'{"a name nobody gave": 1}'}
     for name, data in theirs.items():
         (d / name).write_bytes(data)
     for dest in ("my.glb", "my.usda", "my.fbx"):
@@ -232,7 +232,7 @@ def test_4_export_never_overwrites_a_file_nearrigid_did_not_write(segmented):
         for cache in ("c.usdc", "c2.abc"):
             args = ["transfer", "a.npz", "--target", "target.obj", "-o", "t", "--plain", "--cache", cache, "-q", "--force"]
             assert _run(args, d).returncode == 0, cache
-    assert not (d / "horse.export.json").exists()
+    assert (d / "horse.export.json").read_bytes() == theirs["horse.export.json"]  # the reproduction: never touched
 
 
 # ------------------------------------------------------------------ 7: the input recorded and checked
