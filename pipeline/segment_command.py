@@ -41,7 +41,7 @@ outputs in OUTDIR (written into a temporary folder, renamed into place at the en
   deformation.npz          D_ij heat map data and feature faces; coarse.npz: the coarse mesh
   parts/                   one mesh per part (--part-meshes)
   animation.glb            skinned glTF, one joint per part (--export glb; or animation.usd / .fbx: --export usd / fbx);
-                           animation.export.json: its error and size
+                           animation.glb.export.json (.usd..., .fbx...): its sha256, error and size
 """
 
 
@@ -63,9 +63,10 @@ def setup(p: argparse.ArgumentParser) -> None:
                    help="replace an existing OUTDIR holding nearrigid's earlier results (refused if it "
                         "holds any file nearrigid did not write)")
     p.add_argument("--part-meshes", action="store_true", help="also write parts/part_XX.ply, one mesh per part")
-    p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part")
+    p.add_argument("--render", action="store_true", help="also write OUTDIR/sheet.png: parts and heat map over the animation, rigidity per part "
+                   "(drawn with the other results, before they are put in place)")
     add_export_options(p, "also write OUTDIR/animation.glb|.usd|.fbx (a skinned glTF, UsdSkel or FBX (through Blender): "
-                          "one joint per part) and OUTDIR/animation.export.json")
+                          "one joint per part) and OUTDIR/animation.FORMAT.export.json")
     g = p.add_argument_group("coarse-to-fine")
     g.add_argument("--target-faces", type=integer, metavar="N",
                    help=f"segment a simplified mesh of about N faces, then carry the labels back (default {d['target_faces']})")
@@ -125,19 +126,11 @@ def run(args: argparse.Namespace) -> int:
     export = (args.export, args.skin, args.fps) if args.export else None
     job = SegmentJob(inputs=tuple(args.input), reference=args.reference, params=pipeline_params(args),
                      outdir=args.output, force=args.force, part_meshes=args.part_meshes, export=export,
-                     extra_report={"command": [PROG, *args.argv]}, frames=tuple(args.frames or ()), mesh=args.mesh)
+                     extra_report={"command": [PROG, *args.argv]}, frames=tuple(args.frames or ()), mesh=args.mesh,
+                     render=args.render)
     check_job(job)
     progress = stage_progress(quiet=args.quiet)
     done = run_segment_job(job, progress=progress)
-    if args.render:
-        from .qa.render import render_sheet
-
-        progress("rendering sheet.png")
-        result = done.result
-        heat = result.face_deformation if result.D.any() else None
-        render_sheet(done.anim.frames, done.anim.faces, result.labels, heat, result.rigidity.per_part,
-                     path=done.outdir / "sheet.png", part_history=result.part_history or None,
-                     final_error=result.rigidity.overall)
     if not args.quiet:
         _print_summary(args, done.outdir)
     return 0
@@ -153,7 +146,9 @@ def _print_summary(args, out) -> None:
     if args.render:
         print(f"contact sheet: {out / 'sheet.png'}")
     if args.export:
-        from .export_job import export_name, report_path
+        from .export_job import export_name, find_report
         from .export_job import summary_text as export_summary
 
-        print(export_summary(json.loads(report_path(out / export_name(args.export)).read_text(encoding="utf-8"))))
+        report = find_report(out / export_name(args.export))  # the report that names the file's sha256
+        if report is not None:
+            print(export_summary(report))
