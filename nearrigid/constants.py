@@ -181,6 +181,20 @@ POSE_SEED_FRAMES = 16
 #: the posed source measures worse than Sec. 5).
 POSE_AUTO_RESIDUAL = 0.01
 
+#: Pull of every part's rotation, in the pose fit of a transfer through a posed source, toward
+#: the rotation its interior's normals give (Sec. 5's fit from the seed frame to the target),
+#: relative to the part's own spread: per part ``... + POSE_NORMAL_PULL sum_p w_p |p - p_bar|^2
+#: ||R - R_n||^2``. Positions alone let a part turn to absorb other proportions (horse -> camel
+#: with horse-k left out of the source: parts 90-175 degrees off their normals' rotation, camel-03
+#: at 50.6 %). Measured (RMS after a rigid alignment, % of the diagonal, mean / worst target /
+#: worst frame), horse-k left out onto horse-k and onto camel-k: positions only, seeded by the
+#: parts' Kabsch fits 0.490 / 0.659 / 0.870 and 11.35 / 50.59 / 68.82; started from the normals'
+#: rotations, no pull 0.490 / 0.659 / 0.870 and 8.21 / 19.20 / 26.31; pull 0.1 0.481 / 0.653 /
+#: 0.964 and 6.38 / 6.85 / 8.17 (Sec. 5 smooth 2.274 / 2.917 / 3.574 and 3.95 / 4.97 / 6.28).
+#: With Sec. 5's own rotations (seam faces at 0.3) as the anchor: 0.1 0.478 / 6.55, 0.3 0.496 /
+#: 6.33, 1 0.568 / 6.30 (means).
+POSE_NORMAL_PULL = 0.1
+
 #: SSDR alternations of the smooth skin a transfer poses its source with (``SKIN_ITERATIONS`` for
 #: export). Horse poses with pose k left out (k = 1, 5, 9): 3 give 0.659 / 0.543 / 0.295 % mean,
 #: 8 give 0.680 / 0.561 / 0.293, at under half the time.

@@ -74,6 +74,45 @@ def test_posed_transfer_gives_back_the_source_frames(case):
     np.testing.assert_array_equal(out["target_labels"], compact_labels(labels))  # numbered as the Sec. 5 ones
 
 
+@pytest.mark.parametrize("blend", [0.0, 0.15], ids=["rigid", "blended"])
+def test_every_pose_left_out_in_turn_is_given_back(blend):
+    """Leave one out over the whole synthetic animation: source without pose k, target pose k, exact truth."""
+    anim = articulated_animation("quadruped", n_frames=6, target_faces=2000, blend=blend, seed=3)
+    F, labels, diag = anim.faces, anim.face_parts, bbox_diagonal(anim.frames[0])
+    for k in range(1, len(anim.frames)):
+        source = np.delete(anim.frames, k, axis=0)
+        X = transfer(source, F, anim.frames[k], F, None, labels, correction="posed")
+        err = 100.0 * np.sqrt(((X - source) ** 2).sum(axis=2).mean(axis=1)) / diag
+        # Measured, % of the diagonal in place: 0 (rigid); 0.006-0.084 (blended; Sec. 5 smooth 6.9-23.8).
+        assert err.max() < (1e-4 if blend == 0 else 0.12), (k, err)
+
+
+def test_anchored_kabsch_is_the_pulled_least_squares_motion():
+    from nearrigid.rotations import closest_rotation as rot
+    from nearrigid.transfer.posing import _anchored_kabsch
+
+    rng = np.random.default_rng(7)
+    p = rng.normal(size=(40, 3)) * [3.0, 1.0, 0.5]
+    w = rng.uniform(0.5, 2.0, size=40)
+    R_true, Rn = rot(rng.normal(size=(3, 3))), rot(rng.normal(size=(3, 3)))
+    q = p @ R_true.T + [0.3, -1.0, 2.0]
+    R, t = _anchored_kabsch(p, q, w, Rn, 0.0)
+    np.testing.assert_allclose(R, R_true, atol=1e-9)
+    np.testing.assert_allclose(t, [0.3, -1.0, 2.0], atol=1e-9)
+    np.testing.assert_allclose(_anchored_kabsch(p, q, w, Rn, 1e9)[0], Rn, atol=1e-6)
+    cp = (w @ p) / w.sum()
+    spread = float(w @ ((p - cp) ** 2).sum(axis=1))
+
+    def cost(R):  # t at its optimum for R
+        tt = (w @ (q - p @ R.T)) / w.sum()
+        return float(w @ ((p @ R.T + tt - q) ** 2).sum(axis=1)) + 1.0 * spread * ((R - Rn) ** 2).sum()
+
+    R, _ = _anchored_kabsch(p, q, w, Rn, 1.0)
+    assert cost(R) < cost(R_true) and cost(R) < cost(Rn)
+    for _ in range(50):  # no nearby rotation does better
+        assert cost(R) <= cost(rot(R + 0.05 * rng.normal(size=(3, 3)))) + 1e-12
+
+
 def test_target_in_the_source_reference_pose_is_a_plain_transfer(case):
     F, labels, source = case["F"], case["labels"], case["source"]
     X = transfer(source, F, source[0], F, None, labels, correction="posed")

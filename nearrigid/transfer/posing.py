@@ -17,9 +17,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from .. import validate as _validate
-from ..constants import POSE_SEED_FRAMES, POSE_SKIN_ITERATIONS, POSE_SWEEPS, SKIN_MIN_WEIGHT
+from ..constants import POSE_NORMAL_PULL, POSE_SEED_FRAMES, POSE_SKIN_ITERATIONS, POSE_SWEEPS, SKIN_MIN_WEIGHT
 from .deformation_transfer import _as_correspondence
-from ..geometry import fit_weighted_rigid_motions, weighted_kabsch
+from ..geometry import face_normals, fit_weighted_rigid_motions, kabsch_rotation, weighted_kabsch
 from ..rigidity import fit_rigid_motions, vertex_labels
 
 log = logging.getLogger(__name__)
@@ -104,6 +104,39 @@ def _initial_motions(Ps, Qt, a, part, interior, K):
     return R, t, float(sq.sum() / max(w.sum(), np.finfo(np.float64).tiny))
 
 
+def _normal_motions(Vs, Fs, Vt, Ft, C, w, Ps, Qt, part, R, t):
+    """Every reached part's rotation from its normals (seed -> target), translation by least squares.
+
+    The rotation is Sec. 5's fit (Kabsch on corresponding unit face normals) with the pair weights
+    ``w``; ``R``, ``t`` (the parts' Kabsch fits) are kept for parts with no weighted pair.
+    """
+    ns, _ = face_normals(Vs, Fs)
+    nt, _ = face_normals(Vt, Ft)
+    K = len(R)
+    H = np.zeros((K, 3, 3))
+    np.add.at(H, part, w[:, None, None] * ns[C[:, 0]][:, :, None] * nt[C[:, 1]][:, None, :])
+    sw = np.bincount(part, weights=w, minlength=K)
+    reached = sw > 0
+    U, _, Wt = np.linalg.svd(H)  # an SVD: the polar iteration is slow to converge on a tube's nearly flat H
+    D = np.ones((K, 3))
+    D[:, 2] = np.sign(np.linalg.det(np.swapaxes(Wt, 1, 2) @ np.swapaxes(U, 1, 2)))
+    Rn = np.where(reached[:, None, None], np.swapaxes(Wt, 1, 2) @ (D[:, :, None] * np.swapaxes(U, 1, 2)), R)
+    d = Qt - np.einsum("pij,pj->pi", Rn[part], Ps)
+    tn = np.stack([np.bincount(part, weights=w * d[:, i], minlength=K) for i in range(3)], axis=1)
+    tn = np.where(reached[:, None], tn / np.maximum(sw, np.finfo(np.float64).tiny)[:, None], t)
+    return Rn, tn
+
+
+def _anchored_kabsch(p, q, w, Rn, pull):
+    """Rigid motion minimising ``sum w ||R p + t - q||^2 + pull sum w |p - p_bar|^2 ||R - Rn||^2``."""
+    sw = w.sum()
+    cp, cq = (w @ p) / sw, (w @ q) / sw
+    H = (w[:, None] * (p - cp)).T @ (q - cq)
+    spread = float(w @ ((p - cp) ** 2).sum(axis=1))
+    R = kabsch_rotation(H + pull * spread * Rn.T)
+    return R, cq - R @ cp
+
+
 def _bone_terms(A, Vs, joints, weights, K):
     """Per part: the pairs it moves, their share ``s`` of its weight and the weighted position ``p``.
 
@@ -125,8 +158,13 @@ def _bone_terms(A, Vs, joints, weights, K):
     return terms
 
 
-def _solve_bones(terms, Qt, a, R, t, sweeps):
-    """Block-coordinate least squares of the part motions, one part at a time (SSDR's bone step)."""
+def _solve_bones(terms, Qt, a, R, t, sweeps, pull=0.0):
+    """Block-coordinate least squares of the part motions, one part at a time (SSDR's bone step).
+
+    Each part's rotation is pulled toward its start ``R`` with weight ``pull[j]`` (:func:`_anchored_kabsch`).
+    """
+    pull = np.broadcast_to(np.asarray(pull, dtype=np.float64), (len(R),))
+    Rn = R.copy()
     Y = np.zeros_like(Qt)
     for j, (rows, s, p) in enumerate(terms):
         Y[rows] += s[:, None] * (p @ R[j].T + t[j])
@@ -136,14 +174,13 @@ def _solve_bones(terms, Qt, a, R, t, sweeps):
                 continue
             own = s[:, None] * (p @ R[j].T + t[j])
             r = Qt[rows] - Y[rows] + own
-            Rj, tj = weighted_kabsch(p, (r / s[:, None])[None], a[rows] * s * s)
-            R[j], t[j] = Rj[0], tj[0]
+            R[j], t[j] = _anchored_kabsch(p, r / s[:, None], a[rows] * s * s, Rn[j], pull[j])
             Y[rows] += s[:, None] * (p @ R[j].T + t[j]) - own
     return R, t, Y
 
 
 def pose_source(source_frames, source_F, target_V, target_F, correspondence, source_labels, *,
-                sweeps: int = POSE_SWEEPS, seed: bool = False) -> SourcePose:
+                sweeps: int = POSE_SWEEPS, seed: bool = False, pull: float = POSE_NORMAL_PULL) -> SourcePose:
     """Pose the source's reference onto the target with the source's smooth skin (least squares).
 
     Parameters
@@ -166,6 +203,9 @@ def pose_source(source_frames, source_F, target_V, target_F, correspondence, sou
         Solve from the source frame (of up to ``POSE_SEED_FRAMES`` spread over the animation)
         whose parts fit the target best, rigidly part by part, instead of from the reference:
         a frame near the target's pose brings its own pose-dependent shape (bulges, folds).
+    pull : float
+        Weight of every part's rotation's pull toward the rotation its normals give
+        (``POSE_NORMAL_PULL``; 0 fits the positions alone).
 
     Returns
     -------
@@ -179,11 +219,18 @@ def pose_source(source_frames, source_F, target_V, target_F, correspondence, sou
 
     ``min_{R_j, t_j} sum_p a_p || sum_j w_pj (R_j c^s_p + t_j) - c^t_p ||^2``
 
+    ``+ pull sum_j s_j ||R_j - N_j||^2``
+
     over rotations ``R_j`` (``c`` face centroids of the pair ``p``, ``a_p`` the target face's
-    area, ``w_pj`` the skin weights): started from per-part Kabsch fits on each part's interior
-    (faces none of whose corners touch another part), then part by part with the others fixed,
-    each step a weighted Kabsch on the residual (Le & Deng 2012, Sec. 4.2), which never raises
-    the objective.
+    area, ``w_pj`` the skin weights, ``N_j`` the rotation that takes part ``j``'s face normals
+    onto the target's, Sec. 5's fit on the part's interior, and
+    ``s_j`` the part's weighted spread about its centroid). The seed frame is the one whose
+    parts' Kabsch fits on their interiors (faces none of whose corners touch another part) land
+    closest; the solve starts from ``N_j`` with least-squares translations, then goes part by
+    part with the others fixed, each step a weighted Kabsch on the residual (Le & Deng 2012,
+    Sec. 4.2) with the pull added to the cross-covariance, which never raises the objective.
+    Without the pull a target of other proportions turns parts far from their normals'
+    rotation to absorb the difference (see ``POSE_NORMAL_PULL``).
     """
     X = _validate.as_frames(source_frames, "source_frames", min_frames=1)
     Fs = _validate.as_faces(source_F, X.shape[1], "source_F")
@@ -206,8 +253,11 @@ def pose_source(source_frames, source_F, target_V, target_F, correspondence, sou
     f = int(candidates[int(np.argmin([fit[2] for fit in fits]))])
     R, t, _ = fits[int(np.searchsorted(candidates, f))]
     Vs = X[f]
+    inside = np.bincount(part, weights=interior.astype(np.float64), minlength=K) >= 3
+    # Normals only on parts with an interior: a part that is all seam has its faces stretched across joints.
+    R, t = _normal_motions(Vs, Fs, Vt, Ft, C, a * interior * inside[part], A @ Vs, Qt, part, R, t)
     joints, weights = _source_skin(X, Fs, labels, K)
-    R, t, Y = _solve_bones(_bone_terms(A, Vs, joints, weights, K), Qt, a, R, t, sweeps)
+    R, t, Y = _solve_bones(_bone_terms(A, Vs, joints, weights, K), Qt, a, R, t, sweeps, pull * inside)
     residual = float(np.sqrt((a * ((Y - Qt) ** 2).sum(axis=1)).sum() / a.sum()))
     posed = np.einsum("vj,vjab,vb->va", weights, R[joints], Vs) + np.einsum("vj,vja->va", weights, t[joints])
     log.info("pose_source: %d parts posed onto the target from source frame %d, residual %.4g (RMS over %d pairs)",
