@@ -171,7 +171,8 @@ def test_horse_pose_left_out_is_transferred_near_exactly():
                                 correction="smooth"), sub.frames, diag)
     print(f"\nhorse-{k:02d} left out, {labels.max() + 1} parts: posed {posed.mean():.3f} (worst {posed.max():.3f}), "
           f"smooth {smooth.mean():.3f} (worst {smooth.max():.3f})")
-    # Measured (22 parts): posed 0.543 % mean, 0.609 % worst frame; Sec. 5 smooth 2.310 / 2.776.
+    # Measured (22 parts): posed 0.552 % mean, 0.618 % worst frame (0.543 / 0.609 before the normals' pull); Sec. 5
+    # smooth 2.310 / 2.776.
     assert posed.mean() < 0.7 and posed.max() < 1.2, posed
     assert posed.mean() < 0.35 * smooth.mean(), (posed, smooth)
 
