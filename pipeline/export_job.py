@@ -232,7 +232,7 @@ def _write_unit(dest, outdir, recorded_path, anim, results, fitted, skin, fps, t
         raise InputError(dest, f"FBX carries one clip here and this result has {len(fitted.rig.all_clips())}; "
                                f"export .glb or .usd (one animation per clip)")
     t2 = time.perf_counter()
-    with _naming(dest), staging_dir(dest) as tmp:
+    with staging_dir(dest) as tmp, _naming(tmp / dest.name, dest):
         staged = tmp / dest.name
         played = _write_and_play(staged, anim, results, fitted.rig, fps)
         timings["write"] = played["seconds_write"]
@@ -246,12 +246,13 @@ def _write_unit(dest, outdir, recorded_path, anim, results, fitted, skin, fps, t
 
 
 @contextlib.contextmanager
-def _naming(dest):
-    """An ``OSError`` without a file name (a full disk met by a ``write``) re-raised naming ``dest``."""
+def _naming(staged, dest):
+    """An ``OSError`` without a file name (a full disk met by a ``write``), or naming the staged
+    copy ``staged``, re-raised naming ``dest`` (the file the user asked for)."""
     try:
         yield
     except OSError as exc:
-        if exc.filename is not None:
+        if exc.filename is not None and os.fspath(exc.filename) != os.fspath(staged):
             raise
         raise OSError(exc.errno, exc.strerror or str(exc), str(dest)) from exc
 

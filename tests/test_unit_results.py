@@ -27,9 +27,9 @@ def _run(args, cwd, strace=(), timeout=120):
     return subprocess.run([*strace, *CLI, *map(str, args)], cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
-def _one_error_line(proc, *names) -> str:
-    """The run failed with exit 2 and one line on stderr naming each of ``names``."""
-    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+def _one_error_line(proc, *names, code=2) -> str:
+    """The run failed with exit ``code`` (2 bad input, 3 environment) and one line on stderr naming each of ``names``."""
+    assert proc.returncode == code, (proc.returncode, proc.stderr)
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("nearrigid: error: "), proc.stderr
     for name in names:
@@ -141,7 +141,7 @@ def test_5_segment_render_draws_the_sheet_before_the_swap(segmented, monkeypatch
     monkeypatch.setattr(render, "write_png", full_disk)
     code = main(["segment", "a.npz", "-o", "out", "--force", "--render", "-q", "--delta", "0.3"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "sheet.png" in err[0] and "No space left" in err[0], err
+    assert code == 3 and len(err) == 1 and "sheet.png" in err[0] and "No space left" in err[0], err
     assert _listing(d / "out") == old
     assert sorted(os.listdir(d)) == sorted(["a.npz", "target.obj", "out"]), os.listdir(d)
     monkeypatch.undo()
@@ -199,8 +199,9 @@ def test_4_export_on_a_full_disk_at_every_write_keeps_the_pair(segmented):
         if proc.returncode == 0:  # a write whose failure nothing needs (none so far): the new pair
             assert _pair_state(glb) == "new", k
         else:
-            line = _one_error_line(proc, "No space left")
+            line = _one_error_line(proc, "No space left", code=3)
             assert str(d) in line or "a.glb" in line, line
+            assert "a.glb" + os.sep not in line and ".tmp-" not in line, line  # the user's file, not the staged copy
             assert _pair_state(glb) in ("old", "landing"), k
         assert _strays(d, "a.glb") == [] and _strays(d, "a.glb.export.json") == [], (k, os.listdir(d))
     assert _run([*base, "--fps", "20"], d).returncode == 0 and _pair_state(glb) == "new"

@@ -142,9 +142,9 @@ def test_3_two_inputs_of_one_name_never_share_a_result_folder(work):
 def test_9_outdir_checked_before_computing(work):
     """9. Read-only, mount point, the current folder or a parent, an input's folder: refused first.
 
-    ``--parts 99999`` fails only after reading and segmenting, so a refusal naming OUTDIR proves
-    the check came before any computation."""
-    late = ["--parts", "99999", "-q"]
+    ``--parts 200`` passes the argument check and fails only after reading (at most 15 parts on
+    this 240-face mesh), so a refusal naming OUTDIR proves the check came before the input was read."""
+    late = ["--parts", "200", "-q"]
     proc = _in_tmpfs(work / "ro", "1m", f"mkdir {work}/ro/out && mount -o remount,ro {work}/ro && "
                                         f"NR segment ok.npz -o ro/out {' '.join(late)}", work)
     assert proc.returncode == 3, proc.stderr
