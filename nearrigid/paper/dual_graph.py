@@ -329,8 +329,9 @@ class MaxDifference:
         for lo, hi in self.blocks:
             k = hi - lo
             a, b, sq = self.a[:k], self.b[:k], self.sq[:k]
-            np.take(M9, self.i[lo:hi], axis=0, out=a)
-            np.take(M9, self.j[lo:hi], axis=0, out=b)
+            # mode="clip": the indices are faces of the mesh; "raise" buffers every take with out= (3x slower).
+            np.take(M9, self.i[lo:hi], axis=0, out=a, mode="clip")
+            np.take(M9, self.j[lo:hi], axis=0, out=b, mode="clip")
             np.subtract(a, b, out=a)
             np.einsum("ea,ea->e", a, a, out=sq)
             np.maximum(D[lo:hi], sq, out=D[lo:hi])

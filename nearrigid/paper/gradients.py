@@ -69,6 +69,8 @@ def reference_frames_inverse(V, F) -> tuple[np.ndarray, np.ndarray]:
     E, double_area = _sumner_frames(V, F)
     mean = double_area.mean()
     degenerate = double_area <= DEGENERATE_AREA_RTOL * max(mean, np.finfo(np.float64).tiny)
+    if not degenerate.any():  # every matrix is inverted on its own: the same values, without two copies
+        return np.linalg.inv(E), degenerate
     Vinv = np.empty_like(E)
     good = ~degenerate
     if good.any():
@@ -139,8 +141,8 @@ class GradientKernel:
     def __call__(self, Xt, a: int, b: int, out) -> None:
         k = b - a
         x, e, M, tmp, ln = self.x[:, :, :k], self.e[:, :, :k], self.M[:, :k], self.tmp[:, :k], self.len[:k]
-        for c in range(3):
-            np.take(Xt, self.corners[c, a:b], axis=1, out=x[c])
+        for c in range(3):  # mode="clip": corners are vertices of the mesh; "raise" buffers a take with out=
+            np.take(Xt, self.corners[c, a:b], axis=1, out=x[c], mode="clip")
         np.subtract(x[1], x[0], out=e[0])
         np.subtract(x[2], x[0], out=e[1])
         e1, e2, n = e[0], e[1], e[2]
