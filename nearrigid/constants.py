@@ -272,3 +272,7 @@ RIG_NEWTON_VERTICES = 3000
 #: threads (``nearrigid.paper.pooling``); below, the threads' start-up and hand-over cost more
 #: than they save (17k-face horse: 0.30 s on one thread).
 PARALLEL_FRAME_FACES = 200_000
+
+#: Meshes of at least this many counted vertices sum the rigidity error's residuals on two
+#: threads (``nearrigid.rigidity``), half the parts each; below, a thread pool costs more than it saves.
+PARALLEL_RESIDUAL_VERTICES = 100_000

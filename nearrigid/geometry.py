@@ -13,7 +13,7 @@ import scipy.sparse as sp
 from .rotations import closest_rotation
 from .validate import InputError
 
-#: Values per block of frames in the membership fits (8 bytes each): bounds the centred copy of the frames.
+#: Values (8 bytes each) up to which the membership fits centre and transpose all frames at once; larger animations go frame by frame.
 _FIT_BLOCK_VALUES = 8_000_000
 
 
@@ -181,7 +181,8 @@ def fit_weighted_rigid_motions(frames, part, vertex, weight, n_parts: int, *, re
     total = np.asarray(S.sum(axis=1)).ravel()
     count = np.maximum(total, np.finfo(np.float64).tiny)
     cP = (S @ P) / count[:, None]
-    centre = X.mean(axis=1)  # (T, 3)
+    # X.mean(axis=1) to the bit (both add the vertices in order), without its slow reduction over a strided axis.
+    centre = np.einsum("tva->ta", np.ascontiguousarray(X)) / n  # (T, 3)
     H, cQ, syy = _blocked_covariances(X, S, Wm, P, total, count, cP, centre, residuals)
     R = kabsch_rotation(H)
     trans = cQ + centre[None] - np.einsum("ktab,kb->kta", R, cP + X[0].mean(axis=0))
@@ -193,23 +194,29 @@ def fit_weighted_rigid_motions(frames, part, vertex, weight, n_parts: int, *, re
 
 
 def _blocked_covariances(X, S, Wm, P, total, count, cP, centre, residuals: bool):
-    """``H (K, T, 3, 3)``, ``cQ (K, T, 3)``, ``syy (K, T)`` of :func:`fit_weighted_rigid_motions`, frames in blocks."""
+    """``H (K, T, 3, 3)``, ``cQ (K, T, 3)``, ``syy (K, T)`` of :func:`fit_weighted_rigid_motions`: all frames at once, or one by one."""
     T, n, _ = X.shape
     K = S.shape[0]
     H = np.empty((K, T, 3, 3))
     cQ = np.empty((K, T, 3))
     syy = np.zeros((K, T))
-    # Frames in blocks: one sparse product per block instead of per frame.
-    block = max(1, min(T, _FIT_BLOCK_VALUES // max(3 * n, 1)))
-    for t0 in range(0, T, block):
-        ts = slice(t0, min(t0 + block, T))
-        Q = np.swapaxes(X[ts] - centre[ts, None, :], 0, 1).reshape(n, -1)  # (n, 3b): frame-major columns
-        b = Q.shape[1] // 3
-        cq = (S @ Q).reshape(K, b, 3) / count[:, None, None]
-        cQ[:, ts] = cq
-        # H_k = sum_v w (p - cP)(q - cQ)^T = sum w p q^T - W cP cQ^T
-        h = (Wm @ Q).reshape(K, 3, b, 3).transpose(0, 2, 1, 3)
-        H[:, ts] = h - total[:, None, None, None] * cP[:, None, :, None] * cq[:, :, None, :]
-        if residuals:
-            syy[:, ts] = (S @ (Q * Q).reshape(n, b, 3).sum(axis=2)) - total[:, None] * np.einsum("kta,kta->kt", cq, cq)
+    if T * 3 * n > _FIT_BLOCK_VALUES:
+        # A large mesh: one frame at a time, its (n, 3) rows as they are. The same products and sums
+        # per entry as the blocks below, without their transposed (n, 3b) copy of the frames.
+        for t in range(T):
+            Q = X[t] - centre[t]
+            cQ[:, t] = (S @ Q) / count[:, None]
+            H[:, t] = (Wm @ Q).reshape(K, 3, 3) - total[:, None, None] * cP[:, :, None] * cQ[:, t, None, :]
+            if residuals:
+                syy[:, t] = (S @ (Q * Q).sum(axis=1)) - total * np.einsum("ka,ka->k", cQ[:, t], cQ[:, t])
+        return H, cQ, syy
+    # Otherwise all frames at once: one sparse product for all of them (the refinement's many small fits).
+    Q = np.swapaxes(X - centre[:, None, :], 0, 1).reshape(n, -1)  # (n, 3T): frame-major columns
+    cq = (S @ Q).reshape(K, T, 3) / count[:, None, None]
+    cQ[:] = cq
+    # H_k = sum_v w (p - cP)(q - cQ)^T = sum w p q^T - W cP cQ^T
+    h = (Wm @ Q).reshape(K, 3, T, 3).transpose(0, 2, 1, 3)
+    H[:] = h - total[:, None, None, None] * cP[:, None, :, None] * cq[:, :, None, :]
+    if residuals:
+        syy[:] = (S @ (Q * Q).reshape(n, T, 3).sum(axis=2)) - total[:, None] * np.einsum("kta,kta->kt", cq, cq)
     return H, cQ, syy

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import validate as _validate
-from .constants import AREA_TIE_RTOL
+from .constants import AREA_TIE_RTOL, PARALLEL_RESIDUAL_VERTICES
 from .geometry import face_areas, fit_weighted_rigid_motions
 from .unit_frame import unit_frame
 
@@ -223,20 +223,7 @@ def piecewise_rigid_error(frames, vertex_part, n_parts: int | None = None, *, mo
     # frame. Squared residuals are accumulated per vertex in frame order.
     order = use[np.argsort(part, kind="stable")]
     bounds = np.searchsorted(vp[order], np.arange(K + 1))
-    P = X[0, order]
-    sq_sorted = np.zeros(len(order))
-    for t in range(T):  # per frame keeps memory at O(n), not O(n T)
-        Q = X[t, order]
-        for k in range(K):
-            a, b = bounds[k], bounds[k + 1]
-            if a == b:
-                continue
-            d = np.einsum("ab,vb->va", R[k, t], P[a:b]) + trans[k, t]
-            np.subtract(Q[a:b], d, out=d)
-            d *= d
-            # The sum over the 3 coordinates column by column: the order of .sum(axis=1), without
-            # its slow reduction over an axis of length 3.
-            sq_sorted[a:b] += d[:, 0] + d[:, 1] + d[:, 2]
+    sq_sorted = _sorted_residuals(X, order, bounds, R, trans)
     sq = np.empty(len(use))
     sq[np.searchsorted(use, order)] = sq_sorted
     diag = bbox_diagonal(X[0])
@@ -245,6 +232,48 @@ def piecewise_rigid_error(frames, vertex_part, n_parts: int | None = None, *, mo
     per_n = np.maximum(np.bincount(part, minlength=K), 1)
     per_part = per_mille_rms(per_sq, per_n, T, diag)
     return RigidityError(overall=float(overall), per_part=per_part)
+
+
+def _sorted_residuals(X, order, bounds, R, trans) -> np.ndarray:
+    """``sum_t ||x_v^t - (R_k x_v^0 + t_k)||^2`` of the vertices ``order`` grouped by part (part ``k`` at ``bounds[k]:bounds[k + 1]``).
+
+    One ``(3, 3)`` motion per part and frame instead of an ``(n, 3, 3)`` gather; every vertex's
+    squares are added in frame order. On a large mesh the parts are split into two runs of about
+    half the vertices each, summed on two threads (numpy releases the GIL in the products): each
+    vertex is computed by the same operations either way, so the sums are the same bit for bit.
+    """
+    from .rotations import _threads
+
+    K, T = len(bounds) - 1, X.shape[0]
+    sq = np.zeros(len(order))
+
+    def run(k0: int, k1: int) -> None:
+        lo, hi = bounds[k0], bounds[k1]
+        P = X[0, order[lo:hi]]
+        Q = np.empty((hi - lo, 3))
+        for t in range(T):  # per frame keeps memory at O(n), not O(n T)
+            np.take(X[t], order[lo:hi], axis=0, out=Q, mode="clip")  # X[t, order]; "clip" (indices valid) skips a buffered copy
+            for k in range(k0, k1):
+                a, b = bounds[k] - lo, bounds[k + 1] - lo
+                if a == b:
+                    continue
+                d = np.einsum("ab,vb->va", R[k, t], P[a:b]) + trans[k, t]
+                np.subtract(Q[a:b], d, out=d)
+                d *= d
+                # The sum over the 3 coordinates column by column: the order of .sum(axis=1), without
+                # its slow reduction over an axis of length 3.
+                sq[lo + a:lo + b] += d[:, 0] + d[:, 1] + d[:, 2]
+
+    split = int(np.clip(np.searchsorted(bounds, len(order) / 2), 1, K))
+    if split < K and len(order) >= PARALLEL_RESIDUAL_VERTICES and _threads(2) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(2) as pool:
+            for done in [pool.submit(run, 0, split), pool.submit(run, split, K)]:
+                done.result()
+    else:
+        run(0, K)
+    return sq
 
 
 def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> RigidityError:

@@ -134,3 +134,23 @@ def test_vertex_normals_of_a_regular_tetrahedron_point_away_from_its_centre_and_
     c, s = np.cos(0.7), np.sin(0.7)
     R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
     np.testing.assert_allclose(vertex_normals(V @ R.T * 3.0, F)[:4], N[:4] @ R.T, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("residuals", [False, True])
+def test_membership_fits_frame_by_frame_equal_all_frames_at_once_bit_for_bit(monkeypatch, residuals):
+    # A large animation is fitted one frame at a time (no transposed copy of the frames); the
+    # refinement compares errors of such fits, so both paths must give the same bits.
+    import nearrigid.geometry as geometry
+
+    rng = np.random.default_rng(6)
+    n, T = 400, 7
+    X = rng.standard_normal((T, n, 3)) * 3.0 + 1.5
+    vertex = np.concatenate([np.arange(n), rng.choice(n, 60, replace=False)])
+    part = np.concatenate([rng.integers(0, 5, n), rng.integers(0, 5, 60)])
+    w = rng.uniform(0.1, 2.0, len(vertex))
+    at_once = fit_weighted_rigid_motions(X, part, vertex, w, 5, residuals=residuals)
+    monkeypatch.setattr(geometry, "_FIT_BLOCK_VALUES", 3 * n)
+    by_frame = fit_weighted_rigid_motions(X, part, vertex, w, 5, residuals=residuals)
+    for a, b in zip(at_once, by_frame):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(geometry.np.einsum("tva->ta", X) / n, X.mean(axis=1))

@@ -136,3 +136,21 @@ def test_bad_vertex_parts_are_refused():
         nearrigid.piecewise_rigid_error(X, np.full(6, -1))
     with pytest.raises(nearrigid.InputError, match="n_parts"):
         nearrigid.piecewise_rigid_error(X, np.arange(6), 3)
+
+
+def test_residuals_summed_on_two_threads_equal_one_thread_bit_for_bit(monkeypatch):
+    # A large mesh sums its parts' residuals on two threads, half the parts each: every vertex by
+    # the same operations, so the error must be the one-thread error to the bit.
+    import nearrigid.rigidity as rigidity
+
+    rng = np.random.default_rng(8)
+    n, T, K = 3000, 5, 7
+    X = random_rigid(rng, np.repeat(rng.normal(size=(1, n, 3)), T, axis=0) + 0.01 * rng.normal(size=(T, n, 3)))
+    vp = rng.integers(-1, K, n)
+    monkeypatch.setattr(rigidity, "PARALLEL_RESIDUAL_VERTICES", 10**9)
+    one = nearrigid.piecewise_rigid_error(X, vp, K)
+    monkeypatch.setattr(rigidity, "PARALLEL_RESIDUAL_VERTICES", 1)
+    monkeypatch.setattr("nearrigid.rotations._threads", lambda n_chunks: 2)
+    two = nearrigid.piecewise_rigid_error(X, vp, K)
+    assert two.overall == one.overall and two.overall > 0
+    np.testing.assert_array_equal(two.per_part, one.per_part)
