@@ -197,7 +197,11 @@ def piecewise_rigid_error(frames, vertex_part, n_parts: int | None = None, *, mo
     report. It is independent of the tessellation only through the vertex density, so compare
     models on the same mesh.
     """
-    X = _validate.as_frames(frames)
+    return _piecewise_rigid_error(_validate.as_frames(frames), vertex_part, n_parts, motions)
+
+
+def _piecewise_rigid_error(X, vertex_part, n_parts, motions) -> RigidityError:
+    """:func:`piecewise_rigid_error` of frames ``X`` already validated (:func:`nearrigid.validate.as_frames`)."""
     vp = np.asarray(vertex_part)
     if vp.shape != (X.shape[1],) or not np.issubdtype(vp.dtype, np.integer):
         raise _validate.InputError(f"vertex_part: expected shape ({X.shape[1]},) integers, got {vp.shape} {vp.dtype}")
@@ -315,4 +319,4 @@ def rigidity_error(frames, faces, labels, *, vertex_part=None, motions=None) -> 
     vp = vertex_labels(X[0], F, lab) if vertex_part is None else np.asarray(vertex_part, dtype=np.int64)
     if vp.shape != (X.shape[1],):
         raise _validate.InputError(f"vertex_part: expected shape ({X.shape[1]},), got {vp.shape}")
-    return piecewise_rigid_error(X, vp, K, motions=motions)
+    return _piecewise_rigid_error(X, vp, K, motions)  # X validated above
