@@ -279,12 +279,13 @@ class FrameGradients:
     Block-wise :class:`nearrigid.paper.gradients.GradientKernel` gives bit-for-bit the values of
     :func:`nearrigid.paper.gradients.frame_gradients` on all faces (every face is computed on
     its own); degenerate faces then take their donor's gradient (:func:`donor_faces`). The
-    returned array is overwritten by the next call.
+    returned array is overwritten by the next call. ``inverse``: the ``(Vinv, degenerate)`` of
+    :func:`nearrigid.paper.gradients.reference_frames_inverse` of ``(X0, F)`` if already computed.
     """
 
-    def __init__(self, X0, F, graph: DualGraph, chunk: int = FACE_CHUNK):
+    def __init__(self, X0, F, graph: DualGraph, chunk: int = FACE_CHUNK, inverse=None):
         self.F = F
-        self.Vinv, degenerate = gradients.reference_frames_inverse(X0, F)
+        self.Vinv, degenerate = gradients.reference_frames_inverse(X0, F) if inverse is None else inverse
         donor = donor_faces(graph, degenerate)
         self.donor = None if np.array_equal(donor, np.arange(len(F))) else donor
         self.blocks = _blocks(len(F), chunk)

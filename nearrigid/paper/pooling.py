@@ -62,7 +62,7 @@ def _nearest_points(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
     return np.asarray([int(np.argmin(sq - 2.0 * (points @ q))) for q in queries], dtype=np.int64)
 
 
-def _stream_frames(frames, X0, F, fine: DualGraph, S, weight, size: tuple, progress):
+def _stream_frames(frames, X0, F, fine: DualGraph, S, weight, size: tuple, progress, inverse=None):
     """Pooled gradients ``(T, m_c, 3, 3)`` and Eq. 4's numerator ``max_t ||M_i - M_j||^2 (E,)``, frame by frame.
 
     Frames are read here, in order, and handed to up to two threads (:func:`nearrigid.rotations._threads`),
@@ -79,7 +79,7 @@ def _stream_frames(frames, X0, F, fine: DualGraph, S, weight, size: tuple, progr
     T, m, mc = len(frames), len(F), S.shape[0]
     n_threads = _threads(T) if m >= PARALLEL_FRAME_FACES else 1
     pooled = np.empty((T, mc, 3, 3))
-    first = FrameGradients(X0, F, fine, size[0])
+    first = FrameGradients(X0, F, fine, size[0], inverse=inverse)
     states = [(first if k == 0 else first.buffers(), MaxDifference(fine.pairs, size[1]), np.zeros(fine.n_edges))
               for k in range(n_threads)]
     free = queue.SimpleQueue()
@@ -109,6 +109,27 @@ def _stream_frames(frames, X0, F, fine: DualGraph, S, weight, size: tuple, progr
     for other in states[1:]:
         np.maximum(D, other[2], out=D)
     return pooled, D
+
+
+def _graph_and_inverse(X0, F, fine_graph):
+    """The dual graph of ``(X0, F)`` (``fine_graph`` if given) and, on a large mesh, the reference inverses (Eq. 2).
+
+    From ``PARALLEL_FRAME_FACES`` faces the inverses are computed on a second thread while the
+    graph is built (numpy releases the GIL in the sorts, gathers and ``inv``); below, they are
+    left to :class:`FrameGradients` (``None``). The values are the same either way.
+    """
+    from ..rotations import _threads
+
+    if len(F) < PARALLEL_FRAME_FACES or _threads(2) < 2:
+        return (dual_graph(X0, F) if fine_graph is None else fine_graph), None
+    from concurrent.futures import ThreadPoolExecutor
+
+    from .gradients import reference_frames_inverse
+
+    with ThreadPoolExecutor(1) as pool:
+        inverse = pool.submit(reference_frames_inverse, X0, F)
+        fine = dual_graph(X0, F) if fine_graph is None else fine_graph
+        return fine, inverse.result()
 
 
 def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, progress=None, *,
@@ -146,7 +167,7 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
     F = np.asarray(faces, dtype=np.int64)
     cof = np.asarray(coarse_of_face, dtype=np.int64)
     X0 = np.asarray(frames[0], dtype=np.float64)
-    fine = dual_graph(X0, F) if fine_graph is None else fine_graph
+    fine, inverse = _graph_and_inverse(X0, F, fine_graph)
     m = len(F)
     mc = coarse_graph.n_faces
     rows, cols, vals = cof, np.arange(m), fine.face_area
@@ -163,7 +184,7 @@ def pool_deformation(frames, faces, coarse_graph: DualGraph, coarse_of_face, pro
     weight = np.asarray(S.sum(axis=1)).ravel()
     weight[weight <= 0] = 1.0
     size = (FACE_CHUNK, EDGE_CHUNK) if chunk is None else (max(int(chunk), 1),) * 2
-    pooled, D = _stream_frames(frames, X0, F, fine, S, weight, size, progress)
+    pooled, D = _stream_frames(frames, X0, F, fine, S, weight, size, progress, inverse)
     fine_D = finish_deformation_distance(D, fine)
 
     a, b = cof[fine.pairs[:, 0]], cof[fine.pairs[:, 1]]
