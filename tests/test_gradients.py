@@ -188,3 +188,25 @@ def test_a_face_exactly_at_the_area_threshold_is_degenerate(step, flagged):
     V, F = _sliver_at_the_threshold(step)
     assert degenerate_faces(V, F).tolist() == [False, flagged]
     assert reference_frames_inverse(V, F)[1].tolist() == [False, flagged]
+
+
+@pytest.mark.parametrize("collapse", [False, True])
+def test_reference_inverses_in_blocks_equal_one_pass_bit_for_bit(monkeypatch, collapse):
+    # The inverses are formed and inverted block by block (memory); every face on its own, so the
+    # blocks must not change a bit, with and without a degenerate face (pseudo-inverse path).
+    import nearrigid.paper.gradients as gradients
+
+    rng = np.random.default_rng(11)
+    V = rng.normal(size=(60, 3))
+    F = np.array([rng.choice(60, 3, replace=False) for _ in range(97)])
+    if collapse:
+        V[F[5, 2]] = V[F[5, 0]]  # face 5 collapses to a segment
+    whole, bad = gradients.reference_frames_inverse(V, F)
+    assert bad.any() == collapse
+    monkeypatch.setattr(gradients, "_INVERSE_BLOCK", 7)
+    blocked, bad7 = gradients.reference_frames_inverse(V, F)
+    np.testing.assert_array_equal(bad7, bad)
+    np.testing.assert_array_equal(blocked, whole)
+    E, _ = gradients._sumner_frames(V, F)
+    np.testing.assert_allclose(np.einsum("fab,fbc->fac", blocked[~bad], E[~bad]), np.broadcast_to(np.eye(3), (int((~bad).sum()), 3, 3)),
+                               rtol=0, atol=1e-9)

@@ -13,6 +13,10 @@ from .. import validate as _validate
 from ..constants import DEGENERATE_AREA_RTOL
 
 
+#: Faces per block in :func:`reference_frames_inverse` (memory only; the values do not depend on it).
+_INVERSE_BLOCK = 65536
+
+
 def _sumner_frames(V: np.ndarray, F: np.ndarray):
     """Edge matrices ``[v2-v1, v3-v1, v4-v1]`` as columns, ``(m, 3, 3)``, and the doubled areas."""
     v1 = V[F[:, 0]]
@@ -66,11 +70,19 @@ def reference_frames_inverse(V, F) -> tuple[np.ndarray, np.ndarray]:
     """
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
-    E, double_area = _sumner_frames(V, F)
+    # In blocks of faces, the inverses in place: every frame is formed and inverted on its own, so
+    # the values are those of one pass, with O(block) temporaries instead of five (m, 3) arrays
+    # and a second (m, 3, 3) one (200 MB on a 1M-face mesh).
+    blocks = [(a, min(a + _INVERSE_BLOCK, len(F))) for a in range(0, len(F), _INVERSE_BLOCK)]
+    E, double_area = np.empty((len(F), 3, 3)), np.empty(len(F))
+    for a, b in blocks:
+        E[a:b], double_area[a:b] = _sumner_frames(V, F[a:b])
     mean = double_area.mean()
     degenerate = double_area <= DEGENERATE_AREA_RTOL * max(mean, np.finfo(np.float64).tiny)
-    if not degenerate.any():  # every matrix is inverted on its own: the same values, without two copies
-        return np.linalg.inv(E), degenerate
+    if not degenerate.any():
+        for a, b in blocks:
+            E[a:b] = np.linalg.inv(E[a:b])
+        return E, degenerate
     Vinv = np.empty_like(E)
     good = ~degenerate
     if good.any():
