@@ -3,6 +3,7 @@
 import numpy as np
 
 import nearrigid
+from nearrigid.refinement import expansion as expansion_module
 from nearrigid.refinement.expansion import NodeGraph, _best_expansion, _node_energy, expansion
 
 
@@ -74,3 +75,27 @@ def test_edges_at_are_the_dual_edges_touching_the_nodes():
     node = ng.node
     across = node[g.pairs[:, 0]] != node[g.pairs[:, 1]]
     np.testing.assert_allclose(ng.weight.sum(), np.count_nonzero(across), rtol=1e-12)
+
+
+def test_a_memo_carries_the_candidates_of_the_labels_it_names_and_changes_nothing():
+    # Rounds of refine share one memo: each call's result is the call's without it, and the
+    # candidates carried are exactly those of the labelling the memo names (labels that lost
+    # nodes and labels that gained some are both searched again).
+    a = nearrigid.articulated_animation(target_faces=800, n_frames=2, seed=4)
+    g = nearrigid.dual_graph(a.frames[0], a.faces)
+    rng = np.random.default_rng(1)
+    start = nearrigid.merge_islands(g, a.face_parts.astype(np.int64))
+    K = int(start.max()) + 1
+    ng = NodeGraph(g, start, np.ones(len(a.faces), dtype=bool), np.full(g.n_edges, 1e-3))
+    memo, labels, plain = {}, ng.node_label, ng.node_label
+    for round_ in range(3):
+        cost = rng.random((ng.n_active, K))
+        labels, moves = expansion(ng, labels, cost, K, 2, 1, keep_all=True, memo=memo)
+        plain, plain_moves = expansion(ng, plain, cost, K, 2, 1, keep_all=True)
+        np.testing.assert_array_equal(labels, plain)
+        assert moves == plain_moves and moves >= 1
+        fresh = expansion_module._candidates(ng, memo["labels"], K, 2)
+        for k in range(K):
+            np.testing.assert_array_equal(memo["candidates"][k], fresh[k])
+        if round_:
+            assert not np.array_equal(memo["labels"], ng.node_label)

@@ -195,7 +195,7 @@ def _energy_change(ng: NodeGraph, old, new, cost) -> float:
     return float(d + ng.weight[e] @ cut)
 
 
-def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, keep_all: bool):
+def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, keep_all: bool, memo: dict | None = None):
     """α-expansion sweeps over all labels on the node graph; a move is kept if, made connected, it lowers the energy.
 
     Parameters
@@ -211,6 +211,10 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
     max_sweeps : int
     keep_all : bool
         Refuse a move that would leave a label without nodes.
+    memo : dict, optional
+        Carried from one call to the next on the same ``ng``, ``K`` and ``rings`` (e.g. the rounds
+        of :func:`nearrigid.refine`): the candidates of the last sweep and the labelling they are
+        for, so that a later call searches again only the labels whose nodes changed since.
 
     Returns
     -------
@@ -231,8 +235,14 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
     n_pieces, _ = ng.graph.label_components(labels)
     whole = n_pieces == np.count_nonzero(np.bincount(labels))
     cand, stale = None, None
+    if memo:
+        moved = memo["labels"] != labels
+        cand, stale = memo["candidates"], np.zeros(K, dtype=bool)
+        stale[memo["labels"][moved]] = stale[labels[moved]] = True
     for _ in range(max_sweeps):
         cand = _candidates(ng, labels, K, rings, stale, cand)
+        if memo is not None:
+            memo.update(labels=labels, candidates=cand)
         stale = np.zeros(K, dtype=bool)  # labels whose nodes change in this sweep
         changed = False
         # Largest parts first: an order that does not depend on how the input numbers faces or parts.

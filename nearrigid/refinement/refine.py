@@ -125,11 +125,12 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, ref
     history.append(en.data_total(sq) + en.boundary_total(L))
     tick(1, p.max_iterations + 1)
     node_label = ng.node_label.copy() if ng is not None else None
+    memo = {}  # the expansions' candidates, carried from round to round
     for it in range(p.max_iterations):
         if ng is None:
             break
         cost = am.costs(R, t) if am is not None else en.face_costs(ng.active_faces, R, t)
-        node_label, m = expansion(ng, node_label, cost, K, rings, p.max_sweeps, keep_all=True)
+        node_label, m = expansion(ng, node_label, cost, K, rings, p.max_sweeps, keep_all=True, memo=memo)
         moves += m
         if m == 0:
             break
