@@ -105,7 +105,9 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     N = ng.n_nodes
     local = np.full(N, -1, dtype=np.int64)
     local[nodes] = np.arange(len(nodes))
-    u = cost[nodes, label] - cost[nodes, labels[nodes]]
+    # Flat gathers of the (row, column) pairs: the same values, without 2-d fancy indexing's cost.
+    flat, K = cost.ravel(), cost.shape[1]
+    u = flat[nodes * K + label] - flat[nodes * K + labels[nodes]]
     # Only the edges at a movable node enter the move's energy.
     edges = ng.edges_at(nodes)
     p, q = ng.pairs[edges, 0], ng.pairs[edges, 1]
