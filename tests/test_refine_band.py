@@ -232,21 +232,3 @@ def test_summed_moments_of_a_few_vertices_with_signed_weights_are_their_rows(cre
     S.data -= 0.5  # a change of parts: weights of both signs
     expected = S @ en.vertex_rows(vertices)
     np.testing.assert_allclose(en.summed_moments(S, vertices), expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
-
-
-def test_summed_moments_keep_the_centred_positions_asked_for_from_the_same_pass(creature):
-    anim, g, D = creature
-    en = RigidEnergy(anim.frames, anim.faces, g, D)
-    n, T = anim.frames.shape[1], anim.frames.shape[0]
-    rng = np.random.default_rng(3)
-    S = sp.random(3, n, density=0.2, random_state=rng, format="csr")
-    rows = np.sort(rng.choice(n, 40, replace=False))
-    out = np.full((len(rows), 3 * T), np.nan)
-    M = en.summed_moments(S, keep=(rows, out))
-    np.testing.assert_array_equal(M, en.summed_moments(S))
-    np.testing.assert_array_equal(out, en.centred(rows)[1].reshape(len(rows), 3 * T))
-    # With ``vertices`` the rows index the pass's vertices.
-    some = np.sort(rng.choice(n, 60, replace=False))
-    out = np.full((5, 3 * T), np.nan)
-    en.summed_moments(S[:, some], vertices=some, keep=(np.arange(5), out))
-    np.testing.assert_array_equal(out, en.centred(some[:5])[1].reshape(5, 3 * T))

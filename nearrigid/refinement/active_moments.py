@@ -45,11 +45,13 @@ class ActiveMoments:
         T, nv = en.T, len(verts)
         self.P = en.X[0, verts] - en.reference_mean
         self.Q = np.empty((nv, 3 * T))  # frame-major (t, b) columns, as in the moments
-        S = sp.csr_matrix((np.ones(len(fixed)), (labels[fixed], np.arange(len(fixed)))), shape=(K, len(fixed)))
-        # The fixed faces' moments and the band's centred positions from one pass over the frames.
-        self.base = en.summed_moments(S @ en.corners(fixed, n), keep=(verts, self.Q))
+        block = max(1, _moments.BLOCK_VALUES // (6 * T))
+        for v0 in range(0, nv, block):
+            self.Q[v0:v0 + block] = en.centred(verts[v0:v0 + block])[1].reshape(-1, 3 * T)
         self.PP = np.einsum("va,va->v", self.P, self.P)
         self.QQ = np.einsum("vta,vta->vt", self.Q.reshape(nv, T, 3), self.Q.reshape(nv, T, 3))
+        S = sp.csr_matrix((np.ones(len(fixed)), (labels[fixed], np.arange(len(fixed)))), shape=(K, len(fixed)))
+        self.base = en.summed_moments(S @ en.corners(fixed, n))
 
     @classmethod
     def build(cls, en: RigidEnergy, labels, active_faces, K: int):

@@ -154,15 +154,12 @@ class RigidEnergy:
             vertex_moment_rows(P, Q, out[v0:v0 + block])
         return out
 
-    def summed_moments(self, S, vertices=None, keep=None) -> np.ndarray:
+    def summed_moments(self, S, vertices=None) -> np.ndarray:
         """``S @ vertex_rows(vertices)`` for a sparse ``S (K, len(vertices))`` of vertex weights, without those rows.
 
         One pass over the frames: what the fits of a large mesh's fixed faces need. ``vertices``
         (default: all, ``S (K, n)``) restricts the pass to a few of them, so a change of a few
         vertices' parts costs in proportion to those vertices, and weights may be negative.
-        ``keep = (rows, out)`` also writes the centred frame positions of the pass's vertices
-        ``rows`` into ``out (len(rows), 3 T)`` (frame-major, ``centred(...)[1]`` flattened), from
-        the same pass over the frames.
         """
         S = sp.csr_matrix(S)
         S.sum_duplicates()
@@ -178,8 +175,6 @@ class RigidEnergy:
         Q = np.empty((n, 3))
         for t in range(self.T):
             np.subtract(X[t], self.centre[t], out=Q)
-            if keep is not None:
-                keep[1][:, 3 * t:3 * t + 3] = Q[keep[0]]
             M[:, cols.q_frame(t)] = S @ Q
             M[:, cols.qq_frame(t)] = S @ np.einsum("va,va->v", Q, Q)
             M[:, cols.pq_frame(t)] = (W @ Q).reshape(K, 9)
