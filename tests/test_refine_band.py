@@ -232,3 +232,31 @@ def test_summed_moments_of_a_few_vertices_with_signed_weights_are_their_rows(cre
     S.data -= 0.5  # a change of parts: weights of both signs
     expected = S @ en.vertex_rows(vertices)
     np.testing.assert_allclose(en.summed_moments(S, vertices), expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+
+
+def test_later_rounds_search_again_only_the_labels_that_moved(creature, monkeypatch):
+    # refine carries the expansions' candidates from round to round: only its first search is of
+    # every label, every later one (a later round's first sweep too) of the labels whose nodes
+    # changed, and the candidates and the result are those of fresh searches.
+    anim, g, D = creature
+    X, F = anim.frames, anim.faces
+    start = grown(g, anim.face_parts, 3)
+    kw = dict(D=D, graph=g, active=_band(g, start, 6), max_iterations=3, max_sweeps=2)
+    plain = refine(X, F, start, **kw)
+    searched = []
+    original = expansion_module._candidates
+
+    def counting(ng, labels, K, rings, stale=None, previous=None):
+        searched.append(previous is None)
+        out = original(ng, labels, K, rings, stale, previous)
+        fresh = original(ng, labels, K, rings)
+        for k in range(K):
+            np.testing.assert_array_equal(out[k], fresh[k])
+        return out
+
+    monkeypatch.setattr(expansion_module, "_candidates", counting)
+    carried = refine(X, F, start, **kw)
+    np.testing.assert_array_equal(carried.labels, plain.labels)
+    np.testing.assert_array_equal(carried.energy, plain.energy)
+    assert carried.energy.size >= 3  # at least two rounds of expansions
+    assert searched[0] and not any(searched[1:]), searched  # every label searched once, in the first sweep only
