@@ -29,8 +29,12 @@ def as_frames(frames, name: str = "frames", min_frames: int = 2) -> np.ndarray:
     if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
         raise InputError(f"{name}: expected real numbers, got dtype {arr.dtype}")
     arr = np.ascontiguousarray(arr, dtype=np.float64)
-    bad = ~np.isfinite(arr)
-    if bad.any():
+    # One pass and no (T, n, 3) mask: a NaN or inf makes the sum non-finite. Only when it is (or
+    # finite values overflow it, beyond 1e300) are the coordinates checked one by one.
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite = np.isfinite(arr.sum())
+    bad = None if finite else ~np.isfinite(arr)
+    if bad is not None and bad.any():
         t, v, _ = np.argwhere(bad)[0]
         raise InputError(f"{name}: expected finite coordinates, got NaN/inf ({int(bad.any(axis=2).sum())} vertices; first at frame {t}, vertex {v})")
     return arr
