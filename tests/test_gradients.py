@@ -188,3 +188,18 @@ def test_a_face_exactly_at_the_area_threshold_is_degenerate(step, flagged):
     V, F = _sliver_at_the_threshold(step)
     assert degenerate_faces(V, F).tolist() == [False, flagged]
     assert reference_frames_inverse(V, F)[1].tolist() == [False, flagged]
+
+
+@pytest.mark.parametrize("scale", [1e-150, 1.0, 1e150])
+def test_the_area_shortcut_of_degenerate_faces_is_the_sumner_frames_area_bit_for_bit(scale):
+    """``degenerate_faces`` skips the frames; its doubled areas must be the very values the
+    frames' normals give (``reference_frames_inverse`` flags by those), slivers included."""
+    from nearrigid.paper.gradients import _double_areas, _sumner_frames
+
+    rng = np.random.default_rng(3)
+    V = rng.normal(size=(300, 3)) * scale
+    V[:40] = V[40:80] + 1e-9 * scale * rng.normal(size=(40, 3))  # near-coincident corners: slivers
+    F = rng.integers(0, 300, size=(2000, 3))
+    with np.errstate(over="ignore"):
+        np.testing.assert_array_equal(_double_areas(V, F), _sumner_frames(V, F)[1])
+        np.testing.assert_array_equal(degenerate_faces(V, F), reference_frames_inverse(V, F)[1])
