@@ -178,13 +178,13 @@ def simplify_animation(
             collapses=np.empty((0, 2), dtype=np.int64), simplified=False, positions=positions,
         )
 
-    import fast_simplification
+    from . import replay
 
     if progress is not None:  # the bar is drawn while the collapses are found (seconds on 1M faces)
         progress(0, T)
     simp_points, simp_faces, collapses, jittered = _decimate(X[0], F, int(target_faces), float(agg))
     # Replay gives the original -> coarse vertex map that simplify does not return.
-    ref_points, coarse_faces, vertex_map = fast_simplification.replay_simplification(X[0].copy(), F.copy(), collapses.copy())
+    ref_points, coarse_faces, vertex_map = replay.replay_collapses(X[0], F, collapses)
     coarse_faces = np.asarray(coarse_faces, dtype=np.int64)
     vertex_map = np.asarray(vertex_map, dtype=np.int64)
     nc = len(ref_points)

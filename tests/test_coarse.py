@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 from helpers import SHARED_DATA, read_plain_obj
 from nearrigid.validate import InputError
 from nearrigid.paper.gradients import degenerate_faces
+from pipeline import replay
 from pipeline.coarse import SimplificationError, simplify_animation
 
 DATA = SHARED_DATA
@@ -101,14 +102,12 @@ def test_replay_gives_one_connectivity_for_all_frames(horse, coarse):
 def test_connectivity_mismatch_raises(horse, monkeypatch):
     X, F = horse
     original = fast_simplification.replay_simplification
-    calls = []
 
     def flipping_replay(points, triangles, collapses):
+        # the reference is replayed by pipeline.replay: the frames after it get a different face
         pts, tri, vm = original(points, triangles, collapses)
-        calls.append(1)
-        if len(calls) > 1:  # frames after the reference get a different face
-            tri = tri.copy()
-            tri[0] = tri[0, ::-1]
+        tri = tri.copy()
+        tri[0] = tri[0, ::-1]
         return pts, tri, vm
 
     monkeypatch.setattr(fast_simplification, "replay_simplification", flipping_replay)
@@ -218,7 +217,7 @@ def test_flat_mesh_follows_a_rotation_exactly():
 
 def test_degenerate_and_duplicate_coarse_faces_are_dropped(horse, coarse, monkeypatch):
     X, F = horse
-    original = fast_simplification.replay_simplification
+    original = replay.replay_collapses
 
     def dirty_replay(points, triangles, collapses):
         pts, tri, vm = original(points, triangles, collapses)
@@ -231,7 +230,7 @@ def test_degenerate_and_duplicate_coarse_faces_are_dropped(horse, coarse, monkey
         vm[:5] = mid
         return pts, np.vstack([tri, extra]), vm
 
-    monkeypatch.setattr(fast_simplification, "replay_simplification", dirty_replay)
+    monkeypatch.setattr(replay, "replay_collapses", dirty_replay)
     dirty = simplify_animation(X[:3], F)
     np.testing.assert_array_equal(dirty.faces, coarse.faces)
     _check_clean(dirty)
