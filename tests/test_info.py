@@ -71,3 +71,25 @@ def test_real_mesh(folder, boundary, watertight):
     assert info["boundary_edges"] == boundary and info["watertight"] is watertight
     assert info["edges"] == info["vertices"] + info["faces"] - 2  # Euler: a closed genus-0 surface
     assert info["max_displacement"] > 0.1
+
+
+def test_a_mesh_in_unit_coordinates_is_left_as_it_was():
+    """Its unit frame is the identity (no copy): the displacement pass must not work in the frames."""
+    U = np.array([[-1.0, -1, -1], [1, 1, 1], [1, -1, 0], [0, 1, -1]])
+    frames = np.stack([U, U + 0.25, U * 0.5])
+    anim = Animation(frames.copy(), np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3]]))
+    info = mesh_info(anim)
+    np.testing.assert_array_equal(anim.frames, frames)
+    np.testing.assert_allclose(info["max_displacement"], 0.25, rtol=1e-12)  # |0.5 U| of (-1, -1, -1) / 2 sqrt(3)
+    np.testing.assert_allclose(info["bbox_diagonal_all_frames"], np.linalg.norm([2.25, 2.25, 2.25]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("n_frames, n_vertices", [(2, 5), (3, 1024), (2, 2049)])
+def test_the_bounding_box_of_all_frames_is_the_exact_min_and_max(n_frames, n_vertices):
+    """The blocked reduction (rows of 3 x 1024 values, then the rest) against a plain one."""
+    from pipeline.info import _extremes
+
+    A = np.random.default_rng(n_vertices).normal(size=(n_frames * n_vertices, 3))
+    lo, hi = _extremes(A)
+    np.testing.assert_array_equal(lo, A.min(axis=0))
+    np.testing.assert_array_equal(hi, A.max(axis=0))
