@@ -381,14 +381,13 @@ def _face_frames(V: np.ndarray, F: np.ndarray):
 
 def _anchor(P: np.ndarray, V: np.ndarray, F: np.ndarray):
     """Closest non-degenerate fine face of each point and the point's affine coordinates on it."""
-    import igl
+    from .closest_faces import closest_faces
 
     good = np.flatnonzero(~degenerate_faces(V, F))
     if good.size == 0:
         raise SimplificationError("every fine reference face has zero area: nothing to attach the coarse mesh to")
     Fg = np.ascontiguousarray(F[good])
-    _, idx, closest = igl.point_mesh_squared_distance(P, V, Fg)
-    idx = np.asarray(idx, dtype=np.int64)
+    idx, closest = closest_faces(P, V, Fg)
     idx = _canonical_ties(Fg, idx, _barycentric(V, Fg[idx], closest), len(V))
     anchor_faces = good[idx]
     E, v1 = _face_frames(V, F[anchor_faces])
