@@ -249,3 +249,18 @@ def test_json_npz_npy_labels(tmp_path):
             np.testing.assert_array_equal(z["a"], a)
             np.testing.assert_array_equal(z["l"], labels)
     assert not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("values", [[], [0], [7, 0, 12, 3], [-1, 0, 9, 10, 99, 100, -100, 2 ** 62, -2 ** 62],
+                                    [2 ** 63 - 1, -2 ** 63, 5], "random"])
+def test_labels_txt_is_python_formatting_byte_for_byte(tmp_path, values):
+    """The digit-by-digit writer against ``f"{v}\\n"``, including the int64 extremes (formatted by Python)."""
+    if values == "random":
+        values = np.random.default_rng(0).integers(-10 ** 15, 10 ** 15, 5000)
+    arr = np.asarray(values, dtype=np.int64)
+    path = write_labels_txt(tmp_path / "l.txt", arr)
+    assert path.read_bytes() == "".join(f"{v}\n" for v in arr.tolist()).encode()
+    for dtype in (np.int32, np.uint8):
+        small = np.arange(300, dtype=np.int64) % 200
+        assert write_labels_txt(tmp_path / "s.txt", small.astype(dtype)).read_bytes() == \
+            "".join(f"{v}\n" for v in small.tolist()).encode()

@@ -104,7 +104,37 @@ def write_labels_txt(path, labels) -> Path:
     lab = np.asarray(labels)
     if lab.ndim != 1 or not np.issubdtype(lab.dtype, np.integer):
         raise ValueError(f"labels: expected a 1-D integer array, got shape {lab.shape} dtype {lab.dtype}")
-    return atomic_write_text(path, "".join(f"{v}\n" for v in lab.tolist()))
+    if lab.size and not -2 ** 62 <= int(lab.min()) <= int(lab.max()) <= 2 ** 62:
+        return atomic_write_text(path, "".join(f"{v}\n" for v in lab.tolist()))
+    with atomic_open(path, "wb") as f:
+        f.write(_decimal_lines(lab.astype(np.int64)))
+    return Path(path)
+
+
+def _decimal_lines(values: np.ndarray) -> bytes:
+    """``"".join(f"{v}\\n" for v in values)`` as ASCII bytes, digit by digit over the array.
+
+    1M labels in milliseconds instead of 0.7 s of Python string formatting. ``values`` int64
+    within ``±2^62`` (no overflow in ``abs`` or the powers of ten).
+    """
+    neg = values < 0
+    mag = np.abs(values)
+    digits = np.ones(len(values), dtype=np.int64)
+    power = 10
+    while len(values) and power <= int(mag.max()):
+        digits += mag >= power
+        power *= 10
+    end = np.cumsum(digits + neg + 1)
+    out = np.empty(int(end[-1]) if len(values) else 0, dtype=np.uint8)
+    out[end - 1] = ord("\n")
+    out[(end - digits - neg - 1)[neg]] = ord("-")
+    at = end - 2
+    for j in range(int(digits.max()) if len(values) else 0):  # the last digit first
+        live = digits > j
+        out[at[live]] = ord("0") + mag[live] % 10
+        mag //= 10
+        at -= 1
+    return out.tobytes()
 
 
 def _colors_u8(colors, count: int, name: str) -> np.ndarray:
