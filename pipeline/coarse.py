@@ -178,13 +178,13 @@ def simplify_animation(
             collapses=np.empty((0, 2), dtype=np.int64), simplified=False, positions=positions,
         )
 
-    import fast_simplification
+    from . import replay
 
     if progress is not None:  # the bar is drawn while the collapses are found (seconds on 1M faces)
         progress(0, T)
     simp_points, simp_faces, collapses, jittered = _decimate(X[0], F, int(target_faces), float(agg))
     # Replay gives the original -> coarse vertex map that simplify does not return.
-    ref_points, coarse_faces, vertex_map = fast_simplification.replay_simplification(X[0].copy(), F.copy(), collapses.copy())
+    ref_points, coarse_faces, vertex_map = replay.replay_collapses(X[0], F, collapses)
     coarse_faces = np.asarray(coarse_faces, dtype=np.int64)
     vertex_map = np.asarray(vertex_map, dtype=np.int64)
     nc = len(ref_points)
@@ -381,14 +381,13 @@ def _face_frames(V: np.ndarray, F: np.ndarray):
 
 def _anchor(P: np.ndarray, V: np.ndarray, F: np.ndarray):
     """Closest non-degenerate fine face of each point and the point's affine coordinates on it."""
-    import igl
+    from .closest_faces import closest_faces
 
     good = np.flatnonzero(~degenerate_faces(V, F))
     if good.size == 0:
         raise SimplificationError("every fine reference face has zero area: nothing to attach the coarse mesh to")
     Fg = np.ascontiguousarray(F[good])
-    _, idx, closest = igl.point_mesh_squared_distance(P, V, Fg)
-    idx = np.asarray(idx, dtype=np.int64)
+    idx, closest = closest_faces(P, V, Fg)
     idx = _canonical_ties(Fg, idx, _barycentric(V, Fg[idx], closest), len(V))
     anchor_faces = good[idx]
     E, v1 = _face_frames(V, F[anchor_faces])
