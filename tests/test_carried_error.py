@@ -72,3 +72,26 @@ def test_a_bad_face_map_is_refused(coarse_fine):
         carried_error(X, F, g, face_map[:-1])
     with pytest.raises(nearrigid.InputError, match="face_map"):
         carried_error(X, F, g, face_map - 1)
+
+
+@pytest.mark.parametrize("rows", [True, False])
+def test_a_walk_of_small_moves_scores_as_each_labelling_alone(coarse_fine, monkeypatch, rows):
+    """Every call after the first updates the nearest recent sum: the same error as a fresh scorer's."""
+    X, F, g, face_map, c, labels = coarse_fine
+    if not rows:
+        monkeypatch.setattr(ce_module, "_SHARED_VALUES", 0)
+    rng = np.random.default_rng(5)
+    score = carried_error(X, F, g, face_map, c)
+    lab = labels.copy()
+    seen = []
+    for step in range(30):
+        lab = lab.copy()
+        lab[rng.choice(c, 12, replace=False)] = rng.integers(0, lab.max() + 2)  # a few faces, sometimes a new part
+        if step % 7 == 3:
+            lab[lab == lab.max()] = 0  # a part emptied: the count shrinks
+        lab = np.unique(lab, return_inverse=True)[1]
+        seen.append(lab)
+        np.testing.assert_allclose(score(lab), _direct(X, F, face_map, lab), rtol=1e-9)
+    # Back to earlier labellings (the recent sums, or a chain of updates from them).
+    for lab in seen[::-3]:
+        np.testing.assert_allclose(score(lab), _direct(X, F, face_map, lab), rtol=1e-9)

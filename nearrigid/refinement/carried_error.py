@@ -6,10 +6,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from .. import validate as _validate
-from ..constants import AREA_TIE_RTOL
+from ..constants import AREA_TIE_RTOL, UPDATE_MOMENTS_FRACTION
 from ..paper.dual_graph import DualGraph
-from ..rigidity import bbox_diagonal, per_mille_rms, rigidity_error, unit_face_areas, vertex_labels
-from .propagated_error import PropagatedError, face_map_weights
+from ..rigidity import bbox_diagonal, per_mille_rms, rigidity_error, unit_face_areas
+from .propagated_error import _MAX_UPDATES, _RECENT_SUMS, PropagatedError, face_map_weights
 
 #: Largest table of the shared vertices' moment rows kept (8 bytes each, 400 MB); above it every
 #: call sums their moments in one pass over the frames.
@@ -64,7 +64,10 @@ def carried_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | Non
     few shared vertices (where three coarse faces meet) get their parts from their own faces at
     each call. A call is then one ``(K, c)`` sparse product, the shared vertices and ``K T``
     polar decompositions, however fine the mesh: :func:`nearrigid.propagated_error` carries the
-    labels to every fine face and vertex at every call. The inputs are not modified.
+    labels to every fine face and vertex at every call. A search scores labels a few
+    boundaries from ones it scored before: from the nearest of those, only the coarse faces and
+    shared vertices that changed part are summed and only the parts they touch refitted. The
+    inputs are not modified.
     """
     from .energy import RigidEnergy
 
@@ -82,26 +85,140 @@ def carried_error(frames, faces, graph: DualGraph, face_map, n_coarse: int | Non
     Mc = en.summed_moments(sp.csr_matrix((np.ones(int(decided.sum())), (cf[decided], v[decided])), shape=(c, n)))
     shared = v[~decided]
     rows = en.vertex_rows(shared) if len(shared) * en.columns.width <= _SHARED_VALUES else None
-    is_shared = np.zeros(n, dtype=bool)
-    is_shared[shared] = True
-    near = np.flatnonzero(is_shared[F].any(axis=1))
-    F_near, map_near, area_near = F[near], face_map[near], area[near]
     # Parts numbered as compact_labels numbers the fine labels (first fine face first): vertex ties go to the lower.
     first_fine = np.full(c, len(F), dtype=np.int64)
     np.minimum.at(first_fine, face_map, np.arange(len(F)))
+    parts_of = _SharedParts(F, face_map, area, shared, c)
+    sums = _CarriedSums(en, Mc, rows, shared)
 
     def score(coarse_labels) -> float:
-        coarse_labels = np.asarray(coarse_labels, dtype=np.int64)
+        coarse_labels = np.array(coarse_labels, dtype=np.int64)  # a copy: the recent sums keep it
         K = int(coarse_labels.max()) + 1
         first = np.full(K, len(F), dtype=np.int64)
         np.minimum.at(first, coarse_labels, first_fine)
-        coarse_labels = np.argsort(np.argsort(first, kind="stable"))[coarse_labels]
-        M = np.asarray(sp.csr_matrix((np.ones(c), (coarse_labels, np.arange(c))), shape=(K, c)) @ Mc)
-        if len(shared):
-            part = vertex_labels(V0, F_near, coarse_labels[map_near], area=area_near)[shared]
-            S = sp.csr_matrix((np.ones(len(shared)), (part, np.arange(len(shared)))), shape=(K, len(shared)))
-            M += np.asarray(S @ rows) if rows is not None else en.summed_moments(S, vertices=shared)
-        sq = en.fit_moments(M)[2]
-        return float(per_mille_rms(sq.sum(), used, T, diag))
+        rank = np.argsort(np.argsort(first, kind="stable"))  # compact_labels' numbering of the fine labels
+        part = parts_of(coarse_labels, rank)
+        return float(per_mille_rms(sums(coarse_labels, part, K), used, T, diag))
 
     return PropagatedError(face_weight=weight, _score=score)
+
+
+class _SharedParts:
+    """``self(labels (c,), rank (K,)) -> (s,)``: every shared vertex's part (:func:`nearrigid.vertex_labels`' rule) in ``labels``' numbering.
+
+    ``rank`` is the fine numbering of the parts (ties go to its lower part). Per shared vertex
+    the area of its fine faces is summed per coarse face once; a call sums those per part. From
+    the nearest recent call only the vertices next to a coarse face that changed part, or tied
+    there, are decided again: the others' areas per part, and so their parts, are the same.
+    """
+
+    def __init__(self, F, face_map, area, shared, c: int):
+        n_shared = len(shared)
+        pos = np.full(int(F.max()) + 1 if F.size else 0, -1, dtype=np.int64)
+        pos[shared] = np.arange(n_shared)
+        at = pos[F.ravel()]
+        keep = at >= 0
+        key, inv = np.unique(at[keep] * c + np.repeat(face_map, 3)[keep], return_inverse=True)
+        self.vertex, self.coarse = key // c, key % c
+        self.area = np.bincount(inv, weights=np.repeat(area, 3)[keep])
+        self.start = np.searchsorted(self.vertex, np.arange(n_shared + 1))
+        # Coarse face -> its shared vertices, for the vertices a changed face can move.
+        self.around = sp.csr_matrix((np.ones(len(key)), (self.coarse, self.vertex)), shape=(c, n_shared))
+        top = float(area[np.flatnonzero(keep) // 3].max()) if keep.any() else 0.0
+        self.quantum = top * AREA_TIE_RTOL if top > 0 else 1.0
+        self.recent: list = []
+
+    def _decide(self, labels, rank, verts):
+        """Parts (in ``labels``' numbering) of shared vertices ``verts`` and whether each was a tie."""
+        lo, hi = self.start[verts], self.start[verts + 1]
+        n = hi - lo
+        idx = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
+        v, part = np.repeat(np.arange(len(verts)), n), labels[self.coarse[idx]]
+        K = len(rank)
+        key, inv = np.unique(v * K + rank[part], return_inverse=True)
+        pa = np.round(np.bincount(inv, weights=self.area[idx]) / self.quantum)
+        pv, pl = key // K, key % K
+        order = np.lexsort((pl, -pa, pv))  # per vertex: largest area first, then lowest fine part
+        head = np.r_[True, pv[order][1:] != pv[order][:-1]]
+        first = order[head]
+        nxt = np.flatnonzero(head) + 1  # each vertex's second largest, if it has one
+        runner = np.r_[~head[1:], False][nxt - 1]
+        tie = np.zeros(len(verts), dtype=bool)
+        tie[runner] = pa[order[nxt[runner]]] == pa[first[runner]]
+        return np.argsort(rank)[pl[first]], tie
+
+    def __call__(self, labels, rank) -> np.ndarray:
+        n_shared = len(self.start) - 1
+        base = min(self.recent, key=lambda r: int(np.count_nonzero(labels != r[0]))) if self.recent else None
+        if base is None or len(base[1]) == 0:
+            part, tie = self._decide(labels, rank, np.arange(n_shared))
+        else:
+            lb, pb, tb = base
+            moved = np.flatnonzero(labels != lb)
+            verts = np.union1d(np.unique(self.around[moved].indices), np.flatnonzero(tb))
+            part, tie = pb.copy(), tb.copy()
+            part[verts], tie[verts] = self._decide(labels, rank, verts)
+        self.recent.append((labels, part, tie))
+        del self.recent[:-_RECENT_SUMS]
+        return part
+
+
+class _CarriedSums:
+    """``self(labels (c,), part (s,), K) -> float``: the summed Kabsch residuals of the parts, updated from recent calls.
+
+    A part's moments are its decided coarse faces' rows of ``Mc`` plus its shared vertices' rows
+    (``part`` gives each shared vertex's part in the numbering of ``labels``). A search scores
+    trials a few boundaries away from labels it scored before: the nearest of the recent sums
+    plus the rows that changed part, and only the parts whose rows changed refitted (``K T``
+    polar decompositions become a few ``T``); a bounded chain of updates keeps the round-off at
+    a few ulps.
+    """
+
+    def __init__(self, en, Mc, rows, shared):
+        self.en, self.Mc, self.rows, self.shared = en, Mc, rows, shared
+        self.recent: list = []
+
+    def _full(self, labels, part, K):
+        c = len(labels)
+        M = np.asarray(sp.csr_matrix((np.ones(c), (labels, np.arange(c))), shape=(K, c)) @ self.Mc)
+        if len(part):
+            S = sp.csr_matrix((np.ones(len(part)), (part, np.arange(len(part)))), shape=(K, len(part)))
+            M += np.asarray(S @ self.rows) if self.rows is not None else self.en.summed_moments(S, vertices=self.shared)
+        return M, self.en.fit_moments(M)[2]
+
+    def _update(self, base, labels, part, K):
+        """``(M, sq)`` from ``base = (labels, part, M, sq, depth)``, or None if too much changed."""
+        lb, pb, Mb, sqb, depth = base
+        d, e = np.flatnonzero(labels != lb), np.flatnonzero(part != pb)
+        if depth >= _MAX_UPDATES or len(d) > UPDATE_MOMENTS_FRACTION * len(labels) or (len(e) and self.rows is None):
+            return None
+        K_all = max(K, len(Mb))
+        M = np.zeros((K_all, Mb.shape[1]))
+        M[:len(Mb)] = Mb
+        for moved, to, fro, table in ((d, labels, lb, self.Mc), (e, part, pb, self.rows)):
+            if len(moved):  # the rows that changed part: added to their new part, taken from their old
+                change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to[moved], fro[moved]], np.r_[moved, moved])),
+                                       shape=(K_all, len(table)))
+                M += np.asarray(change @ table)
+        touched = np.unique(np.r_[labels[d], lb[d], part[e], pb[e], np.arange(len(Mb), K_all)])
+        touched = touched[touched < K]
+        # A part that lost every row is exactly empty (what is left of the subtractions is round-off).
+        M[touched[(np.bincount(labels, minlength=K) + np.bincount(part, minlength=K))[touched] == 0]] = 0.0
+        sq = np.zeros(K)
+        keep = min(K, len(sqb))
+        sq[:keep] = sqb[:keep]
+        if len(touched):
+            sq[touched] = self.en.fit_moments(M[touched])[2]
+        return M[:K], sq, depth + 1
+
+    def __call__(self, labels, part, K: int) -> float:
+        out = None
+        if self.recent:
+            base = min(self.recent, key=lambda r: int(np.count_nonzero(labels != r[0])) + int(np.count_nonzero(part != r[1])))
+            out = self._update(base, labels, part, K)
+        if out is None:
+            out = (*self._full(labels, part, K), 0)
+        M, sq, depth = out
+        self.recent.append((labels, part, M, sq, depth))
+        del self.recent[:-_RECENT_SUMS]
+        return float(sq.sum())
