@@ -190,20 +190,24 @@ class _CarriedSums:
         """``(M, sq)`` from ``base = (labels, part, M, sq, depth)``, or None if too much changed."""
         lb, pb, Mb, sqb, depth = base
         d, e = np.flatnonzero(labels != lb), np.flatnonzero(part != pb)
-        if depth >= _MAX_UPDATES or len(d) > UPDATE_MOMENTS_FRACTION * len(labels) or (len(e) and self.rows is None):
+        if depth >= _MAX_UPDATES or len(d) > UPDATE_MOMENTS_FRACTION * len(labels):
             return None
         K_all = max(K, len(Mb))
         M = np.zeros((K_all, Mb.shape[1]))
         M[:len(Mb)] = Mb
         for moved, to, fro, table in ((d, labels, lb, self.Mc), (e, part, pb, self.rows)):
-            if len(moved):  # the rows that changed part: added to their new part, taken from their old
-                change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to[moved], fro[moved]], np.r_[moved, moved])),
-                                       shape=(K_all, len(table)))
-                M += np.asarray(change @ table)
+            if len(moved) == 0:
+                continue
+            # The rows that changed part: added to their new part, taken from their old.
+            col = moved if table is not None else np.arange(len(moved))
+            change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to[moved], fro[moved]], np.r_[col, col])),
+                                   shape=(K_all, len(table) if table is not None else len(moved)))
+            M += np.asarray(change @ table) if table is not None else self.en.summed_moments(change, vertices=self.shared[moved])
         touched = np.unique(np.r_[labels[d], lb[d], part[e], pb[e], np.arange(len(Mb), K_all)])
         touched = touched[touched < K]
-        # A part that lost every row is exactly empty (what is left of the subtractions is round-off).
-        M[touched[(np.bincount(labels, minlength=K) + np.bincount(part, minlength=K))[touched] == 0]] = 0.0
+        # The weight column counts vertices (exact in floating point): a part left without any is
+        # exactly empty, not the round-off of the subtractions.
+        M[touched[M[touched, self.en.columns.weight] < 0.5]] = 0.0
         sq = np.zeros(K)
         keep = min(K, len(sqb))
         sq[:keep] = sqb[:keep]
