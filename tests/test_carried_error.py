@@ -95,3 +95,33 @@ def test_a_walk_of_small_moves_scores_as_each_labelling_alone(coarse_fine, monke
     # Back to earlier labellings (the recent sums, or a chain of updates from them).
     for lab in seen[::-3]:
         np.testing.assert_allclose(score(lab), _direct(X, F, face_map, lab), rtol=1e-9)
+
+
+def test_the_same_labels_twice_and_a_change_away_from_every_shared_vertex(coarse_fine):
+    """No shared vertex to decide again (nothing moved, or only faces none of them touch): the recent parts stand."""
+    X, F, g, face_map, c, labels = coarse_fine
+    score = carried_error(X, F, g, face_map, c)
+    expected = _direct(X, F, face_map, labels)
+    np.testing.assert_allclose(score(labels), expected, rtol=1e-9)
+    np.testing.assert_allclose(score(labels.copy()), expected, rtol=1e-9)
+    # A coarse face with no shared vertex (all its fine vertices decided by it) moved to another part.
+    area = nearrigid.unit_face_areas(X[0], F)
+    v, _, decided = ce_module._coarse_shares(F, face_map, area, c)
+    sp_ = ce_module._SharedParts(F, face_map, area, v[~decided], c)
+    alone = np.flatnonzero(np.diff(sp_.around.indptr) == 0)
+    assert len(alone) > 0
+    moved = labels.copy()
+    moved[alone[0]] = (labels[alone[0]] + 1) % (labels.max() + 1)
+    np.testing.assert_allclose(score(moved), _direct(X, F, face_map, moved), rtol=1e-9)
+
+
+def test_shared_parts_with_nothing_to_decide_again_are_the_recent_ones(coarse_fine):
+    X, F, g, face_map, c, labels = coarse_fine
+    area = nearrigid.unit_face_areas(X[0], F)
+    v, _, decided = ce_module._coarse_shares(F, face_map, area, c)
+    parts_of = ce_module._SharedParts(F, face_map, area, v[~decided], c)
+    rank = np.arange(labels.max() + 1)
+    part = parts_of(labels, rank)
+    lab, _, tie = parts_of.recent[-1]
+    parts_of.recent[-1] = (lab, part, np.zeros_like(tie))  # no ties: the same labels leave no vertex to decide
+    np.testing.assert_array_equal(parts_of(labels.copy(), rank), part)

@@ -130,6 +130,8 @@ class _SharedParts:
 
     def _decide(self, labels, rank, verts):
         """Parts (in ``labels``' numbering) of shared vertices ``verts`` and whether each was a tie."""
+        if len(verts) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
         lo, hi = self.start[verts], self.start[verts + 1]
         n = hi - lo
         idx = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
