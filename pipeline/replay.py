@@ -14,6 +14,20 @@ from __future__ import annotations
 import numpy as np
 
 
+#: The library's private compiled steps used here; a release without one of them gets its public function.
+_PRIVATE_STEPS = ("load_int64", "replay", "return_points", "compute_indice_mapping", "clean_triangles_and_edges")
+
+
+def _private_steps():
+    """fast-simplification's compiled ``_replay`` module if it has every step used here, else ``None``."""
+    try:
+        from fast_simplification import _replay
+        from fast_simplification.replay import _map_isolated_points  # noqa: F401 (used by _merged_isolated)
+    except ImportError:
+        return None
+    return _replay if all(hasattr(_replay, name) for name in _PRIVATE_STEPS) else None
+
+
 def replay_collapses(points: np.ndarray, triangles: np.ndarray, collapses: np.ndarray):
     """The result of ``fast_simplification.replay_simplification(points, triangles, collapses)``.
 
@@ -35,10 +49,15 @@ def replay_collapses(points: np.ndarray, triangles: np.ndarray, collapses: np.nd
 
     Notes
     -----
-    The inputs are copied (the compiled side takes writable arrays and keeps none of ours).
+    The inputs are copied (the compiled side takes writable arrays and keeps none of ours). A
+    fast-simplification release without these private steps gets its public function instead.
     """
-    from fast_simplification import _replay
+    _replay = _private_steps()
+    if _replay is None:
+        import fast_simplification
 
+        return fast_simplification.replay_simplification(np.array(points), np.array(triangles, dtype=np.int64),
+                                                         np.array(collapses))
     points = np.array(points, order="C")
     triangles = np.array(triangles, dtype=np.int64, order="C")
     collapses = np.array(collapses, order="C")

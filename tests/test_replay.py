@@ -53,3 +53,18 @@ def test_inputs_are_not_modified():
     replay_collapses(V, F, collapses)
     for a, b in zip((V, F, collapses), copies):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_release_without_the_private_steps_gets_the_library_function(monkeypatch):
+    # fast-simplification's compiled steps are private; another release may not have them.
+    import pipeline.replay as replay
+
+    V, F = _sphere()
+    _, _, collapses = _simplify(V, F, 100, 5.0)
+    theirs = fast_simplification.replay_simplification(V.copy(), F.copy(), collapses.copy())
+    monkeypatch.setattr(replay, "_PRIVATE_STEPS", (*replay._PRIVATE_STEPS, "a_step_of_another_release"))
+    calls = []
+    real = fast_simplification.replay_simplification
+    monkeypatch.setattr(fast_simplification, "replay_simplification", lambda *a: calls.append(1) or real(*a))
+    _same(replay_collapses(V, F, collapses), theirs)
+    assert calls == [1]
