@@ -647,3 +647,52 @@ def test_a_move_that_keeps_its_parts_connected_leaves_a_part_in_pieces_alone():
     np.testing.assert_array_equal(out[ng.node], np.where(cell, 0, labels))
     assert moves == 1
     assert g.label_components(out[ng.node])[0] == 4
+
+
+def _refine_with_ticks(X, F, labels, **options):
+    calls = []
+    r = refine(X, F, labels, progress=lambda i, n: calls.append((i, n)), **options)
+    return r, calls
+
+
+def test_progress_ticks_after_the_starting_fit_and_every_round_up_to_max_iterations(bend):
+    X, F = bend.frames, bend.faces
+    # One sweep of one ring per round: the boundary 0.4 off the joint needs more rounds than the three allowed.
+    r, calls = _refine_with_ticks(X, F, _misplaced(bend, 0.4), max_iterations=3, max_sweeps=1, reach=1e-6)
+    assert len(r.energy) == 4 and r.moves >= 3
+    assert calls == [(0, 4), (1, 4), (2, 4), (3, 4), (4, 4)]
+
+
+def test_progress_ends_at_n_of_n_when_the_rounds_stop_early(bend):
+    X, F = bend.frames, bend.faces
+    r, calls = _refine_with_ticks(X, F, _misplaced(bend, 0.4), max_iterations=40)
+    k = len(r.energy)  # the starting fit and the rounds that moved a boundary
+    assert 2 <= k < 40
+    assert calls == [(i, 41) for i in range(k + 1)] + [(41, 41)]
+    # No face may move: not even the one round allowed.
+    _, calls = _refine_with_ticks(X, F, _misplaced(bend, 0.4), max_iterations=1, active=np.zeros(len(F), dtype=bool))
+    assert calls == [(0, 2), (1, 2), (2, 2)]
+
+
+def test_a_given_energy_is_refined_with_its_own_weights(bend):
+    X, F = bend.frames, bend.faces
+    g = nearrigid.dual_graph(X[0], F)
+    D = np.random.default_rng(6).gamma(1.0, 1.0, g.n_edges)
+    start = nearrigid.validate.compact_labels(_misplaced(bend, 0.4))
+    en = RigidEnergy(X, F, g, D, lam=2.0, deformation_weight=0.3)
+    got = refine(X, F, start, graph=g, D=D, energy=en, max_iterations=2)
+    want = refine(X, F, start, graph=g, D=D, lam=2.0, deformation_weight=0.3, max_iterations=2)
+    np.testing.assert_array_equal(got.labels, want.labels)
+    np.testing.assert_allclose(got.energy, want.energy, rtol=1e-12)
+
+
+def test_active_faces_given_as_zeros_and_ones_are_the_boolean_mask(bend):
+    X, F = bend.frames, bend.faces
+    start = nearrigid.validate.compact_labels(_misplaced(bend, 0.4))
+    band = np.abs(X[0][F].mean(axis=1)[:, 0] - 0.2) < 0.5  # the joint, the misplaced cut and faces on both sides
+    want = refine(X, F, start, active=band, max_iterations=2)
+    assert want.moves > 0 and not band.all()
+    np.testing.assert_array_equal(want.labels[~band], start[~band])
+    got = refine(X, F, start, active=band.astype(np.int64), max_iterations=2)
+    np.testing.assert_array_equal(got.labels, want.labels)
+    np.testing.assert_allclose(got.energy, want.energy, rtol=1e-12)
