@@ -618,6 +618,57 @@ def test_the_part_fits_remembered_are_the_last_max_parts_rows(quadruped, energie
     np.testing.assert_allclose(sq, sq0, rtol=1e-12, atol=1e-15)
 
 
+def test_the_part_fits_remembered_fill_the_byte_budget(quadruped, energies, monkeypatch):
+    """A budget of 1000 remembered fits (a fit: its moment row as key, R, t and sq, in float64)
+    and a byte short of 1001: 1000 rows asked again are all remembered, one more row pushes out
+    the oldest alone."""
+    from nearrigid.refinement import search_energy as search_module
+
+    g = energies[0]
+    probe = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    M = probe.part_moments(np.arange(1001), np.arange(1001), 1001)  # one face a part: 1001 different rows
+    R, t, _ = probe.fit_moments(M[:1])
+    one = M[0].nbytes + R[0].nbytes + t[0].nbytes + 8
+    monkeypatch.setattr(search_module, "_REMEMBERED_PART_BYTES", 1001 * one - 1)
+    en = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    calls = []
+    real = RigidEnergy.fit_moments
+    monkeypatch.setattr(RigidEnergy, "fit_moments", lambda self, rows: calls.append(len(rows)) or real(self, rows))
+    en.fit_moments(M[:1000])
+    en.fit_moments(M[:1000])
+    assert calls == [1000]
+    en.fit_moments(M[1000:])
+    en.fit_moments(M[:1000])
+    assert calls == [1000, 1, 1]
+
+
+def test_the_last_eight_labellings_are_remembered(quadruped, energies, monkeypatch):
+    """Eight labellings asked again are not refitted; a ninth pushes out the oldest, which alone is fitted again."""
+    g = energies[0]
+    en = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    K = int(quadruped.face_parts.max()) + 1
+    walk = []
+    for i in range(9):  # nine labellings, each with its own faces moved to part 0
+        L = quadruped.face_parts.copy()
+        L[[7 * i + 1, 7 * i + 2]] = 0
+        walk.append(L)
+    calls = []
+    real = SearchEnergy.fit_moments
+    monkeypatch.setattr(SearchEnergy, "fit_moments", lambda self, rows: calls.append(len(rows)) or real(self, rows))
+    for L in walk[:8]:
+        en.fit(L, K)
+    n = len(calls)
+    for L in walk[:8]:
+        en.fit(L, K)
+    assert len(calls) == n
+    en.fit(walk[8], K)
+    for L in walk[1:9]:
+        en.fit(L, K)
+    assert len(calls) == n + 1
+    en.fit(walk[0], K)
+    assert len(calls) == n + 2
+
+
 def test_the_default_search_takes_at_most_two_steps_per_starting_part(chain5):
     """From one part with every split worth making (part cost 0): two splits, then it stops."""
     X, F, bone, x, g = chain5
