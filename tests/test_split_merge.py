@@ -618,6 +618,14 @@ def test_the_part_fits_remembered_are_the_last_max_parts_rows(quadruped, energie
     np.testing.assert_allclose(sq, sq0, rtol=1e-12, atol=1e-15)
 
 
+def _counted_fits(monkeypatch, cls) -> list:
+    """The row count of every later call of ``cls.fit_moments``."""
+    calls = []
+    real = cls.fit_moments
+    monkeypatch.setattr(cls, "fit_moments", lambda self, rows: calls.append(len(rows)) or real(self, rows))
+    return calls
+
+
 def test_the_part_fits_remembered_fill_the_byte_budget(quadruped, energies, monkeypatch):
     """A budget of 1000 remembered fits (a fit: its moment row as key, R, t and sq, in float64)
     and a byte short of 1001: 1000 rows asked again are all remembered, one more row pushes out
@@ -631,9 +639,7 @@ def test_the_part_fits_remembered_fill_the_byte_budget(quadruped, energies, monk
     one = M[0].nbytes + R[0].nbytes + t[0].nbytes + 8
     monkeypatch.setattr(search_module, "_REMEMBERED_PART_BYTES", 1001 * one - 1)
     en = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
-    calls = []
-    real = RigidEnergy.fit_moments
-    monkeypatch.setattr(RigidEnergy, "fit_moments", lambda self, rows: calls.append(len(rows)) or real(self, rows))
+    calls = _counted_fits(monkeypatch, RigidEnergy)
     en.fit_moments(M[:1000])
     en.fit_moments(M[:1000])
     assert calls == [1000]
@@ -652,9 +658,7 @@ def test_the_last_eight_labellings_are_remembered(quadruped, energies, monkeypat
         L = quadruped.face_parts.copy()
         L[[7 * i + 1, 7 * i + 2]] = 0
         walk.append(L)
-    calls = []
-    real = SearchEnergy.fit_moments
-    monkeypatch.setattr(SearchEnergy, "fit_moments", lambda self, rows: calls.append(len(rows)) or real(self, rows))
+    calls = _counted_fits(monkeypatch, SearchEnergy)
     for L in walk[:8]:
         en.fit(L, K)
     n = len(calls)
