@@ -185,6 +185,11 @@ def test_split_merge_counts_its_moves_with_parts_only(chain):
     assert ticks.count((total, total)) == 1  # a bar ends its line once
     assert all(n == total for _, n in ticks)
     assert [i for i, _ in ticks] == sorted(i for i, _ in ticks)
+    # One tick per move, counted from 1 (a split, a merge, then the swaps evaluated); a search that
+    # ends before its bound jumps to the total.
+    steps = [i for i, _ in ticks]
+    assert steps[:-1] == list(range(1, len(steps))) and steps[-1] in (len(steps), total)
+    assert len(steps) > 3
     # Splits to K + 1 (over-split by 20 %), one merge back, then at most PART_SWAP_TRIALS swaps.
     from nearrigid.constants import PART_SWAP_TRIALS
 

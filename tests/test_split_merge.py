@@ -456,6 +456,24 @@ def test_a_step_settles_the_changed_parts_and_their_neighbours(chain5):
     np.testing.assert_array_equal(out[wrong], lab[wrong])
 
 
+def test_a_step_settles_the_neighbours_on_either_side_whatever_the_face_numbering(chain5):
+    """The faces numbered along the chain, so that a cut's dual edges all list the lower part
+    first: a settle of part 1 still refines its neighbour 2 (listed second) and one of part 3 its
+    neighbour 2 (listed first); either way the misplaced cut 2 | 3 goes back to the joint."""
+    X, F, bone, x, _ = chain5
+    order = np.argsort(x, kind="stable")
+    F, bone, x = F[order], bone[order], x[order]
+    g = nearrigid.dual_graph(X[0], F)
+    wrong = (bone == 3) & (x < np.quantile(x[bone == 3], 0.3))
+    lab = as_labels(np.where(wrong, 2, bone), len(F))
+    part = [int(lab[np.flatnonzero((bone == k) & ~wrong)[0]]) for k in range(5)]
+    D = np.zeros(g.n_edges)
+    s = sm._Search(X=X, F=F, graph=g, D=D, en=SearchEnergy(X, F, g, D), params=RefineParams(), n_comp=1)
+    for changed in (part[1], part[3]):
+        out = s.settle(lab, changed=[changed])
+        assert np.mean(out[wrong] == part[3]) > 0.9
+
+
 def _recording(monkeypatch, name):
     """Replace ``split_merge.<name>`` by a wrapper that records each call's arguments and result."""
     calls = []
@@ -517,6 +535,37 @@ def test_the_start_and_the_result_get_full_refinements_the_steps_short_ones_the_
         np.testing.assert_allclose(area[i], g.face_area, rtol=1e-12)
     for i in swaps:  # the swaps' energy: each face weighed as asked
         np.testing.assert_allclose(area[i], weight * (g.face_area.sum() / weight.sum()), rtol=1e-12)
+
+
+def test_every_refinement_of_the_search_runs_with_the_parameters_given(chain5, monkeypatch):
+    X, F, bone, x, g = chain5
+    calls = _recording(monkeypatch, "refine")
+    sm.split_merge(X, F, bone, graph=g, parts=6, reach=0.2, max_sweeps=1, max_iterations=3)
+    asked = RefineParams(reach=0.2, max_sweeps=1, max_iterations=3)
+    assert len(calls) > 2 and all(kw.get("refine_params") == asked for _, kw, _ in calls)
+
+
+def test_the_swaps_are_scored_by_the_rigidity_error_of_this_mesh_by_default(chain5, monkeypatch):
+    X, F, bone, x, g = chain5
+    swaps = _recording(monkeypatch, "part_swap")
+    sm.split_merge(X, F, bone, graph=g, parts=5)
+    score = swaps[0][1]["score"]
+    for labels in (bone // 2, (x > np.median(x)).astype(np.int64)):  # parts over joints: errors to get right
+        want = nearrigid.rigidity_error(X, F, labels).overall
+        assert want > 1.0
+        np.testing.assert_allclose(score(labels), want, rtol=1e-9)
+
+
+def test_parts_that_cannot_split_are_merged_down_to_the_count_asked():
+    """Two separate squares of two triangles, every triangle its own part: no part splits, so the
+    search merges the four down to the two asked, one per square."""
+    quad = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 1.0, 0], [0.0, 1.0, 0]])
+    V = np.concatenate([quad, quad + [3.0, 0, 0]])
+    X = np.stack([V, np.concatenate([quad * [1.2, 1.0, 1.0], quad + [3.0, 0.5, 0]]), np.concatenate([quad, quad * 0.8 + [3.0, 0, 0]])])
+    F = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    res = sm.split_merge(X, F, np.arange(4), parts=2)
+    assert res.n_parts == 2
+    assert res.labels[0] == res.labels[1] != res.labels[2] == res.labels[3]
 
 
 def test_a_count_no_split_can_reach_names_the_count_reached():
