@@ -456,6 +456,24 @@ def test_a_step_settles_the_changed_parts_and_their_neighbours(chain5):
     np.testing.assert_array_equal(out[wrong], lab[wrong])
 
 
+def test_a_step_settles_the_neighbours_on_either_side_whatever_the_face_numbering(chain5):
+    """The faces numbered along the chain, so that a cut's dual edges all list the lower part
+    first: a settle of part 1 still refines its neighbour 2 (listed second) and one of part 3 its
+    neighbour 2 (listed first); either way the misplaced cut 2 | 3 goes back to the joint."""
+    X, F, bone, x, _ = chain5
+    order = np.argsort(x, kind="stable")
+    F, bone, x = F[order], bone[order], x[order]
+    g = nearrigid.dual_graph(X[0], F)
+    wrong = (bone == 3) & (x < np.quantile(x[bone == 3], 0.3))
+    lab = as_labels(np.where(wrong, 2, bone), len(F))
+    part = [int(lab[np.flatnonzero((bone == k) & ~wrong)[0]]) for k in range(5)]
+    D = np.zeros(g.n_edges)
+    s = sm._Search(X=X, F=F, graph=g, D=D, en=SearchEnergy(X, F, g, D), params=RefineParams(), n_comp=1)
+    for changed in (part[1], part[3]):
+        out = s.settle(lab, changed=[changed])
+        assert np.mean(out[wrong] == part[3]) > 0.9
+
+
 def _recording(monkeypatch, name):
     """Replace ``split_merge.<name>`` by a wrapper that records each call's arguments and result."""
     calls = []
@@ -517,6 +535,37 @@ def test_the_start_and_the_result_get_full_refinements_the_steps_short_ones_the_
         np.testing.assert_allclose(area[i], g.face_area, rtol=1e-12)
     for i in swaps:  # the swaps' energy: each face weighed as asked
         np.testing.assert_allclose(area[i], weight * (g.face_area.sum() / weight.sum()), rtol=1e-12)
+
+
+def test_every_refinement_of_the_search_runs_with_the_parameters_given(chain5, monkeypatch):
+    X, F, bone, x, g = chain5
+    calls = _recording(monkeypatch, "refine")
+    sm.split_merge(X, F, bone, graph=g, parts=6, reach=0.2, max_sweeps=1, max_iterations=3)
+    asked = RefineParams(reach=0.2, max_sweeps=1, max_iterations=3)
+    assert len(calls) > 2 and all(kw.get("refine_params") == asked for _, kw, _ in calls)
+
+
+def test_the_swaps_are_scored_by_the_rigidity_error_of_this_mesh_by_default(chain5, monkeypatch):
+    X, F, bone, x, g = chain5
+    swaps = _recording(monkeypatch, "part_swap")
+    sm.split_merge(X, F, bone, graph=g, parts=5)
+    score = swaps[0][1]["score"]
+    for labels in (bone // 2, (x > np.median(x)).astype(np.int64)):  # parts over joints: errors to get right
+        want = nearrigid.rigidity_error(X, F, labels).overall
+        assert want > 1.0
+        np.testing.assert_allclose(score(labels), want, rtol=1e-9)
+
+
+def test_parts_that_cannot_split_are_merged_down_to_the_count_asked():
+    """Two separate squares of two triangles, every triangle its own part: no part splits, so the
+    search merges the four down to the two asked, one per square."""
+    quad = np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 1.0, 0], [0.0, 1.0, 0]])
+    V = np.concatenate([quad, quad + [3.0, 0, 0]])
+    X = np.stack([V, np.concatenate([quad * [1.2, 1.0, 1.0], quad + [3.0, 0.5, 0]]), np.concatenate([quad, quad * 0.8 + [3.0, 0, 0]])])
+    F = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
+    res = sm.split_merge(X, F, np.arange(4), parts=2)
+    assert res.n_parts == 2
+    assert res.labels[0] == res.labels[1] != res.labels[2] == res.labels[3]
 
 
 def test_a_count_no_split_can_reach_names_the_count_reached():
@@ -616,6 +665,61 @@ def test_the_part_fits_remembered_are_the_last_max_parts_rows(quadruped, energie
     R0, t0, sq0 = real(en, M[:64])
     np.testing.assert_allclose(R, R0, rtol=0, atol=1e-12)
     np.testing.assert_allclose(sq, sq0, rtol=1e-12, atol=1e-15)
+
+
+def _counted_fits(monkeypatch, cls) -> list:
+    """The row count of every later call of ``cls.fit_moments``."""
+    calls = []
+    real = cls.fit_moments
+    monkeypatch.setattr(cls, "fit_moments", lambda self, rows: calls.append(len(rows)) or real(self, rows))
+    return calls
+
+
+def test_the_part_fits_remembered_fill_the_byte_budget(quadruped, energies, monkeypatch):
+    """A budget of 1000 remembered fits (a fit: its moment row as key, R, t and sq, in float64)
+    and a byte short of 1001: 1000 rows asked again are all remembered, one more row pushes out
+    the oldest alone."""
+    from nearrigid.refinement import search_energy as search_module
+
+    g = energies[0]
+    probe = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    M = probe.part_moments(np.arange(1001), np.arange(1001), 1001)  # one face a part: 1001 different rows
+    R, t, _ = probe.fit_moments(M[:1])
+    one = M[0].nbytes + R[0].nbytes + t[0].nbytes + 8
+    monkeypatch.setattr(search_module, "_REMEMBERED_PART_BYTES", 1001 * one - 1)
+    en = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    calls = _counted_fits(monkeypatch, RigidEnergy)
+    en.fit_moments(M[:1000])
+    en.fit_moments(M[:1000])
+    assert calls == [1000]
+    en.fit_moments(M[1000:])
+    en.fit_moments(M[:1000])
+    assert calls == [1000, 1, 1]
+
+
+def test_the_last_eight_labellings_are_remembered(quadruped, energies, monkeypatch):
+    """Eight labellings asked again are not refitted; a ninth pushes out the oldest, which alone is fitted again."""
+    g = energies[0]
+    en = SearchEnergy(quadruped.frames, quadruped.faces, g, np.zeros(g.n_edges))
+    K = int(quadruped.face_parts.max()) + 1
+    walk = []
+    for i in range(9):  # nine labellings, each with its own faces moved to part 0
+        L = quadruped.face_parts.copy()
+        L[[7 * i + 1, 7 * i + 2]] = 0
+        walk.append(L)
+    calls = _counted_fits(monkeypatch, SearchEnergy)
+    for L in walk[:8]:
+        en.fit(L, K)
+    n = len(calls)
+    for L in walk[:8]:
+        en.fit(L, K)
+    assert len(calls) == n
+    en.fit(walk[8], K)
+    for L in walk[1:9]:
+        en.fit(L, K)
+    assert len(calls) == n + 1
+    en.fit(walk[0], K)
+    assert len(calls) == n + 2
 
 
 def test_the_default_search_takes_at_most_two_steps_per_starting_part(chain5):
