@@ -282,3 +282,23 @@ def test_a_degenerate_face_moves_with_its_donor_in_eq4():
     assert np.all(np.isfinite(D)) and D.max() > 0.1
     edge = g.pairs.tolist().index(sorted((deg, donor)))
     assert D[edge] == 0.0
+
+
+def test_frame_gradient_buffers_for_another_thread_give_the_same_gradients_in_their_own_arrays():
+    """``FrameGradients.buffers()`` (the second streaming thread's copy): the same gradients as
+    the original, bit for bit, written to its own output, so a frame of one thread never
+    overwrites the other's."""
+    from nearrigid.paper.dual_graph import FrameGradients
+
+    V, F = _strip(5)
+    rng = np.random.default_rng(4)
+    X1, X2 = V + 0.1 * rng.normal(size=V.shape), V + 0.1 * rng.normal(size=V.shape)
+    grad = FrameGradients(V, F, dual_graph(V, F), chunk=3)
+    other = grad.buffers()
+    first = grad(X1).copy()
+    M2 = other(X2).copy()
+    np.testing.assert_array_equal(grad(X1), first)  # other's frame left grad's output alone
+    np.testing.assert_array_equal(other(X2), M2)
+    assert other.out is not grad.out and not np.shares_memory(other.out, grad.out)
+    np.testing.assert_array_equal(other(X1), first)
+    assert np.abs(M2 - first).max() > 1e-3
