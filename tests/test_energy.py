@@ -115,11 +115,13 @@ def test_the_boundary_weight_is_lambda_length_and_the_deformation_factor():
 
 
 def test_frame_means_are_numpys_means_bit_for_bit():
+    from nearrigid.geometry import frame_means
+
     # The refinement centres every frame by these: they must be np.mean's own values, so that the
     # faster sum changes no fit, cost or label.
     rng = np.random.default_rng(7)
     for T, n in ((1, 3), (4, 1001), (3, 70_000)):
         X = rng.normal(size=(T, n, 3)) * 10.0 ** rng.integers(-3, 4, size=(1, n, 1)) + rng.normal(size=(T, 1, 3))
-        np.testing.assert_array_equal(energy_module._frame_means(X), X.mean(axis=1))
+        np.testing.assert_array_equal(frame_means(X), X.mean(axis=1))
     anim = nearrigid.articulated_animation(target_faces=600, n_frames=5, seed=2)
-    np.testing.assert_array_equal(energy_module._frame_means(anim.frames), anim.frames.mean(axis=1))
+    np.testing.assert_array_equal(frame_means(anim.frames), anim.frames.mean(axis=1))

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from ..geometry import fit_weighted_rigid_motions, kabsch_rotation
+from ..geometry import fit_weighted_rigid_motions, frame_means, kabsch_rotation
 from ..paper.boundary import deformation_weight as _deformation_factor
 from ..paper.dual_graph import DualGraph, robust_mean
 from ..rigidity import bbox_diagonal
@@ -31,16 +31,6 @@ def _principal_diagonal(V) -> float:
     axes = np.linalg.eigh(P.T @ P)[1]
     Q = P @ axes
     return bbox_diagonal(Q)
-
-
-def _frame_means(frames) -> np.ndarray:
-    """``(T, 3)``: ``frames.mean(axis=1)`` of ``frames (T, n, 3)``, bit for bit, at a fifth of its cost.
-
-    Both add the vertices in order into a zero sum and divide by ``n``; ``mean`` does it three
-    values at a time (a slow inner loop on a million-vertex mesh), the einsum in one sweep.
-    """
-    return np.einsum("tvi->ti", frames) / frames.shape[1]
-
 
 @dataclass(frozen=True, eq=False)
 class MomentTables:
@@ -103,7 +93,7 @@ class RigidEnergy:
         alpha = deformation_weight
         c = (1.0 - alpha) + alpha * _deformation_factor(D, robust_mean(D))
         self.pair_weight = self.lam * graph.edge_length / np.sqrt(A) * c
-        self.centre = _frame_means(frames)  # (T, 3): each frame centred, which leaves residuals unchanged
+        self.centre = frame_means(frames)  # (T, 3): each frame centred, which leaves residuals unchanged
         self.reference_mean = frames[0].mean(axis=0)
 
     def fit(self, labels, n_parts: int, residuals: bool = False):
