@@ -198,3 +198,36 @@ def test_split_merge_counts_its_moves_with_parts_only(chain):
     ticks.clear()
     nearrigid.split_merge(X, F, _wrong_cuts(chain), graph=g, progress=lambda i, n: ticks.append((i, n)))
     assert ticks == []  # the default's count is a few moves: no progress
+
+
+def test_the_search_ends_after_patience_moves_turned_down(chain):
+    """A score nothing lowers: every move is turned down, so the search stops after ``patience`` of them."""
+    X, F = chain.frames, chain.faces
+    start = refine(X, F, _wrong_cuts(chain)).labels
+    settled = []
+
+    def settle(lab, changed):
+        settled.append(1)
+        return lab
+
+    def run(**options):
+        settled.clear()
+        g = nearrigid.dual_graph(X[0], F)
+        en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+        return part_swap(en, start, lambda lab, k, cache: best_split(en, lab, k, cache), lambda lab, k: merge_costs(en, lab, k),
+                         settle, score=lambda lab: 1.0, screen=np.inf, max_trials=40, **options)
+
+    unbounded = run(patience=1000)
+    assert unbounded.swaps == 0
+    assert unbounded.trials > 6  # enough moves exist to see the patience end the search
+    res = run(patience=6)
+    assert (res.trials, res.swaps, len(settled)) == (6, 0, 6)
+    np.testing.assert_array_equal(res.labels, start)
+    # A kept move starts the count again: the first move kept, then six turned down.
+    scores = iter([1.0] + [0.5] * 100)
+    g = nearrigid.dual_graph(X[0], F)
+    en = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    res = part_swap(en, start, lambda lab, k, cache: best_split(en, lab, k, cache), lambda lab, k: merge_costs(en, lab, k),
+                    lambda lab, changed: refine(X, F, lab, graph=g, energy=en, max_iterations=1).labels,
+                    score=lambda lab: next(scores), screen=np.inf, max_trials=40, patience=6)
+    assert (res.swaps, res.trials) == (1, 7)

@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from .. import validate as _validate
-from ..constants import PART_SWAP_MERGES, PART_SWAP_SCREEN, PART_SWAP_TRIALS, REFINE_RTOL
+from ..constants import PART_SWAP_MERGES, PART_SWAP_PATIENCE, PART_SWAP_SCREEN, PART_SWAP_TRIALS, REFINE_RTOL
 from .energy import RigidEnergy
 
 log = logging.getLogger(__name__)
@@ -47,7 +47,8 @@ def _merged(labels, a: int, b: int, last: int) -> np.ndarray:
 
 def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callable, settle: Callable, *,
               score: Callable | None = None, max_trials: int = PART_SWAP_TRIALS, merges: int = PART_SWAP_MERGES,
-              screen: float = PART_SWAP_SCREEN, progress: Callable | None = None) -> PartSwap:
+              screen: float = PART_SWAP_SCREEN, patience: int = PART_SWAP_PATIENCE,
+              progress: Callable | None = None) -> PartSwap:
     """Lower the energy at a fixed part count by moves that split one part and merge two others.
 
     Parameters
@@ -77,6 +78,10 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
         With ``score``: a move whose score before settling exceeds the current one by more than
         this fraction counts as evaluated and is turned down without settling (the settling
         refinement is most of a move's cost, and a cheap ``score`` makes the check cheap).
+    patience : int
+        The search ends once this many moves in a row were evaluated and turned down (kept moves
+        come in runs; past a long dry spell the rest of the ``max_trials`` bound is mostly spent
+        re-trying moves that do not pay).
     progress : callable, optional
         ``progress(trials, max_trials)`` after every move evaluated.
 
@@ -106,8 +111,12 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
     S = score(L) if score is not None else None
     cache: dict = {}
     skipped: set = set()
-    swaps = trials = 0
-    while trials < max_trials and K >= 2:
+    swaps = trials = kept_at = 0  # kept_at: the trial count when the last move was kept
+
+    def spent() -> bool:
+        return trials >= max_trials or trials - kept_at >= patience
+
+    while not spent() and K >= 2:
         view = dict(cache)
         view.update(dict.fromkeys(skipped))
         s = split(L, K, view)
@@ -123,7 +132,7 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
         order = np.flatnonzero(~halves)[np.argsort(cost[~halves], kind="stable")]
         accepted = False
         for p in order[:merges]:
-            if trials >= max_trials:
+            if spent():
                 break
             a, b = (int(v) for v in pairs[p])
             merged = _merged(cut, a, b, K)
@@ -147,6 +156,7 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
                     continue
                 L, E, accepted = trial, value, True
             swaps += 1
+            kept_at = trials
             break
         if accepted:
             skipped.clear()
