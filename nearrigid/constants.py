@@ -83,7 +83,11 @@ SPLIT_MERGE_STEP_ITERATIONS = 2
 #: merge if it raises it by less (the energy's data term is about the squared rigidity error).
 SPLIT_MERGE_PART_COST = 0.5
 
-#: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts, then merge down to K.
+#: ``parts=K``: split up to ``max(K + ceil(SPLIT_OVERSHOOT K), K0)`` parts (``K0`` the start's),
+#: then merge down to K. Up to session 9 the bound was ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)``:
+#: from the horse's K0 = 25, K = 20 went up to 29 and back (13 settled moves, ~0.35 s of its
+#: ~4 s of CPU) for a pipeline error of 3.230 against 3.244 now; horse K = 10 and lion K = 10 / 20
+#: the same, K = 30 and the ladder's K = 25 (K0 <= 25) unchanged by construction.
 SPLIT_OVERSHOOT = 0.2
 
 #: ``max_error=E`` (``segment --max-error``): at most this many parts, and at least

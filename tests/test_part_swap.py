@@ -231,3 +231,24 @@ def test_the_search_ends_after_patience_moves_turned_down(chain):
                     lambda lab, changed: refine(X, F, lab, graph=g, energy=en, max_iterations=1).labels,
                     score=lambda lab: next(scores), screen=np.inf, max_trials=40, patience=6)
     assert (res.swaps, res.trials) == (1, 7)
+
+
+def test_a_start_far_above_the_count_is_merged_down_without_splits(chain):
+    """Ten parts (every bone halved) asked for five: no split first, five merges, then the swaps."""
+    X, F, truth = chain.frames, chain.faces, chain.face_parts
+    c = X[0][F].mean(axis=1)
+    halves = np.zeros(len(F), dtype=np.int64)
+    for b in range(5):
+        bone = truth == b
+        axis = int(np.argmax(np.ptp(c[bone], axis=0)))
+        halves[bone] = c[bone, axis] > np.median(c[bone, axis])
+    start = 2 * truth + halves
+    g = nearrigid.dual_graph(X[0], F)
+    assert g.label_components(start)[0] == 10
+    ticks = []
+    res = nearrigid.split_merge(X, F, start, parts=5, graph=g, progress=lambda i, n: ticks.append((i, n)))
+    from nearrigid.constants import PART_SWAP_TRIALS
+
+    assert ticks[-1][1] == 5 + PART_SWAP_TRIALS  # 10 -> 5 by merges alone (not up to 11 and back)
+    assert res.n_parts == 5
+    assert nearrigid.adjusted_rand_index(res.labels, truth) >= 0.95
