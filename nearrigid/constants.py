@@ -83,11 +83,13 @@ SPLIT_MERGE_STEP_ITERATIONS = 2
 #: merge if it raises it by less (the energy's data term is about the squared rigidity error).
 SPLIT_MERGE_PART_COST = 0.5
 
-#: ``parts=K``: split up to ``max(K + ceil(SPLIT_OVERSHOOT K), K0)`` parts (``K0`` the start's),
-#: then merge down to K. Up to session 9 the bound was ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)``:
-#: from the horse's K0 = 25, K = 20 went up to 29 and back (13 settled moves, ~0.35 s of its
-#: ~4 s of CPU) for a pipeline error of 3.230 against 3.244 now; horse K = 10 and lion K = 10 / 20
-#: the same, K = 30 and the ladder's K = 25 (K0 <= 25) unchanged by construction.
+#: ``parts=K``: split up to ``max(K, K0) + ceil(SPLIT_OVERSHOOT K)`` parts (``K0`` the start's), then
+#: merge down to K; a start with ``K0 >= K + ceil(SPLIT_OVERSHOOT K)`` is merged down from K0. That
+#: exception (session 10): horse K = 20 from K0 = 25 went up to 29 and back (13 settled moves, ~0.35
+#: s of its ~4 s of CPU) for a pipeline error of 3.230 against 3.244 now; horse K = 10 (K0 = 25) and
+#: lion K = 10 / 20 (K0 = 31) the same error. Merging down from K0 whenever it is above K + 20 %
+#: (lion K = 30 from 31: 36 instead of 37) moved lion K = 30 from 3.101 to 3.133, above Dem
+#: Bones' 3.106: the over-split there is kept.
 SPLIT_OVERSHOOT = 0.2
 
 #: ``max_error=E`` (``segment --max-error``): at most this many parts, and at least

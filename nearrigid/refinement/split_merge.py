@@ -151,15 +151,16 @@ def _check_reachable(parts: int, n_comp: int, n_faces: int) -> None:
 
 
 def _exact_parts(s: _Search, parts: int, score, swap_weight) -> None:
-    """Exactly ``parts``: over-split to ``SPLIT_OVERSHOOT`` above it, merge down, then fixed-K swaps.
+    """Exactly ``parts``: over-split by ``SPLIT_OVERSHOOT``, merge down, then fixed-K swaps.
 
-    The merges then choose among more cuts than ``parts`` (merging down from the start's count
-    alone keeps the start's cuts when it is near ``parts``); a start already that far above is
-    merged down as it is. At K, moves that split one part and merge two others
+    The merges then choose among more cuts than the start had (merging down alone keeps the
+    start's cuts, wherever they landed); a start already ``SPLIT_OVERSHOOT`` above ``parts`` has
+    them, and is merged down as it is. At K, moves that split one part and merge two others
     reach what one-way steps cannot, their data term counting vertices as the error that scores
     them does.
     """
-    over = max(parts + int(np.ceil(SPLIT_OVERSHOOT * parts)), s.K)
+    extra = int(np.ceil(SPLIT_OVERSHOOT * parts))
+    over = s.K if s.K >= parts + extra else max(parts, s.K) + extra
     s.total = (over - s.K) + (over - parts) + PART_SWAP_TRIALS
     while s.K < over:
         move = s.split()
