@@ -125,3 +125,25 @@ def test_shared_parts_with_nothing_to_decide_again_are_the_recent_ones(coarse_fi
     lab, _, tie = parts_of.recent[-1]
     parts_of.recent[-1] = (lab, part, np.zeros_like(tie))  # no ties: the same labels leave no vertex to decide
     np.testing.assert_array_equal(parts_of(labels.copy(), rank), part)
+
+
+def test_moved_row_sums_are_the_sparse_change_product_bit_for_bit():
+    # The walk's updates must equal the sparse +1/-1 product they replace to the last bit
+    # (same rows, same order of additions), zeros' signs included.
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        c, w, K = int(rng.integers(5, 300)), int(rng.integers(2, 80)), int(rng.integers(2, 12))
+        table = rng.standard_normal((c, w)) * 10.0 ** rng.integers(-5, 5)
+        table[rng.random((c, w)) < 0.2] = 0.0
+        moved = np.sort(rng.choice(c, int(rng.integers(1, c)), replace=False))
+        fro = rng.integers(0, K, len(moved))
+        to = (fro + rng.integers(1, K, len(moved))) % K
+        change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to, fro], np.r_[moved, moved])), shape=(K, c))
+        want = np.asarray(change @ table)
+        parts, sums = ce_module.moved_row_sums(table, moved, to, fro)
+        np.testing.assert_array_equal(parts, np.unique(np.r_[to, fro]))
+        assert sums.tobytes() == want[parts].tobytes()
+        rest = np.setdiff1d(np.arange(K), parts)
+        assert not want[rest].any()

@@ -99,3 +99,71 @@ def test_a_memo_carries_the_candidates_of_the_labels_it_names_and_changes_nothin
             np.testing.assert_array_equal(memo["candidates"][k], fresh[k])
         if round_:
             assert not np.array_equal(memo["labels"], ng.node_label)
+
+
+def _ball_reference(ng, labels, k, rings):
+    """The nodes within ``rings`` unit steps of label ``k``'s nodes, by scipy's Dijkstra (what the candidates must be)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    src = np.flatnonzero(labels == k)
+    if src.size == 0:
+        return src
+    d = dijkstra(ng.adjacency, directed=True, indices=src, min_only=True, limit=rings + 0.5)
+    return np.flatnonzero(np.isfinite(d))
+
+
+def test_candidates_are_the_balls_of_rings_around_each_label_and_stale_ones_only_are_searched_again():
+    a = nearrigid.articulated_animation(target_faces=800, n_frames=2, seed=4)
+    g = nearrigid.dual_graph(a.frames[0], a.faces)
+    rng = np.random.default_rng(3)
+    active = rng.random(g.n_faces) < 0.7
+    start = nearrigid.merge_islands(g, a.face_parts.astype(np.int64))
+    K = int(start.max()) + 2  # the last label has no nodes: its ball is empty
+    ng = NodeGraph(g, start, active, np.ones(g.n_edges))
+    labels = ng.node_label
+    for rings in (0, 1, 3, 64):
+        got = expansion_module._candidates(ng, labels, K, rings)
+        for k in range(K):
+            np.testing.assert_array_equal(got[k], _ball_reference(ng, labels, k, rings))
+        assert got[K - 1].size == 0
+    previous = expansion_module._candidates(ng, labels, K, 2)
+    moved = labels.copy()
+    moved[:ng.n_active][moved[:ng.n_active] == 0] = 1
+    stale = np.zeros(K, dtype=bool)
+    stale[[0, 1]] = True
+    again = expansion_module._candidates(ng, moved, K, 2, stale, previous)
+    for k in range(K):
+        if stale[k]:
+            np.testing.assert_array_equal(again[k], _ball_reference(ng, moved, k, 2))
+        else:
+            assert again[k] is previous[k]
+
+
+def test_offers_whose_outcome_cannot_have_changed_are_not_made_again_and_the_sweeps_end_the_same(monkeypatch):
+    # The sweeps skip an offer whose cut would read the same labels as when it flipped nothing:
+    # the result must be that of making every offer (here: the cuts counted and compared).
+    a = nearrigid.articulated_animation(target_faces=800, n_frames=2, seed=4)
+    g = nearrigid.dual_graph(a.frames[0], a.faces)
+    rng = np.random.default_rng(5)
+    start = nearrigid.merge_islands(g, a.face_parts.astype(np.int64))
+    K = int(start.max()) + 1
+    ng = NodeGraph(g, start, np.ones(len(a.faces), dtype=bool), np.full(g.n_edges, 1e-3))
+    calls = []
+    real = expansion_module._best_expansion
+
+    def counted(*args):
+        calls.append(args[3])
+        return real(*args)
+
+    monkeypatch.setattr(expansion_module, "_best_expansion", counted)
+    cost = rng.random((ng.n_active, K))
+    got, moves = expansion(ng, ng.node_label, cost, K, 2, 6, keep_all=True)
+    made = len(calls)
+
+    # Reference: the same sweeps with every offer made.
+    calls.clear()
+    monkeypatch.setattr(expansion_module, "_OFFERS_REMEMBERED", False)
+    want, want_moves = expansion(ng, ng.node_label, cost, K, 2, 6, keep_all=True)
+    np.testing.assert_array_equal(got, want)
+    assert moves == want_moves and moves >= 1
+    assert made < len(calls)  # some offers were skipped

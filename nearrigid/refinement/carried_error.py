@@ -165,6 +165,44 @@ class _SharedParts:
         return part
 
 
+def moved_row_sums(table, moved, to, fro):
+    """The rows of ``table`` that changed part, added to their new part and taken from their old.
+
+    Parameters
+    ----------
+    table : (r, w) float64
+    moved : (d,) int64
+        Increasing rows of ``table``.
+    to, fro : (d,) int64
+        Each moved row's new and old part (different).
+
+    Returns
+    -------
+    parts : (u,) int64
+        The parts touched, increasing.
+    sums : (u, w) float64
+        Per part, ``S @ table`` of the sparse ``S`` with ``+1`` at ``(to, moved)`` and ``-1`` at
+        ``(fro, moved)``, bit for bit: scipy's product adds a row's entries in increasing column
+        order into a zero, and here the same rows are added in the same order; the ``+ 0.0`` turns the ``-0.0`` a first negated zero would leave
+        into the ``+0.0`` a zero start gives. No sparse matrix is built for a few rows.
+    """
+    part = np.concatenate([to, fro])
+    col = np.concatenate([moved, moved])
+    order = np.lexsort((col, part))  # scipy's canonical order: by part, then by row of the table
+    part, col = part[order], col[order]
+    vals = table[col]
+    vals[order >= len(moved)] *= -1.0
+    head = np.flatnonzero(np.r_[True, part[1:] != part[:-1]])
+    ends = np.r_[head[1:], len(part)].tolist()
+    # One reduction per part (a few), each along the rows of a C-ordered block: numpy adds the
+    # rows in sequence there (np.add.reduceat would add each column pairwise).
+    sums = np.empty((len(head), table.shape[1]))
+    for r, (a, b) in enumerate(zip(head.tolist(), ends)):
+        np.add.reduce(vals[a:b], axis=0, out=sums[r])
+    sums += 0.0
+    return part[head], sums
+
+
 class _CarriedSums:
     """``self(labels (c,), part (s,), K) -> float``: the summed Kabsch residuals of the parts, updated from recent calls.
 
@@ -201,10 +239,14 @@ class _CarriedSums:
             if len(moved) == 0:
                 continue
             # The rows that changed part: added to their new part, taken from their old.
-            col = moved if table is not None else np.arange(len(moved))
+            if table is not None:
+                rows, sums = moved_row_sums(table, moved, to[moved], fro[moved])
+                M[rows] += sums  # no part's moments hold a -0.0 (sums start from +0.0): the other rows would add +0.0
+                continue
+            col = np.arange(len(moved))
             change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to[moved], fro[moved]], np.r_[col, col])),
-                                   shape=(K_all, len(table) if table is not None else len(moved)))
-            M += np.asarray(change @ table) if table is not None else self.en.summed_moments(change, vertices=self.shared[moved])
+                                   shape=(K_all, len(moved)))
+            M += self.en.summed_moments(change, vertices=self.shared[moved])
         touched = np.unique(np.r_[labels[d], lb[d], part[e], pb[e], np.arange(len(Mb), K_all)])
         touched = touched[touched < K]
         # The weight column counts vertices (exact in floating point): a part left without any is

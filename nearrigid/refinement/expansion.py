@@ -14,6 +14,10 @@ from ..paper.clustering import merge_islands
 from ..paper.dual_graph import DualGraph, graph_components
 
 
+#: Skip offers whose outcome cannot have changed (False only to check that skipping changes nothing).
+_OFFERS_REMEMBERED = True
+
+
 class NodeGraph:
     """The faces that may move, with every fixed same-label patch contracted to one node.
 
@@ -60,6 +64,8 @@ class NodeGraph:
         ends = self.pairs.T.ravel()
         self.edge_of = np.argsort(ends, kind="stable") % len(key)
         self.edge_start = np.concatenate([[0], np.cumsum(np.bincount(ends, minlength=N))])
+        # Node -> its neighbours (CSR of the adjacency), for the candidates' breadth-first search.
+        self.neighbour_start, self.neighbours = self.adjacency.indptr.astype(np.int64), self.adjacency.indices.astype(np.int64)
 
     def edges_at(self, nodes) -> np.ndarray:
         """Sorted ids of the dual edges with an end in ``nodes``."""
@@ -74,23 +80,37 @@ class NodeGraph:
 def _candidates(ng: NodeGraph, labels, K: int, rings: int, stale=None, previous=None) -> list:
     """Per label ``k < K``: the nodes (sorted) within ``rings`` dual rings of ``k``'s nodes.
 
-    One breadth-first search per label (unit-weight Dijkstra stopped at ``rings``): the work is
-    the nodes each label reaches, not ``rings`` products over the whole graph. With ``previous``
-    (this function's answer for an earlier labelling) only the labels marked in ``stale (K,)
-    bool``, those whose nodes changed since, are searched again: the others' answers stand.
+    One breadth-first search for all the labels at once, over ``(label, node)`` pairs: the work
+    is the nodes each label reaches, not ``rings`` products over the whole graph, and a few
+    array operations per ring rather than one graph search per label. With ``previous`` (this
+    function's answer for an earlier labelling) only the labels marked in ``stale (K,) bool``,
+    those whose nodes changed since, are searched again: the others' answers stand.
     """
-    from scipy.sparse.csgraph import dijkstra
-
-    order = np.argsort(labels, kind="stable")
-    bounds = np.searchsorted(labels[order], np.arange(K + 1))
+    N = ng.n_nodes
     out = [None] * K if previous is None else list(previous)
-    for k in range(K) if previous is None else np.flatnonzero(stale).tolist():
-        src = order[bounds[k]:bounds[k + 1]]
-        if src.size == 0:
-            out[k] = src
-            continue
-        d = dijkstra(ng.adjacency, directed=True, indices=src, min_only=True, limit=rings + 0.5)
-        out[k] = np.flatnonzero(np.isfinite(d))
+    todo = np.arange(K) if previous is None else np.flatnonzero(stale)
+    if todo.size == 0:
+        return out
+    # Row r of the search is label todo[r]; a pair (r, node) is the key r N + node.
+    row = np.full(K, -1, dtype=np.int64)
+    row[todo] = np.arange(len(todo))
+    seed = np.flatnonzero(row[labels] >= 0)
+    reached = np.zeros(len(todo) * N, dtype=bool)
+    front = row[labels[seed]] * N + seed
+    reached[front] = True
+    indptr, indices = ng.neighbour_start, ng.neighbours
+    for _ in range(rings):
+        if front.size == 0:
+            break
+        node = front % N
+        start, count = indptr[node], indptr[node + 1] - indptr[node]
+        at = np.repeat(start - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+        nxt = np.repeat(front - node, count) + indices[at]
+        front = np.unique(nxt[~reached[nxt]])
+        reached[front] = True
+    rows = reached.reshape(len(todo), N)
+    for r, k in enumerate(todo.tolist()):
+        out[k] = np.flatnonzero(rows[r])
     return out
 
 
@@ -237,6 +257,12 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
     n_pieces, _ = ng.graph.label_components(labels)
     whole = n_pieces == np.count_nonzero(np.bincount(labels))
     cand, stale = None, None
+    # A label's offer is made again only if its outcome may differ: the cut reads the labels of
+    # its candidate nodes and of their neighbours only, so an offer that flipped nothing stands
+    # while no accepted move changed a node within one ring of the candidates (``touched``: the
+    # last move, counted in ``moves``, that did), and any offer stands while no move is accepted.
+    touched = np.zeros(ng.n_nodes, dtype=np.int64)
+    offered: dict = {}  # label -> (its candidates, moves when offered, whether nothing flipped)
     if memo:
         moved = memo["labels"] != labels
         cand, stale = memo["candidates"], np.zeros(K, dtype=bool)
@@ -253,7 +279,11 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
             nodes = col[(col < ng.n_active) & (labels[col] != label)]
             if nodes.size == 0:
                 continue
+            last = offered.get(label)
+            if _OFFERS_REMEMBERED and last is not None and last[0] is col and (last[1] == moves or (last[2] and touched[col].max() <= last[1])):
+                continue  # the same cut of the same labels: the same outcome as then
             flip = _best_expansion(ng, labels, cost, label, nodes)
+            offered[label] = (col, moves, flip.size == 0)
             if flip.size == 0:
                 continue
             new = labels.copy()
@@ -273,6 +303,9 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
                 labels, current, changed = new, current + delta, True
                 whole = whole or merged
                 moves += 1
+                at = np.flatnonzero(moved)
+                touched[at] = moves
+                touched[ng.pairs[ng.edges_at(at)]] = moves
         if not changed:
             break
     return labels, moves
