@@ -129,7 +129,7 @@ def test_shared_parts_with_nothing_to_decide_again_are_the_recent_ones(coarse_fi
 
 def test_moved_row_sums_are_the_sparse_change_product_bit_for_bit():
     # The walk's updates must equal the sparse +1/-1 product they replace to the last bit
-    # (same rows, same order of additions), zeros' signs included.
+    # (the same matrix, so the same order of additions), zeros' signs included.
     import scipy.sparse as sp
 
     rng = np.random.default_rng(0)
@@ -142,8 +142,5 @@ def test_moved_row_sums_are_the_sparse_change_product_bit_for_bit():
         to = (fro + rng.integers(1, K, len(moved))) % K
         change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to, fro], np.r_[moved, moved])), shape=(K, c))
         want = np.asarray(change @ table)
-        parts, sums = ce_module.moved_row_sums(table, moved, to, fro)
-        np.testing.assert_array_equal(parts, np.unique(np.r_[to, fro]))
-        assert sums.tobytes() == want[parts].tobytes()
-        rest = np.setdiff1d(np.arange(K), parts)
-        assert not want[rest].any()
+        got = ce_module.moved_row_sums(table, moved, to, fro, K)
+        assert got.shape == (K, w) and got.tobytes() == want.tobytes()

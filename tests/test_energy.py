@@ -125,3 +125,36 @@ def test_frame_means_are_numpys_means_bit_for_bit():
         np.testing.assert_array_equal(frame_means(X), X.mean(axis=1))
     anim = nearrigid.articulated_animation(target_faces=600, n_frames=5, seed=2)
     np.testing.assert_array_equal(frame_means(anim.frames), anim.frames.mean(axis=1))
+
+
+def test_remembered_part_moments_are_part_moments_bit_for_bit_and_sum_only_new_parts(walker, monkeypatch):
+    g = nearrigid.dual_graph(walker.frames[0], walker.faces)
+    en = RigidEnergy(walker.frames, walker.faces, g, np.zeros(g.n_edges))
+    labels = walker.face_parts.astype(np.int64)
+    K = int(labels.max()) + 1
+    rng = np.random.default_rng(2)
+    summed = []
+    real = en.part_moments
+
+    def counted(faces_idx, part, n_parts):
+        summed.append(np.unique(part))
+        return real(faces_idx, part, n_parts)
+
+    monkeypatch.setattr(en, "part_moments", counted)
+    for step in range(4):
+        fixed = np.flatnonzero(rng.random(len(labels)) < 0.8) if step else np.arange(len(labels))
+        summed.clear()
+        got = en.remembered_part_moments(fixed, labels[fixed], K + 1)  # part K has no faces: a zero row
+        want = real(fixed, labels[fixed], K + 1)
+        assert got.tobytes() == want.tobytes()
+        assert not got[K].any() and len(summed) == 1
+        summed.clear()
+        again = en.remembered_part_moments(fixed, labels[fixed], K + 1)
+        assert again.tobytes() == want.tobytes()
+        assert summed == []  # every part's faces were remembered: nothing summed
+    moved = labels.copy()
+    moved[labels == 0] = 1  # part 0 gone into part 1: only part 1 is new
+    summed.clear()
+    got = en.remembered_part_moments(np.arange(len(labels)), moved, K)
+    assert got.tobytes() == real(np.arange(len(labels)), moved, K).tobytes()
+    np.testing.assert_array_equal(np.concatenate(summed), [1])

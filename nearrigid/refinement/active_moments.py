@@ -36,7 +36,7 @@ class ActiveMoments:
         fixed = np.flatnonzero(fixed)
         if verts is None:
             self.rows, self.corner = en.face_moments[active_faces], None
-            self.base = en.part_moments(fixed, labels[fixed], K)
+            self.base = en.remembered_part_moments(fixed, labels[fixed], K)
             return
         n = en.X.shape[1]
         index = np.zeros(n, dtype=np.int64)

@@ -165,42 +165,23 @@ class _SharedParts:
         return part
 
 
-def moved_row_sums(table, moved, to, fro):
-    """The rows of ``table`` that changed part, added to their new part and taken from their old.
+def moved_row_sums(table, moved, to, fro, n_parts: int) -> np.ndarray:
+    """``(n_parts, w)``: the rows of ``table (r, w)`` that changed part, added to their new part and taken from their old.
 
-    Parameters
-    ----------
-    table : (r, w) float64
-    moved : (d,) int64
-        Increasing rows of ``table``.
-    to, fro : (d,) int64
-        Each moved row's new and old part (different).
-
-    Returns
-    -------
-    parts : (u,) int64
-        The parts touched, increasing.
-    sums : (u, w) float64
-        Per part, ``S @ table`` of the sparse ``S`` with ``+1`` at ``(to, moved)`` and ``-1`` at
-        ``(fro, moved)``, bit for bit: scipy's product adds a row's entries in increasing column
-        order into a zero, and here the same rows are added in the same order; the ``+ 0.0`` turns the ``-0.0`` a first negated zero would leave
-        into the ``+0.0`` a zero start gives. No sparse matrix is built for a few rows.
+    ``moved (d,)`` are increasing rows of ``table``, ``to`` and ``fro (d,)`` their new and old
+    parts (different). The product of ``table`` with the sparse ``+1`` at ``(to, moved)``,
+    ``-1`` at ``(fro, moved)``, with the matrix built in scipy's canonical order (by part, then
+    by row of the table) from its arrays: the same matrix, and so the same sums bit for bit,
+    as from ``(data, (rows, cols))``, without that form's conversion and checks.
     """
+    d = len(moved)
     part = np.concatenate([to, fro])
     col = np.concatenate([moved, moved])
-    order = np.lexsort((col, part))  # scipy's canonical order: by part, then by row of the table
-    part, col = part[order], col[order]
-    vals = table[col]
-    vals[order >= len(moved)] *= -1.0
-    head = np.flatnonzero(np.r_[True, part[1:] != part[:-1]])
-    ends = np.r_[head[1:], len(part)].tolist()
-    # One reduction per part (a few), each along the rows of a C-ordered block: numpy adds the
-    # rows in sequence there (np.add.reduceat would add each column pairwise).
-    sums = np.empty((len(head), table.shape[1]))
-    for r, (a, b) in enumerate(zip(head.tolist(), ends)):
-        np.add.reduce(vals[a:b], axis=0, out=sums[r])
-    sums += 0.0
-    return part[head], sums
+    order = np.lexsort((col, part))
+    indptr = np.zeros(n_parts + 1, dtype=np.int32)
+    np.cumsum(np.bincount(part, minlength=n_parts), out=indptr[1:])
+    S = sp.csr_matrix((np.where(order < d, 1.0, -1.0), col[order].astype(np.int32), indptr), shape=(n_parts, len(table)))
+    return np.asarray(S @ table)
 
 
 class _CarriedSums:
@@ -240,8 +221,7 @@ class _CarriedSums:
                 continue
             # The rows that changed part: added to their new part, taken from their old.
             if table is not None:
-                rows, sums = moved_row_sums(table, moved, to[moved], fro[moved])
-                M[rows] += sums  # no part's moments hold a -0.0 (sums start from +0.0): the other rows would add +0.0
+                M += moved_row_sums(table, moved, to[moved], fro[moved], K_all)
                 continue
             col = np.arange(len(moved))
             change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to[moved], fro[moved]], np.r_[col, col])),

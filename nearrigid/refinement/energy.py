@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import functools
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +24,8 @@ from .params import RefineParams
 
 #: Largest per-face moment table :class:`RigidEnergy` keeps (8 bytes each; a 3000-face coarse mesh of 50 frames needs 2M).
 _MOMENT_VALUES = 6_000_000
+#: Part moment rows :meth:`RigidEnergy.remembered_part_moments` keeps (5 kB each at 49 frames).
+_REMEMBERED_PART_ROWS = 256
 
 
 def _principal_diagonal(V) -> float:
@@ -95,6 +98,7 @@ class RigidEnergy:
         self.pair_weight = self.lam * graph.edge_length / np.sqrt(A) * c
         self.centre = frame_means(frames)  # (T, 3): each frame centred, which leaves residuals unchanged
         self.reference_mean = frames[0].mean(axis=0)
+        self._part_rows: OrderedDict = OrderedDict()  # faces of a part (bytes) -> its moment row
 
     def fit(self, labels, n_parts: int, residuals: bool = False):
         """Area-weighted Kabsch per part and frame: vertex ``v`` weighs ``sum a_f / 3`` over its faces in the part."""
@@ -182,6 +186,39 @@ class RigidEnergy:
     def part_moments(self, faces_idx, part, n_parts: int) -> np.ndarray:
         """``(n_parts, 5 + 13 T)``: :attr:`face_moments` of ``faces_idx`` (increasing) summed by ``part`` (needs the table)."""
         return np.asarray(one_hot(part, faces_idx, (n_parts, len(self.F))) @ self.face_moments)
+
+    def remembered_part_moments(self, faces_idx, part, n_parts: int) -> np.ndarray:
+        """:meth:`part_moments`, each part's row remembered by the faces it sums.
+
+        A search's settling refinements keep most parts whole and fixed, so their rows recur:
+        only the parts whose faces are new are summed. A row of the sparse product adds its
+        part's face rows in increasing face order into a zero, whatever the other rows are, so
+        summing some parts alone gives their rows bit for bit.
+        """
+        faces_idx, part = np.asarray(faces_idx), np.asarray(part)
+        order = np.argsort(part, kind="stable")  # per part, its faces in increasing order
+        bounds = np.searchsorted(part[order], np.arange(n_parts + 1))
+        sorted_faces = faces_idx[order]
+        M = np.zeros((n_parts, self.columns.width))
+        keys, missing = [None] * n_parts, []
+        for k in range(n_parts):
+            if bounds[k] == bounds[k + 1]:
+                continue
+            keys[k] = sorted_faces[bounds[k]:bounds[k + 1]].tobytes()
+            row = self._part_rows.get(keys[k])
+            if row is None:
+                missing.append(k)
+            else:
+                self._part_rows.move_to_end(keys[k])
+                M[k] = row
+        if missing:
+            sel = np.isin(part, missing)
+            M[missing] = self.part_moments(faces_idx[sel], part[sel], n_parts)[missing]
+            for k in missing:
+                self._part_rows[keys[k]] = M[k].copy()
+            while len(self._part_rows) > _REMEMBERED_PART_ROWS:
+                self._part_rows.popitem(last=False)
+        return M
 
     def fit_moments(self, M):
         """``(R, t, sq)`` of :func:`fit_weighted_rigid_motions` from summed moments ``M (K, 5 + 13 T)``.
