@@ -167,3 +167,30 @@ def test_offers_whose_outcome_cannot_have_changed_are_not_made_again_and_the_swe
     np.testing.assert_array_equal(got, want)
     assert moves == want_moves and moves >= 1
     assert made < len(calls)  # some offers were skipped
+
+
+def test_an_expansion_is_the_best_of_all_switches_of_the_offered_nodes_also_where_none_pays():
+    # Brute force over every subset of the offered nodes on a small strip: the cut's switch
+    # has the least energy, including the offers the cost bound answers without a cut.
+    V, F = _strip(5)
+    g = nearrigid.dual_graph(V, F)
+    rng = np.random.default_rng(7)
+    for trial in range(40):
+        start = np.minimum(np.arange(len(F)) // 4, 2)
+        ng = NodeGraph(g, start, np.ones(len(F), dtype=bool), rng.random(g.n_edges) * 0.5)
+        scale = 0.05 if trial % 2 else 3.0  # small cost differences: cuts; large ones: the bound
+        cost = rng.random((len(F), 3)) * scale
+        labels = ng.node_label
+        for label in range(3):
+            nodes = np.flatnonzero(labels != label)[:9]
+            flip = _best_expansion(ng, labels, cost, label, nodes)
+            assert np.isin(flip, nodes).all()
+            new = labels.copy()
+            new[flip] = label
+            got = _node_energy(ng, new, cost)
+            best = np.inf
+            for mask in range(1 << len(nodes)):
+                trial_labels = labels.copy()
+                trial_labels[nodes[(mask >> np.arange(len(nodes))) & 1 == 1]] = label
+                best = min(best, _node_energy(ng, trial_labels, cost))
+            np.testing.assert_allclose(got, best, rtol=1e-12, atol=1e-12)

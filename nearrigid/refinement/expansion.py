@@ -16,6 +16,9 @@ from ..paper.dual_graph import DualGraph, graph_components
 
 #: Skip offers whose outcome cannot have changed (False only to check that skipping changes nothing).
 _OFFERS_REMEMBERED = True
+#: A node's cost difference must exceed its edges' weight by this factor to be sure it keeps its
+#: label however the sums of the cut's terms round (their error is a few ulps of those weights).
+_BOUND_MARGIN = 1.0 + 1e-9
 
 
 class NodeGraph:
@@ -62,6 +65,9 @@ class NodeGraph:
         self.adjacency = self.graph.matrix(1.0)
         # Node -> its dual edges (CSR), so that a move looks at the edges of the nodes it may switch only.
         ends = self.pairs.T.ravel()
+        self.p, self.q = np.ascontiguousarray(self.pairs[:, 0]), np.ascontiguousarray(self.pairs[:, 1])
+        # Per node: the weight of its edges, the most a switch can save on boundaries.
+        self.node_weight = np.bincount(ends, weights=np.concatenate([self.weight, self.weight]), minlength=N)
         self.edge_of = np.argsort(ends, kind="stable") % len(key)
         self.edge_start = np.concatenate([[0], np.cumsum(np.bincount(ends, minlength=N))])
         # Node -> its neighbours (CSR of the adjacency), for the candidates' breadth-first search.
@@ -120,29 +126,39 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     The move is submodular for the Potts term, so one s-t min cut solves it (Kolmogorov & Zabih
     2004): per edge ``A = w [L_p != L_q]``, ``B = C = w``, ``D = 0``.
     """
+    flat, K = cost.ravel(), cost.shape[1]
+    # A node's switch costs at least its cost difference less the weights of its edges (a
+    # switch can save at most every boundary it sits on): if that is positive at every node,
+    # nothing switches, and the cut is not built.
+    c = flat[nodes * K + label] - flat[nodes * K + labels[nodes]]
+    if np.all(c >= _BOUND_MARGIN * ng.node_weight[nodes]):
+        return nodes[:0]
     import maxflow
 
-    N = ng.n_nodes
-    local = np.full(N, -1, dtype=np.int64)
+    local = np.full(ng.n_nodes, -1, dtype=np.int64)
     local[nodes] = np.arange(len(nodes))
-    # Flat gathers of the (row, column) pairs: the same values, without 2-d fancy indexing's cost.
-    flat, K = cost.ravel(), cost.shape[1]
-    u = flat[nodes * K + label] - flat[nodes * K + labels[nodes]]
-    # Only the edges at a movable node enter the move's energy.
-    edges = ng.edges_at(nodes)
-    p, q = ng.pairs[edges, 0], ng.pairs[edges, 1]
-    w = ng.weight[edges]
-    lp, lq = local[p], local[q]
-    both = (lp >= 0) & (lq >= 0)
+    u = c
+    # Only the edges at a movable node enter the move's energy (in the order of the edges).
+    lp, lq = local[ng.p], local[ng.q]
+    edges = np.flatnonzero((lp >= 0) | (lq >= 0))
+    lp, lq, w = lp[edges], lq[edges], ng.weight[edges]
+    Lp, Lq = labels[ng.p[edges]], labels[ng.q[edges]]
+    mp, mq = lp >= 0, lq >= 0
     # One end movable: its switch changes the edge from [L_p != L_q] to [label != L_q].
-    for mov, other, lm in ((p, q, lp), (q, p, lq)):
-        one = (lm >= 0) & (local[other] < 0)
-        delta = w[one] * ((labels[other[one]] != label).astype(np.float64) - (labels[mov[one]] != labels[other[one]]))
-        u += np.bincount(lm[one], weights=delta, minlength=len(nodes))
+    one = mp & ~mq
+    delta = w[one] * ((Lq[one] != label).astype(np.float64) - (Lp[one] != Lq[one]))
+    u += np.bincount(lp[one], weights=delta, minlength=len(nodes))
+    one = mq & ~mp
+    delta = w[one] * ((Lp[one] != label).astype(np.float64) - (Lq[one] != Lp[one]))
+    u += np.bincount(lq[one], weights=delta, minlength=len(nodes))
+    both = mp & mq
     bp, bq, bw = lp[both], lq[both], w[both]
-    A = bw * (labels[p[both]] != labels[q[both]])
+    A = bw * (Lp[both] != Lq[both])
     # A + (C - A) x_p + (D - C) x_q + (B + C - A - D) (1 - x_p) x_q
     u += np.bincount(bp, weights=bw - A, minlength=len(nodes)) - np.bincount(bq, weights=bw, minlength=len(nodes))
+    if np.all(u >= 0):
+        # No node gains by switching alone and no edge to the sink: the cut keeps every node.
+        return nodes[:0]
     g = maxflow.Graph[float](len(nodes), len(bp))
     ids = g.add_nodes(len(nodes))
     g.add_edges(ids[bp], ids[bq], 2.0 * bw - A, np.zeros(len(bp)))
