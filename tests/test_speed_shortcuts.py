@@ -17,7 +17,16 @@ def creature_graph():
     return dual_graph(a.frames[0], a.faces)
 
 
-def test_graph_components_equal_scipys_count_and_numbering():
+@pytest.mark.parametrize("kernel", [True, False])
+def test_graph_components_equal_scipys_count_and_numbering(monkeypatch, kernel):
+    # With scipy's labelling called directly, and through connected_components where it is missing.
+    import nearrigid.paper.dual_graph as dg
+
+    if not kernel:
+        monkeypatch.setattr(dg, "_COMPONENTS_KERNEL", None)
+    else:
+        assert dg._COMPONENTS_KERNEL is not None  # this scipy has it: the fast path is the one tested
+    assert graph_components(0, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))[0] == 0
     rng = np.random.default_rng(7)
     for _ in range(300):
         n = int(rng.integers(1, 40))
@@ -26,7 +35,7 @@ def test_graph_components_equal_scipys_count_and_numbering():
         i, j = rng.integers(0, n, e), rng.integers(0, n, e)
         want = connected_components(sp.csr_matrix((np.ones(e), (i, j)), shape=(n, n)), directed=False)
         got = graph_components(n, i, j)
-        assert got[0] == want[0]
+        assert got[0] == want[0] and got[1].dtype == want[1].dtype
         np.testing.assert_array_equal(got[1], want[1])
 
 

@@ -80,19 +80,45 @@ class DualGraph:
         return self.components(labels[self.pairs[:, 0]] == labels[self.pairs[:, 1]])
 
 
-def graph_components(n: int, i, j) -> tuple[int, np.ndarray]:
-    """``scipy.sparse.csgraph.connected_components(directed=False)`` of ``n`` nodes joined by the edges ``(i[e], j[e])``.
+def _undirected_components_kernel():
+    """scipy's depth-first labelling behind ``connected_components(directed=False)``, or None if this scipy lacks it."""
+    try:
+        from scipy.sparse.csgraph._traversal import _connected_components_undirected
+    except ImportError:  # a private name: the public path serves where it is gone
+        return None
+    return _connected_components_undirected
 
-    The same count and labels (components numbered in the order of their lowest node), without
-    the COO conversion and index-type checks of building the matrix from ``(data, (i, j))``: the
-    searches ask for the components of small graphs thousands of times, where that overhead was
-    most of the work. One direction per edge is enough (``directed=False`` joins both ways).
-    """
-    i = np.asarray(i)
+
+_COMPONENTS_KERNEL = _undirected_components_kernel()
+
+
+def _csr_arrays(n: int, i, j):
+    """``(indices, indptr)`` int32 of the ``(n, n)`` CSR pattern with an entry at ``(i[e], j[e])``, rows' entries in edge order."""
     order = np.argsort(i, kind="stable")
     indptr = np.zeros(n + 1, dtype=np.int32)
     np.cumsum(np.bincount(i, minlength=n), out=indptr[1:])
-    A = sp.csr_matrix((np.ones(len(order)), np.asarray(j, dtype=np.int32)[order], indptr), shape=(n, n))
+    return np.ascontiguousarray(np.asarray(j, dtype=np.int32)[order]), indptr
+
+
+def graph_components(n: int, i, j) -> tuple[int, np.ndarray]:
+    """``scipy.sparse.csgraph.connected_components(directed=False)`` of ``n`` nodes joined by the edges ``(i[e], j[e])``.
+
+    The same count and labels (int32, components numbered in the order of their lowest node),
+    without building sparse matrices: the searches ask for the components of small graphs
+    thousands of times, where scipy's matrix construction, checks and transpose were most of the
+    work. The graph's two CSR patterns (each edge both ways) go straight to scipy's own
+    depth-first labelling, the one ``connected_components`` runs on them; where this scipy has
+    no such function, ``connected_components`` itself. One direction per edge is enough.
+    """
+    i, j = np.asarray(i), np.asarray(j)
+    if _COMPONENTS_KERNEL is not None and n < np.iinfo(np.int32).max:
+        forward, backward = _csr_arrays(n, i, j), _csr_arrays(n, j, i)
+        labels = np.full(n, -1, dtype=np.int32)  # unvisited
+        count = _COMPONENTS_KERNEL(forward[0], forward[1], backward[0], backward[1], labels)
+        if n == 0 or labels.min() >= 0:
+            return int(count), labels
+    indices, indptr = _csr_arrays(n, i, j)
+    A = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(n, n))
     return connected_components(A, directed=False)
 
 
