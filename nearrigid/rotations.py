@@ -21,14 +21,15 @@ def _svd_rotation(M: np.ndarray) -> np.ndarray:
     return U @ Vt
 
 
-def _cofactor(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices."""
-    out = np.empty_like(a) if out is None else out
-    tmp = np.empty_like(a[0])
-    for row, (p, q, r, s) in enumerate(_COFACTOR_TERMS):
-        np.multiply(a[p], a[q], out=out[row])
-        np.multiply(a[r], a[s], out=tmp)
-        out[row] -= tmp
+def _cofactor(a: np.ndarray) -> np.ndarray:
+    """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices.
+
+    All nine entries in four gathers and three operations (each entry ``a[p] a[q] - a[r] a[s]``
+    rounded as entry by entry): on the few hundred matrices of a part search's fits, the
+    operations' overhead, not their arithmetic, was the cost.
+    """
+    out = a[_COFACTOR_P] * a[_COFACTOR_Q]
+    out -= a[_COFACTOR_R] * a[_COFACTOR_S]
     return out
 
 
@@ -38,6 +39,7 @@ _COFACTOR_TERMS = (
     (2, 7, 1, 8), (0, 8, 2, 6), (1, 6, 0, 7),
     (1, 5, 2, 4), (2, 3, 0, 5), (0, 4, 1, 3),
 )
+_COFACTOR_P, _COFACTOR_Q, _COFACTOR_R, _COFACTOR_S = (np.array(v) for v in zip(*_COFACTOR_TERMS))
 
 
 def closest_rotation(M) -> np.ndarray:

@@ -108,7 +108,7 @@ def test_the_same_labels_twice_and_a_change_away_from_every_shared_vertex(coarse
     area = nearrigid.unit_face_areas(X[0], F)
     v, _, decided = ce_module._coarse_shares(F, face_map, area, c)
     sp_ = ce_module._SharedParts(F, face_map, area, v[~decided], c)
-    alone = np.flatnonzero(np.diff(sp_.around.indptr) == 0)
+    alone = np.flatnonzero(np.diff(sp_.around_start) == 0)
     assert len(alone) > 0
     moved = labels.copy()
     moved[alone[0]] = (labels[alone[0]] + 1) % (labels.max() + 1)
@@ -144,3 +144,16 @@ def test_moved_row_sums_are_the_sparse_change_product_bit_for_bit():
         want = np.asarray(change @ table)
         got = ce_module.moved_row_sums(table, moved, to, fro, K)
         assert got.shape == (K, w) and got.tobytes() == want.tobytes()
+
+
+def test_the_shared_vertices_around_each_coarse_face_are_those_its_fine_faces_touch(coarse_fine):
+    X, F, g, face_map, c, labels = coarse_fine
+    area = nearrigid.unit_face_areas(X[0], F)
+    v, _, decided = ce_module._coarse_shares(F, face_map, area, c)
+    shared = v[~decided]
+    parts_of = ce_module._SharedParts(F, face_map, area, shared, c)
+    pos = {int(s): k for k, s in enumerate(shared)}
+    for cf in np.random.default_rng(4).choice(c, 25, replace=False):
+        want = sorted({pos[int(x)] for x in F[face_map == cf].ravel() if int(x) in pos})
+        got = parts_of.around_vertex[parts_of.around_start[cf]:parts_of.around_start[cf + 1]]
+        np.testing.assert_array_equal(np.sort(got), want)

@@ -91,3 +91,16 @@ def test_chunked_threads_give_the_same_values_as_one_thread(monkeypatch):
     many = closest_rotation(M)
     np.testing.assert_array_equal(one, many)
     np.testing.assert_allclose(one, _svd_rotation(M), rtol=0, atol=1e-9)
+
+
+def test_cofactors_are_each_entrys_two_products_bit_for_bit_and_give_det_times_inverse_transpose():
+    from nearrigid import rotations
+
+    rng = np.random.default_rng(11)
+    M = rng.standard_normal((57, 3, 3))
+    a = np.ascontiguousarray(M.reshape(-1, 9).T)
+    C = rotations._cofactor(a)
+    for row, (p, q, r, s) in enumerate(rotations._COFACTOR_TERMS):
+        assert (C[row].tobytes() == (a[p] * a[q] - a[r] * a[s]).tobytes())
+    want = np.linalg.det(M)[:, None, None] * np.swapaxes(np.linalg.inv(M), 1, 2)
+    np.testing.assert_allclose(C.T.reshape(-1, 3, 3), want, rtol=1e-10, atol=1e-12)

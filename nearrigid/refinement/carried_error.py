@@ -123,7 +123,9 @@ class _SharedParts:
         self.area = np.bincount(inv, weights=np.repeat(area, 3)[keep])
         self.start = np.searchsorted(self.vertex, np.arange(n_shared + 1))
         # Coarse face -> its shared vertices, for the vertices a changed face can move.
-        self.around = sp.csr_matrix((np.ones(len(key)), (self.coarse, self.vertex)), shape=(c, n_shared))
+        order = np.argsort(self.coarse, kind="stable")
+        self.around_vertex = self.vertex[order]
+        self.around_start = np.searchsorted(self.coarse[order], np.arange(c + 1))
         top = float(area[np.flatnonzero(keep) // 3].max()) if keep.any() else 0.0
         self.quantum = top * AREA_TIE_RTOL if top > 0 else 1.0
         self.recent: list = []
@@ -157,7 +159,10 @@ class _SharedParts:
         else:
             lb, pb, tb = base
             moved = np.flatnonzero(labels != lb)
-            verts = np.union1d(np.unique(self.around[moved].indices), np.flatnonzero(tb))
+            lo, hi = self.around_start[moved], self.around_start[moved + 1]
+            n = hi - lo
+            near = self.around_vertex[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))]
+            verts = np.union1d(near, np.flatnonzero(tb))
             part, tie = pb.copy(), tb.copy()
             part[verts], tie[verts] = self._decide(labels, rank, verts)
         self.recent.append((labels, part, tie))
@@ -227,7 +232,7 @@ class _CarriedSums:
             change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to[moved], fro[moved]], np.r_[col, col])),
                                    shape=(K_all, len(moved)))
             M += self.en.summed_moments(change, vertices=self.shared[moved])
-        touched = np.unique(np.r_[labels[d], lb[d], part[e], pb[e], np.arange(len(Mb), K_all)])
+        touched = np.unique(np.concatenate([labels[d], lb[d], part[e], pb[e], np.arange(len(Mb), K_all)]))
         touched = touched[touched < K]
         # The weight column counts vertices (exact in floating point): a part left without any is
         # exactly empty, not the round-off of the subtractions.

@@ -62,16 +62,21 @@ class NodeGraph:
             face_area=np.bincount(node, weights=graph.face_area, minlength=N),
             centroids=np.zeros((N, 3)),
         )
-        self.adjacency = self.graph.matrix(1.0)
         # Node -> its dual edges (CSR), so that a move looks at the edges of the nodes it may switch only.
         ends = self.pairs.T.ravel()
         self.p, self.q = np.ascontiguousarray(self.pairs[:, 0]), np.ascontiguousarray(self.pairs[:, 1])
         # Per node: the weight of its edges, the most a switch can save on boundaries.
         self.node_weight = np.bincount(ends, weights=np.concatenate([self.weight, self.weight]), minlength=N)
-        self.edge_of = np.argsort(ends, kind="stable") % len(key)
+        order = np.argsort(ends, kind="stable")
+        self.edge_of = order % len(key)
         self.edge_start = np.concatenate([[0], np.cumsum(np.bincount(ends, minlength=N))])
-        # Node -> its neighbours (CSR of the adjacency), for the candidates' breadth-first search.
-        self.neighbour_start, self.neighbours = self.adjacency.indptr.astype(np.int64), self.adjacency.indices.astype(np.int64)
+        # Node -> its neighbours (the other ends of its edges, in the same CSR), for the candidates' search.
+        self.neighbour_start, self.neighbours = self.edge_start, np.concatenate([self.q, self.p])[order]
+
+    @property
+    def adjacency(self):
+        """``(N, N)`` sparse matrix with 1 on every edge of the node graph."""
+        return self.graph.matrix(1.0)
 
     def edges_at(self, nodes) -> np.ndarray:
         """Sorted ids of the dual edges with an end in ``nodes``."""
