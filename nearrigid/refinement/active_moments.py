@@ -7,7 +7,7 @@ import scipy.sparse as sp
 
 from . import moments as _moments
 from .energy import RigidEnergy
-from .moments import one_hot, times_p
+from .moments import times_p
 
 #: Largest table of band vertex positions :func:`nearrigid.refinement.refine.refine` builds (8 bytes
 #: each; the band of the 1.08M-face horse, 49 frames, needs about 33M); above it the fits and costs
@@ -67,7 +67,9 @@ class ActiveMoments:
         """``(R, t, sq)`` of :meth:`RigidEnergy.fit` for the labelling with ``active_labels`` on the active faces."""
         n, K, T = len(self.active_faces), self.K, self.en.T
         if self.corner is None:
-            return self.en.fit_moments(self.base + np.asarray(one_hot(active_labels, np.arange(n), (K, n)) @ self.rows))
+            # The active faces' rows summed per part as one_hot(...) @ self.rows sums them (the
+            # same faces in the same order, so the same bits), a part whose faces recur remembered.
+            return self.en.fit_moments(self.base + self.en.remembered_part_moments(self.active_faces, active_labels, K))
         S = sp.csr_matrix((np.ones(n), (active_labels, np.arange(n))), shape=(K, n))
         S = S @ self.corner
         pq = (times_p(S, self.P) @ self.Q).reshape(K, 3, T, 3).transpose(0, 2, 1, 3).reshape(K, -1)
