@@ -24,13 +24,12 @@ def _svd_rotation(M: np.ndarray) -> np.ndarray:
 def _cofactor(a: np.ndarray) -> np.ndarray:
     """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices.
 
-    All nine entries in four gathers and three operations (each entry ``a[p] a[q] - a[r] a[s]``
+    All nine entries in two gathers and two operations (each entry ``a[p] a[q] - a[r] a[s]``
     rounded as entry by entry): on the few hundred matrices of a part search's fits, the
     operations' overhead, not their arithmetic, was the cost.
     """
-    out = a[_COFACTOR_P] * a[_COFACTOR_Q]
-    out -= a[_COFACTOR_R] * a[_COFACTOR_S]
-    return out
+    products = a[_COFACTOR_LEFT] * a[_COFACTOR_RIGHT]  # rows 0-8: a[p] a[q], rows 9-17: a[r] a[s]
+    return np.subtract(products[:9], products[9:])
 
 
 #: Entry ``row`` of the cofactor matrix is ``a[p] a[q] - a[r] a[s]`` (row-major 3x3 indices).
@@ -39,7 +38,8 @@ _COFACTOR_TERMS = (
     (2, 7, 1, 8), (0, 8, 2, 6), (1, 6, 0, 7),
     (1, 5, 2, 4), (2, 3, 0, 5), (0, 4, 1, 3),
 )
-_COFACTOR_P, _COFACTOR_Q, _COFACTOR_R, _COFACTOR_S = (np.array(v) for v in zip(*_COFACTOR_TERMS))
+_COFACTOR_LEFT = np.array([t[0] for t in _COFACTOR_TERMS] + [t[2] for t in _COFACTOR_TERMS])
+_COFACTOR_RIGHT = np.array([t[1] for t in _COFACTOR_TERMS] + [t[3] for t in _COFACTOR_TERMS])
 
 
 def closest_rotation(M) -> np.ndarray:

@@ -194,3 +194,11 @@ def test_an_expansion_is_the_best_of_all_switches_of_the_offered_nodes_also_wher
                 trial_labels[nodes[(mask >> np.arange(len(nodes))) & 1 == 1]] = label
                 best = min(best, _node_energy(ng, trial_labels, cost))
             np.testing.assert_allclose(got, best, rtol=1e-12, atol=1e-12)
+
+
+def test_among_is_isin_for_non_negative_labels():
+    rng = np.random.default_rng(9)
+    for _ in range(50):
+        labels = rng.integers(0, 12, int(rng.integers(1, 60)))
+        which = rng.integers(0, 20, int(rng.integers(0, 5)))  # members past the largest label too
+        np.testing.assert_array_equal(expansion_module._among(labels, which), np.isin(labels, which))

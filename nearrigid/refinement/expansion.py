@@ -173,9 +173,17 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     return nodes[take]
 
 
+def _among(labels, which) -> np.ndarray:
+    """``np.isin(labels, which)`` for non-negative labels, by a lookup table (isin's sort costs more on these sizes)."""
+    which = np.asarray(which)
+    mark = np.zeros(max(int(labels.max(initial=-1)), int(which.max(initial=-1))) + 1, dtype=bool)
+    mark[which] = True
+    return mark[labels]
+
+
 def _connected(ng: NodeGraph, labels, which) -> bool:
     """True if each of the labels ``which`` is one connected patch of the node graph."""
-    sel = np.isin(labels, which)
+    sel = _among(labels, which)
     idx = np.flatnonzero(sel)
     loc = np.full(ng.n_nodes, -1, dtype=np.int64)
     loc[idx] = np.arange(len(idx))
@@ -193,7 +201,7 @@ def _merge_islands_of(ng: NodeGraph, labels, which) -> np.ndarray:
     edge there as on the whole graph (the lengths to a label add up either way), at the cost
     of the moved labels, not of the graph. Nodes keep their order, so ties break the same way.
     """
-    sel = np.isin(labels, which)
+    sel = _among(labels, which)
     idx = np.flatnonzero(sel)
     p, q = ng.pairs[:, 0], ng.pairs[:, 1]
     e = sel[p] | sel[q]

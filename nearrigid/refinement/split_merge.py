@@ -117,8 +117,12 @@ class _Search:
         active = None
         if changed is not None:
             li, lj = lab[self.graph.pairs[:, 0]], lab[self.graph.pairs[:, 1]]
-            touch = np.isin(li, changed) | np.isin(lj, changed)
-            active = np.isin(lab, np.union1d(changed, np.concatenate([li[touch], lj[touch]])))
+            # Membership by a table over the labels (as np.isin, without its sorts).
+            mark = np.zeros(max(int(lab.max()), int(np.max(changed, initial=-1))) + 1, dtype=bool)
+            mark[np.asarray(changed, dtype=np.int64)] = True
+            touch = mark[li] | mark[lj]
+            mark[li[touch]] = mark[lj[touch]] = True
+            active = mark[lab]
         return refine(self.X, self.F, lab, D=self.D, graph=self.graph, energy=self.en if energy is None else energy,
                       refine_params=self.params, max_iterations=iterations, active=active).labels
 
