@@ -10,6 +10,8 @@ POLAR_MIN_DET = 1e-6
 POLAR_MAX_ITERATIONS = 20
 #: Matrices per chunk of the iteration (and per thread task).
 POLAR_CHUNK = 32768
+#: Up to this many matrices the cofactors are formed by gathers (see :func:`_cofactor`).
+_COFACTOR_GATHERED = 2048
 
 
 def _svd_rotation(M: np.ndarray) -> np.ndarray:
@@ -24,12 +26,21 @@ def _svd_rotation(M: np.ndarray) -> np.ndarray:
 def _cofactor(a: np.ndarray) -> np.ndarray:
     """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices.
 
-    All nine entries in two gathers and two operations (each entry ``a[p] a[q] - a[r] a[s]``
-    rounded as entry by entry): on the few hundred matrices of a part search's fits, the
-    operations' overhead, not their arithmetic, was the cost.
+    On up to ``_COFACTOR_GATHERED`` matrices (a part search's fits: a few hundred, where the
+    operations' overhead, not their arithmetic, is the cost) all nine entries in two gathers and
+    two operations; on more, entry by entry, without the ``(18, k)`` temporaries (per thread).
+    Either way each entry is ``a[p] a[q] - a[r] a[s]``, rounded the same.
     """
-    products = a[_COFACTOR_LEFT] * a[_COFACTOR_RIGHT]  # rows 0-8: a[p] a[q], rows 9-17: a[r] a[s]
-    return np.subtract(products[:9], products[9:])
+    if a.shape[1] <= _COFACTOR_GATHERED:
+        products = a[_COFACTOR_LEFT] * a[_COFACTOR_RIGHT]  # rows 0-8: a[p] a[q], rows 9-17: a[r] a[s]
+        return np.subtract(products[:9], products[9:])
+    out = np.empty_like(a)
+    tmp = np.empty_like(a[0])
+    for row, (p, q, r, s) in enumerate(_COFACTOR_TERMS):
+        np.multiply(a[p], a[q], out=out[row])
+        np.multiply(a[r], a[s], out=tmp)
+        out[row] -= tmp
+    return out
 
 
 #: Entry ``row`` of the cofactor matrix is ``a[p] a[q] - a[r] a[s]`` (row-major 3x3 indices).

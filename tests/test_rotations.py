@@ -93,11 +93,14 @@ def test_chunked_threads_give_the_same_values_as_one_thread(monkeypatch):
     np.testing.assert_allclose(one, _svd_rotation(M), rtol=0, atol=1e-9)
 
 
-def test_cofactors_are_each_entrys_two_products_bit_for_bit_and_give_det_times_inverse_transpose():
+@pytest.mark.parametrize("k", [57, 3000])
+def test_cofactors_are_each_entrys_two_products_bit_for_bit_and_give_det_times_inverse_transpose(k):
+    # Few matrices by gathers, many entry by entry: the same bits either way.
     from nearrigid import rotations
 
+    assert (k <= rotations._COFACTOR_GATHERED) == (k == 57)
     rng = np.random.default_rng(11)
-    M = rng.standard_normal((57, 3, 3))
+    M = rng.standard_normal((k, 3, 3))
     a = np.ascontiguousarray(M.reshape(-1, 9).T)
     C = rotations._cofactor(a)
     for row, (p, q, r, s) in enumerate(rotations._COFACTOR_TERMS):
