@@ -696,3 +696,26 @@ def test_active_faces_given_as_zeros_and_ones_are_the_boolean_mask(bend):
     got = refine(X, F, start, active=band.astype(np.int64), max_iterations=2)
     np.testing.assert_array_equal(got.labels, want.labels)
     np.testing.assert_allclose(got.energy, want.energy, rtol=1e-12)
+
+
+@pytest.mark.parametrize("iterations", [1, 2, 4])
+def test_refined_labels_are_the_refinements_labels_without_its_last_fit(quadruped, monkeypatch, iterations):
+    from nearrigid.refinement import refine as refine_module
+    from nearrigid.refinement.search_energy import SearchEnergy
+
+    X, F = quadruped.frames, quadruped.faces
+    g = nearrigid.dual_graph(X[0], F)
+    start = grown(g, quadruped.face_parts, 3)
+    band = np.isin(start, [0, 1])  # some parts and their faces only, as the search settles them
+    for active in (None, band):
+        en = SearchEnergy(X, F, g, np.zeros(g.n_edges))
+        want = refine(X, F, start, graph=g, energy=en, max_iterations=iterations, active=active)
+        assert want.moves > 0
+        fits = []
+        real = refine_module.ActiveMoments.fit
+        monkeypatch.setattr(refine_module.ActiveMoments, "fit", lambda self, lab: fits.append(1) or real(self, lab))
+        got = refine_module.refined_labels(X, F, start, graph=g, energy=en, max_iterations=iterations, active=active)
+        monkeypatch.undo()
+        np.testing.assert_array_equal(got, want.labels)
+        # One fit fewer than the refinement's (its energies are one per fit): the start and all rounds but the last.
+        assert len(fits) == min(len(want.energy), iterations)

@@ -474,17 +474,18 @@ def test_a_step_settles_the_neighbours_on_either_side_whatever_the_face_numberin
         assert np.mean(out[wrong] == part[3]) > 0.9
 
 
-def _recording(monkeypatch, name):
-    """Replace ``split_merge.<name>`` by a wrapper that records each call's arguments and result."""
+def _recording(monkeypatch, *names):
+    """Replace ``split_merge.<name>`` for each name by a wrapper that records each call's arguments and result (in one list, in call order)."""
     calls = []
-    real = getattr(sm, name)
+    for name in names:
+        real = getattr(sm, name)
 
-    def spy(*args, **kwargs):
-        out = real(*args, **kwargs)
-        calls.append((args, kwargs, out))
-        return out
+        def spy(*args, _real=real, **kwargs):
+            out = _real(*args, **kwargs)
+            calls.append((args, kwargs, out))
+            return out
 
-    monkeypatch.setattr(sm, name, spy)
+        monkeypatch.setattr(sm, name, spy)
     return calls
 
 
@@ -518,7 +519,7 @@ def test_with_max_parts_the_search_splits_no_further(chain5):
 def test_the_start_and_the_result_get_full_refinements_the_steps_short_ones_the_swaps_one_on_their_energy(chain5, monkeypatch):
     X, F, bone, x, g = chain5
     weight = np.where(bone == 2, 5.0, 1.0)
-    calls = _recording(monkeypatch, "refine")
+    calls = _recording(monkeypatch, "refine", "refined_labels")
     res = sm.split_merge(X, F, bone, graph=g, parts=6, swap_weight=weight, max_iterations=3)
     assert res.n_parts == 6
     iterations = [kw.get("max_iterations") for _, kw, _ in calls]
@@ -539,7 +540,7 @@ def test_the_start_and_the_result_get_full_refinements_the_steps_short_ones_the_
 
 def test_every_refinement_of_the_search_runs_with_the_parameters_given(chain5, monkeypatch):
     X, F, bone, x, g = chain5
-    calls = _recording(monkeypatch, "refine")
+    calls = _recording(monkeypatch, "refine", "refined_labels")
     sm.split_merge(X, F, bone, graph=g, parts=6, reach=0.2, max_sweeps=1, max_iterations=3)
     asked = RefineParams(reach=0.2, max_sweeps=1, max_iterations=3)
     assert len(calls) > 2 and all(kw.get("refine_params") == asked for _, kw, _ in calls)
@@ -613,7 +614,7 @@ def test_an_error_equal_to_the_bound_is_within_it(chain5):
 
 def test_a_merge_is_tried_with_a_short_refinement_of_the_merged_part_and_its_neighbours(chain5, monkeypatch):
     X, F, bone, x, g = chain5
-    calls = _recording(monkeypatch, "refine")
+    calls = _recording(monkeypatch, "refine", "refined_labels")
     res = sm.split_merge(X, F, _six_parts(chain5), graph=g, max_error=1.0)
     assert [k for k, _ in res.history] == [6, 5]
     trials = calls[1:-1]  # between the start's and the result's refinements

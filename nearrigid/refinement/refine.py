@@ -101,7 +101,22 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, ref
     (with ``active`` all faces). A face may take the labels within ``reach`` of it. No label is
     lost: the part count stays ``K``. Inputs are not modified.
     """
-    p = as_refine_params(refine_params, **overrides)
+    return _refine(frames, faces, labels, D, graph, as_refine_params(refine_params, **overrides), active, energy, progress, True)
+
+
+def refined_labels(frames, faces, labels, *, D=None, graph: DualGraph | None = None, refine_params: RefineParams | None = None,
+                   active=None, energy: RigidEnergy | None = None, **overrides) -> np.ndarray:
+    """``refine(...).labels``, without what only the rest of the result needs.
+
+    The part-count search settles every move by a short refinement and keeps only its labels:
+    the fit of the last round's labels (for ``R``, ``t`` and ``energy``) and the energies of the
+    history are left out. The rounds, and so the labels, are :func:`refine`'s.
+    """
+    return _refine(frames, faces, labels, D, graph, as_refine_params(refine_params, **overrides), active, energy, None, False)
+
+
+def _refine(frames, faces, labels, D, graph, p: RefineParams, active, energy, progress, whole: bool):
+    """:func:`refine`'s rounds; with ``whole`` False only the labels (see :func:`refined_labels`)."""
     tick = progress if progress is not None else (lambda i, n: None)
     tick(0, p.max_iterations + 1)
     X, F = _validate.as_mesh_animation(frames, faces)
@@ -122,7 +137,8 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, ref
         return am.fit(labels[ng.active_faces]) if am is not None else en.fit(labels, K, residuals=True)
 
     R, t, sq = fit(L)
-    history.append(en.data_total(sq) + en.boundary_total(L))
+    if whole:
+        history.append(en.data_total(sq) + en.boundary_total(L))
     tick(1, p.max_iterations + 1)
     node_label = ng.node_label.copy() if ng is not None else None
     memo = {}  # the expansions' candidates, carried from round to round
@@ -135,9 +151,14 @@ def refine(frames, faces, labels, *, D=None, graph: DualGraph | None = None, ref
         if m == 0:
             break
         L = node_label[ng.node]
+        if not whole and it == p.max_iterations - 1:
+            break  # the last round's fit would only give R, t and the energy
         R, t, sq = fit(L)
-        history.append(en.data_total(sq) + en.boundary_total(L))
+        if whole:
+            history.append(en.data_total(sq) + en.boundary_total(L))
         tick(it + 2, p.max_iterations + 1)
+    if not whole:
+        return L
     if len(history) < p.max_iterations + 1:
         tick(p.max_iterations + 1, p.max_iterations + 1)
     log.debug("refinement: %d moves, E %s", moves, " -> ".join(f"{e:.4g}" for e in history))

@@ -23,7 +23,7 @@ from .energy import RigidEnergy
 from .moves import Move, best_split, merge_costs, merge_move, search_error, split_move
 from .params import RefineParams, as_refine_params
 from .part_swap import part_swap
-from .refine import refine
+from .refine import refine, refined_labels
 from .search_energy import SearchEnergy
 
 log = logging.getLogger(__name__)
@@ -123,8 +123,8 @@ class _Search:
             touch = mark[li] | mark[lj]
             mark[li[touch]] = mark[lj[touch]] = True
             active = mark[lab]
-        return refine(self.X, self.F, lab, D=self.D, graph=self.graph, energy=self.en if energy is None else energy,
-                      refine_params=self.params, max_iterations=iterations, active=active).labels
+        return refined_labels(self.X, self.F, lab, D=self.D, graph=self.graph, energy=self.en if energy is None else energy,
+                              refine_params=self.params, max_iterations=iterations, active=active)
 
     def error(self, labels) -> float:
         return search_error(self.en, labels)
