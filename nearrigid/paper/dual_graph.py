@@ -90,6 +90,9 @@ def _undirected_components_kernel():
 
 
 _COMPONENTS_KERNEL = _undirected_components_kernel()
+#: Up to this many edges :func:`graph_components` sorts both CSR patterns itself; on more,
+#: scipy's linear-time transpose beats a second sort (1M faces: 0.12 s against 0.19 s).
+_KERNEL_EDGES = 65536
 
 
 def _csr_arrays(n: int, i, j):
@@ -107,11 +110,12 @@ def graph_components(n: int, i, j) -> tuple[int, np.ndarray]:
     without building sparse matrices: the searches ask for the components of small graphs
     thousands of times, where scipy's matrix construction, checks and transpose were most of the
     work. The graph's two CSR patterns (each edge both ways) go straight to scipy's own
-    depth-first labelling, the one ``connected_components`` runs on them; where this scipy has
-    no such function, ``connected_components`` itself. One direction per edge is enough.
+    depth-first labelling, the one ``connected_components`` runs on them; on large graphs, or
+    where this scipy has no such function, ``connected_components`` itself. One direction per
+    edge is enough.
     """
     i, j = np.asarray(i), np.asarray(j)
-    if _COMPONENTS_KERNEL is not None and n < np.iinfo(np.int32).max:
+    if _COMPONENTS_KERNEL is not None and len(i) <= _KERNEL_EDGES:
         forward, backward = _csr_arrays(n, i, j), _csr_arrays(n, j, i)
         labels = np.full(n, -1, dtype=np.int32)  # unvisited
         count = _COMPONENTS_KERNEL(forward[0], forward[1], backward[0], backward[1], labels)

@@ -144,10 +144,10 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     local[nodes] = np.arange(len(nodes))
     u = c
     # Only the edges at a movable node enter the move's energy (in the order of the edges).
-    lp, lq = local[ng.p], local[ng.q]
-    edges = np.flatnonzero((lp >= 0) | (lq >= 0))
-    lp, lq, w = lp[edges], lq[edges], ng.weight[edges]
-    Lp, Lq = labels[ng.p[edges]], labels[ng.q[edges]]
+    edges = ng.edges_at(nodes)
+    p, q = ng.p[edges], ng.q[edges]
+    lp, lq, w = local[p], local[q], ng.weight[edges]
+    Lp, Lq = labels[p], labels[q]
     mp, mq = lp >= 0, lq >= 0
     # One end movable: its switch changes the edge from [L_p != L_q] to [label != L_q].
     one = mp & ~mq
