@@ -10,6 +10,8 @@ POLAR_MIN_DET = 1e-6
 POLAR_MAX_ITERATIONS = 20
 #: Matrices per chunk of the iteration (and per thread task).
 POLAR_CHUNK = 32768
+#: Up to this many matrices the cofactors are formed by gathers (see :func:`_cofactor`).
+_COFACTOR_GATHERED = 2048
 
 
 def _svd_rotation(M: np.ndarray) -> np.ndarray:
@@ -21,9 +23,18 @@ def _svd_rotation(M: np.ndarray) -> np.ndarray:
     return U @ Vt
 
 
-def _cofactor(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices."""
-    out = np.empty_like(a) if out is None else out
+def _cofactor(a: np.ndarray) -> np.ndarray:
+    """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices.
+
+    On up to ``_COFACTOR_GATHERED`` matrices (a part search's fits: a few hundred, where the
+    operations' overhead, not their arithmetic, is the cost) all nine entries in two gathers and
+    two operations; on more, entry by entry, without the ``(18, k)`` temporaries (per thread).
+    Either way each entry is ``a[p] a[q] - a[r] a[s]``, rounded the same.
+    """
+    if a.shape[1] <= _COFACTOR_GATHERED:
+        products = a[_COFACTOR_LEFT] * a[_COFACTOR_RIGHT]  # rows 0-8: a[p] a[q], rows 9-17: a[r] a[s]
+        return np.subtract(products[:9], products[9:])
+    out = np.empty_like(a)
     tmp = np.empty_like(a[0])
     for row, (p, q, r, s) in enumerate(_COFACTOR_TERMS):
         np.multiply(a[p], a[q], out=out[row])
@@ -38,6 +49,8 @@ _COFACTOR_TERMS = (
     (2, 7, 1, 8), (0, 8, 2, 6), (1, 6, 0, 7),
     (1, 5, 2, 4), (2, 3, 0, 5), (0, 4, 1, 3),
 )
+_COFACTOR_LEFT = np.array([t[0] for t in _COFACTOR_TERMS] + [t[2] for t in _COFACTOR_TERMS])
+_COFACTOR_RIGHT = np.array([t[1] for t in _COFACTOR_TERMS] + [t[3] for t in _COFACTOR_TERMS])
 
 
 def closest_rotation(M) -> np.ndarray:

@@ -108,7 +108,7 @@ def test_the_same_labels_twice_and_a_change_away_from_every_shared_vertex(coarse
     area = nearrigid.unit_face_areas(X[0], F)
     v, _, decided = ce_module._coarse_shares(F, face_map, area, c)
     sp_ = ce_module._SharedParts(F, face_map, area, v[~decided], c)
-    alone = np.flatnonzero(np.diff(sp_.around.indptr) == 0)
+    alone = np.flatnonzero(np.diff(sp_.around_start) == 0)
     assert len(alone) > 0
     moved = labels.copy()
     moved[alone[0]] = (labels[alone[0]] + 1) % (labels.max() + 1)
@@ -125,3 +125,35 @@ def test_shared_parts_with_nothing_to_decide_again_are_the_recent_ones(coarse_fi
     lab, _, tie = parts_of.recent[-1]
     parts_of.recent[-1] = (lab, part, np.zeros_like(tie))  # no ties: the same labels leave no vertex to decide
     np.testing.assert_array_equal(parts_of(labels.copy(), rank), part)
+
+
+def test_moved_row_sums_are_the_sparse_change_product_bit_for_bit():
+    # The walk's updates must equal the sparse +1/-1 product they replace to the last bit
+    # (the same matrix, so the same order of additions), zeros' signs included.
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        c, w, K = int(rng.integers(5, 300)), int(rng.integers(2, 80)), int(rng.integers(2, 12))
+        table = rng.standard_normal((c, w)) * 10.0 ** rng.integers(-5, 5)
+        table[rng.random((c, w)) < 0.2] = 0.0
+        moved = np.sort(rng.choice(c, int(rng.integers(1, c)), replace=False))
+        fro = rng.integers(0, K, len(moved))
+        to = (fro + rng.integers(1, K, len(moved))) % K
+        change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to, fro], np.r_[moved, moved])), shape=(K, c))
+        want = np.asarray(change @ table)
+        got = ce_module.moved_row_sums(table, moved, to, fro, K)
+        assert got.shape == (K, w) and got.tobytes() == want.tobytes()
+
+
+def test_the_shared_vertices_around_each_coarse_face_are_those_its_fine_faces_touch(coarse_fine):
+    X, F, g, face_map, c, labels = coarse_fine
+    area = nearrigid.unit_face_areas(X[0], F)
+    v, _, decided = ce_module._coarse_shares(F, face_map, area, c)
+    shared = v[~decided]
+    parts_of = ce_module._SharedParts(F, face_map, area, shared, c)
+    pos = {int(s): k for k, s in enumerate(shared)}
+    for cf in np.random.default_rng(4).choice(c, 25, replace=False):
+        want = sorted({pos[int(x)] for x in F[face_map == cf].ravel() if int(x) in pos})
+        got = parts_of.around_vertex[parts_of.around_start[cf]:parts_of.around_start[cf + 1]]
+        np.testing.assert_array_equal(np.sort(got), want)

@@ -123,7 +123,9 @@ class _SharedParts:
         self.area = np.bincount(inv, weights=np.repeat(area, 3)[keep])
         self.start = np.searchsorted(self.vertex, np.arange(n_shared + 1))
         # Coarse face -> its shared vertices, for the vertices a changed face can move.
-        self.around = sp.csr_matrix((np.ones(len(key)), (self.coarse, self.vertex)), shape=(c, n_shared))
+        order = np.argsort(self.coarse, kind="stable")
+        self.around_vertex = self.vertex[order]
+        self.around_start = np.searchsorted(self.coarse[order], np.arange(c + 1))
         top = float(area[np.flatnonzero(keep) // 3].max()) if keep.any() else 0.0
         self.quantum = top * AREA_TIE_RTOL if top > 0 else 1.0
         self.recent: list = []
@@ -157,12 +159,34 @@ class _SharedParts:
         else:
             lb, pb, tb = base
             moved = np.flatnonzero(labels != lb)
-            verts = np.union1d(np.unique(self.around[moved].indices), np.flatnonzero(tb))
+            lo, hi = self.around_start[moved], self.around_start[moved + 1]
+            n = hi - lo
+            near = self.around_vertex[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))]
+            verts = np.union1d(near, np.flatnonzero(tb))
             part, tie = pb.copy(), tb.copy()
             part[verts], tie[verts] = self._decide(labels, rank, verts)
         self.recent.append((labels, part, tie))
         del self.recent[:-_RECENT_SUMS]
         return part
+
+
+def moved_row_sums(table, moved, to, fro, n_parts: int) -> np.ndarray:
+    """``(n_parts, w)``: the rows of ``table (r, w)`` that changed part, added to their new part and taken from their old.
+
+    ``moved (d,)`` are increasing rows of ``table``, ``to`` and ``fro (d,)`` their new and old
+    parts (different). The product of ``table`` with the sparse ``+1`` at ``(to, moved)``,
+    ``-1`` at ``(fro, moved)``, with the matrix built in scipy's canonical order (by part, then
+    by row of the table) from its arrays: the same matrix, and so the same sums bit for bit,
+    as from ``(data, (rows, cols))``, without that form's conversion and checks.
+    """
+    d = len(moved)
+    part = np.concatenate([to, fro])
+    col = np.concatenate([moved, moved])
+    order = np.lexsort((col, part))
+    indptr = np.zeros(n_parts + 1, dtype=np.int32)
+    np.cumsum(np.bincount(part, minlength=n_parts), out=indptr[1:])
+    S = sp.csr_matrix((np.where(order < d, 1.0, -1.0), col[order].astype(np.int32), indptr), shape=(n_parts, len(table)))
+    return np.asarray(S @ table)
 
 
 class _CarriedSums:
@@ -201,11 +225,14 @@ class _CarriedSums:
             if len(moved) == 0:
                 continue
             # The rows that changed part: added to their new part, taken from their old.
-            col = moved if table is not None else np.arange(len(moved))
+            if table is not None:
+                M += moved_row_sums(table, moved, to[moved], fro[moved], K_all)
+                continue
+            col = np.arange(len(moved))
             change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to[moved], fro[moved]], np.r_[col, col])),
-                                   shape=(K_all, len(table) if table is not None else len(moved)))
-            M += np.asarray(change @ table) if table is not None else self.en.summed_moments(change, vertices=self.shared[moved])
-        touched = np.unique(np.r_[labels[d], lb[d], part[e], pb[e], np.arange(len(Mb), K_all)])
+                                   shape=(K_all, len(moved)))
+            M += self.en.summed_moments(change, vertices=self.shared[moved])
+        touched = np.unique(np.concatenate([labels[d], lb[d], part[e], pb[e], np.arange(len(Mb), K_all)]))
         touched = touched[touched < K]
         # The weight column counts vertices (exact in floating point): a part left without any is
         # exactly empty, not the round-off of the subtractions.

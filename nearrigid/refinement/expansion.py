@@ -14,6 +14,13 @@ from ..paper.clustering import merge_islands
 from ..paper.dual_graph import DualGraph, graph_components
 
 
+#: Skip offers whose outcome cannot have changed (False only to check that skipping changes nothing).
+_OFFERS_REMEMBERED = True
+#: A node's cost difference must exceed its edges' weight by this factor to be sure it keeps its
+#: label however the sums of the cut's terms round (their error is a few ulps of those weights).
+_BOUND_MARGIN = 1.0 + 1e-9
+
+
 class NodeGraph:
     """The faces that may move, with every fixed same-label patch contracted to one node.
 
@@ -55,11 +62,21 @@ class NodeGraph:
             face_area=np.bincount(node, weights=graph.face_area, minlength=N),
             centroids=np.zeros((N, 3)),
         )
-        self.adjacency = self.graph.matrix(1.0)
         # Node -> its dual edges (CSR), so that a move looks at the edges of the nodes it may switch only.
         ends = self.pairs.T.ravel()
-        self.edge_of = np.argsort(ends, kind="stable") % len(key)
+        self.p, self.q = np.ascontiguousarray(self.pairs[:, 0]), np.ascontiguousarray(self.pairs[:, 1])
+        # Per node: the weight of its edges, the most a switch can save on boundaries.
+        self.node_weight = np.bincount(ends, weights=np.concatenate([self.weight, self.weight]), minlength=N)
+        order = np.argsort(ends, kind="stable")
+        self.edge_of = order % len(key)
         self.edge_start = np.concatenate([[0], np.cumsum(np.bincount(ends, minlength=N))])
+        # Node -> its neighbours (the other ends of its edges, in the same CSR), for the candidates' search.
+        self.neighbour_start, self.neighbours = self.edge_start, np.concatenate([self.q, self.p])[order]
+
+    @property
+    def adjacency(self):
+        """``(N, N)`` sparse matrix with 1 on every edge of the node graph."""
+        return self.graph.matrix(1.0)
 
     def edges_at(self, nodes) -> np.ndarray:
         """Sorted ids of the dual edges with an end in ``nodes``."""
@@ -74,23 +91,37 @@ class NodeGraph:
 def _candidates(ng: NodeGraph, labels, K: int, rings: int, stale=None, previous=None) -> list:
     """Per label ``k < K``: the nodes (sorted) within ``rings`` dual rings of ``k``'s nodes.
 
-    One breadth-first search per label (unit-weight Dijkstra stopped at ``rings``): the work is
-    the nodes each label reaches, not ``rings`` products over the whole graph. With ``previous``
-    (this function's answer for an earlier labelling) only the labels marked in ``stale (K,)
-    bool``, those whose nodes changed since, are searched again: the others' answers stand.
+    One breadth-first search for all the labels at once, over ``(label, node)`` pairs: the work
+    is the nodes each label reaches, not ``rings`` products over the whole graph, and a few
+    array operations per ring rather than one graph search per label. With ``previous`` (this
+    function's answer for an earlier labelling) only the labels marked in ``stale (K,) bool``,
+    those whose nodes changed since, are searched again: the others' answers stand.
     """
-    from scipy.sparse.csgraph import dijkstra
-
-    order = np.argsort(labels, kind="stable")
-    bounds = np.searchsorted(labels[order], np.arange(K + 1))
+    N = ng.n_nodes
     out = [None] * K if previous is None else list(previous)
-    for k in range(K) if previous is None else np.flatnonzero(stale).tolist():
-        src = order[bounds[k]:bounds[k + 1]]
-        if src.size == 0:
-            out[k] = src
-            continue
-        d = dijkstra(ng.adjacency, directed=True, indices=src, min_only=True, limit=rings + 0.5)
-        out[k] = np.flatnonzero(np.isfinite(d))
+    todo = np.arange(K) if previous is None else np.flatnonzero(stale)
+    if todo.size == 0:
+        return out
+    # Row r of the search is label todo[r]; a pair (r, node) is the key r N + node.
+    row = np.full(K, -1, dtype=np.int64)
+    row[todo] = np.arange(len(todo))
+    seed = np.flatnonzero(row[labels] >= 0)
+    reached = np.zeros(len(todo) * N, dtype=bool)
+    front = row[labels[seed]] * N + seed
+    reached[front] = True
+    indptr, indices = ng.neighbour_start, ng.neighbours
+    for _ in range(rings):
+        if front.size == 0:
+            break
+        node = front % N
+        start, count = indptr[node], indptr[node + 1] - indptr[node]
+        at = np.repeat(start - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+        nxt = np.repeat(front - node, count) + indices[at]
+        front = np.unique(nxt[~reached[nxt]])
+        reached[front] = True
+    rows = reached.reshape(len(todo), N)
+    for r, k in enumerate(todo.tolist()):
+        out[k] = np.flatnonzero(rows[r])
     return out
 
 
@@ -100,29 +131,39 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     The move is submodular for the Potts term, so one s-t min cut solves it (Kolmogorov & Zabih
     2004): per edge ``A = w [L_p != L_q]``, ``B = C = w``, ``D = 0``.
     """
+    flat, K = cost.ravel(), cost.shape[1]
+    # A node's switch costs at least its cost difference less the weights of its edges (a
+    # switch can save at most every boundary it sits on): if that is positive at every node,
+    # nothing switches, and the cut is not built.
+    c = flat[nodes * K + label] - flat[nodes * K + labels[nodes]]
+    if np.all(c >= _BOUND_MARGIN * ng.node_weight[nodes]):
+        return nodes[:0]
     import maxflow
 
-    N = ng.n_nodes
-    local = np.full(N, -1, dtype=np.int64)
+    local = np.full(ng.n_nodes, -1, dtype=np.int64)
     local[nodes] = np.arange(len(nodes))
-    # Flat gathers of the (row, column) pairs: the same values, without 2-d fancy indexing's cost.
-    flat, K = cost.ravel(), cost.shape[1]
-    u = flat[nodes * K + label] - flat[nodes * K + labels[nodes]]
-    # Only the edges at a movable node enter the move's energy.
+    u = c
+    # Only the edges at a movable node enter the move's energy (in the order of the edges).
     edges = ng.edges_at(nodes)
-    p, q = ng.pairs[edges, 0], ng.pairs[edges, 1]
-    w = ng.weight[edges]
-    lp, lq = local[p], local[q]
-    both = (lp >= 0) & (lq >= 0)
+    p, q = ng.p[edges], ng.q[edges]
+    lp, lq, w = local[p], local[q], ng.weight[edges]
+    Lp, Lq = labels[p], labels[q]
+    mp, mq = lp >= 0, lq >= 0
     # One end movable: its switch changes the edge from [L_p != L_q] to [label != L_q].
-    for mov, other, lm in ((p, q, lp), (q, p, lq)):
-        one = (lm >= 0) & (local[other] < 0)
-        delta = w[one] * ((labels[other[one]] != label).astype(np.float64) - (labels[mov[one]] != labels[other[one]]))
-        u += np.bincount(lm[one], weights=delta, minlength=len(nodes))
+    one = mp & ~mq
+    delta = w[one] * ((Lq[one] != label).astype(np.float64) - (Lp[one] != Lq[one]))
+    u += np.bincount(lp[one], weights=delta, minlength=len(nodes))
+    one = mq & ~mp
+    delta = w[one] * ((Lp[one] != label).astype(np.float64) - (Lq[one] != Lp[one]))
+    u += np.bincount(lq[one], weights=delta, minlength=len(nodes))
+    both = mp & mq
     bp, bq, bw = lp[both], lq[both], w[both]
-    A = bw * (labels[p[both]] != labels[q[both]])
+    A = bw * (Lp[both] != Lq[both])
     # A + (C - A) x_p + (D - C) x_q + (B + C - A - D) (1 - x_p) x_q
     u += np.bincount(bp, weights=bw - A, minlength=len(nodes)) - np.bincount(bq, weights=bw, minlength=len(nodes))
+    if np.all(u >= 0):
+        # No node gains by switching alone and no edge to the sink: the cut keeps every node.
+        return nodes[:0]
     g = maxflow.Graph[float](len(nodes), len(bp))
     ids = g.add_nodes(len(nodes))
     g.add_edges(ids[bp], ids[bq], 2.0 * bw - A, np.zeros(len(bp)))
@@ -132,9 +173,17 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     return nodes[take]
 
 
+def _among(labels, which) -> np.ndarray:
+    """``np.isin(labels, which)`` for non-negative labels, by a lookup table (isin's sort costs more on these sizes)."""
+    which = np.asarray(which)
+    mark = np.zeros(max(int(labels.max(initial=-1)), int(which.max(initial=-1))) + 1, dtype=bool)
+    mark[which] = True
+    return mark[labels]
+
+
 def _connected(ng: NodeGraph, labels, which) -> bool:
     """True if each of the labels ``which`` is one connected patch of the node graph."""
-    sel = np.isin(labels, which)
+    sel = _among(labels, which)
     idx = np.flatnonzero(sel)
     loc = np.full(ng.n_nodes, -1, dtype=np.int64)
     loc[idx] = np.arange(len(idx))
@@ -152,7 +201,7 @@ def _merge_islands_of(ng: NodeGraph, labels, which) -> np.ndarray:
     edge there as on the whole graph (the lengths to a label add up either way), at the cost
     of the moved labels, not of the graph. Nodes keep their order, so ties break the same way.
     """
-    sel = np.isin(labels, which)
+    sel = _among(labels, which)
     idx = np.flatnonzero(sel)
     p, q = ng.pairs[:, 0], ng.pairs[:, 1]
     e = sel[p] | sel[q]
@@ -237,6 +286,12 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
     n_pieces, _ = ng.graph.label_components(labels)
     whole = n_pieces == np.count_nonzero(np.bincount(labels))
     cand, stale = None, None
+    # A label's offer is made again only if its outcome may differ: the cut reads the labels of
+    # its candidate nodes and of their neighbours only, so an offer that flipped nothing stands
+    # while no accepted move changed a node within one ring of the candidates (``touched``: the
+    # last move, counted in ``moves``, that did), and any offer stands while no move is accepted.
+    touched = np.zeros(ng.n_nodes, dtype=np.int64)
+    offered: dict = {}  # label -> (its candidates, moves when offered, whether nothing flipped)
     if memo:
         moved = memo["labels"] != labels
         cand, stale = memo["candidates"], np.zeros(K, dtype=bool)
@@ -253,7 +308,11 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
             nodes = col[(col < ng.n_active) & (labels[col] != label)]
             if nodes.size == 0:
                 continue
+            last = offered.get(label)
+            if _OFFERS_REMEMBERED and last is not None and last[0] is col and (last[1] == moves or (last[2] and touched[col].max() <= last[1])):
+                continue  # the same cut of the same labels: the same outcome as then
             flip = _best_expansion(ng, labels, cost, label, nodes)
+            offered[label] = (col, moves, flip.size == 0)
             if flip.size == 0:
                 continue
             new = labels.copy()
@@ -273,6 +332,9 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
                 labels, current, changed = new, current + delta, True
                 whole = whole or merged
                 moves += 1
+                at = np.flatnonzero(moved)
+                touched[at] = moves
+                touched[ng.pairs[ng.edges_at(at)]] = moves
         if not changed:
             break
     return labels, moves

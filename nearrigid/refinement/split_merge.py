@@ -23,7 +23,7 @@ from .energy import RigidEnergy
 from .moves import Move, best_split, merge_costs, merge_move, search_error, split_move
 from .params import RefineParams, as_refine_params
 from .part_swap import part_swap
-from .refine import refine
+from .refine import refine, refined_labels
 from .search_energy import SearchEnergy
 
 log = logging.getLogger(__name__)
@@ -117,10 +117,14 @@ class _Search:
         active = None
         if changed is not None:
             li, lj = lab[self.graph.pairs[:, 0]], lab[self.graph.pairs[:, 1]]
-            touch = np.isin(li, changed) | np.isin(lj, changed)
-            active = np.isin(lab, np.union1d(changed, np.concatenate([li[touch], lj[touch]])))
-        return refine(self.X, self.F, lab, D=self.D, graph=self.graph, energy=self.en if energy is None else energy,
-                      refine_params=self.params, max_iterations=iterations, active=active).labels
+            # Membership by a table over the labels (as np.isin, without its sorts).
+            mark = np.zeros(max(int(lab.max()), int(np.max(changed, initial=-1))) + 1, dtype=bool)
+            mark[np.asarray(changed, dtype=np.int64)] = True
+            touch = mark[li] | mark[lj]
+            mark[li[touch]] = mark[lj[touch]] = True
+            active = mark[lab]
+        return refined_labels(self.X, self.F, lab, D=self.D, graph=self.graph, energy=self.en if energy is None else energy,
+                              refine_params=self.params, max_iterations=iterations, active=active)
 
     def error(self, labels) -> float:
         return search_error(self.en, labels)
