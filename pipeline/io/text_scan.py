@@ -15,9 +15,12 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from ..errors import InputError
+from .decimal_floats import decimal_floats
 
 _NL = 10
 _HASH = 35
+#: Below this many numbers np.fromstring alone is as fast as the vectorised decimal parse.
+_DECIMAL_MIN_TOKENS = 256
 
 
 class _BadNumbers(Exception):
@@ -217,7 +220,12 @@ def _numbers(block: np.ndarray, dtype, line_starts=None) -> tuple[np.ndarray, np
     if line_starts is None:
         line_starts = _line_starts_of(block)
     tokens = np.flatnonzero(_token_starts(block))
-    return _parse(block, dtype, tokens.size), _count_per_line(tokens, line_starts)
+    values = None
+    if dtype == np.float64 and tokens.size >= _DECIMAL_MIN_TOKENS:
+        values = decimal_floats(block, tokens)  # None: not all plain decimals, parsed below
+    if values is None:
+        values = _parse(block, dtype, tokens.size)
+    return values, _count_per_line(tokens, line_starts)
 
 
 def _lines_numbers(buf, starts, ends, lines) -> tuple[np.ndarray, np.ndarray]:
