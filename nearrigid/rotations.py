@@ -24,6 +24,13 @@ def _svd_rotation(M: np.ndarray) -> np.ndarray:
 def _cofactor(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices."""
     out = np.empty_like(a) if out is None else out
+    if a.shape[1] <= _COFACTOR_GATHER_MAX:
+        # Few matrices (a region's mean per frame): four calls instead of 27, the same products
+        # and differences into the same layout as ``a`` (the einsum after it sums in the
+        # layout's order), so the same bits.
+        np.multiply(a[_COFACTOR_P], a[_COFACTOR_Q], out=out)
+        out -= a[_COFACTOR_R] * a[_COFACTOR_S]
+        return out
     tmp = np.empty_like(a[0])
     for row, (p, q, r, s) in enumerate(_COFACTOR_TERMS):
         np.multiply(a[p], a[q], out=out[row])
@@ -38,6 +45,10 @@ _COFACTOR_TERMS = (
     (2, 7, 1, 8), (0, 8, 2, 6), (1, 6, 0, 7),
     (1, 5, 2, 4), (2, 3, 0, 5), (0, 4, 1, 3),
 )
+_COFACTOR_P, _COFACTOR_Q, _COFACTOR_R, _COFACTOR_S = (np.array(c) for c in zip(*_COFACTOR_TERMS))
+#: Up to this many matrices :func:`_cofactor` gathers all nine rows at once (per-call overhead
+#: dominates); above, row by row into one buffer (memory traffic dominates).
+_COFACTOR_GATHER_MAX = 4096
 
 
 def closest_rotation(M) -> np.ndarray:

@@ -91,3 +91,27 @@ def test_chunked_threads_give_the_same_values_as_one_thread(monkeypatch):
     many = closest_rotation(M)
     np.testing.assert_array_equal(one, many)
     np.testing.assert_allclose(one, _svd_rotation(M), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("k", [49, 3000])
+def test_small_batch_cofactors_give_the_row_by_row_bits(monkeypatch, k):
+    """Few matrices take the gathered cofactors: the same bits as row by row, in the input's layout.
+
+    Near-singular matrices make the iteration continue on a boolean-indexed (Fortran-ordered)
+    subset, whose layout the einsum after each cofactor step sums in.
+    """
+    import nearrigid.rotations as rot
+
+    rng = np.random.default_rng(k)
+    M = rng.normal(size=(k, 3, 3)) + 3 * np.eye(3)
+    M[::17] = rng.normal(size=(3, 3)) * [1, 1, 1e-9]  # flat: the SVD path, the rest a subset
+    fast = closest_rotation(M)
+    monkeypatch.setattr(rot, "_COFACTOR_GATHER_MAX", 0)
+    slow = closest_rotation(M)
+    np.testing.assert_array_equal(fast.view(np.int64), slow.view(np.int64))
+    a = np.asfortranarray(rng.normal(size=(9, 40)))
+    monkeypatch.setattr(rot, "_COFACTOR_GATHER_MAX", 4096)
+    c = rot._cofactor(a)
+    assert c.flags.f_contiguous
+    monkeypatch.setattr(rot, "_COFACTOR_GATHER_MAX", 0)
+    np.testing.assert_array_equal(c, rot._cofactor(a))
