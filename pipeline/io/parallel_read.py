@@ -26,7 +26,10 @@ log = logging.getLogger(__name__)
 # cores, serial -> this process + 1 forked reader, medians: lion-poses 4 frames (3 MB) 20.5 ->
 # 21.4 ms, 9 frames (7 MB) 35 -> 30 ms; horse-poses (10, 14 MB) 64 -> 51 ms; camel-poses (10,
 # 36 MB) 174 -> 121 ms; horse-gallop (48, 35 MB) 341 -> 202 ms; subdivided to 270k faces (640 MB)
-# 6-8 -> 3.2 s, to 1.08M faces (2.7 GB) 28 -> 18 s. The OBJ parser does ~130 MB/s.
+# 6-8 -> 3.2 s, to 1.08M faces (2.7 GB) 28 -> 18 s. The OBJ parser did ~130 MB/s then; since
+# pipeline.io.decimal_floats it parses the numbers ~3.5x faster, and at load 1.3-1.5 horse-gallop
+# read serially in 0.22 s wall / 0.22 s CPU against 0.26 / 0.25 s forked (medians of 5): the
+# thresholds above have not been measured again on an idle machine.
 _FORK_MIN_FILES = 4
 _FORK_MIN_BYTES = 4 << 20
 _FORK_MAX_PROCESSES = 8
