@@ -149,3 +149,16 @@ def test_obj_reads_the_same_with_and_without_it(tmp_path, monkeypatch):
     np.testing.assert_array_equal(fast_V.view(np.int64), slow_V.view(np.int64))
     np.testing.assert_array_equal(fast_V, V)
     np.testing.assert_array_equal(F, slow_F)
+
+
+def test_large_blocks_in_chunks_give_the_same_bits(monkeypatch):
+    rng = np.random.default_rng(8)
+    tokens = [("%.17f" % v).encode() for v in rng.uniform(-50, 50, 3000)]
+    tokens[::101] = [("%.12e" % v).encode() for v in rng.uniform(-1, 1, len(tokens[::101]))]
+    monkeypatch.setattr(df, "_CHUNK", 256)
+    _assert_same_bits(tokens)
+    tokens[2900] = b"nan"  # in the last chunk: the whole block is declined
+    assert _fast(_block(tokens)) is None
+    block = _block([b"0.5"] * 600)
+    block = np.concatenate((np.frombuffer(b"\x01 ", dtype=np.uint8), block))  # before the first number
+    assert _fast(block) is None

@@ -83,6 +83,10 @@ def _plain_layout(b: np.ndarray, starts: np.ndarray, ends: np.ndarray):
     return dots, neg, signed, exps
 
 
+#: Numbers parsed at once: the dozen per-number temporaries stay near 30 MB on large frames.
+_CHUNK = 1 << 18
+
+
 def decimal_floats(block: np.ndarray, starts: np.ndarray) -> np.ndarray | None:
     """``(k,) float64`` values of the ``k`` whitespace-separated tokens of ``block``, or None.
 
@@ -98,10 +102,26 @@ def decimal_floats(block: np.ndarray, starts: np.ndarray) -> np.ndarray | None:
     The values, bit for bit those of ``np.fromstring(block.tobytes(), sep=" ")``; None when a
     token is not a plain decimal with a dot (the caller parses the block as before).
     """
-    b = block
     n = starts.size
-    if not _USABLE or n == 0 or b[-1] > 32:
+    if not _USABLE or n == 0 or block[-1] > 32:
         return None
+    if n <= _CHUNK:
+        return _decimal_block(block, starts)
+    out = np.empty(n)
+    for a in range(0, n, _CHUNK):
+        z = min(a + _CHUNK, n)
+        lo = int(starts[a]) if a else 0  # every byte in some chunk, each chunk ending in a blank
+        hi = int(starts[z]) if z < n else block.size
+        part = _decimal_block(block[lo:hi], starts[a:z] - lo)
+        if part is None:
+            return None
+        out[a:z] = part
+    return out
+
+
+def _decimal_block(b: np.ndarray, starts: np.ndarray) -> np.ndarray | None:
+    """:func:`decimal_floats` of one block (ending in a blank)."""
+    n = starts.size
     blank = b <= 32
     ends = np.flatnonzero(~blank[:-1] & blank[1:]) + 1
     if ends.size != n:
