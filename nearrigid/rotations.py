@@ -33,7 +33,9 @@ def _cofactor(a: np.ndarray) -> np.ndarray:
     """
     if a.shape[1] <= _COFACTOR_GATHERED:
         products = a[_COFACTOR_LEFT] * a[_COFACTOR_RIGHT]  # rows 0-8: a[p] a[q], rows 9-17: a[r] a[s]
-        return np.subtract(products[:9], products[9:])
+        # In a's layout (empty_like), as entry by entry: the einsum after it sums in that layout's
+        # order, so another layout (the gather's C order for a Fortran-ordered subset) changes bits.
+        return np.subtract(products[:9], products[9:], out=np.empty_like(a))
     out = np.empty_like(a)
     tmp = np.empty_like(a[0])
     for row, (p, q, r, s) in enumerate(_COFACTOR_TERMS):

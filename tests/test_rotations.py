@@ -107,3 +107,20 @@ def test_cofactors_are_each_entrys_two_products_bit_for_bit_and_give_det_times_i
         assert (C[row].tobytes() == (a[p] * a[q] - a[r] * a[s]).tobytes())
     want = np.linalg.det(M)[:, None, None] * np.swapaxes(np.linalg.inv(M), 1, 2)
     np.testing.assert_allclose(C.T.reshape(-1, 3, 3), want, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("k", [49, 3000])
+def test_gathered_cofactors_give_the_entry_by_entry_bits_in_closest_rotation(monkeypatch, k):
+    """Near-singular matrices take the SVD and the rest iterate on a boolean-indexed subset (another
+    memory layout, which the einsum after each cofactor step sums in): gathered or entry by entry,
+    the rotations are the same bits."""
+    import nearrigid.rotations as rot
+
+    rng = np.random.default_rng(k)
+    M = rng.normal(size=(k, 3, 3)) + 3 * np.eye(3)
+    M[::17] = rng.normal(size=(3, 3)) * [1, 1, 1e-9]
+    monkeypatch.setattr(rot, "_COFACTOR_GATHERED", 4096)
+    fast = closest_rotation(M)
+    monkeypatch.setattr(rot, "_COFACTOR_GATHERED", 0)
+    slow = closest_rotation(M)
+    np.testing.assert_array_equal(fast.view(np.int64), slow.view(np.int64))
