@@ -135,15 +135,17 @@ PART_SWAP_MERGES = 8
 #: 119 of 250, lion K = 10 / 20: 110 / 44; K = 30: none).
 PART_SWAP_SCREEN = 0.08
 
-#: ``nearrigid.part_swap`` ends once this many moves in a row were turned down. Kept moves come in
-#: runs: within 250 trials at K = 10 / 20 / 30 the dry spells before a kept move ran up to 73 / 73 /
-#: 98 moves on horse-gallop and 34 / 105 / 39 on lion-poses, but only lion K = 30's (39) and horse
-#: K = 30's kept moves after one show in the pipeline's error. That error at a patience of 20 / 30
-#: / 40 / 50 / none (250 trials): lion K = 30 3.162 / 3.133 / 3.101 / 3.101 / 3.101, horse K = 30
-#: 2.422 (20 to 50) / 2.407, horse K = 10 / 20 and lion K = 10 / 20 the same to 0.0005 from 20 on.
-#: The search's CPU at horse K = 20: 0.68 / 0.67 / 0.75 / 1.36 / 3.72 s (one run each, load 2-4).
-#: 50 leaves lion K = 30 eleven moves (about one split's eight merges) past its longest spell.
-PART_SWAP_PATIENCE = 50
+#: ``nearrigid.part_swap`` ends once this many moves per part (``2 K``, at least two splits' merges)
+#: in a row were turned down. Kept moves come in runs: within 250 trials at K = 10 / 20 / 30 the dry
+#: spells before a kept move ran up to 73 / 73 / 98 moves on horse-gallop and 34 / 105 / 39 on
+#: lion-poses, but only lion K = 30's (39) and horse K = 30's kept moves after one show in the
+#: pipeline's error. That error with a fixed patience of 20 / 30 / 40 / 50 / none (250 trials): lion
+#: K = 30 3.162 / 3.133 / 3.101 / 3.101 / 3.101, horse K = 30 2.422 (20 to 50) / 2.407, horse K = 10
+#: / 20 and lion K = 10 / 20 the same to 0.0005 from 20 on (scripts/bench_results/patience-s10.md).
+#: Per part, the moves on offer (a split of each part) set the length: 2 K gives every one of those
+#: errors as a fixed 50 does, lion K = 30 a margin of 21 moves past its longest spell, and horse
+#: K = 20 ends after 44 moves instead of 54.
+PART_SWAP_PATIENCE = 2
 
 #: Face areas closer than this fraction of the largest area count as equal when a boundary vertex
 #: picks its part (:func:`nearrigid.rigidity.vertex_labels`): equal faces of a regular grid differ

@@ -219,10 +219,16 @@ def test_the_search_ends_after_patience_moves_turned_down(chain):
 
     unbounded = run(patience=1000)
     assert unbounded.swaps == 0
-    assert unbounded.trials > 6  # enough moves exist to see the patience end the search
+    assert unbounded.trials > 16  # enough moves exist to see the patience end the search
     res = run(patience=6)
     assert (res.trials, res.swaps, len(settled)) == (6, 0, 6)
     np.testing.assert_array_equal(res.labels, start)
+    # By default two moves per part, at least two splits' merges: 16 here (five parts, 8 merges).
+    from nearrigid.constants import PART_SWAP_MERGES, PART_SWAP_PATIENCE
+
+    assert max(PART_SWAP_PATIENCE * 5, 2 * PART_SWAP_MERGES) == 16
+    assert run().trials == min(16, unbounded.trials)
+    assert run(merges=2, patience=None).trials == 10  # 2 K: five parts
     # A kept move starts the count again: the first move kept, then six turned down.
     scores = iter([1.0] + [0.5] * 100)
     g = nearrigid.dual_graph(X[0], F)

@@ -47,7 +47,7 @@ def _merged(labels, a: int, b: int, last: int) -> np.ndarray:
 
 def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callable, settle: Callable, *,
               score: Callable | None = None, max_trials: int = PART_SWAP_TRIALS, merges: int = PART_SWAP_MERGES,
-              screen: float = PART_SWAP_SCREEN, patience: int = PART_SWAP_PATIENCE,
+              screen: float = PART_SWAP_SCREEN, patience: int | None = None,
               progress: Callable | None = None) -> PartSwap:
     """Lower the energy at a fixed part count by moves that split one part and merge two others.
 
@@ -78,10 +78,12 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
         With ``score``: a move whose score before settling exceeds the current one by more than
         this fraction counts as evaluated and is turned down without settling (the settling
         refinement is most of a move's cost, and a cheap ``score`` makes the check cheap).
-    patience : int
+    patience : int, optional
         The search ends once this many moves in a row were evaluated and turned down (kept moves
         come in runs; past a long dry spell the rest of the ``max_trials`` bound is mostly spent
-        re-trying moves that do not pay).
+        on moves that do not pay). Default: ``PART_SWAP_PATIENCE`` per part, at least two
+        splits' ``merges`` (the moves on offer grow with ``K``: a split of each part, ``merges``
+        merges each).
     progress : callable, optional
         ``progress(trials, max_trials)`` after every move evaluated.
 
@@ -111,6 +113,8 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
     S = score(L) if score is not None else None
     cache: dict = {}
     skipped: set = set()
+    if patience is None:
+        patience = max(PART_SWAP_PATIENCE * K, 2 * merges)
     swaps = trials = kept_at = 0  # kept_at: the trial count when the last move was kept
 
     def spent() -> bool:
