@@ -39,6 +39,30 @@ def test_graph_components_equal_scipys_count_and_numbering(monkeypatch, kernel):
         np.testing.assert_array_equal(got[1], want[1])
 
 
+def test_a_private_kernel_that_answers_otherwise_is_not_used(monkeypatch):
+    # scipy's kernel is a private name: one whose arguments or numbering changed leaves the public path.
+    import scipy.sparse.csgraph._traversal as traversal
+
+    import nearrigid.paper.dual_graph as dg
+
+    real = traversal._connected_components_undirected
+    assert dg._undirected_components_kernel() is real
+
+    def renumbered(*args):
+        count = real(*args)
+        args[-1][:] = args[-1][::-1]
+        return count
+
+    def other_arguments(indices, indptr, labels):
+        return 0
+
+    for fake in (renumbered, other_arguments):
+        monkeypatch.setattr(traversal, "_connected_components_undirected", fake)
+        assert dg._undirected_components_kernel() is None
+    monkeypatch.delattr(traversal, "_connected_components_undirected")
+    assert dg._undirected_components_kernel() is None
+
+
 def test_dual_graph_components_of_labels_equal_scipys(creature_graph):
     g = creature_graph
     labels = np.random.default_rng(0).integers(0, 4, g.n_faces)

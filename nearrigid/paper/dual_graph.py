@@ -83,10 +83,19 @@ class DualGraph:
 def _undirected_components_kernel():
     """scipy's depth-first labelling behind ``connected_components(directed=False)``, or None if this scipy lacks it."""
     try:
-        from scipy.sparse.csgraph._traversal import _connected_components_undirected
-    except ImportError:  # a private name: the public path serves where it is gone
+        from scipy.sparse.csgraph._traversal import _connected_components_undirected as kernel
+
+        # A private name: checked once on a small graph (0-1, 2, 3-4) against what it stands for,
+        # so a scipy whose kernel takes other arguments or numbers otherwise takes the public path.
+        # (indices, indptr) of the edges 0->1, 3->4 and of their reverses.
+        forward = np.array([1, 4], dtype=np.int32), np.array([0, 1, 1, 1, 2, 2], dtype=np.int32)
+        backward = np.array([0, 3], dtype=np.int32), np.array([0, 0, 1, 1, 1, 2], dtype=np.int32)
+        labels = np.full(5, -1, dtype=np.int32)
+        if int(kernel(*forward, *backward, labels)) != 3 or labels.tolist() != [0, 0, 1, 2, 2]:
+            return None
+    except Exception:  # ImportError where it is gone, TypeError where its arguments changed
         return None
-    return _connected_components_undirected
+    return kernel
 
 
 _COMPONENTS_KERNEL = _undirected_components_kernel()
