@@ -45,6 +45,21 @@ def _merged(labels, a: int, b: int, last: int) -> np.ndarray:
     return out
 
 
+def _cut_and_merges(labels, K: int, split, merge_costs):
+    """The split part ``k``, the labels ``cut`` with its new patch numbered ``K``, its adjacent pairs, and those pairs' order to try.
+
+    The pairs are ordered by the energy their merge adds, cheapest first; the two halves (whose
+    merge undoes the split) are left out.
+    """
+    _, faces, side = split
+    k = int(labels[faces[0]])
+    cut = labels.copy()
+    cut[faces[side == 1]] = K
+    pairs, cost = merge_costs(cut, K + 1)
+    halves = np.isin(pairs, (k, K)).all(axis=1)
+    return k, cut, pairs, np.flatnonzero(~halves)[np.argsort(cost[~halves], kind="stable")]
+
+
 def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callable, settle: Callable, *,
               score: Callable | None = None, max_trials: int = PART_SWAP_TRIALS, merges: int = PART_SWAP_MERGES,
               screen: float = PART_SWAP_SCREEN, patience: int | None = None,
@@ -127,13 +142,8 @@ def part_swap(energy: RigidEnergy, labels, split: Callable, merge_costs: Callabl
         cache.update({k: v for k, v in view.items() if k not in skipped})
         if s is None:
             break
-        _, faces, side = s
-        k = int(L[faces[0]])
-        cut = L.copy()
-        cut[faces[side == 1]] = K
-        pairs, cost = merge_costs(cut, K + 1)
-        halves = np.isin(pairs, (k, K)).all(axis=1)  # merging them back undoes the split
-        order = np.flatnonzero(~halves)[np.argsort(cost[~halves], kind="stable")]
+        faces = s[1]
+        k, cut, pairs, order = _cut_and_merges(L, K, s, merge_costs)
         accepted = False
         for p in order[:merges]:
             if spent():
