@@ -77,16 +77,20 @@ def test_edges_at_are_the_dual_edges_touching_the_nodes():
     np.testing.assert_allclose(ng.weight.sum(), np.count_nonzero(across), rtol=1e-12)
 
 
+def _creature_node_graph():
+    """A small creature's dual graph, its known parts made connected, their count and an all-active node graph."""
+    a = nearrigid.articulated_animation(target_faces=800, n_frames=2, seed=4)
+    g = nearrigid.dual_graph(a.frames[0], a.faces)
+    start = nearrigid.merge_islands(g, a.face_parts.astype(np.int64))
+    return g, start, int(start.max()) + 1, NodeGraph(g, start, np.ones(len(a.faces), dtype=bool), np.full(g.n_edges, 1e-3))
+
+
 def test_a_memo_carries_the_candidates_of_the_labels_it_names_and_changes_nothing():
     # Rounds of refine share one memo: each call's result is the call's without it, and the
     # candidates carried are exactly those of the labelling the memo names (labels that lost
     # nodes and labels that gained some are both searched again).
-    a = nearrigid.articulated_animation(target_faces=800, n_frames=2, seed=4)
-    g = nearrigid.dual_graph(a.frames[0], a.faces)
+    g, start, K, ng = _creature_node_graph()
     rng = np.random.default_rng(1)
-    start = nearrigid.merge_islands(g, a.face_parts.astype(np.int64))
-    K = int(start.max()) + 1
-    ng = NodeGraph(g, start, np.ones(len(a.faces), dtype=bool), np.full(g.n_edges, 1e-3))
     memo, labels, plain = {}, ng.node_label, ng.node_label
     for round_ in range(3):
         cost = rng.random((ng.n_active, K))
@@ -142,12 +146,8 @@ def test_candidates_are_the_balls_of_rings_around_each_label_and_stale_ones_only
 def test_offers_whose_outcome_cannot_have_changed_are_not_made_again_and_the_sweeps_end_the_same(monkeypatch):
     # The sweeps skip an offer whose cut would read the same labels as when it flipped nothing:
     # the result must be that of making every offer (here: the cuts counted and compared).
-    a = nearrigid.articulated_animation(target_faces=800, n_frames=2, seed=4)
-    g = nearrigid.dual_graph(a.frames[0], a.faces)
+    g, start, K, ng = _creature_node_graph()
     rng = np.random.default_rng(5)
-    start = nearrigid.merge_islands(g, a.face_parts.astype(np.int64))
-    K = int(start.max()) + 1
-    ng = NodeGraph(g, start, np.ones(len(a.faces), dtype=bool), np.full(g.n_edges, 1e-3))
     calls = []
     real = expansion_module._best_expansion
 
