@@ -170,14 +170,13 @@ class _SharedParts:
         return part
 
 
-def moved_row_sums(table, moved, to, fro, n_parts: int) -> np.ndarray:
-    """``(n_parts, w)``: the rows of ``table (r, w)`` that changed part, added to their new part and taken from their old.
+def change_matrix(moved, to, fro, n_parts: int, n_rows: int) -> sp.csr_matrix:
+    """``(n_parts, n_rows)`` CSR: ``+1`` at ``(to, moved)``, ``-1`` at ``(fro, moved)``, the rows that changed part.
 
-    ``moved (d,)`` are increasing rows of ``table``, ``to`` and ``fro (d,)`` their new and old
-    parts (different). The product of ``table`` with the sparse ``+1`` at ``(to, moved)``,
-    ``-1`` at ``(fro, moved)``, with the matrix built in scipy's canonical order (by part, then
-    by row of the table) from its arrays: the same matrix, and so the same sums bit for bit,
-    as from ``(data, (rows, cols))``, without that form's conversion and checks.
+    ``moved (d,)`` are increasing rows, ``to`` and ``fro (d,)`` their new and old parts
+    (different). Built in scipy's canonical order (by part, then by row) from its arrays: the
+    same matrix as from ``(data, (rows, cols))``, and so the same products bit for bit, without
+    that form's conversion and checks.
     """
     d = len(moved)
     part = np.concatenate([to, fro])
@@ -185,8 +184,12 @@ def moved_row_sums(table, moved, to, fro, n_parts: int) -> np.ndarray:
     order = np.lexsort((col, part))
     indptr = np.zeros(n_parts + 1, dtype=np.int32)
     np.cumsum(np.bincount(part, minlength=n_parts), out=indptr[1:])
-    S = sp.csr_matrix((np.where(order < d, 1.0, -1.0), col[order].astype(np.int32), indptr), shape=(n_parts, len(table)))
-    return np.asarray(S @ table)
+    return sp.csr_matrix((np.where(order < d, 1.0, -1.0), col[order].astype(np.int32), indptr), shape=(n_parts, n_rows))
+
+
+def moved_row_sums(table, moved, to, fro, n_parts: int) -> np.ndarray:
+    """``(n_parts, w)``: the rows of ``table (r, w)`` that changed part (:func:`change_matrix`), added to their new part and taken from their old."""
+    return np.asarray(change_matrix(moved, to, fro, n_parts, len(table)) @ table)
 
 
 class _CarriedSums:
@@ -227,11 +230,9 @@ class _CarriedSums:
             # The rows that changed part: added to their new part, taken from their old.
             if table is not None:
                 M += moved_row_sums(table, moved, to[moved], fro[moved], K_all)
-                continue
-            col = np.arange(len(moved))
-            change = sp.csr_matrix((np.r_[np.ones(len(moved)), -np.ones(len(moved))], (np.r_[to[moved], fro[moved]], np.r_[col, col])),
-                                   shape=(K_all, len(moved)))
-            M += self.en.summed_moments(change, vertices=self.shared[moved])
+            else:
+                change = change_matrix(np.arange(len(moved)), to[moved], fro[moved], K_all, len(moved))
+                M += self.en.summed_moments(change, vertices=self.shared[moved])
         touched = np.unique(np.concatenate([labels[d], lb[d], part[e], pb[e], np.arange(len(Mb), K_all)]))
         touched = touched[touched < K]
         # The weight column counts vertices (exact in floating point): a part left without any is

@@ -20,6 +20,7 @@ from ..constants import PART_SWAP_TRIALS, SPLIT_MERGE_STEP_ITERATIONS, SPLIT_OVE
 from ..paper.dual_graph import DualGraph, dual_graph
 from ..rigidity import vertex_shares
 from .energy import RigidEnergy
+from .expansion import _among
 from .moves import Move, best_split, merge_costs, merge_move, search_error, split_move
 from .params import RefineParams, as_refine_params
 from .part_swap import part_swap
@@ -117,12 +118,9 @@ class _Search:
         active = None
         if changed is not None:
             li, lj = lab[self.graph.pairs[:, 0]], lab[self.graph.pairs[:, 1]]
-            # Membership by a table over the labels (as np.isin, without its sorts).
-            mark = np.zeros(max(int(lab.max()), int(np.max(changed, initial=-1))) + 1, dtype=bool)
-            mark[np.asarray(changed, dtype=np.int64)] = True
-            touch = mark[li] | mark[lj]
-            mark[li[touch]] = mark[lj[touch]] = True
-            active = mark[lab]
+            changed = np.asarray(changed, dtype=np.int64)
+            touch = _among(li, changed) | _among(lj, changed)
+            active = _among(lab, np.concatenate([changed, li[touch], lj[touch]]))
         return refined_labels(self.X, self.F, lab, D=self.D, graph=self.graph, energy=self.en if energy is None else energy,
                               refine_params=self.params, max_iterations=iterations, active=active)
 
