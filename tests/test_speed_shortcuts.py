@@ -6,8 +6,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from nearrigid import dual_graph
-from nearrigid.paper.dual_graph import graph_components
-from nearrigid.paper.features import _free_components, _sub_adjacency
+from nearrigid.paper.dual_graph import graph_components, pattern_components
+from nearrigid.paper.features import _free_components, _masked_pattern
 from nearrigid.testing.synthetic import articulated_animation
 
 
@@ -18,8 +18,9 @@ def creature_graph():
 
 
 @pytest.mark.parametrize("kernel", [True, False])
-def test_graph_components_equal_scipys_count_and_numbering(monkeypatch, kernel):
-    # With scipy's labelling called directly, and through connected_components where it is missing.
+def test_graph_and_pattern_components_equal_scipys_count_and_numbering(monkeypatch, kernel):
+    # With scipy's labelling called directly, and through connected_components where it is missing;
+    # from edge lists, from symmetric CSR patterns and from one-way patterns with their transposes.
     import nearrigid.paper.dual_graph as dg
 
     if not kernel:
@@ -34,9 +35,12 @@ def test_graph_components_equal_scipys_count_and_numbering(monkeypatch, kernel):
         # Unsorted ends, repeated edges, self-loops and isolated nodes.
         i, j = rng.integers(0, n, e), rng.integers(0, n, e)
         want = connected_components(sp.csr_matrix((np.ones(e), (i, j)), shape=(n, n)), directed=False)
-        got = graph_components(n, i, j)
-        assert got[0] == want[0] and got[1].dtype == want[1].dtype
-        np.testing.assert_array_equal(got[1], want[1])
+        one_way = sp.csr_matrix((np.ones(e), (i, j)), shape=(n, n))
+        both, back = (one_way + one_way.T).tocsr(), one_way.T.tocsr()
+        for got in (graph_components(n, i, j), pattern_components(both.indices, both.indptr),
+                    pattern_components(one_way.indices, one_way.indptr, transpose=(back.indices, back.indptr))):
+            assert got[0] == want[0] and got[1].dtype == want[1].dtype
+            np.testing.assert_array_equal(got[1], want[1])
 
 
 def test_a_private_kernel_that_answers_otherwise_is_not_used(monkeypatch):
@@ -73,19 +77,25 @@ def test_dual_graph_components_of_labels_equal_scipys(creature_graph):
     np.testing.assert_array_equal(got[1], want[1])
 
 
-def test_sub_adjacency_is_the_sliced_matrix_and_its_search_order(creature_graph):
+def test_masked_pattern_searches_visit_the_sliced_matrixs_faces_in_its_order(creature_graph):
     A = creature_graph.matrix(1.0)
+    m = A.shape[0]
     rng = np.random.default_rng(3)
-    for size in (1, 7, 200, A.shape[0] // 2, A.shape[0]):
-        keep = np.unique(rng.choice(A.shape[0], size, replace=False))
-        want, got = A[keep][:, keep], _sub_adjacency(A, keep)
-        assert got.shape == want.shape
-        np.testing.assert_array_equal(got.indptr, want.indptr)
-        np.testing.assert_array_equal(got.indices, want.indices)
-        np.testing.assert_array_equal(got.data, want.data)
+    for size in (1, 7, 200, m // 2, m):
+        keep = np.unique(rng.choice(m, size, replace=False))
+        mask = np.zeros(m, dtype=bool)
+        mask[keep] = True
+        indices, indptr = _masked_pattern(A, mask)
+        assert indices.dtype == indptr.dtype == np.int32 and len(indptr) == m + 1
+        # Its entries are those of the submatrix, row by row in the same order, with face numbers.
+        sub = A[keep][:, keep]
+        np.testing.assert_array_equal(indptr[keep + 1] - indptr[keep], np.diff(sub.indptr))
+        np.testing.assert_array_equal(indices, keep[sub.indices])
+        assert np.all(indptr[1:][~mask] == indptr[:-1][~mask])  # the other faces have no entries
+        masked = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=A.shape)
         start = int(rng.integers(len(keep)))
-        np.testing.assert_array_equal(breadth_first_order(got, start, directed=True, return_predecessors=False),
-                                      breadth_first_order(want, start, directed=False, return_predecessors=False))
+        np.testing.assert_array_equal(breadth_first_order(masked, keep[start], directed=True, return_predecessors=False),
+                                      keep[breadth_first_order(sub, start, directed=False, return_predecessors=False)])
 
 
 def test_free_components_are_the_patches_of_the_unblocked_faces(creature_graph):

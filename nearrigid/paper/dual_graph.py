@@ -118,21 +118,52 @@ def graph_components(n: int, i, j) -> tuple[int, np.ndarray]:
     The same count and labels (int32, components numbered in the order of their lowest node),
     without building sparse matrices: the searches ask for the components of small graphs
     thousands of times, where scipy's matrix construction, checks and transpose were most of the
-    work. The graph's two CSR patterns (each edge both ways) go straight to scipy's own
-    depth-first labelling, the one ``connected_components`` runs on them; on large graphs, or
-    where this scipy has no such function, ``connected_components`` itself. One direction per
-    edge is enough.
+    work. The graph's two CSR patterns (each edge both ways) go to :func:`pattern_components`;
+    on large graphs ``connected_components`` itself. One direction per edge is enough.
     """
     i, j = np.asarray(i), np.asarray(j)
+    forward = _csr_arrays(n, i, j)
     if _COMPONENTS_KERNEL is not None and len(i) <= _KERNEL_EDGES:
-        forward, backward = _csr_arrays(n, i, j), _csr_arrays(n, j, i)
-        labels = np.full(n, -1, dtype=np.int32)  # unvisited
-        count = _COMPONENTS_KERNEL(forward[0], forward[1], backward[0], backward[1], labels)
-        if n == 0 or labels.min() >= 0:
+        return pattern_components(*forward, transpose=_csr_arrays(n, j, i))
+    return _scipy_components(*forward)
+
+
+def pattern_components(indices, indptr, transpose=None) -> tuple[int, np.ndarray]:
+    """``connected_components(directed=False)`` of the CSR pattern ``(indices, indptr)`` (int32).
+
+    Parameters
+    ----------
+    indices, indptr : int32
+        An ``(n, n)`` CSR pattern (``n = len(indptr) - 1``).
+    transpose : (indices, indptr), optional
+        Its transpose's pattern; ``None`` when the pattern is symmetric (it is its own).
+
+    Returns
+    -------
+    count : int
+    labels : (n,) int32
+        Components numbered in the order of their lowest node, as scipy's.
+
+    Notes
+    -----
+    The two patterns go straight to scipy's own depth-first labelling, the one
+    ``connected_components`` runs on them (after building the transpose); where this scipy has
+    no such function, ``connected_components`` itself.
+    """
+    indices, indptr = np.asarray(indices, dtype=np.int32), np.asarray(indptr, dtype=np.int32)
+    if _COMPONENTS_KERNEL is not None:
+        t_indices, t_indptr = (indices, indptr) if transpose is None else transpose
+        labels = np.full(len(indptr) - 1, -1, dtype=np.int32)  # unvisited
+        count = _COMPONENTS_KERNEL(indices, indptr, t_indices, t_indptr, labels)
+        if len(labels) == 0 or labels.min() >= 0:
             return int(count), labels
-    indices, indptr = _csr_arrays(n, i, j)
-    A = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(n, n))
-    return connected_components(A, directed=False)
+    return _scipy_components(indices, indptr)
+
+
+def _scipy_components(indices, indptr) -> tuple[int, np.ndarray]:
+    """``connected_components(directed=False)`` of the ``(n, n)`` CSR pattern ``(indices, indptr)``."""
+    n = len(indptr) - 1
+    return connected_components(sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(n, n)), directed=False)
 
 
 def dual_graph(V, F) -> DualGraph:

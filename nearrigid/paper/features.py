@@ -7,11 +7,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import breadth_first_order, connected_components
+from scipy.sparse.csgraph import breadth_first_order
 
 from ..constants import BAND_THICKNESS, HARMONIC_KEEP, MAX_REGION_TRIES, RIGID_SLACK, STOP_PATIENCE
-from .dual_graph import DualGraph
-from .paths import multi_source_distance
+from .dual_graph import DualGraph, pattern_components
+from .paths import add_sources, multi_source_distance
 from ..rotations import closest_rotation
 
 log = logging.getLogger(__name__)
@@ -80,9 +80,14 @@ def influence_region(V, F, component_faces, p: int, in_A, usable) -> np.ndarray:
     local = np.full(len(V), -1, dtype=np.int64)
     local[verts] = np.arange(len(verts))
     Fs = local[F[solve_faces]]
-    one = np.unique(local[F[p]])
-    zero = np.setdiff1d(np.unique(local[F[zero_faces]]), one)
-    one, zero = one[one >= 0], zero[zero >= 0]
+    # Sorted unique local vertices of p, and of A's faces but not p, in the solve: by marking
+    # (local numbers increase with vertex numbers, so flatnonzero's order is the sorted one).
+    at_one = np.zeros(len(V), dtype=bool)
+    at_one[F[p]] = True
+    at_zero = np.zeros(len(V), dtype=bool)
+    at_zero[F[zero_faces]] = True
+    at_zero &= ~at_one
+    one, zero = local[np.flatnonzero(at_one & mark)], local[np.flatnonzero(at_zero & mark)]
     values = np.zeros(len(V))
     if zero.size == 0 or one.size == 0:
         values[verts] = 1.0 if one.size else 0.0
@@ -102,12 +107,36 @@ def influence_region(V, F, component_faces, p: int, in_A, usable) -> np.ndarray:
 
 
 def _free_components(adjacency: sp.csr_matrix, blocked) -> np.ndarray:
-    """Connected patch of every unblocked face (edge adjacency), ``-1`` on blocked faces."""
-    free = np.flatnonzero(~blocked)
-    label = np.full(len(blocked), -1, dtype=np.int64)
-    if free.size:
-        _, label[free] = connected_components(_sub_adjacency(adjacency, free), directed=False)
+    """Connected patch of every unblocked face (edge adjacency), ``-1`` on blocked faces.
+
+    Patches are numbered ``0, 1, ...`` in the order of their lowest face (scipy's numbering on
+    ``adjacency[free][:, free]``).
+    """
+    free = ~np.asarray(blocked, dtype=bool)
+    label = np.full(len(free), -1, dtype=np.int64)
+    if free.any():
+        count, comp = pattern_components(*_masked_pattern(adjacency, free))
+        # Blocked faces are components of their own in the masked pattern: skip their numbers.
+        used = np.zeros(count, dtype=np.int64)
+        used[comp[free]] = 1
+        label[free] = (np.cumsum(used) - 1)[comp[free]]
     return label
+
+
+def _masked_pattern(adjacency: sp.csr_matrix, keep) -> tuple[np.ndarray, np.ndarray]:
+    """``(indices, indptr)`` int32: the CSR pattern of ``adjacency`` with only its entries between faces of ``keep``.
+
+    ``keep`` is ``(m,) bool``. Rows keep their entries' order and the other faces become
+    isolated nodes, so a search on it visits the faces of ``keep`` in the order the same
+    search on ``adjacency[keep][:, keep]`` does, with face numbers, and a symmetric adjacency
+    gives a symmetric pattern. Full-size masks instead of the submatrix: no index remapping and
+    no scipy matrix construction, the cost of the per-iteration searches on the coarse mesh.
+    """
+    ok = keep[adjacency.indices]
+    ok &= np.repeat(keep, np.diff(adjacency.indptr))
+    at = np.zeros(len(ok) + 1, dtype=np.int32)
+    np.cumsum(ok, out=at[1:])
+    return adjacency.indices[ok], at[adjacency.indptr]
 
 
 def _large_free_faces(patch: np.ndarray, area, min_area: float) -> np.ndarray:
@@ -159,37 +188,23 @@ def _moving_with(graph: DualGraph, adjacency, region, p, rot, gamma, core_radius
     region = np.asarray(region, dtype=np.int64)
     offset = graph.centroids[region] - graph.centroids[p]
     near = np.einsum("fk,fk->f", offset, offset)
-    core = np.union1d(region[near <= core_radius**2], [p])
+    # Sorted and unique (the order of the area-weighted sum), by marking.
+    member = np.zeros(graph.n_faces, dtype=bool)
+    member[region[near <= core_radius**2]] = True
+    member[p] = True
+    core = np.flatnonzero(member)
     T = rot.shape[1] // 9
     ref = closest_rotation((graph.face_area[core] @ rot[core]).reshape(T, 3, 3)).reshape(T * 9)
     # Both are rotations: ||R - Q||_F^2 = 6 - 2 <R, Q>, per frame; the largest over frames.
     d = 6.0 - 2.0 * np.einsum("rtk,tk->rt", rot[region].reshape(len(region), T, 9), ref.reshape(T, 9)).min(axis=1)
-    keep = region[d <= gamma]
-    if p not in keep:
-        keep = np.append(keep, p)
-    keep = np.sort(keep)
-    local = int(np.searchsorted(keep, p))
-    return keep[breadth_first_order(_sub_adjacency(adjacency, keep), local, directed=True, return_predecessors=False)]
-
-
-def _sub_adjacency(adjacency: sp.csr_matrix, keep) -> sp.csr_matrix:
-    """``adjacency[keep][:, keep]`` for sorted unique ``keep``, from ``keep``'s rows only.
-
-    The same matrix (entries in the same order), without scipy's two fancy-indexing passes. The
-    adjacency is symmetric, so a directed breadth-first search on it visits the nodes in the
-    order of an undirected one, without the transpose scipy builds for that.
-    """
-    k = len(keep)
-    start = adjacency.indptr[keep]
-    count = adjacency.indptr[keep + 1] - start
-    at = np.repeat(start - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
-    loc = np.full(adjacency.shape[0], -1, dtype=np.int64)
-    loc[keep] = np.arange(k)
-    cols = loc[adjacency.indices[at]]
-    ok = cols >= 0
-    indptr = np.zeros(k + 1, dtype=np.int32)
-    np.cumsum(np.bincount(np.repeat(np.arange(k), count)[ok], minlength=k), out=indptr[1:])
-    return sp.csr_matrix((adjacency.data[at[ok]], cols[ok].astype(np.int32), indptr), shape=(k, k))
+    member[:] = False
+    member[region[d <= gamma]] = True
+    member[p] = True
+    indices, indptr = _masked_pattern(adjacency, member)
+    # The adjacency is symmetric, so a directed breadth-first search on it visits the nodes in
+    # the order of an undirected one, without the transpose scipy builds for that.
+    walk = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=adjacency.shape)
+    return breadth_first_order(walk, p, directed=True, return_predecessors=False).astype(np.int64)
 
 
 class _FeatureSearch:
@@ -236,6 +251,9 @@ class _FeatureSearch:
         """Steps 2-4 while a free patch could still hold a region of ``stop_area``; ``blocked`` plays A (updated in place)."""
         area, total_area, graph, adjacency = self.area, self.total_area, self.graph, self.adjacency
         small = 0
+        # Eq. 5 distance from the blocked faces; the blocked set only grows, so each region's
+        # faces are added to it as sources (add_sources) instead of searching from all again.
+        dist, added = None, None
         for _ in range(MAX_REGION_TRIES):
             if len(self.feats) >= self.max_features or small >= STOP_PATIENCE:
                 break
@@ -243,13 +261,14 @@ class _FeatureSearch:
             candidates = _large_free_faces(patch, area, self.stop_area * total_area)
             if not candidates.any():
                 break
-            dist = multi_source_distance(self.W, np.flatnonzero(blocked))
+            dist = multi_source_distance(self.W, np.flatnonzero(blocked)) if dist is None else add_sources(self.W, dist, added)
             p = int(np.argmax(np.where(candidates, dist, -1.0)))
             region = influence_region(self.V, self.F, _free_patch(adjacency, patch, p), p, blocked, self.usable)
             region = _moving_with(graph, adjacency, region, p, self.rot, RIGID_SLACK * self.gamma, self.core_radius)
             # A band along the regions found so far (a joint ring) is not a part of its own.
             band = reject_bands and _thickness(graph, region) < BAND_THICKNESS * self.core_radius
             blocked[region] = True
+            added = region
             if band or (area[region].sum() < self.stop_area * total_area and np.isfinite(dist[p])):
                 small += 1
                 continue

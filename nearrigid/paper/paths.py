@@ -37,6 +37,40 @@ def multi_source_distance(W: sp.csr_matrix, sources, limit: float = np.inf) -> n
     return dijkstra(W, directed=True, indices=sources, min_only=True, limit=limit)
 
 
+def add_sources(W: sp.csr_matrix, dist, sources) -> np.ndarray:
+    """:func:`multi_source_distance` from more sources, given ``dist`` from the others: the same values, bit for bit.
+
+    Parameters
+    ----------
+    W : (m, m) sparse, symmetric, positive weights
+    dist : (m,) float64
+        ``multi_source_distance(W, old)`` for some set ``old`` (not modified).
+    sources : (s,) int64
+        The faces added to ``old``.
+
+    Returns
+    -------
+    (m,) float64, ``multi_source_distance(W, old | sources)``.
+
+    Notes
+    -----
+    A Dijkstra distance is the least floating-point path sum, summed from the source (rounding
+    is monotone, so Dijkstra finds that least sum exactly), so the distance from a union of
+    sources is the smaller of the distances from its parts. A face changes only where the new
+    sources are nearer than ``dist``, which is at most ``max(dist)``: the search from them stops
+    there, about a fifth of a whole one on the coarse horse when the sources are the farthest
+    faces, as the feature search's are. Where a new source had no old one in reach
+    (``dist`` ``inf``) it searches its whole component.
+    """
+    dist = np.asarray(dist, dtype=np.float64)
+    sources = np.asarray(sources, dtype=np.int64)
+    if sources.size == 0:
+        return dist.copy()
+    reached = np.isfinite(dist)
+    limit = float(dist[reached].max()) if reached[sources].all() else np.inf
+    return np.minimum(dist, multi_source_distance(W, sources, limit))
+
+
 def distance_rows(W: sp.csr_matrix, sources) -> np.ndarray:
     """``(s, m)`` distances from each of ``sources`` to every face (float32 to halve memory)."""
     sources = np.asarray(sources, dtype=np.int64)
