@@ -2,6 +2,7 @@
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from nearrigid.paper.paths import add_sources, multi_source_distance
 
@@ -55,3 +56,22 @@ def test_added_sources_leave_the_input_alone_and_reach_components_no_old_source_
     np.testing.assert_array_equal(dist, kept)
     # From no old source at all: every distance inf, so the search is not limited.
     np.testing.assert_array_equal(add_sources(W, np.full(5, np.inf), [3]), [np.inf, np.inf, np.inf, 0.0, 0.5])
+
+
+def test_landmarks_from_given_start_rows_are_those_searched_afresh():
+    from nearrigid.paper.paths import distance_rows, farthest_point_landmarks
+
+    rng = np.random.default_rng(8)
+    for _ in range(60):
+        n = int(rng.integers(3, 80))
+        W = _random_graph(rng, n)
+        _, comp = connected_components(W, directed=False)
+        # Repeated start faces, and components without one.
+        start = rng.choice(n, int(rng.integers(1, 6)))
+        for face_component in (None, comp):
+            count = int(rng.integers(1, n + 2))
+            want = farthest_point_landmarks(W, count, start, face_component)
+            got = farthest_point_landmarks(W, count, start, face_component, start_rows=distance_rows(W, start))
+            np.testing.assert_array_equal(got[0], want[0])
+            assert got[1].dtype == want[1].dtype == np.float32
+            np.testing.assert_array_equal(got[1], want[1])

@@ -24,13 +24,13 @@ class _Landmarks:
     inequality). With every face a landmark this is the exact form.
     """
 
-    def __init__(self, W, n_landmarks, start, face_component, progress=None):
+    def __init__(self, W, n_landmarks, start, face_component, progress=None, start_rows=None):
         m = W.shape[0]
         if n_landmarks is None or n_landmarks >= m:
             self.faces = np.arange(m, dtype=np.int64)
             self.rows = distance_rows(W, self.faces)
         else:
-            self.faces, self.rows = farthest_point_landmarks(W, n_landmarks, start, face_component, progress)
+            self.faces, self.rows = farthest_point_landmarks(W, n_landmarks, start, face_component, progress, start_rows)
         self.cell = np.argmin(self.rows, axis=0)
 
     def averages(self, labels, n_parts, area) -> np.ndarray:
@@ -115,7 +115,8 @@ def cluster_faces(
     area = graph.face_area
     _, comp = graph.components()
     feat_rows = distance_rows(W, features)
-    landmarks = _Landmarks(W, n_landmarks, features, comp, progress)
+    # The features start the landmarks: their rows are not searched twice.
+    landmarks = _Landmarks(W, n_landmarks, features, comp, progress, start_rows=feat_rows)
     info = {"iterations": [], "splits": 0, "landmarks": int(len(landmarks.faces))}
     for _ in range(MAX_SPLIT_ROUNDS):
         n_parts = int(part.max()) + 1

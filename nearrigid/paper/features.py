@@ -117,9 +117,10 @@ def _free_components(adjacency: sp.csr_matrix, blocked) -> np.ndarray:
     if free.any():
         count, comp = pattern_components(*_masked_pattern(adjacency, free))
         # Blocked faces are components of their own in the masked pattern: skip their numbers.
+        comp = comp[free]
         used = np.zeros(count, dtype=np.int64)
-        used[comp[free]] = 1
-        label[free] = (np.cumsum(used) - 1)[comp[free]]
+        used[comp] = 1
+        label[free] = (np.cumsum(used) - 1)[comp]
     return label
 
 
@@ -131,12 +132,13 @@ def _masked_pattern(adjacency: sp.csr_matrix, keep) -> tuple[np.ndarray, np.ndar
     search on ``adjacency[keep][:, keep]`` does, with face numbers, and a symmetric adjacency
     gives a symmetric pattern. Full-size masks instead of the submatrix: no index remapping and
     no scipy matrix construction, the cost of the per-iteration searches on the coarse mesh.
+    (``take`` and ``compress``: with int32 indices and a mask, half the time of ``[]``.)
     """
-    ok = keep[adjacency.indices]
+    ok = keep.take(adjacency.indices)
     ok &= np.repeat(keep, np.diff(adjacency.indptr))
     at = np.zeros(len(ok) + 1, dtype=np.int32)
     np.cumsum(ok, out=at[1:])
-    return adjacency.indices[ok], at[adjacency.indptr]
+    return adjacency.indices.compress(ok), at.take(adjacency.indptr)
 
 
 def _large_free_faces(patch: np.ndarray, area, min_area: float) -> np.ndarray:

@@ -79,7 +79,7 @@ def distance_rows(W: sp.csr_matrix, sources) -> np.ndarray:
     return dijkstra(W, directed=True, indices=sources).astype(np.float32)
 
 
-def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_component=None, progress=None):
+def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_component=None, progress=None, start_rows=None):
     """Landmark faces by farthest-point sampling in the Eq. 5 metric, with their distance rows.
 
     Parameters
@@ -94,6 +94,9 @@ def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_com
         from all of them.
     progress : callable, optional
         ``progress(i, n)`` after each landmark.
+    start_rows : (s, m) float32, optional
+        ``distance_rows(W, start)`` when the caller has them (the clustering's feature rows):
+        not searched again.
 
     Returns
     -------
@@ -109,7 +112,11 @@ def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_com
     """
     m = W.shape[0]
     n_landmarks = int(min(max(n_landmarks, 1), m))
-    chosen = list(dict.fromkeys(int(s) for s in np.asarray(start, dtype=np.int64).ravel()))
+    start = np.asarray(start, dtype=np.int64).ravel()
+    # Each start face once, in the order of its first occurrence.
+    _, once = np.unique(start, return_index=True)
+    once.sort()
+    chosen = start[once].tolist()
     if face_component is not None:
         comp = np.asarray(face_component)
         covered = set(comp[chosen].tolist())
@@ -117,8 +124,13 @@ def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_com
         chosen.extend(int(f) for f in first if comp[f] not in covered)
     if not chosen:
         chosen = [0]
-    rows = [distance_rows(W, chosen)]
-    nearest = rows[0].min(axis=0).astype(np.float64)
+    if start_rows is not None and once.size:
+        rows = [np.asarray(start_rows, dtype=np.float32)[once]]
+        if len(chosen) > once.size:
+            rows.append(distance_rows(W, chosen[once.size:]))
+    else:
+        rows = [distance_rows(W, chosen)]
+    nearest = np.concatenate(rows).min(axis=0).astype(np.float64)
     while len(chosen) < n_landmarks:
         f = int(np.argmax(nearest))
         if not nearest[f] > 0:
