@@ -29,8 +29,9 @@ def test_graph_and_pattern_components_equal_scipys_count_and_numbering(monkeypat
         assert dg._COMPONENTS_KERNEL is not None  # this scipy has it: the fast path is the one tested
     assert graph_components(0, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))[0] == 0
     rng = np.random.default_rng(7)
-    for _ in range(300):
-        n = int(rng.integers(1, 40))
+    for k in range(300):
+        # Past 65536 nodes the rows are sorted as int64 instead of uint16.
+        n = int(rng.integers(1, 40)) if k % 100 else int(rng.integers(65530, 65600))
         e = int(rng.integers(0, 60))
         # Unsorted ends, repeated edges, self-loops and isolated nodes.
         i, j = rng.integers(0, n, e), rng.integers(0, n, e)

@@ -105,8 +105,13 @@ _KERNEL_EDGES = 65536
 
 
 def _csr_arrays(n: int, i, j):
-    """``(indices, indptr)`` int32 of the ``(n, n)`` CSR pattern with an entry at ``(i[e], j[e])``, rows' entries in edge order."""
-    order = np.argsort(i, kind="stable")
+    """``(indices, indptr)`` int32 of the ``(n, n)`` CSR pattern with an entry at ``(i[e], j[e])``, rows' entries in edge order.
+
+    On up to 65536 nodes the rows are sorted as uint16: numpy's stable sort of 16-bit keys is a
+    radix sort, the same order ~4x faster than the merge sort of int64 keys (4k-60k edges).
+    """
+    i = np.asarray(i)
+    order = np.argsort(i.astype(np.uint16) if n <= 1 << 16 else i, kind="stable")
     indptr = np.zeros(n + 1, dtype=np.int32)
     np.cumsum(np.bincount(i, minlength=n), out=indptr[1:])
     return np.ascontiguousarray(np.asarray(j, dtype=np.int32)[order]), indptr
