@@ -344,8 +344,9 @@ def extract_features(
 
     Notes
     -----
-    Step 2 picks the face of B farthest (Eq. 5 shortest path) from A; one multi-source Dijkstra
-    per iteration. Step 3 averages the region's gradients per frame, area-weighted, and takes the
+    Step 2 picks the face of B farthest (Eq. 5 shortest path) from A; the distances come from
+    one multi-source Dijkstra per pass, then from each new region's faces only
+    (:func:`nearrigid.paper.paths.add_sources`, the same values). Step 3 averages the region's gradients per frame, area-weighted, and takes the
     closest rotation (Moakher's projected mean). Regions merge into the existing partition with the
     nearest average rotation when at or within ``gamma``. Choices where the paper is vague or fails on
     real data, each measured on horse-gallop, the lion and the synthetic shapes:
