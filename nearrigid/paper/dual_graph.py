@@ -134,26 +134,13 @@ def graph_components(n: int, i, j) -> tuple[int, np.ndarray]:
 
 
 def pattern_components(indices, indptr, transpose=None) -> tuple[int, np.ndarray]:
-    """``connected_components(directed=False)`` of the CSR pattern ``(indices, indptr)`` (int32).
+    """``connected_components(directed=False)`` of an ``(n, n)`` CSR pattern: count and ``(n,) int32`` labels.
 
-    Parameters
-    ----------
-    indices, indptr : int32
-        An ``(n, n)`` CSR pattern (``n = len(indptr) - 1``).
-    transpose : (indices, indptr), optional
-        Its transpose's pattern; ``None`` when the pattern is symmetric (it is its own).
-
-    Returns
-    -------
-    count : int
-    labels : (n,) int32
-        Components numbered in the order of their lowest node, as scipy's.
-
-    Notes
-    -----
-    The two patterns go straight to scipy's own depth-first labelling, the one
-    ``connected_components`` runs on them (after building the transpose); where this scipy has
-    no such function, ``connected_components`` itself.
+    ``(indices, indptr)`` are int32; ``transpose`` is the transposed pattern's pair, ``None`` when
+    the pattern is symmetric. Labels are numbered in the order of their lowest node, as scipy's:
+    both patterns go straight to scipy's own depth-first labelling, the one
+    ``connected_components`` runs on them after building the transpose; where this scipy has no
+    such function, ``connected_components`` itself.
     """
     indices, indptr = np.asarray(indices, dtype=np.int32), np.asarray(indptr, dtype=np.int32)
     if _COMPONENTS_KERNEL is not None:
