@@ -105,8 +105,13 @@ _KERNEL_EDGES = 65536
 
 
 def _csr_arrays(n: int, i, j):
-    """``(indices, indptr)`` int32 of the ``(n, n)`` CSR pattern with an entry at ``(i[e], j[e])``, rows' entries in edge order."""
-    order = np.argsort(i, kind="stable")
+    """``(indices, indptr)`` int32 of the ``(n, n)`` CSR pattern with an entry at ``(i[e], j[e])``, rows' entries in edge order.
+
+    On up to 65536 nodes the rows are sorted as uint16: numpy's stable sort of 16-bit keys is a
+    radix sort, the same order ~4x faster than the merge sort of int64 keys (4k-60k edges).
+    """
+    i = np.asarray(i)
+    order = np.argsort(i.astype(np.uint16) if n <= 1 << 16 else i, kind="stable")
     indptr = np.zeros(n + 1, dtype=np.int32)
     np.cumsum(np.bincount(i, minlength=n), out=indptr[1:])
     return np.ascontiguousarray(np.asarray(j, dtype=np.int32)[order]), indptr
@@ -118,21 +123,39 @@ def graph_components(n: int, i, j) -> tuple[int, np.ndarray]:
     The same count and labels (int32, components numbered in the order of their lowest node),
     without building sparse matrices: the searches ask for the components of small graphs
     thousands of times, where scipy's matrix construction, checks and transpose were most of the
-    work. The graph's two CSR patterns (each edge both ways) go straight to scipy's own
-    depth-first labelling, the one ``connected_components`` runs on them; on large graphs, or
-    where this scipy has no such function, ``connected_components`` itself. One direction per
-    edge is enough.
+    work. The graph's two CSR patterns (each edge both ways) go to :func:`pattern_components`;
+    on large graphs ``connected_components`` itself. One direction per edge is enough.
     """
     i, j = np.asarray(i), np.asarray(j)
+    forward = _csr_arrays(n, i, j)
     if _COMPONENTS_KERNEL is not None and len(i) <= _KERNEL_EDGES:
-        forward, backward = _csr_arrays(n, i, j), _csr_arrays(n, j, i)
-        labels = np.full(n, -1, dtype=np.int32)  # unvisited
-        count = _COMPONENTS_KERNEL(forward[0], forward[1], backward[0], backward[1], labels)
-        if n == 0 or labels.min() >= 0:
+        return pattern_components(*forward, transpose=_csr_arrays(n, j, i))
+    return _scipy_components(*forward)
+
+
+def pattern_components(indices, indptr, transpose=None) -> tuple[int, np.ndarray]:
+    """``connected_components(directed=False)`` of an ``(n, n)`` CSR pattern: count and ``(n,) int32`` labels.
+
+    ``(indices, indptr)`` are int32; ``transpose`` is the transposed pattern's pair, ``None`` when
+    the pattern is symmetric. Labels are numbered in the order of their lowest node, as scipy's:
+    both patterns go straight to scipy's own depth-first labelling, the one
+    ``connected_components`` runs on them after building the transpose; where this scipy has no
+    such function, ``connected_components`` itself.
+    """
+    indices, indptr = np.asarray(indices, dtype=np.int32), np.asarray(indptr, dtype=np.int32)
+    if _COMPONENTS_KERNEL is not None:
+        t_indices, t_indptr = (indices, indptr) if transpose is None else transpose
+        labels = np.full(len(indptr) - 1, -1, dtype=np.int32)  # unvisited
+        count = _COMPONENTS_KERNEL(indices, indptr, t_indices, t_indptr, labels)
+        if len(labels) == 0 or labels.min() >= 0:
             return int(count), labels
-    indices, indptr = _csr_arrays(n, i, j)
-    A = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(n, n))
-    return connected_components(A, directed=False)
+    return _scipy_components(indices, indptr)
+
+
+def _scipy_components(indices, indptr) -> tuple[int, np.ndarray]:
+    """``connected_components(directed=False)`` of the ``(n, n)`` CSR pattern ``(indices, indptr)``."""
+    n = len(indptr) - 1
+    return connected_components(sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(n, n)), directed=False)
 
 
 def dual_graph(V, F) -> DualGraph:

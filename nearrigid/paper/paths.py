@@ -37,6 +37,40 @@ def multi_source_distance(W: sp.csr_matrix, sources, limit: float = np.inf) -> n
     return dijkstra(W, directed=True, indices=sources, min_only=True, limit=limit)
 
 
+def add_sources(W: sp.csr_matrix, dist, sources) -> np.ndarray:
+    """:func:`multi_source_distance` from more sources, given ``dist`` from the others: the same values, bit for bit.
+
+    Parameters
+    ----------
+    W : (m, m) sparse, symmetric, positive weights
+    dist : (m,) float64
+        ``multi_source_distance(W, old)`` for some set ``old`` (not modified).
+    sources : (s,) int64
+        The faces added to ``old``.
+
+    Returns
+    -------
+    (m,) float64, ``multi_source_distance(W, old | sources)``.
+
+    Notes
+    -----
+    A Dijkstra distance is the least floating-point path sum, summed from the source (rounding
+    is monotone, so Dijkstra finds that least sum exactly), so the distance from a union of
+    sources is the smaller of the distances from its parts. A face changes only where the new
+    sources are nearer than ``dist``, which is at most ``max(dist)``: the search from them stops
+    there, about a fifth of a whole one on the coarse horse when the sources are the farthest
+    faces, as the feature search's are. Where a new source had no old one in reach
+    (``dist`` ``inf``) it searches its whole component.
+    """
+    dist = np.asarray(dist, dtype=np.float64)
+    sources = np.asarray(sources, dtype=np.int64)
+    if sources.size == 0:
+        return dist.copy()
+    reached = np.isfinite(dist)
+    limit = float(dist[reached].max()) if reached[sources].all() else np.inf
+    return np.minimum(dist, multi_source_distance(W, sources, limit))
+
+
 def distance_rows(W: sp.csr_matrix, sources) -> np.ndarray:
     """``(s, m)`` distances from each of ``sources`` to every face (float32 to halve memory)."""
     sources = np.asarray(sources, dtype=np.int64)
@@ -45,7 +79,7 @@ def distance_rows(W: sp.csr_matrix, sources) -> np.ndarray:
     return dijkstra(W, directed=True, indices=sources).astype(np.float32)
 
 
-def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_component=None, progress=None):
+def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_component=None, progress=None, start_rows=None):
     """Landmark faces by farthest-point sampling in the Eq. 5 metric, with their distance rows.
 
     Parameters
@@ -60,6 +94,9 @@ def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_com
         from all of them.
     progress : callable, optional
         ``progress(i, n)`` after each landmark.
+    start_rows : (s, m) float32, optional
+        ``distance_rows(W, start)`` when the caller has them (the clustering's feature rows):
+        not searched again.
 
     Returns
     -------
@@ -75,7 +112,11 @@ def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_com
     """
     m = W.shape[0]
     n_landmarks = int(min(max(n_landmarks, 1), m))
-    chosen = list(dict.fromkeys(int(s) for s in np.asarray(start, dtype=np.int64).ravel()))
+    start = np.asarray(start, dtype=np.int64).ravel()
+    # Each start face once, in the order of its first occurrence.
+    _, once = np.unique(start, return_index=True)
+    once.sort()
+    chosen = start[once].tolist()
     if face_component is not None:
         comp = np.asarray(face_component)
         covered = set(comp[chosen].tolist())
@@ -83,8 +124,13 @@ def farthest_point_landmarks(W: sp.csr_matrix, n_landmarks: int, start, face_com
         chosen.extend(int(f) for f in first if comp[f] not in covered)
     if not chosen:
         chosen = [0]
-    rows = [distance_rows(W, chosen)]
-    nearest = rows[0].min(axis=0).astype(np.float64)
+    if start_rows is not None and once.size:
+        rows = [np.asarray(start_rows, dtype=np.float32)[once]]
+        if len(chosen) > once.size:
+            rows.append(distance_rows(W, chosen[once.size:]))
+    else:
+        rows = [distance_rows(W, chosen)]
+    nearest = np.concatenate(rows).min(axis=0).astype(np.float64)
     while len(chosen) < n_landmarks:
         f = int(np.argmax(nearest))
         if not nearest[f] > 0:
