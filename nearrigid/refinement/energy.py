@@ -66,6 +66,9 @@ class RigidEnergy:
         Weight of the boundary term (dimensionless, see Notes).
     deformation_weight : float
         ``alpha``, the weight of the deformation factor in ``c_ij = (1 - alpha) + alpha avg(D) / (avg(D) + D_ij)``.
+    vertex_table : (n, 5 + 13 T) float64, optional
+        :attr:`tables` ``.vertex`` of another energy on the same frames (it depends on the frames
+        only, not on the areas or weights): the tables then reuse it instead of summing it again.
 
     Notes
     -----
@@ -80,7 +83,7 @@ class RigidEnergy:
     """
 
     def __init__(self, frames, faces, graph: DualGraph, D, lam: float = RefineParams.lam,
-                 deformation_weight: float = RefineParams.deformation_weight):
+                 deformation_weight: float = RefineParams.deformation_weight, vertex_table=None):
         self.X = frames
         self.F = faces
         self.graph = graph
@@ -99,6 +102,7 @@ class RigidEnergy:
         self.centre = frame_means(frames)  # (T, 3): each frame centred, which leaves residuals unchanged
         self.reference_mean = frames[0].mean(axis=0)
         self._part_rows: OrderedDict = OrderedDict()  # faces of a part (bytes) -> its moment row
+        self._vertex_table = vertex_table
 
     def fit(self, labels, n_parts: int, residuals: bool = False):
         """Area-weighted Kabsch per part and frame: vertex ``v`` weighs ``sum a_f / 3`` over its faces in the part."""
@@ -121,7 +125,7 @@ class RigidEnergy:
         m, n = len(self.F), self.X.shape[1]
         if m * self.columns.width > _MOMENT_VALUES:
             return None
-        V = self.vertex_rows(np.arange(n))
+        V = self.vertex_rows(np.arange(n)) if self._vertex_table is None else self._vertex_table
         return MomentTables(vertex=V, face=np.asarray(self.corners(np.arange(m), n) @ V))
 
     @property

@@ -69,9 +69,14 @@ class NodeGraph:
         self.node_weight = np.bincount(ends, weights=np.concatenate([self.weight, self.weight]), minlength=N)
         order = np.argsort(ends, kind="stable")
         self.edge_of = order % len(key)
-        self.edge_start = np.concatenate([[0], np.cumsum(np.bincount(ends, minlength=N))])
+        self.degree = np.bincount(ends, minlength=N)
+        self.edge_start = np.concatenate([[0], np.cumsum(self.degree)])
         # Node -> its neighbours (the other ends of its edges, in the same CSR), for the candidates' search.
         self.neighbour_start, self.neighbours = self.edge_start, np.concatenate([self.q, self.p])[order]
+        # Per CSR entry: its edge's weight and whether the row's node is the edge's first end. A
+        # node's row lists the edges where it is first, then those where it is second, each in
+        # edge order: per node, the sums of a move over either kind add in the order of the edges.
+        self.row_weight, self.row_first = self.weight[self.edge_of], order < len(key)
 
     @property
     def adjacency(self):
@@ -110,18 +115,26 @@ def _candidates(ng: NodeGraph, labels, K: int, rings: int, stale=None, previous=
     front = row[labels[seed]] * N + seed
     reached[front] = True
     indptr, indices = ng.neighbour_start, ng.neighbours
+    new = np.empty_like(reached)
     for _ in range(rings):
         if front.size == 0:
             break
         node = front % N
-        start, count = indptr[node], indptr[node + 1] - indptr[node]
-        at = np.repeat(start - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
-        nxt = np.repeat(front - node, count) + indices[at]
-        front = np.unique(nxt[~reached[nxt]])
-        reached[front] = True
-    rows = reached.reshape(len(todo), N)
+        count = ng.degree[node]
+        ends = count.cumsum()
+        at = (indptr[node] - ends + count).repeat(count) + np.arange(ends[-1])
+        # The pairs first reached in this ring, by a mark on the table rather than a sort of
+        # the (repeating) neighbours: the same sorted front.
+        new[:] = False
+        new[(front - node).repeat(count) + indices[at]] = True
+        new &= ~reached
+        front = np.flatnonzero(new)
+        reached |= new
+    # Every label's nodes from one flatnonzero of the table: its entries are row-major.
+    hit = np.flatnonzero(reached)
+    bounds = np.searchsorted(hit, np.arange(len(todo) + 1) * N)
     for r, k in enumerate(todo.tolist()):
-        out[k] = np.flatnonzero(rows[r])
+        out[k] = hit[bounds[r]:bounds[r + 1]] - r * N
     return out
 
 
@@ -131,42 +144,49 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     The move is submodular for the Potts term, so one s-t min cut solves it (Kolmogorov & Zabih
     2004): per edge ``A = w [L_p != L_q]``, ``B = C = w``, ``D = 0``.
     """
-    flat, K = cost.ravel(), cost.shape[1]
+    K, n = cost.shape[1], len(nodes)
+    flat = cost.reshape(-1)
+    at_node = nodes * K
+    own = labels[nodes]
     # A node's switch costs at least its cost difference less the weights of its edges (a
     # switch can save at most every boundary it sits on): if that is positive at every node,
-    # nothing switches, and the cut is not built.
-    c = flat[nodes * K + label] - flat[nodes * K + labels[nodes]]
-    if np.all(c >= _BOUND_MARGIN * ng.node_weight[nodes]):
+    # nothing switches, and the cut is not built. (count_nonzero: np.all's overhead is more
+    # than these arrays' work, and a search makes thousands of offers.)
+    c = flat[at_node + label] - flat[at_node + own]
+    if np.count_nonzero(c >= _BOUND_MARGIN * ng.node_weight[nodes]) == n:
         return nodes[:0]
     import maxflow
 
     local = np.full(ng.n_nodes, -1, dtype=np.int64)
-    local[nodes] = np.arange(len(nodes))
+    local[nodes] = np.arange(n)
+    # Only the edges at a movable node enter the move's energy: each from the CSR rows of its
+    # movable ends, its share added to that end (``row_first``: whether it is the edge's p).
+    count = ng.degree[nodes]
+    ends = count.cumsum()
+    at = (ng.edge_start[nodes] - ends + count).repeat(count) + np.arange(ends[-1])
+    end, other = np.arange(n).repeat(count), ng.neighbours[at]
+    lo, w, first, Lo = local[other], ng.row_weight[at], ng.row_first[at], labels[other]
+    differ = own.repeat(count) != Lo
+    fixed = lo < 0
+    # Other end fixed: the switch changes the edge from [L_end != L_o] to [label != L_o].
+    delta = w * ((Lo != label).astype(np.float64) - differ)
     u = c
-    # Only the edges at a movable node enter the move's energy (in the order of the edges).
-    edges = ng.edges_at(nodes)
-    p, q = ng.p[edges], ng.q[edges]
-    lp, lq, w = local[p], local[q], ng.weight[edges]
-    Lp, Lq = labels[p], labels[q]
-    mp, mq = lp >= 0, lq >= 0
-    # One end movable: its switch changes the edge from [L_p != L_q] to [label != L_q].
-    one = mp & ~mq
-    delta = w[one] * ((Lq[one] != label).astype(np.float64) - (Lp[one] != Lq[one]))
-    u += np.bincount(lp[one], weights=delta, minlength=len(nodes))
-    one = mq & ~mp
-    delta = w[one] * ((Lp[one] != label).astype(np.float64) - (Lq[one] != Lp[one]))
-    u += np.bincount(lq[one], weights=delta, minlength=len(nodes))
-    both = mp & mq
-    bp, bq, bw = lp[both], lq[both], w[both]
-    A = bw * (Lp[both] != Lq[both])
+    sel = fixed & first
+    u += np.bincount(end[sel], weights=delta[sel], minlength=n)
+    sel ^= fixed  # fixed & ~first
+    u += np.bincount(end[sel], weights=delta[sel], minlength=n)
+    # Both ends movable, seen from p (first) and from q:
     # A + (C - A) x_p + (D - C) x_q + (B + C - A - D) (1 - x_p) x_q
-    u += np.bincount(bp, weights=bw - A, minlength=len(nodes)) - np.bincount(bq, weights=bw, minlength=len(nodes))
-    if np.all(u >= 0):
+    bp, bq = first > fixed, ~(first | fixed)
+    A = w[bp] * differ[bp]
+    u += np.bincount(end[bp], weights=w[bp] - A, minlength=n) - np.bincount(end[bq], weights=w[bq], minlength=n)
+    if np.count_nonzero(u >= 0) == n:
         # No node gains by switching alone and no edge to the sink: the cut keeps every node.
         return nodes[:0]
-    g = maxflow.Graph[float](len(nodes), len(bp))
-    ids = g.add_nodes(len(nodes))
-    g.add_edges(ids[bp], ids[bq], 2.0 * bw - A, np.zeros(len(bp)))
+    order = ng.edge_of[at[bp]].argsort()  # the cut's edges in the order of the edges
+    g = maxflow.Graph[float](n, len(order))
+    ids = g.add_nodes(n)
+    g.add_edges(ids[end[bp][order]], ids[lo[bp][order]], (2.0 * w[bp] - A)[order], np.zeros(len(order)))
     g.add_grid_tedges(ids, np.maximum(u, 0.0), np.maximum(-u, 0.0))
     g.maxflow()
     take = g.get_grid_segments(ids)  # sink side: x = 1, switch to label
@@ -305,12 +325,12 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
         # Largest parts first: an order that does not depend on how the input numbers faces or parts.
         for label in np.argsort(-np.bincount(labels, weights=ng.graph.face_area, minlength=K), kind="stable").tolist():
             col = cand[label]
-            nodes = col[(col < ng.n_active) & (labels[col] != label)]
-            if nodes.size == 0:
-                continue
             last = offered.get(label)
             if _OFFERS_REMEMBERED and last is not None and last[0] is col and (last[1] == moves or (last[2] and touched[col].max() <= last[1])):
                 continue  # the same cut of the same labels: the same outcome as then
+            nodes = col[(col < ng.n_active) & (labels[col] != label)]
+            if nodes.size == 0:
+                continue
             flip = _best_expansion(ng, labels, cost, label, nodes)
             offered[label] = (col, moves, flip.size == 0)
             if flip.size == 0:

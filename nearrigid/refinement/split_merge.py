@@ -68,7 +68,9 @@ def _swap_energy(en: RigidEnergy, D, weight, p: RefineParams) -> SearchEnergy:
     if w.shape != (len(en.F),) or not np.all(np.isfinite(w)) or w.min() < 0 or w.sum() <= 0:
         raise _validate.InputError(f"swap_weight: expected ({len(en.F)},) non-negative finite weights, not all zero")
     graph = dataclasses.replace(en.graph, face_area=w * (en.total_area / w.sum()))
-    return SearchEnergy(en.X, en.F, graph, D, p.lam, p.deformation_weight)
+    # The same frames: the vertex moments are en's, only the faces' weights differ.
+    tables = en.tables
+    return SearchEnergy(en.X, en.F, graph, D, p.lam, p.deformation_weight, vertex_table=None if tables is None else tables.vertex)
 
 
 def _one_blas_thread(search):
