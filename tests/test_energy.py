@@ -69,6 +69,24 @@ def test_the_tables_are_built_once_and_reading_them_sets_nothing_else(walker, mo
     assert small.tables is None and small.face_moments is None
 
 
+def test_a_given_vertex_table_is_used_as_is_and_the_face_table_is_the_one_built_from_scratch(walker):
+    # The vertex moments depend on the frames only: an energy with other face areas takes
+    # another's vertex table, and its face table is the same bits as summing its own.
+    import dataclasses
+
+    X, F = walker.frames, walker.faces
+    g = nearrigid.dual_graph(X[0], F)
+    first = RigidEnergy(X, F, g, np.zeros(g.n_edges))
+    weights = np.random.default_rng(2).random(len(F)) + 0.1
+    other = dataclasses.replace(g, face_area=weights)
+    shared = RigidEnergy(X, F, other, np.zeros(g.n_edges), vertex_table=first.tables.vertex)
+    own = RigidEnergy(X, F, other, np.zeros(g.n_edges))
+    assert shared.tables.vertex is first.tables.vertex
+    np.testing.assert_array_equal(shared.tables.vertex, own.tables.vertex)
+    np.testing.assert_array_equal(shared.tables.face, own.tables.face)
+    assert not np.array_equal(shared.tables.face, first.tables.face)  # the areas do count
+
+
 def test_fits_from_moments_recover_exact_rigid_motions(walker):
     # Every bone of the synthetic walker moves rigidly (blend 0): vertex-weighted fits of each
     # bone's vertices recover a motion that reproduces them, with zero residual.

@@ -196,6 +196,124 @@ def test_an_expansion_is_the_best_of_all_switches_of_the_offered_nodes_also_wher
             np.testing.assert_allclose(got, best, rtol=1e-12, atol=1e-12)
 
 
+def _edge_list_expansion(ng, labels, cost, label, nodes, graph_type):
+    """The expansion's cut built from the list of edges at the offered nodes, in the order of the edges.
+
+    The form the CSR rows must reproduce bit for bit: a ``graph_type`` graph gets the same terms
+    and the same edges in the same order. ``None`` where the cost bound or the unary signs decide.
+    """
+    K = cost.shape[1]
+    c = cost[nodes, label] - cost[nodes, labels[nodes]]
+    if np.all(c >= expansion_module._BOUND_MARGIN * ng.node_weight[nodes]):
+        return None
+    local = np.full(ng.n_nodes, -1, dtype=np.int64)
+    local[nodes] = np.arange(len(nodes))
+    edges = ng.edges_at(nodes)
+    p, q = ng.p[edges], ng.q[edges]
+    lp, lq, w, Lp, Lq = local[p], local[q], ng.weight[edges], labels[p], labels[q]
+    mp, mq = lp >= 0, lq >= 0
+    u = c.copy()
+    one = mp & ~mq
+    u += np.bincount(lp[one], weights=w[one] * ((Lq[one] != label).astype(np.float64) - (Lp[one] != Lq[one])), minlength=len(nodes))
+    one = mq & ~mp
+    u += np.bincount(lq[one], weights=w[one] * ((Lp[one] != label).astype(np.float64) - (Lq[one] != Lp[one])), minlength=len(nodes))
+    both = mp & mq
+    bp, bq, bw = lp[both], lq[both], w[both]
+    A = bw * (Lp[both] != Lq[both])
+    u += np.bincount(bp, weights=bw - A, minlength=len(nodes)) - np.bincount(bq, weights=bw, minlength=len(nodes))
+    if np.all(u >= 0):
+        return None
+    g = graph_type(len(nodes), len(bp))
+    ids = g.add_nodes(len(nodes))
+    g.add_edges(ids[bp], ids[bq], 2.0 * bw - A, np.zeros(len(bp)))
+    g.add_grid_tedges(ids, np.maximum(u, 0.0), np.maximum(-u, 0.0))
+    g.maxflow()
+    return nodes[g.get_grid_segments(ids)]
+
+
+def test_the_cut_from_the_nodes_rows_is_the_edge_lists_bit_for_bit(monkeypatch):
+    # Every edge's terms summed per node in the same order, the cut's edges in the order of the
+    # edges: the same capacities, bits included, and so the same switches, on random bands
+    # (fixed patches contracted), labellings, offers and cost scales (bound, signs and cuts).
+    import maxflow
+
+    real = maxflow.Graph[float]
+    recorded = []
+
+    class Recording:
+        def __init__(self, *args):
+            self.g, self.calls = real(*args), []
+            recorded.append(self.calls)
+
+        def add_nodes(self, n):
+            return self.g.add_nodes(n)
+
+        def add_edges(self, *args):
+            self.calls.append(("edges",) + tuple(np.array(a, copy=True) for a in args))
+            return self.g.add_edges(*args)
+
+        def add_grid_tedges(self, *args):
+            self.calls.append(("tedges",) + tuple(np.array(a, copy=True) for a in args))
+            return self.g.add_grid_tedges(*args)
+
+        def maxflow(self):
+            return self.g.maxflow()
+
+        def get_grid_segments(self, ids):
+            return self.g.get_grid_segments(ids)
+
+    monkeypatch.setattr(maxflow, "Graph", {float: Recording})
+    a = nearrigid.articulated_animation(target_faces=800, n_frames=2, seed=4)
+    g = nearrigid.dual_graph(a.frames[0], a.faces)
+    start = nearrigid.merge_islands(g, a.face_parts.astype(np.int64))
+    K = int(start.max()) + 1
+    rng = np.random.default_rng(12)
+    cuts = 0
+    for trial in range(30):
+        active = rng.random(g.n_faces) < (1.0 if trial % 3 == 0 else 0.6)
+        ng = NodeGraph(g, start, active, rng.random(g.n_edges) * 0.01)
+        labels = ng.node_label.copy()
+        movable = rng.random(ng.n_active) < 0.2  # a scattered relabelling: cut edges inside the band
+        labels[:ng.n_active][movable] = rng.integers(0, K, int(movable.sum()))
+        cost = rng.random((ng.n_active, K)) * (0.002, 0.02, 1.0)[trial % 3]
+        for label in rng.choice(K, 4, replace=False):
+            nodes = np.flatnonzero(labels[:ng.n_active] != label)
+            nodes = nodes[rng.random(len(nodes)) < 0.5]
+            if nodes.size == 0:
+                continue
+            recorded.clear()
+            want = _edge_list_expansion(ng, labels, cost, int(label), nodes, Recording)
+            ref = list(recorded)
+            recorded.clear()
+            got = _best_expansion(ng, labels, cost, int(label), nodes)
+            np.testing.assert_array_equal(got, nodes[:0] if want is None else want)
+            assert len(recorded) == len(ref)
+            for mine, theirs in zip(recorded, ref):
+                cuts += 1
+                assert [c[0] for c in mine] == [c[0] for c in theirs]
+                for x, y in zip(mine, theirs):
+                    for xa, ya in zip(x[1:], y[1:]):
+                        assert xa.dtype == ya.dtype and xa.tobytes() == ya.tobytes()
+    assert cuts >= 20  # the cuts were compared, not only the bounds
+
+
+def test_the_nodes_rows_list_their_first_ends_then_their_second_in_edge_order():
+    a = nearrigid.articulated_animation(target_faces=800, n_frames=2, seed=4)
+    g = nearrigid.dual_graph(a.frames[0], a.faces)
+    rng = np.random.default_rng(13)
+    ng = NodeGraph(g, a.face_parts.astype(np.int64), rng.random(g.n_faces) < 0.5, rng.random(g.n_edges))
+    np.testing.assert_array_equal(ng.degree, np.bincount(ng.pairs.ravel(), minlength=ng.n_nodes))
+    np.testing.assert_array_equal(ng.edge_start, np.concatenate([[0], np.cumsum(ng.degree)]))
+    for v in range(ng.n_nodes):
+        row = slice(ng.edge_start[v], ng.edge_start[v + 1])
+        e, first = ng.edge_of[row], ng.row_first[row]
+        want_first, want_second = np.flatnonzero(ng.pairs[:, 0] == v), np.flatnonzero(ng.pairs[:, 1] == v)
+        np.testing.assert_array_equal(e, np.concatenate([want_first, want_second]))
+        np.testing.assert_array_equal(first, np.arange(len(e)) < len(want_first))
+        np.testing.assert_array_equal(ng.row_weight[row], ng.weight[e])
+        np.testing.assert_array_equal(ng.neighbours[row], np.where(first, ng.pairs[e, 1], ng.pairs[e, 0]))
+
+
 def test_among_is_isin_for_non_negative_labels():
     rng = np.random.default_rng(9)
     for _ in range(50):

@@ -349,6 +349,10 @@ def test_swap_energy_weighs_faces_as_asked_and_keeps_the_rest(quadruped):
         np.testing.assert_allclose(ew.area, want * g.face_area.sum() / want.sum(), rtol=1e-12)
         np.testing.assert_allclose(ew.pair_weight, en.pair_weight, rtol=1e-12)
         assert ew.lam == 2.0
+        # en's vertex moments, not a second sum of them; the face table as if built alone.
+        assert ew.tables.vertex is en.tables.vertex
+        alone = SearchEnergy(X, F, ew.graph, D, lam=2.0, deformation_weight=0.3)
+        np.testing.assert_array_equal(ew.tables.face, alone.tables.face)
     for bad in (-given, np.full(len(F), np.nan), given[:-1]):
         with pytest.raises(nearrigid.InputError, match="swap_weight"):
             sm._swap_energy(en, D, bad, opts)

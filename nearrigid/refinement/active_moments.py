@@ -35,7 +35,7 @@ class ActiveMoments:
         fixed[active_faces] = False
         fixed = np.flatnonzero(fixed)
         if verts is None:
-            self.rows, self.corner = en.face_moments[active_faces], None
+            self.rows, self.corner = en.face_moments.take(active_faces, axis=0), None  # take: a row copy, faster than indexing
             self.base = en.remembered_part_moments(fixed, labels[fixed], K)
             return
         n = en.X.shape[1]

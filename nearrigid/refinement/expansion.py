@@ -139,7 +139,7 @@ def _candidates(ng: NodeGraph, labels, K: int, rings: int, stale=None, previous=
 
 
 def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
-    """Best expansion of ``label`` over ``labels`` restricted to ``nodes`` (active, may take ``label``, do not have it now).
+    """Best expansion of ``label`` over ``labels`` restricted to ``nodes`` (sorted; active, may take ``label``, do not have it now).
 
     The move is submodular for the Potts term, so one s-t min cut solves it (Kolmogorov & Zabih
     2004): per edge ``A = w [L_p != L_q]``, ``B = C = w``, ``D = 0``.
@@ -183,10 +183,11 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     if np.count_nonzero(u >= 0) == n:
         # No node gains by switching alone and no edge to the sink: the cut keeps every node.
         return nodes[:0]
-    order = ng.edge_of[at[bp]].argsort()  # the cut's edges in the order of the edges
-    g = maxflow.Graph[float](n, len(order))
+    # The cut's edges seen from their p, by increasing p (``nodes`` is sorted), each p's in edge
+    # order: the order of the edges themselves, which are sorted by (p, q).
+    g = maxflow.Graph[float](n, len(A))
     ids = g.add_nodes(n)
-    g.add_edges(ids[end[bp][order]], ids[lo[bp][order]], (2.0 * w[bp] - A)[order], np.zeros(len(order)))
+    g.add_edges(ids[end[bp]], ids[lo[bp]], 2.0 * w[bp] - A, np.zeros(len(A)))
     g.add_grid_tedges(ids, np.maximum(u, 0.0), np.maximum(-u, 0.0))
     g.maxflow()
     take = g.get_grid_segments(ids)  # sink side: x = 1, switch to label
@@ -255,12 +256,16 @@ def _node_energy(ng: NodeGraph, labels, cost) -> float:
     return float(cost[np.arange(na), labels[:na]].sum() + ng.weight[labels[p] != labels[q]].sum())
 
 
-def _energy_change(ng: NodeGraph, old, new, cost) -> float:
-    """``_node_energy(new) - _node_energy(old)`` from the nodes that changed and their edges only."""
-    changed = np.flatnonzero(old != new)
+def _energy_change(ng: NodeGraph, old, new, cost, changed=None, e=None) -> float:
+    """``_node_energy(new) - _node_energy(old)`` from the nodes that changed and their edges only.
+
+    ``changed`` (``flatnonzero(old != new)``) and ``e`` (``ng.edges_at(changed)``), if given,
+    are not found again: a kept move marks the same nodes and edges.
+    """
+    changed = np.flatnonzero(old != new) if changed is None else changed
     act = changed[changed < ng.n_active]
     d = cost[act, new[act]].sum() - cost[act, old[act]].sum()
-    e = ng.edges_at(changed)
+    e = ng.edges_at(changed) if e is None else e
     p, q = ng.pairs[e, 0], ng.pairs[e, 1]
     cut = (new[p] != new[q]).astype(np.float64) - (old[p] != old[q])
     return float(d + ng.weight[e] @ cut)
@@ -337,7 +342,7 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
                 continue
             new = labels.copy()
             new[flip] = label
-            which = np.union1d(labels[flip], label)
+            which = np.unique(np.append(labels[flip], label))
             merged = not _connected(ng, new, which)
             if merged:
                 new = _merge_islands_of(ng, new, which) if whole else merge_islands(ng.graph, new)
@@ -345,16 +350,16 @@ def expansion(ng: NodeGraph, labels, cost, K: int, rings: int, max_sweeps: int, 
                 continue
             if np.any(new[ng.n_active:] != labels[ng.n_active:]):
                 continue  # made connected by handing a fixed patch to a neighbour: fixed faces keep their part
-            delta = _energy_change(ng, labels, new, cost)
+            at = np.flatnonzero(labels != new)
+            edges = ng.edges_at(at)
+            delta = _energy_change(ng, labels, new, cost, at, edges)
             if delta < -REFINE_RTOL * max(abs(current), 1.0):
-                moved = labels != new
-                stale[labels[moved]] = stale[new[moved]] = True
+                stale[labels[at]] = stale[new[at]] = True
                 labels, current, changed = new, current + delta, True
                 whole = whole or merged
                 moves += 1
-                at = np.flatnonzero(moved)
                 touched[at] = moves
-                touched[ng.pairs[ng.edges_at(at)]] = moves
+                touched[ng.pairs[edges]] = moves
         if not changed:
             break
     return labels, moves
