@@ -23,7 +23,7 @@ def _svd_rotation(M: np.ndarray) -> np.ndarray:
     return U @ Vt
 
 
-def _cofactor(a: np.ndarray) -> np.ndarray:
+def _cofactor(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Cofactor matrices ``det(X) X^{-T}`` of ``a (9, k)``, the row-major entries of ``k`` matrices.
 
     On up to ``_COFACTOR_GATHERED`` matrices (a part search's fits: a few hundred, where the
@@ -35,8 +35,9 @@ def _cofactor(a: np.ndarray) -> np.ndarray:
         products = a[_COFACTOR_LEFT] * a[_COFACTOR_RIGHT]  # rows 0-8: a[p] a[q], rows 9-17: a[r] a[s]
         # In a's layout (empty_like), as entry by entry: the einsum after it sums in that layout's
         # order, so another layout (the gather's C order for a Fortran-ordered subset) changes bits.
-        return np.subtract(products[:9], products[9:], out=np.empty_like(a))
-    out = np.empty_like(a)
+        return np.subtract(products[:9], products[9:], out=np.empty_like(a) if out is None else out)
+    if out is None:
+        out = np.empty_like(a)
     tmp = np.empty_like(a[0])
     for row, (p, q, r, s) in enumerate(_COFACTOR_TERMS):
         np.multiply(a[p], a[q], out=out[row])
@@ -120,19 +121,21 @@ def _polar(X: np.ndarray) -> np.ndarray:
     every = bool(newton.all())
     if not every:
         Y, C, d = Y[:, newton], C[:, newton], d[newton]
+    # Buffers in Y's layout, as the steps' own results would be: a fresh array per operation
+    # costs more than the operation on a few hundred matrices, and page faults on 32768.
+    Y_next, tmp = np.empty_like(Y), np.empty_like(Y)
     for _ in range(POLAR_MAX_ITERATIONS):
         if Y.shape[1] == 0:
             break
         z = 1.0 / np.cbrt(d)
         # X^{-T} = C / det(X)
-        Y_next = C
-        Y_next *= 0.5 / (z * d)
-        Y_next += (0.5 * z) * Y
-        step = np.abs(Y_next - Y).max()
-        Y = Y_next
+        np.multiply(C, 0.5 / (z * d), out=Y_next)
+        Y_next += np.multiply(0.5 * z, Y, out=tmp)
+        step = np.maximum.reduce(np.abs(np.subtract(Y_next, Y, out=tmp), out=tmp), axis=None)
+        Y, Y_next = Y_next, Y
         if step < 1e-15:
             break
-        C = _cofactor(Y)
+        C = _cofactor(Y, out=C)
         d = np.einsum("ik,ik->k", Y[:3], C[:3])
     if every:
         return np.ascontiguousarray(Y.T).reshape(shape)

@@ -124,3 +124,49 @@ def test_gathered_cofactors_give_the_entry_by_entry_bits_in_closest_rotation(mon
     monkeypatch.setattr(rot, "_COFACTOR_GATHERED", 0)
     slow = closest_rotation(M)
     np.testing.assert_array_equal(fast.view(np.int64), slow.view(np.int64))
+
+
+def _fresh_array_polar(X):
+    """The Newton loop as first written, a new array per operation: the reference for the bits."""
+    from nearrigid import rotations as rot
+
+    a = np.ascontiguousarray(X.reshape(-1, 9).T)
+    norm = np.sqrt(np.einsum("ik,ik->k", a, a))
+    Y = a / norm
+    C = rot._cofactor(Y)
+    d = np.einsum("ik,ik->k", Y[:3], C[:3])
+    newton = d > rot.POLAR_MIN_DET
+    if not newton.all():  # a boolean subset has another layout, whose einsum sums differ
+        Y, C, d = Y[:, newton], C[:, newton], d[newton]
+    for _ in range(rot.POLAR_MAX_ITERATIONS):
+        z = 1.0 / np.cbrt(d)
+        Y_next = C * (0.5 / (z * d)) + (0.5 * z) * Y
+        step = np.abs(Y_next - Y).max()
+        Y = Y_next
+        if step < 1e-15:
+            break
+        C = rot._cofactor(Y)
+        d = np.einsum("ik,ik->k", Y[:3], C[:3])
+    return Y.T.reshape(-1, 3, 3), newton
+
+
+@pytest.mark.parametrize("k", [49, 3000])
+@pytest.mark.parametrize("flat", [False, True])
+def test_reused_buffers_give_the_fresh_arrays_bits(k, flat):
+    """The loop writes into two buffers in the iterate's layout (C order, or the boolean subset's
+    when some matrices take the SVD): the same rounding as a new array per operation."""
+    from nearrigid import rotations as rot
+
+    rng = np.random.default_rng(k + flat)
+    M = 0.5 * rng.normal(size=(k, 3, 3)) + 3 * np.eye(3)
+    if flat:
+        M[::13] = rng.normal(size=(3, 3)) * [1, 1, 1e-9]
+    want, newton = _fresh_array_polar(M)
+    assert newton.all() != flat
+    got = rot._polar(M)
+    np.testing.assert_array_equal(got[newton], want)
+    np.testing.assert_array_equal(got[~newton], _svd_rotation(M[~newton]))
+    a = np.ascontiguousarray(M.reshape(-1, 9).T)
+    out = np.full_like(a, np.nan)
+    assert rot._cofactor(a, out=out) is out
+    np.testing.assert_array_equal(out, rot._cofactor(a))
