@@ -80,16 +80,22 @@ def closest_rotation(M) -> np.ndarray:
     # Fixed chunks, so the values (the iteration stops per chunk) never depend on the thread
     # count; numpy releases the GIL in these elementwise kernels, so chunks run in parallel:
     # (49, 3000) gradients take 0.11 s on 2 cores instead of 0.20 s.
-    chunks = [X[a:a + POLAR_CHUNK] for a in range(0, X.shape[0], POLAR_CHUNK)]
-    n_threads = _threads(len(chunks))
+    out = np.empty(X.shape)
+    starts = range(0, X.shape[0], POLAR_CHUNK)
+    n_threads = _threads(len(starts))
+
+    def one(a: int) -> None:  # each chunk into its slice of the output: no concatenated copy
+        _polar(X[a:a + POLAR_CHUNK], out=out[a:a + POLAR_CHUNK])
+
     if n_threads > 1:
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(n_threads) as pool:
-            parts = list(pool.map(_polar, chunks))
+            list(pool.map(one, starts))
     else:
-        parts = [_polar(c) for c in chunks]
-    return (parts[0] if len(parts) == 1 else np.concatenate(parts)).reshape(shape)
+        for a in starts:
+            one(a)
+    return out.reshape(shape)
 
 
 def _threads(n_chunks: int) -> int:
@@ -107,42 +113,42 @@ def _threads(n_chunks: int) -> int:
     return max(1, min(cpus, cap, 4, n_chunks))
 
 
-def _polar(X: np.ndarray) -> np.ndarray:
-    """:func:`closest_rotation` of ``X (k, 3, 3)``, ``k >= 1``, in this thread."""
+def _polar(X: np.ndarray, out: np.ndarray) -> None:
+    """:func:`closest_rotation` of ``X (k, 3, 3)``, ``k >= 1``, in this thread, into ``out (k, 3, 3)``."""
     shape = X.shape
-    a = np.ascontiguousarray(X.reshape(-1, 9).T)
-    norm = np.sqrt(np.einsum("ik,ik->k", a, a))
+    Y = np.array(X.reshape(-1, 9).T, order="C")  # a copy (never X's memory), scaled in place
+    norm = np.sqrt(np.einsum("ik,ik->k", Y, Y))
     # Unit norm first, so the cofactors' products of entries can neither overflow nor underflow.
     with np.errstate(divide="ignore", invalid="ignore"):
-        Y = a / norm
+        np.divide(Y, norm, out=Y)
     C = _cofactor(Y)
     d = np.einsum("ik,ik->k", Y[:3], C[:3])
     newton = d > POLAR_MIN_DET
     every = bool(newton.all())
     if not every:
         Y, C, d = Y[:, newton], C[:, newton], d[newton]
-    # Buffers in Y's layout, as the steps' own results would be: a fresh array per operation
-    # costs more than the operation on a few hundred matrices, and page faults on 32768.
-    Y_next, tmp = np.empty_like(Y), np.empty_like(Y)
+    # One buffer in Y's layout, as the steps' own results would be, and C's own once it is used:
+    # a fresh array per operation costs more than the operation on a few hundred matrices, and
+    # page faults on 32768.
+    Y_next = np.empty_like(Y)
     for _ in range(POLAR_MAX_ITERATIONS):
         if Y.shape[1] == 0:
             break
         z = 1.0 / np.cbrt(d)
         # X^{-T} = C / det(X)
         np.multiply(C, 0.5 / (z * d), out=Y_next)
-        Y_next += np.multiply(0.5 * z, Y, out=tmp)
-        step = np.maximum.reduce(np.abs(np.subtract(Y_next, Y, out=tmp), out=tmp), axis=None)
+        Y_next += np.multiply(0.5 * z, Y, out=C)
+        step = np.maximum.reduce(np.abs(np.subtract(Y_next, Y, out=C), out=C), axis=None)
         Y, Y_next = Y_next, Y
         if step < 1e-15:
             break
         C = _cofactor(Y, out=C)
         d = np.einsum("ik,ik->k", Y[:3], C[:3])
     if every:
-        return np.ascontiguousarray(Y.T).reshape(shape)
-    out = np.empty_like(X)
-    out[newton] = Y.T.reshape(-1, 3, 3)
-    out[~newton] = _svd_rotation(X[~newton])
-    return out.reshape(shape)
+        out[...] = Y.T.reshape(shape)
+    else:
+        out[newton] = Y.T.reshape(-1, 3, 3)
+        out[~newton] = _svd_rotation(X[~newton])
 
 
 def matrix_quaternions(R) -> np.ndarray:

@@ -152,20 +152,23 @@ def _fresh_array_polar(X):
 
 @pytest.mark.parametrize("k", [49, 3000])
 @pytest.mark.parametrize("flat", [False, True])
-def test_reused_buffers_give_the_fresh_arrays_bits(k, flat):
-    """The loop writes into two buffers in the iterate's layout (C order, or the boolean subset's
-    when some matrices take the SVD): the same rounding as a new array per operation."""
+def test_reused_buffers_give_the_fresh_arrays_bits(monkeypatch, k, flat):
+    """The loop writes into buffers in the iterate's layout (C order, or the boolean subset's when
+    some matrices take the SVD) and each chunk into its slice of the output: the same rounding as
+    a new array per operation."""
     from nearrigid import rotations as rot
 
     rng = np.random.default_rng(k + flat)
     M = 0.5 * rng.normal(size=(k, 3, 3)) + 3 * np.eye(3)
     if flat:
         M[::13] = rng.normal(size=(3, 3)) * [1, 1, 1e-9]
-    want, newton = _fresh_array_polar(M)
-    assert newton.all() != flat
-    got = rot._polar(M)
-    np.testing.assert_array_equal(got[newton], want)
-    np.testing.assert_array_equal(got[~newton], _svd_rotation(M[~newton]))
+    monkeypatch.setattr(rot, "POLAR_CHUNK", 1024)  # three chunks of 3000, on threads if there are cores
+    got = closest_rotation(M)
+    for a in range(0, k, 1024):
+        want, newton = _fresh_array_polar(M[a:a + 1024])
+        assert newton.all() != flat
+        np.testing.assert_array_equal(got[a:a + 1024][newton], want)
+        np.testing.assert_array_equal(got[a:a + 1024][~newton], _svd_rotation(M[a:a + 1024][~newton]))
     a = np.ascontiguousarray(M.reshape(-1, 9).T)
     out = np.full_like(a, np.nan)
     assert rot._cofactor(a, out=out) is out
