@@ -99,14 +99,16 @@ def smooth_boundaries(graph: DualGraph, labels, capacity, band_width: float, fix
     part_pairs = np.unique(np.sort(np.stack([li[crossing], lj[crossing]], axis=1), axis=1), axis=0)
     # Only edges near some boundary can matter: restrict every pair's work to them.
     boundary_faces = np.unique(graph.pairs[crossing])
+    # Both searches are on symmetric matrices (every edge stored both ways), so directed=True:
+    # the same distances (see nearrigid.paper.paths) without scipy's transpose per search.
     G = graph.matrix(graph.geod)
-    near = np.isfinite(dijkstra(G, directed=False, indices=boundary_faces, min_only=True, limit=band_width)) if boundary_faces.size else np.zeros(graph.n_faces, bool)
+    near = np.isfinite(dijkstra(G, directed=True, indices=boundary_faces, min_only=True, limit=band_width)) if boundary_faces.size else np.zeros(graph.n_faces, bool)
     local = near[pi] | near[pj]
     e_local = np.flatnonzero(local)
     moved = 0
     for a_label, b_label in part_pairs:
         la, lb = labels[pi[e_local]], labels[pj[e_local]]
-        in_pair = np.isin(la, (a_label, b_label)) & np.isin(lb, (a_label, b_label))
+        in_pair = ((la == a_label) | (la == b_label)) & ((lb == a_label) | (lb == b_label))
         e = e_local[in_pair]
         if e.size == 0:
             continue
@@ -122,7 +124,7 @@ def smooth_boundaries(graph: DualGraph, labels, capacity, band_width: float, fix
             shape=(len(faces), len(faces)),
         )
         seeds = index[np.unique(np.concatenate([ea[cross], eb[cross]]))]
-        dist = dijkstra(sub, directed=False, indices=seeds, min_only=True, limit=band_width)
+        dist = dijkstra(sub, directed=True, indices=seeds, min_only=True, limit=band_width)
         band = np.isfinite(dist) & ~fixed_mask[faces]
         is_a = labels[faces] == a_label
         # Nodes: band faces, then source (a side) and sink (b side).
