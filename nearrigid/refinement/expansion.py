@@ -168,23 +168,31 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     lo, w, first, Lo = local[other], ng.row_weight[at], ng.row_first[at], labels[other]
     differ = own.repeat(count) != Lo
     fixed = lo < 0
-    # Other end fixed: the switch changes the edge from [L_end != L_o] to [label != L_o].
-    delta = w * ((Lo != label).astype(np.float64) - differ)
-    u = c
-    sel = fixed & first
-    u += np.bincount(end[sel], weights=delta[sel], minlength=n)
-    sel ^= fixed  # fixed & ~first
-    u += np.bincount(end[sel], weights=delta[sel], minlength=n)
+    # Every end's share in one bincount over (kind, end) slots, the kinds: other end fixed, seen
+    # from p / from q; both ends movable, seen from p / from q. A slot sums its entries in their
+    # order, as a bincount over that kind alone does, and the kinds are added to u in the same
+    # order as one bincount each would be: the same bits, a quarter of the calls.
+    # Other end fixed: the switch changes the edge from [L_end != L_o] to [label != L_o], a
+    # share of w ((L_o != label) - differ).
     # Both ends movable, seen from p (first) and from q:
-    # A + (C - A) x_p + (D - C) x_q + (B + C - A - D) (1 - x_p) x_q
-    bp, bq = first > fixed, ~(first | fixed)
-    A = w[bp] * differ[bp]
-    u += np.bincount(end[bp], weights=w[bp] - A, minlength=n) - np.bincount(end[bq], weights=w[bq], minlength=n)
+    # A + (C - A) x_p + (D - C) x_q + (B + C - A - D) (1 - x_p) x_q, shares w - A and -w
+    # (A = w differ). Each share is w times -1, 0 or 1, exactly as the differences were.
+    movable = ~fixed
+    share = np.subtract((Lo != label) | movable, differ & (fixed | first), dtype=np.float64)
+    share *= w
+    slot = end + n * (2 * movable + ~first)
+    kinds = np.bincount(slot, weights=share, minlength=4 * n).reshape(4, n)
+    u = c
+    u += kinds[0]
+    u += kinds[1]
+    u += kinds[2] - kinds[3]
     if np.count_nonzero(u >= 0) == n:
         # No node gains by switching alone and no edge to the sink: the cut keeps every node.
         return nodes[:0]
     # The cut's edges seen from their p, by increasing p (``nodes`` is sorted), each p's in edge
     # order: the order of the edges themselves, which are sorted by (p, q).
+    bp = first & movable
+    A = w[bp] * differ[bp]
     g = maxflow.Graph[float](n, len(A))
     ids = g.add_nodes(n)
     g.add_edges(ids[end[bp]], ids[lo[bp]], 2.0 * w[bp] - A, np.zeros(len(A)))
