@@ -35,7 +35,10 @@ class ActiveMoments:
         fixed[active_faces] = False
         fixed = np.flatnonzero(fixed)
         if verts is None:
-            self.rows, self.corner = en.face_moments.take(active_faces, axis=0), None  # take: a row copy, faster than indexing
+            # take: a row copy, faster than indexing; every face active (a whole refinement), the table
+            # itself (a product's bits do not depend on where its rows are stored).
+            every = len(active_faces) == len(labels)
+            self.rows, self.corner = en.face_moments if every else en.face_moments.take(active_faces, axis=0), None
             self.base = en.remembered_part_moments(fixed, labels[fixed], K)
             return
         n = en.X.shape[1]

@@ -162,7 +162,10 @@ class _SharedParts:
             lo, hi = self.around_start[moved], self.around_start[moved + 1]
             n = hi - lo
             near = self.around_vertex[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))]
-            verts = np.union1d(near, np.flatnonzero(tb))
+            # The union by marks on the shared vertices (union1d's sort costs more): the same sorted vertices.
+            mark = tb.copy()
+            mark[near] = True
+            verts = np.flatnonzero(mark)
             part, tie = pb.copy(), tb.copy()
             part[verts], tie[verts] = self._decide(labels, rank, verts)
         self.recent.append((labels, part, tie))
