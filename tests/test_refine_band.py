@@ -84,6 +84,25 @@ def test_band_fits_and_costs_equal_the_direct_ones(creature, monkeypatch, table)
     np.testing.assert_allclose(am.costs(R, t), direct, rtol=1e-8, atol=1e-10 * direct.max())
 
 
+def test_with_every_face_active_the_costs_are_those_of_a_copy_of_the_rows_bit_for_bit(creature):
+    # Every face active: the table itself stands for the copy of its rows (a product's bits do not
+    # depend on where its rows are stored), so a whole refinement's costs are what they were.
+    anim, g, D = creature
+    en = RigidEnergy(anim.frames, anim.faces, g, D)
+    labels = anim.face_parts.astype(np.int64)
+    K = int(labels.max()) + 1
+    m = len(anim.faces)
+    am = active_module.ActiveMoments.build(en, labels, np.arange(m), K)
+    assert am.rows is en.face_moments
+    rng = np.random.default_rng(3)
+    R, t, _ = am.fit(labels)
+    for trial in range(3):
+        tt = t + 0.01 * rng.standard_normal(t.shape)
+        copy = en.face_moments.take(np.arange(m), axis=0) @ en.residual_coefficients(R, tt)
+        expected = copy * (en.scale / (en.total_area * en.T))
+        assert am.costs(R, tt).tobytes() == expected.tobytes()
+
+
 def test_band_refinement_is_the_same_on_every_path(creature, monkeypatch):
     anim, g, D = creature
     X, F, truth = anim.frames, anim.faces, anim.face_parts
