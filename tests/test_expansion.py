@@ -1,6 +1,7 @@
 """α-expansion on the node graph (nearrigid.refinement.expansion): the public sweeps and the graph they run on."""
 
 import numpy as np
+import scipy.sparse as sp
 
 import nearrigid
 from nearrigid.refinement import expansion as expansion_module
@@ -320,3 +321,14 @@ def test_among_is_isin_for_non_negative_labels():
         labels = rng.integers(0, 12, int(rng.integers(1, 60)))
         which = rng.integers(0, 20, int(rng.integers(0, 5)))  # members past the largest label too
         np.testing.assert_array_equal(expansion_module._among(labels, which), np.isin(labels, which))
+
+
+def test_row_entries_are_every_entry_of_the_rows_in_row_order():
+    from nearrigid.refinement.expansion import row_entries
+
+    rng = np.random.default_rng(3)
+    A = sp.random(40, 40, density=0.15, format="csr", random_state=4)
+    for rows in (np.array([], dtype=np.int64), np.array([5]), rng.choice(40, 12, replace=False), np.array([7, 7, 2])):
+        want = np.concatenate([np.arange(A.indptr[r], A.indptr[r + 1]) for r in rows] + [np.zeros(0, dtype=np.int64)])
+        np.testing.assert_array_equal(row_entries(A.indptr, rows), want)
+        np.testing.assert_array_equal(row_entries(A.indptr, rows, np.diff(A.indptr)[rows]), want)

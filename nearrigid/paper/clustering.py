@@ -28,13 +28,13 @@ class _Landmarks:
         m = W.shape[0]
         if n_landmarks is None or n_landmarks >= m:
             self.faces = np.arange(m, dtype=np.int64)
-            self.rows = distance_rows(W, self.faces)
+            rows = distance_rows(W, self.faces)
         else:
-            self.faces, self.rows = farthest_point_landmarks(W, n_landmarks, start, face_component, progress, start_rows)
-        self.cell = np.argmin(self.rows, axis=0)
-        # Unreached faces (another component) at 1e30, not inf, so that the averages' products
-        # with zero areas stay zero; once here, not in every Eq. 7 pass.
-        self.capped = np.where(np.isfinite(self.rows), self.rows, np.float32(1e30))
+            self.faces, rows = farthest_point_landmarks(W, n_landmarks, start, face_component, progress, start_rows)
+        self.cell = np.argmin(rows, axis=0)
+        # The rows kept with unreached faces (another component) at 1e30, not inf, so that the
+        # averages' products with zero areas stay zero; once here, not in every Eq. 7 pass.
+        self.rows = np.where(np.isfinite(rows), rows, np.float32(1e30))
 
     def averages(self, labels, n_parts, area) -> np.ndarray:
         """``(m, K)`` area-weighted average distance from every face to every partition."""
@@ -42,7 +42,7 @@ class _Landmarks:
         C = sp.csr_matrix((area, (self.cell, labels)), shape=(L, n_parts)).toarray()
         total = C.sum(axis=0)
         with np.errstate(invalid="ignore", divide="ignore"):
-            avg = (self.capped.T @ C.astype(np.float32)) / total[None, :]
+            avg = (self.rows.T @ C.astype(np.float32)) / total[None, :]
         avg[:, total <= 0] = np.inf
         return avg
 

@@ -9,6 +9,7 @@ from .. import validate as _validate
 from ..constants import AREA_TIE_RTOL, UPDATE_MOMENTS_FRACTION
 from ..paper.dual_graph import DualGraph
 from ..rigidity import bbox_diagonal, per_mille_rms, rigidity_error, unit_face_areas
+from .expansion import row_entries
 from .propagated_error import _MAX_UPDATES, _RECENT_SUMS, PropagatedError, face_map_weights
 
 #: Largest table of the shared vertices' moment rows kept (8 bytes each, 400 MB); above it every
@@ -134,9 +135,8 @@ class _SharedParts:
         """Parts (in ``labels``' numbering) of shared vertices ``verts`` and whether each was a tie."""
         if len(verts) == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
-        lo, hi = self.start[verts], self.start[verts + 1]
-        n = hi - lo
-        idx = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
+        n = self.start[verts + 1] - self.start[verts]
+        idx = row_entries(self.start, verts, n)
         v, part = np.repeat(np.arange(len(verts)), n), labels[self.coarse[idx]]
         K = len(rank)
         key, inv = np.unique(v * K + rank[part], return_inverse=True)
@@ -159,9 +159,7 @@ class _SharedParts:
         else:
             lb, pb, tb = base
             moved = np.flatnonzero(labels != lb)
-            lo, hi = self.around_start[moved], self.around_start[moved + 1]
-            n = hi - lo
-            near = self.around_vertex[np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))]
+            near = self.around_vertex[row_entries(self.around_start, moved)]
             # The union by marks on the shared vertices (union1d's sort costs more): the same sorted vertices.
             mark = tb.copy()
             mark[near] = True

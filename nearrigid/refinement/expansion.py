@@ -21,6 +21,18 @@ _OFFERS_REMEMBERED = True
 _BOUND_MARGIN = 1.0 + 1e-9
 
 
+def row_entries(indptr, rows, count=None) -> np.ndarray:
+    """Positions in a CSR ``indptr``'s entry arrays of every entry of ``rows``, row after row, each row's in order.
+
+    ``count`` (``indptr[rows + 1] - indptr[rows]``), if the caller has it, is not formed again.
+    """
+    start = indptr[rows]
+    if count is None:
+        count = indptr[np.asarray(rows) + 1] - start
+    ends = count.cumsum()
+    return (start - ends + count).repeat(count) + np.arange(int(ends[-1]) if len(ends) else 0)
+
+
 class NodeGraph:
     """The faces that may move, with every fixed same-label patch contracted to one node.
 
@@ -72,7 +84,7 @@ class NodeGraph:
         self.degree = np.bincount(ends, minlength=N)
         self.edge_start = np.concatenate([[0], np.cumsum(self.degree)])
         # Node -> its neighbours (the other ends of its edges, in the same CSR), for the candidates' search.
-        self.neighbour_start, self.neighbours = self.edge_start, np.concatenate([self.q, self.p])[order]
+        self.neighbours = np.concatenate([self.q, self.p])[order]
         # Per CSR entry: its edge's weight and whether the row's node is the edge's first end. A
         # node's row lists the edges where it is first, then those where it is second, each in
         # edge order: per node, the sums of a move over either kind add in the order of the edges.
@@ -85,9 +97,7 @@ class NodeGraph:
 
     def edges_at(self, nodes) -> np.ndarray:
         """Sorted ids of the dual edges with an end in ``nodes``."""
-        start = self.edge_start[nodes]
-        count = self.edge_start[np.asarray(nodes) + 1] - start
-        at = np.repeat(start - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+        at = row_entries(self.edge_start, nodes)
         touched = np.zeros(len(self.pairs), dtype=bool)
         touched[self.edge_of[at]] = True
         return np.flatnonzero(touched)
@@ -114,19 +124,17 @@ def _candidates(ng: NodeGraph, labels, K: int, rings: int, stale=None, previous=
     reached = np.zeros(len(todo) * N, dtype=bool)
     front = row[labels[seed]] * N + seed
     reached[front] = True
-    indptr, indices = ng.neighbour_start, ng.neighbours
     new = np.empty_like(reached)
     for _ in range(rings):
         if front.size == 0:
             break
         node = front % N
         count = ng.degree[node]
-        ends = count.cumsum()
-        at = (indptr[node] - ends + count).repeat(count) + np.arange(ends[-1])
+        at = row_entries(ng.edge_start, node, count)
         # The pairs first reached in this ring, by a mark on the table rather than a sort of
         # the (repeating) neighbours: the same sorted front.
         new[:] = False
-        new[(front - node).repeat(count) + indices[at]] = True
+        new[(front - node).repeat(count) + ng.neighbours[at]] = True
         new &= ~reached
         front = np.flatnonzero(new)
         reached |= new
@@ -162,8 +170,7 @@ def _best_expansion(ng: NodeGraph, labels, cost, label: int, nodes):
     # Only the edges at a movable node enter the move's energy: each from the CSR rows of its
     # movable ends, its share added to that end (``row_first``: whether it is the edge's p).
     count = ng.degree[nodes]
-    ends = count.cumsum()
-    at = (ng.edge_start[nodes] - ends + count).repeat(count) + np.arange(ends[-1])
+    at = row_entries(ng.edge_start, nodes, count)
     end, other = np.arange(n).repeat(count), ng.neighbours[at]
     lo, w, first, Lo = local[other], ng.row_weight[at], ng.row_first[at], labels[other]
     differ = own.repeat(count) != Lo
